@@ -1,0 +1,38 @@
+# make train: default experiment (TATD3 on BipedalWalker-v3).  make test: the test suite.
+# Both create .venv if it is missing and install everything, torch's CPU build first.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+TORCH := torch==2.13.0
+
+.PHONY: install train test lint bench clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q $(TORCH)
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/tatd3 train $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/ruff check tatd3 tests
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check tatd3 tests
+	$(BIN)/ruff format --check tatd3 tests
+
+bench: $(STAMP)
+	$(BIN)/pip install -q -e ".[bench]"
+	$(BIN)/tatd3 bench $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache

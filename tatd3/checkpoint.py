@@ -1,0 +1,55 @@
+"""Atomic checkpoint files, loaded without unpickling arbitrary objects."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from tatd3.errors import UserError
+
+FORMAT = 1
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write ``state`` to a temporary file, then rename it over ``path``."""
+    _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **state}, f))
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Atomically write ``data`` as indented JSON."""
+    _atomic_write(Path(path), lambda f: f.write(json.dumps(data, indent=2).encode() + b"\n"))
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Load a checkpoint with ``weights_only=True``; a bad file is a one-line :class:`UserError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"checkpoint={str(path)!r} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for truncated or foreign files
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(
+            f"checkpoint={str(path)!r} is corrupt or not a tatd3 checkpoint ({reason[:120]})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT or "config" not in state:
+        raise UserError(f"checkpoint={str(path)!r} is not a tatd3 checkpoint (format {FORMAT})")
+    return state

@@ -1,0 +1,266 @@
+"""Typed settings for tatd3.
+
+The dataclasses below are both the Hydra schema (registered in the ConfigStore, so a
+misspelt key or a non-numeric learning rate is rejected while composing) and the plain
+values the library works with: the CLI converts the composed ``DictConfig`` with
+:func:`from_dictconfig` and nothing else in the library touches OmegaConf.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from tatd3.errors import UserError
+
+ACTOR_Q = ("min", "q1")
+ACTION_SELECTION = ("mean", "best_q")
+NOISE_SCHEDULES = ("constant", "linear", "exponential")
+LR_SCHEDULES = ("constant", "linear", "cosine")
+PRECISIONS = ("fp32", "bf16")
+
+
+@dataclass
+class EnvConfig:
+    """Which environment to train on and how its reward is shaped for learning."""
+
+    id: str = "BipedalWalker-v3"
+    """Any gymnasium id with Box observation and action spaces."""
+    fall_penalty: float | None = None
+    """Replaces BipedalWalker's -100 on a fall (None keeps it)."""
+    reward_scale: float = 1.0
+    """Multiplies the learning reward; logged returns stay the original ones."""
+    action_repeat: int = 1
+    """Each agent action is applied this many env steps (rewards summed)."""
+
+
+@dataclass
+class AgentConfig:
+    """TATD3 hyperparameters; TD3's defaults unless a sweep here found better."""
+
+    n_actors: int = 2
+    """Number of actors K; 1 is plain TD3."""
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    exploration_noise: float = 0.1
+    """Std of the Gaussian behaviour noise (action units, actions in [-1, 1])."""
+    exploration_noise_final: float = 0.1
+    noise_schedule: str = "constant"
+    """constant, linear or exponential decay to exploration_noise_final."""
+    noise_decay_steps: int = 500_000
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    tau: float = 0.005
+    gamma: float = 0.99
+    hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])
+    actor_q: str = "min"
+    """min: actors maximise min(Q1, Q2) (the seed's lower Q); q1: TD3's rule."""
+    action_selection: str = "mean"
+    """mean of the actors, or best_q: the actor whose action has the larger min Q."""
+    lr_schedule: str = "constant"
+    """constant, linear or cosine decay of both learning rates to 0 over the run."""
+    precision: str = "fp32"
+    """fp32, or bf16 (autocast matmuls)."""
+
+
+@dataclass
+class TrainConfig:
+    """The training loop's budget and bookkeeping."""
+
+    total_steps: int = 1_000_000
+    max_episodes: int | None = None
+    learning_starts: int | None = None
+    """Random-action steps before learning; None: 10% of total_steps, at most 10,000."""
+    utd: int = 1
+    """Gradient updates per env step."""
+    eval_every: int | None = None
+    """Steps between evaluations; None: total_steps / 10, clamped to [1,000, 10,000]."""
+    eval_episodes: int = 10
+    seed: int = 0
+    checkpoint_every: int = 20_000
+    threads: int = 0
+    """torch threads; 0 means all cores."""
+    progress: bool = True
+    log_every: int = 1_000
+    """Env steps between loss/Q/steps-per-second metrics."""
+
+
+@dataclass
+class TrackingConfig:
+    """Where runs are recorded."""
+
+    enabled: bool = True
+    uri: str = "sqlite:///mlflow.db"
+    experiment: str = "tatd3"
+    video: bool = True
+    run_name: str | None = None
+
+
+@dataclass
+class Config:
+    """Everything one training run needs."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    device: str = "auto"
+    """auto (CUDA when present), cpu or cuda."""
+    resume: str | None = None
+    """A run directory to continue from its latest checkpoint."""
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+def register_configs() -> None:
+    """Register the schema so Hydra validates types and key names while composing."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="tatd3_schema", node=Config)
+
+
+def from_dictconfig(cfg: Any) -> Config:
+    """Turn a composed (Dict)Config into plain dataclasses and validate the values."""
+    from omegaconf import OmegaConf
+
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    raw.pop("hydra", None)
+    return from_dict(raw)
+
+
+def from_dict(raw: dict) -> Config:
+    """Build a validated :class:`Config` from nested plain dicts (e.g. a saved config)."""
+    known = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise UserError(f"unknown config key '{unknown[0]}'; allowed: {', '.join(sorted(known))}")
+    sections = {}
+    for name, cls in (
+        ("env", EnvConfig),
+        ("agent", AgentConfig),
+        ("train", TrainConfig),
+        ("tracking", TrackingConfig),
+    ):
+        values = dict(raw.get(name) or {})
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(values) - allowed)
+        if bad:
+            raise UserError(
+                f"unknown config key '{name}.{bad[0]}'; allowed: "
+                + ", ".join(f"{name}.{k}" for k in sorted(allowed))
+            )
+        sections[name] = cls(**values)
+    rest = {k: v for k, v in raw.items() if k not in sections}
+    config = Config(**sections, **rest)
+    validate(config)
+    return resolve_auto(config)
+
+
+def resolve_auto(config: Config) -> Config:
+    """Replace the budget-relative ``None`` defaults by concrete numbers."""
+    t = config.train
+    if t.learning_starts is None:
+        t.learning_starts = min(10_000, t.total_steps // 10)
+    if t.eval_every is None:
+        t.eval_every = max(1_000, min(10_000, t.total_steps // 10))
+    return config
+
+
+def to_dict(config: Config) -> dict:
+    """Nested plain dict of a config (what checkpoints and MLflow store)."""
+    return dataclasses.asdict(config)
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """Dotted keys of a nested dict: {'agent': {'tau': 1}} -> {'agent.tau': 1}."""
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise UserError(f"{name}={value!r} is not a number")
+    return float(value)
+
+
+def _check(cond: bool, name: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise UserError(f"{name}={value!r} is invalid; allowed: {allowed}")
+
+
+def _positive(name: str, value: Any) -> None:
+    _check(_number(name, value) > 0, name, value, "a number > 0")
+
+
+def _positive_int(name: str, value: Any) -> None:
+    _check(isinstance(value, int) and value > 0, name, value, "an integer >= 1")
+
+
+def _non_negative(name: str, value: Any) -> None:
+    _check(_number(name, value) >= 0, name, value, "a number >= 0")
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    _check(value in choices, name, value, " or ".join(choices))
+
+
+def validate(config: Config) -> None:
+    """Raise :class:`UserError` naming the first bad value and what is allowed."""
+    a, t, e = config.agent, config.train, config.env
+    _positive_int("agent.n_actors", a.n_actors)
+    _positive("agent.actor_lr", a.actor_lr)
+    _positive("agent.critic_lr", a.critic_lr)
+    _positive_int("agent.batch_size", a.batch_size)
+    _positive_int("agent.buffer_size", a.buffer_size)
+    _non_negative("agent.exploration_noise", a.exploration_noise)
+    _non_negative("agent.exploration_noise_final", a.exploration_noise_final)
+    _choice("agent.noise_schedule", a.noise_schedule, NOISE_SCHEDULES)
+    _positive_int("agent.noise_decay_steps", a.noise_decay_steps)
+    _non_negative("agent.policy_noise", a.policy_noise)
+    _non_negative("agent.noise_clip", a.noise_clip)
+    _positive_int("agent.policy_delay", a.policy_delay)
+    _check(0 < _number("agent.tau", a.tau) <= 1, "agent.tau", a.tau, "a number in (0, 1]")
+    _check(0 <= _number("agent.gamma", a.gamma) <= 1, "agent.gamma", a.gamma, "in [0, 1]")
+    _check(
+        len(a.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0 for h in a.hidden_sizes),
+        "agent.hidden_sizes",
+        a.hidden_sizes,
+        "a non-empty list of positive integers",
+    )
+    _choice("agent.actor_q", a.actor_q, ACTOR_Q)
+    _choice("agent.action_selection", a.action_selection, ACTION_SELECTION)
+    _choice("agent.lr_schedule", a.lr_schedule, LR_SCHEDULES)
+    _choice("agent.precision", a.precision, PRECISIONS)
+    _positive_int("train.total_steps", t.total_steps)
+    if t.max_episodes is not None:
+        _positive_int("train.max_episodes", t.max_episodes)
+    if t.learning_starts is not None:
+        _check(
+            isinstance(t.learning_starts, int) and t.learning_starts >= 0,
+            "train.learning_starts",
+            t.learning_starts,
+            "an integer >= 0, or null for 10% of total_steps",
+        )
+    _positive_int("train.utd", t.utd)
+    if t.eval_every is not None:
+        _positive_int("train.eval_every", t.eval_every)
+    _positive_int("train.eval_episodes", t.eval_episodes)
+    _positive_int("train.checkpoint_every", t.checkpoint_every)
+    _positive_int("train.log_every", t.log_every)
+    _check(
+        isinstance(t.threads, int) and t.threads >= 0, "train.threads", t.threads, "integer >= 0"
+    )
+    if e.fall_penalty is not None:
+        _number("env.fall_penalty", e.fall_penalty)
+    _positive("env.reward_scale", e.reward_scale)
+    _positive_int("env.action_repeat", e.action_repeat)
+    _choice("device", config.device, ("auto", "cpu", "cuda"))

@@ -1,0 +1,82 @@
+"""Environment factory and the reward-shaping options the seed paper asks for."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import RescaleAction
+
+from tatd3.config import EnvConfig
+from tatd3.errors import UserError
+
+# BipedalWalker gives exactly this reward on the step it falls (or walks off the left edge).
+BIPEDAL_FALL_REWARD = -100.0
+
+
+class RewardShaping(gym.Wrapper):
+    """Action repeat, fall penalty and reward scale for learning.
+
+    ``info["raw_reward"]`` always carries the environment's original reward (summed over
+    repeats), so logged returns are the original ones whatever the shaping.
+    """
+
+    def __init__(self, env: gym.Env, fall_penalty=None, reward_scale=1.0, action_repeat=1):
+        super().__init__(env)
+        self.fall_penalty = fall_penalty
+        self.reward_scale = reward_scale
+        self.action_repeat = action_repeat
+
+    def step(self, action):
+        raw_total, shaped_total = 0.0, 0.0
+        for _ in range(self.action_repeat):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            raw_total += float(reward)
+            shaped = float(reward)
+            if self.fall_penalty is not None and terminated and reward == BIPEDAL_FALL_REWARD:
+                shaped = float(self.fall_penalty)
+            shaped_total += shaped * self.reward_scale
+            if terminated or truncated:
+                break
+        info = dict(info)
+        info["raw_reward"] = raw_total
+        return obs, shaped_total, terminated, truncated, info
+
+
+def check_env_id(env_id: str) -> None:
+    """Fail with one line unless ``env_id`` is a registered env with Box spaces."""
+    env = make_env(EnvConfig(id=env_id))
+    env.close()
+
+
+def make_env(cfg: EnvConfig, shaping: bool = True, render_mode: str | None = None) -> gym.Env:
+    """Build ``cfg.id`` with actions rescaled to [-1, 1] and the reward options applied.
+
+    ``shaping=False`` keeps the original reward (evaluation) but the same action repeat.
+    """
+    try:
+        env = gym.make(cfg.id, render_mode=render_mode)
+    except gym.error.Error as exc:
+        known = ", ".join(k for k in ("BipedalWalker-v3", "BipedalWalkerHardcore-v3", "Pendulum-v1"))
+        raise UserError(
+            f"env.id={cfg.id!r} is not a registered gymnasium environment "
+            f"({type(exc).__name__}); try e.g. {known}"
+        ) from None
+    except ImportError as exc:
+        raise UserError(f"env.id={cfg.id!r} needs a missing package: {exc}") from None
+    for name, space in (("action", env.action_space), ("observation", env.observation_space)):
+        if not isinstance(space, gym.spaces.Box):
+            env.close()
+            raise UserError(
+                f"env.id={cfg.id!r} has a {type(space).__name__} {name} space; "
+                "TATD3 needs Box (continuous) observation and action spaces"
+            )
+    low, high = env.action_space.low, env.action_space.high
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        env.close()
+        raise UserError(f"env.id={cfg.id!r} has unbounded actions; TATD3 needs finite bounds")
+    if not (np.allclose(low, -1.0) and np.allclose(high, 1.0)):
+        ones = np.ones(env.action_space.shape, dtype=np.float32)
+        env = RescaleAction(env, -ones, ones)
+    if shaping:
+        return RewardShaping(env, cfg.fall_penalty, cfg.reward_scale, cfg.action_repeat)
+    return RewardShaping(env, None, 1.0, cfg.action_repeat)

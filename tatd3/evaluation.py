@@ -1,0 +1,142 @@
+"""Deterministic evaluation on a vector of environments with batched inference."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+
+from tatd3.config import EnvConfig
+from tatd3.envs import make_env
+
+SOLVED_THRESHOLD = 300.0
+MAX_EVAL_ENVS = 10
+
+
+def evaluate_policy(
+    policy: Callable[[np.ndarray], np.ndarray],
+    env_cfg: EnvConfig,
+    episodes: int,
+    seed: int,
+    n_envs: int | None = None,
+) -> dict:
+    """Run ``episodes`` episodes of ``policy`` and return their original returns.
+
+    Episodes are spread over up to ``MAX_EVAL_ENVS`` environments seeded ``seed + i``; each
+    environment runs a fixed quota, so the result depends only on the seed and the policy.
+    """
+    n_envs = max(1, min(n_envs or MAX_EVAL_ENVS, episodes))
+    quotas = np.full(n_envs, episodes // n_envs)
+    quotas[: episodes % n_envs] += 1
+    cfg_no_shaping = partial(make_env, env_cfg, False)
+    envs = gym.vector.SyncVectorEnv([cfg_no_shaping for _ in range(n_envs)])
+    try:
+        returns = _run(envs, policy, quotas, seed)
+    finally:
+        envs.close()
+    return summarize(returns)
+
+
+def _run(envs, policy, quotas: np.ndarray, seed: int) -> list[float]:
+    n_envs = len(quotas)
+    obs, _ = envs.reset(seed=[seed + i for i in range(n_envs)])
+    finished = np.zeros(n_envs, dtype=int)
+    running = np.zeros(n_envs)
+    resetting = np.zeros(n_envs, dtype=bool)  # next step is an autoreset (NEXT_STEP mode)
+    returns: list[list[float]] = [[] for _ in range(n_envs)]
+    while np.any(finished < quotas):
+        obs, _, terminated, truncated, info = envs.step(policy(obs))
+        raw = info["raw_reward"]
+        for i in range(n_envs):
+            if resetting[i]:
+                resetting[i] = False
+                continue
+            running[i] += raw[i]
+            if terminated[i] or truncated[i]:
+                if finished[i] < quotas[i]:
+                    returns[i].append(float(running[i]))
+                finished[i] += 1
+                running[i] = 0.0
+                resetting[i] = True
+    return [r for per_env in returns for r in per_env]
+
+
+def summarize(returns: list[float]) -> dict:
+    """mean, std, min, max, episodes and whether the mean meets the 300 'solved' bar."""
+    arr = np.asarray(returns, dtype=np.float64)
+    mean = float(arr.mean())
+    return {
+        "mean": mean,
+        "std": float(arr.std()),
+        "min": float(arr.min()),
+        "max": float(arr.max()),
+        "episodes": len(returns),
+        "solved": bool(mean >= SOLVED_THRESHOLD),
+        "returns": [float(r) for r in arr],
+    }
+
+
+def agent_from_checkpoint(state: dict, device: str = "cpu"):
+    """A :class:`TATD3Agent` holding a checkpoint's policy (full or policy-only file)."""
+    from tatd3.agent import TATD3Agent, resolve_device
+    from tatd3.config import from_dict
+
+    config = from_dict(state["config"])
+    agent = TATD3Agent(
+        int(state["obs_dim"]), int(state["act_dim"]), config.agent, resolve_device(device), 0
+    )
+    weights = state["agent"] if state.get("kind") == "full" else state
+    agent.actor.load_state_dict(weights["actor"])
+    if "critic" in weights:
+        agent.critic.load_state_dict(weights["critic"])
+    return agent, config
+
+
+def record_video(policy, env_cfg: EnvConfig, path: Path, seed: int, fps: int = 50) -> Path:
+    """Render one deterministic episode headless and write it as a GIF (or MP4 by suffix)."""
+    import imageio.v2 as imageio
+
+    env = make_env(env_cfg, shaping=False, render_mode="rgb_array")
+    frames = []
+    try:
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            frames.append(env.render()[::2, ::2])  # half resolution keeps the GIF small
+            obs, _, terminated, truncated, _ = env.step(policy(obs[None])[0])
+            done = terminated or truncated
+    finally:
+        env.close()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    # Keep every 2nd frame: half the size, still smooth at 25 fps.
+    imageio.mimsave(tmp, frames[::2], duration=1000 * 2 / fps, loop=0)
+    tmp.replace(path)
+    return path
+
+
+def evaluate_checkpoint(
+    path: Path, episodes: int, seed: int, video: bool = False, threads: int = 0
+) -> dict:
+    """``tatd3 evaluate``: deterministic evaluation of a checkpoint, written to ``eval.json``."""
+    import os
+
+    import torch
+
+    from tatd3.checkpoint import load_checkpoint, write_json
+
+    torch.set_num_threads(threads or os.cpu_count() or 1)
+    state = load_checkpoint(path)
+    agent, config = agent_from_checkpoint(state)
+    result = evaluate_policy(agent.policy, config.env, episodes, seed)
+    result = {"env_id": config.env.id, "checkpoint": str(path), "seed": seed, **result}
+    out = Path(path).parent / "eval.json"
+    if video:
+        result["video"] = str(record_video(agent.policy, config.env, out.with_name("eval.gif"), seed))
+    write_json(out, result)
+    result["eval_json"] = str(out)
+    return result

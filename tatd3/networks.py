@@ -1,0 +1,68 @@
+"""Ensembles of MLPs with stacked weights.
+
+``n`` members share one module: each layer holds a ``(n, in, out)`` weight and the
+members are evaluated together by one batched matrix product per layer, never by a
+Python loop over modules. Member ``i`` is initialised exactly like a ``nn.Linear`` stack.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+class EnsembleLinear(nn.Module):
+    """``n`` independent affine maps, applied as one ``baddbmm``."""
+
+    def __init__(self, n: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(n, 1, out_features))
+        # nn.Linear's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for both.
+        bound = 1.0 / math.sqrt(in_features)
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+        """``x``: ``(m, B, in)``, or ``(B, in)`` shared by every member -> ``(m, B, out)``."""
+        weight, bias = self.weight, self.bias
+        if members is not None:
+            weight, bias = weight[members], bias[members]
+        if x.dim() == 2:
+            # One wide matmul for an input every member shares: (B, in) @ (in, m*out).
+            m, fan_in, fan_out = weight.shape
+            wide = weight.transpose(0, 1).reshape(fan_in, m * fan_out)
+            out = (x @ wide).view(x.shape[0], m, fan_out).transpose(0, 1)
+            return out + bias
+        return torch.baddbmm(bias, x, weight)
+
+
+class EnsembleMLP(nn.Module):
+    """``n`` MLPs ``in -> hidden... -> out`` with ReLU between layers."""
+
+    def __init__(
+        self,
+        n: int,
+        in_features: int,
+        hidden_sizes: list[int],
+        out_features: int,
+        output_activation: str | None = None,
+    ) -> None:
+        super().__init__()
+        sizes = [in_features, *hidden_sizes, out_features]
+        self.n = n
+        self.layers = nn.ModuleList(
+            EnsembleLinear(n, a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+        )
+        self.output_activation = output_activation
+
+    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+        """``x``: ``(B, in)`` shared, or ``(m, B, in)`` per member -> ``(m, B, out)``."""
+        for layer in self.layers[:-1]:
+            x = torch.relu(layer(x, members))
+        x = self.layers[-1](x, members)
+        if self.output_activation == "tanh":
+            x = torch.tanh(x)
+        return x
