@@ -15,9 +15,6 @@ hydra:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.id}_s${train.seed}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}
   job:
     chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [hydra.run.dir, hydra.sweep.dir]

@@ -6,8 +6,8 @@ With ``n_actors=1`` and ``actor_q="q1"`` the update below is exactly TD3
 
 from __future__ import annotations
 
-import copy
 import contextlib
+import copy
 from dataclasses import dataclass
 
 import numpy as np

@@ -8,6 +8,7 @@ import torch
 from tatd3.agent import Batch
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+CPU = torch.device("cpu")
 
 
 class ReplayBuffer:
@@ -43,12 +44,14 @@ class ReplayBuffer:
         # Gather into preallocated arrays that the returned tensors share memory with.
         if self._batch_size == batch_size and self._device == device:
             return
-        self._out = {name: np.empty((batch_size, *getattr(self, name).shape[1:]), np.float32)
-                     for name in FIELDS}
+        self._out = {
+            name: np.empty((batch_size, *getattr(self, name).shape[1:]), np.float32)
+            for name in FIELDS
+        }
         self._tensors = {name: torch.from_numpy(arr) for name, arr in self._out.items()}
         self._batch_size, self._device = batch_size, device
 
-    def sample(self, batch_size: int, device: torch.device = torch.device("cpu")) -> Batch:
+    def sample(self, batch_size: int, device: torch.device = CPU) -> Batch:
         """Uniformly sample ``batch_size`` transitions (with replacement).
 
         On the CPU the returned tensors reuse one set of arrays: they are valid until the

@@ -25,7 +25,7 @@ verbs:
   train      one training run            tatd3 train agent.n_actors=1 train.seed=3
              multirun                    tatd3 train -m train.seed=1,2,3 agent.n_actors=1,2
              continue a killed run       tatd3 train resume=<run dir>
-  evaluate   deterministic evaluation    tatd3 evaluate run=<run dir> episodes=100 [seed=S video=true]
+  evaluate   deterministic evaluation    tatd3 evaluate run=<run dir> episodes=100 [video=true]
   sweep      Optuna search               tatd3 sweep sweeps/future_work.yaml n_trials=20 workers=2
   best       best trials, export config  tatd3 best study=<name> [top=5 out=... validate=true]
   report     figures and tables          tatd3 report [out=reports/]
@@ -69,7 +69,7 @@ def parse_kv(args: list[str], allowed: dict[str, object], verb: str) -> dict:
 # --------------------------------------------------------------------------- config
 def describe_hydra_error(exc: BaseException) -> str:
     """One line for a Hydra/OmegaConf composition error, naming the key and what is allowed."""
-    from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
     cause = exc
     while cause.__cause__ is not None:
@@ -77,7 +77,7 @@ def describe_hydra_error(exc: BaseException) -> str:
     if isinstance(cause, OmegaConfBaseException):
         key = getattr(cause, "full_key", None) or ""
         first = str(cause.msg if hasattr(cause, "msg") else cause).strip().splitlines()[0]
-        if isinstance(cause, ConfigKeyError) and key:
+        if isinstance(cause, ConfigKeyError | ConfigAttributeError) and key:
             return f"unknown config key '{key}'; {valid_keys_hint(key)}"
         return f"{key}: {first}" if key else first
     lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
@@ -91,7 +91,9 @@ def valid_keys_hint(full_key: str) -> str:
     section = full_key.split(".")[0]
     fields = {f.name: f for f in dataclasses.fields(Config)}
     if section in fields and dataclasses.is_dataclass(fields[section].default_factory()):
-        names = [f"{section}.{f.name}" for f in dataclasses.fields(fields[section].default_factory())]
+        names = [
+            f"{section}.{f.name}" for f in dataclasses.fields(fields[section].default_factory())
+        ]
     else:
         names = list(fields)
     return "allowed: " + ", ".join(names)
@@ -202,9 +204,7 @@ def cmd_train(args: list[str]) -> int:
 
     _sigterm_to_interrupt()
     sys.argv = ["tatd3 train", *args]
-    hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")(
-        _hydra_task
-    )()
+    hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")(_hydra_task)()
     return 0
 
 
@@ -251,16 +251,24 @@ def train_help() -> int:
     print(USAGE.split("\n\n")[0])
     print("\ntatd3 train [key=value ...]   keys and defaults (conf/config.yaml):\n")
     print(OmegaConf.to_yaml(compose_config([])))
-    print("groups: env=bipedal_walker|bipedal_walker_hardcore|pendulum  agent=tatd3|td3  "
-          "tracking=mlflow|off  +experiment=<file in experiments/>")
+    print(
+        "groups: env=bipedal_walker|bipedal_walker_hardcore|pendulum  agent=tatd3|td3  "
+        "tracking=mlflow|off  +experiment=<file in experiments/>"
+    )
     return 0
 
 
 # --------------------------------------------------------------------------- evaluate
 def cmd_evaluate(args: list[str]) -> int:
     """``tatd3 evaluate run=<dir> | checkpoint=<file> [episodes=100 seed=0 video=false]``."""
-    allowed = {"run": "", "checkpoint": "", "episodes": 100, "seed": 0, "video": False,
-               "threads": 0}
+    allowed = {
+        "run": "",
+        "checkpoint": "",
+        "episodes": 100,
+        "seed": 0,
+        "video": False,
+        "threads": 0,
+    }
     if any(a in ("-h", "--help") for a in args):
         print("tatd3 evaluate " + " ".join(f"{k}={v}" for k, v in allowed.items()))
         return 0
@@ -277,8 +285,9 @@ def cmd_evaluate(args: list[str]) -> int:
             raise UserError(f"run={opts['run']!r} holds no best checkpoint (looked for {path})")
     else:
         path = Path(opts["checkpoint"])
-    result = evaluate_checkpoint(path, opts["episodes"], opts["seed"], opts["video"],
-                                 opts["threads"])
+    result = evaluate_checkpoint(
+        path, opts["episodes"], opts["seed"], opts["video"], opts["threads"]
+    )
     verdict = "SOLVED" if result["solved"] else "not solved"
     print(
         f"{result['env_id']}: mean {result['mean']:.1f} ± {result['std']:.1f} "

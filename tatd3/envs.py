@@ -56,7 +56,9 @@ def make_env(cfg: EnvConfig, shaping: bool = True, render_mode: str | None = Non
     try:
         env = gym.make(cfg.id, render_mode=render_mode)
     except gym.error.Error as exc:
-        known = ", ".join(k for k in ("BipedalWalker-v3", "BipedalWalkerHardcore-v3", "Pendulum-v1"))
+        known = ", ".join(
+            k for k in ("BipedalWalker-v3", "BipedalWalkerHardcore-v3", "Pendulum-v1")
+        )
         raise UserError(
             f"env.id={cfg.id!r} is not a registered gymnasium environment "
             f"({type(exc).__name__}); try e.g. {known}"

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 from functools import partial
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -136,7 +136,9 @@ def evaluate_checkpoint(
     result = {"env_id": config.env.id, "checkpoint": str(path), "seed": seed, **result}
     out = Path(path).parent / "eval.json"
     if video:
-        result["video"] = str(record_video(agent.policy, config.env, out.with_name("eval.gif"), seed))
+        result["video"] = str(
+            record_video(agent.policy, config.env, out.with_name("eval.gif"), seed)
+        )
     write_json(out, result)
     result["eval_json"] = str(out)
     return result

@@ -8,7 +8,9 @@ from __future__ import annotations
 import math
 
 
-def exploration_noise(schedule: str, start: float, final: float, decay_steps: int, step: int) -> float:
+def exploration_noise(
+    schedule: str, start: float, final: float, decay_steps: int, step: int
+) -> float:
     """Behaviour-noise std at ``step``: constant, or a linear/exponential decay to ``final``."""
     if schedule == "constant":
         return start

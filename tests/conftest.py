@@ -1,0 +1,50 @@
+"""Shared fixtures: the real Hydra config, shrunk to test budgets."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tatd3.cli import load_config
+from tatd3.config import register_configs
+
+REPO = Path(__file__).resolve().parent.parent
+TATD3 = [sys.executable, "-m", "tatd3.cli"]
+
+# Small networks and budgets: the suite must stay under 15 minutes on 2 cores.
+FAST = [
+    "env=pendulum",
+    "agent.hidden_sizes=[32,32]",
+    "agent.batch_size=32",
+    "train.total_steps=600",
+    "train.learning_starts=100",
+    "train.eval_every=300",
+    "train.eval_episodes=2",
+    "train.checkpoint_every=200",
+    "train.threads=1",
+    "train.progress=false",
+    "tracking.enabled=false",
+]
+
+
+@pytest.fixture
+def make_config():
+    """Compose conf/config.yaml with the FAST overrides plus the test's own."""
+    register_configs()
+
+    def _make(*overrides: str):
+        return load_config([*FAST, *overrides])
+
+    return _make
+
+
+def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None):
+    """Run ``tatd3`` in a subprocess with one torch thread."""
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **(env or {})}
+    return subprocess.run(
+        [*TATD3, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env
+    )

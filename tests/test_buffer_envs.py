@@ -1,0 +1,146 @@
+"""Replay buffer, reward-shaping wrappers, schedules and checkpoint files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tatd3.buffer import ReplayBuffer
+from tatd3.checkpoint import load_checkpoint, save_checkpoint
+from tatd3.config import EnvConfig
+from tatd3.envs import BIPEDAL_FALL_REWARD, make_env
+from tatd3.errors import UserError
+from tatd3.schedules import exploration_noise, lr_factor
+
+
+def filled_buffer(n=50, capacity=100, seed=0) -> ReplayBuffer:
+    buf = ReplayBuffer(capacity, 3, 2, seed)
+    for i in range(n):
+        buf.add(np.full(3, i), np.full(2, -i), float(i), np.full(3, i + 1), i % 7 == 0)
+    return buf
+
+
+def test_buffer_is_preallocated_and_wraps_around():
+    buf = filled_buffer(n=130, capacity=100)
+    assert buf.obs.shape == (100, 3) and len(buf) == 100 and buf.pos == 30
+    assert buf.reward[29] == 129 and buf.reward[30] == 30  # oldest overwritten first
+
+
+def test_buffer_sampling_is_seeded_uniform_and_consistent():
+    a, b = filled_buffer(seed=3), filled_buffer(seed=3)
+    sa, sb = a.sample(64), b.sample(64)
+    assert torch.equal(sa.obs, sb.obs)
+    # Each sampled row is one stored transition, fields kept together.
+    torch.testing.assert_close(sa.next_obs[:, 0], sa.obs[:, 0] + 1)
+    torch.testing.assert_close(sa.reward, sa.obs[:, 0])
+    counts = np.bincount(
+        np.concatenate([a.sample(256).reward.numpy().astype(int) for _ in range(200)]), minlength=50
+    )
+    assert counts.min() > 0.6 * counts.mean() and counts.max() < 1.4 * counts.mean()
+    assert not torch.equal(
+        filled_buffer(seed=4).sample(64).obs, filled_buffer(seed=3).sample(64).obs
+    )
+
+
+def test_buffer_round_trip_through_checkpoint(tmp_path):
+    buf = filled_buffer(n=130)
+    buf.sample(10)
+    save_checkpoint(tmp_path / "b.pt", {"config": {}, "buffer": buf.state_dict()})
+    restored = ReplayBuffer(100, 3, 2, seed=99)
+    restored.load_state_dict(load_checkpoint(tmp_path / "b.pt")["buffer"])
+    assert (restored.size, restored.pos) == (buf.size, buf.pos)
+    np.testing.assert_array_equal(restored.obs, buf.obs)
+    assert torch.equal(restored.sample(32).obs, buf.sample(32).obs)  # same RNG stream
+
+
+def test_actions_are_rescaled_to_env_bounds():
+    env = make_env(EnvConfig(id="Pendulum-v1"))
+    assert np.allclose(env.action_space.low, -1) and np.allclose(env.action_space.high, 1)
+    assert np.allclose(env.unwrapped.action_space.high, 2.0)
+    env.reset(seed=0)
+    env.step(np.array([1.0], dtype=np.float32))
+    assert env.unwrapped.last_u == pytest.approx(2.0)
+
+
+def run_until_fall(cfg: EnvConfig):
+    env = make_env(cfg)
+    env.reset(seed=0)
+    shaped, raw = [], []
+    for _ in range(2000):  # a walker pushing one leg hard falls quickly
+        _, r, term, trunc, info = env.step(np.array([1, 1, -1, -1], dtype=np.float32))
+        shaped.append(r)
+        raw.append(info["raw_reward"])
+        if term or trunc:
+            break
+    env.close()
+    return shaped, raw, term
+
+
+def test_fall_penalty_and_scale_change_learning_reward_not_raw_reward():
+    shaped0, raw0, term = run_until_fall(EnvConfig())
+    assert term and raw0[-1] == BIPEDAL_FALL_REWARD and shaped0 == raw0
+    shaped, raw, _ = run_until_fall(EnvConfig(fall_penalty=-10.0, reward_scale=0.5))
+    assert raw == raw0  # original returns are untouched
+    assert shaped[-1] == pytest.approx(-5.0)
+    np.testing.assert_allclose(shaped[:-1], np.array(raw0[:-1]) * 0.5, rtol=1e-6)
+
+
+def test_action_repeat_sums_rewards_of_repeated_steps():
+    plain = make_env(EnvConfig(id="Pendulum-v1"))
+    rep = make_env(EnvConfig(id="Pendulum-v1", action_repeat=3))
+    plain.reset(seed=5), rep.reset(seed=5)
+    a = np.array([0.3], dtype=np.float32)
+    total = sum(plain.step(a)[1] for _ in range(3))
+    obs_plain = plain.unwrapped.state.copy()
+    _, r, *_, info = rep.step(a)
+    assert r == pytest.approx(total) and info["raw_reward"] == pytest.approx(total)
+    np.testing.assert_allclose(rep.unwrapped.state, obs_plain)
+
+
+def test_bad_env_ids_are_one_line_user_errors():
+    with pytest.raises(UserError, match="NoSuchEnv-v0"):
+        make_env(EnvConfig(id="NoSuchEnv-v0"))
+    with pytest.raises(UserError, match="Discrete action space"):
+        make_env(EnvConfig(id="CartPole-v1"))
+
+
+def test_schedules():
+    assert exploration_noise("constant", 0.3, 0.0, 100, 50) == 0.3
+    assert exploration_noise("linear", 0.3, 0.1, 100, 50) == pytest.approx(0.2)
+    assert exploration_noise("linear", 0.3, 0.1, 100, 500) == pytest.approx(0.1)
+    assert exploration_noise("exponential", 0.4, 0.1, 100, 50) == pytest.approx(0.2)
+    assert lr_factor("constant", 5, 10) == 1.0
+    assert lr_factor("linear", 5, 10) == pytest.approx(0.5)
+    assert lr_factor("cosine", 0, 10) == pytest.approx(1.0)
+    assert lr_factor("cosine", 5, 10) == pytest.approx(0.5)
+    assert lr_factor("cosine", 10, 10) == pytest.approx(0.0)
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, {"config": {}, "x": torch.ones(3)})
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"config": {}, "x": torch.zeros(3)})
+    monkeypatch.undo()
+    assert torch.equal(load_checkpoint(path)["x"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["c.pt"]  # no temporary file left
+
+
+def test_corrupt_truncated_or_foreign_checkpoints_are_user_errors(tmp_path):
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, {"config": {}, "x": torch.ones(1000)})
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:500])
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.ones(2)}, foreign)
+    for path in (truncated, garbage, foreign, tmp_path / "missing.pt"):
+        with pytest.raises(UserError, match=path.name):
+            load_checkpoint(path)

@@ -1,0 +1,152 @@
+"""`tatd3` as a user runs it: smoke runs, multirun, kill and resume, evaluate, bad input."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+from conftest import FAST, TATD3, run_cli
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+
+def test_help_lists_verbs(tmp_path):
+    out = run_cli("--help", cwd=tmp_path)
+    assert out.returncode == 0
+    for verb in ("train", "evaluate", "sweep", "best", "report", "bench"):
+        assert verb in out.stdout
+    train_help = run_cli("train", "--help", cwd=tmp_path)
+    assert train_help.returncode == 0 and "agent:" in train_help.stdout
+
+
+def test_pendulum_smoke_then_evaluate(tmp_path):
+    run_dir = tmp_path / "run"
+    out = run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert (run_dir / ".hydra" / "config.yaml").is_file()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["total_steps"] == 600
+    ev = run_cli("evaluate", f"run={run_dir}", "episodes=3", "seed=1", cwd=tmp_path)
+    assert ev.returncode == 0, ev.stderr
+    result = json.loads((run_dir / "checkpoints" / "eval.json").read_text())
+    assert result["episodes"] == 3 and result["solved"] is False
+    for key in ("mean", "std", "min", "max"):
+        assert isinstance(result[key], float)
+    assert "not solved" in ev.stdout
+
+
+def test_bipedal_walker_few_hundred_steps(tmp_path):
+    run_dir = tmp_path / "walker"
+    out = run_cli(
+        "train",
+        *FAST,
+        "env=bipedal_walker",
+        "train.total_steps=400",
+        "train.eval_every=400",
+        "train.eval_episodes=1",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_id"] == "BipedalWalker-v3" and summary["total_steps"] == 400
+
+
+def test_multirun_runs_every_combination(tmp_path):
+    out = run_cli(
+        "train",
+        "-m",
+        *FAST,
+        "train.total_steps=200",
+        "train.eval_every=200",
+        "train.eval_episodes=1",
+        "train.seed=1,2",
+        "agent.n_actors=1,2",
+        f"hydra.sweep.dir={tmp_path / 'multi'}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    summaries = [json.loads(p.read_text()) for p in (tmp_path / "multi").glob("*/summary.json")]
+    assert sorted((s["seed"], s["n_actors"]) for s in summaries) == [(1, 1), (1, 2), (2, 1), (2, 2)]
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    args = [*FAST, "train.total_steps=1400", "train.eval_every=700"]
+    full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
+    assert full.returncode == 0, full.stderr
+    run_dir = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [*TATD3, "train", *args, f"hydra.run.dir={run_dir}"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    latest = run_dir / "checkpoints" / "latest.pt"
+    deadline = time.time() + 120
+    while not latest.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert latest.exists() and not (run_dir / "summary.json").exists()
+    out = run_cli("train", f"resume={run_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    a = json.loads((tmp_path / "full" / "summary.json").read_text())
+    b = json.loads((run_dir / "summary.json").read_text())
+    for key in ("total_steps", "episodes", "final_eval_mean", "best_eval_mean", "evals"):
+        assert a[key] == b[key], key
+
+
+BAD_INPUTS = [
+    (["env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
+    (["env.id=CartPole-v1"], "Discrete"),
+    (["agent.batch_size=0"], "agent.batch_size=0"),
+    (["agent.batch_size=-5"], "agent.batch_size=-5"),
+    (["agent.actor_lr=0"], "agent.actor_lr=0"),
+    (["agent.critic_lr=-0.001"], "agent.critic_lr=-0.001"),
+    (["agent.actor_lr=fast"], "agent.actor_lr"),
+    (["agent.batchsize=64"], "agent.batchsize"),
+    (["agent.actor_q=max"], "min or q1"),
+    (["-m", "agent.batch_size=64,0"], "agent.batch_size=0"),
+]
+
+
+@pytest.mark.parametrize("overrides,needle", BAD_INPUTS)
+def test_bad_train_input_is_one_line_and_leaves_nothing(tmp_path, overrides, needle):
+    out = run_cli("train", *FAST, *overrides, cwd=tmp_path)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+    assert "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []  # no run directory, no half-written files
+
+
+def test_misspelt_key_lists_valid_keys(tmp_path):
+    out = run_cli("train", "agent.batchsize=64", cwd=tmp_path)
+    assert out.returncode == 2 and "agent.batch_size" in out.stderr
+
+
+def test_resume_without_checkpoint(tmp_path):
+    (tmp_path / "empty").mkdir()
+    out = run_cli("train", f"resume={tmp_path / 'empty'}", cwd=tmp_path)
+    assert out.returncode == 2 and "no checkpoint" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert list((tmp_path / "empty").iterdir()) == []
+
+
+def test_evaluate_corrupt_checkpoint(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x80\x02garbage")
+    out = run_cli("evaluate", f"checkpoint={bad}", cwd=tmp_path)
+    assert out.returncode == 2 and "corrupt" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "eval.json").exists()
+
+
+def test_evaluate_bad_arguments(tmp_path):
+    out = run_cli("evaluate", "episodes=ten", "checkpoint=x.pt", cwd=tmp_path)
+    assert out.returncode == 2 and "episodes='ten'" in out.stderr
+    out = run_cli("evaluate", "episode=10", cwd=tmp_path)
+    assert out.returncode == 2 and "episodes=" in out.stderr
