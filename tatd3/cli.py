@@ -35,6 +35,9 @@ verbs:
 """
 
 
+COMMAND_LINE = ["tatd3"]  # what the user typed, set by main() (Hydra rewrites sys.argv)
+
+
 def fail(message: str) -> int:
     """Print one error line and return the exit code for user mistakes."""
     print(f"tatd3: error: {message}", file=sys.stderr)
@@ -148,24 +151,23 @@ def make_logger(config: Config, run_dir: Path, run_id: str | None = None):
 
     if not config.tracking.enabled:
         return NullLogger()
-    try:
-        from tatd3.tracking import MlflowLogger
-    except ImportError:
-        return NullLogger()
-    return MlflowLogger(config, run_dir, run_id=run_id)
+    from tatd3.tracking import MlflowLogger
+
+    return MlflowLogger(config, run_dir, run_id=run_id, extra_tags={"command": COMMAND_LINE[0]})
 
 
-def run_training(config: Config, run_dir: Path, resume: bool = False) -> dict:
+def run_training(config: Config, run_dir: Path, resume: bool = False, logger=None) -> dict:
     """Train with tracking as configured (shared by ``train``, ``-m`` jobs and ``resume``)."""
     from tatd3.train import train
 
-    run_id = None
-    if resume:
-        from tatd3.checkpoint import load_checkpoint
-        from tatd3.train import latest_checkpoint
+    if logger is None:
+        run_id = None
+        if resume:
+            from tatd3.checkpoint import load_checkpoint
+            from tatd3.train import latest_checkpoint
 
-        run_id = load_checkpoint(latest_checkpoint(run_dir)).get("mlflow_run_id")
-    logger = make_logger(config, run_dir, run_id=run_id)
+            run_id = load_checkpoint(latest_checkpoint(run_dir)).get("mlflow_run_id")
+        logger = make_logger(config, run_dir, run_id=run_id)
     summary = train(config, run_dir, logger=logger, resume=resume)
     print(
         f"run {run_dir}: {summary['total_steps']} steps, {summary['episodes']} episodes, "
@@ -179,12 +181,26 @@ def _hydra_task(cfg) -> float:
     from hydra.core.hydra_config import HydraConfig
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    mask_saved_hydra_files(run_dir)
     try:
         config = from_dictconfig(cfg)
+        logger = make_logger(config, run_dir)
     except UserError as exc:
+        # Nothing ran yet: leave no half-written run directory behind.
         shutil.rmtree(run_dir, ignore_errors=True)
         sys.exit(fail(str(exc)))
-    return run_training(config, run_dir)["final_eval_mean"]
+    return run_training(config, run_dir, logger=logger)["final_eval_mean"]
+
+
+def mask_saved_hydra_files(run_dir: Path) -> None:
+    """Hydra saved the overrides verbatim: mask any URI password in ``.hydra/``."""
+    from tatd3.masking import mask_text
+
+    for path in (run_dir / ".hydra").glob("*.yaml"):
+        text = path.read_text()
+        masked = mask_text(text)
+        if masked != text:
+            path.write_text(masked)
 
 
 def cmd_train(args: list[str]) -> int:
@@ -198,8 +214,15 @@ def cmd_train(args: list[str]) -> int:
     overrides = [a for a in args if a not in ("-m", "--multirun")]
     user_overrides = [a for a in overrides if not a.startswith(("hydra.", "hydra/", "~hydra"))]
     jobs = expand_sweep(user_overrides) if multirun else [user_overrides]
+    uris = set()
     for job in jobs:
-        load_config(job)
+        config = load_config(job)
+        if config.tracking.enabled:
+            uris.add(config.tracking.uri)
+    from tatd3.tracking import check_reachable
+
+    for uri in sorted(uris):
+        check_reachable(uri)
     import hydra
 
     _sigterm_to_interrupt()
@@ -218,20 +241,27 @@ def cmd_resume(run_dir: str, overrides: list[str]) -> int:
     path = Path(run_dir)
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
-    config = resume_config(path)
-    if overrides:
-        # Only the budget may change on resume; anything else would break exact replay.
-        raw = to_dict(config)
-        for item in overrides:
-            key, sep, value = item.partition("=")
-            section, _, name = key.partition(".")
-            if not sep or section != "train" or name not in ("total_steps", "max_episodes"):
-                raise UserError(
-                    f"{item!r} cannot change on resume; allowed: train.total_steps=, "
-                    "train.max_episodes="
-                )
-            raw["train"][name] = None if value == "null" else _int(key, value)
-        config = from_dict(raw)
+    raw = to_dict(resume_config(path))
+    # Only the budget (and where tracking goes) may change: anything else breaks exact replay.
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if sep and key == "tracking.uri":
+            raw["tracking"]["uri"] = value
+        elif sep and key in ("train.total_steps", "train.max_episodes"):
+            raw["train"][key.split(".")[1]] = None if value == "null" else _int(key, value)
+        else:
+            raise UserError(
+                f"{item!r} cannot change on resume; allowed: train.total_steps=, "
+                "train.max_episodes=, tracking.uri="
+            )
+    if ":***@" in raw["tracking"]["uri"]:
+        if not os.environ.get("MLFLOW_TRACKING_URI"):
+            raise UserError(
+                "this run's tracking.uri carries a password that was not saved; pass "
+                "tracking.uri=<uri> again (or set MLFLOW_TRACKING_URI)"
+            )
+        raw["tracking"]["uri"] = os.environ["MLFLOW_TRACKING_URI"]
+    config = from_dict(raw)
     config = dataclasses.replace(config, resume=str(path))
     _sigterm_to_interrupt()
     run_training(config, path, resume=True)
@@ -327,6 +357,9 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
+    from tatd3.masking import mask_text
+
+    COMMAND_LINE[0] = mask_text(" ".join(["tatd3", *argv]))
     register_configs()
     verbs = _verbs()
     verb, rest = argv[0], argv[1:]

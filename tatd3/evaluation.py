@@ -97,8 +97,11 @@ def agent_from_checkpoint(state: dict, device: str = "cpu"):
 
 def record_video(policy, env_cfg: EnvConfig, path: Path, seed: int, fps: int = 50) -> Path:
     """Render one deterministic episode headless and write it as a GIF (or MP4 by suffix)."""
+    import os
+
     import imageio.v2 as imageio
 
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless rendering
     env = make_env(env_cfg, shaping=False, render_mode="rgb_array")
     frames = []
     try:

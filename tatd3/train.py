@@ -27,6 +27,7 @@ from tatd3.envs import make_env
 from tatd3.errors import UserError
 from tatd3.evaluation import SOLVED_THRESHOLD, evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
+from tatd3.masking import mask_uri
 from tatd3.schedules import exploration_noise, lr_factor
 
 EVAL_SEED_OFFSET = 1_000_000
@@ -88,6 +89,7 @@ class Trainer:
         self.step = 0
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
+        self.episode_end_steps: list[int] = []
         self.evals: list[dict] = []
         self.best_eval = -math.inf
         self.wall_before = 0.0
@@ -98,7 +100,7 @@ class Trainer:
     def _state(self) -> dict:
         return {
             "kind": "full",
-            "config": to_dict(self.config),
+            "config": saved_config(self.config),
             "obs_dim": self.agent.obs_dim,
             "act_dim": self.agent.act_dim,
             "agent": self.agent.state_dict(),
@@ -108,6 +110,7 @@ class Trainer:
             "step": self.step,
             "episode_returns": list(self.episode_returns),
             "episode_lengths": list(self.episode_lengths),
+            "episode_end_steps": list(self.episode_end_steps),
             "evals": list(self.evals),
             "best_eval": self.best_eval,
             "wall_s": self.wall_before + (time.perf_counter() - self.t_start),
@@ -118,7 +121,7 @@ class Trainer:
     def _policy_state(self) -> dict:
         state = {
             "kind": "policy",
-            "config": to_dict(self.config),
+            "config": saved_config(self.config),
             "obs_dim": self.agent.obs_dim,
             "act_dim": self.agent.act_dim,
             "actor": self.agent.actor.state_dict(),
@@ -138,6 +141,7 @@ class Trainer:
         self.step = int(state["step"])
         self.episode_returns = [float(r) for r in state["episode_returns"]]
         self.episode_lengths = [int(n) for n in state["episode_lengths"]]
+        self.episode_end_steps = [int(n) for n in state["episode_end_steps"]]
         self.evals = list(state["evals"])
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
@@ -208,6 +212,7 @@ class Trainer:
     def _end_episode(self, ep_return: float, ep_len: int) -> None:
         self.episode_returns.append(ep_return)
         self.episode_lengths.append(ep_len)
+        self.episode_end_steps.append(self.step)
         mean100 = float(np.mean(self.episode_returns[-MEAN_WINDOW:]))
         self.logger.log_metrics(
             {
@@ -219,8 +224,8 @@ class Trainer:
         )
         every = self.config.train.checkpoint_every
         if self.step >= self.next_checkpoint:
-            save_checkpoint(self.ckpt_dir / "latest.pt", self._state())
             self.next_checkpoint = (self.step // every + 1) * every
+            save_checkpoint(self.ckpt_dir / "latest.pt", self._state())
 
     def _done(self) -> bool:
         t = self.config.train
@@ -310,6 +315,21 @@ class Trainer:
         return summary
 
 
+def saved_config(config: Config) -> dict:
+    """The config as stored in files: a password in ``tracking.uri`` is masked."""
+    data = to_dict(config)
+    data["tracking"]["uri"] = mask_uri(data["tracking"]["uri"])
+    return data
+
+
+def write_resolved_config(config: Config, path: Path) -> None:
+    """The run's resolved config as YAML (``config.yaml`` in the run directory)."""
+    import yaml
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(saved_config(config), sort_keys=False))
+
+
 def train(
     config: Config,
     run_dir: Path,
@@ -329,6 +349,8 @@ def train(
         trainer = Trainer(config, run_dir, report, logger)
         if resume:
             trainer.load(latest_checkpoint(run_dir))
+        else:
+            write_resolved_config(config, Path(run_dir) / "config.yaml")
         summary = trainer.run()
         logger.log_run_outputs(Path(run_dir), summary)
     except StopTraining as stop:

@@ -1,0 +1,57 @@
+"""Learning-curve figure of one run (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tatd3.evaluation import SOLVED_THRESHOLD
+
+
+def learning_curve_png(
+    episode_returns: list[float],
+    episode_end_steps: list[int],
+    evals: list[dict],
+    path: Path,
+    title: str = "",
+) -> Path:
+    """Training returns, their 100-episode mean, evaluation points and the 300 line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    steps = np.asarray(episode_end_steps, dtype=float)
+    returns = np.asarray(episode_returns, dtype=float)
+    if len(returns):
+        ax.plot(steps, returns, ".", ms=3, alpha=0.35, color="tab:blue", label="episode return")
+        window = np.minimum(np.arange(1, len(returns) + 1), 100)
+        mean100 = np.array(
+            [returns[max(0, i + 1 - w) : i + 1].mean() for i, w in enumerate(window)]
+        )
+        ax.plot(steps, mean100, color="tab:blue", lw=2, label="100-episode mean")
+    if evals:
+        ax.errorbar(
+            [e["step"] for e in evals],
+            [e["mean"] for e in evals],
+            yerr=[e["std"] for e in evals],
+            fmt="o-",
+            color="tab:orange",
+            ms=4,
+            capsize=2,
+            label="deterministic eval",
+        )
+    ax.axhline(SOLVED_THRESHOLD, color="tab:green", ls="--", lw=1, label="solved (300)")
+    ax.set_xlabel("env step")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,278 @@
+"""MLflow tracking: every run (by hand or from a sweep) becomes an MLflow run.
+
+Metrics are queued by the training loop and sent by a background thread in batches
+(``log_batch``), so the loop never waits for the store. If a tracking server goes away
+mid-run, training goes on: the thread warns once, keeps the queue and retries.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+from tatd3.config import Config, flatten, to_dict
+from tatd3.errors import UserError
+from tatd3.logger import RunLogger
+from tatd3.masking import has_password, mask_text, mask_uri
+
+FLUSH_SECONDS = 2.0
+MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _configure_mlflow_env(uri: str) -> None:
+    # MLflow prints "View run at <uri>" with the password in it: never for such a URI.
+    if has_password(uri):
+        os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
+    # MLflow's default retries back off for minutes; a down server should cost seconds.
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+
+
+def check_reachable(uri: str) -> None:
+    """Refuse to start when an HTTP tracking server does not answer ``/health``."""
+    if not uri.startswith(("http://", "https://")):
+        if uri.startswith("sqlite:///"):
+            parent = Path(uri.removeprefix("sqlite:///")).expanduser().resolve().parent
+            if not parent.is_dir():
+                raise UserError(f"tracking.uri={uri!r}: folder {parent} does not exist")
+        return
+    import requests
+
+    try:
+        requests.get(uri.rstrip("/") + "/health", timeout=5).raise_for_status()
+    except requests.RequestException as exc:
+        reason = type(exc).__name__
+        raise UserError(
+            f"tracking.uri={mask_uri(uri)!r} is unreachable ({reason}); "
+            "start the MLflow server or set tracking.enabled=false"
+        ) from None
+
+
+def artifact_location(uri: str, experiment: str) -> str | None:
+    """For a sqlite store, artifacts go in ``mlartifacts/`` beside the database file."""
+    if uri.startswith("sqlite:///"):
+        db = Path(uri.removeprefix("sqlite:///")).expanduser().resolve()
+        return (db.parent / "mlartifacts" / experiment).as_uri()
+    return None  # a server decides (its --artifacts-destination)
+
+
+def get_or_create_experiment(client, uri: str, name: str) -> str:
+    """Experiment id for ``name``, created on first use."""
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return client.create_experiment(name, artifact_location=artifact_location(uri, name))
+    except Exception:  # created concurrently by another worker
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def git_tags() -> dict[str, str]:
+    """Commit and dirty flag of the source tree, when it is a git checkout."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    if not commit:
+        return {}
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {
+        "git_commit": commit,
+        "git_dirty": str(dirty).lower(),
+        "mlflow.source.git.commit": commit,
+    }
+
+
+def run_params(config: Config) -> dict[str, str]:
+    """The flattened resolved config, dotted keys, URIs masked."""
+    params = flatten(to_dict(config))
+    params["tracking.uri"] = mask_uri(params.get("tracking.uri"))
+    params.pop("resume", None)
+    params.pop("tags", None)
+    return {k: str(v) for k, v in params.items() if not k.startswith("tags.")}
+
+
+class MlflowLogger(RunLogger):
+    """A :class:`RunLogger` that writes one MLflow run (or continues one on resume)."""
+
+    def __init__(
+        self,
+        config: Config,
+        run_dir: Path,
+        run_id: str | None = None,
+        parent_run_id: str | None = None,
+        extra_tags: dict[str, str] | None = None,
+    ) -> None:
+        from mlflow.tracking import MlflowClient
+
+        uri = config.tracking.uri
+        _configure_mlflow_env(uri)
+        check_reachable(uri)
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.client = MlflowClient(tracking_uri=uri)
+        self._queue: list = []
+        self._lock = threading.Lock()
+        self._warned = False
+        self._skip_until: dict[str, int] = {}
+        if run_id is None:
+            self.run_id = self._create_run(parent_run_id, extra_tags or {})
+        else:
+            self.run_id = run_id
+            self.client.update_run(run_id, status="RUNNING")
+            self._skip_until = self._logged_steps()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._flush_loop, name="mlflow-flush", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ setup
+    def _create_run(self, parent_run_id: str | None, extra_tags: dict[str, str]) -> str:
+        from mlflow.entities import Param
+
+        cfg = self.config
+        exp_id = get_or_create_experiment(self.client, cfg.tracking.uri, cfg.tracking.experiment)
+        tags = {
+            "env_id": cfg.env.id,
+            "n_actors": str(cfg.agent.n_actors),
+            "seed": str(cfg.train.seed),
+            "run_dir": str(self.run_dir.resolve()),
+            **git_tags(),
+            **{k: str(v) for k, v in cfg.tags.items()},
+            **{k: mask_text(str(v)) for k, v in extra_tags.items()},
+        }
+        if parent_run_id:
+            tags["mlflow.parentRunId"] = parent_run_id
+        run = self.client.create_run(exp_id, tags=tags, run_name=cfg.tracking.run_name)
+        params = [Param(k, v[:6000]) for k, v in run_params(cfg).items()]
+        for i in range(0, len(params), 100):
+            self.client.log_batch(run.info.run_id, params=params[i : i + 100])
+        return run.info.run_id
+
+    def _logged_steps(self) -> dict[str, int]:
+        # A resumed run replays from its checkpoint; skip what the killed process already sent.
+        run = self.client.get_run(self.run_id)
+        return {
+            key: max(m.step for m in self.client.get_metric_history(self.run_id, key))
+            for key in run.data.metrics
+        }
+
+    # ------------------------------------------------------------ metrics
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        batch = [
+            Metric(key, float(value), now, step)
+            for key, value in metrics.items()
+            if step > self._skip_until.get(key, -1)
+        ]
+        with self._lock:
+            self._queue.extend(batch)
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(FLUSH_SECONDS):
+            self.flush()
+
+    def flush(self) -> bool:
+        """Send queued metrics; on failure keep them for the next try and warn once."""
+        with self._lock:
+            pending, self._queue = self._queue, []
+        sent = 0
+        try:
+            while sent < len(pending):
+                chunk = pending[sent : sent + MAX_BATCH]
+                self.client.log_batch(self.run_id, metrics=chunk)
+                sent += len(chunk)
+        except Exception as exc:
+            with self._lock:
+                self._queue = pending[sent:] + self._queue
+            if not self._warned:
+                self._warned = True
+                warnings.warn(
+                    f"MLflow at {mask_uri(self.config.tracking.uri)} is unreachable "
+                    f"({type(exc).__name__}); training goes on and metrics are retried",
+                    stacklevel=1,
+                )
+            return False
+        if self._warned and pending:
+            print("tatd3: MLflow reachable again; queued metrics sent", file=sys.stderr)
+            self._warned = False
+        return True
+
+    # ------------------------------------------------------------ artifacts
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        """Upload a file; if the store is unreachable the file stays in the run dir only."""
+        try:
+            self.client.log_artifact(self.run_id, str(path), artifact_path)
+        except Exception as exc:
+            print(
+                f"tatd3: could not upload {path} to MLflow ({type(exc).__name__}); "
+                "it stays in the run directory",
+                file=sys.stderr,
+            )
+
+    def log_run_outputs(self, run_dir: Path, summary: dict) -> None:
+        """Config, summary, best/final checkpoints, learning curve and (optionally) video."""
+        from tatd3.checkpoint import load_checkpoint
+        from tatd3.plots import learning_curve_png
+
+        run_dir = Path(run_dir)
+        ckpt = run_dir / "checkpoints"
+        final = load_checkpoint(ckpt / "final.pt")
+        png = learning_curve_png(
+            final["episode_returns"],
+            final["episode_end_steps"],
+            final["evals"],
+            run_dir / "learning_curve.png",
+            title=f"{self.config.env.id}  n_actors={self.config.agent.n_actors}  "
+            f"seed={self.config.train.seed}",
+        )
+        config_yaml = run_dir / "config.yaml"
+        self.log_artifact(config_yaml if config_yaml.exists() else run_dir / ".hydra/config.yaml")
+        self.log_artifact(run_dir / "summary.json")
+        self.log_artifact(png)
+        for name in ("best.pt", "final.pt"):
+            if (ckpt / name).exists():
+                self.log_artifact(ckpt / name, "checkpoints")
+        if self.config.tracking.video:
+            from tatd3.evaluation import agent_from_checkpoint, record_video
+
+            agent, _ = agent_from_checkpoint(final)
+            gif = record_video(agent.policy, self.config.env, run_dir / "video.gif", seed=0)
+            self.log_artifact(gif)
+
+    # ------------------------------------------------------------ end
+    def finish(self, status: str, error: str | None = None) -> None:
+        """Flush, record the error (masked) and close the run with ``status``."""
+        self._stop.set()
+        self._thread.join(timeout=30)
+        sent = self.flush()
+        try:
+            if error:
+                self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
+            self.client.set_terminated(self.run_id, status=status)
+        except Exception as exc:
+            print(
+                f"tatd3: could not close MLflow run {self.run_id} as {status} "
+                f"({type(exc).__name__})",
+                file=sys.stderr,
+            )
+            return
+        if not sent:
+            print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)

@@ -1,0 +1,315 @@
+"""MLflow tracking against real stores: a sqlite file in tmp_path and a real `mlflow server`."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from conftest import FAST, TATD3, run_cli
+from tatd3.masking import mask_text, mask_uri
+from tatd3.tracking import MlflowLogger
+from tatd3.train import StopTraining, train
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+
+def store(tmp_path) -> str:
+    return f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def runs(uri: str):
+    client = MlflowClient(tracking_uri=uri)
+    exps = [e.experiment_id for e in client.search_experiments()]
+    return client, client.search_runs(exps)
+
+
+def steps_of(client, run_id, key):
+    return [m.step for m in client.get_metric_history(run_id, key)]
+
+
+def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
+    run_dir = tmp_path / "run"
+    out = run_cli(
+        "train",
+        *FAST,
+        "tracking.enabled=true",
+        "train.total_steps=1000",
+        "train.eval_every=400",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "mlflow.db").exists() and (tmp_path / "mlartifacts").is_dir()
+    client, found = runs(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert len(found) == 1
+    run = found[0]
+    assert run.info.status == "FINISHED"
+    params = run.data.params
+    assert params["env.id"] == "Pendulum-v1" and params["agent.actor_lr"] == "0.001"
+    assert params["agent.hidden_sizes"] == "[32, 32]" and params["train.total_steps"] == "1000"
+    tags = run.data.tags
+    assert tags["env_id"] == "Pendulum-v1" and tags["n_actors"] == "2" and tags["seed"] == "0"
+    assert tags["run_dir"] == str(run_dir.resolve()) and "tatd3 train" in tags["command"]
+    assert len(tags["git_commit"]) == 40 and tags["git_dirty"] in ("true", "false")
+    assert steps_of(client, run.info.run_id, "eval/mean") == [400, 800, 1000]
+    returns = client.get_metric_history(run.info.run_id, "train/episode_return")
+    assert [m.step for m in returns] == [200, 400, 600, 800, 1000]
+    assert steps_of(client, run.info.run_id, "train/critic_loss") == [1000]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["mlflow_run_id"] == run.info.run_id
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"config.yaml", "summary.json", "learning_curve.png", "video.gif"} <= artifacts
+    ckpts = {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
+    assert ckpts == {"checkpoints/best.pt", "checkpoints/final.pt"}
+    png = run_dir / "learning_curve.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (run_dir / "video.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
+    from tatd3.checkpoint import load_checkpoint
+
+    # Bigger networks slow the run so the kill lands between two checkpoints (every 1000).
+    args = [
+        *FAST,
+        "tracking.enabled=true",
+        "tracking.video=false",
+        "train.total_steps=2400",
+        "train.log_every=100",
+        "train.checkpoint_every=1000",
+        "agent.hidden_sizes=[256,256]",
+        "agent.batch_size=128",
+    ]
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [*TATD3, "train", *args, f"hydra.run.dir={run_dir}"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    latest = run_dir / "checkpoints" / "latest.pt"
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if latest.exists():
+            _, found = runs(uri)
+            sent = steps_of(MlflowClient(uri), found[0].info.run_id, "train/critic_loss")
+            if sent and max(sent) >= 1300:  # metrics past the checkpoint at 1000 were sent
+                break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    client, found = runs(uri)
+    assert len(found) == 1 and found[0].info.status == "RUNNING"  # SIGKILL can't be caught
+    run_id = found[0].info.run_id
+    sent_before = steps_of(client, run_id, "train/critic_loss")
+    assert max(sent_before) > load_checkpoint(latest)["step"]  # so replay must skip them
+    out = run_cli("train", f"resume={run_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    client, found = runs(uri)
+    assert len(found) == 1 and found[0].info.run_id == run_id
+    assert found[0].info.status == "FINISHED"
+    assert steps_of(client, run_id, "train/episode_return") == list(range(200, 2401, 200))
+    assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 2401, 100))
+    assert steps_of(client, run_id, "eval/mean") == [*range(300, 2400, 300), 2400]
+
+
+def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
+    cfg = make_config(
+        "tracking.enabled=true", f"tracking.uri={store(tmp_path)}", "tracking.video=false"
+    )
+
+    def explode(step, value):
+        raise RuntimeError("boom at evaluation")
+
+    logger = MlflowLogger(cfg, tmp_path / "run")
+    with pytest.raises(RuntimeError):
+        train(cfg, tmp_path / "run", report=explode, logger=logger)
+    client, found = runs(store(tmp_path))
+    assert found[0].info.status == "FAILED"
+    assert "boom at evaluation" in found[0].data.tags["error"]
+    assert steps_of(client, found[0].info.run_id, "eval/mean") == [300]  # flushed on failure
+
+
+def test_stopped_run_is_killed(make_config, tmp_path):
+    cfg = make_config("tracking.enabled=true", f"tracking.uri={store(tmp_path)}")
+
+    def interrupt(step, value):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "a", report=interrupt, logger=MlflowLogger(cfg, tmp_path / "a"))
+
+    def prune(step, value):
+        raise StopTraining("pruned")
+
+    with pytest.raises(StopTraining):
+        train(cfg, tmp_path / "b", report=prune, logger=MlflowLogger(cfg, tmp_path / "b"))
+    _, found = runs(store(tmp_path))
+    assert [r.info.status for r in found] == ["KILLED", "KILLED"]
+
+
+def test_sigterm_ends_run_killed(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *TATD3,
+            "train",
+            *FAST,
+            "tracking.enabled=true",
+            "train.total_steps=100000",
+            f"hydra.run.dir={run_dir}",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoints" / "best.pt").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in err
+    _, found = runs(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert [r.info.status for r in found] == ["KILLED"]
+
+
+def test_mask_uri_and_text():
+    assert (
+        mask_uri("postgresql://bob:s3cret@db:5432/optuna") == "postgresql://bob:***@db:5432/optuna"
+    )
+    assert mask_uri("http://alice:pw@host:5000") == "http://alice:***@host:5000"
+    assert mask_uri("sqlite:///mlflow.db") == "sqlite:///mlflow.db"
+    text = "storage=postgresql://u:hunter2@h/d and tracking.uri=http://a:b@c:1"
+    assert "hunter2" not in mask_text(text) and ":b@" not in mask_text(text)
+
+
+# --------------------------------------------------------------------------- real server
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def mlflow_server(tmp_path):
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--backend-store-uri",
+            f"sqlite:///{tmp_path / 'server.db'}",
+            "--artifacts-destination",
+            str(tmp_path / "server-artifacts"),
+            "--workers",
+            "1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    import requests
+
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        try:
+            if requests.get(f"http://127.0.0.1:{port}/health", timeout=1).ok:
+                break
+        except requests.RequestException:
+            time.sleep(0.5)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("mlflow server did not start")
+    yield port, proc
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_run_through_http_server_masks_password(tmp_path, mlflow_server):
+    port, _ = mlflow_server
+    uri = f"http://tatd3user:hunter2secret@127.0.0.1:{port}"
+    run_dir = tmp_path / "run"
+    out = run_cli(
+        "train",
+        *FAST,
+        "tracking.enabled=true",
+        f"tracking.uri={uri}",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "hunter2secret" not in out.stdout + out.stderr
+    client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
+    exp = client.get_experiment_by_name("tatd3")
+    (run,) = client.search_runs([exp.experiment_id])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["tracking.uri"] == f"http://tatd3user:***@127.0.0.1:{port}"
+    assert steps_of(client, run.info.run_id, "eval/mean") == [300, 600]
+    everything = json.dumps(run.data.params) + json.dumps(run.data.tags)
+    local = tmp_path / "downloaded"
+    client.download_artifacts(run.info.run_id, "", str(local))
+    for path in [*local.rglob("*"), *run_dir.rglob("*")]:
+        if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt"):
+            everything += path.read_text()
+    assert "hunter2secret" not in everything and "tatd3user:***@" in everything
+
+
+def test_server_down_at_start_refuses_in_one_line(tmp_path):
+    port = free_port()
+    out = run_cli(
+        "train",
+        *FAST,
+        "tracking.enabled=true",
+        f"tracking.uri=http://u:pw@127.0.0.1:{port}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unreachable" in lines[0] and "pw@" not in lines[0]
+
+
+def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
+    port, server = mlflow_server
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *TATD3,
+            "train",
+            *FAST,
+            "tracking.enabled=true",
+            "tracking.video=false",
+            f"tracking.uri=http://127.0.0.1:{port}",
+            "train.total_steps=1500",
+            f"hydra.run.dir={run_dir}",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoints" / "best.pt").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(server.pid, signal.SIGKILL)
+    server.wait()
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert err.count("is unreachable") == 1
+    assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
