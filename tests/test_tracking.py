@@ -11,9 +11,9 @@ import sys
 import time
 
 import pytest
+from conftest import FAST, TATD3, run_cli
 from mlflow.tracking import MlflowClient
 
-from conftest import FAST, TATD3, run_cli
 from tatd3.masking import mask_text, mask_uri
 from tatd3.tracking import MlflowLogger
 from tatd3.train import StopTraining, train
