@@ -189,7 +189,13 @@ def _hydra_task(cfg) -> float:
         # Nothing ran yet: leave no half-written run directory behind.
         shutil.rmtree(run_dir, ignore_errors=True)
         sys.exit(fail(str(exc)))
-    return run_training(config, run_dir, logger=logger)["final_eval_mean"]
+    from tatd3.train import NonFiniteError
+
+    try:
+        return run_training(config, run_dir, logger=logger)["final_eval_mean"]
+    except NonFiniteError as exc:
+        print(f"tatd3: training diverged: {exc} (run {run_dir})", file=sys.stderr)
+        sys.exit(1)
 
 
 def mask_saved_hydra_files(run_dir: Path) -> None:
@@ -329,13 +335,9 @@ def cmd_evaluate(args: list[str]) -> int:
 
 # --------------------------------------------------------------------------- main
 def _verbs():
-    verbs = {"train": cmd_train, "evaluate": cmd_evaluate}
-    try:
-        from tatd3.sweep_cli import cmd_best, cmd_sweep
+    from tatd3.sweep_cli import cmd_best, cmd_sweep
 
-        verbs.update(sweep=cmd_sweep, best=cmd_best)
-    except ImportError:
-        pass
+    verbs = {"train": cmd_train, "evaluate": cmd_evaluate, "sweep": cmd_sweep, "best": cmd_best}
     try:
         from tatd3.report import cmd_report
 

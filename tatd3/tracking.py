@@ -276,3 +276,71 @@ class MlflowLogger(RunLogger):
             return
         if not sent:
             print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)
+
+
+# --------------------------------------------------------------------------- sweeps
+def start_study_run(
+    uri: str, experiment: str, study: str, spec_path: Path, storage: str, n_trials: int
+) -> str:
+    """The study's parent run: created once, reopened when the sweep is resumed."""
+    from mlflow.tracking import MlflowClient
+
+    _configure_mlflow_env(uri)
+    check_reachable(uri)
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = get_or_create_experiment(client, uri, experiment)
+    found = client.search_runs(
+        [exp_id], filter_string=f"tags.study = '{study}' and tags.role = 'sweep'", max_results=1
+    )
+    if found:
+        run_id = found[0].info.run_id
+        client.update_run(run_id, status="RUNNING")
+    else:
+        tags = {"study": study, "role": "sweep", "command": "", **git_tags()}
+        run_id = client.create_run(exp_id, tags=tags, run_name=f"sweep-{study}").info.run_id
+        client.log_param(run_id, "storage", mask_uri(storage))
+        client.log_param(run_id, "spec", str(spec_path))
+    client.set_tag(run_id, "n_trials", str(n_trials))
+    client.log_artifact(run_id, str(spec_path))
+    return run_id
+
+
+def finish_study_run(
+    uri: str, run_id: str, status: str, best: dict | None, counts: dict[str, int]
+) -> None:
+    """Close the parent run with the best value, the best params and the trial counts."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    step = counts.get("done", 0)
+    for key, value in counts.items():
+        client.log_metric(run_id, f"trials_{key}", value, step=step)
+    if best is not None:
+        client.log_metric(run_id, "best_value", best["value"], step=step)
+        client.set_tag(run_id, "best_trial", str(best["trial"]))
+        for key, value in best["params"].items():
+            client.set_tag(run_id, f"best.{key}", str(value))
+    client.set_terminated(run_id, status=status)
+
+
+def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
+    """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    parent = client.get_run(parent_run_id)
+    children = client.search_runs(
+        [parent.info.experiment_id],
+        filter_string=(
+            f"tags.mlflow.parentRunId = '{parent_run_id}' and attributes.status = 'RUNNING'"
+        ),
+    )
+    closed = 0
+    for run in children:
+        if int(run.data.tags.get("trial", -1)) in live_trials:
+            continue
+        client.set_tag(run.info.run_id, "error", "worker died (trial failed and re-queued)")
+        client.set_tag(run.info.run_id, "trial_state", "FAIL")
+        client.set_terminated(run.info.run_id, status="KILLED")
+        closed += 1
+    return closed

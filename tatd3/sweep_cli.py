@@ -1,0 +1,195 @@
+"""``tatd3 sweep`` and ``tatd3 best``: the command-line edge of :mod:`tatd3.sweep`."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from tatd3.errors import UserError
+from tatd3.masking import mask_uri
+
+SWEEP_KEYS = {"n_trials": 20, "workers": 1, "storage": "", "study": "", "threads": 0, "out": ""}
+BEST_KEYS = {"study": "", "storage": "", "top": 5, "out": "", "validate": False, "seeds": 3}
+
+
+def _split(args: list[str], known: dict) -> tuple[dict, list[str]]:
+    from tatd3.cli import parse_kv
+
+    mine = [a for a in args if a.partition("=")[0] in known]
+    rest = [a for a in args if a.partition("=")[0] not in known]
+    return parse_kv(mine, known, "sweep"), rest
+
+
+def default_storage() -> str:
+    """A sqlite file beside ``mlflow.db`` (the working directory)."""
+    return "sqlite:///optuna.db"
+
+
+def cmd_sweep(args: list[str]) -> int:
+    """tatd3 sweep <spec.yaml> [n_trials= workers= storage= study= threads= out=] [overrides]"""
+    from tqdm import tqdm
+
+    from tatd3 import sweep
+    from tatd3.cli import REPO_ROOT, load_config
+
+    if not args or args[0] in ("-h", "--help") or "=" in args[0]:
+        print(cmd_sweep.__doc__)
+        print(
+            "specs:",
+            ", ".join(
+                str(p.relative_to(REPO_ROOT)) for p in sorted((REPO_ROOT / "sweeps").glob("*.yaml"))
+            ),
+        )
+        return 0 if args and args[0] in ("-h", "--help") else 2
+    spec = sweep.load_spec(args[0])
+    opts, overrides = _split(args[1:], SWEEP_KEYS)
+    if opts["n_trials"] < 1 or opts["workers"] < 1:
+        raise UserError("n_trials and workers must be >= 1")
+    storage = opts["storage"] or default_storage()
+    study_name = opts["study"] or spec.study
+    threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
+    # Compose once now: a bad override fails before any worker or trial starts.
+    probe = load_config([*spec.base_overrides, *overrides])
+    parent = None
+    if probe.tracking.enabled:
+        from tatd3.tracking import start_study_run
+
+        parent = start_study_run(
+            probe.tracking.uri,
+            probe.tracking.experiment,
+            study_name,
+            spec.path,
+            storage,
+            opts["n_trials"],
+        )
+    ctx = sweep.SweepContext(
+        spec=spec,
+        storage_url=storage,
+        study_name=study_name,
+        cli_overrides=overrides,
+        make_config=load_config,
+        out_dir=Path(opts["out"] or "runs/sweeps"),
+        threads=threads,
+        parent_run_id=parent,
+        tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
+    )
+    study = sweep.create_study(ctx)
+    study.set_user_attr("spec", sweep.spec_summary(spec))
+    print(f"tatd3 sweep: {sweep.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)")
+    bar = tqdm(total=opts["n_trials"], desc=f"sweep {study_name}", unit="trial")
+
+    last = {}
+
+    def poll() -> None:
+        counts = sweep.count_trials(study.get_trials(deepcopy=False))
+        best = sweep.best_table(study, 1)
+        shown = {
+            "pruned": counts["pruned"],
+            "failed": counts["failed"],
+            "running": counts["running"],
+            "best": f"{best[0]['value']:.1f}" if best and best[0]["value"] is not None else "-",
+        }
+        if shown == last and bar.n == counts["done"]:
+            return
+        last.update(shown)
+        bar.n = min(counts["done"], opts["n_trials"])
+        bar.set_postfix(shown)
+
+    status = "FINISHED"
+    try:
+        sweep.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    except Exception:
+        status = "FAILED"
+        raise
+    finally:
+        bar.close()
+        _close_sweep(ctx, study, status)
+    return 0
+
+
+def _close_sweep(ctx, study, status: str) -> None:
+    from tatd3 import sweep
+
+    trials = study.get_trials(deepcopy=False)
+    counts = sweep.count_trials(trials)
+    best = next((r for r in sweep.best_table(study, 1) if r["value"] is not None), None)
+    if ctx.parent_run_id:
+        import optuna
+
+        from tatd3.tracking import close_orphan_trial_runs, finish_study_run
+
+        live = {t.number for t in trials if t.state == optuna.trial.TrialState.RUNNING}
+        if status != "FINISHED":
+            live = set()  # every worker has stopped: nothing is still running
+        close_orphan_trial_runs(ctx.tracking_uri, ctx.parent_run_id, live)
+        finish_study_run(ctx.tracking_uri, ctx.parent_run_id, status, best, counts)
+    summary = ", ".join(f"{k} {v}" for k, v in counts.items() if k != "waiting")
+    line = f"tatd3 sweep: study {ctx.study_name!r} {status.lower()}: {summary}"
+    if best:
+        line += f"; best trial {best['trial']}: {best['value']:.2f} {json.dumps(best['params'])}"
+    print(line)
+
+
+def cmd_best(args: list[str]) -> int:
+    """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 + overrides]"""
+    from tatd3 import sweep
+    from tatd3.cli import REPO_ROOT, load_config
+
+    if any(a in ("-h", "--help") for a in args):
+        print(cmd_best.__doc__)
+        return 0
+    opts, overrides = _split(args, BEST_KEYS)
+    if not opts["study"]:
+        raise UserError("best needs study=<name>")
+    if overrides and not opts["validate"]:
+        raise UserError(
+            f"unknown argument {overrides[0]!r}; allowed: " + ", ".join(f"{k}=" for k in BEST_KEYS)
+        )
+    storage = opts["storage"] or default_storage()
+    study = sweep.load_study(storage, opts["study"])
+    rows = sweep.best_table(study, opts["top"])
+    if not rows:
+        raise UserError(f"study={opts['study']!r} has no finished trial yet")
+    print(
+        f"study {opts['study']!r} ({mask_uri(storage)}), direction {study.direction.name.lower()}"
+    )
+    print(f"{'trial':>5}  {'value':>10}  {'state':<8}  {'duration':>9}  params")
+    for r in rows:
+        value = f"{r['value']:.2f}" if r["value"] is not None else "-"
+        duration = f"{r['duration_s']:.0f}s" if r["duration_s"] is not None else "-"
+        params = " ".join(f"{k}={sweep.format_value(v)}" for k, v in r["params"].items())
+        print(f"{r['trial']:>5}  {value:>10}  {r['state']:<8}  {duration:>9}  {params}")
+    out = (
+        Path(opts["out"])
+        if opts["out"]
+        else REPO_ROOT / "experiments" / "best" / f"{opts['study']}.yaml"
+    )
+    best = sweep.export_best(study, out, storage)
+    print(
+        f"best trial {best['trial']} exported to {out}  (tatd3 train +experiment=best/{out.stem})"
+    )
+    if opts["validate"]:
+        if opts["seeds"] < 1:
+            raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
+        results = sweep.validate_top(
+            study,
+            opts["top"],
+            opts["seeds"],
+            load_config,
+            Path("runs/sweeps"),
+            extra_overrides=overrides,
+        )
+        print(
+            f"\nvalidation: top {len(results)} trials x {opts['seeds']} fresh seeds, ranked by mean"
+        )
+        print(f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  95% interval")
+        for i, r in enumerate(results, 1):
+            print(
+                f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
+                f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+            )
+    return 0

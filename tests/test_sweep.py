@@ -1,0 +1,405 @@
+"""Real Optuna sweeps on Pendulum-v1 with tiny budgets: sqlite files and a real PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+import yaml
+from conftest import REPO, TATD3, run_cli
+from mlflow.tracking import MlflowClient
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+TINY = [
+    "env=pendulum",
+    "agent.hidden_sizes=[16,16]",
+    "train.total_steps=600",
+    "train.learning_starts=100",
+    "train.eval_every=200",
+    "train.eval_episodes=1",
+    "train.checkpoint_every=200",
+]
+
+
+def write_spec(path: Path, **overrides) -> Path:
+    spec = {
+        "study": "t",
+        "objective": {"metric": "eval/mean", "aggregate": "last_k_mean", "k": 2},
+        "sampler": {"name": "random", "seed": 0},
+        "pruner": {"name": "none"},
+        "seeds_per_trial": 1,
+        "base_overrides": ["tracking.video=false"],
+        "heartbeat": {"interval": 1, "grace": 4},
+        "params": {
+            "agent.actor_lr": {"type": "float", "low": 1e-4, "high": 3e-3, "log": True},
+            "agent.batch_size": {"type": "categorical", "choices": [16, 32, 64]},
+            "agent.exploration_noise": {"type": "float", "low": 0.05, "high": 0.5},
+        },
+    }
+    spec.update(overrides)
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def trials(storage: str, study: str = "t"):
+    return optuna.load_study(study_name=study, storage=storage).get_trials()
+
+
+def children(uri: str, study: str = "t"):
+    client = MlflowClient(tracking_uri=uri)
+    exps = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(exps, filter_string=f"tags.study = '{study}'")
+    parent = [r for r in runs if r.data.tags.get("role") == "sweep"]
+    return parent, [r for r in runs if r.data.tags.get("role") != "sweep"]
+
+
+def test_four_trials_two_workers_tracked_in_mlflow(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml")
+    out = run_cli("sweep", str(spec), "n_trials=4", "workers=2", *TINY, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    done = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert [t.state.name for t in done] == ["COMPLETE"] * 4
+    assert len({t.user_attrs["worker_pid"] for t in done}) == 2  # both workers ran trials
+    assert len({t.params["agent.actor_lr"] for t in done}) == 4
+    parent, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert len(parent) == 1 and parent[0].info.status == "FINISHED"
+    best = max(done, key=lambda t: t.value)
+    assert parent[0].data.metrics["best_value"] == pytest.approx(best.value)
+    assert parent[0].data.tags["best_trial"] == str(best.number)
+    assert sorted(int(r.data.tags["trial"]) for r in kids) == [0, 1, 2, 3]
+    for run in kids:
+        assert run.info.status == "FINISHED" and run.data.tags["trial_state"] == "COMPLETE"
+        assert run.data.tags["mlflow.parentRunId"] == parent[0].info.run_id
+        assert "param.agent.batch_size" in run.data.tags
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert [a.path for a in client.list_artifacts(parent[0].info.run_id)] == ["s.yaml"]
+    assert "done 4" in out.stdout
+
+
+def test_pruner_prunes_and_rerun_resumes(tmp_path):
+    spec = write_spec(
+        tmp_path / "s.yaml",
+        pruner={
+            "name": "percentile",
+            "percentile": 1.0,
+            "n_startup_trials": 1,
+            "n_warmup_steps": 0,
+        },
+    )
+    args = [str(spec), *TINY, "tracking.enabled=false"]
+    first = run_cli("sweep", *args, "n_trials=3", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    before = trials(storage)
+    assert len(before) == 3
+    again = run_cli("sweep", *args, "n_trials=5", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    after = trials(storage)
+    assert len(after) == 5  # the 3 finished trials counted toward n_trials=5
+    assert [t.params for t in after[:3]] == [t.params for t in before]
+    assert any(t.state == optuna.trial.TrialState.PRUNED for t in after)
+    same = run_cli("sweep", *args, "n_trials=5", cwd=tmp_path)
+    assert same.returncode == 0 and len(trials(storage)) == 5  # nothing left to do
+
+
+def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path):
+    spec = write_spec(
+        tmp_path / "s.yaml",
+        params={"agent.critic_lr": {"type": "categorical", "choices": [1.0e30, 1.0e-3]}},
+    )
+    out = run_cli(
+        "sweep",
+        str(spec),
+        "n_trials=3",
+        *TINY,
+        "train.log_every=100",
+        "tracking.enabled=true",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    done = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+    failed = [t for t in done if t.state == optuna.trial.TrialState.FAIL]
+    assert failed and all("nan" in t.user_attrs["fail_reason"] for t in failed)
+    assert all(t.params["agent.critic_lr"] == 1e30 for t in failed)
+    assert len(done) == 3
+    _, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    bad = [r for r in kids if r.data.tags["trial_state"] == "FAIL"]
+    assert bad and all(r.info.status == "FAILED" for r in bad)
+
+
+@pytest.mark.parametrize(
+    "params,needle",
+    [
+        ({"agent.lr": {"type": "float", "low": 0.1, "high": 1}}, "unknown config key 'agent.lr'"),
+        ({"agent.tau": {"type": "float", "low": 0.5, "high": 0.1}}, "low=0.5 must be below"),
+        ({"agent.tau": {"type": "beta", "low": 0, "high": 1}}, "type='beta'"),
+        ({"agent.tau": {"type": "float", "low": 0, "high": 1, "log": True}}, "log=true"),
+        ({"agent.gamma": {"type": "categorical", "choices": []}}, "non-empty"),
+    ],
+)
+def test_bad_spec_is_one_line(tmp_path, params, needle):
+    spec = write_spec(tmp_path / "s.yaml", params=params)
+    out = run_cli("sweep", str(spec), "n_trials=2", cwd=tmp_path)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+    if "unknown" in needle:
+        assert "agent.actor_lr" in lines[0]  # lists the valid keys
+    assert not (tmp_path / "optuna.db").exists()
+
+
+def test_bad_sampler_and_override(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", sampler={"name": "bayes"})
+    out = run_cli("sweep", str(spec), cwd=tmp_path)
+    assert out.returncode == 2 and "sampler.name='bayes'" in out.stderr
+    spec = write_spec(tmp_path / "s.yaml")
+    out = run_cli("sweep", str(spec), "agent.batchsize=3", cwd=tmp_path)
+    assert out.returncode == 2 and "agent.batchsize" in out.stderr
+
+
+def test_best_exports_experiment_that_train_reproduces(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export")
+    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    exported = REPO / "experiments" / "best" / "pytest_best_export.yaml"
+    try:
+        best = run_cli("best", "study=pytest_best_export", "top=2", cwd=tmp_path)
+        assert best.returncode == 0, best.stderr
+        assert "trial" in best.stdout and "COMPLETE" in best.stdout
+        text = exported.read_text()
+        assert text.startswith("# @package _global_")
+        tree = yaml.safe_load(text)
+        done = trials(f"sqlite:///{tmp_path / 'optuna.db'}", "pytest_best_export")
+        top = max(done, key=lambda t: t.value)
+        assert tree["agent"]["actor_lr"] == top.params["agent.actor_lr"]
+        assert tree["defaults"] == [{"override /env": "pendulum"}]
+        run_dir = tmp_path / "repro"
+        train = run_cli(
+            "train",
+            "+experiment=best/pytest_best_export",
+            "tracking.enabled=false",
+            "train.progress=false",
+            f"hydra.run.dir={run_dir}",
+            cwd=tmp_path,
+        )
+        assert train.returncode == 0, train.stderr
+        saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+        assert saved["agent"]["actor_lr"] == top.params["agent.actor_lr"]
+        assert saved["env"]["id"] == "Pendulum-v1" and saved["train"]["total_steps"] == 600
+    finally:
+        exported.unlink(missing_ok=True)
+    missing = run_cli("best", "study=nope", cwd=tmp_path)
+    assert missing.returncode == 2 and "pytest_best_export" in missing.stderr
+
+
+def test_best_validate_ranks_with_interval(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml")
+    run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    out = run_cli(
+        "best",
+        "study=t",
+        "top=2",
+        "validate=true",
+        "seeds=2",
+        f"out={tmp_path / 'b.yaml'}",
+        "train.total_steps=400",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    ranking = out.stdout.split("95% interval")[1].strip().splitlines()
+    assert [ln.split()[0] for ln in ranking] == ["1", "2"]
+    means = [float(ln.split()[3]) for ln in ranking]
+    assert means == sorted(means, reverse=True)
+    for ln in ranking:  # the interval brackets the mean
+        lo, hi = (float(x) for x in ln.split("[")[1].rstrip("]").split(","))
+        assert lo <= float(ln.split()[3]) <= hi
+
+
+def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml")
+    args = [str(spec), "n_trials=2", *TINY, "train.total_steps=20000", "train.eval_every=500"]
+    proc = subprocess.Popen(
+        [*TATD3, "sweep", *args],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            if any(t.intermediate_values for t in trials(storage)):
+                break
+        except Exception:
+            pass
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    states = [t.state.name for t in trials(storage)]
+    assert "RUNNING" not in states and states[0] == "FAIL"
+    waiting = [t for t in trials(storage) if t.state.name == "WAITING"]
+    assert len(waiting) == 1
+    assert waiting[0].system_attrs["fixed_params"] == trials(storage)[0].params
+    parent, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert parent[0].info.status == "KILLED"
+    assert [r.info.status for r in kids] == ["KILLED"]
+    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    final = trials(storage)
+    assert [t.state.name for t in final] == ["FAIL", "COMPLETE", "COMPLETE"]
+    assert final[1].params == final[0].params  # the interrupted trial ran again
+
+
+# --------------------------------------------------------------------------- PostgreSQL
+def _pg_bin(name: str) -> str:
+    found = shutil.which(name)
+    if found:
+        return found
+    for cand in sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}")):
+        return str(cand)
+    pytest.fail(f"{name} not found: .ci/run installs Debian's postgresql")
+
+
+@pytest.fixture
+def postgres(tmp_path):
+    from tests_support import free_port
+
+    # pytest's tmp dirs are private to root; PostgreSQL runs as the postgres user.
+    base = Path(tempfile.mkdtemp(prefix="tatd3-pg-"))
+    os.chmod(base, 0o755)
+    data = base / "data"
+    data.mkdir()
+    as_pg = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+    if as_pg:
+        shutil.chown(data, "postgres")
+    subprocess.run(
+        [*as_pg, _pg_bin("initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
+        check=True,
+        capture_output=True,
+    )
+    port = free_port()
+    subprocess.run(
+        [
+            *as_pg,
+            _pg_bin("pg_ctl"),
+            "-D",
+            str(data),
+            "-l",
+            str(data / "log"),
+            "-w",
+            "-o",
+            f"-h 127.0.0.1 -p {port} -k {data}",
+            "start",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    subprocess.run(
+        [
+            *as_pg,
+            _pg_bin("createdb"),
+            "-h",
+            "127.0.0.1",
+            "-p",
+            str(port),
+            "-U",
+            "postgres",
+            "optuna",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    yield f"postgresql://postgres:pgsecret@127.0.0.1:{port}/optuna"
+    subprocess.run(
+        [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True
+    )
+    shutil.rmtree(base, ignore_errors=True)
+
+
+def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
+    spec = write_spec(tmp_path / "s.yaml")
+    args = [
+        str(spec),
+        "n_trials=4",
+        f"storage={postgres}",
+        *TINY,
+        "train.total_steps=1500",
+        "train.eval_every=300",
+    ]
+    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+    def start_worker():
+        return subprocess.Popen(
+            [*TATD3, "sweep", *args],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+
+    def running_trials():
+        try:
+            return [t for t in trials(postgres) if t.state.name == "RUNNING"]
+        except Exception:  # the study does not exist yet
+            return []
+
+    def wait_for(condition, what):
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            for w in workers:
+                if w.poll() is not None:
+                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
+            if condition():
+                return
+            time.sleep(0.3)
+        pytest.fail(f"timed out waiting for {what}")
+
+    # The first worker creates the study, its schema and the MLflow parent run; the second
+    # joins once it runs (as a second machine would).
+    workers = [start_worker()]
+    victim = workers[0]
+    wait_for(lambda: running_trials(), "the first trial")
+    workers.append(start_worker())
+    wait_for(
+        lambda: (
+            len({t.user_attrs.get("worker_pid") for t in running_trials()}) == 2
+            and any(
+                t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values
+                for t in running_trials()
+            )
+        ),
+        "both workers mid-trial",
+    )
+    os.killpg(victim.pid, signal.SIGKILL)
+    victim.wait()
+    out, err = workers[1].communicate(timeout=400)
+    assert workers[1].returncode == 0, err
+    assert "pgsecret" not in out + err
+    final = trials(postgres)
+    numbers = [t.number for t in final]
+    assert numbers == list(range(len(final)))  # no trial number lost or duplicated
+    states = [t.state.name for t in final]
+    assert states.count("COMPLETE") + states.count("PRUNED") == 4
+    killed = [t for t in final if t.state.name == "FAIL"]
+    assert len(killed) == 1 and killed[0].user_attrs["worker_pid"] == victim.pid
+    retry = [t for t in final if t.system_attrs.get("failed_trial") == killed[0].number]
+    assert len(retry) == 1 and retry[0].params == killed[0].params
+    assert retry[0].state.name == "COMPLETE"
+    parents, kids = children(mlflow_uri)
+    assert len(parents) == 1
+    assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers
+    by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    assert by_trial[killed[0].number].info.status == "KILLED"
+    assert all(by_trial[t.number].info.status == "FINISHED" for t in final if t is not killed[0])
+    assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
