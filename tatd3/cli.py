@@ -338,18 +338,11 @@ def _verbs():
     from tatd3.sweep_cli import cmd_best, cmd_sweep
 
     verbs = {"train": cmd_train, "evaluate": cmd_evaluate, "sweep": cmd_sweep, "best": cmd_best}
-    try:
-        from tatd3.report import cmd_report
+    from tatd3.bench import cmd_bench
+    from tatd3.report import cmd_report
 
-        verbs["report"] = cmd_report
-    except ImportError:
-        pass
-    try:
-        from tatd3.bench import cmd_bench
-
-        verbs["bench"] = cmd_bench
-    except ImportError:
-        pass
+    verbs["report"] = cmd_report
+    verbs["bench"] = cmd_bench
     return verbs
 
 

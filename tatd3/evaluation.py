@@ -34,10 +34,10 @@ def evaluate_policy(
     cfg_no_shaping = partial(make_env, env_cfg, False)
     envs = gym.vector.SyncVectorEnv([cfg_no_shaping for _ in range(n_envs)])
     try:
-        returns = _run(envs, policy, quotas, seed)
+        returns, steps = _run(envs, policy, quotas, seed)
     finally:
         envs.close()
-    return summarize(returns)
+    return {**summarize(returns), "steps": steps}
 
 
 def _run(envs, policy, quotas: np.ndarray, seed: int) -> list[float]:
@@ -47,6 +47,8 @@ def _run(envs, policy, quotas: np.ndarray, seed: int) -> list[float]:
     running = np.zeros(n_envs)
     resetting = np.zeros(n_envs, dtype=bool)  # next step is an autoreset (NEXT_STEP mode)
     returns: list[list[float]] = [[] for _ in range(n_envs)]
+    lengths = np.zeros(n_envs, dtype=int)
+    counted_steps = 0
     while np.any(finished < quotas):
         obs, _, terminated, truncated, info = envs.step(policy(obs))
         raw = info["raw_reward"]
@@ -55,13 +57,16 @@ def _run(envs, policy, quotas: np.ndarray, seed: int) -> list[float]:
                 resetting[i] = False
                 continue
             running[i] += raw[i]
+            lengths[i] += 1
             if terminated[i] or truncated[i]:
                 if finished[i] < quotas[i]:
                     returns[i].append(float(running[i]))
+                    counted_steps += int(lengths[i])
                 finished[i] += 1
                 running[i] = 0.0
+                lengths[i] = 0
                 resetting[i] = True
-    return [r for per_env in returns for r in per_env]
+    return [r for per_env in returns for r in per_env], counted_steps
 
 
 def summarize(returns: list[float]) -> dict:

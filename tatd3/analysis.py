@@ -1,0 +1,273 @@
+"""MLflow into pandas: runs, metric histories, curves across seeds and summary tables.
+
+The notebooks in ``analysis/`` and ``tatd3 report`` use these functions. They read the store
+named by ``MLFLOW_TRACKING_URI`` (default ``sqlite:///mlflow.db``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from tatd3.errors import UserError
+
+DEFAULT_URI = "sqlite:///mlflow.db"
+EVAL = "eval/mean"
+EPISODE = "train/episode_return"
+BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)
+
+
+def tracking_uri(uri: str | None = None) -> str:
+    """The store to read: ``uri``, else ``$MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``."""
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
+    if uri.startswith("sqlite:///"):
+        path = Path(uri.removeprefix("sqlite:///")).expanduser()
+        if not path.is_file():
+            raise UserError(f"no MLflow store at {uri} (run tatd3 train first, or set "
+                            "MLFLOW_TRACKING_URI)")  # fmt: skip
+    return uri
+
+
+def _quote(value: str) -> str:
+    return "'" + str(value).replace("'", "\\'") + "'"
+
+
+def load_runs(
+    experiment: str | None = None,
+    study: str | None = None,
+    group: str | None = None,
+    params: dict[str, object] | None = None,
+    tags: dict[str, str] | None = None,
+    include_sweep_parents: bool = False,
+    include_trials: bool | None = None,
+    uri: str | None = None,
+) -> pd.DataFrame:
+    """One row per run: ``run_id``, status, ``params.*``, ``tags.*`` and final ``metrics.*``.
+
+    Filters: experiment name, the ``study`` tag (sweep trials), the ``group`` tag, exact
+    param values (``{"agent.n_actors": 2}``) and any other tags. Sweep trials (runs tagged
+    with a study) are left out unless ``study`` is given or ``include_trials=True``.
+    """
+    import mlflow
+
+    uri = tracking_uri(uri)
+    client = mlflow.tracking.MlflowClient(tracking_uri=uri)
+    if experiment:
+        exp = client.get_experiment_by_name(experiment)
+        if exp is None:
+            names = [e.name for e in client.search_experiments()]
+            raise UserError(f"experiment={experiment!r} not found; experiments: {', '.join(names)}")
+        exp_ids = [exp.experiment_id]
+    else:
+        exp_ids = [e.experiment_id for e in client.search_experiments()]
+    clauses = []
+    for key, value in {**(tags or {}), **({"study": study} if study else {}),
+                       **({"group": group} if group else {})}.items():  # fmt: skip
+        clauses.append(f"tags.`{key}` = {_quote(value)}")
+    for key, value in (params or {}).items():
+        clauses.append(f"params.`{key}` = {_quote(value)}")
+    mlflow.set_tracking_uri(uri)
+    runs = mlflow.search_runs(
+        experiment_ids=exp_ids, filter_string=" and ".join(clauses), output_format="pandas"
+    )
+    if not include_sweep_parents and "tags.role" in runs:
+        runs = runs[runs["tags.role"] != "sweep"]
+    if include_trials is None:
+        include_trials = study is not None
+    if not include_trials and "tags.study" in runs:
+        runs = runs[runs["tags.study"].isna()]
+    if runs.empty:
+        what = ", ".join(clauses) or "any filter"
+        raise UserError(f"no runs in {uri} match {what}")
+    return runs.reset_index(drop=True)
+
+
+def _bulk_store(uri: str):
+    from mlflow.tracking._tracking_service.utils import _get_store
+
+    store = _get_store(uri)
+    return store if hasattr(store, "get_metric_history_bulk") else None
+
+
+def load_histories(
+    run_ids: Iterable[str], keys: Iterable[str] = (EVAL, EPISODE), uri: str | None = None
+) -> pd.DataFrame:
+    """Long-format metric histories: columns ``run_id, key, step, value``.
+
+    Fetched per metric key for up to 100 runs at a time (bulk queries), not run by run.
+    """
+    import mlflow
+
+    uri = tracking_uri(uri)
+    run_ids = list(run_ids)
+    store = _bulk_store(uri)
+    rows = []
+    for key in keys:
+        for i in range(0, len(run_ids), BATCH_RUNS):
+            chunk = run_ids[i : i + BATCH_RUNS]
+            if store is not None:
+                metrics = store.get_metric_history_bulk(chunk, key, max_results=10**7)
+                rows.extend((m.run_id, key, m.step, m.value) for m in metrics)
+            else:  # a store without the bulk call: fall back to one request per run
+                client = mlflow.tracking.MlflowClient(tracking_uri=uri)
+                for run_id in chunk:
+                    rows.extend(
+                        (run_id, key, m.step, m.value)
+                        for m in client.get_metric_history(run_id, key)
+                    )
+    frame = pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+    return frame.sort_values(["run_id", "key", "step"]).reset_index(drop=True)
+
+
+def require_metric(history: pd.DataFrame, key: str) -> pd.DataFrame:
+    """Rows of ``key``, or a one-line error naming the metrics that exist."""
+    rows = history[history["key"] == key]
+    if rows.empty:
+        have = sorted(history["key"].unique())
+        raise UserError(f"no run has metric {key!r}; metrics present: {', '.join(have) or 'none'}")
+    return rows
+
+
+def group_labels(runs: pd.DataFrame, group_by: str) -> pd.Series:
+    """The label of each run for ``group_by`` (a param such as ``agent.n_actors`` or a tag)."""
+    for column in (f"params.{group_by}", f"tags.{group_by}", group_by):
+        if column in runs:
+            return runs[column].fillna("none").astype(str)
+    raise UserError(f"group_by={group_by!r} is neither a param nor a tag of these runs")
+
+
+def bootstrap_mean_ci(values, level: float = 0.95, n: int = 2000, seed: int = 0):
+    """Mean and percentile-bootstrap interval of the mean."""
+    arr = np.asarray(values, dtype=float)
+    arr = arr[np.isfinite(arr)]
+    if len(arr) == 0:
+        return np.nan, np.nan, np.nan
+    if len(arr) == 1:
+        return float(arr[0]), float(arr[0]), float(arr[0])
+    means = np.random.default_rng(seed).choice(arr, (n, len(arr))).mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(arr.mean()), float(lo), float(hi)
+
+
+def iqm(values) -> float:
+    """Interquartile mean (rliable's recommended aggregate for few runs)."""
+    arr = np.sort(np.asarray(values, dtype=float))
+    if len(arr) == 0:
+        return np.nan
+    lo, hi = int(np.floor(0.25 * len(arr))), int(np.ceil(0.75 * len(arr)))
+    return float(arr[lo:hi].mean()) if hi > lo else float(arr.mean())
+
+
+def curves(
+    runs: pd.DataFrame,
+    history: pd.DataFrame,
+    key: str = EVAL,
+    group_by: str = "agent.n_actors",
+    points: int = 50,
+) -> pd.DataFrame:
+    """Per group: mean, 95% bootstrap interval and IQM across runs on a common step grid.
+
+    Each run's curve is interpolated onto the grid (up to the shortest run of the group,
+    so no run is extrapolated).
+    """
+    rows = require_metric(history, key)
+    labels = dict(zip(runs["run_id"], group_labels(runs, group_by)))
+    out = []
+    for label in sorted(set(labels.values())):
+        members = [r for r, lab in labels.items() if lab == label]
+        series = [rows[rows["run_id"] == r].sort_values("step") for r in members]
+        series = [s for s in series if len(s)]
+        if not series:
+            continue
+        start = max(s["step"].iloc[0] for s in series)
+        end = min(s["step"].iloc[-1] for s in series)
+        grid = np.linspace(start, end, points) if end > start else np.array([end])
+        values = np.stack([np.interp(grid, s["step"], s["value"]) for s in series])
+        for j, step in enumerate(grid):
+            mean, lo, hi = bootstrap_mean_ci(values[:, j])
+            out.append({"group": f"{group_by}={label}", "step": step, "mean": mean, "ci_low": lo,
+                        "ci_high": hi, "iqm": iqm(values[:, j]), "runs": len(series)})  # fmt: skip
+    return pd.DataFrame(out)
+
+
+def summary_table(
+    runs: pd.DataFrame, history: pd.DataFrame, group_by: str = "agent.n_actors"
+) -> pd.DataFrame:
+    """Per group: final eval mean ± 95% CI, IQM, best eval, episodes to 300 and wall time."""
+    evals = require_metric(history, EVAL)
+    labels = group_labels(runs, group_by)
+    rows = []
+    for label in sorted(labels.unique()):
+        group = runs[labels == label]
+        finals, bests, episodes, walls = [], [], [], []
+        for _, run in group.iterrows():
+            e = evals[evals["run_id"] == run["run_id"]].sort_values("step")
+            if e.empty:
+                continue
+            finals.append(e["value"].iloc[-1])
+            bests.append(e["value"].max())
+            ep = history[(history["run_id"] == run["run_id"]) & (history["key"] == EPISODE)]
+            episodes.append(_episodes_to(ep["value"].to_numpy(), 300.0))
+            if pd.notna(run.get("end_time")) and pd.notna(run.get("start_time")):
+                walls.append((run["end_time"] - run["start_time"]).total_seconds())
+        mean, lo, hi = bootstrap_mean_ci(finals)
+        reached = [e for e in episodes if e is not None]
+        rows.append(
+            {
+                group_by: label,
+                "runs": len(finals),
+                "final_eval_mean": mean,
+                "ci_low": lo,
+                "ci_high": hi,
+                "final_eval_iqm": iqm(finals),
+                "best_eval": float(np.max(bests)) if bests else np.nan,
+                "episodes_to_300": float(np.median(reached)) if reached else np.nan,
+                "runs_reaching_300": len(reached),
+                "wall_s": float(np.mean(walls)) if walls else np.nan,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _episodes_to(returns: np.ndarray, threshold: float, window: int = 100) -> int | None:
+    if len(returns) < window:
+        return None
+    means = np.convolve(returns, np.ones(window) / window, mode="valid")
+    hits = np.nonzero(means >= threshold)[0]
+    return int(hits[0]) + window if len(hits) else None
+
+
+def plot_curves(table: pd.DataFrame, ax=None, title: str = "", ylabel: str = "return"):
+    """Mean with shaded 95% interval per group (and the 300 'solved' line)."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(8, 4.5))
+    for label, g in table.groupby("group"):
+        line = ax.plot(g["step"], g["mean"], label=f"{label} (n={int(g['runs'].iloc[0])})")[0]
+        ax.fill_between(g["step"], g["ci_low"], g["ci_high"], alpha=0.2, color=line.get_color())
+    ax.axhline(300, color="tab:green", ls="--", lw=1, label="solved (300)")
+    ax.set_xlabel("env step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def markdown_table(frame: pd.DataFrame, digits: int = 1) -> str:
+    """A DataFrame as a GitHub markdown table (no extra dependency)."""
+    cols = list(frame.columns)
+
+    def fmt(v):
+        if isinstance(v, float):
+            return "-" if np.isnan(v) else f"{v:.{digits}f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(False)]
+    return "\n".join(lines)

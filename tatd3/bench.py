@@ -1,0 +1,373 @@
+"""``tatd3 bench``: training throughput against Stable-Baselines3 and SBX TD3, in one process.
+
+Every contender learns BipedalWalker-v3 with UTD 1, batch 256 and hidden [400, 300] on the
+same number of threads; contenders alternate over several rounds and the median env
+steps/s of the learning phase (after ``learning_starts``) is reported. Peers that are not
+installed (the ``bench`` extra) are skipped with a note.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tatd3.agent import TATD3Agent
+from tatd3.buffer import ReplayBuffer
+from tatd3.config import AgentConfig, EnvConfig, TrackingConfig
+from tatd3.envs import make_env
+from tatd3.errors import UserError
+from tatd3.evaluation import evaluate_policy
+
+ENV_ID = "BipedalWalker-v3"
+HIDDEN = [400, 300]
+BATCH = 256
+# rl-baselines3-zoo's TD3 hyperparameters for BipedalWalker-v3.
+ZOO_TD3 = {
+    "gamma": 0.98,
+    "buffer_size": 200_000,
+    "learning_rate": 1e-3,
+    "batch_size": BATCH,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "policy_kwargs": {"net_arch": HIDDEN},
+}
+
+
+def update_flops(obs_dim: int, act_dim: int, cfg: AgentConfig) -> float:
+    """Multiply-adds x 2 of one update (critic step + 1/policy_delay of an actor step)."""
+
+    def mlp(sizes: list[int]) -> int:
+        return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    actor = mlp([obs_dim, *cfg.hidden_sizes, act_dim])
+    critic = mlp([obs_dim + act_dim, *cfg.hidden_sizes, 1])
+    first_critic = (obs_dim + act_dim) * cfg.hidden_sizes[0]
+    k, b = cfg.n_actors, cfg.batch_size
+    # Targets: K target actors and 2 target critics forward.
+    target = b * (k * actor + 2 * critic)
+    # Critic step: forward + backward (weight grads everywhere, input grads past layer 1).
+    critic_step = b * 2 * (critic + critic + (critic - first_critic))
+    # Actor step: K actors fwd+bwd, critics (frozen: input grads only) on K*B samples.
+    n_q = 1 if cfg.actor_q == "q1" else 2
+    actor_step = b * k * (3 * actor + n_q * (critic + critic))
+    return 2.0 * (target + critic_step + actor_step / cfg.policy_delay)
+
+
+def gemm_flops_per_s(n: int = 2048, repeats: int = 10) -> float:
+    """Measured fp32 matmul throughput on this process's threads."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(2):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2.0 * n**3 * repeats / (time.perf_counter() - start)
+
+
+def machine() -> str:
+    """CPU model, cores and torch version."""
+    model = platform.processor() or platform.machine()
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                model = line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    threads = torch.get_num_threads()
+    return f"{model}, {os.cpu_count()} cores, {threads} threads, torch {torch.__version__}"
+
+
+class OurContender:
+    """Our training loop's step, instrumented: env, action, sample, update, logging."""
+
+    def __init__(self, name: str, cfg: AgentConfig, learning_starts: int, seed: int = 0):
+        self.name, self.cfg = name, cfg
+        self.env = make_env(EnvConfig(id=ENV_ID))
+        obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        self.agent = TATD3Agent(obs_dim, act_dim, cfg, torch.device("cpu"), seed)
+        self.buffer = ReplayBuffer(200_000, obs_dim, act_dim, seed)
+        self.rng = np.random.default_rng(seed)
+        self.obs, _ = self.env.reset(seed=seed)
+        self.logger = _bench_logger()
+        self.times = {k: 0.0 for k in ("env", "action", "sample", "critic", "actor", "logging")}
+        self.n_critic_only = self.n_with_actor = 0
+        self.t_critic_only = self.t_with_actor = 0.0
+        self.steps = 0
+        for _ in range(learning_starts):
+            self._step(self.rng.uniform(-1, 1, act_dim).astype(np.float32))
+
+    def _step(self, action: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        next_obs, reward, term, trunc, info = self.env.step(action)
+        self.buffer.add(self.obs, action, reward, next_obs, term)
+        self.obs = self.env.reset()[0] if term or trunc else next_obs
+        self.times["env"] += time.perf_counter() - t0
+
+    def run(self, n: int) -> float:
+        """``n`` learning steps; returns env steps/s."""
+        perf = time.perf_counter
+        start = perf()
+        for _ in range(n):
+            t0 = perf()
+            action = self.agent.explore(self.obs, 0.1, self.rng)
+            t1 = perf()
+            self.times["action"] += t1 - t0
+            self._step(action)
+            t2 = perf()
+            batch = self.buffer.sample(BATCH)
+            t3 = perf()
+            self.times["sample"] += t3 - t2
+            did_actor = self.agent.update(batch)
+            t4 = perf()
+            if did_actor:
+                self.n_with_actor += 1
+                self.t_with_actor += t4 - t3
+            else:
+                self.n_critic_only += 1
+                self.t_critic_only += t4 - t3
+            self.steps += 1
+            if self.steps % 1000 == 0:
+                self.logger.log_metrics(
+                    {
+                        "train/critic_loss": self.agent.last_critic_loss.item(),
+                        "train/actor_loss": self.agent.last_actor_loss.item(),
+                        "train/q_mean": self.agent.last_q_mean.item(),
+                    },
+                    self.steps,
+                )
+            if self.steps % 200 == 0:  # about an episode's worth of per-episode metrics
+                self.logger.log_metrics({"train/episode_return": 0.0}, self.steps)
+            self.times["logging"] += perf() - t4
+        return n / (perf() - start)
+
+    def breakdown(self) -> dict[str, float]:
+        """Milliseconds per env step in each phase."""
+        critic = self.t_critic_only / max(self.n_critic_only, 1)
+        with_actor = self.t_with_actor / max(self.n_with_actor, 1)
+        n = max(self.steps, 1)
+        actor_share = max(with_actor - critic, 0.0) * self.n_with_actor / n
+        out = {k: 1e3 * v / n for k, v in self.times.items() if k not in ("critic", "actor")}
+        out["env"] = 1e3 * self.times["env"] / (n + 1)
+        out["critic_update"] = 1e3 * critic
+        out["actor_update"] = 1e3 * actor_share
+        return out
+
+    def update_only(self, n: int) -> float:
+        """Updates/s on a filled buffer, nothing else."""
+        for _ in range(10):
+            self.agent.update(self.buffer.sample(BATCH))
+        start = time.perf_counter()
+        for _ in range(n):
+            self.agent.update(self.buffer.sample(BATCH))
+        return n / (time.perf_counter() - start)
+
+
+def _bench_logger():
+    """A real MLflow logger into a throwaway sqlite store, so logging costs what it costs."""
+    from tatd3.config import Config
+    from tatd3.tracking import MlflowLogger
+
+    tmp = Path(tempfile.mkdtemp(prefix="tatd3-bench-"))
+    cfg = Config(tracking=TrackingConfig(uri=f"sqlite:///{tmp / 'mlflow.db'}", experiment="bench"))
+    return MlflowLogger(cfg, tmp / "run")
+
+
+class PeerContender:
+    """SB3 or SBX TD3 with the zoo settings; measures its learning phase with a callback."""
+
+    def __init__(self, name: str, module: str, learning_starts: int, seed: int = 0):
+        import gymnasium as gym
+
+        lib = __import__(module)
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        self.name = name
+        env = gym.make(ENV_ID)
+        noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
+        self.model = lib.TD3(
+            "MlpPolicy", env, action_noise=noise, learning_starts=learning_starts, seed=seed,
+            verbose=0, **ZOO_TD3,
+        )  # fmt: skip
+        self.model.learn(total_timesteps=learning_starts + 50)  # fill + compile/warm up
+
+        class Clock(BaseCallback):
+            def _on_step(self) -> bool:
+                return True
+
+        self.callback = Clock()
+
+    def run(self, n: int) -> float:
+        start = time.perf_counter()
+        self.model.learn(total_timesteps=n, reset_num_timesteps=False, callback=self.callback)
+        return n / (time.perf_counter() - start)
+
+
+def _peer(name: str, module: str, learning_starts: int):
+    try:
+        return PeerContender(name, module, learning_starts)
+    except ImportError as exc:
+        print(f"bench: {name} skipped ({exc.name or exc} not installed; pip install -e '.[bench]')")
+        return None
+
+
+def eval_overhead(agent: TATD3Agent, episodes: int = 20) -> dict:
+    """Vectorised deterministic evaluation versus as many raw env steps with random actions."""
+    env_cfg = EnvConfig(id=ENV_ID)
+    start = time.perf_counter()
+    result = evaluate_policy(agent.policy, env_cfg, episodes, seed=123)
+    eval_s = time.perf_counter() - start
+    env = make_env(env_cfg, shaping=False)
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    env.reset(seed=0)
+    for _ in range(result["steps"]):
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        if term or trunc:
+            env.reset()
+    raw_s = time.perf_counter() - start
+    env.close()
+    return {
+        "episodes": episodes,
+        "env_steps": result["steps"],
+        "eval_s": eval_s,
+        "raw_random_s": raw_s,
+        "ratio": eval_s / raw_s,
+    }
+
+
+def run_bench(steps: int, rounds: int, learning_starts: int, threads: int) -> dict:
+    """Measure everything; returns the JSON dict of DESIGN.md's keys plus the breakdowns."""
+    torch.set_num_threads(threads)
+    tatd3 = OurContender(
+        "tatd3", AgentConfig(hidden_sizes=HIDDEN, batch_size=BATCH), learning_starts
+    )
+    td3 = OurContender(
+        "td3_mode",
+        AgentConfig(n_actors=1, actor_q="q1", hidden_sizes=HIDDEN, batch_size=BATCH),
+        learning_starts,
+    )
+    contenders = [tatd3, td3]
+    for peer in (_peer("sb3_td3", "stable_baselines3", learning_starts),
+                 _peer("sbx_td3", "sbx", learning_starts)):  # fmt: skip
+        if peer is not None:
+            contenders.append(peer)
+    rates: dict[str, list[float]] = {c.name: [] for c in contenders}
+    for r in range(rounds):
+        for c in contenders:
+            rates[c.name].append(c.run(steps))
+        print(
+            f"bench round {r + 1}/{rounds}: "
+            + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items())
+            + " env steps/s",
+            flush=True,
+        )
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    obs_dim, act_dim = tatd3.agent.obs_dim, tatd3.agent.act_dim
+    flops = update_flops(obs_dim, act_dim, tatd3.cfg)
+    flops_td3 = update_flops(obs_dim, act_dim, td3.cfg)
+    gemm = gemm_flops_per_s()
+    upd = tatd3.update_only(200)
+    upd_td3 = td3.update_only(200)
+    evaluation = eval_overhead(tatd3.agent)
+    sb3, sbx = med.get("sb3_td3"), med.get("sbx_td3")
+
+    def ratio(a, b):
+        return a / b if a is not None and b else None
+
+    result = {
+        "tatd3_steps_per_s": med["tatd3"],
+        "td3_mode_steps_per_s": med["td3_mode"],
+        "sb3_td3_steps_per_s": sb3,
+        "sbx_td3_steps_per_s": sbx,
+        "ratio": ratio(med["tatd3"], sb3),
+        "ratio_td3_mode": ratio(med["td3_mode"], sb3),
+        "ratio_sbx": ratio(med["tatd3"], sbx),
+        "ratio_td3_mode_sbx": ratio(med["td3_mode"], sbx),
+        "update_flops": flops,
+        "update_flops_td3_mode": flops_td3,
+        "gemm_flops_per_s": gemm,
+        "roofline_fraction": flops * med["tatd3"] / gemm,
+        "roofline_fraction_td3_mode": flops_td3 * med["td3_mode"] / gemm,
+        "update_only_updates_per_s": upd,
+        "update_only_updates_per_s_td3_mode": upd_td3,
+        "update_only_roofline_fraction": flops * upd / gemm,
+        "eval_vs_raw_env": evaluation,
+        "ms_per_step": {"tatd3": tatd3.breakdown(), "td3_mode": td3.breakdown()},
+        "rounds": rates,
+        "steps_per_round": steps,
+        "threads": threads,
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    return result
+
+
+def print_human(result: dict) -> None:
+    """The figures as a short table."""
+
+    def fmt(v):
+        return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    print(f"\nmachine: {result['machine']}  ({result['date']})")
+    for key in ("tatd3_steps_per_s", "td3_mode_steps_per_s", "sb3_td3_steps_per_s",
+                "sbx_td3_steps_per_s", "ratio", "ratio_td3_mode", "ratio_sbx",
+                "ratio_td3_mode_sbx", "update_only_updates_per_s",
+                "update_only_updates_per_s_td3_mode", "roofline_fraction",
+                "roofline_fraction_td3_mode", "update_only_roofline_fraction"):  # fmt: skip
+        print(f"  {key:38s} {fmt(result[key])}")
+    print(f"  {'update_flops (GFLOP)':38s} {result['update_flops'] / 1e9:.3f}")
+    print(f"  {'gemm_flops_per_s (GFLOP/s)':38s} {result['gemm_flops_per_s'] / 1e9:.1f}")
+    ev = result["eval_vs_raw_env"]
+    print(
+        f"  evaluation: {ev['episodes']} episodes ({ev['env_steps']} env steps) in "
+        f"{ev['eval_s']:.2f}s vs {ev['raw_random_s']:.2f}s raw random: {ev['ratio']:.2f}x"
+    )
+    for name, parts in result["ms_per_step"].items():
+        total = sum(parts.values())
+        print(f"  ms per step, {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items())
+              + f"  (sum {total:.2f})")  # fmt: skip
+
+
+def cmd_bench(args: list[str]) -> int:
+    """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000]``."""
+    from tatd3.cli import parse_kv
+
+    as_json = "--json" in args
+    rest = [a for a in args if a != "--json"]
+    if any(a in ("-h", "--help") for a in rest):
+        print(cmd_bench.__doc__)
+        return 0
+    opts = parse_kv(
+        rest, {"steps": 2000, "rounds": 3, "threads": os.cpu_count() or 1, "learning_starts": 1000,
+               "out": ""}, "bench",
+    )  # fmt: skip
+    if opts["steps"] < 100 or opts["rounds"] < 1 or opts["threads"] < 1:
+        raise UserError("bench needs steps >= 100, rounds >= 1 and threads >= 1")
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(opts["threads"])
+    stdout = sys.stdout
+    if as_json:
+        sys.stdout = sys.stderr  # progress to stderr, JSON alone on stdout
+    try:
+        result = run_bench(opts["steps"], opts["rounds"], opts["learning_starts"], opts["threads"])
+    finally:
+        sys.stdout = stdout
+    if opts["out"]:
+        Path(opts["out"]).write_text(json.dumps(result, indent=2) + "\n")
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_human(result)
+    return 0

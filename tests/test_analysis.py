@@ -1,0 +1,117 @@
+"""Analysis: loaders, notebooks executed headless, and `tatd3 report`, on a store of real runs."""
+
+from __future__ import annotations
+
+import os
+
+import nbformat
+import pytest
+from conftest import REPO, run_cli
+from mlflow.tracking import MlflowClient
+from nbclient import NotebookClient
+
+from tatd3 import analysis
+from tatd3.errors import UserError
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+TINY = [
+    "env=pendulum",
+    "agent.hidden_sizes=[16,16]",
+    "train.total_steps=600",
+    "train.learning_starts=100",
+    "train.eval_every=200",
+    "train.eval_episodes=1",
+    "train.checkpoint_every=200",
+    "tracking.video=false",
+    "train.progress=false",
+]
+
+
+@pytest.fixture(scope="session")
+def store(tmp_path_factory):
+    """Two n_actors values x two seeds, and a 3-trial sweep, all on Pendulum-v1."""
+    root = tmp_path_factory.mktemp("store")
+    out = run_cli("train", "-m", *TINY, "agent.n_actors=1,2", "train.seed=0,1", cwd=root)
+    assert out.returncode == 0, out.stderr
+    spec = REPO / "sweeps" / "future_work.yaml"
+    out = run_cli("sweep", str(spec), "n_trials=3", *TINY, cwd=root)
+    assert out.returncode == 0, out.stderr
+    return root
+
+
+@pytest.fixture
+def in_store(store, monkeypatch):
+    monkeypatch.chdir(store)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store / 'mlflow.db'}")
+    return store
+
+
+def test_loaders_match_what_was_logged(in_store):
+    runs = analysis.load_runs()
+    assert len(runs) == 4 and set(runs["params.agent.n_actors"]) == {"1", "2"}
+    assert len(analysis.load_runs(params={"agent.n_actors": 2})) == 2
+    trials = analysis.load_runs(study="future_work")
+    assert sorted(trials["tags.trial"]) == ["0", "1", "2"]
+    history = analysis.load_histories(runs["run_id"])
+    assert list(history.columns) == ["run_id", "key", "step", "value"]
+    client = MlflowClient(tracking_uri=os.environ["MLFLOW_TRACKING_URI"])
+    for run_id in runs["run_id"]:
+        for key in (analysis.EVAL, analysis.EPISODE):
+            logged = [(m.step, m.value) for m in client.get_metric_history(run_id, key)]
+            mine = history[(history.run_id == run_id) & (history.key == key)]
+            assert list(zip(mine["step"], mine["value"])) == sorted(logged)
+    table = analysis.summary_table(runs, history, "agent.n_actors")
+    assert list(table["runs"]) == [2, 2]
+    for _, row in table.iterrows():
+        assert row["ci_low"] <= row["final_eval_mean"] <= row["ci_high"]
+    curve = analysis.curves(runs, history, analysis.EVAL, "agent.n_actors")
+    assert set(curve["group"]) == {"agent.n_actors=1", "agent.n_actors=2"}
+    with pytest.raises(UserError, match="no run has metric 'nope'"):
+        analysis.require_metric(history, "nope")
+
+
+def test_iqm_and_bootstrap():
+    assert analysis.iqm([0, 1, 2, 3, 100, -100, 4, 5]) == pytest.approx(2.5)
+    mean, lo, hi = analysis.bootstrap_mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and 1.0 <= lo < mean < hi <= 4.0
+
+
+@pytest.mark.parametrize("name", ["compare_runs", "sweep_study", "paper_reproduction"])
+def test_notebook_runs_headless(in_store, name, monkeypatch):
+    monkeypatch.setenv("TATD3_STUDY", "future_work")
+    monkeypatch.setenv("TATD3_ENVS", "Pendulum-v1")
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    path = REPO / "analysis" / f"{name}.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")  # committed clean
+    assert nb.cells[0].cell_type == "markdown"
+    NotebookClient(nb, timeout=300, kernel_name="python3",
+                   resources={"metadata": {"path": str(in_store)}}).execute()  # fmt: skip
+    images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
+              if "image/png" in o.get("data", {})]  # fmt: skip
+    assert images, f"{name} drew no figure"
+
+
+def test_report_writes_figures(in_store):
+    out = run_cli("report", "out=reports/demo", "study=future_work", cwd=in_store)
+    assert out.returncode == 0, out.stderr
+    folder = in_store / "reports" / "demo"
+    pngs = sorted(folder.glob("*.png"))
+    assert {"eval_curves.png", "train_curves.png", "study_future_work_history.png"} <= {
+        p.name for p in pngs
+    }
+    assert all(p.stat().st_size > 1000 and p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+    text = (folder / "report.md").read_text()
+    assert "![" in text and "| agent.n_actors |" in text
+
+
+def test_report_on_missing_or_bad_store(tmp_path, in_store):
+    out = run_cli("report", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": ""})
+    assert out.returncode == 2 and "no MLflow store" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "reports").exists()
+    out = run_cli("report", "study=nope", cwd=in_store)
+    assert out.returncode == 2 and "study='nope' not found" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    out = run_cli("report", "experiment=nope", cwd=in_store)
+    assert out.returncode == 2 and "experiment='nope'" in out.stderr
