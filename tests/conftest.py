@@ -8,9 +8,14 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from tatd3.cli import load_config
 from tatd3.config import register_configs
+
+# Tests run two at a time (pytest-xdist) on 2 cores: one torch thread each.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parent.parent
 TATD3 = [sys.executable, "-m", "tatd3.cli"]

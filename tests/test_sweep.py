@@ -243,7 +243,7 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
             pass
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=120)
+    proc.communicate(timeout=300)  # a loaded CI machine needs time to close everything
     assert proc.returncode != 0
     states = [t.state.name for t in trials(storage)]
     assert "RUNNING" not in states and states[0] == "FAIL"
