@@ -1,6 +1,6 @@
 """Training steps/s with MLflow tracking on versus off, measured side by side in one process.
 
-    .venv/bin/python experiments/tracking_overhead.py [--steps 4000] [--pairs 3] [--env BipedalWalker-v3]
+    .venv/bin/python experiments/tracking_overhead.py [--steps 4000] [--pairs 3] [--env ID]
 
 Runs alternate off/on with the same seed (so both do identical learning work) into a fresh
 sqlite store; the ratio is median(on) / median(off) of the loop's steps/s. Prints JSON and

@@ -51,7 +51,8 @@ def check_env_id(env_id: str) -> None:
 def make_env(cfg: EnvConfig, shaping: bool = True, render_mode: str | None = None) -> gym.Env:
     """Build ``cfg.id`` with actions rescaled to [-1, 1] and the reward options applied.
 
-    ``shaping=False`` keeps the original reward (evaluation) but the same action repeat.
+    ``shaping=False`` keeps the original reward (evaluation) but the same action repeat;
+    callers use its reward, which is then the original one.
     """
     try:
         env = gym.make(cfg.id, render_mode=render_mode)
@@ -81,4 +82,6 @@ def make_env(cfg: EnvConfig, shaping: bool = True, render_mode: str | None = Non
         env = RescaleAction(env, -ones, ones)
     if shaping:
         return RewardShaping(env, cfg.fall_penalty, cfg.reward_scale, cfg.action_repeat)
+    if cfg.action_repeat == 1:
+        return env  # unshaped and unrepeated: the reward already is the original one
     return RewardShaping(env, None, 1.0, cfg.action_repeat)

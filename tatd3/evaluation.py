@@ -40,32 +40,30 @@ def evaluate_policy(
     return {**summarize(returns), "steps": steps}
 
 
-def _run(envs, policy, quotas: np.ndarray, seed: int) -> list[float]:
+def _run(envs, policy, quotas: np.ndarray, seed: int) -> tuple[list[float], int]:
     n_envs = len(quotas)
     obs, _ = envs.reset(seed=[seed + i for i in range(n_envs)])
     finished = np.zeros(n_envs, dtype=int)
     running = np.zeros(n_envs)
-    resetting = np.zeros(n_envs, dtype=bool)  # next step is an autoreset (NEXT_STEP mode)
-    returns: list[list[float]] = [[] for _ in range(n_envs)]
     lengths = np.zeros(n_envs, dtype=int)
+    resetting = np.zeros(n_envs, dtype=bool)  # this step is an autoreset (NEXT_STEP mode)
+    returns: list[list[float]] = [[] for _ in range(n_envs)]
     counted_steps = 0
     while np.any(finished < quotas):
-        obs, _, terminated, truncated, info = envs.step(policy(obs))
-        raw = info["raw_reward"]
-        for i in range(n_envs):
-            if resetting[i]:
-                resetting[i] = False
-                continue
-            running[i] += raw[i]
-            lengths[i] += 1
-            if terminated[i] or truncated[i]:
-                if finished[i] < quotas[i]:
-                    returns[i].append(float(running[i]))
-                    counted_steps += int(lengths[i])
-                finished[i] += 1
-                running[i] = 0.0
-                lengths[i] = 0
-                resetting[i] = True
+        # Evaluation envs are unshaped: the reward is the environment's original one.
+        obs, reward, terminated, truncated, _ = envs.step(policy(obs))
+        live = ~resetting
+        running += np.where(live, reward, 0.0)
+        lengths += live
+        done = (terminated | truncated) & live
+        for i in np.flatnonzero(done):
+            if finished[i] < quotas[i]:
+                returns[i].append(float(running[i]))
+                counted_steps += int(lengths[i])
+            finished[i] += 1
+        running[done] = 0.0
+        lengths[done] = 0
+        resetting = done
     return [r for per_env in returns for r in per_env], counted_steps
 
 

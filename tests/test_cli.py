@@ -8,7 +8,7 @@ import subprocess
 import time
 
 import pytest
-from conftest import FAST, TATD3, run_cli
+from conftest import FAST, REPO, TATD3, run_cli
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -150,3 +150,14 @@ def test_evaluate_bad_arguments(tmp_path):
     assert out.returncode == 2 and "episodes='ten'" in out.stderr
     out = run_cli("evaluate", "episode=10", cwd=tmp_path)
     assert out.returncode == 2 and "episodes=" in out.stderr
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (REPO / "experiments").glob("*.yaml")))
+def test_every_experiment_file_composes(name):
+    from tatd3.cli import load_config
+    from tatd3.config import register_configs
+
+    register_configs()
+    config = load_config([f"+experiment={name}"])
+    assert config.tags.get("group") == name
+    assert config.env.id.startswith("BipedalWalker")
