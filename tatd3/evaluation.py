@@ -25,46 +25,50 @@ def evaluate_policy(
 ) -> dict:
     """Run ``episodes`` episodes of ``policy`` and return their original returns.
 
-    Episodes are spread over up to ``MAX_EVAL_ENVS`` environments seeded ``seed + i``; each
-    environment runs a fixed quota, so the result depends only on the seed and the policy.
+    Episode ``k`` is seeded ``seed + k`` and runs on whichever of up to ``MAX_EVAL_ENVS``
+    environments is free next; actions for all running episodes come from one batched
+    policy call. The result depends only on the seed and the policy, not on ``n_envs``.
     """
     n_envs = max(1, min(n_envs or MAX_EVAL_ENVS, episodes))
-    quotas = np.full(n_envs, episodes // n_envs)
-    quotas[: episodes % n_envs] += 1
-    cfg_no_shaping = partial(make_env, env_cfg, False)
-    envs = gym.vector.SyncVectorEnv([cfg_no_shaping for _ in range(n_envs)])
+    unshaped = partial(make_env, env_cfg, False)
+    envs = gym.vector.SyncVectorEnv(
+        [unshaped for _ in range(n_envs)], autoreset_mode=gym.vector.AutoresetMode.DISABLED
+    )
     try:
-        returns, steps = _run(envs, policy, quotas, seed)
+        returns, steps = _run(envs, policy, episodes, seed)
     finally:
         envs.close()
     return {**summarize(returns), "steps": steps}
 
 
-def _run(envs, policy, quotas: np.ndarray, seed: int) -> tuple[list[float], int]:
-    n_envs = len(quotas)
+def _run(envs, policy, episodes: int, seed: int) -> tuple[list[float], int]:
+    n_envs = envs.num_envs
+    episode_of = np.arange(n_envs)  # which episode each env runs; -1 once there is none left
+    next_episode = n_envs
     obs, _ = envs.reset(seed=[seed + i for i in range(n_envs)])
-    finished = np.zeros(n_envs, dtype=int)
     running = np.zeros(n_envs)
     lengths = np.zeros(n_envs, dtype=int)
-    resetting = np.zeros(n_envs, dtype=bool)  # this step is an autoreset (NEXT_STEP mode)
-    returns: list[list[float]] = [[] for _ in range(n_envs)]
+    returns: dict[int, float] = {}
     counted_steps = 0
-    while np.any(finished < quotas):
+    while len(returns) < episodes:
         # Evaluation envs are unshaped: the reward is the environment's original one.
         obs, reward, terminated, truncated, _ = envs.step(policy(obs))
-        live = ~resetting
-        running += np.where(live, reward, 0.0)
-        lengths += live
-        done = (terminated | truncated) & live
+        running += reward
+        lengths += 1
+        done = terminated | truncated
+        if not done.any():
+            continue
         for i in np.flatnonzero(done):
-            if finished[i] < quotas[i]:
-                returns[i].append(float(running[i]))
+            if episode_of[i] >= 0:
+                returns[int(episode_of[i])] = float(running[i])
                 counted_steps += int(lengths[i])
-            finished[i] += 1
-        running[done] = 0.0
-        lengths[done] = 0
-        resetting = done
-    return [r for per_env in returns for r in per_env], counted_steps
+            episode_of[i] = next_episode if next_episode < episodes else -1
+            next_episode += 1
+        running[done], lengths[done] = 0.0, 0
+        # Idle envs (no episode left) are reset with throwaway seeds and ignored.
+        seeds = [int(seed + (e if e >= 0 else episodes + i)) for i, e in enumerate(episode_of)]
+        obs, _ = envs.reset(seed=seeds, options={"reset_mask": done})
+    return [returns[k] for k in range(episodes)], counted_steps
 
 
 def summarize(returns: list[float]) -> dict:

@@ -144,3 +144,22 @@ def test_corrupt_truncated_or_foreign_checkpoints_are_user_errors(tmp_path):
     for path in (truncated, garbage, foreign, tmp_path / "missing.pt"):
         with pytest.raises(UserError, match=path.name):
             load_checkpoint(path)
+
+
+def test_evaluation_seeds_each_episode_whatever_the_number_of_envs():
+    from tatd3.evaluation import evaluate_policy
+
+    rng = np.random.default_rng(0)
+    weights = rng.normal(size=(3, 1)).astype(np.float32)
+
+    def policy(obs):
+        return np.tanh(obs @ weights)
+
+    cfg = EnvConfig(id="Pendulum-v1")
+    a = evaluate_policy(policy, cfg, episodes=7, seed=5, n_envs=3)
+    b = evaluate_policy(policy, cfg, episodes=7, seed=5, n_envs=7)
+    c = evaluate_policy(policy, cfg, episodes=7, seed=6, n_envs=3)
+    np.testing.assert_allclose(a["returns"], b["returns"], rtol=1e-5)
+    assert a["episodes"] == 7 and a["steps"] == 7 * 200
+    assert not np.allclose(a["returns"], c["returns"])
+    assert a["mean"] == pytest.approx(np.mean(a["returns"]))
