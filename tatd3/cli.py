@@ -355,6 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     from tatd3.masking import mask_text
 
     COMMAND_LINE[0] = mask_text(" ".join(["tatd3", *argv]))
+    # A process started in the background by a shell (or a test runner) may inherit an
+    # ignored SIGINT; `kill -INT` must still stop a run cleanly.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     register_configs()
     verbs = _verbs()
     verb, rest = argv[0], argv[1:]

@@ -456,12 +456,17 @@ def limit_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def _worker_main(ctx: SweepContext, n_trials: int, worker: int) -> None:
     from tatd3.config import register_configs
 
     limit_threads(ctx.threads)
     register_configs()
-    signal.signal(signal.SIGTERM, lambda signum, frame: (_ for _ in ()).throw(KeyboardInterrupt))
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if inherited as ignored
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         worker_loop(ctx, n_trials, worker)
