@@ -204,33 +204,37 @@ def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:
     kwargs = {k: v for k, v in cfg.items() if k != "name"}
     if kwargs.get("seed") is not None:
         kwargs["seed"] = int(kwargs["seed"]) + worker
-    classes = {
-        "tpe": optuna.samplers.TPESampler,
-        "random": optuna.samplers.RandomSampler,
-        "cmaes": optuna.samplers.CmaEsSampler,
-        "qmc": optuna.samplers.QMCSampler,
-        "gp": optuna.samplers.GPSampler,
-    }
-    try:
-        return classes[cfg["name"]](**kwargs)
-    except TypeError as exc:
-        raise UserError(f"sampler {cfg['name']}: {exc}") from None
+    return _build("sampler", SAMPLER_CLASSES, cfg["name"], kwargs)
 
 
 def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
     """The spec's pruner (``none`` never prunes)."""
     kwargs = {k: v for k, v in cfg.items() if k != "name"}
-    classes = {
-        "median": optuna.pruners.MedianPruner,
-        "percentile": optuna.pruners.PercentilePruner,
-        "halving": optuna.pruners.SuccessiveHalvingPruner,
-        "hyperband": optuna.pruners.HyperbandPruner,
-        "none": optuna.pruners.NopPruner,
-    }
+    return _build("pruner", PRUNER_CLASSES, cfg["name"], kwargs)
+
+
+SAMPLER_CLASSES = {
+    "tpe": optuna.samplers.TPESampler,
+    "random": optuna.samplers.RandomSampler,
+    "cmaes": optuna.samplers.CmaEsSampler,
+    "qmc": optuna.samplers.QMCSampler,
+    "gp": optuna.samplers.GPSampler,
+}
+PRUNER_CLASSES = {
+    "median": optuna.pruners.MedianPruner,
+    "percentile": optuna.pruners.PercentilePruner,
+    "halving": optuna.pruners.SuccessiveHalvingPruner,
+    "hyperband": optuna.pruners.HyperbandPruner,
+    "none": optuna.pruners.NopPruner,
+}
+
+
+def _build(kind: str, classes: dict, name: str, kwargs: dict):
+    # A misspelt option of the spec's sampler/pruner is the user's mistake: one line.
     try:
-        return classes[cfg["name"]](**kwargs)
+        return classes[name](**kwargs)
     except TypeError as exc:
-        raise UserError(f"pruner {cfg['name']}: {exc}") from None
+        raise UserError(f"{kind} {name}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- storage

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,18 @@ FAST = [
     "tracking.enabled=false",
 ]
 
+# Smaller still, for sweeps and the analysis store: many short runs.
+TINY = [
+    "env=pendulum",
+    "agent.hidden_sizes=[16,16]",
+    "train.total_steps=600",
+    "train.learning_starts=100",
+    "train.eval_every=200",
+    "train.eval_episodes=1",
+    "train.checkpoint_every=200",
+    "tracking.video=false",
+]
+
 
 @pytest.fixture
 def make_config():
@@ -45,6 +58,13 @@ def make_config():
         return load_config([*FAST, *overrides])
 
     return _make
+
+
+def wait_for_file(path: Path, timeout: float = 120) -> None:
+    """Poll until ``path`` exists (a run reaching its first evaluation, say)."""
+    deadline = time.time() + timeout
+    while not path.exists() and time.time() < deadline:
+        time.sleep(0.2)
 
 
 def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None):

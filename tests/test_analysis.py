@@ -6,7 +6,7 @@ import os
 
 import nbformat
 import pytest
-from conftest import REPO, run_cli
+from conftest import REPO, TINY, run_cli
 from mlflow.tracking import MlflowClient
 from nbclient import NotebookClient
 
@@ -15,24 +15,20 @@ from tatd3.errors import UserError
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
-TINY = [
-    "env=pendulum",
-    "agent.hidden_sizes=[16,16]",
-    "train.total_steps=600",
-    "train.learning_starts=100",
-    "train.eval_every=200",
-    "train.eval_episodes=1",
-    "train.checkpoint_every=200",
-    "tracking.video=false",
-    "train.progress=false",
-]
-
 
 @pytest.fixture(scope="session")
 def store(tmp_path_factory):
     """Two n_actors values x two seeds, and a 3-trial sweep, all on Pendulum-v1."""
     root = tmp_path_factory.mktemp("store")
-    out = run_cli("train", "-m", *TINY, "agent.n_actors=1,2", "train.seed=0,1", cwd=root)
+    out = run_cli(
+        "train",
+        "-m",
+        *TINY,
+        "train.progress=false",
+        "agent.n_actors=1,2",
+        "train.seed=0,1",
+        cwd=root,
+    )
     assert out.returncode == 0, out.stderr
     spec = REPO / "sweeps" / "future_work.yaml"
     out = run_cli("sweep", str(spec), "n_trials=3", *TINY, cwd=root)

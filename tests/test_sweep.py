@@ -13,20 +13,11 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
-from conftest import REPO, TATD3, run_cli
+from conftest import REPO, TATD3, TINY, run_cli
 from mlflow.tracking import MlflowClient
+from tests_support import free_port
 
 pytestmark = pytest.mark.filterwarnings("ignore")
-
-TINY = [
-    "env=pendulum",
-    "agent.hidden_sizes=[16,16]",
-    "train.total_steps=600",
-    "train.learning_starts=100",
-    "train.eval_every=200",
-    "train.eval_episodes=1",
-    "train.checkpoint_every=200",
-]
 
 
 def write_spec(path: Path, **overrides) -> Path:
@@ -272,8 +263,6 @@ def _pg_bin(name: str) -> str:
 
 @pytest.fixture
 def postgres(tmp_path):
-    from tests_support import free_port
-
     # pytest's tmp dirs are private to root; PostgreSQL runs as the postgres user.
     base = Path(tempfile.mkdtemp(prefix="tatd3-pg-"))
     os.chmod(base, 0o755)

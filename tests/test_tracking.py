@@ -5,14 +5,14 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 import pytest
-from conftest import FAST, TATD3, run_cli
+from conftest import FAST, TATD3, run_cli, wait_for_file
 from mlflow.tracking import MlflowClient
+from tests_support import free_port
 
 from tatd3.masking import mask_text, mask_uri
 from tatd3.tracking import MlflowLogger
@@ -173,9 +173,7 @@ def test_sigterm_ends_run_killed(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.time() + 120
-    while not (run_dir / "checkpoints" / "best.pt").exists() and time.time() < deadline:
-        time.sleep(0.2)
+    wait_for_file(run_dir / "checkpoints" / "best.pt")
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0 and "Traceback" not in err
@@ -194,12 +192,6 @@ def test_mask_uri_and_text():
 
 
 # --------------------------------------------------------------------------- real server
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def mlflow_server(tmp_path):
     port = free_port()
@@ -304,9 +296,7 @@ def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.time() + 120
-    while not (run_dir / "checkpoints" / "best.pt").exists() and time.time() < deadline:
-        time.sleep(0.2)
+    wait_for_file(run_dir / "checkpoints" / "best.pt")
     os.killpg(server.pid, signal.SIGKILL)
     server.wait()
     out, err = proc.communicate(timeout=300)
