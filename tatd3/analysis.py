@@ -27,8 +27,9 @@ def tracking_uri(uri: str | None = None) -> str:
     if uri.startswith("sqlite:///"):
         path = Path(uri.removeprefix("sqlite:///")).expanduser()
         if not path.is_file():
-            raise UserError(f"no MLflow store at {uri} (run tatd3 train first, or set "
-                            "MLFLOW_TRACKING_URI)")  # fmt: skip
+            raise UserError(
+                f"no MLflow store at {uri} (run tatd3 train first, or set MLFLOW_TRACKING_URI)"
+            )
     return uri
 
 
@@ -65,8 +66,11 @@ def load_runs(
     else:
         exp_ids = [e.experiment_id for e in client.search_experiments()]
     clauses = []
-    for key, value in {**(tags or {}), **({"study": study} if study else {}),
-                       **({"group": group} if group else {})}.items():  # fmt: skip
+    for key, value in {
+        **(tags or {}),
+        **({"study": study} if study else {}),
+        **({"group": group} if group else {}),
+    }.items():
         clauses.append(f"tags.`{key}` = {_quote(value)}")
     for key, value in (params or {}).items():
         clauses.append(f"params.`{key}` = {_quote(value)}")
@@ -189,8 +193,17 @@ def curves(
         values = np.stack([np.interp(grid, s["step"], s["value"]) for s in series])
         for j, step in enumerate(grid):
             mean, lo, hi = bootstrap_mean_ci(values[:, j])
-            out.append({"group": f"{group_by}={label}", "step": step, "mean": mean, "ci_low": lo,
-                        "ci_high": hi, "iqm": iqm(values[:, j]), "runs": len(series)})  # fmt: skip
+            out.append(
+                {
+                    "group": f"{group_by}={label}",
+                    "step": step,
+                    "mean": mean,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                    "iqm": iqm(values[:, j]),
+                    "runs": len(series),
+                }
+            )
     return pd.DataFrame(out)
 
 

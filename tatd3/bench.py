@@ -197,9 +197,14 @@ class PeerContender:
         env = gym.make(ENV_ID)
         noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
         self.model = lib.TD3(
-            "MlpPolicy", env, action_noise=noise, learning_starts=learning_starts, seed=seed,
-            verbose=0, **ZOO_TD3,
-        )  # fmt: skip
+            "MlpPolicy",
+            env,
+            action_noise=noise,
+            learning_starts=learning_starts,
+            seed=seed,
+            verbose=0,
+            **ZOO_TD3,
+        )
         self.model.learn(total_timesteps=learning_starts + 50)  # fill + compile/warm up
 
         class Clock(BaseCallback):
@@ -259,8 +264,10 @@ def run_bench(steps: int, rounds: int, learning_starts: int, threads: int) -> di
         learning_starts,
     )
     contenders = [tatd3, td3]
-    for peer in (_peer("sb3_td3", "stable_baselines3", learning_starts),
-                 _peer("sbx_td3", "sbx", learning_starts)):  # fmt: skip
+    for peer in (
+        _peer("sb3_td3", "stable_baselines3", learning_starts),
+        _peer("sbx_td3", "sbx", learning_starts),
+    ):
         if peer is not None:
             contenders.append(peer)
     rates: dict[str, list[float]] = {c.name: [] for c in contenders}
@@ -321,11 +328,21 @@ def print_human(result: dict) -> None:
         return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
 
     print(f"\nmachine: {result['machine']}  ({result['date']})")
-    for key in ("tatd3_steps_per_s", "td3_mode_steps_per_s", "sb3_td3_steps_per_s",
-                "sbx_td3_steps_per_s", "ratio", "ratio_td3_mode", "ratio_sbx",
-                "ratio_td3_mode_sbx", "update_only_updates_per_s",
-                "update_only_updates_per_s_td3_mode", "roofline_fraction",
-                "roofline_fraction_td3_mode", "update_only_roofline_fraction"):  # fmt: skip
+    for key in (
+        "tatd3_steps_per_s",
+        "td3_mode_steps_per_s",
+        "sb3_td3_steps_per_s",
+        "sbx_td3_steps_per_s",
+        "ratio",
+        "ratio_td3_mode",
+        "ratio_sbx",
+        "ratio_td3_mode_sbx",
+        "update_only_updates_per_s",
+        "update_only_updates_per_s_td3_mode",
+        "roofline_fraction",
+        "roofline_fraction_td3_mode",
+        "update_only_roofline_fraction",
+    ):
         print(f"  {key:38s} {fmt(result[key])}")
     print(f"  {'update_flops (GFLOP)':38s} {result['update_flops'] / 1e9:.3f}")
     print(f"  {'gemm_flops_per_s (GFLOP/s)':38s} {result['gemm_flops_per_s'] / 1e9:.1f}")
@@ -336,8 +353,11 @@ def print_human(result: dict) -> None:
     )
     for name, parts in result["ms_per_step"].items():
         total = sum(parts.values())
-        print(f"  ms per step, {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items())
-              + f"  (sum {total:.2f})")  # fmt: skip
+        print(
+            f"  ms per step, {name}: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in parts.items())
+            + f"  (sum {total:.2f})"
+        )
 
 
 def cmd_bench(args: list[str]) -> int:
@@ -350,9 +370,16 @@ def cmd_bench(args: list[str]) -> int:
         print(cmd_bench.__doc__)
         return 0
     opts = parse_kv(
-        rest, {"steps": 2000, "rounds": 3, "threads": os.cpu_count() or 1, "learning_starts": 1000,
-               "out": ""}, "bench",
-    )  # fmt: skip
+        rest,
+        {
+            "steps": 2000,
+            "rounds": 3,
+            "threads": os.cpu_count() or 1,
+            "learning_starts": 1000,
+            "out": "",
+        },
+        "bench",
+    )
     if opts["steps"] < 100 or opts["rounds"] < 1 or opts["threads"] < 1:
         raise UserError("bench needs steps >= 100, rounds >= 1 and threads >= 1")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):

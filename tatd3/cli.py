@@ -334,16 +334,22 @@ def cmd_evaluate(args: list[str]) -> int:
 
 
 # --------------------------------------------------------------------------- main
-def _verbs():
-    from tatd3.sweep_cli import cmd_best, cmd_sweep
+VERBS = {
+    "train": "tatd3.cli:cmd_train",
+    "evaluate": "tatd3.cli:cmd_evaluate",
+    "sweep": "tatd3.sweep_cli:cmd_sweep",
+    "best": "tatd3.sweep_cli:cmd_best",
+    "report": "tatd3.report:cmd_report",
+    "bench": "tatd3.bench:cmd_bench",
+}
 
-    verbs = {"train": cmd_train, "evaluate": cmd_evaluate, "sweep": cmd_sweep, "best": cmd_best}
-    from tatd3.bench import cmd_bench
-    from tatd3.report import cmd_report
 
-    verbs["report"] = cmd_report
-    verbs["bench"] = cmd_bench
-    return verbs
+def _load_verb(verb: str):
+    # Import a verb's module only when it runs: `tatd3 train` need not load pandas or optuna.
+    import importlib
+
+    module, _, name = VERBS[verb].partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,12 +365,11 @@ def main(argv: list[str] | None = None) -> int:
     # ignored SIGINT; `kill -INT` must still stop a run cleanly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     register_configs()
-    verbs = _verbs()
     verb, rest = argv[0], argv[1:]
-    if verb not in verbs:
-        return fail(f"unknown verb {verb!r}; allowed: {', '.join(verbs)}")
+    if verb not in VERBS:
+        return fail(f"unknown verb {verb!r}; allowed: {', '.join(VERBS)}")
     try:
-        return verbs[verb](rest) or 0
+        return _load_verb(verb)(rest) or 0
     except UserError as exc:
         return fail(str(exc))
     except KeyboardInterrupt:

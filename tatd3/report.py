@@ -7,8 +7,14 @@ from pathlib import Path
 from tatd3 import analysis
 from tatd3.errors import UserError
 
-REPORT_KEYS = {"out": "reports", "experiment": "", "study": "", "group_by": "agent.n_actors",
-               "storage": "", "env": ""}  # fmt: skip
+REPORT_KEYS = {
+    "out": "reports",
+    "experiment": "",
+    "study": "",
+    "group_by": "agent.n_actors",
+    "storage": "",
+    "env": "",
+}
 
 
 def _savefig(fig, path: Path) -> Path:
@@ -60,8 +66,11 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
     if not complete:
         raise UserError(f"study={study_name!r} has no completed trial to plot")
     lines = [f"## Study `{study_name}`", ""]
-    plots = [("history", ovm.plot_optimization_history), ("parallel", ovm.plot_parallel_coordinate),
-             ("slice", ovm.plot_slice)]  # fmt: skip
+    plots = [
+        ("history", ovm.plot_optimization_history),
+        ("parallel", ovm.plot_parallel_coordinate),
+        ("slice", ovm.plot_slice),
+    ]
     if len(complete) >= 2:
         plots.insert(1, ("importances", ovm.plot_param_importances))
     for name, plot in plots:
@@ -73,9 +82,15 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
         fig = (ax.flat[0] if hasattr(ax, "flat") else ax).figure
         path = _savefig(fig, out / f"study_{study_name}_{name}.png")
         lines += [f"![{name}]({path.name})", ""]
-    rows = [{"trial": r["trial"], "value": r["value"], "state": r["state"],
-             **{k: str(v) for k, v in r["params"].items()}}
-            for r in best_table(study, 10)]  # fmt: skip
+    rows = [
+        {
+            "trial": r["trial"],
+            "value": r["value"],
+            "state": r["state"],
+            **{k: str(v) for k, v in r["params"].items()},
+        }
+        for r in best_table(study, 10)
+    ]
     import pandas as pd
 
     lines += ["Top trials:", "", analysis.markdown_table(pd.DataFrame(rows), digits=4), ""]

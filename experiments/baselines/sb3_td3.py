@@ -27,9 +27,16 @@ from tatd3.config import EnvConfig
 from tatd3.evaluation import evaluate_policy
 from tatd3.tracking import get_or_create_experiment
 
-ZOO = {"gamma": 0.98, "buffer_size": 200_000, "learning_starts": 10_000, "learning_rate": 1e-3,
-       "batch_size": 256, "train_freq": 1, "gradient_steps": 1,
-       "policy_kwargs": {"net_arch": [400, 300]}}  # fmt: skip
+ZOO = {
+    "gamma": 0.98,
+    "buffer_size": 200_000,
+    "learning_starts": 10_000,
+    "learning_rate": 1e-3,
+    "batch_size": 256,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "policy_kwargs": {"net_arch": [400, 300]},
+}
 
 
 class Tracker(BaseCallback):
@@ -49,9 +56,11 @@ class Tracker(BaseCallback):
         self.len += 1
         if self.locals["dones"][0]:
             self.recent.append(self.ret)
-            for key, value in (("train/episode_return", self.ret),
-                               ("train/episode_length", self.len),
-                               ("train/return_mean100", float(np.mean(self.recent)))):  # fmt: skip
+            for key, value in (
+                ("train/episode_return", self.ret),
+                ("train/episode_length", self.len),
+                ("train/return_mean100", float(np.mean(self.recent))),
+            ):
                 self.client.log_metric(self.run_id, key, value, step=step)
             self.ret, self.len = 0.0, 0
         if step % self.eval_every == 0:
@@ -96,12 +105,22 @@ def main() -> None:
     }.items():
         client.log_param(run_id, key, str(value))
     env = gym.make(args.env)
-    model = TD3("MlpPolicy", env, action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
-                seed=args.seed, verbose=0, **ZOO)  # fmt: skip
+    model = TD3(
+        "MlpPolicy",
+        env,
+        action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
+        seed=args.seed,
+        verbose=0,
+        **ZOO,
+    )
     status = "FAILED"
     try:
-        model.learn(args.steps, callback=Tracker(client, run_id, args.env, args.eval_every,
-                                                 args.eval_episodes, args.seed))  # fmt: skip
+        model.learn(
+            args.steps,
+            callback=Tracker(
+                client, run_id, args.env, args.eval_every, args.eval_episodes, args.seed
+            ),
+        )
         status = "FINISHED"
     except KeyboardInterrupt:
         status = "KILLED"
