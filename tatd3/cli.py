@@ -349,6 +349,8 @@ def _load_verb(verb: str):
     import importlib
 
     module, _, name = VERBS[verb].partition(":")
+    if module == "tatd3.cli":  # this module, which may be running as __main__ (python -m)
+        return globals()[name]
     return getattr(importlib.import_module(module), name)
 
 
