@@ -67,9 +67,25 @@ def wait_for_file(path: Path, timeout: float = 120) -> None:
         time.sleep(0.2)
 
 
+def _one_thread_env(env: dict | None = None) -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **(env or {})}
+
+
 def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None):
     """Run ``tatd3`` in a subprocess with one torch thread."""
-    full_env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **(env or {})}
     return subprocess.run(
-        [*TATD3, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env
+        [*TATD3, *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=_one_thread_env(env),
+    )
+
+
+def start_cli(*args: str, cwd: Path, output: bool = False) -> subprocess.Popen:
+    """Start ``tatd3`` in the background (to kill it); ``output`` pipes stdout and stderr."""
+    stream = subprocess.PIPE if output else subprocess.DEVNULL
+    return subprocess.Popen(
+        [*TATD3, *args], cwd=cwd, stdout=stream, stderr=stream, text=True, env=_one_thread_env()
     )

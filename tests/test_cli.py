@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import time
 
 import pytest
-from conftest import FAST, REPO, TATD3, run_cli
+from conftest import FAST, REPO, run_cli, start_cli
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -78,12 +77,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
     assert full.returncode == 0, full.stderr
     run_dir = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [*TATD3, "train", *args, f"hydra.run.dir={run_dir}"],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_cli("train", *args, f"hydra.run.dir={run_dir}", cwd=tmp_path)
     latest = run_dir / "checkpoints" / "latest.pt"
     deadline = time.time() + 120
     while not latest.exists() and time.time() < deadline and proc.poll() is None:

@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import FAST, TATD3, run_cli, wait_for_file
+from conftest import FAST, run_cli, start_cli, wait_for_file
 from mlflow.tracking import MlflowClient
 from tests_support import free_port
 
@@ -89,12 +89,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
         "agent.batch_size=128",
     ]
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [*TATD3, "train", *args, f"hydra.run.dir={run_dir}"],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_cli("train", *args, f"hydra.run.dir={run_dir}", cwd=tmp_path)
     latest = run_dir / "checkpoints" / "latest.pt"
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     deadline = time.time() + 180
@@ -159,19 +154,14 @@ def test_stopped_run_is_killed(make_config, tmp_path):
 
 def test_sigterm_ends_run_killed(tmp_path):
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            *TATD3,
-            "train",
-            *FAST,
-            "tracking.enabled=true",
-            "train.total_steps=100000",
-            f"hydra.run.dir={run_dir}",
-        ],
+    proc = start_cli(
+        "train",
+        *FAST,
+        "tracking.enabled=true",
+        "train.total_steps=100000",
+        f"hydra.run.dir={run_dir}",
         cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
+        output=True,
     )
     wait_for_file(run_dir / "checkpoints" / "best.pt")
     proc.send_signal(signal.SIGTERM)
@@ -280,21 +270,16 @@ def test_server_down_at_start_refuses_in_one_line(tmp_path):
 def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
     port, server = mlflow_server
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            *TATD3,
-            "train",
-            *FAST,
-            "tracking.enabled=true",
-            "tracking.video=false",
-            f"tracking.uri=http://127.0.0.1:{port}",
-            "train.total_steps=1500",
-            f"hydra.run.dir={run_dir}",
-        ],
+    proc = start_cli(
+        "train",
+        *FAST,
+        "tracking.enabled=true",
+        "tracking.video=false",
+        f"tracking.uri=http://127.0.0.1:{port}",
+        "train.total_steps=1500",
+        f"hydra.run.dir={run_dir}",
         cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        output=True,
     )
     wait_for_file(run_dir / "checkpoints" / "best.pt")
     os.killpg(server.pid, signal.SIGKILL)
