@@ -211,6 +211,8 @@ def summary_table(
     runs: pd.DataFrame, history: pd.DataFrame, group_by: str = "agent.n_actors"
 ) -> pd.DataFrame:
     """Per group: final eval mean ± 95% CI, IQM, best eval, episodes to 300 and wall time."""
+    from tatd3.train import episodes_to_threshold  # the rule summary.json uses
+
     evals = require_metric(history, EVAL)
     labels = group_labels(runs, group_by)
     rows = []
@@ -224,7 +226,7 @@ def summary_table(
             finals.append(e["value"].iloc[-1])
             bests.append(e["value"].max())
             ep = history[(history["run_id"] == run["run_id"]) & (history["key"] == EPISODE)]
-            episodes.append(_episodes_to(ep["value"].to_numpy(), 300.0))
+            episodes.append(episodes_to_threshold(list(ep["value"]), 300.0))
             if pd.notna(run.get("end_time")) and pd.notna(run.get("start_time")):
                 walls.append((run["end_time"] - run["start_time"]).total_seconds())
         mean, lo, hi = bootstrap_mean_ci(finals)
@@ -244,14 +246,6 @@ def summary_table(
             }
         )
     return pd.DataFrame(rows)
-
-
-def _episodes_to(returns: np.ndarray, threshold: float, window: int = 100) -> int | None:
-    if len(returns) < window:
-        return None
-    means = np.convolve(returns, np.ones(window) / window, mode="valid")
-    hits = np.nonzero(means >= threshold)[0]
-    return int(hits[0]) + window if len(hits) else None
 
 
 def plot_curves(table: pd.DataFrame, ax=None, title: str = "", ylabel: str = "return"):

@@ -625,17 +625,6 @@ def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
     return best
 
 
-def bootstrap_ci(values: list[float], level: float = 0.95, n: int = 10_000) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean."""
-    arr = np.asarray(values, dtype=float)
-    if len(arr) < 2:
-        return float(arr.mean()), float(arr.mean())
-    rng = np.random.default_rng(0)
-    means = rng.choice(arr, size=(n, len(arr)), replace=True).mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
-    return float(lo), float(hi)
-
-
 def validate_top(
     study: optuna.Study,
     top: int,
@@ -670,7 +659,9 @@ def validate_top(
             summary = train(config, run_dir, logger=logger)
             how = spec_attrs.get("aggregate", "last_k_mean")
             values.append(aggregate(summary["evals"], how, int(spec_attrs.get("k", 3))))
-        lo, hi = bootstrap_ci(values)
+        from tatd3.analysis import bootstrap_mean_ci
+
+        _, lo, hi = bootstrap_mean_ci(values, n=10_000)
         results.append(
             {
                 **row,
