@@ -17,7 +17,8 @@ class RewardShaping(gym.Wrapper):
     """Action repeat, fall penalty and reward scale for learning.
 
     ``info["raw_reward"]`` always carries the environment's original reward (summed over
-    repeats), so logged returns are the original ones whatever the shaping.
+    repeats), so logged returns are the original ones whatever the shaping, and
+    ``info["frames"]`` the number of environment steps this agent step took.
     """
 
     def __init__(self, env: gym.Env, fall_penalty=None, reward_scale=1.0, action_repeat=1):
@@ -27,8 +28,9 @@ class RewardShaping(gym.Wrapper):
         self.action_repeat = action_repeat
 
     def step(self, action):
-        raw_total, shaped_total = 0.0, 0.0
+        raw_total, shaped_total, frames = 0.0, 0.0, 0
         for _ in range(self.action_repeat):
+            frames += 1
             obs, reward, terminated, truncated, info = self.env.step(action)
             raw_total += float(reward)
             shaped = float(reward)
@@ -39,6 +41,7 @@ class RewardShaping(gym.Wrapper):
                 break
         info = dict(info)
         info["raw_reward"] = raw_total
+        info["frames"] = frames
         return obs, shaped_total, terminated, truncated, info
 
 

@@ -16,7 +16,10 @@ def learning_curve_png(
     path: Path,
     title: str = "",
 ) -> Path:
-    """Training returns, their 100-episode mean, evaluation points and the 300 line."""
+    """Training returns, their 100-episode mean, evaluation points and the 300 line.
+
+    The x axis is environment frames: pass the episode ends in frames.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -34,7 +37,7 @@ def learning_curve_png(
         ax.plot(steps, mean100, color="tab:blue", lw=2, label="100-episode mean")
     if evals:
         ax.errorbar(
-            [e["step"] for e in evals],
+            [e.get("env_step", e["step"]) for e in evals],
             [e["mean"] for e in evals],
             yerr=[e["std"] for e in evals],
             fmt="o-",

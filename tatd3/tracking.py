@@ -237,7 +237,7 @@ class MlflowLogger(RunLogger):
         final = load_checkpoint(ckpt / "final.pt")
         png = learning_curve_png(
             final["episode_returns"],
-            final["episode_end_steps"],
+            final.get("episode_end_env_steps", final["episode_end_steps"]),
             final["evals"],
             run_dir / "learning_curve.png",
             title=f"{self.config.env.id}  n_actors={self.config.agent.n_actors}  "

@@ -86,10 +86,13 @@ class Trainer:
         self.agent = TATD3Agent(obs_dim, act_dim, a, self.device, t.seed)
         self.buffer = ReplayBuffer(min(a.buffer_size, t.total_steps), obs_dim, act_dim, t.seed + 1)
         self.rng = np.random.default_rng(t.seed + 2)  # behaviour noise and random actions
-        self.step = 0
+        self.step = 0  # agent steps (what train.total_steps counts)
+        self.env_steps = 0  # environment frames: step x env.action_repeat, less at episode ends
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
         self.episode_end_steps: list[int] = []
+        self.episode_end_env_steps: list[int] = []
+        self.episode_end_wall: list[float] = []
         self.evals: list[dict] = []
         self.best_eval = -math.inf
         self.wall_before = 0.0
@@ -108,12 +111,15 @@ class Trainer:
             "rng": self.rng.bit_generator.state,
             "env_rng": self.env.unwrapped.np_random.bit_generator.state,
             "step": self.step,
+            "env_steps": self.env_steps,
             "episode_returns": list(self.episode_returns),
             "episode_lengths": list(self.episode_lengths),
             "episode_end_steps": list(self.episode_end_steps),
+            "episode_end_env_steps": list(self.episode_end_env_steps),
+            "episode_end_wall": list(self.episode_end_wall),
             "evals": list(self.evals),
             "best_eval": self.best_eval,
-            "wall_s": self.wall_before + (time.perf_counter() - self.t_start),
+            "wall_s": self._wall(),
             "next_checkpoint": self.next_checkpoint,
             "mlflow_run_id": self.logger.run_id,
         }
@@ -142,12 +148,22 @@ class Trainer:
         self.episode_returns = [float(r) for r in state["episode_returns"]]
         self.episode_lengths = [int(n) for n in state["episode_lengths"]]
         self.episode_end_steps = [int(n) for n in state["episode_end_steps"]]
+        # Checkpoints from before env frames were counted: one frame per agent step.
+        self.env_steps = int(state.get("env_steps", self.step))
+        self.episode_end_env_steps = [
+            int(n) for n in state.get("episode_end_env_steps", self.episode_end_steps)
+        ]
+        self.episode_end_wall = [float(w) for w in state.get("episode_end_wall", [])]
         self.evals = list(state["evals"])
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
 
     # ------------------------------------------------------------ pieces
+    def _wall(self) -> float:
+        """Wall seconds of this run so far, across resumes."""
+        return self.wall_before + (time.perf_counter() - self.t_start)
+
     def _reset_env(self) -> np.ndarray:
         if self.step == 0 and self.env_rng_state is None:
             obs, _ = self.env.reset(seed=self.config.train.seed)
@@ -186,8 +202,17 @@ class Trainer:
         )
         if not math.isfinite(result["mean"]):
             raise NonFiniteError(f"evaluation return is {result['mean']} at step {self.step}")
-        self.evals.append({"step": self.step, "mean": result["mean"], "std": result["std"]})
-        self.logger.log_metrics({"eval/mean": result["mean"], "eval/std": result["std"]}, self.step)
+        self.evals.append(
+            {
+                "step": self.step,
+                "env_step": self.env_steps,
+                "mean": result["mean"],
+                "std": result["std"],
+            }
+        )
+        self.logger.log_metrics(
+            {"eval/mean": result["mean"], "eval/std": result["std"]}, self.env_steps
+        )
         if result["mean"] > self.best_eval:
             self.best_eval = result["mean"]
             save_checkpoint(self.ckpt_dir / "best.pt", self._policy_state())
@@ -207,12 +232,14 @@ class Trainer:
                 raise NonFiniteError(f"{name} became {value} at step {self.step}")
         if self.step <= self.config.train.learning_starts:
             losses = {}
-        self.logger.log_metrics({**losses, "train/steps_per_s": sps}, self.step)
+        self.logger.log_metrics({**losses, "train/steps_per_s": sps}, self.env_steps)
 
     def _end_episode(self, ep_return: float, ep_len: int) -> None:
         self.episode_returns.append(ep_return)
         self.episode_lengths.append(ep_len)
         self.episode_end_steps.append(self.step)
+        self.episode_end_env_steps.append(self.env_steps)
+        self.episode_end_wall.append(self._wall())
         mean100 = float(np.mean(self.episode_returns[-MEAN_WINDOW:]))
         self.logger.log_metrics(
             {
@@ -220,7 +247,7 @@ class Trainer:
                 "train/episode_length": ep_len,
                 "train/return_mean100": mean100,
             },
-            self.step,
+            self.env_steps,
         )
         every = self.config.train.checkpoint_every
         if self.step >= self.next_checkpoint:
@@ -260,6 +287,7 @@ class Trainer:
                 ep_return += info["raw_reward"]
                 ep_len += 1
                 self.step += 1
+                self.env_steps += info["frames"]
                 if self.step >= t.learning_starts:
                     self._learn()
                 if self.step % t.log_every == 0:
@@ -291,24 +319,38 @@ class Trainer:
             bar.close()
             self.env.close()
 
+    def _solved_at(self) -> dict:
+        """When the 100-episode training mean first reached 300: episode, frames, wall s."""
+        episode = episodes_to_threshold(self.episode_returns)
+        if episode is None:
+            return {"episodes_to_300": None, "env_steps_to_300": None, "wall_s_to_300": None}
+        walls = self.episode_end_wall
+        return {
+            "episodes_to_300": episode,
+            "env_steps_to_300": self.episode_end_env_steps[episode - 1],
+            "wall_s_to_300": walls[episode - 1] if len(walls) == len(self.episode_returns) else None,
+        }
+
     def _finish(self) -> dict:
         if not self.evals or self.evals[-1]["step"] != self.step:
             self._evaluate()
-        wall = self.wall_before + (time.perf_counter() - self.t_start)
+        wall = self._wall()
         save_checkpoint(self.ckpt_dir / "final.pt", self._state())
         summary = {
             "env_id": self.config.env.id,
             "n_actors": self.config.agent.n_actors,
             "seed": self.config.train.seed,
             "total_steps": self.step,
+            "env_steps": self.env_steps,
             "episodes": len(self.episode_returns),
             "final_eval_mean": self.evals[-1]["mean"],
             "final_eval_std": self.evals[-1]["std"],
             "best_eval_mean": self.best_eval,
             "wall_s": wall,
             "steps_per_s": self.step / max(wall, 1e-9),
+            "env_steps_per_s": self.env_steps / max(wall, 1e-9),
             "mlflow_run_id": self.logger.run_id,
-            "episodes_to_300": episodes_to_threshold(self.episode_returns),
+            **self._solved_at(),
             "evals": self.evals,
         }
         write_json(self.run_dir / "summary.json", summary)

@@ -87,10 +87,14 @@ def test_summary_and_run_directory(make_config, tmp_path):
         "steps_per_s",
         "mlflow_run_id",
         "episodes_to_300",
+        "env_steps",
+        "env_steps_to_300",
+        "wall_s_to_300",
     ):
         assert key in summary
     assert summary["env_id"] == "Pendulum-v1" and summary["total_steps"] == 600
     assert summary["episodes"] == 3 and summary["mlflow_run_id"] is None
+    assert summary["env_steps"] == 600 and summary["env_steps_to_300"] is None
     assert [e["step"] for e in summary["evals"]] == [300, 600]
     assert {p.name for p in (tmp_path / "checkpoints").iterdir()} == {
         "latest.pt",
@@ -118,8 +122,14 @@ def test_schedules_and_options_run(make_config, tmp_path):
         "train.utd=2",
         "agent.precision=bf16",
     )
-    summary = train(cfg, tmp_path)
+    logger = RecordingLogger()
+    summary = train(cfg, tmp_path, logger=logger)
     assert summary["total_steps"] == 600 and summary["episodes"] == 6  # 100 steps x 2 frames
+    # Metrics and the summary count environment frames, which is what peers report.
+    assert summary["env_steps"] == 1200
+    assert [e["env_step"] for e in summary["evals"]] == [600, 1200]
+    ends = [s for s, k, _ in logger.metrics if k == "train/episode_return"]
+    assert ends == [200, 400, 600, 800, 1000, 1200]
 
 
 def test_episodes_to_300():
