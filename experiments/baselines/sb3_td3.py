@@ -1,7 +1,11 @@
 """Stable-Baselines3 TD3 with the rl-baselines3-zoo BipedalWalker-v3 settings, tracked like ours.
 
     pip install -e ".[bench]"
-    python experiments/baselines/sb3_td3.py --steps 300000 --seed 0 [--env BipedalWalker-v3]
+    python experiments/baselines/sb3_td3.py --steps 200000 --seed 0 --out runs/sb3_td3_s0
+
+It writes ``--out``: ``summary.json`` with the keys of ours (``n_actors`` is "sb3"),
+``eval.json`` (the final policy over ``--final-eval-episodes`` deterministic episodes,
+scored by the same ``tatd3.evaluation.evaluate_policy``) and ``model.zip``.
 
 It logs into the same MLflow store (``$MLFLOW_TRACKING_URI``, default sqlite:///mlflow.db)
 with the same metric names as ``tatd3 train`` (train/episode_return, train/return_mean100,
@@ -15,17 +19,21 @@ import argparse
 import os
 import time
 from collections import deque
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 from mlflow.tracking import MlflowClient
 from stable_baselines3 import TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
+from tatd3.checkpoint import write_json
 from tatd3.config import EnvConfig
 from tatd3.evaluation import evaluate_policy
 from tatd3.tracking import get_or_create_experiment
+from tatd3.train import EVAL_SEED_OFFSET, episodes_to_threshold
 
 ZOO = {
     "gamma": 0.98,
@@ -48,7 +56,26 @@ class Tracker(BaseCallback):
         self.env_cfg = EnvConfig(id=env_id)
         self.eval_every, self.eval_episodes, self.seed = eval_every, eval_episodes, seed
         self.ret, self.len, self.recent = 0.0, 0, deque(maxlen=100)
+        self.returns: list[float] = []
+        self.end_steps: list[int] = []
+        self.end_wall: list[float] = []
+        self.evals: list[dict] = []
         self.t0 = time.perf_counter()
+
+    def policy(self, obs):
+        return self.model.predict(obs, deterministic=True)[0]
+
+    def evaluate(self, step: int) -> None:
+        result = evaluate_policy(
+            self.policy, self.env_cfg, self.eval_episodes, self.seed + EVAL_SEED_OFFSET
+        )
+        self.evals.append(
+            {"step": step, "env_step": step, **{k: result[k] for k in ("mean", "std")}}
+        )
+        self.client.log_metric(self.run_id, "eval/mean", result["mean"], step=step)
+        self.client.log_metric(self.run_id, "eval/std", result["std"], step=step)
+        sps = step / (time.perf_counter() - self.t0)
+        self.client.log_metric(self.run_id, "train/steps_per_s", sps, step=step)
 
     def _on_step(self) -> bool:
         step = self.num_timesteps
@@ -56,6 +83,9 @@ class Tracker(BaseCallback):
         self.len += 1
         if self.locals["dones"][0]:
             self.recent.append(self.ret)
+            self.returns.append(self.ret)
+            self.end_steps.append(step)
+            self.end_wall.append(time.perf_counter() - self.t0)
             for key, value in (
                 ("train/episode_return", self.ret),
                 ("train/episode_length", self.len),
@@ -64,35 +94,34 @@ class Tracker(BaseCallback):
                 self.client.log_metric(self.run_id, key, value, step=step)
             self.ret, self.len = 0.0, 0
         if step % self.eval_every == 0:
-
-            def policy(obs):
-                return self.model.predict(obs, deterministic=True)[0]
-
-            result = evaluate_policy(
-                policy, self.env_cfg, self.eval_episodes, self.seed + 1_000_000
-            )
-            self.client.log_metric(self.run_id, "eval/mean", result["mean"], step=step)
-            self.client.log_metric(self.run_id, "eval/std", result["std"], step=step)
-            sps = step / (time.perf_counter() - self.t0)
-            self.client.log_metric(self.run_id, "train/steps_per_s", sps, step=step)
+            self.evaluate(step)
         return True
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="BipedalWalker-v3")
-    parser.add_argument("--steps", type=int, default=300_000)
+    parser.add_argument("--steps", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-every", type=int, default=10_000)
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--final-eval-episodes", type=int, default=100)
+    parser.add_argument("--final-eval-seed", type=int, default=0, help="as tatd3 evaluate's seed=")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 per core used)")
     parser.add_argument("--experiment", default="tatd3")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="run dir (default runs/sb3_td3_s<seed>)"
+    )
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = args.out or Path("runs") / f"sb3_td3_s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
     uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
     client = MlflowClient(tracking_uri=uri)
     exp_id = get_or_create_experiment(client, uri, args.experiment)
     run = client.create_run(
         exp_id,
-        tags={"group": "sb3_td3", "env_id": args.env, "seed": str(args.seed)},
+        tags={"group": "sb3_td3", "env_id": args.env, "seed": str(args.seed), "run_dir": str(out)},
         run_name=f"sb3-td3-s{args.seed}",
     )
     run_id = run.info.run_id
@@ -108,19 +137,54 @@ def main() -> None:
     model = TD3(
         "MlpPolicy",
         env,
-        action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
+        action_noise=NormalActionNoise(
+            np.zeros(env.action_space.shape), 0.1 * np.ones(env.action_space.shape)
+        ),
         seed=args.seed,
         verbose=0,
+        device="cpu",
         **ZOO,
     )
+    tracker = Tracker(client, run_id, args.env, args.eval_every, args.eval_episodes, args.seed)
     status = "FAILED"
     try:
-        model.learn(
-            args.steps,
-            callback=Tracker(
-                client, run_id, args.env, args.eval_every, args.eval_episodes, args.seed
-            ),
+        model.learn(args.steps, callback=tracker)
+        wall = time.perf_counter() - tracker.t0
+        if not tracker.evals or tracker.evals[-1]["step"] != args.steps:
+            tracker.evaluate(args.steps)
+        model.save(out / "model.zip")
+        final = evaluate_policy(
+            tracker.policy, tracker.env_cfg, args.final_eval_episodes, args.final_eval_seed
         )
+        final = {
+            "env_id": args.env,
+            "checkpoint": str(out / "model.zip"),
+            "seed": args.final_eval_seed,
+            **final,
+        }
+        write_json(out / "eval.json", final)
+        episode = episodes_to_threshold(tracker.returns)
+        summary = {
+            "env_id": args.env,
+            "n_actors": "sb3",
+            "seed": args.seed,
+            "total_steps": args.steps,
+            "env_steps": args.steps,
+            "episodes": len(tracker.returns),
+            "final_eval_mean": tracker.evals[-1]["mean"],
+            "final_eval_std": tracker.evals[-1]["std"],
+            "best_eval_mean": max(e["mean"] for e in tracker.evals),
+            "wall_s": wall,
+            "steps_per_s": args.steps / wall,
+            "env_steps_per_s": args.steps / wall,
+            "mlflow_run_id": run_id,
+            "episodes_to_300": episode,
+            "env_steps_to_300": tracker.end_steps[episode - 1] if episode else None,
+            "wall_s_to_300": tracker.end_wall[episode - 1] if episode else None,
+            "evals": tracker.evals,
+        }
+        write_json(out / "summary.json", summary)
+        client.log_metric(run_id, "final_eval/mean", final["mean"], step=args.steps)
         status = "FINISHED"
     except KeyboardInterrupt:
         status = "KILLED"
