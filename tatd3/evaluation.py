@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -109,15 +110,20 @@ def record_video(policy, env_cfg: EnvConfig, path: Path, seed: int, fps: int = 5
     import imageio.v2 as imageio
 
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless rendering
-    env = make_env(env_cfg, shaping=False, render_mode="rgb_array")
+    # Repeat actions here rather than in the env, so that every frame is rendered.
+    repeat = env_cfg.action_repeat
+    env = make_env(replace(env_cfg, action_repeat=1), shaping=False, render_mode="rgb_array")
     frames = []
     try:
         obs, _ = env.reset(seed=seed)
-        done = False
+        done, t = False, 0
         while not done:
             frames.append(env.render()[::2, ::2])  # half resolution keeps the GIF small
-            obs, _, terminated, truncated, _ = env.step(policy(obs[None])[0])
+            if t % repeat == 0:
+                action = policy(obs[None])[0]
+            obs, _, terminated, truncated, _ = env.step(action)
             done = terminated or truncated
+            t += 1
     finally:
         env.close()
     path = Path(path)

@@ -328,7 +328,9 @@ class Trainer:
         return {
             "episodes_to_300": episode,
             "env_steps_to_300": self.episode_end_env_steps[episode - 1],
-            "wall_s_to_300": walls[episode - 1] if len(walls) == len(self.episode_returns) else None,
+            "wall_s_to_300": walls[episode - 1]
+            if len(walls) == len(self.episode_returns)
+            else None,
         }
 
     def _finish(self) -> dict:

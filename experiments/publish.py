@@ -1,0 +1,174 @@
+"""Publish finished runs into ``experiments/results/`` and build the README results table.
+
+    # one run: CSVs exported from MLflow, 100-episode evaluations, figure, policy.pt
+    MLFLOW_TRACKING_URI=sqlite:///mlflow.db \\
+        python experiments/publish.py run runs/normal_tatd3_s0 normal_tatd3_s0
+    # the table of every published run, grouped by name without its _s<seed> suffix
+    python experiments/publish.py table
+
+``run`` writes ``experiments/results/<name>/``:
+
+- ``episodes.csv``: every training episode (episode, env_step at its end, original return,
+  length in agent steps, 100-episode mean),
+  exported from the run's MLflow metric history;
+- ``evals.csv``: the periodic deterministic evaluations (env_step, mean, std);
+- ``eval_final.json``: the final policy over 100 deterministic episodes (seed 0);
+- ``policy.pt`` and ``eval.json``: the best policy of the run (picked during training by
+  its periodic evaluation, not by the 100-episode test), actor weights only, and its
+  100-episode evaluation: ``tatd3 evaluate checkpoint=.../policy.pt episodes=100`` prints
+  the same numbers;
+- ``summary.json``, ``config.yaml`` and ``learning_curve.png`` from the run directory.
+
+A run dir written by ``experiments/baselines/sb3_td3.py`` has no tatd3 checkpoints: its
+own ``eval.json`` (final policy, 100 episodes, seed 0) becomes ``eval_final.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from tatd3.checkpoint import load_checkpoint, save_checkpoint, write_json
+from tatd3.evaluation import evaluate_checkpoint
+
+RESULTS = Path(__file__).resolve().parent / "results"
+EPISODE_KEYS = {
+    "train/episode_return": "return",
+    "train/episode_length": "length",
+    "train/return_mean100": "mean100",
+}
+
+
+def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
+    """The run's histories of ``keys`` side by side, one row per step, renamed."""
+    columns = {}
+    for key, name in keys.items():
+        history = client.get_metric_history(run_id, key)
+        columns[name] = pd.Series({m.step: m.value for m in history}, dtype=float)
+    frame = pd.DataFrame(columns)
+    frame.index.name = "env_step"
+    return frame.sort_index().reset_index()
+
+
+def policy_only(full: dict) -> dict:
+    """The actor part of a full training checkpoint, as ``best.pt`` stores it."""
+    state = {
+        "kind": "policy",
+        "config": full["config"],
+        "obs_dim": full["obs_dim"],
+        "act_dim": full["act_dim"],
+        "actor": full["agent"]["actor"],
+        "step": full["step"],
+    }
+    if full["config"]["agent"]["action_selection"] == "best_q":
+        state["critic"] = full["agent"]["critic"]
+    return state
+
+
+def publish_run(run_dir: Path, name: str, episodes: int, out_root: Path, threads: int = 1) -> Path:
+    from mlflow.tracking import MlflowClient
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    out = out_root / name
+    out.mkdir(parents=True, exist_ok=True)
+    client = MlflowClient(tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
+    run_id = summary["mlflow_run_id"]
+    frame = metric_frame(client, run_id, EPISODE_KEYS)
+    frame.insert(0, "episode", np.arange(1, len(frame) + 1))
+    frame["length"] = frame["length"].astype(int)
+    frame.to_csv(out / "episodes.csv", index=False)
+    metric_frame(client, run_id, {"eval/mean": "mean", "eval/std": "std"}).to_csv(
+        out / "evals.csv", index=False
+    )
+    if len(frame) != summary["episodes"]:
+        raise SystemExit(
+            f"{name}: MLflow has {len(frame)} episodes, summary.json {summary['episodes']}"
+        )
+    for extra in ("summary.json", "config.yaml", "learning_curve.png"):
+        if (run_dir / extra).exists():
+            shutil.copy2(run_dir / extra, out / extra)
+    ckpt = run_dir / "checkpoints"
+    if ckpt.is_dir():
+        final_policy = out / "final_policy.pt"
+        save_checkpoint(final_policy, policy_only(load_checkpoint(ckpt / "final.pt")))
+        result = evaluate_checkpoint(final_policy, episodes, seed=0, threads=threads)
+        result.pop("eval_json")
+        write_json(out / "eval_final.json", {**result, "checkpoint": "final.pt (actor)"})
+        final_policy.unlink()
+        shutil.copy2(ckpt / "best.pt", out / "policy.pt")
+        result = evaluate_checkpoint(out / "policy.pt", episodes, seed=0, threads=threads)
+        result.pop("eval_json")
+        write_json(out / "eval.json", {**result, "checkpoint": "policy.pt (best.pt)"})
+    else:
+        shutil.copy2(run_dir / "eval.json", out / "eval_final.json")
+    return out
+
+
+def _fmt(values: list, digits: int = 0, unit: str = "") -> str:
+    got = [v for v in values if v is not None]
+    if not got:
+        return "not reached"
+    text = " / ".join(f"{v:,.{digits}f}{unit}" for v in got)
+    missed = len(values) - len(got)
+    return text + (f" ({missed} not reached)" if missed else "")
+
+
+def table(out_root: Path) -> str:
+    """Markdown rows, one per group of published runs (name without ``_s<seed>``)."""
+    groups: dict[str, list[Path]] = {}
+    for summary in sorted(out_root.glob("*/summary.json")):
+        group = re.sub(r"_s\d+$", "", summary.parent.name)
+        groups.setdefault(group, []).append(summary.parent)
+    lines = [
+        "| runs | seeds | episodes to 100-ep mean 300 | env steps to 300 | final policy, "
+        "100-ep eval | best policy, 100-ep eval | wall time | wall to 300 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def to_300(summary: dict) -> float | None:
+        wall = summary.get("wall_s_to_300")
+        return None if wall is None else wall / 60
+
+    for group, dirs in groups.items():
+        s = [json.loads((d / "summary.json").read_text()) for d in dirs]
+        finals = [json.loads((d / "eval_final.json").read_text())["mean"] for d in dirs]
+        bests = [
+            json.loads((d / "eval.json").read_text())["mean"]
+            for d in dirs
+            if (d / "eval.json").exists()
+        ]
+        lines.append(
+            f"| {group} | {len(dirs)} | {_fmt([x['episodes_to_300'] for x in s])} "
+            f"| {_fmt([x.get('env_steps_to_300') for x in s])} "
+            f"| {_fmt(finals, 1)} | {_fmt(bests, 1) if bests else '—'} "
+            f"| {_fmt([x['wall_s'] / 60 for x in s], 1, ' min')} "
+            f"| {_fmt([to_300(x) for x in s], 1, ' min')} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    one = sub.add_parser("run", help="publish one finished run dir")
+    one.add_argument("run_dir", type=Path)
+    one.add_argument("name")
+    one.add_argument("--episodes", type=int, default=100)
+    sub.add_parser("table", help="print the markdown results table")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    if args.cmd == "run":
+        print(publish_run(args.run_dir, args.name, args.episodes, args.results))
+    else:
+        print(table(args.results))
+
+
+if __name__ == "__main__":
+    main()
