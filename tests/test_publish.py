@@ -1,0 +1,62 @@
+"""experiments/publish.py: a tracked run becomes CSVs, evaluations and a policy anyone evaluates."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+from conftest import FAST, REPO, run_cli
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+
+def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    run_dir = tmp_path / "run"
+    fast = [o for o in FAST if not o.startswith("tracking.")]
+    out = run_cli(
+        "train",
+        *fast,
+        "env.action_repeat=2",
+        "tracking.video=false",
+        f"tracking.uri={uri}",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    results = tmp_path / "results"
+    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(results)]
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
+    pub = subprocess.run(
+        [*script, "run", str(run_dir), "pend_tatd3_s0", "--episodes", "3"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert pub.returncode == 0, pub.stderr
+    got = results / "pend_tatd3_s0"
+    episodes = pd.read_csv(got / "episodes.csv")
+    assert len(episodes) == summary["episodes"] == 6
+    assert list(episodes["env_step"]) == [200, 400, 600, 800, 1000, 1200]  # frames, repeat 2
+    assert (episodes["length"] == 100).all()
+    evals = pd.read_csv(got / "evals.csv")
+    assert evals["mean"].tolist() == pytest.approx([e["mean"] for e in summary["evals"]])
+    for name in ("summary.json", "config.yaml", "learning_curve.png", "eval_final.json"):
+        assert (got / name).is_file(), name
+    published = json.loads((got / "eval.json").read_text())
+    assert published["episodes"] == 3 and published["seed"] == 0
+    # What a user of a fresh clone runs gives the published numbers.
+    ev = run_cli("evaluate", f"checkpoint={got / 'policy.pt'}", "episodes=3", cwd=tmp_path)
+    assert ev.returncode == 0, ev.stderr
+    again = json.loads((got / "eval.json").read_text())
+    assert again["mean"] == pytest.approx(published["mean"])
+    table = subprocess.run([*script, "table"], capture_output=True, text=True, env=env, timeout=120)
+    assert table.returncode == 0, table.stderr
+    row = [line for line in table.stdout.splitlines() if line.startswith("| pend_tatd3 |")]
+    assert len(row) == 1 and "not reached" in row[0]
