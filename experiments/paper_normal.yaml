@@ -1,15 +1,23 @@
 # @package _global_
-# The seed paper's BipedalWalker-v3 experiment: TATD3 for 300 episodes.
+# The seed paper's BipedalWalker-v3 experiment, with the settings that solved it fastest here:
+# TATD3 for 300 episodes, actions repeated 3 frames, a fall scoring -10 instead of -100 for
+# learning (logged returns are always the original ones).
 #   tatd3 train +experiment=paper_normal train.seed=1
 defaults:
   - override /env: bipedal_walker
   - override /agent: tatd3
 
+env:
+  action_repeat: 3          # 3 frames per action: a third of the updates per frame
+  fall_penalty: -10.0       # -100 on a fall swamps the critic early on
+
 train:
   max_episodes: 300
-  total_steps: 480000       # 300 episodes x 1600 steps: the episode budget binds first
-  eval_every: 10000
+  total_steps: 150000       # agent steps (450k frames): the episode budget binds first
+  learning_starts: 5000     # 15k frames of random actions
+  eval_every: 5000          # every 15k frames, 10 deterministic episodes
   eval_episodes: 10
+  threads: 1                # one core per run: two runs side by side on 2 cores
 
 tags:
   group: paper_normal

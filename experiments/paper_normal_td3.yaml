@@ -1,0 +1,9 @@
+# @package _global_
+# The TD3 ablation of paper_normal: the same settings with one actor and TD3's actor rule.
+#   tatd3 train +experiment=paper_normal_td3 train.seed=1
+defaults:
+  - paper_normal
+  - override /agent: td3
+
+tags:
+  group: paper_normal_td3
