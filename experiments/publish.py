@@ -13,10 +13,11 @@
   exported from the run's MLflow metric history;
 - ``evals.csv``: the periodic deterministic evaluations (env_step, mean, std);
 - ``eval_final.json``: the final policy over 100 deterministic episodes (seed 0);
-- ``policy.pt`` and ``eval.json``: the best policy of the run (picked during training by
-  its periodic evaluation, not by the 100-episode test), actor weights only, and its
-  100-episode evaluation: ``tatd3 evaluate checkpoint=.../policy.pt episodes=100`` prints
-  the same numbers;
+- ``policy.pt`` and ``eval.json``: the published policy, actor weights only, and its
+  100-episode evaluation (seed 0): ``tatd3 evaluate checkpoint=.../policy.pt episodes=100``
+  prints the same numbers. It is the run's final or best policy (``best.pt``, the best
+  periodic evaluation), whichever scores higher on 50 validation episodes with other
+  seeds (``--select-episodes``), so the test episodes play no part in picking it;
 - ``summary.json``, ``config.yaml`` and ``learning_curve.png`` from the run directory.
 
 A run dir written by ``experiments/baselines/sb3_td3.py`` has no tatd3 checkpoints: its
@@ -39,6 +40,7 @@ from tatd3.checkpoint import load_checkpoint, save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
 
 RESULTS = Path(__file__).resolve().parent / "results"
+VALIDATION_SEED = 100_000  # policy selection episodes, disjoint from the test seeds 0..99
 EPISODE_KEYS = {
     "train/episode_return": "return",
     "train/episode_length": "length",
@@ -72,7 +74,14 @@ def policy_only(full: dict) -> dict:
     return state
 
 
-def publish_run(run_dir: Path, name: str, episodes: int, out_root: Path, threads: int = 1) -> Path:
+def publish_run(
+    run_dir: Path,
+    name: str,
+    episodes: int,
+    out_root: Path,
+    threads: int = 1,
+    select_episodes: int = 50,
+) -> Path:
     from mlflow.tracking import MlflowClient
 
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -96,16 +105,35 @@ def publish_run(run_dir: Path, name: str, episodes: int, out_root: Path, threads
             shutil.copy2(run_dir / extra, out / extra)
     ckpt = run_dir / "checkpoints"
     if ckpt.is_dir():
-        final_policy = out / "final_policy.pt"
-        save_checkpoint(final_policy, policy_only(load_checkpoint(ckpt / "final.pt")))
-        result = evaluate_checkpoint(final_policy, episodes, seed=0, threads=threads)
-        result.pop("eval_json")
-        write_json(out / "eval_final.json", {**result, "checkpoint": "final.pt (actor)"})
-        final_policy.unlink()
-        shutil.copy2(ckpt / "best.pt", out / "policy.pt")
-        result = evaluate_checkpoint(out / "policy.pt", episodes, seed=0, threads=threads)
-        result.pop("eval_json")
-        write_json(out / "eval.json", {**result, "checkpoint": "policy.pt (best.pt)"})
+        work = out / "candidates"
+        work.mkdir(exist_ok=True)
+        candidates = {"final.pt": work / "final.pt", "best.pt": work / "best.pt"}
+        save_checkpoint(candidates["final.pt"], policy_only(load_checkpoint(ckpt / "final.pt")))
+        shutil.copy2(ckpt / "best.pt", candidates["best.pt"])
+        # Pick the published policy on validation episodes (seeds VALIDATION_SEED + k), then
+        # report it on the test episodes (seeds 0..episodes-1) that `tatd3 evaluate` uses.
+        validation = {
+            name: evaluate_checkpoint(path, select_episodes, VALIDATION_SEED, threads=threads)
+            for name, path in candidates.items()
+        }
+        tests = {
+            name: evaluate_checkpoint(path, episodes, seed=0, threads=threads)
+            for name, path in candidates.items()
+        }
+        chosen = max(validation, key=lambda name: validation[name]["mean"])
+        selection = {
+            "selected": chosen,
+            "validation_seed": VALIDATION_SEED,
+            "validation_episodes": select_episodes,
+            "validation_means": {name: v["mean"] for name, v in validation.items()},
+        }
+        for name, result in tests.items():
+            result.pop("eval_json")
+            result["checkpoint"] = name
+        write_json(out / "eval_final.json", tests["final.pt"])
+        shutil.copy2(candidates[chosen], out / "policy.pt")
+        write_json(out / "eval.json", {**tests[chosen], "policy.pt": chosen, **selection})
+        shutil.rmtree(work)
     else:
         shutil.copy2(run_dir / "eval.json", out / "eval_final.json")
     return out
@@ -161,11 +189,19 @@ def main() -> None:
     one.add_argument("run_dir", type=Path)
     one.add_argument("name")
     one.add_argument("--episodes", type=int, default=100)
+    one.add_argument("--select-episodes", type=int, default=50)
     sub.add_parser("table", help="print the markdown results table")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.cmd == "run":
-        print(publish_run(args.run_dir, args.name, args.episodes, args.results))
+        out = publish_run(
+            args.run_dir,
+            args.name,
+            args.episodes,
+            args.results,
+            select_episodes=args.select_episodes,
+        )
+        print(out)
     else:
         print(table(args.results))
 

@@ -33,7 +33,16 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(results)]
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
     pub = subprocess.run(
-        [*script, "run", str(run_dir), "pend_tatd3_s0", "--episodes", "3"],
+        [
+            *script,
+            "run",
+            str(run_dir),
+            "pend_tatd3_s0",
+            "--episodes",
+            "3",
+            "--select-episodes",
+            "2",
+        ],
         capture_output=True,
         text=True,
         env=env,
@@ -51,6 +60,11 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
         assert (got / name).is_file(), name
     published = json.loads((got / "eval.json").read_text())
     assert published["episodes"] == 3 and published["seed"] == 0
+    assert published["policy.pt"] in ("best.pt", "final.pt")
+    assert published["policy.pt"] == max(
+        published["validation_means"], key=published["validation_means"].get
+    )
+    assert not (got / "candidates").exists()
     # What a user of a fresh clone runs gives the published numbers.
     ev = run_cli("evaluate", f"checkpoint={got / 'policy.pt'}", "episodes=3", cwd=tmp_path)
     assert ev.returncode == 0, ev.stderr
