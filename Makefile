@@ -1,4 +1,4 @@
-# make train: default experiment (TATD3 on BipedalWalker-v3).  make test: the test suite.
+# make train: TATD3 on BipedalWalker-v3 with the tuned settings (+experiment=paper_normal).  make test: the test suite.
 # Both create .venv if it is missing and install everything, torch's CPU build first.
 PY ?= python3.11
 VENV := .venv
@@ -20,15 +20,15 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: $(STAMP)
 
 train: $(STAMP)
-	$(BIN)/tatd3 train $(ARGS)
+	$(BIN)/tatd3 train +experiment=paper_normal $(ARGS)
 
 test: $(STAMP)
-	$(BIN)/ruff check tatd3 tests
+	$(BIN)/ruff check tatd3 tests experiments
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check tatd3 tests
-	$(BIN)/ruff format --check tatd3 tests
+	$(BIN)/ruff check tatd3 tests experiments
+	$(BIN)/ruff format --check tatd3 tests experiments
 
 bench: $(STAMP)
 	$(BIN)/pip install -q -e ".[bench]"
