@@ -6,7 +6,8 @@
     # the table of every published run, grouped by name without its _s<seed> suffix
     python experiments/publish.py table
 
-``run`` writes ``experiments/results/<name>/``:
+``run`` writes ``experiments/results/<name>/`` (for a killed, unfinished run, only the
+CSVs, a ``progress.json`` from its last checkpoint and the figure):
 
 - ``episodes.csv``: every training episode (episode, env_step at its end, original return,
   length in agent steps, 100-episode mean),
@@ -74,6 +75,35 @@ def policy_only(full: dict) -> dict:
     return state
 
 
+def progress_summary(run_dir: Path) -> dict:
+    """summary.json's keys for an unfinished (killed, resumable) run, from its checkpoint."""
+    from tatd3.train import episodes_to_threshold
+
+    state = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    cfg = state["config"]
+    evals = state["evals"]
+    env_steps = int(state.get("env_steps", state["step"]))
+    return {
+        "finished": False,
+        "env_id": cfg["env"]["id"],
+        "n_actors": cfg["agent"]["n_actors"],
+        "seed": cfg["train"]["seed"],
+        "total_steps": int(state["step"]),
+        "env_steps": env_steps,
+        "episodes": len(state["episode_returns"]),
+        "final_eval_mean": evals[-1]["mean"] if evals else None,
+        "best_eval_mean": max((e["mean"] for e in evals), default=None),
+        "wall_s": float(state["wall_s"]),
+        "steps_per_s": state["step"] / max(float(state["wall_s"]), 1e-9),
+        "env_steps_per_s": env_steps / max(float(state["wall_s"]), 1e-9),
+        "mlflow_run_id": state["mlflow_run_id"],
+        "episodes_to_300": episodes_to_threshold(state["episode_returns"]),
+        "return_mean100": float(np.mean(state["episode_returns"][-100:])),
+        "positive_episodes_last100": int(np.sum(np.array(state["episode_returns"][-100:]) > 0)),
+        "evals": evals,
+    }
+
+
 def publish_run(
     run_dir: Path,
     name: str,
@@ -84,12 +114,18 @@ def publish_run(
 ) -> Path:
     from mlflow.tracking import MlflowClient
 
-    summary = json.loads((run_dir / "summary.json").read_text())
+    finished = (run_dir / "summary.json").is_file()
+    if finished:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    else:
+        summary = progress_summary(run_dir)
     out = out_root / name
     out.mkdir(parents=True, exist_ok=True)
     client = MlflowClient(tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
     run_id = summary["mlflow_run_id"]
     frame = metric_frame(client, run_id, EPISODE_KEYS)
+    # A killed run logged past its last checkpoint; publish what the checkpoint holds.
+    frame = frame[frame["env_step"] <= summary["env_steps"]].reset_index(drop=True)
     frame.insert(0, "episode", np.arange(1, len(frame) + 1))
     frame["length"] = frame["length"].astype(int)
     frame.to_csv(out / "episodes.csv", index=False)
@@ -104,7 +140,20 @@ def publish_run(
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
     ckpt = run_dir / "checkpoints"
-    if ckpt.is_dir():
+    if not finished:
+        write_json(out / "progress.json", summary)
+        from tatd3.plots import learning_curve_png
+
+        state = load_checkpoint(ckpt / "latest.pt")
+        learning_curve_png(
+            state["episode_returns"],
+            state.get("episode_end_env_steps", state["episode_end_steps"]),
+            state["evals"],
+            out / "learning_curve.png",
+            title=f"{summary['env_id']}  n_actors={summary['n_actors']}  seed={summary['seed']}"
+            f"  (unfinished: {summary['env_steps']:,} frames)",
+        )
+    elif ckpt.is_dir():
         work = out / "candidates"
         work.mkdir(exist_ok=True)
         candidates = {"final.pt": work / "final.pt", "best.pt": work / "best.pt"}

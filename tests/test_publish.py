@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pandas as pd
 import pytest
-from conftest import FAST, REPO, run_cli
+from conftest import FAST, REPO, run_cli, start_cli, wait_for_file
+
+from tatd3.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -74,3 +78,36 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert table.returncode == 0, table.stderr
     row = [line for line in table.stdout.splitlines() if line.startswith("| pend_tatd3 |")]
     assert len(row) == 1 and "not reached" in row[0]
+
+
+def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    run_dir = tmp_path / "run"
+    fast = [o for o in FAST if not o.startswith(("tracking.", "train.total_steps"))]
+    proc = start_cli(
+        "train",
+        *fast,
+        "train.total_steps=100000",
+        f"tracking.uri={uri}",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    try:
+        wait_for_file(run_dir / "checkpoints/latest.pt")
+        time.sleep(3)  # episodes past the checkpoint reach MLflow
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    checkpoint = load_checkpoint(run_dir / "checkpoints/latest.pt")
+    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(tmp_path)]
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
+    pub = subprocess.run(
+        [*script, "run", str(run_dir), "killed_s0"], capture_output=True, text=True, env=env
+    )
+    assert pub.returncode == 0, pub.stderr
+    progress = json.loads((tmp_path / "killed_s0/progress.json").read_text())
+    assert progress["finished"] is False and progress["env_steps"] == checkpoint["env_steps"]
+    episodes = pd.read_csv(tmp_path / "killed_s0/episodes.csv")
+    assert episodes["return"].tolist() == pytest.approx(checkpoint["episode_returns"])
+    assert (tmp_path / "killed_s0/learning_curve.png").is_file()
+    assert not (tmp_path / "killed_s0/policy.pt").exists()
