@@ -5,6 +5,8 @@
         python experiments/publish.py run runs/normal_tatd3_s0 normal_tatd3_s0
     # the table of every published run, grouped by name without its _s<seed> suffix
     python experiments/publish.py table
+    # one figure: every seed's eval and training curves, one colour per group
+    python experiments/publish.py figures normal_tatd3 normal_td3 normal_sb3_td3
 
 ``run`` writes ``experiments/results/<name>/`` (for a killed, unfinished run, only the
 CSVs, a ``progress.json`` from its last checkpoint and the figure):
@@ -231,6 +233,54 @@ def table(out_root: Path) -> str:
     return "\n".join(lines)
 
 
+def figures(out_root: Path, groups: list[str]) -> list[Path]:
+    """Every published run of ``groups``: eval vs env frames, training mean vs episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, (ax_eval, ax_train) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for color, group in zip(colors, groups):
+        dirs = sorted(d for d in out_root.glob(f"{group}_s*") if (d / "episodes.csv").is_file())
+        for i, run in enumerate(dirs):
+            label = f"{group} ({len(dirs)} seeds)" if i == 0 else None
+            evals = pd.read_csv(run / "evals.csv")
+            ax_eval.plot(
+                evals["env_step"],
+                evals["mean"],
+                "o-",
+                ms=3,
+                lw=1.2,
+                color=color,
+                alpha=0.8,
+                label=label,
+            )
+            episodes = pd.read_csv(run / "episodes.csv")
+            ax_train.plot(
+                episodes["episode"],
+                episodes["mean100"],
+                lw=1.5,
+                color=color,
+                alpha=0.8,
+                label=label,
+            )
+    ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10 episodes)")
+    ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
+    ax_train.axvline(300, color="tab:red", ls=":", lw=1, label="paper: ~300 by episode ~300")
+    for ax in (ax_eval, ax_train):
+        ax.axhline(300, color="tab:green", ls="--", lw=1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle("BipedalWalker-v3 on a 2-core CPU: each line is one seed")
+    fig.tight_layout()
+    path = out_root / "learning_curves.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return [path]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -240,6 +290,8 @@ def main() -> None:
     one.add_argument("--episodes", type=int, default=100)
     one.add_argument("--select-episodes", type=int, default=50)
     sub.add_parser("table", help="print the markdown results table")
+    fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
+    fig.add_argument("groups", nargs="+", help="run name prefixes, e.g. normal_tatd3")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.cmd == "run":
@@ -251,6 +303,8 @@ def main() -> None:
             select_episodes=args.select_episodes,
         )
         print(out)
+    elif args.cmd == "figures":
+        print(*figures(args.results, args.groups), sep="\n")
     else:
         print(table(args.results))
 
