@@ -392,3 +392,23 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     assert by_trial[killed[0].number].info.status == "KILLED"
     assert all(by_trial[t.number].info.status == "FINISHED" for t in final if t is not killed[0])
     assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "sweeps").glob("*.yaml")))
+def test_every_sweep_spec_composes_at_its_bounds(name):
+    from tatd3.cli import load_config
+    from tatd3.config import register_configs
+    from tatd3.sweep import format_value, load_spec
+
+    register_configs()
+    spec = load_spec(REPO / "sweeps" / name)
+    for pick in (0, -1):  # every param at its first choice or low end, then its last or high
+        sampled = []
+        for key, dist in spec.params.items():
+            if dist.type == "categorical":
+                value = dist.choices[pick]
+            else:
+                value = dist.low if pick == 0 else dist.high
+            sampled.append(f"{key}={format_value(value)}")
+        config = load_config([*spec.base_overrides, *sampled])
+        assert config.train.total_steps > 0

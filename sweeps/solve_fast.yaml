@@ -1,0 +1,37 @@
+# Solve BipedalWalker-v3 in as few frames as possible: the reward options and the paper's
+# hints (batch size, smaller learning rates) on top of +experiment=paper_normal.
+# A trial is 40k agent steps (120k frames at action_repeat 3): about 15 min on one core.
+#   tatd3 sweep sweeps/solve_fast.yaml n_trials=24 workers=2
+study: solve_fast
+
+objective:
+  metric: eval/mean        # deterministic evaluation return, 10 episodes
+  aggregate: last_k_mean   # mean of the last 3 evaluations: rewards a policy that stays up
+  k: 3
+  direction: maximize
+
+sampler:
+  name: tpe
+  seed: 0
+  n_startup_trials: 8
+
+pruner:
+  name: median
+  n_startup_trials: 4
+  n_warmup_steps: 20000    # agent steps (60k frames): nothing walks before ~50k frames
+
+seeds_per_trial: 1
+
+base_overrides:
+  - +experiment=paper_normal
+  - train.max_episodes=null
+  - train.total_steps=40000
+  - tracking.video=false
+
+params:
+  env.fall_penalty: {type: categorical, choices: [-10.0, -30.0, -50.0, -100.0]}
+  env.action_repeat: {type: categorical, choices: [2, 3, 4]}
+  agent.batch_size: {type: categorical, choices: [128, 256, 512]}
+  agent.actor_lr: {type: float, low: 1.0e-4, high: 2.0e-3, log: true}
+  agent.critic_lr: {type: float, low: 1.0e-4, high: 2.0e-3, log: true}
+  train.learning_starts: {type: categorical, choices: [1000, 5000]}
