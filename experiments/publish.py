@@ -206,14 +206,11 @@ def table(out_root: Path) -> str:
         group = re.sub(r"_s\d+$", "", summary.parent.name)
         groups.setdefault(group, []).append(summary.parent)
     lines = [
-        "| runs | seeds | episodes to 100-ep mean 300 | env steps to 300 | final policy, "
-        "100-ep eval | best policy, 100-ep eval | wall time | wall to 300 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| runs | seeds | episodes to 100-ep training mean 300 | env frames to it "
+        "| first 10-ep eval ≥ 300 at (frames) | final policy, 100-ep eval "
+        "| policy.pt, 100-ep eval | frames used | wall time |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-
-    def to_300(summary: dict) -> float | None:
-        wall = summary.get("wall_s_to_300")
-        return None if wall is None else wall / 60
 
     for group, dirs in groups.items():
         s = [json.loads((d / "summary.json").read_text()) for d in dirs]
@@ -223,12 +220,18 @@ def table(out_root: Path) -> str:
             for d in dirs
             if (d / "eval.json").exists()
         ]
+        first_300 = []
+        for d in dirs:
+            evals = pd.read_csv(d / "evals.csv")
+            hits = evals.loc[evals["mean"] >= 300, "env_step"]
+            first_300.append(int(hits.iloc[0]) if len(hits) else None)
         lines.append(
             f"| {group} | {len(dirs)} | {_fmt([x['episodes_to_300'] for x in s])} "
             f"| {_fmt([x.get('env_steps_to_300') for x in s])} "
+            f"| {_fmt(first_300)} "
             f"| {_fmt(finals, 1)} | {_fmt(bests, 1) if bests else '—'} "
-            f"| {_fmt([x['wall_s'] / 60 for x in s], 1, ' min')} "
-            f"| {_fmt([to_300(x) for x in s], 1, ' min')} |"
+            f"| {_fmt([x['env_steps'] for x in s])} "
+            f"| {_fmt([x['wall_s'] / 60 for x in s], 1, ' min')} |"
         )
     return "\n".join(lines)
 
