@@ -186,7 +186,9 @@ def publish_run(
         write_json(out / "eval.json", {**tests[chosen], "policy.pt": chosen, **selection})
         shutil.rmtree(work)
     else:
-        shutil.copy2(run_dir / "eval.json", out / "eval_final.json")
+        result = json.loads((run_dir / "eval.json").read_text())
+        result["checkpoint"] = Path(result["checkpoint"]).name  # no path of this machine
+        write_json(out / "eval_final.json", result)
     return out
 
 
