@@ -79,7 +79,7 @@ def policy_only(full: dict) -> dict:
 
 def progress_summary(run_dir: Path) -> dict:
     """summary.json's keys for an unfinished (killed, resumable) run, from its checkpoint."""
-    from tatd3.train import episodes_to_threshold
+    from tatd3.train import solved_at
 
     state = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
     cfg = state["config"]
@@ -99,7 +99,11 @@ def progress_summary(run_dir: Path) -> dict:
         "steps_per_s": state["step"] / max(float(state["wall_s"]), 1e-9),
         "env_steps_per_s": env_steps / max(float(state["wall_s"]), 1e-9),
         "mlflow_run_id": state["mlflow_run_id"],
-        "episodes_to_300": episodes_to_threshold(state["episode_returns"]),
+        **solved_at(
+            state["episode_returns"],
+            state.get("episode_end_env_steps", state["episode_end_steps"]),
+            state.get("episode_end_wall", []),
+        ),
         "return_mean100": float(np.mean(state["episode_returns"][-100:])),
         "positive_episodes_last100": int(np.sum(np.array(state["episode_returns"][-100:]) > 0)),
         "evals": evals,

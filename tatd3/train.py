@@ -68,6 +68,22 @@ def episodes_to_threshold(returns: list[float], threshold: float = SOLVED_THRESH
     return int(hits[0]) + MEAN_WINDOW if len(hits) else None
 
 
+def solved_at(returns: list[float], end_env_steps: list[int], end_wall: list[float]) -> dict:
+    """summary.json's ``episodes_to_300``, ``env_steps_to_300`` and ``wall_s_to_300``.
+
+    ``end_env_steps`` and ``end_wall`` are the frame count and wall seconds at each episode's
+    end; ``end_wall`` may be shorter (checkpoints from before it was kept): then no wall time.
+    """
+    episode = episodes_to_threshold(returns)
+    if episode is None:
+        return {"episodes_to_300": None, "env_steps_to_300": None, "wall_s_to_300": None}
+    return {
+        "episodes_to_300": episode,
+        "env_steps_to_300": end_env_steps[episode - 1],
+        "wall_s_to_300": end_wall[episode - 1] if len(end_wall) == len(returns) else None,
+    }
+
+
 class Trainer:
     """State of one run; :meth:`run` is the loop."""
 
@@ -319,20 +335,6 @@ class Trainer:
             bar.close()
             self.env.close()
 
-    def _solved_at(self) -> dict:
-        """When the 100-episode training mean first reached 300: episode, frames, wall s."""
-        episode = episodes_to_threshold(self.episode_returns)
-        if episode is None:
-            return {"episodes_to_300": None, "env_steps_to_300": None, "wall_s_to_300": None}
-        walls = self.episode_end_wall
-        return {
-            "episodes_to_300": episode,
-            "env_steps_to_300": self.episode_end_env_steps[episode - 1],
-            "wall_s_to_300": walls[episode - 1]
-            if len(walls) == len(self.episode_returns)
-            else None,
-        }
-
     def _finish(self) -> dict:
         if not self.evals or self.evals[-1]["step"] != self.step:
             self._evaluate()
@@ -352,7 +354,7 @@ class Trainer:
             "steps_per_s": self.step / max(wall, 1e-9),
             "env_steps_per_s": self.env_steps / max(wall, 1e-9),
             "mlflow_run_id": self.logger.run_id,
-            **self._solved_at(),
+            **solved_at(self.episode_returns, self.episode_end_env_steps, self.episode_end_wall),
             "evals": self.evals,
         }
         write_json(self.run_dir / "summary.json", summary)

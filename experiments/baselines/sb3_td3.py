@@ -33,7 +33,7 @@ from tatd3.checkpoint import write_json
 from tatd3.config import EnvConfig
 from tatd3.evaluation import evaluate_policy
 from tatd3.tracking import get_or_create_experiment
-from tatd3.train import EVAL_SEED_OFFSET, episodes_to_threshold
+from tatd3.train import EVAL_SEED_OFFSET, solved_at
 
 ZOO = {
     "gamma": 0.98,
@@ -163,7 +163,6 @@ def main() -> None:
             **final,
         }
         write_json(out / "eval.json", final)
-        episode = episodes_to_threshold(tracker.returns)
         summary = {
             "env_id": args.env,
             "n_actors": "sb3",
@@ -178,9 +177,7 @@ def main() -> None:
             "steps_per_s": args.steps / wall,
             "env_steps_per_s": args.steps / wall,
             "mlflow_run_id": run_id,
-            "episodes_to_300": episode,
-            "env_steps_to_300": tracker.end_steps[episode - 1] if episode else None,
-            "wall_s_to_300": tracker.end_wall[episode - 1] if episode else None,
+            **solved_at(tracker.returns, tracker.end_steps, tracker.end_wall),
             "evals": tracker.evals,
         }
         write_json(out / "summary.json", summary)
