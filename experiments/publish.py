@@ -148,13 +148,10 @@ def publish_run(
     ckpt = run_dir / "checkpoints"
     if not finished:
         write_json(out / "progress.json", summary)
-        from tatd3.plots import learning_curve_png
+        from tatd3.plots import checkpoint_curve_png
 
-        state = load_checkpoint(ckpt / "latest.pt")
-        learning_curve_png(
-            state["episode_returns"],
-            state.get("episode_end_env_steps", state["episode_end_steps"]),
-            state["evals"],
+        checkpoint_curve_png(
+            load_checkpoint(ckpt / "latest.pt"),
             out / "learning_curve.png",
             title=f"{summary['env_id']}  n_actors={summary['n_actors']}  seed={summary['seed']}"
             f"  (unfinished: {summary['env_steps']:,} frames)",

@@ -58,3 +58,15 @@ def learning_curve_png(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def checkpoint_curve_png(state: dict, path: Path, title: str = "") -> Path:
+    """:func:`learning_curve_png` of a full training checkpoint (``latest.pt``, ``final.pt``)."""
+    return learning_curve_png(
+        state["episode_returns"],
+        # Checkpoints from before env frames were counted: one frame per agent step.
+        state.get("episode_end_env_steps", state["episode_end_steps"]),
+        state["evals"],
+        path,
+        title=title,
+    )

@@ -230,15 +230,13 @@ class MlflowLogger(RunLogger):
     def log_run_outputs(self, run_dir: Path, summary: dict) -> None:
         """Config, summary, best/final checkpoints, learning curve and (optionally) video."""
         from tatd3.checkpoint import load_checkpoint
-        from tatd3.plots import learning_curve_png
+        from tatd3.plots import checkpoint_curve_png
 
         run_dir = Path(run_dir)
         ckpt = run_dir / "checkpoints"
         final = load_checkpoint(ckpt / "final.pt")
-        png = learning_curve_png(
-            final["episode_returns"],
-            final.get("episode_end_env_steps", final["episode_end_steps"]),
-            final["evals"],
+        png = checkpoint_curve_png(
+            final,
             run_dir / "learning_curve.png",
             title=f"{self.config.env.id}  n_actors={self.config.agent.n_actors}  "
             f"seed={self.config.train.seed}",
