@@ -77,11 +77,10 @@ def policy_only(full: dict) -> dict:
     return state
 
 
-def progress_summary(run_dir: Path) -> dict:
+def progress_summary(state: dict) -> dict:
     """summary.json's keys for an unfinished (killed, resumable) run, from its checkpoint."""
     from tatd3.train import solved_at
 
-    state = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
     cfg = state["config"]
     evals = state["evals"]
     env_steps = int(state.get("env_steps", state["step"]))
@@ -120,11 +119,13 @@ def publish_run(
 ) -> Path:
     from mlflow.tracking import MlflowClient
 
+    ckpt = run_dir / "checkpoints"
     finished = (run_dir / "summary.json").is_file()
     if finished:
         summary = json.loads((run_dir / "summary.json").read_text())
     else:
-        summary = progress_summary(run_dir)
+        latest = load_checkpoint(ckpt / "latest.pt")
+        summary = progress_summary(latest)
     out = out_root / name
     out.mkdir(parents=True, exist_ok=True)
     client = MlflowClient(tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
@@ -145,13 +146,12 @@ def publish_run(
     for extra in ("summary.json", "config.yaml", "learning_curve.png"):
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
-    ckpt = run_dir / "checkpoints"
     if not finished:
         write_json(out / "progress.json", summary)
         from tatd3.plots import checkpoint_curve_png
 
         checkpoint_curve_png(
-            load_checkpoint(ckpt / "latest.pt"),
+            latest,
             out / "learning_curve.png",
             title=f"{summary['env_id']}  n_actors={summary['n_actors']}  seed={summary['seed']}"
             f"  (unfinished: {summary['env_steps']:,} frames)",
