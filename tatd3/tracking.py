@@ -202,18 +202,22 @@ class MlflowLogger(RunLogger):
         except Exception as exc:
             with self._lock:
                 self._queue = pending[sent:] + self._queue
-            if not self._warned:
-                self._warned = True
-                warnings.warn(
-                    f"MLflow at {mask_uri(self.config.tracking.uri)} is unreachable "
-                    f"({type(exc).__name__}); training goes on and metrics are retried",
-                    stacklevel=1,
-                )
+            self._lost(exc)
             return False
         if self._warned and pending:
             print("tatd3: MLflow reachable again; queued metrics sent", file=sys.stderr)
             self._warned = False
         return True
+
+    def _lost(self, exc: Exception) -> None:
+        """Warn once per outage, whichever call (metrics, artifact, close) first finds it."""
+        if not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"MLflow at {mask_uri(self.config.tracking.uri)} is unreachable "
+                f"({type(exc).__name__}); training goes on and metrics are retried",
+                stacklevel=2,
+            )
 
     # ------------------------------------------------------------ artifacts
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
@@ -221,6 +225,7 @@ class MlflowLogger(RunLogger):
         try:
             self.client.log_artifact(self.run_id, str(path), artifact_path)
         except Exception as exc:
+            self._lost(exc)
             print(
                 f"tatd3: could not upload {path} to MLflow ({type(exc).__name__}); "
                 "it stays in the run directory",
@@ -266,6 +271,7 @@ class MlflowLogger(RunLogger):
                 self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
             self.client.set_terminated(self.run_id, status=status)
         except Exception as exc:
+            self._lost(exc)
             print(
                 f"tatd3: could not close MLflow run {self.run_id} as {status} "
                 f"({type(exc).__name__})",

@@ -286,5 +286,7 @@ def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
     server.wait()
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert err.count("is unreachable") == 1
+    # One warning for the outage, whichever call met it first; the run cannot be closed.
+    assert err.count("is unreachable") == 1, err
+    assert "could not close MLflow run" in err
     assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
