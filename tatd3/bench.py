@@ -252,17 +252,22 @@ def eval_overhead(agent: TATD3Agent, episodes: int = 20) -> dict:
     }
 
 
-def run_bench(steps: int, rounds: int, learning_starts: int, threads: int) -> dict:
-    """Measure everything; returns the JSON dict of DESIGN.md's keys plus the breakdowns."""
+def run_bench(
+    steps: int,
+    rounds: int,
+    learning_starts: int,
+    threads: int,
+    precision: str = "fp32",
+    eval_episodes: int = 20,
+) -> dict:
+    """Measure everything; returns the JSON dict of DESIGN.md's keys plus the breakdowns.
+
+    ``precision`` applies to our two contenders only (the peers are always fp32).
+    """
     torch.set_num_threads(threads)
-    tatd3 = OurContender(
-        "tatd3", AgentConfig(hidden_sizes=HIDDEN, batch_size=BATCH), learning_starts
-    )
-    td3 = OurContender(
-        "td3_mode",
-        AgentConfig(n_actors=1, actor_q="q1", hidden_sizes=HIDDEN, batch_size=BATCH),
-        learning_starts,
-    )
+    ours = {"hidden_sizes": HIDDEN, "batch_size": BATCH, "precision": precision}
+    tatd3 = OurContender("tatd3", AgentConfig(**ours), learning_starts)
+    td3 = OurContender("td3_mode", AgentConfig(n_actors=1, actor_q="q1", **ours), learning_starts)
     contenders = [tatd3, td3]
     for peer in (
         _peer("sb3_td3", "stable_baselines3", learning_starts),
@@ -285,14 +290,23 @@ def run_bench(steps: int, rounds: int, learning_starts: int, threads: int) -> di
     flops = update_flops(obs_dim, act_dim, tatd3.cfg)
     flops_td3 = update_flops(obs_dim, act_dim, td3.cfg)
     gemm = gemm_flops_per_s()
-    upd = tatd3.update_only(200)
-    upd_td3 = td3.update_only(200)
-    evaluation = eval_overhead(tatd3.agent)
+    n_updates = min(200, steps)
+    upd = tatd3.update_only(n_updates)
+    upd_td3 = td3.update_only(n_updates)
+    evaluation = eval_overhead(tatd3.agent, eval_episodes)
     sb3, sbx = med.get("sb3_td3"), med.get("sbx_td3")
 
     def ratio(a, b):
         return a / b if a is not None and b else None
 
+    def ceiling(contender: OurContender, update_flops: float) -> float:
+        # Env steps/s if every update ran at the measured gemm rate and the rest of a step
+        # (env, action, sample, logging) cost what it cost here: the best this CPU allows.
+        parts = contender.breakdown()
+        rest = sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update"))
+        return 1.0 / (update_flops / gemm + rest / 1e3)
+
+    roof, roof_td3 = ceiling(tatd3, flops), ceiling(td3, flops_td3)
     result = {
         "tatd3_steps_per_s": med["tatd3"],
         "td3_mode_steps_per_s": med["td3_mode"],
@@ -310,6 +324,12 @@ def run_bench(steps: int, rounds: int, learning_starts: int, threads: int) -> di
         "update_only_updates_per_s": upd,
         "update_only_updates_per_s_td3_mode": upd_td3,
         "update_only_roofline_fraction": flops * upd / gemm,
+        "roofline_steps_per_s": roof,
+        "roofline_steps_per_s_td3_mode": roof_td3,
+        "ratio_at_roofline": ratio(roof, sb3),
+        "ratio_td3_mode_at_roofline": ratio(roof_td3, sb3),
+        "ratio_td3_mode_sbx_at_roofline": ratio(roof_td3, sbx),
+        "precision": precision,
         "eval_vs_raw_env": evaluation,
         "ms_per_step": {"tatd3": tatd3.breakdown(), "td3_mode": td3.breakdown()},
         "rounds": rates,
@@ -342,6 +362,10 @@ def print_human(result: dict) -> None:
         "roofline_fraction",
         "roofline_fraction_td3_mode",
         "update_only_roofline_fraction",
+        "roofline_steps_per_s",
+        "roofline_steps_per_s_td3_mode",
+        "ratio_at_roofline",
+        "ratio_td3_mode_at_roofline",
     ):
         print(f"  {key:38s} {fmt(result[key])}")
     print(f"  {'update_flops (GFLOP)':38s} {result['update_flops'] / 1e9:.3f}")
@@ -361,7 +385,8 @@ def print_human(result: dict) -> None:
 
 
 def cmd_bench(args: list[str]) -> int:
-    """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000]``."""
+    """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
+    eval_episodes=20]``."""
     from tatd3.cli import parse_kv
 
     as_json = "--json" in args
@@ -376,19 +401,32 @@ def cmd_bench(args: list[str]) -> int:
             "rounds": 3,
             "threads": os.cpu_count() or 1,
             "learning_starts": 1000,
+            "precision": "fp32",
+            "eval_episodes": 20,
             "out": "",
         },
         "bench",
     )
     if opts["steps"] < 100 or opts["rounds"] < 1 or opts["threads"] < 1:
         raise UserError("bench needs steps >= 100, rounds >= 1 and threads >= 1")
+    if opts["eval_episodes"] < 1 or opts["learning_starts"] < BATCH:
+        raise UserError(f"bench needs eval_episodes >= 1 and learning_starts >= {BATCH}")
+    if opts["precision"] not in ("fp32", "bf16"):
+        raise UserError(f"precision={opts['precision']!r} is not one of: fp32, bf16")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(opts["threads"])
     stdout = sys.stdout
     if as_json:
         sys.stdout = sys.stderr  # progress to stderr, JSON alone on stdout
     try:
-        result = run_bench(opts["steps"], opts["rounds"], opts["learning_starts"], opts["threads"])
+        result = run_bench(
+            opts["steps"],
+            opts["rounds"],
+            opts["learning_starts"],
+            opts["threads"],
+            opts["precision"],
+            opts["eval_episodes"],
+        )
     finally:
         sys.stdout = stdout
     if opts["out"]:

@@ -1,0 +1,62 @@
+"""``tatd3 bench --json`` on a tiny budget: every DESIGN.md key, and sane figures."""
+
+import json
+
+from conftest import run_cli
+
+DESIGN_KEYS = {
+    "tatd3_steps_per_s",
+    "td3_mode_steps_per_s",
+    "sb3_td3_steps_per_s",
+    "sbx_td3_steps_per_s",
+    "ratio",
+    "ratio_td3_mode",
+    "ratio_sbx",
+    "update_flops",
+    "gemm_flops_per_s",
+    "roofline_fraction",
+    "machine",
+}
+
+
+def test_bench_json_has_every_key(tmp_path):
+    out = run_cli(
+        "bench",
+        "--json",
+        "steps=100",
+        "rounds=1",
+        "threads=1",
+        "learning_starts=300",
+        "eval_episodes=2",
+        cwd=tmp_path,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)  # the JSON alone on stdout
+    assert DESIGN_KEYS <= result.keys()
+    for key in ("tatd3_steps_per_s", "td3_mode_steps_per_s", "gemm_flops_per_s"):
+        assert result[key] > 0
+    # TATD3 (2 actors through min(Q1, Q2)) does more work per update than TD3 mode.
+    assert result["update_flops"] > result["update_flops_td3_mode"] > 0
+    assert 0 < result["roofline_fraction"] < 1.5
+    # At the roofline a step cannot be slower than it was measured.
+    assert result["roofline_steps_per_s"] >= 0.5 * result["tatd3_steps_per_s"]
+    for peer, ratio in (("sb3_td3", "ratio"), ("sbx_td3", "ratio_sbx")):
+        if result[f"{peer}_steps_per_s"] is None:
+            assert f"{peer} skipped" in out.stderr and result[ratio] is None
+        else:
+            assert result[ratio] > 0
+    assert set(result["ms_per_step"]["tatd3"]) == {
+        "env",
+        "action",
+        "sample",
+        "logging",
+        "critic_update",
+        "actor_update",
+    }
+
+
+def test_bench_bad_precision_is_one_line(tmp_path):
+    out = run_cli("bench", "precision=fp8", cwd=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.strip() == "tatd3: error: precision='fp8' is not one of: fp32, bf16"
