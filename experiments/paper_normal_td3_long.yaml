@@ -1,18 +1,9 @@
 # @package _global_
-# paper_normal_td3 for longer, to get a policy that holds 300 over 100 test episodes: a
-# 450k-frame budget instead of 300 episodes, the learning rates decayed linearly to 0 over it
-# so that the last policies settle, and 20-episode evaluations so that best.pt means more.
+# The TD3 ablation of paper_normal_long: the same settings with one actor and TD3's actor rule.
 #   tatd3 train +experiment=paper_normal_td3_long train.seed=0
 defaults:
-  - paper_normal_td3
-
-agent:
-  lr_schedule: linear
-
-train:
-  max_episodes: null
-  total_steps: 150000       # agent steps = 450k frames at action_repeat 3
-  eval_episodes: 20
+  - paper_normal_long
+  - override /agent: td3
 
 tags:
   group: paper_normal_td3_long
