@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from functools import partial
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
 from tatd3.config import EnvConfig
@@ -31,44 +29,45 @@ def evaluate_policy(
     policy call. The result depends only on the seed and the policy, not on ``n_envs``.
     """
     n_envs = max(1, min(n_envs or MAX_EVAL_ENVS, episodes))
-    unshaped = partial(make_env, env_cfg, False)
-    envs = gym.vector.SyncVectorEnv(
-        [unshaped for _ in range(n_envs)], autoreset_mode=gym.vector.AutoresetMode.DISABLED
-    )
+    # Evaluation envs are unshaped: the reward is the environment's original one.
+    envs = [make_env(env_cfg, False) for _ in range(n_envs)]
     try:
         returns, steps = _run(envs, policy, episodes, seed)
     finally:
-        envs.close()
+        for env in envs:
+            env.close()
     return {**summarize(returns), "steps": steps}
 
 
-def _run(envs, policy, episodes: int, seed: int) -> tuple[list[float], int]:
-    n_envs = envs.num_envs
-    episode_of = np.arange(n_envs)  # which episode each env runs; -1 once there is none left
-    next_episode = n_envs
-    obs, _ = envs.reset(seed=[seed + i for i in range(n_envs)])
-    running = np.zeros(n_envs)
-    lengths = np.zeros(n_envs, dtype=int)
+def _run(envs: list, policy, episodes: int, seed: int) -> tuple[list[float], int]:
+    # Only envs with an episode to run are stepped: once fewer than len(envs) episodes are
+    # left, the idle ones cost nothing. The policy always sees len(envs) rows (idle rows
+    # hold their last observation), so its batch shape, and its numerics, never change.
+    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    episode_of = list(range(len(envs)))  # the episode each env runs, -1 once none is left
+    next_episode = len(envs)
+    running = [0.0] * len(envs)
+    lengths = [0] * len(envs)
     returns: dict[int, float] = {}
     counted_steps = 0
     while len(returns) < episodes:
-        # Evaluation envs are unshaped: the reward is the environment's original one.
-        obs, reward, terminated, truncated, _ = envs.step(policy(obs))
-        running += reward
-        lengths += 1
-        done = terminated | truncated
-        if not done.any():
-            continue
-        for i in np.flatnonzero(done):
-            if episode_of[i] >= 0:
-                returns[int(episode_of[i])] = float(running[i])
-                counted_steps += int(lengths[i])
-            episode_of[i] = next_episode if next_episode < episodes else -1
-            next_episode += 1
-        running[done], lengths[done] = 0.0, 0
-        # Idle envs (no episode left) are reset with throwaway seeds and ignored.
-        seeds = [int(seed + (e if e >= 0 else episodes + i)) for i, e in enumerate(episode_of)]
-        obs, _ = envs.reset(seed=seeds, options={"reset_mask": done})
+        actions = policy(obs)
+        for i, env in enumerate(envs):
+            if episode_of[i] < 0:
+                continue
+            obs[i], reward, terminated, truncated, _ = env.step(actions[i])
+            running[i] += float(reward)
+            lengths[i] += 1
+            if terminated or truncated:
+                returns[episode_of[i]] = running[i]
+                counted_steps += lengths[i]
+                running[i], lengths[i] = 0.0, 0
+                if next_episode < episodes:
+                    episode_of[i] = next_episode
+                    obs[i] = env.reset(seed=seed + next_episode)[0]
+                    next_episode += 1
+                else:
+                    episode_of[i] = -1
     return [returns[k] for k in range(episodes)], counted_steps
 
 
