@@ -19,8 +19,10 @@ CSVs, a ``progress.json`` from its last checkpoint and the figure):
 - ``policy.pt`` and ``eval.json``: the published policy, actor weights only, and its
   100-episode evaluation (seed 0): ``tatd3 evaluate checkpoint=.../policy.pt episodes=100``
   prints the same numbers. It is the run's final or best policy (``best.pt``, the best
-  periodic evaluation), whichever scores higher on 50 validation episodes with other
-  seeds (``--select-episodes``), so the test episodes play no part in picking it;
+  periodic evaluation) or, for a run with ``train.keep_eval_policies=true``, one of the
+  ``--top`` kept evaluation policies with the best training evals: whichever scores highest
+  on 50 validation episodes with other seeds (``--select-episodes``), so the test episodes
+  play no part in picking it (``selection.json`` records the choice);
 - ``summary.json``, ``config.yaml`` and ``learning_curve.png`` from the run directory.
 
 A run dir written by ``experiments/baselines/sb3_td3.py`` has no tatd3 checkpoints: its
@@ -41,6 +43,7 @@ import pandas as pd
 
 from tatd3.checkpoint import load_checkpoint, save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
+from tatd3.train import EVAL_POLICY_DIR
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VALIDATION_SEED = 100_000  # policy selection episodes, disjoint from the test seeds 0..99
@@ -109,6 +112,15 @@ def progress_summary(state: dict) -> dict:
     }
 
 
+def kept_eval_policies(ckpt: Path, top: int) -> dict[str, Path]:
+    """The ``top`` policies kept by ``train.keep_eval_policies``, by their training eval."""
+    kept = []
+    for path in sorted((ckpt / EVAL_POLICY_DIR).glob("*.pt")):
+        kept.append((load_checkpoint(path)["eval_mean"], path))
+    kept.sort(key=lambda item: -item[0])
+    return {f"{EVAL_POLICY_DIR}/{path.name}": path for _, path in kept[:top]}
+
+
 def publish_run(
     run_dir: Path,
     name: str,
@@ -116,6 +128,7 @@ def publish_run(
     out_root: Path,
     threads: int = 1,
     select_episodes: int = 50,
+    top: int = 5,
 ) -> Path:
     from mlflow.tracking import MlflowClient
 
@@ -162,17 +175,18 @@ def publish_run(
         candidates = {"final.pt": work / "final.pt", "best.pt": work / "best.pt"}
         save_checkpoint(candidates["final.pt"], policy_only(load_checkpoint(ckpt / "final.pt")))
         shutil.copy2(ckpt / "best.pt", candidates["best.pt"])
+        candidates.update(kept_eval_policies(ckpt, top))
         # Pick the published policy on validation episodes (seeds VALIDATION_SEED + k), then
         # report it on the test episodes (seeds 0..episodes-1) that `tatd3 evaluate` uses.
         validation = {
             name: evaluate_checkpoint(path, select_episodes, VALIDATION_SEED, threads=threads)
             for name, path in candidates.items()
         }
-        tests = {
-            name: evaluate_checkpoint(path, episodes, seed=0, threads=threads)
-            for name, path in candidates.items()
-        }
         chosen = max(validation, key=lambda name: validation[name]["mean"])
+        tests = {
+            name: evaluate_checkpoint(candidates[name], episodes, seed=0, threads=threads)
+            for name in dict.fromkeys(("final.pt", chosen))
+        }
         selection = {
             "selected": chosen,
             "validation_seed": VALIDATION_SEED,
@@ -184,7 +198,10 @@ def publish_run(
             result["checkpoint"] = name
         write_json(out / "eval_final.json", tests["final.pt"])
         shutil.copy2(candidates[chosen], out / "policy.pt")
-        write_json(out / "eval.json", {**tests[chosen], "policy.pt": chosen, **selection})
+        # eval.json is what `tatd3 evaluate checkpoint=policy.pt` writes (and rewrites) beside
+        # the policy; how the policy was picked goes in selection.json.
+        write_json(out / "eval.json", {**tests[chosen], "policy.pt": chosen})
+        write_json(out / "selection.json", {"policy.pt": chosen, **selection})
         shutil.rmtree(work)
     else:
         result = json.loads((run_dir / "eval.json").read_text())
@@ -295,6 +312,9 @@ def main() -> None:
     one.add_argument("name")
     one.add_argument("--episodes", type=int, default=100)
     one.add_argument("--select-episodes", type=int, default=50)
+    one.add_argument(
+        "--top", type=int, default=5, help="kept eval policies (by training eval) to validate"
+    )
     sub.add_parser("table", help="print the markdown results table")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
     fig.add_argument("groups", nargs="+", help="run name prefixes, e.g. normal_tatd3")
@@ -307,6 +327,7 @@ def main() -> None:
             args.episodes,
             args.results,
             select_episodes=args.select_episodes,
+            top=args.top,
         )
         print(out)
     elif args.cmd == "figures":

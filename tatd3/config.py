@@ -82,6 +82,8 @@ class TrainConfig:
     eval_episodes: int = 10
     seed: int = 0
     checkpoint_every: int = 20_000
+    keep_eval_policies: bool = False
+    """Also save each evaluated policy as checkpoints/evals/<env frames>.pt (actor only)."""
     threads: int = 0
     """torch threads; 0 means all cores."""
     progress: bool = True

@@ -32,6 +32,7 @@ from tatd3.schedules import exploration_noise, lr_factor
 
 EVAL_SEED_OFFSET = 1_000_000
 MEAN_WINDOW = 100
+EVAL_POLICY_DIR = "evals"  # under checkpoints/, with train.keep_eval_policies
 
 Report = Callable[[int, float], None]
 
@@ -229,6 +230,13 @@ class Trainer:
         self.logger.log_metrics(
             {"eval/mean": result["mean"], "eval/std": result["std"]}, self.env_steps
         )
+        if t.keep_eval_policies:
+            # Named by env frames, so a resumed run that replays this evaluation rewrites
+            # the same file with the same weights.
+            save_checkpoint(
+                self.ckpt_dir / EVAL_POLICY_DIR / f"{self.env_steps:09d}.pt",
+                {**self._policy_state(), "env_step": self.env_steps, "eval_mean": result["mean"]},
+            )
         if result["mean"] > self.best_eval:
             self.best_eval = result["mean"]
             save_checkpoint(self.ckpt_dir / "best.pt", self._policy_state())

@@ -26,6 +26,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
         "train",
         *fast,
         "env.action_repeat=2",
+        "train.keep_eval_policies=true",
         "tracking.video=false",
         f"tracking.uri={uri}",
         f"hydra.run.dir={run_dir}",
@@ -64,9 +65,12 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
         assert (got / name).is_file(), name
     published = json.loads((got / "eval.json").read_text())
     assert published["episodes"] == 3 and published["seed"] == 0
-    assert published["policy.pt"] in ("best.pt", "final.pt")
-    assert published["policy.pt"] == max(
-        published["validation_means"], key=published["validation_means"].get
+    selection = json.loads((got / "selection.json").read_text())
+    # final, best and the top kept eval policies (2 evals here) were validated.
+    kept = [f"evals/{e['env_step']:09d}.pt" for e in summary["evals"]]
+    assert set(selection["validation_means"]) == {"final.pt", "best.pt", *kept}
+    assert published["policy.pt"] == selection["policy.pt"] == max(
+        selection["validation_means"], key=selection["validation_means"].get
     )
     assert not (got / "candidates").exists()
     # What a user of a fresh clone runs gives the published numbers.

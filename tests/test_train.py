@@ -48,7 +48,9 @@ def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_confi
 
 
 def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
-    cfg = make_config("train.total_steps=1000", "train.checkpoint_every=200")
+    cfg = make_config(
+        "train.total_steps=1000", "train.checkpoint_every=200", "train.keep_eval_policies=true"
+    )
     full = train(cfg, tmp_path / "full")
 
     def stop_at_600(step, value):
@@ -68,6 +70,15 @@ def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
     assert a["episode_returns"] == b["episode_returns"]
     for key, value in a["agent"]["actor"].items():
         assert (value == b["agent"]["actor"][key]).all(), key
+    # One policy per evaluation, named by env frames; the resumed run rewrote the replayed one.
+    kept = sorted(p.name for p in (tmp_path / "full/checkpoints/evals").iterdir())
+    assert kept == [f"{e['env_step']:09d}.pt" for e in full["evals"]]
+    assert kept == sorted(p.name for p in (tmp_path / "cut/checkpoints/evals").iterdir())
+    for name, evaluation in zip(kept, full["evals"], strict=True):
+        x = load_checkpoint(tmp_path / "full/checkpoints/evals" / name)
+        y = load_checkpoint(tmp_path / "cut/checkpoints/evals" / name)
+        assert x["eval_mean"] == y["eval_mean"] == evaluation["mean"] and x["kind"] == "policy"
+        assert all((v == y["actor"][k]).all() for k, v in x["actor"].items())
 
 
 def test_summary_and_run_directory(make_config, tmp_path):

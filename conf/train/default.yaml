@@ -6,6 +6,7 @@ eval_every: null       # null = total_steps / 10, clamped to [1000, 10000]
 eval_episodes: 10
 seed: 0
 checkpoint_every: 20000
+keep_eval_policies: false  # also save each evaluated policy: checkpoints/evals/<frames>.pt
 threads: 0            # torch threads; 0 = all cores
 progress: true
 log_every: 1000
