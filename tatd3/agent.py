@@ -52,7 +52,8 @@ class TATD3Agent:
         self.critic = EnsembleMLP(N_CRITICS, obs_dim + act_dim, hidden, 1).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # Fused Adam: one kernel per parameter for the whole step (about 4% more updates/s here).
+        # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1 thread
+        # here, nothing measurable on 2).
         fused = device.type in ("cpu", "cuda")
         self.actor_optimizer = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.actor_lr, fused=fused
