@@ -296,14 +296,20 @@ def train_help() -> int:
 
 # --------------------------------------------------------------------------- evaluate
 def cmd_evaluate(args: list[str]) -> int:
-    """``tatd3 evaluate run=<dir> | checkpoint=<file> [episodes=100 seed=0 video=false]``."""
+    """``tatd3 evaluate run=<dir> | checkpoint=<file> [episodes=100 seed=0 threads=1 ...]``.
+
+    Also ``video=true``: a GIF of one episode beside the checkpoint.
+    """
     allowed = {
         "run": "",
         "checkpoint": "",
         "episodes": 100,
         "seed": 0,
         "video": False,
-        "threads": 0,
+        # One thread: a batch of 10 observations gains nothing from more, and a matmul's
+        # last bits (so, over a long episode, a return) depend on the thread count. The
+        # published evaluations in experiments/results/ used one thread.
+        "threads": 1,
     }
     if any(a in ("-h", "--help") for a in args):
         print("tatd3 evaluate " + " ".join(f"{k}={v}" for k, v in allowed.items()))
@@ -315,6 +321,8 @@ def cmd_evaluate(args: list[str]) -> int:
         raise UserError("give exactly one of run=<run dir> or checkpoint=<file>")
     if opts["episodes"] < 1:
         raise UserError(f"episodes={opts['episodes']} is invalid; allowed: an integer >= 1")
+    if opts["threads"] < 0:
+        raise UserError(f"threads={opts['threads']} is invalid; allowed: 0 (all cores) or more")
     if opts["run"]:
         path = Path(opts["run"]) / "checkpoints" / "best.pt"
         if not path.is_file():

@@ -135,7 +135,7 @@ def record_video(policy, env_cfg: EnvConfig, path: Path, seed: int, fps: int = 5
 
 
 def evaluate_checkpoint(
-    path: Path, episodes: int, seed: int, video: bool = False, threads: int = 0
+    path: Path, episodes: int, seed: int, video: bool = False, threads: int = 1
 ) -> dict:
     """``tatd3 evaluate``: deterministic evaluation of a checkpoint, written to ``eval.json``."""
     import os
