@@ -289,7 +289,7 @@ def figures(out_root: Path, groups: list[str]) -> list[Path]:
                 alpha=0.8,
                 label=label,
             )
-    ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10 episodes)")
+    ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10 or 20 episodes)")
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
     ax_train.axvline(300, color="tab:red", ls=":", lw=1, label="paper: ~300 by episode ~300")
     for ax in (ax_eval, ax_train):
