@@ -112,11 +112,17 @@ def progress_summary(state: dict) -> dict:
     }
 
 
-def kept_eval_policies(ckpt: Path, top: int) -> dict[str, Path]:
-    """The ``top`` policies kept by ``train.keep_eval_policies``, by their training eval."""
+def kept_eval_policies(ckpt: Path, top: int, skip_steps: set[int]) -> dict[str, Path]:
+    """The ``top`` policies kept by ``train.keep_eval_policies``, by their training eval.
+
+    Those taken at ``skip_steps`` (best.pt's and final.pt's) are the same weights as those
+    files, so they are left out rather than validated twice.
+    """
     kept = []
     for path in sorted((ckpt / EVAL_POLICY_DIR).glob("*.pt")):
-        kept.append((load_checkpoint(path)["eval_mean"], path))
+        state = load_checkpoint(path)
+        if state["step"] not in skip_steps:
+            kept.append((state["eval_mean"], path))
     kept.sort(key=lambda item: -item[0])
     return {f"{EVAL_POLICY_DIR}/{path.name}": path for _, path in kept[:top]}
 
@@ -173,9 +179,11 @@ def publish_run(
         work = out / "candidates"
         work.mkdir(exist_ok=True)
         candidates = {"final.pt": work / "final.pt", "best.pt": work / "best.pt"}
-        save_checkpoint(candidates["final.pt"], policy_only(load_checkpoint(ckpt / "final.pt")))
+        final = policy_only(load_checkpoint(ckpt / "final.pt"))
+        save_checkpoint(candidates["final.pt"], final)
         shutil.copy2(ckpt / "best.pt", candidates["best.pt"])
-        candidates.update(kept_eval_policies(ckpt, top))
+        skip = {final["step"], load_checkpoint(ckpt / "best.pt")["step"]}
+        candidates.update(kept_eval_policies(ckpt, top, skip))
         # Pick the published policy on validation episodes (seeds VALIDATION_SEED + k), then
         # report it on the test episodes (seeds 0..episodes-1) that `tatd3 evaluate` uses.
         validation = {
@@ -289,7 +297,7 @@ def figures(out_root: Path, groups: list[str]) -> list[Path]:
                 alpha=0.8,
                 label=label,
             )
-    ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10 or 20 episodes)")
+    ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10–20 episodes)")
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
     ax_train.axvline(300, color="tab:red", ls=":", lw=1, label="paper: ~300 by episode ~300")
     for ax in (ax_eval, ax_train):

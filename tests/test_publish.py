@@ -21,11 +21,12 @@ pytestmark = pytest.mark.filterwarnings("ignore")
 def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     run_dir = tmp_path / "run"
-    fast = [o for o in FAST if not o.startswith("tracking.")]
+    fast = [o for o in FAST if not o.startswith(("tracking.", "train.eval_every"))]
     out = run_cli(
         "train",
         *fast,
         "env.action_repeat=2",
+        "train.eval_every=200",
         "train.keep_eval_policies=true",
         "tracking.video=false",
         f"tracking.uri={uri}",
@@ -66,11 +67,16 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     published = json.loads((got / "eval.json").read_text())
     assert published["episodes"] == 3 and published["seed"] == 0
     selection = json.loads((got / "selection.json").read_text())
-    # final, best and the top kept eval policies (2 evals here) were validated.
-    kept = [f"evals/{e['env_step']:09d}.pt" for e in summary["evals"]]
+    # final, best and the kept eval policies (2 evals here) were validated, each weights once:
+    # the kept ones taken where best.pt and final.pt were are those same files.
+    same = {load_checkpoint(run_dir / "checkpoints" / n)["step"] for n in ("best.pt", "final.pt")}
+    kept = [f"evals/{e['env_step']:09d}.pt" for e in summary["evals"] if e["step"] not in same]
+    assert len(summary["evals"]) == 3 and len(kept) >= 1
     assert set(selection["validation_means"]) == {"final.pt", "best.pt", *kept}
-    assert published["policy.pt"] == selection["policy.pt"] == max(
-        selection["validation_means"], key=selection["validation_means"].get
+    assert (
+        published["policy.pt"]
+        == selection["policy.pt"]
+        == max(selection["validation_means"], key=selection["validation_means"].get)
     )
     assert not (got / "candidates").exists()
     # What a user of a fresh clone runs gives the published numbers.
