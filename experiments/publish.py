@@ -41,9 +41,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tatd3.checkpoint import load_checkpoint, save_checkpoint, write_json
+from tatd3.checkpoint import save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
-from tatd3.train import EVAL_POLICY_DIR
+from tatd3.run import (
+    BEST,
+    CONFIG,
+    CURVE,
+    EVAL_POLICY_DIR,
+    FINAL,
+    SOLVED_THRESHOLD,
+    SUMMARY,
+    RunPaths,
+    load_state,
+    policy_from_full,
+    summary_of_state,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VALIDATION_SEED = 100_000  # policy selection episodes, disjoint from the test seeds 0..99
@@ -65,62 +77,28 @@ def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
     return frame.sort_index().reset_index()
 
 
-def policy_only(full: dict) -> dict:
-    """The actor part of a full training checkpoint, as ``best.pt`` stores it."""
-    state = {
-        "kind": "policy",
-        "config": full["config"],
-        "obs_dim": full["obs_dim"],
-        "act_dim": full["act_dim"],
-        "actor": full["agent"]["actor"],
-        "step": full["step"],
-    }
-    if full["config"]["agent"]["action_selection"] == "best_q":
-        state["critic"] = full["agent"]["critic"]
-    return state
-
-
 def progress_summary(state: dict) -> dict:
     """summary.json's keys for an unfinished (killed, resumable) run, from its checkpoint."""
-    from tatd3.train import solved_at
-
-    cfg = state["config"]
-    evals = state["evals"]
-    env_steps = int(state.get("env_steps", state["step"]))
+    returns = state["episode_returns"][-100:]
     return {
         "finished": False,
-        "env_id": cfg["env"]["id"],
-        "n_actors": cfg["agent"]["n_actors"],
-        "seed": cfg["train"]["seed"],
-        "total_steps": int(state["step"]),
-        "env_steps": env_steps,
-        "episodes": len(state["episode_returns"]),
-        "final_eval_mean": evals[-1]["mean"] if evals else None,
-        "best_eval_mean": max((e["mean"] for e in evals), default=None),
-        "wall_s": float(state["wall_s"]),
-        "steps_per_s": state["step"] / max(float(state["wall_s"]), 1e-9),
-        "env_steps_per_s": env_steps / max(float(state["wall_s"]), 1e-9),
-        "mlflow_run_id": state["mlflow_run_id"],
-        **solved_at(
-            state["episode_returns"],
-            state.get("episode_end_env_steps", state["episode_end_steps"]),
-            state.get("episode_end_wall", []),
+        **summary_of_state(
+            state,
+            return_mean100=float(np.mean(returns)),
+            positive_episodes_last100=int(np.sum(np.array(returns) > 0)),
         ),
-        "return_mean100": float(np.mean(state["episode_returns"][-100:])),
-        "positive_episodes_last100": int(np.sum(np.array(state["episode_returns"][-100:]) > 0)),
-        "evals": evals,
     }
 
 
-def kept_eval_policies(ckpt: Path, top: int, skip_steps: set[int]) -> dict[str, Path]:
+def kept_eval_policies(paths: RunPaths, top: int, skip_steps: set[int]) -> dict[str, Path]:
     """The ``top`` policies kept by ``train.keep_eval_policies``, by their training eval.
 
     Those taken at ``skip_steps`` (best.pt's and final.pt's) are the same weights as those
     files, so they are left out rather than validated twice.
     """
     kept = []
-    for path in sorted((ckpt / EVAL_POLICY_DIR).glob("*.pt")):
-        state = load_checkpoint(path)
+    for path in sorted(paths.eval_policies.glob("*.pt")):
+        state = load_state(path)
         if state["step"] not in skip_steps:
             kept.append((state["eval_mean"], path))
     kept.sort(key=lambda item: -item[0])
@@ -138,12 +116,12 @@ def publish_run(
 ) -> Path:
     from mlflow.tracking import MlflowClient
 
-    ckpt = run_dir / "checkpoints"
-    finished = (run_dir / "summary.json").is_file()
+    paths = RunPaths(run_dir)
+    finished = paths.summary.is_file()
     if finished:
-        summary = json.loads((run_dir / "summary.json").read_text())
+        summary = json.loads(paths.summary.read_text())
     else:
-        latest = load_checkpoint(ckpt / "latest.pt")
+        latest = load_state(paths.latest)
         summary = progress_summary(latest)
     out = out_root / name
     out.mkdir(parents=True, exist_ok=True)
@@ -162,7 +140,7 @@ def publish_run(
         raise SystemExit(
             f"{name}: MLflow has {len(frame)} episodes, summary.json {summary['episodes']}"
         )
-    for extra in ("summary.json", "config.yaml", "learning_curve.png"):
+    for extra in (SUMMARY, CONFIG, CURVE):
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
     if not finished:
@@ -175,15 +153,15 @@ def publish_run(
             title=f"{summary['env_id']}  n_actors={summary['n_actors']}  seed={summary['seed']}"
             f"  (unfinished: {summary['env_steps']:,} frames)",
         )
-    elif ckpt.is_dir():
+    elif paths.checkpoints.is_dir():
         work = out / "candidates"
         work.mkdir(exist_ok=True)
-        candidates = {"final.pt": work / "final.pt", "best.pt": work / "best.pt"}
-        final = policy_only(load_checkpoint(ckpt / "final.pt"))
-        save_checkpoint(candidates["final.pt"], final)
-        shutil.copy2(ckpt / "best.pt", candidates["best.pt"])
-        skip = {final["step"], load_checkpoint(ckpt / "best.pt")["step"]}
-        candidates.update(kept_eval_policies(ckpt, top, skip))
+        candidates = {FINAL: work / FINAL, BEST: work / BEST}
+        final = policy_from_full(load_state(paths.final))
+        save_checkpoint(candidates[FINAL], final)
+        shutil.copy2(paths.best, candidates[BEST])
+        skip = {final["step"], load_state(paths.best)["step"]}
+        candidates.update(kept_eval_policies(paths, top, skip))
         # Pick the published policy on validation episodes (seeds VALIDATION_SEED + k), then
         # report it on the test episodes (seeds 0..episodes-1) that `tatd3 evaluate` uses.
         validation = {
@@ -193,7 +171,7 @@ def publish_run(
         chosen = max(validation, key=lambda name: validation[name]["mean"])
         tests = {
             name: evaluate_checkpoint(candidates[name], episodes, seed=0, threads=threads)
-            for name in dict.fromkeys(("final.pt", chosen))
+            for name in dict.fromkeys((FINAL, chosen))
         }
         selection = {
             "selected": chosen,
@@ -204,7 +182,7 @@ def publish_run(
         for name, result in tests.items():
             result.pop("eval_json")
             result["checkpoint"] = name
-        write_json(out / "eval_final.json", tests["final.pt"])
+        write_json(out / "eval_final.json", tests[FINAL])
         shutil.copy2(candidates[chosen], out / "policy.pt")
         # eval.json is what `tatd3 evaluate checkpoint=policy.pt` writes (and rewrites) beside
         # the policy; how the policy was picked goes in selection.json.
@@ -251,7 +229,7 @@ def table(out_root: Path) -> str:
         first_300 = []
         for d in dirs:
             evals = pd.read_csv(d / "evals.csv")
-            hits = evals.loc[evals["mean"] >= 300, "env_step"]
+            hits = evals.loc[evals["mean"] >= SOLVED_THRESHOLD, "env_step"]
             first_300.append(int(hits.iloc[0]) if len(hits) else None)
         lines.append(
             f"| {group} | {len(dirs)} | {_fmt([x['episodes_to_300'] for x in s])} "
@@ -301,7 +279,7 @@ def figures(out_root: Path, groups: list[str]) -> list[Path]:
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
     ax_train.axvline(300, color="tab:red", ls=":", lw=1, label="paper: ~300 by episode ~300")
     for ax in (ax_eval, ax_train):
-        ax.axhline(300, color="tab:green", ls="--", lw=1)
+        ax.axhline(SOLVED_THRESHOLD, color="tab:green", ls="--", lw=1)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("BipedalWalker-v3 on a 2-core CPU: each line is one seed")

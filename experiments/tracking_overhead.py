@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from tatd3.cli import load_config
+from tatd3.command import load_config
 from tatd3.config import register_configs
-from tatd3.tracking import MlflowLogger
+from tatd3.logger import make_logger
 from tatd3.train import train
 
 
@@ -49,7 +49,7 @@ def main() -> None:
         for mode in ("off", "on"):
             config = load_config([*overrides, f"tracking.enabled={mode == 'on'}"])
             run_dir = tmp / f"{mode}{i}"
-            logger = MlflowLogger(config, run_dir) if mode == "on" else None
+            logger = make_logger(config, run_dir)
             summary = train(config, run_dir, logger=logger)
             rates[mode].append(summary["steps_per_s"])
             print(f"pair {i} tracking {mode}: {summary['steps_per_s']:.1f} steps/s", flush=True)

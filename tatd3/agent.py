@@ -1,7 +1,7 @@
 """The TATD3 agent: K actors and two critics, each an ensemble with stacked weights.
 
 With ``n_actors=1`` and ``actor_q="q1"`` the update below is exactly TD3
-(Fujimoto et al. 2018). Read it against DESIGN.md, "TATD3, as this project implements it".
+(Fujimoto et al. 2018). Read it against docs/design.md, "TATD3, as this project implements it".
 """
 
 from __future__ import annotations

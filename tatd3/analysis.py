@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from tatd3.errors import UserError
+from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 EVAL = "eval/mean"
@@ -211,8 +212,6 @@ def summary_table(
     runs: pd.DataFrame, history: pd.DataFrame, group_by: str = "agent.n_actors"
 ) -> pd.DataFrame:
     """Per group: final eval mean ± 95% CI, IQM, best eval, episodes to 300 and wall time."""
-    from tatd3.train import episodes_to_threshold  # the rule summary.json uses
-
     evals = require_metric(history, EVAL)
     labels = group_labels(runs, group_by)
     rows = []
@@ -226,7 +225,7 @@ def summary_table(
             finals.append(e["value"].iloc[-1])
             bests.append(e["value"].max())
             ep = history[(history["run_id"] == run["run_id"]) & (history["key"] == EPISODE)]
-            episodes.append(episodes_to_threshold(list(ep["value"]), 300.0))
+            episodes.append(episodes_to_threshold(list(ep["value"]), SOLVED_THRESHOLD))
             if pd.notna(run.get("end_time")) and pd.notna(run.get("start_time")):
                 walls.append((run["end_time"] - run["start_time"]).total_seconds())
         mean, lo, hi = bootstrap_mean_ci(finals)
@@ -257,7 +256,9 @@ def plot_curves(table: pd.DataFrame, ax=None, title: str = "", ylabel: str = "re
     for label, g in table.groupby("group"):
         line = ax.plot(g["step"], g["mean"], label=f"{label} (n={int(g['runs'].iloc[0])})")[0]
         ax.fill_between(g["step"], g["ci_low"], g["ci_high"], alpha=0.2, color=line.get_color())
-    ax.axhline(300, color="tab:green", ls="--", lw=1, label="solved (300)")
+    ax.axhline(
+        SOLVED_THRESHOLD, color="tab:green", ls="--", lw=1, label=f"solved ({SOLVED_THRESHOLD:g})"
+    )
     ax.set_xlabel("env step")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

@@ -176,11 +176,11 @@ class OurContender:
 def _bench_logger():
     """A real MLflow logger into a throwaway sqlite store, so logging costs what it costs."""
     from tatd3.config import Config
-    from tatd3.tracking import MlflowLogger
+    from tatd3.logger import make_logger
 
     tmp = Path(tempfile.mkdtemp(prefix="tatd3-bench-"))
     cfg = Config(tracking=TrackingConfig(uri=f"sqlite:///{tmp / 'mlflow.db'}", experiment="bench"))
-    return MlflowLogger(cfg, tmp / "run")
+    return make_logger(cfg, tmp / "run")
 
 
 class PeerContender:
@@ -195,7 +195,8 @@ class PeerContender:
 
         self.name = name
         env = gym.make(ENV_ID)
-        noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
+        act_shape = env.action_space.shape
+        noise = NormalActionNoise(np.zeros(act_shape), 0.1 * np.ones(act_shape))
         self.model = lib.TD3(
             "MlpPolicy",
             env,
@@ -237,8 +238,9 @@ def eval_overhead(agent: TATD3Agent, episodes: int = 20) -> dict:
     rng = np.random.default_rng(0)
     start = time.perf_counter()
     env.reset(seed=0)
+    act_dim = env.action_space.shape[0]
     for _ in range(result["steps"]):
-        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, act_dim).astype(np.float32))
         if term or trunc:
             env.reset()
     raw_s = time.perf_counter() - start
@@ -260,7 +262,7 @@ def run_bench(
     precision: str = "fp32",
     eval_episodes: int = 20,
 ) -> dict:
-    """Measure everything; returns the JSON dict of DESIGN.md's keys plus the breakdowns.
+    """Measure everything; returns the JSON dict of docs/design.md's keys plus the breakdowns.
 
     ``precision`` applies to our two contenders only (the peers are always fp32).
     """
@@ -387,7 +389,8 @@ def print_human(result: dict) -> None:
 def cmd_bench(args: list[str]) -> int:
     """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
     eval_episodes=20]``."""
-    from tatd3.cli import parse_kv
+    from tatd3.command import parse_kv
+    from tatd3.process import limit_threads
 
     as_json = "--json" in args
     rest = [a for a in args if a != "--json"]
@@ -413,8 +416,7 @@ def cmd_bench(args: list[str]) -> int:
         raise UserError(f"bench needs eval_episodes >= 1 and learning_starts >= {BATCH}")
     if opts["precision"] not in ("fp32", "bf16"):
         raise UserError(f"precision={opts['precision']!r} is not one of: fp32, bf16")
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(opts["threads"])
+    limit_threads(opts["threads"])
     stdout = sys.stdout
     if as_json:
         sys.stdout = sys.stderr  # progress to stderr, JSON alone on stdout

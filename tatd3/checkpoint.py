@@ -1,4 +1,8 @@
-"""Atomic checkpoint files, loaded without unpickling arbitrary objects."""
+"""Atomic file writes, and checkpoints loaded without unpickling arbitrary objects.
+
+What a checkpoint holds is :mod:`tatd3.run`'s business; this module only writes and reads
+files safely.
+"""
 
 from __future__ import annotations
 
@@ -32,6 +36,11 @@ def _atomic_write(path: Path, write) -> None:
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write ``state`` to a temporary file, then rename it over ``path``."""
     _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **state}, f))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file, fsync it, then rename it over ``path``."""
+    _atomic_write(Path(path), lambda f: f.write(text.encode()))
 
 
 def write_json(path: Path, data: dict) -> None:

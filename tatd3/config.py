@@ -126,11 +126,13 @@ def register_configs() -> None:
 
 def from_dictconfig(cfg: Any) -> Config:
     """Turn a composed (Dict)Config into plain dataclasses and validate the values."""
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf, open_dict
 
-    raw = OmegaConf.to_container(cfg, resolve=True)
-    raw.pop("hydra", None)
-    return from_dict(raw)
+    if "hydra" in cfg:  # Hydra's own node (run dirs, job number) is not the run's config
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            del cfg["hydra"]
+    return from_dict(OmegaConf.to_container(cfg, resolve=True))
 
 
 def from_dict(raw: dict) -> Config:

@@ -10,8 +10,8 @@ import numpy as np
 
 from tatd3.config import EnvConfig
 from tatd3.envs import make_env
+from tatd3.run import SOLVED_THRESHOLD, load_state
 
-SOLVED_THRESHOLD = 300.0
 MAX_EVAL_ENVS = 10
 
 
@@ -142,10 +142,10 @@ def evaluate_checkpoint(
 
     import torch
 
-    from tatd3.checkpoint import load_checkpoint, write_json
+    from tatd3.checkpoint import write_json
 
     torch.set_num_threads(threads or os.cpu_count() or 1)
-    state = load_checkpoint(path)
+    state = load_state(path)
     agent, config = agent_from_checkpoint(state)
     result = evaluate_policy(agent.policy, config.env, episodes, seed)
     result = {"env_id": config.env.id, "checkpoint": str(path), "seed": seed, **result}

@@ -1,8 +1,12 @@
-"""The seam between the training loop and a run tracker."""
+"""The seam between the training loop and a run tracker, and the one factory of trackers."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tatd3.config import Config
 
 
 class RunLogger:
@@ -16,11 +20,14 @@ class RunLogger:
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         """Record scalar metrics at env step ``step``."""
 
+    def set_tags(self, tags: dict[str, str]) -> None:
+        """Set (or overwrite) tags of the run."""
+
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
         """Attach a file to the run."""
 
-    def log_run_outputs(self, run_dir: Path, summary: dict) -> None:
-        """Attach a finished run's files (summary, checkpoints, plots, video)."""
+    def log_run_outputs(self, run_dir: Path) -> None:
+        """Upload the files a finished run wrote into its run directory."""
 
     def finish(self, status: str, error: str | None = None) -> None:
         """Close the run as FINISHED, FAILED or KILLED."""
@@ -28,3 +35,25 @@ class RunLogger:
 
 class NullLogger(RunLogger):
     """Tracking turned off."""
+
+
+def make_logger(
+    config: Config,
+    run_dir: Path,
+    *,
+    run_id: str | None = None,
+    parent_run_id: str | None = None,
+    tags: dict[str, str] | None = None,
+) -> RunLogger:
+    """The tracker of a run: an MLflow run when ``tracking.enabled``, else :class:`NullLogger`.
+
+    ``run_id`` continues an existing MLflow run (resume); ``parent_run_id`` nests the run
+    under a sweep's parent run.
+    """
+    if not config.tracking.enabled:
+        return NullLogger()
+    from tatd3.tracking import MlflowLogger
+
+    return MlflowLogger(
+        config, run_dir, run_id=run_id, parent_run_id=parent_run_id, extra_tags=tags or {}
+    )

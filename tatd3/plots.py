@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tatd3.evaluation import SOLVED_THRESHOLD
+from tatd3.run import SOLVED_THRESHOLD, upgrade
 
 
 def learning_curve_png(
@@ -62,11 +62,7 @@ def learning_curve_png(
 
 def checkpoint_curve_png(state: dict, path: Path, title: str = "") -> Path:
     """:func:`learning_curve_png` of a full training checkpoint (``latest.pt``, ``final.pt``)."""
+    state = upgrade(state)
     return learning_curve_png(
-        state["episode_returns"],
-        # Checkpoints from before env frames were counted: one frame per agent step.
-        state.get("episode_end_env_steps", state["episode_end_steps"]),
-        state["evals"],
-        path,
-        title=title,
+        state["episode_returns"], state["episode_end_env_steps"], state["evals"], path, title
     )

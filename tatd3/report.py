@@ -59,7 +59,7 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
     import optuna
     from optuna.visualization import matplotlib as ovm
 
-    from tatd3.sweep import best_table, load_study
+    from tatd3.sweep.study import best_table, load_study
 
     study = load_study(storage, study_name)
     complete = [t for t in study.get_trials() if t.state == optuna.trial.TrialState.COMPLETE]
@@ -99,7 +99,8 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
 
 def cmd_report(args: list[str]) -> int:
     """tatd3 report [out=reports experiment= study= group_by=agent.n_actors storage= env=]"""
-    from tatd3.cli import parse_kv
+    from tatd3.command import parse_kv
+    from tatd3.sweep.study import DEFAULT_STORAGE
 
     if any(a in ("-h", "--help") for a in args):
         print(cmd_report.__doc__)
@@ -109,7 +110,7 @@ def cmd_report(args: list[str]) -> int:
     uri = analysis.tracking_uri()
     sections = run_figures_or_error(out, opts)
     if opts["study"]:
-        sections += study_figures(out, opts["study"], opts["storage"] or "sqlite:///optuna.db")
+        sections += study_figures(out, opts["study"], opts["storage"] or DEFAULT_STORAGE)
     from tatd3.masking import mask_uri
 
     text = "\n".join(["# tatd3 report", "", f"Store: `{mask_uri(uri)}`", "", *sections])

@@ -19,10 +19,11 @@ from tatd3.config import Config, flatten, to_dict
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
 from tatd3.masking import has_password, mask_text, mask_uri
+from tatd3.run import CHECKPOINTS, RunPaths
 
 FLUSH_SECONDS = 2.0
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
-REPO_ROOT = Path(__file__).resolve().parent.parent
+SOURCE_ROOT = Path(__file__).resolve().parent.parent  # the checkout, for git tags
 
 
 def _configure_mlflow_env(uri: str) -> None:
@@ -82,7 +83,7 @@ def git_tags() -> dict[str, str]:
 
     def git(*args: str) -> str:
         return subprocess.run(
-            ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
+            ["git", *args], cwd=SOURCE_ROOT, capture_output=True, text=True, timeout=10
         ).stdout.strip()
 
     try:
@@ -232,33 +233,27 @@ class MlflowLogger(RunLogger):
                 file=sys.stderr,
             )
 
-    def log_run_outputs(self, run_dir: Path, summary: dict) -> None:
-        """Config, summary, best/final checkpoints, learning curve and (optionally) video."""
-        from tatd3.checkpoint import load_checkpoint
-        from tatd3.plots import checkpoint_curve_png
+    def log_run_outputs(self, run_dir: Path) -> None:
+        """Upload what the run wrote: config, summary, best/final checkpoints, figure, video."""
+        paths = RunPaths(run_dir)
+        config_yaml = paths.config if paths.config.exists() else paths.hydra / "config.yaml"
+        for path in (config_yaml, paths.summary, paths.curve, paths.video):
+            if path.exists():
+                self.log_artifact(path)
+        for path in (paths.best, paths.final):
+            if path.exists():
+                self.log_artifact(path, CHECKPOINTS)
 
-        run_dir = Path(run_dir)
-        ckpt = run_dir / "checkpoints"
-        final = load_checkpoint(ckpt / "final.pt")
-        png = checkpoint_curve_png(
-            final,
-            run_dir / "learning_curve.png",
-            title=f"{self.config.env.id}  n_actors={self.config.agent.n_actors}  "
-            f"seed={self.config.train.seed}",
-        )
-        config_yaml = run_dir / "config.yaml"
-        self.log_artifact(config_yaml if config_yaml.exists() else run_dir / ".hydra/config.yaml")
-        self.log_artifact(run_dir / "summary.json")
-        self.log_artifact(png)
-        for name in ("best.pt", "final.pt"):
-            if (ckpt / name).exists():
-                self.log_artifact(ckpt / name, "checkpoints")
-        if self.config.tracking.video:
-            from tatd3.evaluation import agent_from_checkpoint, record_video
+    def set_tags(self, tags: dict[str, str]) -> None:
+        """Set tags (masked); a store that is gone costs the tags, not the run."""
+        from mlflow.entities import RunTag
 
-            agent, _ = agent_from_checkpoint(final)
-            gif = record_video(agent.policy, self.config.env, run_dir / "video.gif", seed=0)
-            self.log_artifact(gif)
+        try:
+            self.client.log_batch(
+                self.run_id, tags=[RunTag(k, mask_text(str(v))) for k, v in tags.items()]
+            )
+        except Exception as exc:
+            self._lost(exc)
 
     # ------------------------------------------------------------ end
     def finish(self, status: str, error: str | None = None) -> None:

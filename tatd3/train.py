@@ -21,18 +21,25 @@ from tqdm import tqdm
 
 from tatd3.agent import TATD3Agent, resolve_device
 from tatd3.buffer import ReplayBuffer
-from tatd3.checkpoint import load_checkpoint, save_checkpoint, write_json
+from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
 from tatd3.config import Config, from_dict, to_dict
 from tatd3.envs import make_env
 from tatd3.errors import UserError
-from tatd3.evaluation import SOLVED_THRESHOLD, evaluate_policy
+from tatd3.evaluation import evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import mask_uri
+from tatd3.run import (
+    MEAN_WINDOW,
+    RunPaths,
+    build_summary,
+    episodes_to_threshold,  # noqa: F401 - part of this module's API since the start
+    load_state,
+    policy_state,
+    solved_at,  # noqa: F401
+)
 from tatd3.schedules import exploration_noise, lr_factor
 
 EVAL_SEED_OFFSET = 1_000_000
-MEAN_WINDOW = 100
-EVAL_POLICY_DIR = "evals"  # under checkpoints/, with train.keep_eval_policies
 
 Report = Callable[[int, float], None]
 
@@ -49,7 +56,7 @@ class NonFiniteError(RuntimeError):
 
 def latest_checkpoint(run_dir: Path) -> Path:
     """The resumable checkpoint of a run directory, or a one-line error."""
-    path = Path(run_dir) / "checkpoints" / "latest.pt"
+    path = RunPaths(run_dir).latest
     if not path.is_file():
         raise UserError(f"resume={str(run_dir)!r} holds no checkpoint (looked for {path})")
     return path
@@ -57,32 +64,7 @@ def latest_checkpoint(run_dir: Path) -> Path:
 
 def resume_config(run_dir: Path) -> Config:
     """The config a run directory was started with (from its latest checkpoint)."""
-    return from_dict(load_checkpoint(latest_checkpoint(run_dir))["config"])
-
-
-def episodes_to_threshold(returns: list[float], threshold: float = SOLVED_THRESHOLD) -> int | None:
-    """First episode (1-based) at which the 100-episode training mean reached ``threshold``."""
-    if len(returns) < MEAN_WINDOW:
-        return None
-    means = np.convolve(returns, np.ones(MEAN_WINDOW) / MEAN_WINDOW, mode="valid")
-    hits = np.nonzero(means >= threshold)[0]
-    return int(hits[0]) + MEAN_WINDOW if len(hits) else None
-
-
-def solved_at(returns: list[float], end_env_steps: list[int], end_wall: list[float]) -> dict:
-    """summary.json's ``episodes_to_300``, ``env_steps_to_300`` and ``wall_s_to_300``.
-
-    ``end_env_steps`` and ``end_wall`` are the frame count and wall seconds at each episode's
-    end; ``end_wall`` may be shorter (checkpoints from before it was kept): then no wall time.
-    """
-    episode = episodes_to_threshold(returns)
-    if episode is None:
-        return {"episodes_to_300": None, "env_steps_to_300": None, "wall_s_to_300": None}
-    return {
-        "episodes_to_300": episode,
-        "env_steps_to_300": end_env_steps[episode - 1],
-        "wall_s_to_300": end_wall[episode - 1] if len(end_wall) == len(returns) else None,
-    }
+    return from_dict(load_state(latest_checkpoint(run_dir))["config"])
 
 
 class Trainer:
@@ -91,7 +73,7 @@ class Trainer:
     def __init__(self, config: Config, run_dir: Path, report: Report | None, logger: RunLogger):
         self.config = config
         self.run_dir = Path(run_dir)
-        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.paths = RunPaths(run_dir)
         self.report = report
         self.logger = logger
         t, a = config.train, config.agent
@@ -142,21 +124,19 @@ class Trainer:
         }
 
     def _policy_state(self) -> dict:
-        state = {
-            "kind": "policy",
-            "config": saved_config(self.config),
-            "obs_dim": self.agent.obs_dim,
-            "act_dim": self.agent.act_dim,
-            "actor": self.agent.actor.state_dict(),
-            "step": self.step,
-        }
-        if self.config.agent.action_selection == "best_q":
-            state["critic"] = self.agent.critic.state_dict()
-        return state
+        best_q = self.config.agent.action_selection == "best_q"
+        return policy_state(
+            saved_config(self.config),
+            self.agent.obs_dim,
+            self.agent.act_dim,
+            self.agent.actor.state_dict(),
+            self.agent.critic.state_dict() if best_q else None,
+            self.step,
+        )
 
     def load(self, path: Path) -> None:
         """Continue from a full checkpoint written by :meth:`_state`."""
-        state = load_checkpoint(path)
+        state = load_state(path)
         self.agent.load_state_dict(state["agent"])
         self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = state["rng"]
@@ -165,12 +145,9 @@ class Trainer:
         self.episode_returns = [float(r) for r in state["episode_returns"]]
         self.episode_lengths = [int(n) for n in state["episode_lengths"]]
         self.episode_end_steps = [int(n) for n in state["episode_end_steps"]]
-        # Checkpoints from before env frames were counted: one frame per agent step.
-        self.env_steps = int(state.get("env_steps", self.step))
-        self.episode_end_env_steps = [
-            int(n) for n in state.get("episode_end_env_steps", self.episode_end_steps)
-        ]
-        self.episode_end_wall = [float(w) for w in state.get("episode_end_wall", [])]
+        self.env_steps = int(state["env_steps"])
+        self.episode_end_env_steps = [int(n) for n in state["episode_end_env_steps"]]
+        self.episode_end_wall = [float(w) for w in state["episode_end_wall"]]
         self.evals = list(state["evals"])
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
@@ -234,12 +211,12 @@ class Trainer:
             # Named by env frames, so a resumed run that replays this evaluation rewrites
             # the same file with the same weights.
             save_checkpoint(
-                self.ckpt_dir / EVAL_POLICY_DIR / f"{self.env_steps:09d}.pt",
+                self.paths.eval_policy(self.env_steps),
                 {**self._policy_state(), "env_step": self.env_steps, "eval_mean": result["mean"]},
             )
         if result["mean"] > self.best_eval:
             self.best_eval = result["mean"]
-            save_checkpoint(self.ckpt_dir / "best.pt", self._policy_state())
+            save_checkpoint(self.paths.best, self._policy_state())
         if self.report is not None:
             self.report(self.step, result["mean"])
         return result
@@ -276,7 +253,7 @@ class Trainer:
         every = self.config.train.checkpoint_every
         if self.step >= self.next_checkpoint:
             self.next_checkpoint = (self.step // every + 1) * every
-            save_checkpoint(self.ckpt_dir / "latest.pt", self._state())
+            save_checkpoint(self.paths.latest, self._state())
 
     def _done(self) -> bool:
         t = self.config.train
@@ -347,26 +324,40 @@ class Trainer:
         if not self.evals or self.evals[-1]["step"] != self.step:
             self._evaluate()
         wall = self._wall()
-        save_checkpoint(self.ckpt_dir / "final.pt", self._state())
-        summary = {
-            "env_id": self.config.env.id,
-            "n_actors": self.config.agent.n_actors,
-            "seed": self.config.train.seed,
-            "total_steps": self.step,
-            "env_steps": self.env_steps,
-            "episodes": len(self.episode_returns),
-            "final_eval_mean": self.evals[-1]["mean"],
-            "final_eval_std": self.evals[-1]["std"],
-            "best_eval_mean": self.best_eval,
-            "wall_s": wall,
-            "steps_per_s": self.step / max(wall, 1e-9),
-            "env_steps_per_s": self.env_steps / max(wall, 1e-9),
-            "mlflow_run_id": self.logger.run_id,
-            **solved_at(self.episode_returns, self.episode_end_env_steps, self.episode_end_wall),
-            "evals": self.evals,
-        }
-        write_json(self.run_dir / "summary.json", summary)
+        save_checkpoint(self.paths.final, self._state())
+        summary = build_summary(
+            env_id=self.config.env.id,
+            n_actors=self.config.agent.n_actors,
+            seed=self.config.train.seed,
+            total_steps=self.step,
+            env_steps=self.env_steps,
+            episode_returns=self.episode_returns,
+            episode_end_env_steps=self.episode_end_env_steps,
+            episode_end_wall=self.episode_end_wall,
+            evals=self.evals,
+            wall_s=wall,
+            mlflow_run_id=self.logger.run_id,
+        )
+        write_json(self.paths.summary, summary)
+        self._write_outputs()
         return summary
+
+    def _write_outputs(self) -> None:
+        """The learning-curve figure and (with ``tracking.video``) one episode as a GIF."""
+        from tatd3.plots import learning_curve_png
+
+        cfg = self.config
+        learning_curve_png(
+            self.episode_returns,
+            self.episode_end_env_steps,
+            self.evals,
+            self.paths.curve,
+            title=f"{cfg.env.id}  n_actors={cfg.agent.n_actors}  seed={cfg.train.seed}",
+        )
+        if cfg.tracking.video:
+            from tatd3.evaluation import record_video
+
+            record_video(self.agent.policy, cfg.env, self.paths.video, seed=0)
 
 
 def saved_config(config: Config) -> dict:
@@ -380,8 +371,7 @@ def write_resolved_config(config: Config, path: Path) -> None:
     """The run's resolved config as YAML (``config.yaml`` in the run directory)."""
     import yaml
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(saved_config(config), sort_keys=False))
+    atomic_write_text(path, yaml.safe_dump(saved_config(config), sort_keys=False))
 
 
 def train(
@@ -404,9 +394,9 @@ def train(
         if resume:
             trainer.load(latest_checkpoint(run_dir))
         else:
-            write_resolved_config(config, Path(run_dir) / "config.yaml")
+            write_resolved_config(config, RunPaths(run_dir).config)
         summary = trainer.run()
-        logger.log_run_outputs(Path(run_dir), summary)
+        logger.log_run_outputs(Path(run_dir))
     except StopTraining as stop:
         logger.finish(stop.status, error=str(stop) or None)
         raise

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tatd3.cli import load_config
+from tatd3.command import load_config
 from tatd3.config import register_configs
 
 # Tests run two at a time (pytest-xdist) on 2 cores: one torch thread each.

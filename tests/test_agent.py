@@ -1,4 +1,4 @@
-"""The update, checked against DESIGN.md and against a plain TD3 written from the paper."""
+"""The update, checked against docs/design.md and against a plain TD3 written from the paper."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``tatd3 bench --json`` on a tiny budget: every DESIGN.md key, and sane figures."""
+"""``tatd3 bench --json`` on a tiny budget: every docs/design.md key, and sane figures."""
 
 import json
 

@@ -146,9 +146,12 @@ def test_evaluate_bad_arguments(tmp_path):
     assert out.returncode == 2 and "episodes=" in out.stderr
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in (REPO / "experiments").glob("*.yaml")))
+EXPERIMENTS = sorted(p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
 def test_every_experiment_file_composes(name):
-    from tatd3.cli import load_config
+    from tatd3.command import load_config
     from tatd3.config import register_configs
 
     register_configs()

@@ -160,7 +160,7 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export")
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    exported = REPO / "experiments" / "best" / "pytest_best_export.yaml"
+    exported = REPO / "conf" / "experiment" / "best" / "pytest_best_export.yaml"
     try:
         best = run_cli("best", "study=pytest_best_export", "top=2", cwd=tmp_path)
         assert best.returncode == 0, best.stderr
@@ -396,7 +396,7 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "sweeps").glob("*.yaml")))
 def test_every_sweep_spec_composes_at_its_bounds(name):
-    from tatd3.cli import load_config
+    from tatd3.command import load_config
     from tatd3.config import register_configs
     from tatd3.sweep import format_value, load_spec
 

@@ -1,4 +1,2 @@
-id: BipedalWalker-v3
-fall_penalty: null     # null keeps BipedalWalker's -100 on a fall
-reward_scale: 1.0
-action_repeat: 1
+# BipedalWalker-v3: the schema's default env id (tatd3/config.py, EnvConfig), so this file
+# only names the group choice.

@@ -1,4 +1,2 @@
+# Pendulum-v1: a fast smoke test (200-step episodes).
 id: Pendulum-v1
-fall_penalty: null
-reward_scale: 1.0
-action_repeat: 1

@@ -1,5 +1,2 @@
-enabled: true
-uri: sqlite:///mlflow.db    # or http://host:5000 for a shared MLflow server
-experiment: tatd3
-video: true
-run_name: null
+# MLflow tracking, by default into sqlite:///mlflow.db in the working directory
+# (tatd3/config.py, TrackingConfig). tracking.uri=http://host:5000 for a shared server.

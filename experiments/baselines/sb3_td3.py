@@ -2,6 +2,12 @@
 
     pip install -e ".[bench]"
     python experiments/baselines/sb3_td3.py --steps 200000 --seed 0 --out runs/sb3_td3_s0
+    # on our env settings: actions repeated 3 frames, a fall scoring -10 (same wrapper)
+    python experiments/baselines/sb3_td3.py --env-settings same --steps 300000 --seed 0
+
+``--steps`` counts environment frames in both cases, so raw and "same" runs share an x axis;
+with ``--env-settings same`` SB3 makes one update per agent step, that is per 3 frames, as
+our runs do. Logged and evaluated returns are always the environment's original ones.
 
 It writes ``--out``: ``summary.json`` with the keys of ours (``n_actors`` is "sb3"),
 ``eval.json`` (the final policy over ``--final-eval-episodes`` deterministic episodes,
@@ -21,7 +27,6 @@ import time
 from collections import deque
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 from mlflow.tracking import MlflowClient
@@ -31,9 +36,11 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from tatd3.checkpoint import write_json
 from tatd3.config import EnvConfig
+from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
+from tatd3.run import RunPaths, build_summary
 from tatd3.tracking import get_or_create_experiment
-from tatd3.train import EVAL_SEED_OFFSET, solved_at
+from tatd3.train import EVAL_SEED_OFFSET
 
 ZOO = {
     "gamma": 0.98,
@@ -45,15 +52,19 @@ ZOO = {
     "gradient_steps": 1,
     "policy_kwargs": {"net_arch": [400, 300]},
 }
+# paper_normal's environment settings (conf/experiment/paper_normal.yaml).
+ENV_SETTINGS = {"raw": {}, "same": {"action_repeat": 3, "fall_penalty": -10.0}}
 
 
 class Tracker(BaseCallback):
     """Per-episode and per-evaluation metrics under tatd3's names, step = env step."""
 
-    def __init__(self, client, run_id, env_id, eval_every, eval_episodes, seed):
+    def __init__(self, client, run_id, env_cfg, eval_every, eval_episodes, seed, frames):
         super().__init__()
         self.client, self.run_id = client, run_id
-        self.env_cfg = EnvConfig(id=env_id)
+        self.env_cfg = env_cfg
+        self.frames, self.budget = 0, frames
+        self.next_eval = eval_every
         self.eval_every, self.eval_episodes, self.seed = eval_every, eval_episodes, seed
         self.ret, self.len, self.recent = 0.0, 0, deque(maxlen=100)
         self.returns: list[float] = []
@@ -78,8 +89,11 @@ class Tracker(BaseCallback):
         self.client.log_metric(self.run_id, "train/steps_per_s", sps, step=step)
 
     def _on_step(self) -> bool:
-        step = self.num_timesteps
-        self.ret += float(self.locals["rewards"][0])
+        # Steps are env frames; the reward is the original one (our wrapper's raw_reward).
+        info = self.locals["infos"][0]
+        self.frames += int(info.get("frames", 1))
+        step = self.frames
+        self.ret += float(info.get("raw_reward", self.locals["rewards"][0]))
         self.len += 1
         if self.locals["dones"][0]:
             self.recent.append(self.ret)
@@ -93,15 +107,17 @@ class Tracker(BaseCallback):
             ):
                 self.client.log_metric(self.run_id, key, value, step=step)
             self.ret, self.len = 0.0, 0
-        if step % self.eval_every == 0:
+        if step >= self.next_eval:
+            self.next_eval += self.eval_every
             self.evaluate(step)
-        return True
+        return step < self.budget
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="BipedalWalker-v3")
-    parser.add_argument("--steps", type=int, default=200_000)
+    parser.add_argument("--steps", type=int, default=200_000, help="budget in env frames")
+    parser.add_argument("--env-settings", choices=sorted(ENV_SETTINGS), default="raw")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-every", type=int, default=10_000)
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -114,15 +130,22 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = args.out or Path("runs") / f"sb3_td3_s{args.seed}"
+    env_cfg = EnvConfig(id=args.env, **ENV_SETTINGS[args.env_settings])
+    out = args.out or Path("runs") / f"sb3_td3_{args.env_settings}_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
     uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
     client = MlflowClient(tracking_uri=uri)
     exp_id = get_or_create_experiment(client, uri, args.experiment)
     run = client.create_run(
         exp_id,
-        tags={"group": "sb3_td3", "env_id": args.env, "seed": str(args.seed), "run_dir": str(out)},
-        run_name=f"sb3-td3-s{args.seed}",
+        tags={
+            "group": f"sb3_td3_{args.env_settings}",
+            "env_id": args.env,
+            "seed": str(args.seed),
+            "run_dir": str(out),
+            "env_settings": args.env_settings,
+        },
+        run_name=f"sb3-td3-{args.env_settings}-{args.env}-s{args.seed}",
     )
     run_id = run.info.run_id
     for key, value in {
@@ -130,10 +153,13 @@ def main() -> None:
         "agent.n_actors": "sb3",
         "train.seed": args.seed,
         "train.total_steps": args.steps,
+        "env.action_repeat": env_cfg.action_repeat,
+        "env.fall_penalty": env_cfg.fall_penalty,
         **{f"sb3.{k}": v for k, v in ZOO.items()},
     }.items():
         client.log_param(run_id, key, str(value))
-    env = gym.make(args.env)
+    # The same wrapper as ours (with "raw" it only rescales actions, a no-op here).
+    env = make_env(env_cfg)
     model = TD3(
         "MlpPolicy",
         env,
@@ -145,13 +171,17 @@ def main() -> None:
         device="cpu",
         **ZOO,
     )
-    tracker = Tracker(client, run_id, args.env, args.eval_every, args.eval_episodes, args.seed)
+    tracker = Tracker(
+        client, run_id, env_cfg, args.eval_every, args.eval_episodes, args.seed, args.steps
+    )
     status = "FAILED"
     try:
+        # learn() counts agent steps; the callback stops it at the frame budget.
         model.learn(args.steps, callback=tracker)
         wall = time.perf_counter() - tracker.t0
-        if not tracker.evals or tracker.evals[-1]["step"] != args.steps:
-            tracker.evaluate(args.steps)
+        frames = tracker.frames
+        if not tracker.evals or tracker.evals[-1]["step"] != frames:
+            tracker.evaluate(frames)
         model.save(out / "model.zip")
         final = evaluate_policy(
             tracker.policy, tracker.env_cfg, args.final_eval_episodes, args.final_eval_seed
@@ -163,25 +193,21 @@ def main() -> None:
             **final,
         }
         write_json(out / "eval.json", final)
-        summary = {
-            "env_id": args.env,
-            "n_actors": "sb3",
-            "seed": args.seed,
-            "total_steps": args.steps,
-            "env_steps": args.steps,
-            "episodes": len(tracker.returns),
-            "final_eval_mean": tracker.evals[-1]["mean"],
-            "final_eval_std": tracker.evals[-1]["std"],
-            "best_eval_mean": max(e["mean"] for e in tracker.evals),
-            "wall_s": wall,
-            "steps_per_s": args.steps / wall,
-            "env_steps_per_s": args.steps / wall,
-            "mlflow_run_id": run_id,
-            **solved_at(tracker.returns, tracker.end_steps, tracker.end_wall),
-            "evals": tracker.evals,
-        }
-        write_json(out / "summary.json", summary)
-        client.log_metric(run_id, "final_eval/mean", final["mean"], step=args.steps)
+        summary = build_summary(
+            env_id=args.env,
+            n_actors="sb3",
+            seed=args.seed,
+            total_steps=model.num_timesteps,
+            env_steps=frames,
+            episode_returns=tracker.returns,
+            episode_end_env_steps=tracker.end_steps,
+            episode_end_wall=tracker.end_wall,
+            evals=tracker.evals,
+            wall_s=wall,
+            mlflow_run_id=run_id,
+        )
+        write_json(RunPaths(out).summary, summary)
+        client.log_metric(run_id, "final_eval/mean", final["mean"], step=frames)
         status = "FINISHED"
     except KeyboardInterrupt:
         status = "KILLED"

@@ -6,51 +6,43 @@ import json
 import os
 from pathlib import Path
 
+from tatd3 import command
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
+from tatd3.sweep.study import DEFAULT_STORAGE
 
 SWEEP_KEYS = {"n_trials": 20, "workers": 1, "storage": "", "study": "", "threads": 0, "out": ""}
 BEST_KEYS = {"study": "", "storage": "", "top": 5, "out": "", "validate": False, "seeds": 3}
 
 
-def _split(args: list[str], known: dict) -> tuple[dict, list[str]]:
-    from tatd3.cli import parse_kv
-
+def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
     mine = [a for a in args if a.partition("=")[0] in known]
     rest = [a for a in args if a.partition("=")[0] not in known]
-    return parse_kv(mine, known, "sweep"), rest
-
-
-def default_storage() -> str:
-    """A sqlite file beside ``mlflow.db`` (the working directory)."""
-    return "sqlite:///optuna.db"
+    return command.parse_kv(mine, known, verb), rest
 
 
 def cmd_sweep(args: list[str]) -> int:
     """tatd3 sweep <spec.yaml> [n_trials= workers= storage= study= threads= out=] [overrides]"""
     from tqdm import tqdm
 
-    from tatd3 import sweep
-    from tatd3.cli import REPO_ROOT, load_config
+    from tatd3.sweep import objective, workers
+    from tatd3.sweep import study as studies
+    from tatd3.sweep.spec import load_spec, spec_summary
 
     if not args or args[0] in ("-h", "--help") or "=" in args[0]:
         print(cmd_sweep.__doc__)
-        print(
-            "specs:",
-            ", ".join(
-                str(p.relative_to(REPO_ROOT)) for p in sorted((REPO_ROOT / "sweeps").glob("*.yaml"))
-            ),
-        )
+        specs = sorted(command.SWEEPS_DIR.glob("*.yaml"))
+        print("specs:", ", ".join(f"sweeps/{p.name}" for p in specs))
         return 0 if args and args[0] in ("-h", "--help") else 2
-    spec = sweep.load_spec(args[0])
-    opts, overrides = _split(args[1:], SWEEP_KEYS)
+    spec = load_spec(args[0])
+    opts, overrides = _split(args[1:], SWEEP_KEYS, "sweep")
     if opts["n_trials"] < 1 or opts["workers"] < 1:
         raise UserError("n_trials and workers must be >= 1")
-    storage = opts["storage"] or default_storage()
+    storage = opts["storage"] or DEFAULT_STORAGE
     study_name = opts["study"] or spec.study
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
-    # Compose once now: a bad override fails before any worker or trial starts.
-    probe = load_config([*spec.base_overrides, *overrides])
+    # A bad override fails here, before any worker or trial starts.
+    probe = command.load_config([*spec.base_overrides, *overrides])
     parent = None
     if probe.tracking.enabled:
         from tatd3.tracking import start_study_run
@@ -63,27 +55,29 @@ def cmd_sweep(args: list[str]) -> int:
             storage,
             opts["n_trials"],
         )
-    ctx = sweep.SweepContext(
+    ctx = objective.SweepContext(
         spec=spec,
         storage_url=storage,
         study_name=study_name,
         cli_overrides=overrides,
-        make_config=load_config,
+        make_config=command.load_config,
         out_dir=Path(opts["out"] or "runs/sweeps"),
         threads=threads,
         parent_run_id=parent,
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
     )
-    study = sweep.create_study(ctx)
-    study.set_user_attr("spec", sweep.spec_summary(spec))
-    print(f"tatd3 sweep: {sweep.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)")
+    study = studies.create_study(ctx)
+    study.set_user_attr("spec", spec_summary(spec))
+    print(
+        f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)"
+    )
     bar = tqdm(total=opts["n_trials"], desc=f"sweep {study_name}", unit="trial")
 
     last = {}
 
     def poll() -> None:
-        counts = sweep.count_trials(study.get_trials(deepcopy=False))
-        best = sweep.best_table(study, 1)
+        counts = studies.count_trials(study.get_trials(deepcopy=False))
+        best = studies.best_table(study, 1)
         shown = {
             "pruned": counts["pruned"],
             "failed": counts["failed"],
@@ -98,7 +92,7 @@ def cmd_sweep(args: list[str]) -> int:
 
     status = "FINISHED"
     try:
-        sweep.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
+        workers.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
     except KeyboardInterrupt:
         status = "KILLED"
         raise
@@ -112,11 +106,11 @@ def cmd_sweep(args: list[str]) -> int:
 
 
 def _close_sweep(ctx, study, status: str) -> None:
-    from tatd3 import sweep
+    from tatd3.sweep.study import best_table, count_trials
 
     trials = study.get_trials(deepcopy=False)
-    counts = sweep.count_trials(trials)
-    best = next((r for r in sweep.best_table(study, 1) if r["value"] is not None), None)
+    counts = count_trials(trials)
+    best = next((r for r in best_table(study, 1) if r["value"] is not None), None)
     if ctx.parent_run_id:
         import optuna
 
@@ -136,22 +130,23 @@ def _close_sweep(ctx, study, status: str) -> None:
 
 def cmd_best(args: list[str]) -> int:
     """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 + overrides]"""
-    from tatd3 import sweep
-    from tatd3.cli import REPO_ROOT, load_config
+    from tatd3.sweep.export import export_best, validate_top
+    from tatd3.sweep.objective import format_value
+    from tatd3.sweep.study import best_table, load_study
 
     if any(a in ("-h", "--help") for a in args):
         print(cmd_best.__doc__)
         return 0
-    opts, overrides = _split(args, BEST_KEYS)
+    opts, overrides = _split(args, BEST_KEYS, "best")
     if not opts["study"]:
         raise UserError("best needs study=<name>")
     if overrides and not opts["validate"]:
         raise UserError(
             f"unknown argument {overrides[0]!r}; allowed: " + ", ".join(f"{k}=" for k in BEST_KEYS)
         )
-    storage = opts["storage"] or default_storage()
-    study = sweep.load_study(storage, opts["study"])
-    rows = sweep.best_table(study, opts["top"])
+    storage = opts["storage"] or DEFAULT_STORAGE
+    study = load_study(storage, opts["study"])
+    rows = best_table(study, opts["top"])
     if not rows:
         raise UserError(f"study={opts['study']!r} has no finished trial yet")
     print(
@@ -161,25 +156,22 @@ def cmd_best(args: list[str]) -> int:
     for r in rows:
         value = f"{r['value']:.2f}" if r["value"] is not None else "-"
         duration = f"{r['duration_s']:.0f}s" if r["duration_s"] is not None else "-"
-        params = " ".join(f"{k}={sweep.format_value(v)}" for k, v in r["params"].items())
+        params = " ".join(f"{k}={format_value(v)}" for k, v in r["params"].items())
         print(f"{r['trial']:>5}  {value:>10}  {r['state']:<8}  {duration:>9}  {params}")
-    out = (
-        Path(opts["out"])
-        if opts["out"]
-        else REPO_ROOT / "experiments" / "best" / f"{opts['study']}.yaml"
-    )
-    best = sweep.export_best(study, out, storage)
+    # By default into the package's own config tree, wherever the command runs.
+    out = Path(opts["out"]) if opts["out"] else command.BEST_DIR / f"{opts['study']}.yaml"
+    best = export_best(study, out, storage)
     print(
         f"best trial {best['trial']} exported to {out}  (tatd3 train +experiment=best/{out.stem})"
     )
     if opts["validate"]:
         if opts["seeds"] < 1:
             raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
-        results = sweep.validate_top(
+        results = validate_top(
             study,
             opts["top"],
             opts["seeds"],
-            load_config,
+            command.load_config,
             Path("runs/sweeps"),
             extra_overrides=overrides,
         )

@@ -1,0 +1,165 @@
+"""What every verb's command line needs: ``key=value`` parsing, config composition, paths.
+
+This is the only module that turns Hydra's ``DictConfig`` into the library's typed
+settings (:func:`load_config`), and the place where a user's mistake becomes one line on
+stderr and exit code 2 (:func:`fail`). The verbs (``tatd3.train_cli``, ``tatd3.sweep.cli``,
+``tatd3.report``, ``tatd3.bench``) import it; none imports the dispatcher ``tatd3.cli``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+from pathlib import Path
+
+from tatd3.config import Config, from_dictconfig, register_configs
+from tatd3.errors import UserError
+
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+CONF_DIR = Path(os.environ.get("TATD3_CONF_DIR", PACKAGE_ROOT / "conf")).resolve()
+EXPERIMENT_DIR = CONF_DIR / "experiment"
+BEST_DIR = EXPERIMENT_DIR / "best"  # where ``tatd3 best`` exports winners
+SWEEPS_DIR = PACKAGE_ROOT / "sweeps"
+CONFIG_GROUPS = ("env", "agent", "train", "tracking")
+
+# What the user typed (password masked), for tags and notes; set by tatd3.cli.main.
+COMMAND_LINE = ["tatd3"]
+
+
+def fail(message: str) -> int:
+    """Print one error line and return the exit code for user mistakes."""
+    print(f"tatd3: error: {message}", file=sys.stderr)
+    return 2
+
+
+def parse_kv(args: list[str], allowed: dict[str, object], verb: str) -> dict:
+    """Parse ``key=value`` arguments of the non-Hydra verbs, with typed defaults."""
+    values = dict(allowed)
+    for arg in args:
+        key, sep, raw = arg.partition("=")
+        if not sep or key not in allowed:
+            raise UserError(
+                f"unknown argument {arg!r} for {verb}; allowed: "
+                + ", ".join(f"{k}=" for k in allowed)
+            )
+        default = allowed[key]
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false"):
+                raise UserError(f"{key}={raw!r} is invalid; allowed: true or false")
+            values[key] = raw.lower() == "true"
+        elif isinstance(default, int):
+            try:
+                values[key] = int(raw)
+            except ValueError:
+                raise UserError(f"{key}={raw!r} is not an integer") from None
+        else:
+            values[key] = raw
+    return values
+
+
+def parse_int(key: str, value: str) -> int:
+    """``int(value)``, or a one-line error naming the key."""
+    try:
+        return int(value)
+    except ValueError:
+        raise UserError(f"{key}={value!r} is not an integer") from None
+
+
+# --------------------------------------------------------------------------- config tree
+def config_groups() -> dict[str, list[str]]:
+    """The choices of each config group, read from the tree (``conf/<group>/*.yaml``)."""
+    groups = {}
+    for group in (*CONFIG_GROUPS, "experiment"):
+        folder = CONF_DIR / group
+        groups[group] = sorted(
+            str(p.relative_to(folder).with_suffix("")) for p in folder.rglob("*.yaml")
+        )
+    return groups
+
+
+def describe_hydra_error(exc: BaseException) -> str:
+    """One line for a Hydra/OmegaConf composition error, naming the key and what is allowed."""
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+    cause = exc
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    if isinstance(cause, OmegaConfBaseException):
+        key = getattr(cause, "full_key", None) or ""
+        first = str(cause.msg if hasattr(cause, "msg") else cause).strip().splitlines()[0]
+        if isinstance(cause, ConfigKeyError | ConfigAttributeError) and key:
+            return f"unknown config key '{key}'; {valid_keys_hint(key)}"
+        return f"{key}: {first}" if key else first
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    return " ".join(lines[:4]) if lines else type(exc).__name__
+
+
+def valid_keys_hint(full_key: str) -> str:
+    """'allowed: agent.actor_lr, ...' for the section a bad dotted key points into."""
+    import dataclasses
+
+    section = full_key.split(".")[0]
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    if section in fields and dataclasses.is_dataclass(fields[section].default_factory()):
+        names = [
+            f"{section}.{f.name}" for f in dataclasses.fields(fields[section].default_factory())
+        ]
+    else:
+        names = list(fields)
+    return "allowed: " + ", ".join(names)
+
+
+def compose_config(overrides: list[str], with_hydra: bool = False):
+    """Compose ``conf/config.yaml`` with overrides (Hydra's compose API).
+
+    ``with_hydra`` keeps the ``hydra`` node (run and sweep dirs), which ``train`` needs.
+    """
+    from hydra import compose, initialize_config_dir
+
+    register_configs()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            return compose(
+                config_name="config", overrides=overrides, return_hydra_config=with_hydra
+            )
+    except UserError:
+        raise
+    except Exception as exc:  # Hydra and OmegaConf raise many types for bad overrides
+        raise UserError(describe_hydra_error(exc)) from None
+
+
+def typed(cfg) -> Config:
+    """The typed, validated :class:`Config` of a composed ``DictConfig``."""
+    from tatd3.envs import check_env_id
+
+    config = from_dictconfig(cfg)
+    check_env_id(config.env.id)
+    return config
+
+
+def load_config(overrides: list[str]) -> Config:
+    """Composed, typed and validated config for one set of overrides."""
+    return typed(compose_config(overrides))
+
+
+def expand_multirun(overrides: list[str]) -> list[list[str]]:
+    """Every combination a ``-m`` override list stands for, first override slowest.
+
+    The same rule as Hydra's basic sweeper, through the public override parser: Hydra
+    offers no public function that expands a sweep without also launching it.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as exc:
+        raise UserError(describe_hydra_error(exc)) from None
+    choices = []
+    for override in parsed:
+        if override.is_sweep_override():
+            key = override.get_key_element()
+            choices.append([f"{key}={value}" for value in override.sweep_string_iterator()])
+        else:
+            choices.append([override.input_line])
+    return [list(job) for job in itertools.product(*choices)]

@@ -1,0 +1,39 @@
+"""Process-wide settings shared by ``train``, ``sweep`` workers and ``bench``.
+
+Thread limits and signal handling are each written once, here.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def limit_threads(threads: int) -> None:
+    """Cap torch/OpenMP/MKL threads of this process and of the processes it spawns.
+
+    Two processes that each use every core run more than 10x slower here than with one
+    thread each, so anything that runs beside another process takes its share only.
+    """
+    for var in THREAD_VARS:
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def raise_interrupt(signum, frame) -> None:
+    """A signal handler that turns the signal into ``KeyboardInterrupt``."""
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def interrupt_on_signals() -> None:
+    """SIGINT and SIGTERM both raise ``KeyboardInterrupt``, so runs close as KILLED.
+
+    SIGINT gets Python's handler back even when the process inherited it as ignored (a
+    shell's background job, a test runner): ``kill -INT`` must still stop a run cleanly.
+    """
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, raise_interrupt)

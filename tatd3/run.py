@@ -1,0 +1,219 @@
+"""The run folder: its paths, the policy checkpoint, ``summary.json`` and old-file upgrades.
+
+This module is the one owner of what a run directory holds (``docs/design.md``, "Run
+directory"). Training, evaluation, the tracker, ``experiments/publish.py`` and the SB3
+baseline all build and read these files through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tatd3.checkpoint import load_checkpoint
+
+SOLVED_THRESHOLD = 300.0
+MEAN_WINDOW = 100
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest.pt"
+BEST = "best.pt"
+FINAL = "final.pt"
+EVAL_POLICY_DIR = "evals"  # under checkpoints/, with train.keep_eval_policies
+SUMMARY = "summary.json"
+CONFIG = "config.yaml"
+CURVE = "learning_curve.png"
+VIDEO = "video.gif"
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """Where each file of a run directory lives."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / CHECKPOINTS
+
+    @property
+    def latest(self) -> Path:
+        """Full state at the last checkpoint: what ``resume=`` continues from."""
+        return self.checkpoints / LATEST
+
+    @property
+    def best(self) -> Path:
+        """The policy of the best evaluation so far."""
+        return self.checkpoints / BEST
+
+    @property
+    def final(self) -> Path:
+        """Full state at the end of the run."""
+        return self.checkpoints / FINAL
+
+    @property
+    def eval_policies(self) -> Path:
+        return self.checkpoints / EVAL_POLICY_DIR
+
+    def eval_policy(self, env_steps: int) -> Path:
+        """The policy kept at an evaluation, named by env frames (stable across resume)."""
+        return self.eval_policies / f"{env_steps:09d}.pt"
+
+    @property
+    def summary(self) -> Path:
+        return self.root / SUMMARY
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG
+
+    @property
+    def curve(self) -> Path:
+        return self.root / CURVE
+
+    @property
+    def video(self) -> Path:
+        return self.root / VIDEO
+
+    @property
+    def hydra(self) -> Path:
+        return self.root / ".hydra"
+
+
+# --------------------------------------------------------------------------- checkpoints
+def policy_state(
+    config: dict, obs_dim: int, act_dim: int, actor: dict, critic: dict | None, step: int
+) -> dict:
+    """The policy checkpoint (``best.pt``, ``policy.pt``): actor weights, critic for best_q."""
+    state = {
+        "kind": "policy",
+        "config": config,
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "actor": actor,
+        "step": step,
+    }
+    if config["agent"]["action_selection"] == "best_q":
+        assert critic is not None, "best_q selection needs the critic in the policy file"
+        state["critic"] = critic
+    return state
+
+
+def policy_from_full(full: dict) -> dict:
+    """The policy checkpoint of a full training state (``latest.pt``, ``final.pt``)."""
+    agent = full["agent"]
+    return policy_state(
+        full["config"],
+        full["obs_dim"],
+        full["act_dim"],
+        agent["actor"],
+        agent.get("critic"),
+        full["step"],
+    )
+
+
+def upgrade(state: dict) -> dict:
+    """Bring a checkpoint written by an older tatd3 up to the current format, in place.
+
+    Before env frames were counted, one agent step was one frame; before episode wall
+    times were kept, there are none (``wall_s_to_300`` is then null).
+    """
+    if state.get("kind") != "full":
+        return state
+    state.setdefault("env_steps", state["step"])
+    state.setdefault("episode_end_env_steps", list(state["episode_end_steps"]))
+    state.setdefault("episode_end_wall", [])
+    return state
+
+
+def load_state(path: Path) -> dict:
+    """Load any tatd3 checkpoint (full or policy), upgraded to the current format."""
+    return upgrade(load_checkpoint(path))
+
+
+# --------------------------------------------------------------------------- summary
+def episodes_to_threshold(returns: list[float], threshold: float = SOLVED_THRESHOLD) -> int | None:
+    """First episode (1-based) at which the 100-episode training mean reached ``threshold``."""
+    if len(returns) < MEAN_WINDOW:
+        return None
+    means = np.convolve(returns, np.ones(MEAN_WINDOW) / MEAN_WINDOW, mode="valid")
+    hits = np.nonzero(means >= threshold)[0]
+    return int(hits[0]) + MEAN_WINDOW if len(hits) else None
+
+
+def solved_at(returns: list[float], end_env_steps: list[int], end_wall: list[float]) -> dict:
+    """summary.json's ``episodes_to_300``, ``env_steps_to_300`` and ``wall_s_to_300``.
+
+    ``end_env_steps`` and ``end_wall`` are the frame count and wall seconds at each episode's
+    end; ``end_wall`` may be shorter (checkpoints from before it was kept): then no wall time.
+    """
+    episode = episodes_to_threshold(returns)
+    if episode is None:
+        return {"episodes_to_300": None, "env_steps_to_300": None, "wall_s_to_300": None}
+    return {
+        "episodes_to_300": episode,
+        "env_steps_to_300": end_env_steps[episode - 1],
+        "wall_s_to_300": end_wall[episode - 1] if len(end_wall) == len(returns) else None,
+    }
+
+
+def build_summary(
+    *,
+    env_id: str,
+    n_actors: int | str,
+    seed: int,
+    total_steps: int,
+    env_steps: int,
+    episode_returns: list[float],
+    episode_end_env_steps: list[int],
+    episode_end_wall: list[float],
+    evals: list[dict],
+    wall_s: float,
+    mlflow_run_id: str | None,
+    **extra,
+) -> dict:
+    """The ``summary.json`` dict: the contract keys, the frame counts and the eval history."""
+    wall = max(float(wall_s), 1e-9)
+    return {
+        "env_id": env_id,
+        "n_actors": n_actors,
+        "seed": seed,
+        "total_steps": total_steps,
+        "env_steps": env_steps,
+        "episodes": len(episode_returns),
+        "final_eval_mean": evals[-1]["mean"] if evals else None,
+        "final_eval_std": evals[-1]["std"] if evals else None,
+        "best_eval_mean": max((e["mean"] for e in evals), default=None),
+        "wall_s": float(wall_s),
+        "steps_per_s": total_steps / wall,
+        "env_steps_per_s": env_steps / wall,
+        "mlflow_run_id": mlflow_run_id,
+        **solved_at(episode_returns, episode_end_env_steps, episode_end_wall),
+        **extra,
+        "evals": evals,
+    }
+
+
+def summary_of_state(state: dict, **extra) -> dict:
+    """:func:`build_summary` of a full checkpoint (an unfinished run's progress)."""
+    state = upgrade(state)
+    cfg = state["config"]
+    return build_summary(
+        env_id=cfg["env"]["id"],
+        n_actors=cfg["agent"]["n_actors"],
+        seed=cfg["train"]["seed"],
+        total_steps=int(state["step"]),
+        env_steps=int(state["env_steps"]),
+        episode_returns=state["episode_returns"],
+        episode_end_env_steps=state["episode_end_env_steps"],
+        episode_end_wall=state["episode_end_wall"],
+        evals=state["evals"],
+        wall_s=float(state["wall_s"]),
+        mlflow_run_id=state["mlflow_run_id"],
+        **extra,
+    )

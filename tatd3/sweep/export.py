@@ -1,0 +1,106 @@
+"""``tatd3 best``: export the best trial as an experiment file, validate the top ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import optuna
+import yaml
+
+from tatd3.checkpoint import atomic_write_text
+from tatd3.command import CONFIG_GROUPS
+from tatd3.errors import UserError
+from tatd3.logger import make_logger
+from tatd3.masking import mask_uri
+from tatd3.sweep.objective import MakeConfig, aggregate
+from tatd3.sweep.study import best_table
+from tatd3.train import train
+
+
+def overrides_to_yaml_tree(overrides: list[str]) -> dict:
+    """``["env=pendulum", "agent.tau=0.01"]`` -> a Hydra experiment file's contents.
+
+    Group choices become ``defaults: [override /env: pendulum]``; values become a nested dict.
+    """
+    tree: dict = {}
+    groups: dict[str, str] = {}
+    for item in overrides:
+        key, _, value = item.partition("=")
+        key = key.lstrip("+")
+        if key in CONFIG_GROUPS:
+            groups[key] = value
+            continue
+        node = tree
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(value) if value != "" else None
+    if groups:
+        tree = {"defaults": [{f"override /{g}": v} for g, v in groups.items()], **tree}
+    return tree
+
+
+def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
+    """Write the best trial as a Hydra experiment file holding only overrides."""
+    rows = best_table(study, 1)
+    if not rows or rows[0]["value"] is None:
+        raise UserError(f"study={study.study_name!r} has no completed trial to export yet")
+    best = rows[0]
+    tree = overrides_to_yaml_tree(best["overrides"])
+    tree.setdefault("tags", {})
+    tree["tags"].update({"best_of_study": study.study_name, "best_trial": str(best["trial"])})
+    header = (
+        "# @package _global_\n"
+        f"# Best trial {best['trial']} of study '{study.study_name}' "
+        f"({mask_uri(storage_url)}): value {best['value']:.4g}.\n"
+        f"# Reproduce: tatd3 train +experiment=best/{out.stem}\n"
+    )
+    atomic_write_text(out, header + yaml.safe_dump(tree, sort_keys=False))
+    return best
+
+
+def validate_top(
+    study: optuna.Study,
+    top: int,
+    seeds: int,
+    make_config: MakeConfig,
+    out_dir: Path,
+    first_seed: int = 1000,
+    extra_overrides: list[str] | None = None,
+) -> list[dict]:
+    """Retrain the top trials with fresh seeds; rank by mean final evaluation with a 95% CI."""
+    spec_attrs = study.user_attrs.get("spec", {})
+    results = []
+    for row in [r for r in best_table(study, top) if r["value"] is not None]:
+        values = []
+        for seed in range(first_seed, first_seed + seeds):
+            config = make_config(
+                [
+                    *row["overrides"],
+                    *(extra_overrides or []),
+                    f"train.seed={seed}",
+                    "train.progress=false",
+                    f"+tags.validate_of={study.study_name}",
+                    f"+tags.validate_trial={row['trial']}",
+                ]
+            )
+            run_dir = out_dir / study.study_name / "validate" / f"trial_{row['trial']:04d}_s{seed}"
+            logger = make_logger(config, run_dir)
+            summary = train(config, run_dir, logger=logger)
+            how = spec_attrs.get("aggregate", "last_k_mean")
+            values.append(aggregate(summary["evals"], how, int(spec_attrs.get("k", 3))))
+        from tatd3.analysis import bootstrap_mean_ci
+
+        _, lo, hi = bootstrap_mean_ci(values, n=10_000)
+        results.append(
+            {
+                **row,
+                "validate_mean": float(np.mean(values)),
+                "ci_low": lo,
+                "ci_high": hi,
+                "validate_values": values,
+            }
+        )
+    reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
+    return sorted(results, key=lambda r: r["validate_mean"], reverse=reverse)

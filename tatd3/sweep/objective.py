@@ -1,0 +1,142 @@
+"""The objective: one trial trains ``seeds_per_trial`` runs and aggregates their evaluations.
+
+Each trial composes its config through the ``make_config(overrides)`` function the CLI
+passes in (Hydra's compose API) and calls the same :func:`tatd3.train.train` as
+``tatd3 train``, reporting every evaluation so the pruner can stop it early.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+
+from tatd3.config import Config
+from tatd3.logger import RunLogger, make_logger
+from tatd3.masking import mask_uri
+from tatd3.sweep.spec import SweepSpec
+from tatd3.train import NonFiniteError, StopTraining, train
+
+MakeConfig = Callable[[list[str]], Config]
+
+
+def format_value(value: Any) -> str:
+    """A sampled value as a Hydra override value."""
+    if value is None:
+        return "null"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def aggregate(evals: list[dict], how: str, k: int) -> float:
+    """Reduce a run's evaluation history to one objective value."""
+    means = [e["mean"] for e in evals]
+    if how == "best":
+        return max(means)
+    if how == "final":
+        return means[-1]
+    return float(np.mean(means[-k:]))
+
+
+class TrialPrunedStop(StopTraining):
+    """Raised from ``report`` when Optuna's pruner stops the trial."""
+
+    status = "KILLED"
+
+
+@dataclass
+class SweepContext:
+    """What every worker needs; plain data so it pickles into spawned processes."""
+
+    spec: SweepSpec
+    storage_url: str
+    study_name: str
+    cli_overrides: list[str]
+    make_config: MakeConfig
+    out_dir: Path
+    threads: int
+    parent_run_id: str | None
+    tracking_uri: str | None
+
+
+def trial_overrides(ctx: SweepContext, params: dict[str, Any]) -> list[str]:
+    """Spec budget, then the user's overrides, then the sampled values (last one wins)."""
+    sampled = [f"{k}={format_value(v)}" for k, v in params.items()]
+    return [*ctx.spec.base_overrides, *ctx.cli_overrides, *sampled]
+
+
+def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
+    """The objective: train ``seeds_per_trial`` seeds and aggregate their evaluations."""
+    spec = ctx.spec
+    params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
+    overrides = trial_overrides(ctx, params)
+    trial.set_user_attr("overrides", overrides)
+    trial.set_user_attr("worker_pid", os.getpid())
+    base = ctx.make_config(overrides)
+    values = []
+    for s in range(spec.seeds_per_trial):
+        seed = base.train.seed + s
+        config = ctx.make_config(
+            [
+                *overrides,
+                f"train.seed={seed}",
+                f"train.threads={ctx.threads}",
+                "train.progress=false",
+            ]
+        )
+        run_dir = ctx.out_dir / ctx.study_name / f"trial_{trial.number:04d}" / f"seed_{seed}"
+        offset = s * config.train.total_steps
+
+        def report(step: int, value: float, offset: int = offset) -> None:
+            trial.report(value, offset + step)
+            if trial.should_prune():
+                raise TrialPrunedStop(f"pruned at step {offset + step}")
+
+        tags = {
+            "study": ctx.study_name,
+            "trial": str(trial.number),
+            "trial_seed": str(seed),
+            **{f"param.{k}": format_value(v) for k, v in params.items()},
+        }
+        logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
+        if logger.run_id is not None:
+            trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
+        try:
+            summary = train(config, run_dir, report=report, logger=logger)
+        except TrialPrunedStop:
+            _tag_child(logger, "PRUNED")
+            raise optuna.TrialPruned() from None
+        except NonFiniteError as exc:
+            trial.set_user_attr("fail_reason", str(exc))
+            _tag_child(logger, "FAIL")
+            raise
+        except BaseException:
+            _tag_child(logger, "FAIL")
+            raise
+        values.append(aggregate(summary["evals"], spec.aggregate, spec.k))
+        _tag_child(logger, "COMPLETE")
+    value = float(np.mean(values))
+    if not math.isfinite(value):
+        trial.set_user_attr("fail_reason", f"objective is {value}")
+        raise NonFiniteError(f"objective is {value}")
+    return value
+
+
+def _tag_child(logger: RunLogger, state: str) -> None:
+    logger.set_tags({"trial_state": state})
+
+
+def describe(ctx: SweepContext) -> str:
+    """One line for the start of a sweep."""
+    return (
+        f"study {ctx.study_name!r} in {mask_uri(ctx.storage_url)}: "
+        f"{len(ctx.spec.params)} params, sampler {ctx.spec.sampler['name']}, "
+        f"pruner {ctx.spec.pruner['name']}, {ctx.spec.seeds_per_trial} seed(s)/trial"
+    )

@@ -1,0 +1,223 @@
+"""Search-space specs (``sweeps/*.yaml``): distributions, objective, sampler and pruner."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import optuna
+import yaml
+
+from tatd3.config import Config, flatten, to_dict
+from tatd3.errors import UserError
+
+SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
+PRUNERS = ("median", "percentile", "halving", "hyperband", "none")
+AGGREGATES = ("last_k_mean", "best", "final")
+METRICS = ("eval/mean",)
+
+
+@dataclass
+class Distribution:
+    """One searched config key."""
+
+    key: str
+    type: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    choices: list | None = None
+
+    def suggest(self, trial: optuna.Trial) -> Any:
+        """Sample this key's value for ``trial``."""
+        if self.type == "float":
+            return trial.suggest_float(self.key, self.low, self.high, log=self.log, step=self.step)
+        if self.type == "int":
+            return trial.suggest_int(
+                self.key, int(self.low), int(self.high), log=self.log, step=int(self.step or 1)
+            )
+        return trial.suggest_categorical(self.key, self.choices)
+
+
+@dataclass
+class SweepSpec:
+    """A search space file in ``sweeps/``."""
+
+    path: Path
+    study: str
+    params: dict[str, Distribution]
+    metric: str = "eval/mean"
+    aggregate: str = "last_k_mean"
+    k: int = 3
+    direction: str = "maximize"
+    sampler: dict = field(default_factory=lambda: {"name": "tpe"})
+    pruner: dict = field(default_factory=lambda: {"name": "median"})
+    seeds_per_trial: int = 1
+    base_overrides: list[str] = field(default_factory=list)
+    heartbeat_interval: int = 10
+    grace_period: int = 30
+    max_retry: int = 3
+
+
+def searchable_keys() -> list[str]:
+    """Config keys a spec may search (everything but tracking, device and bookkeeping)."""
+    keys = flatten(to_dict(Config()))
+    return sorted(
+        k
+        for k in keys
+        if k.split(".")[0] in ("env", "agent", "train")
+        and k not in ("train.seed", "train.threads", "train.progress")
+    )
+
+
+def _spec_error(path: Path, message: str) -> UserError:
+    return UserError(f"sweep spec {path}: {message}")
+
+
+def _distribution(path: Path, key: str, raw: Any) -> Distribution:
+    if not isinstance(raw, dict) or raw.get("type") not in ("float", "int", "categorical"):
+        got = raw.get("type") if isinstance(raw, dict) else raw
+        raise _spec_error(path, f"{key}: type={got!r} is invalid; allowed: float, int, categorical")
+    allowed = {"type", "low", "high", "log", "step", "choices"}
+    extra = sorted(set(raw) - allowed)
+    if extra:
+        raise _spec_error(path, f"{key}: unknown field {extra[0]!r}; allowed: {sorted(allowed)}")
+    dist = Distribution(key=key, **raw)
+    if dist.type == "categorical":
+        if not isinstance(dist.choices, list) or not dist.choices:
+            raise _spec_error(path, f"{key}: categorical needs a non-empty 'choices' list")
+        return dist
+    for name in ("low", "high"):
+        value = getattr(dist, name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _spec_error(path, f"{key}: {name}={value!r} must be a number")
+    if not dist.low < dist.high:
+        raise _spec_error(path, f"{key}: low={dist.low} must be below high={dist.high}")
+    if dist.log and dist.low <= 0:
+        raise _spec_error(path, f"{key}: log=true needs low > 0, got low={dist.low}")
+    if dist.log and dist.step is not None:
+        raise _spec_error(path, f"{key}: log and step cannot be combined")
+    if dist.type == "int" and not (float(dist.low).is_integer() and float(dist.high).is_integer()):
+        raise _spec_error(path, f"{key}: int bounds must be integers")
+    return dist
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and validate a search-space YAML file; any mistake is one :class:`UserError` line."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"sweep spec {str(path)!r} does not exist")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise _spec_error(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    allowed = {
+        "study",
+        "objective",
+        "sampler",
+        "pruner",
+        "seeds_per_trial",
+        "base_overrides",
+        "params",
+        "heartbeat",
+        "max_retry",
+    }
+    extra = sorted(set(raw) - allowed)
+    if extra:
+        raise _spec_error(
+            path, f"unknown field {extra[0]!r}; allowed: {', '.join(sorted(allowed))}"
+        )
+    params_raw = raw.get("params") or {}
+    if not isinstance(params_raw, dict) or not params_raw:
+        raise _spec_error(path, "'params' must map config keys to distributions")
+    valid = searchable_keys()
+    params = {}
+    for key, dist in params_raw.items():
+        if key not in valid:
+            raise _spec_error(path, f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
+        params[key] = _distribution(path, key, dist)
+    objective = raw.get("objective") or {}
+    spec = SweepSpec(
+        path=path,
+        study=str(raw.get("study") or path.stem),
+        params=params,
+        metric=objective.get("metric", "eval/mean"),
+        aggregate=objective.get("aggregate", "last_k_mean"),
+        k=int(objective.get("k", 3)),
+        direction=objective.get("direction", "maximize"),
+        sampler=dict(raw.get("sampler") or {"name": "tpe"}),
+        pruner=dict(raw.get("pruner") or {"name": "median"}),
+        seeds_per_trial=int(raw.get("seeds_per_trial", 1)),
+        base_overrides=[str(o) for o in raw.get("base_overrides") or []],
+        heartbeat_interval=int((raw.get("heartbeat") or {}).get("interval", 10)),
+        grace_period=int((raw.get("heartbeat") or {}).get("grace", 30)),
+        max_retry=int(raw.get("max_retry", 3)),
+    )
+    checks = [
+        ("objective.metric", spec.metric, METRICS),
+        ("objective.aggregate", spec.aggregate, AGGREGATES),
+        ("objective.direction", spec.direction, ("maximize", "minimize")),
+        ("sampler.name", spec.sampler.get("name"), SAMPLERS),
+        ("pruner.name", spec.pruner.get("name"), PRUNERS),
+    ]
+    for name, value, choices in checks:
+        if value not in choices:
+            raise _spec_error(path, f"{name}={value!r} is invalid; allowed: {', '.join(choices)}")
+    if spec.seeds_per_trial < 1 or spec.k < 1:
+        raise _spec_error(path, "seeds_per_trial and objective.k must be >= 1")
+    return spec
+
+
+def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:
+    """The spec's sampler; each worker gets its own seed so workers don't repeat each other."""
+    kwargs = {k: v for k, v in cfg.items() if k != "name"}
+    if kwargs.get("seed") is not None:
+        kwargs["seed"] = int(kwargs["seed"]) + worker
+    return _build("sampler", SAMPLER_CLASSES, cfg["name"], kwargs)
+
+
+def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
+    """The spec's pruner (``none`` never prunes)."""
+    kwargs = {k: v for k, v in cfg.items() if k != "name"}
+    return _build("pruner", PRUNER_CLASSES, cfg["name"], kwargs)
+
+
+SAMPLER_CLASSES = {
+    "tpe": optuna.samplers.TPESampler,
+    "random": optuna.samplers.RandomSampler,
+    "cmaes": optuna.samplers.CmaEsSampler,
+    "qmc": optuna.samplers.QMCSampler,
+    "gp": optuna.samplers.GPSampler,
+}
+
+
+PRUNER_CLASSES = {
+    "median": optuna.pruners.MedianPruner,
+    "percentile": optuna.pruners.PercentilePruner,
+    "halving": optuna.pruners.SuccessiveHalvingPruner,
+    "hyperband": optuna.pruners.HyperbandPruner,
+    "none": optuna.pruners.NopPruner,
+}
+
+
+def _build(kind: str, classes: dict, name: str, kwargs: dict):
+    # A misspelt option of the spec's sampler/pruner is the user's mistake: one line.
+    try:
+        return classes[name](**kwargs)
+    except TypeError as exc:
+        raise UserError(f"{kind} {name}: {exc}") from None
+
+
+def spec_summary(spec: SweepSpec) -> dict:
+    """What the study remembers of its spec (for ``best`` and resumption checks)."""
+    return {
+        "path": str(spec.path),
+        "metric": spec.metric,
+        "aggregate": spec.aggregate,
+        "k": spec.k,
+        "direction": spec.direction,
+        "seeds_per_trial": spec.seeds_per_trial,
+        "params": sorted(spec.params),
+    }

@@ -1,0 +1,118 @@
+"""Optuna studies and their storage: RDB (sqlite file or PostgreSQL), counts, best trials."""
+
+from __future__ import annotations
+
+import warnings
+from typing import TYPE_CHECKING
+
+import optuna
+
+from tatd3.errors import UserError
+from tatd3.masking import mask_uri
+from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
+
+if TYPE_CHECKING:
+    from tatd3.sweep.objective import SweepContext
+
+DEFAULT_STORAGE = "sqlite:///optuna.db"  # beside mlflow.db, in the working directory
+FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+
+# Heartbeat retries and fail_stale_trials are marked experimental; we rely on them on purpose.
+warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+
+
+def make_storage(url: str, spec: SweepSpec | None = None) -> optuna.storages.RDBStorage:
+    """RDB storage with heartbeats; a worker that dies has its trial failed and re-queued."""
+    heartbeat = spec.heartbeat_interval if spec else None
+    engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
+    if url.startswith("postgresql"):
+        engine_kwargs = {"pool_pre_ping": True}
+    try:
+        return optuna.storages.RDBStorage(
+            url,
+            engine_kwargs=engine_kwargs,
+            heartbeat_interval=heartbeat,
+            grace_period=spec.grace_period if spec else None,
+            heartbeat_stale_trial_callback=(
+                optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=spec.max_retry)
+                if spec
+                else None
+            ),
+        )
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"storage={mask_uri(url)!r} cannot be opened ({first[:160]})") from None
+
+
+def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
+    """Create the study (or load it: a rerun resumes) with this worker's sampler."""
+    storage = make_storage(ctx.storage_url, ctx.spec)
+    return optuna.create_study(
+        study_name=ctx.study_name,
+        storage=storage,
+        sampler=make_sampler(ctx.spec.sampler, worker),
+        pruner=make_pruner(ctx.spec.pruner),
+        direction=ctx.spec.direction,
+        load_if_exists=True,
+    )
+
+
+def load_study(storage_url: str, name: str) -> optuna.Study:
+    """Load an existing study, or a one-line error listing the studies that exist."""
+    storage = make_storage(storage_url)
+    names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
+    if name not in names:
+        raise UserError(
+            f"study={name!r} not found in {mask_uri(storage_url)}; "
+            f"studies there: {', '.join(names) or 'none'}"
+        )
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def retried_numbers(trials: list[optuna.trial.FrozenTrial]) -> set[int]:
+    """Numbers of failed trials that were re-queued (by a heartbeat or a Ctrl-C)."""
+    numbers: set[int] = set()
+    for t in trials:
+        numbers.update(t.system_attrs.get("retry_history", []))
+        if "retry_of" in t.user_attrs:
+            numbers.add(int(t.user_attrs["retry_of"]))
+    return numbers
+
+
+def count_trials(trials: list[optuna.trial.FrozenTrial]) -> dict[str, int]:
+    """done (complete + pruned + failed for good), running, waiting, pruned, failed, retried."""
+    retried = retried_numbers(trials)
+    states = optuna.trial.TrialState
+    failed_for_good = [t for t in trials if t.state == states.FAIL and t.number not in retried]
+    return {
+        "complete": sum(t.state == states.COMPLETE for t in trials),
+        "pruned": sum(t.state == states.PRUNED for t in trials),
+        "failed": len(failed_for_good),
+        "retried": len(retried),
+        "running": sum(t.state == states.RUNNING for t in trials),
+        "waiting": sum(t.state == states.WAITING for t in trials),
+        "done": sum(t.state in FINISHED for t in trials) + len(failed_for_good),
+    }
+
+
+def best_table(study: optuna.Study, top: int) -> list[dict]:
+    """Finished trials, best first: number, value, state, duration, params."""
+    trials = [t for t in study.get_trials(deepcopy=False) if t.state in FINISHED]
+    complete = [t for t in trials if t.value is not None]
+    reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
+    ranked = sorted(complete, key=lambda t: t.value, reverse=reverse)
+    pruned = [t for t in trials if t.value is None]
+    rows = []
+    for t in (ranked + pruned)[:top]:
+        duration = (t.datetime_complete - t.datetime_start).total_seconds() if t.duration else None
+        rows.append(
+            {
+                "trial": t.number,
+                "value": t.value,
+                "state": t.state.name,
+                "duration_s": duration,
+                "params": dict(t.params),
+                "overrides": list(t.user_attrs.get("overrides", [])),
+            }
+        )
+    return rows

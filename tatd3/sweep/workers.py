@@ -1,0 +1,131 @@
+"""Worker processes: asynchronous trials against one storage, signals, and re-queueing.
+
+Nothing is lost: the storage has heartbeats, so a trial whose worker died is failed and
+re-queued with the same parameters; a Ctrl-C or SIGTERM re-queues the interrupted trials;
+a rerun of the same command resumes the study.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+
+import optuna
+
+from tatd3.process import interrupt_on_signals, limit_threads
+from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
+from tatd3.sweep.study import count_trials, create_study, retried_numbers
+
+
+def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
+    """Run trials until the study has ``n_trials`` finished ones (earlier runs count)."""
+    study = create_study(ctx, worker)
+    while True:
+        optuna.storages.fail_stale_trials(study)
+        counts = count_trials(study.get_trials(deepcopy=False))
+        if counts["done"] >= n_trials:
+            return
+        if counts["done"] + counts["running"] >= n_trials and counts["waiting"] == 0:
+            # Others run the last trials: wait for them, or for their heartbeat to go stale.
+            time.sleep(min(5, ctx.spec.heartbeat_interval))
+            continue
+        try:
+            study.optimize(
+                lambda trial: run_trial(ctx, trial),
+                n_trials=1,
+                catch=(NonFiniteError,),
+                gc_after_trial=True,
+            )
+        except KeyboardInterrupt:
+            requeue_interrupted(study)
+            raise
+
+
+def requeue_interrupted(study: optuna.Study) -> None:
+    """Queue this worker's interrupted (now failed) trials again, same params, for a rerun."""
+    pid = os.getpid()
+    retried = retried_numbers(study.get_trials(deepcopy=False))
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.FAIL,)):
+        if t.user_attrs.get("worker_pid") == pid and t.number not in retried:
+            if "fail_reason" in t.user_attrs:
+                continue
+            study.enqueue_trial(t.params, user_attrs={"retry_of": t.number}, skip_if_exists=False)
+
+
+def _worker_main(ctx: SweepContext, n_trials: int, worker: int) -> None:
+    from tatd3.config import register_configs
+
+    limit_threads(ctx.threads)
+    register_configs()
+    interrupt_on_signals()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        worker_loop(ctx, n_trials, worker)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+def run_workers(
+    ctx: SweepContext, n_trials: int, workers: int, on_poll: Callable[[], None]
+) -> None:
+    """Run ``workers`` asynchronous worker processes (or this process for 1) to completion."""
+    if workers == 1:
+        import threading
+
+        stop = threading.Event()
+
+        def poll() -> None:
+            while not stop.wait(2.0):
+                on_poll()
+
+        thread = threading.Thread(target=poll, daemon=True)
+        thread.start()
+        try:
+            limit_threads(ctx.threads)
+            worker_loop(ctx, n_trials, 0)
+        finally:
+            stop.set()
+            thread.join()
+        return
+    spawn = mp.get_context("spawn")
+    limit_threads(ctx.threads)  # inherited by the spawned workers through the environment
+    procs = [
+        spawn.Process(target=_worker_main, args=(ctx, n_trials, i), name=f"tatd3-worker-{i}")
+        for i in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    previous = signal.signal(signal.SIGTERM, lambda s, f: _forward(procs, signal.SIGTERM))
+    try:
+        while any(p.is_alive() for p in procs):
+            on_poll()
+            for p in procs:
+                p.join(timeout=2.0 / workers)
+    except KeyboardInterrupt:
+        _forward(procs, signal.SIGINT)
+        for p in procs:
+            p.join(timeout=120)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    on_poll()
+    bad = [p.exitcode for p in procs if p.exitcode not in (0, None)]
+    if bad:
+        if any(code == 130 for code in bad):
+            raise KeyboardInterrupt
+        raise RuntimeError(f"sweep workers exited with codes {bad}")
+
+
+def _forward(procs, sig) -> None:
+    for p in procs:
+        if p.is_alive() and p.pid:
+            try:
+                os.kill(p.pid, sig)
+            except ProcessLookupError:
+                pass
+    if sig == signal.SIGTERM:
+        raise KeyboardInterrupt

@@ -1,0 +1,230 @@
+"""``tatd3 train`` (one run, ``-m`` multirun, ``resume=``) and ``tatd3 evaluate``.
+
+Each job's config is composed once, with Hydra's compose API, and every job of a multirun
+is validated before the first one starts. This module writes what Hydra's own launcher
+would: the run directory from ``hydra.run.dir`` (``hydra.sweep.dir/<job number>`` for
+``-m``), and ``.hydra/config.yaml``, ``hydra.yaml`` and ``overrides.yaml`` in it, with any
+password masked.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import sys
+from pathlib import Path
+
+from tatd3 import command
+from tatd3.config import Config
+from tatd3.errors import UserError
+from tatd3.masking import mask_text
+from tatd3.run import RunPaths
+
+JOB_LOG = "train.log"
+LOG_FORMAT = "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
+
+
+# --------------------------------------------------------------------------- run dirs
+def write_hydra_files(run_dir: Path, cfg, overrides: list[str]) -> None:
+    """``.hydra/`` as Hydra writes it: the job's config, Hydra's config and the task overrides.
+
+    The ``hydra.*`` overrides are in ``hydra.yaml`` (``hydra.overrides.hydra``), as with Hydra.
+    """
+    from omegaconf import OmegaConf
+
+    from tatd3.checkpoint import atomic_write_text
+
+    job = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+    files = {
+        "config.yaml": OmegaConf.to_yaml(job),
+        "hydra.yaml": OmegaConf.to_yaml(OmegaConf.masked_copy(cfg, ["hydra"])),
+        "overrides.yaml": OmegaConf.to_yaml(OmegaConf.create(list(overrides))),
+    }
+    for name, text in files.items():
+        atomic_write_text(RunPaths(run_dir).hydra / name, mask_text(text))
+
+
+@contextlib.contextmanager
+def job_log(run_dir: Path):
+    """Log records of the run (MLflow's among them) to ``<run dir>/train.log``."""
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(Path(run_dir) / JOB_LOG)
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+
+
+def run_training(
+    config: Config, run_dir: Path, resume: bool = False, run_id: str | None = None
+) -> dict:
+    """Train with tracking as configured (shared by ``train``, ``-m`` jobs and ``resume``)."""
+    from tatd3.logger import make_logger
+    from tatd3.train import NonFiniteError, train
+
+    logger = make_logger(config, run_dir, run_id=run_id, tags={"command": command.COMMAND_LINE[0]})
+    try:
+        summary = train(config, run_dir, logger=logger, resume=resume)
+    except NonFiniteError as exc:
+        print(f"tatd3: training diverged: {exc} (run {run_dir})", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(
+        f"run {run_dir}: {summary['total_steps']} steps, {summary['episodes']} episodes, "
+        f"final eval {summary['final_eval_mean']:.1f}, best {summary['best_eval_mean']:.1f}, "
+        f"{summary['steps_per_s']:.0f} steps/s"
+    )
+    return summary
+
+
+# --------------------------------------------------------------------------- train
+def cmd_train(args: list[str]) -> int:
+    """``tatd3 train [-m] [key=value ...]`` or ``tatd3 train resume=<run dir>``."""
+    from omegaconf import OmegaConf
+
+    from tatd3.process import interrupt_on_signals
+    from tatd3.tracking import check_reachable
+
+    if any(a in ("-h", "--help") for a in args):
+        return train_help()
+    resume = [a for a in args if a.startswith("resume=")]
+    if resume:
+        return cmd_resume(resume[0].partition("=")[2], [a for a in args if a not in resume])
+    multirun = any(a in ("-m", "--multirun") for a in args)
+    overrides = [a for a in args if a not in ("-m", "--multirun")]
+    jobs = command.expand_multirun(overrides) if multirun else [overrides]
+    if multirun:  # each job's number picks its subdir (hydra.sweep.subdir)
+        jobs = [[*job, f"hydra.job.num={i}"] for i, job in enumerate(jobs)]
+    composed = [command.compose_config(job, with_hydra=True) for job in jobs]
+    configs = [command.typed(cfg) for cfg in composed]  # every job is valid, or none runs
+    for uri in sorted({c.tracking.uri for c in configs if c.tracking.enabled}):
+        check_reachable(uri)
+    interrupt_on_signals()
+    if multirun:
+        # One sweep dir for all jobs: its ${now:} is resolved once, from the first job.
+        sweep_dir = Path(composed[0].hydra.sweep.dir)
+        from tatd3.checkpoint import atomic_write_text
+
+        atomic_write_text(
+            sweep_dir / "multirun.yaml", mask_text(OmegaConf.to_yaml(composed[0], resolve=False))
+        )
+        dirs = [sweep_dir / str(cfg.hydra.sweep.subdir) for cfg in composed]
+    else:
+        dirs = [Path(composed[0].hydra.run.dir)]
+    for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
+        with job_log(run_dir):
+            write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
+            run_training(config, run_dir)
+    return 0
+
+
+def cmd_resume(run_dir: str, overrides: list[str]) -> int:
+    """``tatd3 train resume=<run dir> [train.total_steps=N ...]``."""
+    from tatd3.config import from_dict, to_dict
+    from tatd3.process import interrupt_on_signals
+    from tatd3.run import load_state
+    from tatd3.train import latest_checkpoint
+
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise UserError(f"resume={run_dir!r} is not a directory")
+    state = load_state(latest_checkpoint(path))
+    raw = to_dict(from_dict(state["config"]))
+    # Only the budget (and where tracking goes) may change: anything else breaks exact replay.
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if sep and key == "tracking.uri":
+            raw["tracking"]["uri"] = value
+        elif sep and key in ("train.total_steps", "train.max_episodes"):
+            raw["train"][key.split(".")[1]] = (
+                None if value == "null" else command.parse_int(key, value)
+            )
+        else:
+            raise UserError(
+                f"{item!r} cannot change on resume; allowed: train.total_steps=, "
+                "train.max_episodes=, tracking.uri="
+            )
+    if ":***@" in raw["tracking"]["uri"]:
+        if not os.environ.get("MLFLOW_TRACKING_URI"):
+            raise UserError(
+                "this run's tracking.uri carries a password that was not saved; pass "
+                "tracking.uri=<uri> again (or set MLFLOW_TRACKING_URI)"
+            )
+        raw["tracking"]["uri"] = os.environ["MLFLOW_TRACKING_URI"]
+    config = dataclasses.replace(from_dict(raw), resume=str(path))
+    interrupt_on_signals()
+    with job_log(path):
+        run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
+    return 0
+
+
+def train_help() -> int:
+    """Every key with its default, and the config groups found in ``conf/``."""
+    from omegaconf import OmegaConf
+
+    print("tatd3 train [-m] [key=value ...]   keys and defaults (conf/config.yaml):\n")
+    print(OmegaConf.to_yaml(command.compose_config([])))
+    groups = command.config_groups()
+    print("groups:")
+    for group, choices in groups.items():
+        prefix = "+" if group == "experiment" else ""
+        print(f"  {prefix}{group}={'|'.join(choices)}")
+    return 0
+
+
+# --------------------------------------------------------------------------- evaluate
+EVALUATE_KEYS = {
+    "run": "",
+    "checkpoint": "",
+    "episodes": 100,
+    "seed": 0,
+    "video": False,
+    # One thread: a batch of 10 observations gains nothing from more, and a matmul's
+    # last bits (so, over a long episode, a return) depend on the thread count. The
+    # published evaluations in experiments/results/ used one thread.
+    "threads": 1,
+}
+
+
+def cmd_evaluate(args: list[str]) -> int:
+    """``tatd3 evaluate run=<dir> | checkpoint=<file> [episodes=100 seed=0 threads=1 ...]``.
+
+    Also ``video=true``: a GIF of one episode beside the checkpoint.
+    """
+    from tatd3.run import SOLVED_THRESHOLD
+
+    if any(a in ("-h", "--help") for a in args):
+        print("tatd3 evaluate " + " ".join(f"{k}={v}" for k, v in EVALUATE_KEYS.items()))
+        return 0
+    opts = command.parse_kv(args, EVALUATE_KEYS, "evaluate")
+    from tatd3.evaluation import evaluate_checkpoint
+
+    if bool(opts["run"]) == bool(opts["checkpoint"]):
+        raise UserError("give exactly one of run=<run dir> or checkpoint=<file>")
+    if opts["episodes"] < 1:
+        raise UserError(f"episodes={opts['episodes']} is invalid; allowed: an integer >= 1")
+    if opts["threads"] < 0:
+        raise UserError(f"threads={opts['threads']} is invalid; allowed: 0 (all cores) or more")
+    if opts["run"]:
+        path = RunPaths(opts["run"]).best
+        if not path.is_file():
+            raise UserError(f"run={opts['run']!r} holds no best checkpoint (looked for {path})")
+    else:
+        path = Path(opts["checkpoint"])
+    result = evaluate_checkpoint(
+        path, opts["episodes"], opts["seed"], opts["video"], opts["threads"]
+    )
+    verdict = "SOLVED" if result["solved"] else "not solved"
+    print(
+        f"{result['env_id']}: mean {result['mean']:.1f} ± {result['std']:.1f} "
+        f"(min {result['min']:.1f}, max {result['max']:.1f}) over {result['episodes']} episodes"
+        f" — {verdict} (bar: mean >= {SOLVED_THRESHOLD:g})  -> {result['eval_json']}"
+    )
+    return 0
