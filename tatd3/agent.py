@@ -2,6 +2,12 @@
 
 With ``n_actors=1`` and ``actor_q="q1"`` the update below is exactly TD3
 (Fujimoto et al. 2018). Read it against docs/design.md, "TATD3, as this project implements it".
+
+One agent object also trains a *population*: P members with their own hyperparameters,
+stacked into one ensemble of P x K actors and P x 2 critics (one batched matmul per layer
+for all of them). Batches are then ``(P, B, ...)``: member p's rows come from member p's
+buffer. A solo agent (P = 1) takes ``(B, ...)`` batches and runs exactly the ops it ran
+before populations existed, so solo runs are unchanged to the last bit.
 """
 
 from __future__ import annotations
@@ -15,19 +21,27 @@ import torch
 
 from tatd3.config import AgentConfig
 from tatd3.networks import EnsembleMLP
+from tatd3.optim import MemberAdam
 
 N_CRITICS = 2
+# What fixes the stacked tensors' shapes (or the update's form): one value per population.
+SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection")
 
 
 @dataclass
 class Batch:
-    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit."""
+    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit.
+
+    ``weight`` (population batches only): ``(P, B)`` of 1/b_p on member p's first b_p rows
+    and 0 on the padding, when members' batch sizes differ; ``None`` means plain means.
+    """
 
     obs: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    weight: torch.Tensor | None = None
 
 
 def resolve_device(name: str) -> torch.device:
@@ -38,35 +52,77 @@ def resolve_device(name: str) -> torch.device:
 
 
 class TATD3Agent:
-    """Actors, critics, their target copies and optimisers, and the update rule."""
+    """Actors, critics, their target copies and optimisers, and the update rule.
+
+    ``cfg`` and ``seed`` are one member's (a solo agent) or lists of P members' (a
+    population). Member p is initialised exactly as a solo agent with ``seed[p]``.
+    """
 
     def __init__(
-        self, obs_dim: int, act_dim: int, cfg: AgentConfig, device: torch.device, seed: int
+        self,
+        obs_dim: int,
+        act_dim: int,
+        cfg: AgentConfig | list[AgentConfig],
+        device: torch.device,
+        seed: int | list[int],
     ) -> None:
-        self.cfg = cfg
+        cfgs = list(cfg) if isinstance(cfg, list | tuple) else [cfg]
+        seeds = list(seed) if isinstance(seed, list | tuple) else [seed]
+        assert len(cfgs) == len(seeds) >= 1, "one seed per member"
+        for key in SHARED_AGENT_KEYS:
+            assert len({str(getattr(c, key)) for c in cfgs}) == 1, f"agent.{key} differs"
+        self.cfgs, self.cfg = cfgs, cfgs[0]
+        self.n_members = len(cfgs)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = device
-        torch.manual_seed(seed)
-        hidden = list(cfg.hidden_sizes)
-        self.actor = EnsembleMLP(cfg.n_actors, obs_dim, hidden, act_dim, "tanh").to(device)
-        self.critic = EnsembleMLP(N_CRITICS, obs_dim + act_dim, hidden, 1).to(device)
+        k, hidden = self.cfg.n_actors, list(self.cfg.hidden_sizes)
+        solo = self.n_members == 1
+        actors, critics = [], []
+        for member_seed in seeds:
+            torch.manual_seed(member_seed)
+            actors.append(EnsembleMLP(k, obs_dim, hidden, act_dim, "tanh"))
+            critics.append(EnsembleMLP(N_CRITICS, obs_dim + act_dim, hidden, 1))
+        self.actor = (actors[0] if solo else _stack(actors, "tanh")).to(device)
+        self.critic = (critics[0] if solo else _stack(critics, None)).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1 thread
-        # here, nothing measurable on 2).
-        fused = device.type in ("cpu", "cuda")
-        self.actor_optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=cfg.actor_lr, fused=fused
-        )
-        self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=cfg.critic_lr, fused=fused
-        )
-        self.noise_generator = torch.Generator(device=device).manual_seed(seed)
-        self.updates = 0
-        # Last losses as tensors: read (and synchronised) only when logged.
-        self.last_critic_loss = torch.zeros(())
-        self.last_actor_loss = torch.zeros(())
-        self.last_q_mean = torch.zeros(())
+        if solo:
+            # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1
+            # thread here, nothing measurable on 2).
+            fused = device.type in ("cpu", "cuda")
+            self.actor_optimizer = torch.optim.Adam(
+                self.actor.parameters(), lr=self.cfg.actor_lr, fused=fused
+            )
+            self.critic_optimizer = torch.optim.Adam(
+                self.critic.parameters(), lr=self.cfg.critic_lr, fused=fused
+            )
+        else:
+            self.actor_optimizer = MemberAdam(
+                self.actor.parameters(), [c.actor_lr for c in cfgs], k
+            )
+            self.critic_optimizer = MemberAdam(
+                self.critic.parameters(), [c.critic_lr for c in cfgs], N_CRITICS
+            )
+        self.noise_generators = [torch.Generator(device=device).manual_seed(s) for s in seeds]
+        self.member_updates = [0] * self.n_members
+        self._hyper = _MemberValues(cfgs, device)
+        # Last losses as tensors: read (and synchronised) only when logged; per member.
+        self.last_critic_loss = torch.zeros(self.n_members) if not solo else torch.zeros(())
+        self.last_actor_loss = torch.zeros_like(self.last_critic_loss)
+        self.last_q_mean = torch.zeros_like(self.last_critic_loss)
+
+    # Solo agents keep the names they always had.
+    @property
+    def noise_generator(self) -> torch.Generator:
+        return self.noise_generators[0]
+
+    @property
+    def updates(self) -> int:
+        return self.member_updates[0]
+
+    def _split(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        """``(P * n, ...)`` -> ``(P, n, ...)`` for a population; a solo agent's is unchanged."""
+        return x if self.n_members == 1 else x.view(self.n_members, n, *x.shape[1:])
 
     # ----------------------------------------------------------------- acting
     def _autocast(self):
@@ -76,19 +132,43 @@ class TATD3Agent:
 
     @torch.inference_mode()
     def policy(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions in [-1, 1] for a batch ``(N, obs_dim)`` of observations."""
+        """Deterministic actions in [-1, 1] for observations ``(N, obs_dim)``.
+
+        A population takes ``(P, N, obs_dim)`` (member p acts on row p) and returns
+        ``(P, N, act_dim)``.
+        """
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        k = self.cfg.n_actors
         with self._autocast():
-            actions = self.actor(obs_t).float()  # (K, N, A)
-            if self.cfg.action_selection == "best_q" and self.cfg.n_actors > 1:
-                k, n, _ = actions.shape
-                x = torch.cat([obs_t.expand(k, n, -1), actions], dim=-1).reshape(k * n, -1)
-                q = self.critic(x).float().view(N_CRITICS, k, n).amin(0)  # (K, N)
-                best = q.argmax(0)  # (N,)
-                chosen = actions[best, torch.arange(n, device=self.device)]
+            actions = self._split(self.actor(obs_t).float(), k)  # ([P,] K, N, A)
+            if self.cfg.action_selection == "best_q" and k > 1:
+                prefix, n = actions.shape[:-3], actions.shape[-2]
+                obs_k = obs_t.unsqueeze(-3).expand(*prefix, k, n, -1)
+                x = torch.cat([obs_k, actions], dim=-1).reshape(*prefix, k * n, -1)
+                q = self.critic(x).float().view(*prefix, N_CRITICS, k, n).amin(-3)
+                best = q.argmax(-2, keepdim=True)  # ([P,] 1, N)
+                index = best.unsqueeze(-1).expand(*best.shape, actions.shape[-1])
+                chosen = actions.gather(-3, index).squeeze(-3)
             else:
-                chosen = actions.mean(0)
+                chosen = actions.mean(-3)
         return chosen.cpu().numpy()
+
+    def member_policy(self, p: int):
+        """Member ``p``'s deterministic policy on ``(N, obs_dim)``, computed as a solo agent
+        with its weights computes it (so its evaluations equal a solo evaluation)."""
+        if self.n_members == 1:
+            return self.policy
+        solo = self.member_agent(p)
+        return solo.policy
+
+    def member_agent(self, p: int) -> TATD3Agent:
+        """A solo agent holding member ``p``'s actor and critic weights (for acting only)."""
+        solo = TATD3Agent.__new__(TATD3Agent)
+        solo.cfgs, solo.cfg, solo.n_members = [self.cfgs[p]], self.cfgs[p], 1
+        solo.obs_dim, solo.act_dim, solo.device = self.obs_dim, self.act_dim, self.device
+        solo.actor = _member_view(self.actor, p, self.cfg.n_actors)
+        solo.critic = _member_view(self.critic, p, N_CRITICS)
+        return solo
 
     def explore(self, obs: np.ndarray, noise_std: float, rng: np.random.Generator) -> np.ndarray:
         """Behaviour action for one observation: policy + N(0, noise_std), clipped to [-1, 1]."""
@@ -98,49 +178,93 @@ class TATD3Agent:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     # ----------------------------------------------------------------- learning
-    def set_lr_factor(self, factor: float) -> None:
-        """Scale both optimisers' learning rates (for lr schedules)."""
-        for group in self.actor_optimizer.param_groups:
-            group["lr"] = self.cfg.actor_lr * factor
-        for group in self.critic_optimizer.param_groups:
-            group["lr"] = self.cfg.critic_lr * factor
+    def set_lr_factor(self, factor: float | list[float]) -> None:
+        """Scale both optimisers' learning rates (for lr schedules); a list: per member."""
+        if self.n_members == 1:
+            factor = factor[0] if isinstance(factor, list | tuple) else factor
+            for group in self.actor_optimizer.param_groups:
+                group["lr"] = self.cfg.actor_lr * factor
+            for group in self.critic_optimizer.param_groups:
+                group["lr"] = self.cfg.critic_lr * factor
+            return
+        factors = factor if isinstance(factor, list | tuple) else [factor] * self.n_members
+        for optimizer, key in (
+            (self.actor_optimizer, "actor_lr"),
+            (self.critic_optimizer, "critic_lr"),
+        ):
+            optimizer.lr.copy_(
+                torch.tensor([getattr(c, key) * f for c, f in zip(self.cfgs, factors, strict=True)])
+            )
+
+    def _target_noise(self, shape: torch.Size) -> torch.Tensor:
+        """Each member's target-smoothing noise from its own generator, clipped."""
+        h = self._hyper
+        if self.n_members == 1:
+            noise = torch.randn(shape, generator=self.noise_generator, device=self.device)
+        else:
+            noise = torch.stack(
+                [
+                    torch.randn(shape[1:], generator=g, device=self.device)
+                    for g in self.noise_generators
+                ]
+            )
+        noise = noise * h.policy_noise
+        if isinstance(h.noise_clip, float):
+            return noise.clamp(-h.noise_clip, h.noise_clip)
+        return torch.maximum(torch.minimum(noise, h.noise_clip), -h.noise_clip)
 
     def critic_target_value(self, batch: Batch) -> torch.Tensor:
         """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy."""
-        cfg = self.cfg
         with torch.no_grad(), self._autocast():
-            noise = torch.randn(
-                batch.action.shape, generator=self.noise_generator, device=self.device
-            )
-            noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-            next_action = (self.actor_target(batch.next_obs).float().mean(0) + noise).clamp(-1, 1)
+            noise = self._target_noise(batch.action.shape)
+            mean_action = self._split(self.actor_target(batch.next_obs).float(), self.cfg.n_actors)
+            next_action = (mean_action.mean(-3) + noise).clamp(-1, 1)
             next_q = self.critic_target(torch.cat([batch.next_obs, next_action], dim=-1)).float()
-            min_next_q = next_q.squeeze(-1).amin(0)  # (B,)
-            return batch.reward + cfg.gamma * (1.0 - batch.terminated) * min_next_q
+            min_next_q = self._split(next_q.squeeze(-1), N_CRITICS).amin(-2)  # ([P,] B)
+            return batch.reward + self._hyper.gamma * (1.0 - batch.terminated) * min_next_q
 
     def critic_loss(self, batch: Batch, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sum over both critics of the mean squared TD error; also returns Q(s, a)."""
+        """Sum over both critics (and members) of the mean squared TD error; also Q(s, a)."""
         with self._autocast():
             q = self.critic(torch.cat([batch.obs, batch.action], dim=-1)).float().squeeze(-1)
-        return ((q - target) ** 2).mean(dim=1).sum(), q
+        q = self._split(q, N_CRITICS)  # ([P,] 2, B)
+        if self.n_members == 1:
+            return ((q - target) ** 2).mean(dim=1).sum(), q
+        err = (q - target.unsqueeze(-2)) ** 2
+        per_member = err.mean(-1) if batch.weight is None else (err * batch.weight[:, None]).sum(-1)
+        self._member_critic_loss = per_member.detach().sum(-1)
+        return per_member.sum(), q
 
-    def actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
+    def actor_loss(self, obs: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
         """Sum over actors k of -mean Q(s, mu_k(s)), Q = min_j Q_j (``min``) or Q_1 (``q1``)."""
         with self._autocast():
-            actions = self.actor(obs).float()  # (K, B, A)
-            k, b, _ = actions.shape
-            x = torch.cat([obs.expand(k, b, -1), actions], dim=-1).reshape(k * b, -1)
+            k = self.cfg.n_actors
+            actions = self._split(self.actor(obs).float(), k)  # ([P,] K, B, A)
+            prefix, b = actions.shape[:-3], actions.shape[-2]
+            obs_k = (
+                obs.expand(k, b, -1) if not prefix else obs.unsqueeze(-3).expand(*prefix, k, b, -1)
+            )
+            x = torch.cat([obs_k, actions], dim=-1).reshape(*prefix, k * b, -1)
             if self.cfg.actor_q == "q1":
-                q = self.critic(x, members=slice(0, 1)).float().view(k, b)
+                q1 = slice(0, 1) if not prefix else slice(0, None, N_CRITICS)
+                q = self.critic(x, members=q1).float().view(*prefix, k, b)
             else:
-                q = self.critic(x).float().view(N_CRITICS, k, b).amin(0)
-        return -q.mean(dim=1).sum()
+                q = self.critic(x).float().view(*prefix, N_CRITICS, k, b).amin(-3)
+        if not prefix:
+            return -q.mean(dim=1).sum()
+        per_member = q.mean(-1) if weight is None else (q * weight[:, None]).sum(-1)
+        self._member_actor_loss = -per_member.detach().sum(-1)
+        return -per_member.sum()
 
-    def update(self, batch: Batch) -> bool:
+    def update(self, batch: Batch, active: np.ndarray | None = None) -> bool:
         """One critic step and, every ``policy_delay`` calls, one actor step and Polyak update.
 
-        Returns whether the actors (and targets) were updated.
+        A population's ``active`` (``(P,)`` bools, default all) says which members learn
+        this step; the others keep their weights, moments and counters exactly. Returns
+        whether any actor (and its targets) was updated.
         """
+        if self.n_members > 1:
+            return self._update_population(batch, active)
         target = self.critic_target_value(batch)
         critic_loss, q = self.critic_loss(batch, target)
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -148,8 +272,8 @@ class TATD3Agent:
         self.critic_optimizer.step()
         self.last_critic_loss = critic_loss.detach()
         self.last_q_mean = q.detach().mean()
-        self.updates += 1
-        if self.updates % self.cfg.policy_delay != 0:
+        self.member_updates[0] += 1
+        if self.member_updates[0] % self.cfg.policy_delay != 0:
             return False
         # Freeze the critics so the actor step computes no critic weight gradients.
         self.critic.requires_grad_(False)
@@ -162,16 +286,63 @@ class TATD3Agent:
         self.polyak_update()
         return True
 
+    def _update_population(self, batch: Batch, active: np.ndarray | None) -> bool:
+        active = np.ones(self.n_members, bool) if active is None else np.asarray(active, bool)
+        if not active.any():
+            return False
+        mask = None if active.all() else torch.as_tensor(active, dtype=torch.float32)
+        target = self.critic_target_value(batch)
+        critic_loss, q = self.critic_loss(batch, target)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step(mask)
+        self.last_critic_loss = self._member_critic_loss
+        self.last_q_mean = q.detach().mean(dim=(-2, -1))
+        ticks = np.zeros(self.n_members, bool)
+        for p in np.flatnonzero(active):
+            self.member_updates[p] += 1
+            ticks[p] = self.member_updates[p] % self.cfgs[p].policy_delay == 0
+        if not ticks.any():
+            return False
+        tick_mask = None if ticks.all() else torch.as_tensor(ticks, dtype=torch.float32)
+        self.critic.requires_grad_(False)
+        actor_loss = self.actor_loss(batch.obs, batch.weight)
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step(tick_mask)
+        self.critic.requires_grad_(True)
+        self.last_actor_loss = torch.where(
+            torch.as_tensor(ticks), self._member_actor_loss, self.last_actor_loss
+        )
+        self.polyak_update(tick_mask)
+        return True
+
     @torch.no_grad()
-    def polyak_update(self) -> None:
-        """target <- (1 - tau) target + tau online, for actors and critics."""
-        tau = self.cfg.tau
-        for online, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-            torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+    def polyak_update(self, mask: torch.Tensor | None = None) -> None:
+        """target <- (1 - tau) target + tau online, for actors and critics (per member)."""
+        tau = self._hyper.tau
+        if self.n_members == 1 or (isinstance(tau, float) and mask is None):
+            for online, target in (
+                (self.actor, self.actor_target),
+                (self.critic, self.critic_target),
+            ):
+                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+            return
+        tau_vec = self._hyper.tau_vector if mask is None else self._hyper.tau_vector * mask
+        for online, target, rows in (
+            (self.actor, self.actor_target, self.cfg.n_actors),
+            (self.critic, self.critic_target, N_CRITICS),
+        ):
+            weights = tau_vec.repeat_interleave(rows)
+            targets, onlines = list(target.parameters()), list(online.parameters())
+            delta = torch._foreach_sub(onlines, targets)
+            torch._foreach_mul_(delta, [weights.view(-1, *([1] * (t.dim() - 1))) for t in targets])
+            torch._foreach_add_(targets, delta)
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:
         """Everything needed to continue learning exactly: weights, optimisers, RNG, counters."""
+        assert self.n_members == 1, "a population saves member_state_dict(p) per member"
         return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
@@ -185,6 +356,7 @@ class TATD3Agent:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` saved."""
+        assert self.n_members == 1, "a population loads load_member_state_dict(p, state)"
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
@@ -192,4 +364,100 @@ class TATD3Agent:
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         self.noise_generator.set_state(state["noise_generator"])
-        self.updates = int(state["updates"])
+        self.member_updates[0] = int(state["updates"])
+
+    def member_state_dict(self, p: int) -> dict:
+        """Member ``p``'s state in the solo format: its file resumes as a solo run."""
+        if self.n_members == 1:
+            return self.state_dict()
+        k = self.cfg.n_actors
+        nets = {
+            "actor": _member_state(self.actor, p, k),
+            "critic": _member_state(self.critic, p, N_CRITICS),
+            "actor_target": _member_state(self.actor_target, p, k),
+            "critic_target": _member_state(self.critic_target, p, N_CRITICS),
+        }
+        templates = self._adam_templates()
+        return {
+            **nets,
+            "actor_optimizer": self.actor_optimizer.member_state(p, templates[0]),
+            "critic_optimizer": self.critic_optimizer.member_state(p, templates[1]),
+            "noise_generator": self.noise_generators[p].get_state(),
+            "updates": self.member_updates[p],
+        }
+
+    def load_member_state_dict(self, p: int, state: dict) -> None:
+        """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
+        if self.n_members == 1:
+            return self.load_state_dict(state)
+        k = self.cfg.n_actors
+        with torch.no_grad():
+            for name, rows in (
+                ("actor", k),
+                ("critic", N_CRITICS),
+                ("actor_target", k),
+                ("critic_target", N_CRITICS),
+            ):
+                net = getattr(self, name)
+                for key, value in net.state_dict().items():
+                    value[p * rows : (p + 1) * rows] = state[name][key]
+        self.actor_optimizer.load_member_state(p, state["actor_optimizer"])
+        self.critic_optimizer.load_member_state(p, state["critic_optimizer"])
+        self.noise_generators[p].set_state(state["noise_generator"])
+        self.member_updates[p] = int(state["updates"])
+
+    def _adam_templates(self) -> tuple[dict, dict]:
+        # The param groups a solo agent's fused Adam saves, so that member files load there.
+        if not hasattr(self, "_templates"):
+            solo = TATD3Agent(self.obs_dim, self.act_dim, self.cfg, torch.device("cpu"), 0)
+            self._templates = (
+                solo.actor_optimizer.state_dict(),
+                solo.critic_optimizer.state_dict(),
+            )
+        return self._templates
+
+
+class _MemberValues:
+    """Per-member hyperparameters of the update: Python floats when all members share one
+    (a solo agent always), else tensors shaped to broadcast against ``(P, B, ...)``."""
+
+    def __init__(self, cfgs: list[AgentConfig], device: torch.device) -> None:
+        def value(key: str, shape: tuple[int, ...]):
+            values = [float(getattr(c, key)) for c in cfgs]
+            if len(set(values)) == 1:
+                return values[0]
+            return torch.tensor(values, dtype=torch.float32, device=device).view(shape)
+
+        p = len(cfgs)
+        self.gamma = value("gamma", (p, 1))
+        self.policy_noise = value("policy_noise", (p, 1, 1))
+        self.noise_clip = value("noise_clip", (p, 1, 1))
+        self.tau = value("tau", (p,))
+        self.tau_vector = torch.tensor([float(c.tau) for c in cfgs], device=device)
+
+
+def _stack(members: list[EnsembleMLP], output_activation: str | None) -> EnsembleMLP:
+    """One ensemble whose rows are the members' rows, member by member."""
+    first = members[0]
+    sizes = [first.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in first.layers]
+    stacked = EnsembleMLP(
+        first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], output_activation
+    )
+    with torch.no_grad():
+        for i, layer in enumerate(stacked.layers):
+            layer.weight.copy_(torch.cat([m.layers[i].weight for m in members]))
+            layer.bias.copy_(torch.cat([m.layers[i].bias for m in members]))
+    return stacked
+
+
+def _member_state(net: EnsembleMLP, p: int, rows: int) -> dict:
+    """Member ``p``'s rows of a stacked ensemble, as a solo ensemble's state_dict."""
+    return {k: v[p * rows : (p + 1) * rows].detach().clone() for k, v in net.state_dict().items()}
+
+
+def _member_view(net: EnsembleMLP, p: int, rows: int) -> EnsembleMLP:
+    """A solo ensemble holding a copy of member ``p``'s current weights."""
+    sizes = [net.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in net.layers]
+    solo = EnsembleMLP(rows, sizes[0], sizes[1:-1], sizes[-1], net.output_activation)
+    solo.load_state_dict(_member_state(net, p, rows))
+    return solo.to(net.layers[0].weight.device)

@@ -67,6 +67,14 @@ class ReplayBuffer:
             tensors = {k: v.to(device, non_blocking=True) for k, v in tensors.items()}
         return Batch(**tensors)
 
+    def sample_into(self, batch_size: int, out: dict[str, np.ndarray], row: int) -> None:
+        """Draw ``batch_size`` indices as :meth:`sample` does (same generator, same draws)
+        and gather them into ``out[name][row, :batch_size]`` (a population's batch)."""
+        assert self.size > 0, "sampling from an empty buffer"
+        idx = self.rng.integers(0, self.size, size=batch_size)
+        for name in FIELDS:
+            np.take(getattr(self, name), idx, axis=0, out=out[name][row, :batch_size])
+
     def state_dict(self) -> dict:
         """Filled part of the buffer, the write position and the sampler's RNG state."""
         n = self.size
@@ -79,10 +87,22 @@ class ReplayBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` saved (capacity must match)."""
-        assert int(state["capacity"]) == self.capacity, "buffer capacity changed"
-        n = int(state["size"])
-        for name in FIELDS:
-            getattr(self, name)[:n] = state[name].numpy()
-        self.size, self.pos = n, int(state["pos"])
+        """Restore what :meth:`state_dict` saved.
+
+        A different capacity (a resume that extended or cut the budget) keeps the newest
+        transitions in the order they were added; an unchanged one restores exactly.
+        """
+        n, pos = int(state["size"]), int(state["pos"])
         self.rng.bit_generator.state = state["rng"]
+        if int(state["capacity"]) == self.capacity:
+            for name in FIELDS:
+                getattr(self, name)[:n] = state[name].numpy()
+            self.size, self.pos = n, pos
+            return
+        wrapped = n == int(state["capacity"]) and pos != 0
+        order = np.r_[pos:n, 0:pos] if wrapped else np.arange(n)
+        keep = order[-self.capacity :]
+        for name in FIELDS:
+            getattr(self, name)[: len(keep)] = state[name].numpy()[keep]
+        self.size = len(keep)
+        self.pos = self.size % self.capacity

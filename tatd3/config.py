@@ -81,6 +81,8 @@ class TrainConfig:
     """Steps between evaluations; None: total_steps / 10, clamped to [1,000, 10,000]."""
     eval_episodes: int = 10
     seed: int = 0
+    seeds: list[int] | None = None
+    """Train these seeds as one population in one process (train.seed is then unused)."""
     checkpoint_every: int = 20_000
     keep_eval_policies: bool = False
     """Also save each evaluated policy as checkpoints/evals/<env frames>.pt (actor only)."""
@@ -115,6 +117,9 @@ class Config:
     resume: str | None = None
     """A run directory to continue from its latest checkpoint."""
     tags: dict[str, str] = field(default_factory=dict)
+    population: list[dict[str, Any]] = field(default_factory=list)
+    """Members of a population, each a mapping of config keys to its own values (e.g.
+    ``{agent.actor_lr: 3.0e-4}``); combined with every seed of ``train.seeds``."""
 
 
 def register_configs() -> None:
@@ -263,6 +268,14 @@ def validate(config: Config) -> None:
     _check(
         isinstance(t.threads, int) and t.threads >= 0, "train.threads", t.threads, "integer >= 0"
     )
+    if t.seeds is not None:
+        _check(
+            len(t.seeds) >= 1 and all(isinstance(x, int) for x in t.seeds),
+            "train.seeds",
+            t.seeds,
+            "a non-empty list of integers, or null",
+        )
+        _check(len(set(t.seeds)) == len(t.seeds), "train.seeds", t.seeds, "distinct seeds")
     if e.fall_penalty is not None:
         _number("env.fall_penalty", e.fall_penalty)
     _positive("env.reward_scale", e.reward_scale)

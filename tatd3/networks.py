@@ -26,7 +26,8 @@ class EnsembleLinear(nn.Module):
         nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
-        """``x``: ``(m, B, in)``, or ``(B, in)`` shared by every member -> ``(m, B, out)``."""
+        """``x``: ``(m, B, in)``, ``(B, in)`` shared by every member, or ``(G, B, in)`` shared
+        by each of G groups of consecutive members -> ``(m, B, out)``."""
         weight, bias = self.weight, self.bias
         if members is not None:
             weight, bias = weight[members], bias[members]
@@ -36,6 +37,10 @@ class EnsembleLinear(nn.Module):
             wide = weight.transpose(0, 1).reshape(fan_in, m * fan_out)
             out = (x @ wide).view(x.shape[0], m, fan_out).transpose(0, 1)
             return out + bias
+        if x.shape[0] != weight.shape[0]:
+            # (G, B, in) with G groups of consecutive members sharing one input (a
+            # population: each member's K actors or 2 critics see that member's batch).
+            x = x.repeat_interleave(weight.shape[0] // x.shape[0], dim=0)
         return torch.baddbmm(bias, x, weight)
 
 
@@ -59,7 +64,8 @@ class EnsembleMLP(nn.Module):
         self.output_activation = output_activation
 
     def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
-        """``x``: ``(B, in)`` shared, or ``(m, B, in)`` per member -> ``(m, B, out)``."""
+        """``x``: ``(B, in)`` shared, ``(m, B, in)`` per member, or ``(G, B, in)`` per group of
+        consecutive members -> ``(m, B, out)``."""
         for layer in self.layers[:-1]:
             x = torch.relu(layer(x, members))
         x = self.layers[-1](x, members)

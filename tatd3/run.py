@@ -22,6 +22,8 @@ LATEST = "latest.pt"
 BEST = "best.pt"
 FINAL = "final.pt"
 EVAL_POLICY_DIR = "evals"  # under checkpoints/, with train.keep_eval_policies
+PENDING_LATEST = ".pending-latest.pt"  # a population's staged checkpoint (see write_population)
+POPULATION = "population.json"
 SUMMARY = "summary.json"
 CONFIG = "config.yaml"
 CURVE = "learning_curve.png"
@@ -45,6 +47,18 @@ class RunPaths:
     def latest(self) -> Path:
         """Full state at the last checkpoint: what ``resume=`` continues from."""
         return self.checkpoints / LATEST
+
+    @property
+    def pending_latest(self) -> Path:
+        return self.checkpoints / PENDING_LATEST
+
+    def checkpoint_at(self, step: int) -> Path:
+        """The member checkpoint of a population's consistent ``step``: the staged file when
+        the population was killed between committing the step and renaming it."""
+        pending = self.pending_latest
+        if pending.is_file() and int(load_checkpoint(pending)["step"]) == step:
+            return pending
+        return self.latest
 
     @property
     def best(self) -> Path:
@@ -125,7 +139,11 @@ def upgrade(state: dict) -> dict:
     """
     if state.get("kind") != "full":
         return state
+    import torch
+
     state.setdefault("env_steps", state["step"])
+    # Before mid-episode checkpoints: every checkpoint was taken at an episode boundary.
+    state.setdefault("episode_actions", torch.zeros(0, int(state["act_dim"])))
     state.setdefault("episode_end_env_steps", list(state["episode_end_steps"]))
     state.setdefault("episode_end_wall", [])
     return state
@@ -217,3 +235,47 @@ def summary_of_state(state: dict, **extra) -> dict:
         mlflow_run_id=state["mlflow_run_id"],
         **extra,
     )
+
+
+# --------------------------------------------------------------------------- populations
+def write_population(population_dir: Path, members, step: int) -> None:
+    """``population.json``: the members' run dirs, their states and the consistent step.
+
+    A population checkpoint first stages every running member's ``.pending-latest.pt``,
+    then commits ``step`` here, then renames the staged files to ``latest.pt``; so whatever
+    a kill interrupts, each member has a file at the committed step.
+    """
+    from tatd3.checkpoint import write_json
+
+    population_dir = Path(population_dir)
+    entries = []
+    for m in members:
+        state = "running"
+        if m.done:
+            state = "stopped" if getattr(m, "stopped", None) is not None else "finished"
+        entries.append(
+            {
+                "dir": str(Path(m.run_dir).resolve().relative_to(population_dir.resolve())),
+                "seed": m.config.train.seed,
+                "state": state,
+                "summary": m.summary if state == "finished" else None,
+            }
+        )
+    write_json(population_dir / POPULATION, {"step": step, "members": entries})
+
+
+def read_population(population_dir: Path) -> dict:
+    """The manifest :func:`write_population` wrote, or a one-line error."""
+    import json
+
+    from tatd3.errors import UserError
+
+    path = Path(population_dir) / POPULATION
+    if not path.is_file():
+        raise UserError(f"resume={str(population_dir)!r} holds no population (looked for {path})")
+    return json.loads(path.read_text())
+
+
+def is_population(run_dir: Path) -> bool:
+    """Whether ``run_dir`` is a population's directory (it holds ``population.json``)."""
+    return (Path(run_dir) / POPULATION).is_file()

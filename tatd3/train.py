@@ -1,9 +1,13 @@
-"""The training loop: ``train(config, run_dir, report=...) -> metrics``.
+"""The training loop: ``train(config, run_dir, report=...) -> metrics``, and populations.
 
-``tatd3 train`` and every sweep trial call this same function. It collects experience,
-updates the agent, evaluates every ``train.eval_every`` steps (calling ``report(step,
-mean)`` so a sweep can prune), checkpoints at episode boundaries and writes
-``summary.json``.
+``tatd3 train`` and every sweep trial call :func:`train`. It collects experience, updates
+the agent, evaluates every ``train.eval_every`` steps (calling ``report(step, mean)`` so a
+sweep can prune), checkpoints and writes ``summary.json``.
+
+:func:`train_population` runs the same loop for P members in lockstep: each member has its
+own env, replay buffer, RNG streams, counters, run directory and tracker, and all of them
+learn through one stacked agent (:class:`tatd3.agent.TATD3Agent` with P members). A solo
+run is the case P = 1, and it runs exactly the ops it ran before populations existed.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tatd3.agent import TATD3Agent, resolve_device
+from tatd3.agent import Batch, TATD3Agent, resolve_device
 from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
 from tatd3.config import Config, from_dict, to_dict
@@ -35,7 +39,9 @@ from tatd3.run import (
     episodes_to_threshold,  # noqa: F401 - part of this module's API since the start
     load_state,
     policy_state,
+    read_population,
     solved_at,  # noqa: F401
+    write_population,
 )
 from tatd3.schedules import exploration_noise, lr_factor
 
@@ -67,23 +73,25 @@ def resume_config(run_dir: Path) -> Config:
     return from_dict(load_state(latest_checkpoint(run_dir))["config"])
 
 
-class Trainer:
-    """State of one run; :meth:`run` is the loop."""
+class Member:
+    """One run of a population (or the solo run): everything it owns but the agent."""
 
-    def __init__(self, config: Config, run_dir: Path, report: Report | None, logger: RunLogger):
+    def __init__(
+        self, index: int, config: Config, run_dir: Path, report: Report | None, logger: RunLogger
+    ) -> None:
+        self.index = index
         self.config = config
         self.run_dir = Path(run_dir)
         self.paths = RunPaths(run_dir)
         self.report = report
         self.logger = logger
         t, a = config.train, config.agent
-        torch.set_num_threads(t.threads or os.cpu_count() or 1)
-        self.device = resolve_device(config.device)
         self.env = make_env(config.env)
-        obs_dim = self.env.observation_space.shape[0]
-        act_dim = self.env.action_space.shape[0]
-        self.agent = TATD3Agent(obs_dim, act_dim, a, self.device, t.seed)
-        self.buffer = ReplayBuffer(min(a.buffer_size, t.total_steps), obs_dim, act_dim, t.seed + 1)
+        self.obs_dim = self.env.observation_space.shape[0]
+        self.act_dim = self.env.action_space.shape[0]
+        self.buffer = ReplayBuffer(
+            min(a.buffer_size, t.total_steps), self.obs_dim, self.act_dim, t.seed + 1
+        )
         self.rng = np.random.default_rng(t.seed + 2)  # behaviour noise and random actions
         self.step = 0  # agent steps (what train.total_steps counts)
         self.env_steps = 0  # environment frames: step x env.action_repeat, less at episode ends
@@ -96,19 +104,82 @@ class Trainer:
         self.best_eval = -math.inf
         self.wall_before = 0.0
         self.next_checkpoint = t.checkpoint_every
-        self.env_rng_state: dict | None = None
+        # The env RNG state just before the current episode's reset (None: the seeded first
+        # reset) and the actions since: a Box2D world cannot be saved, but it can be replayed.
+        self.episode_rng: dict | None = None
+        self.episode_actions: list[np.ndarray] = []
+        self.obs: np.ndarray | None = None
+        self.ep_return, self.ep_len = 0.0, 0
+        self.recent: deque = deque(maxlen=MEAN_WINDOW)
+        self.done = False  # reached its budget (or was stopped): no more steps
+        self.stopped: StopTraining | None = None  # why a population stopped it early
+        self.terminal = False  # the last step ended an episode
+        self.summary: dict | None = None
 
-    # ------------------------------------------------------------ checkpoints
-    def _state(self) -> dict:
+    # ------------------------------------------------------------ env
+    def wall(self) -> float:
+        """Wall seconds of this run so far, across resumes."""
+        return self.wall_before + (time.perf_counter() - self.t_start)
+
+    def reset_env(self) -> None:
+        """Start the next episode (the first one is seeded with ``train.seed``)."""
+        if self.step == 0 and not self.episode_returns:
+            self.episode_rng = None
+            self.obs, _ = self.env.reset(seed=self.config.train.seed)
+        else:
+            self.episode_rng = self.env.unwrapped.np_random.bit_generator.state
+            self.obs, _ = self.env.reset()
+        self.episode_actions = []
+        self.ep_return, self.ep_len = 0.0, 0
+
+    def replay_episode(self, env_rng: dict | None, actions: np.ndarray) -> None:
+        """Rebuild the env mid-episode from a checkpoint: the same reset, the same actions."""
+        self.env.reset(seed=self.config.train.seed)
+        if env_rng is None:
+            self.episode_rng = None
+            self.obs, _ = self.env.reset(seed=self.config.train.seed)
+        else:
+            self.episode_rng = env_rng
+            self.env.unwrapped.np_random.bit_generator.state = env_rng
+            self.obs, _ = self.env.reset()
+        self.episode_actions = []
+        self.ep_return, self.ep_len = 0.0, 0
+        for action in actions:
+            self.obs, _, _, _, info = self.env.step(action)
+            self.episode_actions.append(action)
+            self.ep_return += info["raw_reward"]
+            self.ep_len += 1
+
+    def random_phase(self) -> bool:
+        return self.step < self.config.train.learning_starts
+
+    def noise_std(self) -> float:
+        a = self.config.agent
+        return exploration_noise(
+            a.noise_schedule, a.exploration_noise, a.exploration_noise_final,
+            a.noise_decay_steps, self.step,
+        )  # fmt: skip
+
+    def budget_reached(self) -> bool:
+        t = self.config.train
+        if self.step >= t.total_steps:
+            return True
+        return t.max_episodes is not None and len(self.episode_returns) >= t.max_episodes
+
+    # ------------------------------------------------------------ records
+    def full_state(self, agent: TATD3Agent) -> dict:
         return {
             "kind": "full",
             "config": saved_config(self.config),
-            "obs_dim": self.agent.obs_dim,
-            "act_dim": self.agent.act_dim,
-            "agent": self.agent.state_dict(),
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "agent": agent.member_state_dict(self.index),
             "buffer": self.buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "env_rng": self.env.unwrapped.np_random.bit_generator.state,
+            "env_rng": self.episode_rng,
+            "episode_actions": torch.as_tensor(
+                np.asarray(self.episode_actions, np.float32).reshape(-1, self.act_dim)
+            ),
             "step": self.step,
             "env_steps": self.env_steps,
             "episode_returns": list(self.episode_returns),
@@ -118,214 +189,90 @@ class Trainer:
             "episode_end_wall": list(self.episode_end_wall),
             "evals": list(self.evals),
             "best_eval": self.best_eval,
-            "wall_s": self._wall(),
+            "wall_s": self.wall(),
             "next_checkpoint": self.next_checkpoint,
             "mlflow_run_id": self.logger.run_id,
         }
 
-    def _policy_state(self) -> dict:
+    def policy_file(self, agent: TATD3Agent) -> dict:
+        solo = agent.member_agent(self.index) if agent.n_members > 1 else agent
         best_q = self.config.agent.action_selection == "best_q"
         return policy_state(
             saved_config(self.config),
-            self.agent.obs_dim,
-            self.agent.act_dim,
-            self.agent.actor.state_dict(),
-            self.agent.critic.state_dict() if best_q else None,
+            self.obs_dim,
+            self.act_dim,
+            solo.actor.state_dict(),
+            solo.critic.state_dict() if best_q else None,
             self.step,
         )
 
-    def load(self, path: Path) -> None:
-        """Continue from a full checkpoint written by :meth:`_state`."""
-        state = load_state(path)
-        self.agent.load_state_dict(state["agent"])
+    def load(self, state: dict, agent: TATD3Agent) -> None:
+        """Continue from a full checkpoint written by :meth:`full_state`."""
+        agent.load_member_state_dict(self.index, state["agent"])
         self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = state["rng"]
-        self.env_rng_state = state["env_rng"]
         self.step = int(state["step"])
+        self.env_steps = int(state["env_steps"])
         self.episode_returns = [float(r) for r in state["episode_returns"]]
         self.episode_lengths = [int(n) for n in state["episode_lengths"]]
         self.episode_end_steps = [int(n) for n in state["episode_end_steps"]]
-        self.env_steps = int(state["env_steps"])
         self.episode_end_env_steps = [int(n) for n in state["episode_end_env_steps"]]
         self.episode_end_wall = [float(w) for w in state["episode_end_wall"]]
         self.evals = list(state["evals"])
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
+        self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
+        self.replay_episode(state["env_rng"], state["episode_actions"].numpy())
 
-    # ------------------------------------------------------------ pieces
-    def _wall(self) -> float:
-        """Wall seconds of this run so far, across resumes."""
-        return self.wall_before + (time.perf_counter() - self.t_start)
-
-    def _reset_env(self) -> np.ndarray:
-        if self.step == 0 and self.env_rng_state is None:
-            obs, _ = self.env.reset(seed=self.config.train.seed)
-            return obs
-        if self.env_rng_state is not None:  # first reset after a resume
-            self.env.reset(seed=self.config.train.seed)
-            self.env.unwrapped.np_random.bit_generator.state = self.env_rng_state
-            self.env_rng_state = None
-        obs, _ = self.env.reset()
-        return obs
-
-    def _act(self, obs: np.ndarray) -> np.ndarray:
-        t, a = self.config.train, self.config.agent
-        if self.step < t.learning_starts:
-            return self.rng.uniform(-1.0, 1.0, self.agent.act_dim).astype(np.float32)
-        sigma = exploration_noise(
-            a.noise_schedule,
-            a.exploration_noise,
-            a.exploration_noise_final,
-            a.noise_decay_steps,
-            self.step,
+    def end_episode(self) -> None:
+        self.episode_returns.append(self.ep_return)
+        self.episode_lengths.append(self.ep_len)
+        self.episode_end_steps.append(self.step)
+        self.episode_end_env_steps.append(self.env_steps)
+        self.episode_end_wall.append(self.wall())
+        self.recent.append(self.ep_return)
+        self.logger.log_metrics(
+            {
+                "train/episode_return": self.ep_return,
+                "train/episode_length": self.ep_len,
+                "train/return_mean100": float(np.mean(self.episode_returns[-MEAN_WINDOW:])),
+            },
+            self.env_steps,
         )
-        return self.agent.explore(obs, sigma, self.rng)
 
-    def _learn(self) -> None:
-        t, a = self.config.train, self.config.agent
-        if a.lr_schedule != "constant":
-            self.agent.set_lr_factor(lr_factor(a.lr_schedule, self.step, t.total_steps))
-        for _ in range(t.utd):
-            self.agent.update(self.buffer.sample(a.batch_size, self.device))
-
-    def _evaluate(self) -> dict:
-        t = self.config.train
-        result = evaluate_policy(
-            self.agent.policy, self.config.env, t.eval_episodes, t.seed + EVAL_SEED_OFFSET
-        )
+    def record_eval(self, result: dict, agent: TATD3Agent) -> None:
+        """Log an evaluation, keep the best policy, and tell ``report`` (may stop the run)."""
         if not math.isfinite(result["mean"]):
             raise NonFiniteError(f"evaluation return is {result['mean']} at step {self.step}")
         self.evals.append(
-            {
-                "step": self.step,
-                "env_step": self.env_steps,
-                "mean": result["mean"],
-                "std": result["std"],
-            }
-        )
+            {"step": self.step, "env_step": self.env_steps, "mean": result["mean"],
+             "std": result["std"]}
+        )  # fmt: skip
         self.logger.log_metrics(
             {"eval/mean": result["mean"], "eval/std": result["std"]}, self.env_steps
         )
-        if t.keep_eval_policies:
+        if self.config.train.keep_eval_policies:
             # Named by env frames, so a resumed run that replays this evaluation rewrites
             # the same file with the same weights.
             save_checkpoint(
                 self.paths.eval_policy(self.env_steps),
-                {**self._policy_state(), "env_step": self.env_steps, "eval_mean": result["mean"]},
+                {
+                    **self.policy_file(agent),
+                    "env_step": self.env_steps,
+                    "eval_mean": result["mean"],
+                },
             )
         if result["mean"] > self.best_eval:
             self.best_eval = result["mean"]
-            save_checkpoint(self.paths.best, self._policy_state())
+            save_checkpoint(self.paths.best, self.policy_file(agent))
         if self.report is not None:
             self.report(self.step, result["mean"])
-        return result
 
-    def _log_training(self, sps: float) -> None:
-        agent = self.agent
-        losses = {
-            "train/critic_loss": agent.last_critic_loss.item(),
-            "train/actor_loss": agent.last_actor_loss.item(),
-            "train/q_mean": agent.last_q_mean.item(),
-        }
-        for name, value in losses.items():
-            if not math.isfinite(value):
-                raise NonFiniteError(f"{name} became {value} at step {self.step}")
-        if self.step <= self.config.train.learning_starts:
-            losses = {}
-        self.logger.log_metrics({**losses, "train/steps_per_s": sps}, self.env_steps)
-
-    def _end_episode(self, ep_return: float, ep_len: int) -> None:
-        self.episode_returns.append(ep_return)
-        self.episode_lengths.append(ep_len)
-        self.episode_end_steps.append(self.step)
-        self.episode_end_env_steps.append(self.env_steps)
-        self.episode_end_wall.append(self._wall())
-        mean100 = float(np.mean(self.episode_returns[-MEAN_WINDOW:]))
-        self.logger.log_metrics(
-            {
-                "train/episode_return": ep_return,
-                "train/episode_length": ep_len,
-                "train/return_mean100": mean100,
-            },
-            self.env_steps,
-        )
-        every = self.config.train.checkpoint_every
-        if self.step >= self.next_checkpoint:
-            self.next_checkpoint = (self.step // every + 1) * every
-            save_checkpoint(self.paths.latest, self._state())
-
-    def _done(self) -> bool:
-        t = self.config.train
-        if self.step >= t.total_steps:
-            return True
-        return t.max_episodes is not None and len(self.episode_returns) >= t.max_episodes
-
-    # ------------------------------------------------------------ loop
-    def run(self) -> dict:
-        """Train until ``train.total_steps`` or ``train.max_episodes``; return the summary."""
-        t = self.config.train
-        self.t_start = time.perf_counter()
-        bar = tqdm(
-            total=t.total_steps,
-            initial=self.step,
-            disable=not t.progress,
-            desc="train",
-            unit="step",
-            mininterval=1.0,
-            dynamic_ncols=True,
-        )
-        recent = deque(self.episode_returns[-MEAN_WINDOW:], maxlen=MEAN_WINDOW)
-        window_t, window_step = time.perf_counter(), self.step
-        sps = 0.0
-        obs = self._reset_env()
-        ep_return, ep_len = 0.0, 0
-        try:
-            while not self._done():
-                action = self._act(obs)
-                next_obs, reward, terminated, truncated, info = self.env.step(action)
-                self.buffer.add(obs, action, reward, next_obs, terminated)
-                ep_return += info["raw_reward"]
-                ep_len += 1
-                self.step += 1
-                self.env_steps += info["frames"]
-                if self.step >= t.learning_starts:
-                    self._learn()
-                if self.step % t.log_every == 0:
-                    now = time.perf_counter()
-                    sps = (self.step - window_step) / max(now - window_t, 1e-9)
-                    window_t, window_step = now, self.step
-                    self._log_training(sps)
-                if self.step % t.eval_every == 0:
-                    self._evaluate()
-                if terminated or truncated:
-                    self._end_episode(ep_return, ep_len)
-                    recent.append(ep_return)
-                    bar.set_postfix(
-                        ep=len(self.episode_returns),
-                        ret=f"{ep_return:.1f}",
-                        mean100=f"{np.mean(recent):.1f}",
-                        sps=f"{sps:.0f}",
-                        refresh=False,
-                    )
-                    ep_return, ep_len = 0.0, 0
-                    obs = self._reset_env() if not self._done() else next_obs
-                else:
-                    obs = next_obs
-                if self.step % 100 == 0:
-                    bar.update(self.step - bar.n)
-            bar.update(self.step - bar.n)
-            return self._finish()
-        finally:
-            bar.close()
-            self.env.close()
-
-    def _finish(self) -> dict:
-        if not self.evals or self.evals[-1]["step"] != self.step:
-            self._evaluate()
-        wall = self._wall()
-        save_checkpoint(self.paths.final, self._state())
-        summary = build_summary(
+    def finish(self, agent: TATD3Agent) -> dict:
+        """Final checkpoint, ``summary.json``, figure and video."""
+        save_checkpoint(self.paths.final, self.full_state(agent))
+        self.summary = build_summary(
             env_id=self.config.env.id,
             n_actors=self.config.agent.n_actors,
             seed=self.config.train.seed,
@@ -335,14 +282,14 @@ class Trainer:
             episode_end_env_steps=self.episode_end_env_steps,
             episode_end_wall=self.episode_end_wall,
             evals=self.evals,
-            wall_s=wall,
+            wall_s=self.wall(),
             mlflow_run_id=self.logger.run_id,
         )
-        write_json(self.paths.summary, summary)
-        self._write_outputs()
-        return summary
+        write_json(self.paths.summary, self.summary)
+        self._write_outputs(agent)
+        return self.summary
 
-    def _write_outputs(self) -> None:
+    def _write_outputs(self, agent: TATD3Agent) -> None:
         """The learning-curve figure and (with ``tracking.video``) one episode as a GIF."""
         from tatd3.plots import learning_curve_png
 
@@ -357,7 +304,300 @@ class Trainer:
         if cfg.tracking.video:
             from tatd3.evaluation import record_video
 
-            record_video(self.agent.policy, cfg.env, self.paths.video, seed=0)
+            record_video(agent.member_policy(self.index), cfg.env, self.paths.video, seed=0)
+
+
+class Trainer:
+    """P members in lockstep, one stacked agent; :meth:`run` is the loop."""
+
+    def __init__(self, members: list[Member], population_dir: Path | None = None) -> None:
+        self.members = members
+        self.population_dir = population_dir
+        first = members[0].config
+        torch.set_num_threads(first.train.threads or os.cpu_count() or 1)
+        self.device = resolve_device(first.device)
+        cfgs = [m.config.agent for m in members]
+        seeds = [m.config.train.seed for m in members]
+        solo = len(members) == 1
+        self.agent = TATD3Agent(
+            members[0].obs_dim,
+            members[0].act_dim,
+            cfgs[0] if solo else cfgs,
+            self.device,
+            seeds[0] if solo else seeds,
+        )
+        self.step = 0  # lockstep agent steps of this process (members may have more)
+        self._batch = None
+
+    @property
+    def solo(self) -> bool:
+        return len(self.members) == 1
+
+    # ------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> None:
+        """Every member's ``latest.pt``; for a population, then its manifest."""
+        if self.solo:
+            member = self.members[0]
+            save_checkpoint(member.paths.latest, member.full_state(self.agent))
+            return
+        # Stage every member's file, commit the step in the manifest, then rename: a kill
+        # at any point leaves one consistent set (see tatd3.run.read_population).
+        running = [m for m in self.members if not m.done]
+        for m in running:
+            save_checkpoint(m.paths.pending_latest, m.full_state(self.agent))
+        write_population(self.population_dir, self.members, self.step)
+        for m in running:
+            os.replace(m.paths.pending_latest, m.paths.latest)
+
+    def load(self) -> None:
+        """Continue every member from its checkpoint (the population's consistent set)."""
+        if self.solo:
+            member = self.members[0]
+            member.load(load_state(latest_checkpoint(member.run_dir)), self.agent)
+            self.step = member.step
+            return
+        manifest = read_population(self.population_dir)
+        self.step = int(manifest["step"])
+        for m, entry in zip(self.members, manifest["members"], strict=True):
+            if entry["state"] == "finished":
+                m.load(load_state(m.paths.final), self.agent)
+                m.done, m.summary = True, entry["summary"]
+            elif entry["state"] == "stopped":
+                m.done, m.stopped = True, StopTraining("stopped before the resume")
+            else:
+                m.load(load_state(m.paths.checkpoint_at(self.step)), self.agent)
+
+    # ------------------------------------------------------------ pieces
+    def _actions(self) -> list[np.ndarray]:
+        members = self.members
+        if self.solo:
+            m = members[0]
+            if m.random_phase():
+                return [m.rng.uniform(-1.0, 1.0, m.act_dim).astype(np.float32)]
+            return [self.agent.explore(m.obs, m.noise_std(), m.rng)]
+        greedy = None
+        if any(not m.done and not m.random_phase() for m in members):
+            greedy = self.agent.policy(np.stack([m.obs for m in members])[:, None])[:, 0]
+        actions = []
+        for p, m in enumerate(members):
+            if m.done:
+                actions.append(None)
+            elif m.random_phase():
+                actions.append(m.rng.uniform(-1.0, 1.0, m.act_dim).astype(np.float32))
+            else:
+                sigma = m.noise_std()
+                action = greedy[p]
+                if sigma > 0:
+                    action = action + m.rng.normal(0.0, sigma, size=action.shape)
+                actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
+        return actions
+
+    def _sample(self) -> Batch:
+        """Each member's minibatch from its own buffer; padded to the largest batch size."""
+        members = self.members
+        if self.solo:
+            m = members[0]
+            return m.buffer.sample(m.config.agent.batch_size, self.device)
+        sizes = [m.config.agent.batch_size for m in members]
+        if self._batch is None:
+            self._batch = PopulationBatch(members, max(sizes), self.device)
+        return self._batch.sample([not m.done and not m.random_phase() for m in members])
+
+    def _learn(self) -> None:
+        members = self.members
+        active = np.array(
+            [not m.done and m.step >= m.config.train.learning_starts for m in members]
+        )
+        if not active.any():
+            return
+        factors = []
+        for m in members:
+            t, a = m.config.train, m.config.agent
+            factors.append(lr_factor(a.lr_schedule, m.step, t.total_steps))
+        if any(m.config.agent.lr_schedule != "constant" for m in members):
+            self.agent.set_lr_factor(factors[0] if self.solo else factors)
+        for _ in range(members[0].config.train.utd):
+            if self.solo:
+                self.agent.update(self._sample())
+            else:
+                self.agent.update(self._sample(), active)
+
+    def _evaluate(self, due: list[Member]) -> None:
+        for m in due:
+            t = m.config.train
+            result = evaluate_policy(
+                self.agent.member_policy(m.index),
+                m.config.env,
+                t.eval_episodes,
+                t.seed + EVAL_SEED_OFFSET,
+            )
+            try:
+                m.record_eval(result, self.agent)
+            except StopTraining as stop:
+                if self.solo:
+                    raise
+                self._stop_member(m, stop)
+
+    def _stop_member(self, m: Member, stop: StopTraining) -> None:
+        # A pruned member of a population: its run closes, the others go on.
+        m.done = True
+        m.stopped = stop
+        m.logger.finish(stop.status, error=str(stop) or None)
+
+    def _log_training(self, sps: float) -> None:
+        agent = self.agent
+        critic, actor, q = (
+            np.atleast_1d(t.cpu().numpy())
+            for t in (agent.last_critic_loss, agent.last_actor_loss, agent.last_q_mean)
+        )
+        for p, m in enumerate(self.members):
+            if m.done:
+                continue
+            losses = {
+                "train/critic_loss": float(critic[p]),
+                "train/actor_loss": float(actor[p]),
+                "train/q_mean": float(q[p]),
+            }
+            for name, value in losses.items():
+                if not math.isfinite(value):
+                    raise NonFiniteError(f"{name} became {value} at step {m.step}")
+            if m.step <= m.config.train.learning_starts:
+                losses = {}
+            m.logger.log_metrics({**losses, "train/steps_per_s": sps}, m.env_steps)
+
+    # ------------------------------------------------------------ loop
+    def run(self) -> list[dict]:
+        """Train every member to its budget; return their summaries."""
+        members = self.members
+        first = members[0].config.train
+        now = time.perf_counter()
+        for m in members:
+            m.t_start = now
+            if m.obs is None and not m.done:
+                m.reset_env()
+        bar = tqdm(
+            total=max(m.config.train.total_steps for m in members),
+            initial=self.step,
+            disable=not first.progress,
+            desc="train" if self.solo else f"population of {len(members)}",
+            unit="step",
+            mininterval=1.0,
+            dynamic_ncols=True,
+        )
+        window_t, window_step = time.perf_counter(), self.step
+        sps = 0.0
+        try:
+            while any(not m.done for m in members):
+                for m, action in zip(members, self._actions(), strict=True):
+                    if action is None:
+                        continue
+                    next_obs, reward, terminated, truncated, info = m.env.step(action)
+                    m.buffer.add(m.obs, action, reward, next_obs, terminated)
+                    m.episode_actions.append(action)
+                    m.ep_return += info["raw_reward"]
+                    m.ep_len += 1
+                    m.step += 1
+                    m.env_steps += info["frames"]
+                    m.obs = next_obs
+                    m.terminal = terminated or truncated
+                self.step += 1
+                self._learn()
+                if self.step % first.log_every == 0:
+                    now = time.perf_counter()
+                    sps = (self.step - window_step) / max(now - window_t, 1e-9)
+                    window_t, window_step = now, self.step
+                    self._log_training(sps)
+                due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
+                if due:
+                    self._evaluate(due)
+                for m in members:
+                    if m.done or not m.terminal:
+                        continue
+                    m.end_episode()
+                    if self.solo and self.step >= m.next_checkpoint:
+                        # A solo run checkpoints at episode boundaries, as it always did.
+                        every = m.config.train.checkpoint_every
+                        m.next_checkpoint = (self.step // every + 1) * every
+                        m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
+                        m.episode_actions = []
+                        self.checkpoint()
+                    bar.set_postfix(
+                        ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
+                        mean100=f"{np.mean(m.recent):.1f}", sps=f"{sps:.0f}", refresh=False,
+                    )  # fmt: skip
+                    if not m.budget_reached():
+                        m.reset_env()
+                for m in members:
+                    if not m.done and m.budget_reached():
+                        self._finish(m)
+                if not self.solo and self.step >= self._next_checkpoint():
+                    every = first.checkpoint_every
+                    for m in members:
+                        m.next_checkpoint = (self.step // every + 1) * every
+                    if any(not m.done for m in members):
+                        self.checkpoint()
+                if self.step % 100 == 0:
+                    bar.update(self.step - bar.n)
+            bar.update(self.step - bar.n)
+        finally:
+            bar.close()
+            for m in members:
+                m.env.close()
+        return [m.summary for m in members]
+
+    def _next_checkpoint(self) -> int:
+        return min(m.next_checkpoint for m in self.members)
+
+    def _finish(self, m: Member) -> None:
+        if not m.evals or m.evals[-1]["step"] != m.step:
+            self._evaluate([m])
+        if m.done:  # stopped by its own last report
+            return
+        m.done = True
+        m.finish(self.agent)
+        m.logger.log_run_outputs(m.run_dir)
+        if not self.solo:
+            m.logger.finish("FINISHED")
+
+
+class PopulationBatch:
+    """Preallocated ``(P, B_max, ...)`` minibatch arrays that members sample into.
+
+    Members with a smaller batch size fill their first ``b_p`` rows; the rest is padding
+    that ``weight`` (1/b_p on real rows, 0 on padding) leaves out of every loss, so member
+    p's gradient is what its own batch size gives. Each member draws its indices from its
+    own buffer's generator, exactly as a solo run of it would. Sampling the largest and
+    masking keeps one stacked update for all members (grouping by batch size would split
+    the ensemble); the cost is computing the padding rows.
+    """
+
+    def __init__(self, members: list[Member], max_batch: int, device: torch.device) -> None:
+        from tatd3.buffer import FIELDS
+
+        self.members, self.device = members, device
+        first = members[0].buffer
+        p = len(members)
+        self.arrays = {
+            name: np.zeros((p, max_batch, *getattr(first, name).shape[1:]), np.float32)
+            for name in FIELDS
+        }
+        self.tensors = {name: torch.from_numpy(a) for name, a in self.arrays.items()}
+        sizes = [m.config.agent.batch_size for m in members]
+        self.weight = None
+        if len(set(sizes)) > 1:
+            weight = np.zeros((p, max_batch), np.float32)
+            for i, b in enumerate(sizes):
+                weight[i, :b] = 1.0 / b
+            self.weight = torch.from_numpy(weight).to(device)
+
+    def sample(self, sampling: list[bool]) -> Batch:
+        for p, m in enumerate(self.members):
+            if sampling[p]:
+                m.buffer.sample_into(m.config.agent.batch_size, self.arrays, p)
+        tensors = self.tensors
+        if self.device.type != "cpu":
+            tensors = {k: v.to(self.device, non_blocking=True) for k, v in tensors.items()}
+        return Batch(**tensors, weight=self.weight)
 
 
 def saved_config(config: Config) -> dict:
@@ -390,13 +630,13 @@ def train(
     """
     logger = logger or NullLogger()
     try:
-        trainer = Trainer(config, run_dir, report, logger)
+        member = Member(0, config, run_dir, report, logger)
+        trainer = Trainer([member])
         if resume:
-            trainer.load(latest_checkpoint(run_dir))
+            trainer.load()
         else:
             write_resolved_config(config, RunPaths(run_dir).config)
-        summary = trainer.run()
-        logger.log_run_outputs(Path(run_dir))
+        summary = trainer.run()[0]
     except StopTraining as stop:
         logger.finish(stop.status, error=str(stop) or None)
         raise
@@ -408,3 +648,53 @@ def train(
         raise
     logger.finish("FINISHED")
     return summary
+
+
+def train_population(
+    configs: list[Config],
+    population_dir: Path,
+    run_dirs: list[Path],
+    reports: list[Report | None] | None = None,
+    loggers: list[RunLogger] | None = None,
+    resume: bool = False,
+) -> list[dict]:
+    """Train P members in lockstep in one process; return their summaries.
+
+    Member p writes a normal run directory ``run_dirs[p]`` (checkpoints in the solo format,
+    so each resumes, evaluates and publishes on its own) and has its own tracker. The
+    population's ``population.json`` in ``population_dir`` says which checkpoint step is
+    consistent across members; ``resume=True`` continues all of them from it exactly.
+    A member whose ``report`` raises :class:`StopTraining` stops (its run closes KILLED)
+    while the others go on.
+    """
+    from tatd3.population import check_shared
+
+    check_shared(configs)
+    p = len(configs)
+    reports = reports or [None] * p
+    loggers = loggers or [NullLogger() for _ in range(p)]
+    members = [
+        Member(i, c, d, r, lg)
+        for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
+    ]
+    try:
+        trainer = Trainer(members, Path(population_dir))
+        if resume:
+            trainer.load()
+        else:
+            for m in members:
+                write_resolved_config(m.config, m.paths.config)
+            write_population(Path(population_dir), members, 0)
+        summaries = trainer.run()
+        write_population(Path(population_dir), members, trainer.step)
+    except KeyboardInterrupt:
+        for m in members:
+            if not m.done:
+                m.logger.finish("KILLED", error="interrupted")
+        raise
+    except BaseException as exc:
+        for m in members:
+            if not m.done:
+                m.logger.finish("FAILED", error=f"{type(exc).__name__}: {exc}")
+        raise
+    return summaries

@@ -84,6 +84,71 @@ def run_training(
     return summary
 
 
+def run_population(config: Config, population_dir: Path) -> list[dict]:
+    """Train the members that ``config`` stands for in one process, one run dir each."""
+    from tatd3.logger import make_logger
+    from tatd3.population import member_configs, member_dir_name, new_population_id
+    from tatd3.train import NonFiniteError, train_population
+
+    members = member_configs(config)
+    pop_id = new_population_id()
+    dirs = [population_dir / member_dir_name(i, c) for i, c in enumerate(members)]
+    loggers = [
+        make_logger(
+            c,
+            d,
+            tags={"command": command.COMMAND_LINE[0], "population": pop_id, "member": str(i)},
+        )
+        for i, (c, d) in enumerate(zip(members, dirs, strict=True))
+    ]
+    try:
+        summaries = train_population(members, population_dir, dirs, loggers=loggers)
+    except NonFiniteError as exc:
+        print(f"tatd3: training diverged: {exc} (population {population_dir})", file=sys.stderr)
+        raise SystemExit(1) from None
+    _print_population(population_dir, dirs, summaries)
+    return summaries
+
+
+def resume_population(population_dir: Path, overrides: list[str]) -> list[dict]:
+    """Continue a killed population from its last consistent checkpoint."""
+    from tatd3.logger import make_logger
+    from tatd3.run import RunPaths, load_state, read_population
+    from tatd3.train import train_population
+
+    manifest = read_population(population_dir)
+    configs, dirs, run_ids = [], [], []
+    for entry in manifest["members"]:
+        member_dir = population_dir / entry["dir"]
+        paths = RunPaths(member_dir)
+        path = (
+            paths.final if entry["state"] == "finished" else paths.checkpoint_at(manifest["step"])
+        )
+        state = load_state(path)
+        configs.append(_resumed_config(state, member_dir, overrides))
+        dirs.append(member_dir)
+        run_ids.append(state.get("mlflow_run_id"))
+    loggers = [
+        make_logger(c, d, run_id=r, tags={"command": command.COMMAND_LINE[0]})
+        for c, d, r in zip(configs, dirs, run_ids, strict=True)
+    ]
+    summaries = train_population(configs, population_dir, dirs, loggers=loggers, resume=True)
+    _print_population(population_dir, dirs, summaries)
+    return summaries
+
+
+def _print_population(population_dir: Path, dirs: list[Path], summaries: list[dict]) -> None:
+    print(f"population {population_dir}: {len(dirs)} members")
+    for d, s in zip(dirs, summaries, strict=True):
+        if s is None:
+            print(f"  {d.name}: stopped early")
+            continue
+        print(
+            f"  {d.name}: {s['total_steps']} steps, {s['episodes']} episodes, "
+            f"final eval {s['final_eval_mean']:.1f}, best {s['best_eval_mean']:.1f}"
+        )
+
+
 # --------------------------------------------------------------------------- train
 def cmd_train(args: list[str]) -> int:
     """``tatd3 train [-m] [key=value ...]`` or ``tatd3 train resume=<run dir>``."""
@@ -118,24 +183,47 @@ def cmd_train(args: list[str]) -> int:
         dirs = [sweep_dir / str(cfg.hydra.sweep.subdir) for cfg in composed]
     else:
         dirs = [Path(composed[0].hydra.run.dir)]
+    from tatd3.population import is_population, member_configs
+
+    for config in configs:
+        if is_population(config):
+            member_configs(config)  # a key members may not differ in fails before any run
     for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
         with job_log(run_dir):
             write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
-            run_training(config, run_dir)
+            if is_population(config):
+                run_population(config, run_dir)
+            else:
+                run_training(config, run_dir)
     return 0
 
 
 def cmd_resume(run_dir: str, overrides: list[str]) -> int:
-    """``tatd3 train resume=<run dir> [train.total_steps=N ...]``."""
-    from tatd3.config import from_dict, to_dict
+    """``tatd3 train resume=<run dir or population dir> [train.total_steps=N ...]``."""
     from tatd3.process import interrupt_on_signals
-    from tatd3.run import load_state
+    from tatd3.run import is_population, load_state
     from tatd3.train import latest_checkpoint
 
     path = Path(run_dir)
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
+    if is_population(path):
+        interrupt_on_signals()
+        with job_log(path):
+            resume_population(path, overrides)
+        return 0
     state = load_state(latest_checkpoint(path))
+    config = _resumed_config(state, path, overrides)
+    interrupt_on_signals()
+    with job_log(path):
+        run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
+    return 0
+
+
+def _resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
+    """A checkpoint's config with the changes a resume may make (budget, tracking URI)."""
+    from tatd3.config import from_dict, to_dict
+
     raw = to_dict(from_dict(state["config"]))
     # Only the budget (and where tracking goes) may change: anything else breaks exact replay.
     for item in overrides:
@@ -143,9 +231,19 @@ def cmd_resume(run_dir: str, overrides: list[str]) -> int:
         if sep and key == "tracking.uri":
             raw["tracking"]["uri"] = value
         elif sep and key in ("train.total_steps", "train.max_episodes"):
-            raw["train"][key.split(".")[1]] = (
-                None if value == "null" else command.parse_int(key, value)
+            number = None if value == "null" else command.parse_int(key, value)
+            done = (
+                int(state["step"]) if key == "train.total_steps" else len(state["episode_returns"])
             )
+            if key == "train.total_steps" and number is None:
+                raise UserError("train.total_steps=null is invalid; allowed: an integer")
+            if number is not None and number < done:
+                unit = "steps" if key == "train.total_steps" else "episodes"
+                raise UserError(
+                    f"{key}={number} is below the {done} {unit} this run has done; "
+                    f"allowed: {done} or more"
+                )
+            raw["train"][key.split(".")[1]] = number
         else:
             raise UserError(
                 f"{item!r} cannot change on resume; allowed: train.total_steps=, "
@@ -158,11 +256,7 @@ def cmd_resume(run_dir: str, overrides: list[str]) -> int:
                 "tracking.uri=<uri> again (or set MLFLOW_TRACKING_URI)"
             )
         raw["tracking"]["uri"] = os.environ["MLFLOW_TRACKING_URI"]
-    config = dataclasses.replace(from_dict(raw), resume=str(path))
-    interrupt_on_signals()
-    with job_log(path):
-        run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
-    return 0
+    return dataclasses.replace(from_dict(raw), resume=str(path))
 
 
 def train_help() -> int:

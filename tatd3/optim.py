@@ -1,0 +1,109 @@
+"""Adam for stacked population parameters: one learning rate (and step count) per member.
+
+A population stacks P members' ensembles into one parameter per layer, ``(P * n, ...)``
+with ``n`` rows (actors or critics) per member. ``torch.optim.Adam`` takes one scalar lr per
+parameter, so this optimizer keeps a per-member vector instead, and a per-member mask so
+that members that do not learn this step (still collecting random experience, or between
+delayed actor steps) keep their weights and moments exactly. It uses ``torch._foreach_*``
+ops: one kernel per op over all of a network's tensors.
+
+The math is Adam's (Kingma and Ba 2015), as ``torch.optim.Adam`` computes it:
+``m <- b1 m + (1 - b1) g``, ``v <- b2 v + (1 - b2) g^2``,
+``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class MemberAdam:
+    """Adam over stacked parameters with per-member learning rates, step counts and masks."""
+
+    def __init__(
+        self,
+        params,
+        lrs: list[float],
+        rows_per_member: int,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = list(params)
+        self.n_members = len(lrs)
+        self.rows = rows_per_member
+        for p in self.params:
+            assert p.shape[0] == self.n_members * rows_per_member, "rows are not P x n"
+        device = self.params[0].device
+        self.lr = torch.tensor(lrs, dtype=torch.float32, device=device)
+        self.steps = torch.zeros(self.n_members, dtype=torch.float32, device=device)
+        self.beta1, self.beta2 = betas
+        self.eps = eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+
+    def _rows(self, per_member: torch.Tensor) -> list[torch.Tensor]:
+        """A per-member vector broadcast to each parameter's leading (row) dimension."""
+        rows = per_member.repeat_interleave(self.rows)
+        return [rows.view(-1, *([1] * (p.dim() - 1))) for p in self.params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self, mask: torch.Tensor | None = None) -> None:
+        """One Adam step for the members where ``mask`` (``(P,)`` of 0/1) is 1, or all."""
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+        mask = torch.ones_like(self.steps) if mask is None else mask.to(self.steps)
+        self.steps += mask
+        t = self.steps.clamp(min=1.0)  # members that never stepped: any finite correction
+        bias1 = 1.0 - self.beta1**t
+        bias2_sqrt = (1.0 - self.beta2**t).sqrt()
+        w1 = self._rows(mask * (1.0 - self.beta1))
+        w2 = self._rows(mask * (1.0 - self.beta2))
+        # m += (1 - b1) (g - m) and v += (1 - b2) (g^2 - v), only where mask is 1.
+        delta = torch._foreach_sub(grads, self.exp_avg)
+        torch._foreach_mul_(delta, w1)
+        torch._foreach_add_(self.exp_avg, delta)
+        delta = torch._foreach_mul(grads, grads)
+        torch._foreach_sub_(delta, self.exp_avg_sq)
+        torch._foreach_mul_(delta, w2)
+        torch._foreach_add_(self.exp_avg_sq, delta)
+        denom = torch._foreach_sqrt(self.exp_avg_sq)
+        torch._foreach_div_(denom, self._rows(bias2_sqrt))
+        torch._foreach_add_(denom, self.eps)
+        update = torch._foreach_div(self.exp_avg, denom)
+        torch._foreach_mul_(update, self._rows(-(self.lr * mask) / bias1))
+        torch._foreach_add_(self.params, update)
+
+    # ---------------------------------------------------------------- per-member state
+    def member_state(self, p: int, template: dict) -> dict:
+        """Member ``p``'s state as ``torch.optim.Adam.state_dict()`` of a solo agent.
+
+        ``template`` is a solo Adam's ``state_dict()`` (its param groups); the result loads
+        into the solo agent's optimizer, so a member's checkpoint resumes on its own.
+        """
+        rows = slice(p * self.rows, (p + 1) * self.rows)
+        state = {
+            i: {
+                "step": self.steps[p].detach().clone().cpu(),
+                "exp_avg": m[rows].detach().clone(),
+                "exp_avg_sq": v[rows].detach().clone(),
+            }
+            for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True))
+        }
+        groups = [dict(g) for g in template["param_groups"]]
+        groups[0]["lr"] = float(self.lr[p])
+        return {"state": state, "param_groups": groups}
+
+    def load_member_state(self, p: int, state: dict) -> None:
+        """Restore member ``p`` from a solo Adam ``state_dict()`` (see :meth:`member_state`)."""
+        rows = slice(p * self.rows, (p + 1) * self.rows)
+        saved = state["state"]
+        with torch.no_grad():
+            for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
+                if i in saved:
+                    m[rows] = saved[i]["exp_avg"]
+                    v[rows] = saved[i]["exp_avg_sq"]
+                    self.steps[p] = float(saved[i]["step"])
+            self.lr[p] = float(state["param_groups"][0]["lr"])

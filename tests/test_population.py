@@ -1,0 +1,235 @@
+"""Populations: P members as one stacked agent match P solo agents; kill, resume, evaluate."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import FAST, run_cli, start_cli
+
+from tatd3.agent import Batch, TATD3Agent
+from tatd3.config import AgentConfig
+from tatd3.evaluation import agent_from_checkpoint, evaluate_policy
+from tatd3.run import load_state
+from tatd3.train import EVAL_SEED_OFFSET
+
+OBS, ACT, B = 5, 2, 24
+BASE = AgentConfig(hidden_sizes=[16, 16], batch_size=B)
+# Every per-member value the update uses differs between members.
+MEMBERS = [
+    dataclasses.replace(BASE, actor_lr=1e-3, critic_lr=1e-3, tau=0.005, gamma=0.99),
+    dataclasses.replace(BASE, actor_lr=3e-4, critic_lr=2e-3, tau=0.05, gamma=0.9),
+    dataclasses.replace(BASE, actor_lr=2e-3, critic_lr=5e-4, tau=0.01, gamma=0.95),
+    dataclasses.replace(
+        BASE, actor_lr=1e-4, critic_lr=1e-4, tau=0.2, gamma=0.5, policy_noise=0.4, noise_clip=0.2
+    ),
+]
+SEEDS = [0, 7, 11, 12]
+
+
+def member_batch(seed: int) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(B, OBS, generator=g),
+        action=torch.rand(B, ACT, generator=g) * 2 - 1,
+        reward=torch.randn(B, generator=g),
+        next_obs=torch.randn(B, OBS, generator=g),
+        terminated=(torch.rand(B, generator=g) < 0.2).float(),
+    )
+
+
+def stacked(batches: list[Batch]) -> Batch:
+    return Batch(
+        **{
+            f.name: torch.stack([getattr(b, f.name) for b in batches])
+            for f in dataclasses.fields(Batch)
+            if f.name != "weight"
+        }
+    )
+
+
+def test_population_member_matches_solo_agent_after_updates():
+    cpu = torch.device("cpu")
+    pop = TATD3Agent(OBS, ACT, MEMBERS, cpu, SEEDS)
+    solos = [TATD3Agent(OBS, ACT, c, cpu, s) for c, s in zip(MEMBERS, SEEDS, strict=True)]
+    for step in range(6):
+        batches = [member_batch(100 * step + p) for p in range(len(MEMBERS))]
+        # Targets on the same noise as the update's: restore every generator afterwards.
+        pop_noise = [g.get_state() for g in pop.noise_generators]
+        targets = pop.critic_target_value(stacked(batches))
+        for g, state in zip(pop.noise_generators, pop_noise, strict=True):
+            g.set_state(state)
+        for p, solo in enumerate(solos):
+            solo_noise = solo.noise_generator.get_state()
+            expected = solo.critic_target_value(batches[p])
+            torch.testing.assert_close(targets[p], expected, atol=1e-5, rtol=1e-5)
+            solo.noise_generator.set_state(solo_noise)
+        pop.update(stacked(batches))
+        for p, solo in enumerate(solos):
+            solo.update(batches[p])
+    for p, solo in enumerate(solos):
+        state = pop.member_state_dict(p)
+        for net in ("actor", "critic", "actor_target", "critic_target"):
+            for key, value in getattr(solo, net).state_dict().items():
+                torch.testing.assert_close(state[net][key], value, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            pop.last_critic_loss[p], solo.last_critic_loss, rtol=1e-5, atol=1e-5
+        )
+        torch.testing.assert_close(
+            pop.last_actor_loss[p], solo.last_actor_loss, rtol=1e-5, atol=1e-5
+        )
+        assert pop.member_updates[p] == solo.updates == 6
+
+
+def test_member_with_lr_zero_does_not_move_while_the_others_do():
+    members = [dataclasses.replace(BASE, actor_lr=0.0, critic_lr=0.0), BASE, BASE]
+    pop = TATD3Agent(OBS, ACT, members, torch.device("cpu"), [0, 1, 2])
+    before = [pop.member_state_dict(p) for p in range(3)]
+    for step in range(4):
+        pop.update(stacked([member_batch(10 * step + p) for p in range(3)]))
+    after = [pop.member_state_dict(p) for p in range(3)]
+    for net in ("actor", "critic"):
+        for key in before[0][net]:
+            assert torch.equal(before[0][net][key], after[0][net][key]), (net, key)
+            assert not torch.equal(before[1][net][key], after[1][net][key]), (net, key)
+
+
+def test_inactive_member_keeps_weights_moments_and_counters():
+    pop = TATD3Agent(OBS, ACT, [BASE, BASE], torch.device("cpu"), [0, 1])
+    before = pop.member_state_dict(1)
+    for step in range(3):
+        pop.update(stacked([member_batch(step), member_batch(step + 50)]), np.array([True, False]))
+    after = pop.member_state_dict(1)
+    assert after["updates"] == 0 and pop.member_updates[0] == 3
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        for key in before[net]:
+            assert torch.equal(before[net][key], after[net][key])
+    assert float(after["critic_optimizer"]["state"][0]["step"]) == 0.0
+
+
+def test_per_member_tau_and_gamma_take_effect():
+    low = dataclasses.replace(BASE, tau=0.001, gamma=0.0)
+    high = dataclasses.replace(BASE, tau=0.5, gamma=0.99)
+    pop = TATD3Agent(OBS, ACT, [low, high], torch.device("cpu"), [3, 3])  # same init
+    batch = member_batch(1)
+    targets = pop.critic_target_value(stacked([batch, batch]))
+    torch.testing.assert_close(targets[0], batch.reward)  # gamma 0: y = r
+    assert not torch.allclose(targets[1], batch.reward)
+    start = pop.member_state_dict(0)["actor_target"]
+    for _ in range(2):
+        pop.update(stacked([batch, batch]))
+    moved = [
+        sum(
+            (pop.member_state_dict(p)["actor_target"][k] - start[k]).abs().sum().item()
+            for k in start
+        )
+        for p in (0, 1)
+    ]
+    assert 0 < moved[0] < moved[1] / 50
+
+
+def test_per_member_exploration_noise_takes_effect(make_config, tmp_path):
+    from tatd3.train import Member, Trainer
+
+    quiet = make_config("agent.exploration_noise=0.0", "train.learning_starts=0")
+    loud = make_config("agent.exploration_noise=0.5", "train.learning_starts=0", "train.seed=1")
+    members = [Member(i, c, tmp_path / f"m{i}", None, _null()) for i, c in enumerate([quiet, loud])]
+    trainer = Trainer(members, tmp_path)
+    for m in members:
+        m.t_start = time.perf_counter()
+        m.reset_env()
+    greedy = trainer.agent.policy(np.stack([m.obs for m in members])[:, None])[:, 0]
+    actions = trainer._actions()
+    np.testing.assert_array_equal(actions[0], np.clip(greedy[0], -1, 1))
+    assert np.abs(actions[1] - greedy[1]).max() > 0.05
+
+
+def _null():
+    from tatd3.logger import NullLogger
+
+    return NullLogger()
+
+
+POP = [*FAST, "train.total_steps=1000", "train.eval_every=500"]
+
+
+def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
+    # Members with different hyperparameters and batch sizes, so that masks and padding
+    # are part of what must replay exactly.
+    per_member = "population=[{agent.batch_size:32},{agent.batch_size:16,agent.actor_lr:3.0e-4}]"
+    args = [*POP, "train.seeds=[0,1]", per_member]
+    full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
+    assert full.returncode == 0, full.stderr
+    pop_dir = tmp_path / "killed"
+    proc = start_cli("train", *args, f"hydra.run.dir={pop_dir}", cwd=tmp_path)
+    manifest = pop_dir / "population.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if manifest.exists() and json.loads(manifest.read_text())["step"] >= 400:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    step = json.loads(manifest.read_text())["step"]
+    assert 0 < step < 1000, step
+    out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    names = sorted(p.name for p in (tmp_path / "full").glob("m*"))
+    assert len(names) == 4
+    for name in names:
+        a = json.loads((tmp_path / "full" / name / "summary.json").read_text())
+        b = json.loads((pop_dir / name / "summary.json").read_text())
+        for key in ("total_steps", "episodes", "final_eval_mean", "best_eval_mean", "evals"):
+            assert a[key] == b[key], (name, key)
+
+
+def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp_path):
+    pop_dir = tmp_path / "pop"
+    args = [*POP, "train.seeds=[0,1,2]", "agent.batch_size=16"]
+    out = run_cli("train", *args, f"hydra.run.dir={pop_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    members = sorted(pop_dir.glob("m*-s*"))
+    assert [m.name for m in members] == ["m0-s0", "m1-s1", "m2-s2"]
+    finals = []
+    for member in members:
+        summary = json.loads((member / "summary.json").read_text())
+        state = load_state(member / "checkpoints" / "final.pt")
+        agent, config = agent_from_checkpoint(state)
+        # A member's batched evaluation equals evaluating it alone, to the last bit.
+        alone = evaluate_policy(
+            agent.policy,
+            config.env,
+            config.train.eval_episodes,
+            config.train.seed + EVAL_SEED_OFFSET,
+        )
+        assert summary["final_eval_mean"] == alone["mean"]
+        assert (member / "learning_curve.png").is_file()
+        finals.append(summary["final_eval_mean"])
+    assert len(set(finals)) == 3  # three seeds, three different agents
+    # A member's directory resumes on its own as a solo run, with a larger budget.
+    more = run_cli("train", f"resume={members[1]}", "train.total_steps=1100", cwd=tmp_path)
+    assert more.returncode == 0, more.stderr
+
+
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        (
+            "population=[{agent.hidden_sizes:[8,8]},{agent.hidden_sizes:[16,16]}]",
+            "agent.hidden_sizes",
+        ),
+        ("population=[{env.id:Pendulum-v1},{env.id:BipedalWalker-v3}]", "env.id"),
+        ("population=[{agent.no_such_key:1}]", "agent.no_such_key"),
+    ],
+)
+def test_key_that_cannot_vary_is_refused_in_one_line(tmp_path, override, needle):
+    out = run_cli("train", *FAST, override, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+    assert list(tmp_path.iterdir()) == []
