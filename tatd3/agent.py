@@ -107,7 +107,7 @@ class TATD3Agent:
         self.member_updates = [0] * self.n_members
         self._hyper = _MemberValues(cfgs, device)
         # Last losses as tensors: read (and synchronised) only when logged; per member.
-        self.last_critic_loss = torch.zeros(self.n_members) if not solo else torch.zeros(())
+        self.last_critic_loss = torch.zeros(() if solo else (self.n_members,), device=device)
         self.last_actor_loss = torch.zeros_like(self.last_critic_loss)
         self.last_q_mean = torch.zeros_like(self.last_critic_loss)
 
@@ -290,7 +290,7 @@ class TATD3Agent:
         active = np.ones(self.n_members, bool) if active is None else np.asarray(active, bool)
         if not active.any():
             return False
-        mask = None if active.all() else torch.as_tensor(active, dtype=torch.float32)
+        mask = None if active.all() else self._on_device(active)
         target = self.critic_target_value(batch)
         critic_loss, q = self.critic_loss(batch, target)
         self.critic_optimizer.zero_grad()
@@ -304,7 +304,7 @@ class TATD3Agent:
             ticks[p] = self.member_updates[p] % self.cfgs[p].policy_delay == 0
         if not ticks.any():
             return False
-        tick_mask = None if ticks.all() else torch.as_tensor(ticks, dtype=torch.float32)
+        tick_mask = None if ticks.all() else self._on_device(ticks)
         self.critic.requires_grad_(False)
         actor_loss = self.actor_loss(batch.obs, batch.weight)
         self.actor_optimizer.zero_grad()
@@ -312,10 +312,13 @@ class TATD3Agent:
         self.actor_optimizer.step(tick_mask)
         self.critic.requires_grad_(True)
         self.last_actor_loss = torch.where(
-            torch.as_tensor(ticks), self._member_actor_loss, self.last_actor_loss
+            self._on_device(ticks) > 0, self._member_actor_loss, self.last_actor_loss
         )
         self.polyak_update(tick_mask)
         return True
+
+    def _on_device(self, flags: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(flags, dtype=torch.float32).to(self.device)
 
     @torch.no_grad()
     def polyak_update(self, mask: torch.Tensor | None = None) -> None:

@@ -85,7 +85,11 @@ def machine() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     threads = torch.get_num_threads()
-    return f"{model}, {os.cpu_count()} cores, {threads} threads, torch {torch.__version__}"
+    capability = torch.backends.cpu.get_cpu_capability()  # e.g. AVX512, or AMX where present
+    return (
+        f"{model}, {os.cpu_count()} cores, {threads} threads, torch {torch.__version__}, "
+        f"cpu capability {capability}"
+    )
 
 
 class OurContender:
@@ -228,6 +232,81 @@ def _peer(name: str, module: str, learning_starts: int):
         return None
 
 
+class PopulationContender:
+    """``size`` TATD3 members in the real training loop (tatd3.train.Trainer), tracking off."""
+
+    def __init__(self, size: int, precision: str, learning_starts: int, threads: int) -> None:
+        from tatd3.config import Config, TrainConfig
+        from tatd3.logger import NullLogger
+        from tatd3.train import Member, Trainer
+
+        self.size = size
+        tmp = Path(tempfile.mkdtemp(prefix="tatd3-bench-pop-"))
+        members = []
+        for p in range(size):
+            config = Config(
+                env=EnvConfig(id=ENV_ID),
+                agent=AgentConfig(
+                    hidden_sizes=HIDDEN, batch_size=BATCH, precision=precision, buffer_size=200_000
+                ),
+                train=TrainConfig(
+                    total_steps=10**8, learning_starts=learning_starts, eval_every=10**8,
+                    checkpoint_every=10**8, threads=threads, progress=False, seed=p,
+                ),
+                tracking=TrackingConfig(enabled=False),
+            )  # fmt: skip
+            members.append(Member(p, config, tmp / f"m{p}", None, NullLogger()))
+        self.trainer = Trainer(members, tmp)
+        self.trainer.start()
+        for _ in range(learning_starts + 10):  # fill the buffers, warm up the update
+            self.trainer.iteration()
+
+    def run(self, n: int) -> float:
+        """``n`` lockstep learning steps; returns member env steps/s."""
+        start = time.perf_counter()
+        for _ in range(n):
+            self.trainer.iteration()
+        return self.size * n / (time.perf_counter() - start)
+
+
+def _solo_process(kind: str, steps: int, learning_starts: int) -> float:
+    # One of two processes side by side, 1 thread each: what `sweep workers=2` runs today.
+    from tatd3.process import limit_threads
+
+    limit_threads(1)
+    if kind == "tatd3":
+        return PopulationContender(1, "fp32", learning_starts, 1).run(steps)
+    peer = PeerContender("sb3_td3", "stable_baselines3", learning_starts)
+    return peer.run(steps)
+
+
+def two_processes(kind: str, steps: int, learning_starts: int) -> float | None:
+    """Summed env steps/s of two processes with 1 thread each, run at the same time."""
+    import multiprocessing as mp
+
+    if kind == "sb3":
+        try:
+            import stable_baselines3  # noqa: F401
+        except ImportError:
+            return None
+    with mp.get_context("spawn").Pool(2) as pool:
+        rates = pool.starmap(_solo_process, [(kind, steps, learning_starts)] * 2)
+    return float(sum(rates))
+
+
+def population_rows(sizes: list[int], steps: int, learning_starts: int, threads: int) -> list:
+    """Member env steps/s of the training loop for each population size, fp32 and bf16."""
+    rows = []
+    for precision in ("fp32", "bf16"):
+        for size in sizes:
+            contender = PopulationContender(size, precision, learning_starts, threads)
+            rate = contender.run(steps)
+            rows.append({"size": size, "precision": precision, "member_steps_per_s": rate})
+            print(f"bench population {size} {precision}: {rate:.1f} member steps/s", flush=True)
+            torch.set_num_threads(threads)
+    return rows
+
+
 def eval_overhead(agent: TATD3Agent, episodes: int = 20) -> dict:
     """Vectorised deterministic evaluation versus as many raw env steps with random actions."""
     env_cfg = EnvConfig(id=ENV_ID)
@@ -261,6 +340,7 @@ def run_bench(
     threads: int,
     precision: str = "fp32",
     eval_episodes: int = 20,
+    population: list[int] | None = None,
 ) -> dict:
     """Measure everything; returns the JSON dict of docs/design.md's keys plus the breakdowns.
 
@@ -340,6 +420,11 @@ def run_bench(
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
     }
+    if population:
+        result["population"] = population_rows(population, steps, learning_starts, threads)
+        result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
+        result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
+        result["machine"] = machine()
     return result
 
 
@@ -377,6 +462,14 @@ def print_human(result: dict) -> None:
         f"  evaluation: {ev['episodes']} episodes ({ev['env_steps']} env steps) in "
         f"{ev['eval_s']:.2f}s vs {ev['raw_random_s']:.2f}s raw random: {ev['ratio']:.2f}x"
     )
+    for row in result.get("population", []):
+        print(
+            f"  population {row['size']:>3} {row['precision']}: "
+            f"{row['member_steps_per_s']:.1f} member env steps/s"
+        )
+    if "sweep_today_steps_per_s" in result:
+        print(f"  sweep today (2 processes x 1 thread): {fmt(result['sweep_today_steps_per_s'])}")
+        print(f"  SB3 TD3, 2 processes x 1 thread: {fmt(result['sb3_two_processes_steps_per_s'])}")
     for name, parts in result["ms_per_step"].items():
         total = sum(parts.values())
         print(
@@ -386,9 +479,21 @@ def print_human(result: dict) -> None:
         )
 
 
+def _sizes(raw: str) -> list[int] | None:
+    if not raw:
+        return None
+    try:
+        sizes = [int(x) for x in raw.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise UserError(f"population={raw!r} is invalid; allowed: sizes >= 1, e.g. 1,4,8,16")
+    return sizes
+
+
 def cmd_bench(args: list[str]) -> int:
     """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
-    eval_episodes=20]``."""
+    eval_episodes=20 population=1,4,8,16]``."""
     from tatd3.command import parse_kv
     from tatd3.process import limit_threads
 
@@ -406,10 +511,12 @@ def cmd_bench(args: list[str]) -> int:
             "learning_starts": 1000,
             "precision": "fp32",
             "eval_episodes": 20,
+            "population": "",
             "out": "",
         },
         "bench",
     )
+    sizes = _sizes(opts["population"])
     if opts["steps"] < 100 or opts["rounds"] < 1 or opts["threads"] < 1:
         raise UserError("bench needs steps >= 100, rounds >= 1 and threads >= 1")
     if opts["eval_episodes"] < 1 or opts["learning_starts"] < BATCH:
@@ -428,6 +535,7 @@ def cmd_bench(args: list[str]) -> int:
             opts["threads"],
             opts["precision"],
             opts["eval_episodes"],
+            sizes,
         )
     finally:
         sys.stdout = stdout

@@ -466,15 +466,21 @@ class Trainer:
             m.logger.log_metrics({**losses, "train/steps_per_s": sps}, m.env_steps)
 
     # ------------------------------------------------------------ loop
+    def start(self) -> None:
+        """Start the clocks and every member's first episode (or its replayed one)."""
+        now = time.perf_counter()
+        for m in self.members:
+            m.t_start = now
+            if m.obs is None and not m.done:
+                m.reset_env()
+        self._window = (now, self.step)
+        self._sps = 0.0
+
     def run(self) -> list[dict]:
         """Train every member to its budget; return their summaries."""
         members = self.members
         first = members[0].config.train
-        now = time.perf_counter()
-        for m in members:
-            m.t_start = now
-            if m.obs is None and not m.done:
-                m.reset_env()
+        self.start()
         bar = tqdm(
             total=max(m.config.train.total_steps for m in members),
             initial=self.step,
@@ -484,58 +490,9 @@ class Trainer:
             mininterval=1.0,
             dynamic_ncols=True,
         )
-        window_t, window_step = time.perf_counter(), self.step
-        sps = 0.0
         try:
             while any(not m.done for m in members):
-                for m, action in zip(members, self._actions(), strict=True):
-                    if action is None:
-                        continue
-                    next_obs, reward, terminated, truncated, info = m.env.step(action)
-                    m.buffer.add(m.obs, action, reward, next_obs, terminated)
-                    m.episode_actions.append(action)
-                    m.ep_return += info["raw_reward"]
-                    m.ep_len += 1
-                    m.step += 1
-                    m.env_steps += info["frames"]
-                    m.obs = next_obs
-                    m.terminal = terminated or truncated
-                self.step += 1
-                self._learn()
-                if self.step % first.log_every == 0:
-                    now = time.perf_counter()
-                    sps = (self.step - window_step) / max(now - window_t, 1e-9)
-                    window_t, window_step = now, self.step
-                    self._log_training(sps)
-                due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
-                if due:
-                    self._evaluate(due)
-                for m in members:
-                    if m.done or not m.terminal:
-                        continue
-                    m.end_episode()
-                    if self.solo and self.step >= m.next_checkpoint:
-                        # A solo run checkpoints at episode boundaries, as it always did.
-                        every = m.config.train.checkpoint_every
-                        m.next_checkpoint = (self.step // every + 1) * every
-                        m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
-                        m.episode_actions = []
-                        self.checkpoint()
-                    bar.set_postfix(
-                        ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
-                        mean100=f"{np.mean(m.recent):.1f}", sps=f"{sps:.0f}", refresh=False,
-                    )  # fmt: skip
-                    if not m.budget_reached():
-                        m.reset_env()
-                for m in members:
-                    if not m.done and m.budget_reached():
-                        self._finish(m)
-                if not self.solo and self.step >= self._next_checkpoint():
-                    every = first.checkpoint_every
-                    for m in members:
-                        m.next_checkpoint = (self.step // every + 1) * every
-                    if any(not m.done for m in members):
-                        self.checkpoint()
+                self.iteration(bar)
                 if self.step % 100 == 0:
                     bar.update(self.step - bar.n)
             bar.update(self.step - bar.n)
@@ -544,6 +501,62 @@ class Trainer:
             for m in members:
                 m.env.close()
         return [m.summary for m in members]
+
+    def iteration(self, bar=None) -> None:
+        """One agent step of every running member: act, store, learn, log, evaluate,
+        end episodes, finish members, checkpoint."""
+        members = self.members
+        first = members[0].config.train
+        for m, action in zip(members, self._actions(), strict=True):
+            if action is None:
+                continue
+            next_obs, reward, terminated, truncated, info = m.env.step(action)
+            m.buffer.add(m.obs, action, reward, next_obs, terminated)
+            m.episode_actions.append(action)
+            m.ep_return += info["raw_reward"]
+            m.ep_len += 1
+            m.step += 1
+            m.env_steps += info["frames"]
+            m.obs = next_obs
+            m.terminal = terminated or truncated
+        self.step += 1
+        self._learn()
+        if self.step % first.log_every == 0:
+            now = time.perf_counter()
+            window_t, window_step = self._window
+            self._sps = (self.step - window_step) / max(now - window_t, 1e-9)
+            self._window = (now, self.step)
+            self._log_training(self._sps)
+        due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
+        if due:
+            self._evaluate(due)
+        for m in members:
+            if m.done or not m.terminal:
+                continue
+            m.end_episode()
+            if self.solo and self.step >= m.next_checkpoint:
+                # A solo run checkpoints at episode boundaries, as it always did.
+                every = m.config.train.checkpoint_every
+                m.next_checkpoint = (self.step // every + 1) * every
+                m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
+                m.episode_actions = []
+                self.checkpoint()
+            if bar is not None:
+                bar.set_postfix(
+                    ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
+                    mean100=f"{np.mean(m.recent):.1f}", sps=f"{self._sps:.0f}", refresh=False,
+                )  # fmt: skip
+            if not m.budget_reached():
+                m.reset_env()
+        for m in members:
+            if not m.done and m.budget_reached():
+                self._finish(m)
+        if not self.solo and self.step >= self._next_checkpoint():
+            every = first.checkpoint_every
+            for m in members:
+                m.next_checkpoint = (self.step // every + 1) * every
+            if any(not m.done for m in members):
+                self.checkpoint()
 
     def _next_checkpoint(self) -> int:
         return min(m.next_checkpoint for m in self.members)

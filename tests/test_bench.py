@@ -28,6 +28,7 @@ def test_bench_json_has_every_key(tmp_path):
         "threads=1",
         "learning_starts=300",
         "eval_episodes=2",
+        "population=1,2",
         cwd=tmp_path,
         timeout=600,
     )
@@ -56,7 +57,16 @@ def test_bench_json_has_every_key(tmp_path):
     }
 
 
+    rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
+    assert set(rows) == {(1, "fp32"), (2, "fp32"), (1, "bf16"), (2, "bf16")}
+    assert all(rate > 0 for rate in rows.values())
+    assert result["sweep_today_steps_per_s"] > 0
+    assert "cpu capability" in result["machine"]
+
+
 def test_bench_bad_precision_is_one_line(tmp_path):
     out = run_cli("bench", "precision=fp8", cwd=tmp_path)
     assert out.returncode == 2
     assert out.stderr.strip() == "tatd3: error: precision='fp8' is not one of: fp32, bf16"
+    out = run_cli("bench", "population=4,x", cwd=tmp_path)
+    assert out.returncode == 2 and "population='4,x'" in out.stderr
