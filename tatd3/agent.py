@@ -130,6 +130,27 @@ class TATD3Agent:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _low(self, name: str) -> list | None:
+        """bf16 copies of a network's weights for forwards without weight gradients, made
+        once per optimizer (or Polyak) step rather than at every forward; None in fp32.
+
+        The values are what autocast's per-forward cast gives, so results do not change.
+        """
+        if self.cfg.precision != "bf16":
+            return None
+        casts = self.__dict__.setdefault("_casts", {})
+        if name not in casts:
+            # Normal tensors even when first made while acting: the actor step reuses them.
+            with torch.inference_mode(False):
+                casts[name] = getattr(self, name).cast_weights(torch.bfloat16)
+        return casts[name]
+
+    def _stale(self, *names: str) -> None:
+        """Weights of ``names`` changed: their low-precision copies must be made again."""
+        casts = self.__dict__.get("_casts", {})
+        for name in names:
+            casts.pop(name, None)
+
     @torch.inference_mode()
     def policy(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions in [-1, 1] for observations ``(N, obs_dim)``.
@@ -140,12 +161,13 @@ class TATD3Agent:
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         k = self.cfg.n_actors
         with self._autocast():
-            actions = self._split(self.actor(obs_t).float(), k)  # ([P,] K, N, A)
+            actions = self._split(self.actor(obs_t, weights=self._low("actor")).float(), k)
             if self.cfg.action_selection == "best_q" and k > 1:
                 prefix, n = actions.shape[:-3], actions.shape[-2]
                 obs_k = obs_t.unsqueeze(-3).expand(*prefix, k, n, -1)
                 x = torch.cat([obs_k, actions], dim=-1).reshape(*prefix, k * n, -1)
-                q = self.critic(x).float().view(*prefix, N_CRITICS, k, n).amin(-3)
+                q = self.critic(x, weights=self._low("critic")).float()
+                q = q.view(*prefix, N_CRITICS, k, n).amin(-3)
                 best = q.argmax(-2, keepdim=True)  # ([P,] 1, N)
                 index = best.unsqueeze(-1).expand(*best.shape, actions.shape[-1])
                 chosen = actions.gather(-3, index).squeeze(-3)
@@ -217,9 +239,11 @@ class TATD3Agent:
         """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy."""
         with torch.no_grad(), self._autocast():
             noise = self._target_noise(batch.action.shape)
-            mean_action = self._split(self.actor_target(batch.next_obs).float(), self.cfg.n_actors)
-            next_action = (mean_action.mean(-3) + noise).clamp(-1, 1)
-            next_q = self.critic_target(torch.cat([batch.next_obs, next_action], dim=-1)).float()
+            actions = self.actor_target(batch.next_obs, weights=self._low("actor_target"))
+            mean_action = self._split(actions.float(), self.cfg.n_actors).mean(-3)
+            next_action = (mean_action + noise).clamp(-1, 1)
+            next_x = torch.cat([batch.next_obs, next_action], dim=-1)
+            next_q = self.critic_target(next_x, weights=self._low("critic_target")).float()
             min_next_q = self._split(next_q.squeeze(-1), N_CRITICS).amin(-2)  # ([P,] B)
             return batch.reward + self._hyper.gamma * (1.0 - batch.terminated) * min_next_q
 
@@ -245,11 +269,13 @@ class TATD3Agent:
                 obs.expand(k, b, -1) if not prefix else obs.unsqueeze(-3).expand(*prefix, k, b, -1)
             )
             x = torch.cat([obs_k, actions], dim=-1).reshape(*prefix, k * b, -1)
+            frozen = self._low("critic")  # the critics take no weight gradient here
             if self.cfg.actor_q == "q1":
                 q1 = slice(0, 1) if not prefix else slice(0, None, N_CRITICS)
-                q = self.critic(x, members=q1).float().view(*prefix, k, b)
+                q = self.critic(x, members=q1, weights=frozen).float().view(*prefix, k, b)
             else:
-                q = self.critic(x).float().view(*prefix, N_CRITICS, k, b).amin(-3)
+                q = self.critic(x, weights=frozen).float()
+                q = q.view(*prefix, N_CRITICS, k, b).amin(-3)
         if not prefix:
             return -q.mean(dim=1).sum()
         per_member = q.mean(-1) if weight is None else (q * weight[:, None]).sum(-1)
@@ -270,6 +296,7 @@ class TATD3Agent:
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
+        self._stale("critic")
         self.last_critic_loss = critic_loss.detach()
         self.last_q_mean = q.detach().mean()
         self.member_updates[0] += 1
@@ -281,6 +308,7 @@ class TATD3Agent:
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
+        self._stale("actor")
         self.critic.requires_grad_(True)
         self.last_actor_loss = actor_loss.detach()
         self.polyak_update()
@@ -296,6 +324,7 @@ class TATD3Agent:
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         self.critic_optimizer.step(mask)
+        self._stale("critic")
         self.last_critic_loss = self._member_critic_loss
         self.last_q_mean = q.detach().mean(dim=(-2, -1))
         ticks = np.zeros(self.n_members, bool)
@@ -310,6 +339,7 @@ class TATD3Agent:
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step(tick_mask)
+        self._stale("actor")
         self.critic.requires_grad_(True)
         self.last_actor_loss = torch.where(
             self._on_device(ticks) > 0, self._member_actor_loss, self.last_actor_loss
@@ -323,6 +353,7 @@ class TATD3Agent:
     @torch.no_grad()
     def polyak_update(self, mask: torch.Tensor | None = None) -> None:
         """target <- (1 - tau) target + tau online, for actors and critics (per member)."""
+        self._stale("actor_target", "critic_target")
         tau = self._hyper.tau
         if self.n_members == 1 or (isinstance(tau, float) and mask is None):
             for online, target in (
@@ -360,6 +391,7 @@ class TATD3Agent:
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` saved."""
         assert self.n_members == 1, "a population loads load_member_state_dict(p, state)"
+        self._stale("actor", "critic", "actor_target", "critic_target")
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
@@ -393,6 +425,7 @@ class TATD3Agent:
         """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
         if self.n_members == 1:
             return self.load_state_dict(state)
+        self._stale("actor", "critic", "actor_target", "critic_target")
         k = self.cfg.n_actors
         with torch.no_grad():
             for name, rows in (

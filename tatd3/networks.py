@@ -25,10 +25,17 @@ class EnsembleLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, members: slice | None = None, weight: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``x``: ``(m, B, in)``, ``(B, in)`` shared by every member, or ``(G, B, in)`` shared
-        by each of G groups of consecutive members -> ``(m, B, out)``."""
-        weight, bias = self.weight, self.bias
+        by each of G groups of consecutive members -> ``(m, B, out)``.
+
+        ``weight`` replaces ``self.weight`` (a low-precision copy made once per optimizer
+        step); the bias stays the fp32 parameter, as autocast would see it.
+        """
+        weight = self.weight if weight is None else weight
+        bias = self.bias
         if members is not None:
             weight, bias = weight[members], bias[members]
         if x.dim() == 2:
@@ -63,12 +70,21 @@ class EnsembleMLP(nn.Module):
         )
         self.output_activation = output_activation
 
-    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, members: slice | None = None, weights: list | None = None
+    ) -> torch.Tensor:
         """``x``: ``(B, in)`` shared, ``(m, B, in)`` per member, or ``(G, B, in)`` per group of
-        consecutive members -> ``(m, B, out)``."""
-        for layer in self.layers[:-1]:
-            x = torch.relu(layer(x, members))
-        x = self.layers[-1](x, members)
+        consecutive members -> ``(m, B, out)``. ``weights``: one weight per layer to use
+        instead of the parameters (see :meth:`cast_weights`)."""
+        weights = weights or [None] * len(self.layers)
+        for layer, weight in zip(self.layers[:-1], weights[:-1], strict=True):
+            x = torch.relu(layer(x, members, weight))
+        x = self.layers[-1](x, members, weights[-1])
         if self.output_activation == "tanh":
             x = torch.tanh(x)
         return x
+
+    def cast_weights(self, dtype: torch.dtype) -> list[torch.Tensor]:
+        """Detached copies of every layer's weight in ``dtype``, for forwards that need no
+        weight gradient (targets, acting, the frozen critic of the actor step)."""
+        return [layer.weight.detach().to(dtype) for layer in self.layers]
