@@ -442,6 +442,40 @@ class TATD3Agent:
         self.noise_generators[p].set_state(state["noise_generator"])
         self.member_updates[p] = int(state["updates"])
 
+    def reset_member(self, p: int, cfg: AgentConfig, seed: int) -> None:
+        """Give population slot ``p`` a fresh member: new weights (initialised as a solo
+        agent with ``seed``), zero Adam moments, its own hyperparameters and generator."""
+        assert self.n_members > 1, "only a population's slots are refilled"
+        for key in SHARED_AGENT_KEYS:
+            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
+        torch.manual_seed(seed)
+        k, hidden = self.cfg.n_actors, list(self.cfg.hidden_sizes)
+        fresh = {
+            "actor": EnsembleMLP(k, self.obs_dim, hidden, self.act_dim, "tanh"),
+            "critic": EnsembleMLP(N_CRITICS, self.obs_dim + self.act_dim, hidden, 1),
+        }
+        with torch.no_grad():
+            for name, rows in (("actor", k), ("critic", N_CRITICS)):
+                for target in (name, f"{name}_target"):
+                    net = getattr(self, target)
+                    for key, value in net.state_dict().items():
+                        value[p * rows : (p + 1) * rows] = fresh[name].state_dict()[key]
+        for optimizer, rows, lr in (
+            (self.actor_optimizer, k, cfg.actor_lr),
+            (self.critic_optimizer, N_CRITICS, cfg.critic_lr),
+        ):
+            with torch.no_grad():
+                for m, v in zip(optimizer.exp_avg, optimizer.exp_avg_sq, strict=True):
+                    m[p * rows : (p + 1) * rows] = 0
+                    v[p * rows : (p + 1) * rows] = 0
+                optimizer.steps[p] = 0
+                optimizer.lr[p] = lr
+        self.noise_generators[p] = torch.Generator(device=self.device).manual_seed(seed)
+        self.member_updates[p] = 0
+        self.cfgs[p] = cfg
+        self._hyper = _MemberValues(self.cfgs, self.device)
+        self._stale("actor", "critic", "actor_target", "critic_target")
+
     def _adam_templates(self) -> tuple[dict, dict]:
         # The param groups a solo agent's fused Adam saves, so that member files load there.
         if not hasattr(self, "_templates"):

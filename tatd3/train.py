@@ -113,6 +113,7 @@ class Member:
         self.recent: deque = deque(maxlen=MEAN_WINDOW)
         self.done = False  # reached its budget (or was stopped): no more steps
         self.stopped: StopTraining | None = None  # why a population stopped it early
+        self.failed: str | None = None  # why a population member failed (NaN loss, say)
         self.terminal = False  # the last step ended an episode
         self.summary: dict | None = None
 
@@ -333,6 +334,15 @@ class Trainer:
     def solo(self) -> bool:
         return len(self.members) == 1
 
+    def replace_member(self, p: int, member: Member) -> None:
+        """Put a fresh member in slot ``p`` (a sweep refilling a finished or pruned slot)."""
+        assert not self.solo and member.index == p
+        self.agent.reset_member(p, member.config.agent, member.config.train.seed)
+        self.members[p] = member
+        self._batch = None  # batch sizes may have changed
+        member.t_start = time.perf_counter()
+        member.reset_env()
+
     # ------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:
         """Every member's ``latest.pt``; for a population, then its manifest."""
@@ -437,6 +447,16 @@ class Trainer:
                 if self.solo:
                     raise
                 self._stop_member(m, stop)
+            except NonFiniteError as exc:
+                if self.solo:
+                    raise
+                self._fail_member(m, str(exc))
+
+    def _fail_member(self, m: Member, reason: str) -> None:
+        # One member's NaN does not end a population: it fails, the others go on.
+        m.done = True
+        m.failed = reason
+        m.logger.finish("FAILED", error=reason)
 
     def _stop_member(self, m: Member, stop: StopTraining) -> None:
         # A pruned member of a population: its run closes, the others go on.
@@ -458,9 +478,13 @@ class Trainer:
                 "train/actor_loss": float(actor[p]),
                 "train/q_mean": float(q[p]),
             }
-            for name, value in losses.items():
-                if not math.isfinite(value):
-                    raise NonFiniteError(f"{name} became {value} at step {m.step}")
+            bad = [name for name, value in losses.items() if not math.isfinite(value)]
+            if bad:
+                reason = f"{bad[0]} became {losses[bad[0]]} at step {m.step}"
+                if self.solo:
+                    raise NonFiniteError(reason)
+                self._fail_member(m, reason)
+                continue
             if m.step <= m.config.train.learning_starts:
                 losses = {}
             m.logger.log_metrics({**losses, "train/steps_per_s": sps}, m.env_steps)

@@ -11,7 +11,15 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.sweep.study import DEFAULT_STORAGE
 
-SWEEP_KEYS = {"n_trials": 20, "workers": 1, "storage": "", "study": "", "threads": 0, "out": ""}
+SWEEP_KEYS = {
+    "n_trials": 20,
+    "workers": 1,
+    "population": 1,
+    "storage": "",
+    "study": "",
+    "threads": 0,
+    "out": "",
+}
 BEST_KEYS = {"study": "", "storage": "", "top": 5, "out": "", "validate": False, "seeds": 3}
 
 
@@ -22,7 +30,8 @@ def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
 
 
 def cmd_sweep(args: list[str]) -> int:
-    """tatd3 sweep <spec.yaml> [n_trials= workers= storage= study= threads= out=] [overrides]"""
+    """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=]
+    [overrides]"""
     from tqdm import tqdm
 
     from tatd3.sweep import objective, workers
@@ -36,8 +45,12 @@ def cmd_sweep(args: list[str]) -> int:
         return 0 if args and args[0] in ("-h", "--help") else 2
     spec = load_spec(args[0])
     opts, overrides = _split(args[1:], SWEEP_KEYS, "sweep")
-    if opts["n_trials"] < 1 or opts["workers"] < 1:
-        raise UserError("n_trials and workers must be >= 1")
+    for key in ("n_trials", "workers", "population"):
+        if opts[key] < 1:
+            raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
+    from tatd3.sweep.population import check_population_spec
+
+    check_population_spec(spec, opts["population"])
     storage = opts["storage"] or DEFAULT_STORAGE
     study_name = opts["study"] or spec.study
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
@@ -65,6 +78,7 @@ def cmd_sweep(args: list[str]) -> int:
         threads=threads,
         parent_run_id=parent,
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
+        population=opts["population"],
     )
     study = studies.create_study(ctx)
     study.set_user_attr("spec", spec_summary(spec))

@@ -64,6 +64,8 @@ class SweepContext:
     threads: int
     parent_run_id: str | None
     tracking_uri: str | None
+    population: int = 1
+    """Trial members a worker trains in lockstep (1: one trial at a time, as ever)."""
 
 
 def trial_overrides(ctx: SweepContext, params: dict[str, Any]) -> list[str]:
@@ -138,5 +140,6 @@ def describe(ctx: SweepContext) -> str:
     return (
         f"study {ctx.study_name!r} in {mask_uri(ctx.storage_url)}: "
         f"{len(ctx.spec.params)} params, sampler {ctx.spec.sampler['name']}, "
-        f"pruner {ctx.spec.pruner['name']}, {ctx.spec.seeds_per_trial} seed(s)/trial"
+        f"pruner {ctx.spec.pruner['name']}, {ctx.spec.seeds_per_trial} seed(s)/trial, "
+        f"population {ctx.population}"
     )

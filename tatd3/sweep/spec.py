@@ -175,6 +175,10 @@ def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:
     kwargs = {k: v for k, v in cfg.items() if k != "name"}
     if kwargs.get("seed") is not None:
         kwargs["seed"] = int(kwargs["seed"]) + worker
+    if cfg["name"] == "tpe":
+        # Concurrent asks (a population's slots, several workers) must not all get the same
+        # suggestion: running trials count as bad until they finish.
+        kwargs.setdefault("constant_liar", True)
     return _build("sampler", SAMPLER_CLASSES, cfg["name"], kwargs)
 
 

@@ -21,8 +21,16 @@ FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
-def make_storage(url: str, spec: SweepSpec | None = None) -> optuna.storages.RDBStorage:
-    """RDB storage with heartbeats; a worker that dies has its trial failed and re-queued."""
+def make_storage(
+    url: str, spec: SweepSpec | None = None, heartbeat: bool = True
+) -> optuna.storages.RDBStorage:
+    """RDB storage with heartbeats; a worker that dies has its trial failed and re-queued.
+
+    Heartbeats run only inside ``study.optimize``: a population worker (ask-and-tell) opens
+    it without them and watches its trials itself (``tatd3.sweep.population``).
+    """
+    if not heartbeat:
+        spec = None
     heartbeat = spec.heartbeat_interval if spec else None
     engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
     if url.startswith("postgresql"):
@@ -46,7 +54,7 @@ def make_storage(url: str, spec: SweepSpec | None = None) -> optuna.storages.RDB
 
 def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
     """Create the study (or load it: a rerun resumes) with this worker's sampler."""
-    storage = make_storage(ctx.storage_url, ctx.spec)
+    storage = make_storage(ctx.storage_url, ctx.spec, heartbeat=ctx.population == 1)
     return optuna.create_study(
         study_name=ctx.study_name,
         storage=storage,

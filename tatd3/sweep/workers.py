@@ -23,6 +23,11 @@ from tatd3.sweep.study import count_trials, create_study, retried_numbers
 
 def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
     """Run trials until the study has ``n_trials`` finished ones (earlier runs count)."""
+    if ctx.population > 1:
+        from tatd3.sweep.population import population_worker_loop
+
+        population_worker_loop(ctx, n_trials, ctx.population, worker)
+        return
     study = create_study(ctx, worker)
     while True:
         optuna.storages.fail_stale_trials(study)

@@ -1,0 +1,253 @@
+"""Population sweeps: a worker trains P trial members in lockstep as one stacked agent.
+
+Each free slot gets a trial from ``study.ask()`` (Optuna's ask-and-tell); every evaluation
+is reported; a pruned trial is told PRUNED and a finished one COMPLETE, and its slots are
+refilled at once with newly asked trials (fresh agent rows, fresh buffers, new seeds) until
+the study has ``n_trials``. With ``seeds_per_trial: S`` a trial holds S slots and reports
+the mean of its seeds' evaluations.
+
+Ask-and-tell runs no heartbeats, so each worker records its host, pid and a ``last_seen``
+time on its running trials; a starting worker fails the RUNNING trials of dead workers and
+queues each again once with the same params (:func:`recover_dead_trials`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+
+from tatd3.errors import UserError
+from tatd3.logger import make_logger
+from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
+from tatd3.sweep.study import count_trials, create_study, retried_numbers
+from tatd3.train import Member, StopTraining, Trainer
+
+# Searched keys that change the stacked tensors' shapes cannot share one population.
+SHAPE_KEYS = ("env.id", "agent.hidden_sizes", "agent.n_actors", "agent.precision")
+STALE_SECONDS = 300  # a trial of another host whose worker was not seen for this long is dead
+SEEN_EVERY = 30.0
+
+
+def check_population_spec(spec, population: int) -> None:
+    """Refuse, in one line, a spec that a population of ``population`` cannot run."""
+    if population < spec.seeds_per_trial:
+        raise UserError(
+            f"population={population} is below seeds_per_trial={spec.seeds_per_trial}; "
+            f"allowed: population >= {spec.seeds_per_trial}"
+        )
+    shaped = [k for k in spec.params if k in SHAPE_KEYS]
+    if shaped and population > 1:
+        raise UserError(
+            f"sweep spec {spec.path}: {shaped[0]} changes the ensemble's shape, so its trials "
+            "cannot share a population; use population=1 or take it out of params "
+            f"(shape keys: {', '.join(SHAPE_KEYS)})"
+        )
+
+
+class PrunedTrial(StopTraining):
+    """The pruner stopped this trial."""
+
+
+class TrialSlots:
+    """One trial's S seeds in the population: reports their mean, tells Optuna at the end."""
+
+    def __init__(self, ctx: SweepContext, study: optuna.Study, trial: optuna.Trial) -> None:
+        self.ctx, self.study, self.trial = ctx, study, trial
+        spec = ctx.spec
+        self.params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
+        self.overrides = trial_overrides(ctx, self.params)
+        for key, value in (
+            ("overrides", self.overrides),
+            ("worker_pid", os.getpid()),
+            ("worker_host", socket.gethostname()),
+            ("last_seen", time.time()),
+        ):
+            trial.set_user_attr(key, value)
+        base = ctx.make_config(self.overrides)
+        self.members: list[Member] = []
+        self.pending: dict[int, list[float]] = {}
+        self.state: str | None = None  # COMPLETE, PRUNED or FAIL once told
+        self.seeds = [
+            base.train.seed + trial.number * 1000 + s for s in range(spec.seeds_per_trial)
+        ]
+
+    def make_members(self, slots: list[int]) -> list[Member]:
+        ctx = self.ctx
+        for slot, seed in zip(slots, self.seeds, strict=True):
+            config = ctx.make_config(
+                [
+                    *self.overrides,
+                    f"train.seed={seed}",
+                    f"train.threads={ctx.threads}",
+                    "train.progress=false",
+                ]
+            )
+            run_dir = (
+                ctx.out_dir / ctx.study_name / f"trial_{self.trial.number:04d}" / f"seed_{seed}"
+            )
+            tags = {
+                "study": ctx.study_name,
+                "trial": str(self.trial.number),
+                "trial_seed": str(seed),
+                "population_slot": str(slot),
+                **{f"param.{k}": format_value(v) for k, v in self.params.items()},
+            }
+            logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
+            if logger.run_id is not None:
+                self.trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
+            self.members.append(Member(slot, config, run_dir, self.report, logger))
+        return self.members
+
+    def report(self, step: int, value: float) -> None:
+        """A member evaluated: once all S seeds have at ``step``, report their mean."""
+        values = self.pending.setdefault(step, [])
+        values.append(value)
+        if len(values) < len(self.members):
+            return
+        del self.pending[step]
+        self.trial.report(float(np.mean(values)), step)
+        if self.trial.should_prune():
+            raise PrunedTrial(f"pruned at step {step}")
+
+    def finished(self) -> bool:
+        return all(m.done for m in self.members)
+
+    def tell(self) -> None:
+        """COMPLETE with the aggregated objective, PRUNED, or FAIL; tags the child runs."""
+        spec = self.ctx.spec
+        failed = [m.failed for m in self.members if m.failed]
+        if failed:
+            self.fail(failed[0])
+            return
+        if any(m.stopped is not None for m in self.members):
+            self.state = "PRUNED"
+            self.study.tell(self.trial, state=optuna.trial.TrialState.PRUNED)
+        else:
+            values = [aggregate(m.summary["evals"], spec.aggregate, spec.k) for m in self.members]
+            value = float(np.mean(values))
+            if not math.isfinite(value):
+                self.fail(f"objective is {value}")
+                return
+            self.state = "COMPLETE"
+            self.study.tell(self.trial, value)
+        for m in self.members:
+            m.logger.set_tags({"trial_state": self.state})
+
+    def fail(self, reason: str, requeue: bool = False) -> None:
+        """FAIL (the reason in ``fail_reason``), or FAIL and queue the same params again."""
+        if not requeue:
+            self.trial.set_user_attr("fail_reason", reason)
+        self.state = "FAIL"
+        self.study.tell(self.trial, state=optuna.trial.TrialState.FAIL)
+        for m in self.members:
+            if not m.done:
+                m.done = True
+                m.logger.finish("KILLED" if requeue else "FAILED", error=reason)
+            m.logger.set_tags({"trial_state": "FAIL"})
+        if requeue:
+            requeue_trial(self.study, self.trial.number, self.trial.params)
+
+
+def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
+    """Queue a failed trial's params again, once."""
+    if number in retried_numbers(study.get_trials(deepcopy=False)):
+        return
+    study.enqueue_trial(params, user_attrs={"retry_of": number}, skip_if_exists=False)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def recover_dead_trials(study: optuna.Study) -> list[int]:
+    """Fail the RUNNING trials whose worker is gone and queue each again once.
+
+    A trial of this host is dead when its worker's pid is; one of another host when its
+    worker has not marked it ``last_seen`` for ``STALE_SECONDS``.
+    """
+    host, now = socket.gethostname(), time.time()
+    recovered = []
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        pid, seen = t.user_attrs.get("worker_pid"), t.user_attrs.get("last_seen")
+        if pid is None or "worker_host" not in t.user_attrs:
+            continue  # a population=1 worker's trial: heartbeats look after it
+        if t.user_attrs.get("worker_host") == host:
+            dead = pid != os.getpid() and not _alive(int(pid))
+        else:
+            dead = seen is None or now - float(seen) > STALE_SECONDS
+        if not dead:
+            continue
+        try:
+            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+        except (RuntimeError, ValueError):  # another worker got there first
+            continue
+        requeue_trial(study, t.number, t.params)
+        recovered.append(t.number)
+    return recovered
+
+
+def population_worker_loop(
+    ctx: SweepContext, n_trials: int, population: int, worker: int = 0
+) -> None:
+    """Fill ``population`` slots with asked trials and train them in lockstep to the end."""
+    study = create_study(ctx, worker)
+    recover_dead_trials(study)
+    per_trial = ctx.spec.seeds_per_trial
+    n_groups = max(1, population // per_trial)
+    groups: list[TrialSlots | None] = [None] * n_groups
+    trainer: Trainer | None = None
+    seen = time.time()
+
+    def ask() -> TrialSlots | None:
+        counts = count_trials(study.get_trials(deepcopy=False))
+        if counts["done"] + counts["running"] >= n_trials and counts["waiting"] == 0:
+            return None
+        return TrialSlots(ctx, study, study.ask())
+
+    try:
+        first = []
+        for g in range(n_groups):
+            slots = ask()
+            if slots is None:
+                break
+            groups[g] = slots
+            first += slots.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
+        if not first:
+            return
+        trainer = Trainer(first, Path(ctx.out_dir) / ctx.study_name / f"population_w{worker}")
+        trainer.start()
+        while any(slots is not None and not slots.finished() for slots in groups):
+            trainer.iteration()
+            for g, slots in enumerate(groups):
+                if slots is None or not slots.finished():
+                    continue
+                if slots.state is None:
+                    slots.tell()
+                fresh = ask()
+                groups[g] = fresh
+                if fresh is None:
+                    continue
+                for member in fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial))):
+                    trainer.replace_member(member.index, member)
+            if time.time() - seen > SEEN_EVERY:
+                seen = time.time()
+                for slots in groups:
+                    if slots is not None and slots.state is None:
+                        slots.trial.set_user_attr("last_seen", seen)
+    except KeyboardInterrupt:
+        for slots in groups:
+            if slots is not None and slots.state is None:
+                slots.fail("interrupted", requeue=True)
+        raise
