@@ -7,6 +7,7 @@ baseline all build and read these files through it.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -255,7 +256,7 @@ def write_population(population_dir: Path, members, step: int) -> None:
             state = "stopped" if getattr(m, "stopped", None) is not None else "finished"
         entries.append(
             {
-                "dir": str(Path(m.run_dir).resolve().relative_to(population_dir.resolve())),
+                "dir": os.path.relpath(Path(m.run_dir).resolve(), population_dir.resolve()),
                 "seed": m.config.train.seed,
                 "state": state,
                 "summary": m.summary if state == "finished" else None,

@@ -312,6 +312,7 @@ class Trainer:
     """P members in lockstep, one stacked agent; :meth:`run` is the loop."""
 
     def __init__(self, members: list[Member], population_dir: Path | None = None) -> None:
+        """``population_dir``: where a population's manifest goes (None: no checkpoints)."""
         self.members = members
         self.population_dir = population_dir
         first = members[0].config
@@ -350,6 +351,8 @@ class Trainer:
             member = self.members[0]
             save_checkpoint(member.paths.latest, member.full_state(self.agent))
             return
+        if self.population_dir is None:
+            return  # a sweep's population: a killed trial is retried, not resumed
         # Stage every member's file, commit the step in the manifest, then rename: a kill
         # at any point leaves one consistent set (see tatd3.run.read_population).
         running = [m for m in self.members if not m.done]

@@ -56,7 +56,6 @@ def test_bench_json_has_every_key(tmp_path):
         "actor_update",
     }
 
-
     rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
     assert set(rows) == {(1, "fp32"), (2, "fp32"), (1, "bf16"), (2, "bf16")}
     assert all(rate > 0 for rate in rows.values())

@@ -394,6 +394,118 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
 
 
+def kill_one_of_two_population_workers(tmp_path, storage: str, secret: str | None = None):
+    """Two population=2 workers share ``storage``; SIGKILL one mid-trial; check the study."""
+    spec = write_spec(tmp_path / "s.yaml")
+    args = [
+        str(spec),
+        "n_trials=6",
+        "population=2",
+        f"storage={storage}",
+        *TINY,
+        "train.total_steps=1500",
+        "train.eval_every=300",
+    ]
+    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+    def start_worker():
+        return subprocess.Popen(
+            [*TATD3, "sweep", *args],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+
+    def running():
+        try:
+            return [t for t in trials(storage) if t.state.name == "RUNNING"]
+        except Exception:  # the study does not exist yet
+            return []
+
+    def wait_for(condition, what):
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            for w in workers:
+                if w.poll() is not None:
+                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
+            if condition():
+                return
+            time.sleep(0.3)
+        pytest.fail(f"timed out waiting for {what}")
+
+    workers = [start_worker()]
+    victim = workers[0]
+    wait_for(lambda: running(), "the first trials")
+    workers.append(start_worker())
+    wait_for(
+        lambda: (
+            len({t.user_attrs.get("worker_pid") for t in running()}) == 2
+            and any(
+                t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values
+                for t in running()
+            )
+        ),
+        "both workers mid-trial",
+    )
+    os.killpg(victim.pid, signal.SIGKILL)
+    victim.wait()
+    out, err = workers[1].communicate(timeout=400)
+    assert workers[1].returncode == 0, err
+    if secret:
+        assert secret not in out + err
+    final = trials(storage)
+    numbers = [t.number for t in final]
+    assert numbers == list(range(len(final)))  # no trial number lost or duplicated
+    states = [t.state.name for t in final]
+    assert "RUNNING" not in states and "WAITING" not in states
+    assert states.count("COMPLETE") + states.count("PRUNED") == 6
+    killed = [t for t in final if t.state.name == "FAIL"]
+    assert 1 <= len(killed) <= 2
+    assert all(t.user_attrs["worker_pid"] == victim.pid for t in killed)
+    for dead in killed:
+        retry = [t for t in final if t.user_attrs.get("retry_of") == dead.number]
+        assert len(retry) == 1 and retry[0].params == dead.params
+        assert retry[0].state.name in ("COMPLETE", "PRUNED")
+    parents, kids = children(mlflow_uri)
+    assert len(parents) == 1
+    assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers  # one run per trial
+    assert all(r.info.status != "RUNNING" for r in [*parents, *kids])
+    by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    assert all(by_trial[t.number].info.status == "KILLED" for t in killed)
+
+
+def test_population_workers_one_killed_mid_trial_sqlite(tmp_path):
+    kill_one_of_two_population_workers(tmp_path, f"sqlite:///{tmp_path / 'optuna.db'}")
+
+
+def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres):
+    kill_one_of_two_population_workers(tmp_path, postgres, secret="pgsecret")
+
+
+def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", pruner={"name": "halving", "min_resource": 200})
+    out = run_cli("sweep", str(spec), "n_trials=5", "population=2", *TINY, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    final = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert len(final) == 5 and all(t.state.name in ("COMPLETE", "PRUNED") for t in final)
+    for t in final:
+        if t.state.name == "COMPLETE":
+            assert sorted(t.intermediate_values) == [200, 400, 600]
+    assert len({t.params["agent.actor_lr"] for t in final}) == 5  # constant liar: no repeats
+    parents, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert sorted(int(r.data.tags["trial"]) for r in kids) == list(range(5))
+
+
+def test_population_sweep_refuses_shape_keys(tmp_path):
+    params = {"agent.hidden_sizes": {"type": "categorical", "choices": [[16, 16], [32, 32]]}}
+    spec = write_spec(tmp_path / "s.yaml", params=params)
+    out = run_cli("sweep", str(spec), "population=2", *TINY, cwd=tmp_path)
+    assert out.returncode == 2 and "agent.hidden_sizes" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "sweeps").glob("*.yaml")))
 def test_every_sweep_spec_composes_at_its_bounds(name):
     from tatd3.command import load_config

@@ -17,7 +17,6 @@ import math
 import os
 import socket
 import time
-from pathlib import Path
 
 import numpy as np
 import optuna
@@ -73,6 +72,7 @@ class TrialSlots:
         self.members: list[Member] = []
         self.pending: dict[int, list[float]] = {}
         self.state: str | None = None  # COMPLETE, PRUNED or FAIL once told
+        self.pruned = False
         self.seeds = [
             base.train.seed + trial.number * 1000 + s for s in range(spec.seeds_per_trial)
         ]
@@ -113,7 +113,15 @@ class TrialSlots:
         del self.pending[step]
         self.trial.report(float(np.mean(values)), step)
         if self.trial.should_prune():
+            self.pruned = True
             raise PrunedTrial(f"pruned at step {step}")
+
+    def stop_rest(self) -> None:
+        """A pruned trial's other seeds stop too."""
+        for m in self.members:
+            if not m.done:
+                m.done, m.stopped = True, PrunedTrial("pruned")
+                m.logger.finish("KILLED", error="pruned")
 
     def finished(self) -> bool:
         return all(m.done for m in self.members)
@@ -201,7 +209,8 @@ def recover_dead_trials(study: optuna.Study) -> list[int]:
 def population_worker_loop(
     ctx: SweepContext, n_trials: int, population: int, worker: int = 0
 ) -> None:
-    """Fill ``population`` slots with asked trials and train them in lockstep to the end."""
+    """Fill ``population`` slots with asked trials and train them in lockstep, refilling
+    each trial's slots as it ends, until the study has ``n_trials`` finished trials."""
     study = create_study(ctx, worker)
     recover_dead_trials(study)
     per_trial = ctx.spec.seeds_per_trial
@@ -217,35 +226,48 @@ def population_worker_loop(
         return TrialSlots(ctx, study, study.ask())
 
     try:
-        first = []
-        for g in range(n_groups):
-            slots = ask()
-            if slots is None:
-                break
-            groups[g] = slots
-            first += slots.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
-        if not first:
-            return
-        trainer = Trainer(first, Path(ctx.out_dir) / ctx.study_name / f"population_w{worker}")
-        trainer.start()
-        while any(slots is not None and not slots.finished() for slots in groups):
-            trainer.iteration()
-            for g, slots in enumerate(groups):
-                if slots is None or not slots.finished():
+        while True:
+            first: list[Member] = []
+            for g in range(n_groups):
+                slots = groups[g]
+                if slots is not None and not slots.finished():
                     continue
-                if slots.state is None:
+                if slots is not None and slots.state is None:
                     slots.tell()
-                fresh = ask()
-                groups[g] = fresh
+                if trainer is not None and g * per_trial >= len(trainer.members):
+                    continue  # this worker's population is smaller than asked
+                if trainer is None and g > 0 and groups[g - 1] is None:
+                    continue  # the first members must fill slots 0, 1, ... in order
+                groups[g] = fresh = ask()
                 if fresh is None:
                     continue
-                for member in fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial))):
-                    trainer.replace_member(member.index, member)
-            if time.time() - seen > SEEN_EVERY:
+                members = fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
+                if trainer is None:
+                    first += members
+                else:
+                    for member in members:
+                        trainer.replace_member(member.index, member)
+            if trainer is None and first:
+                trainer = Trainer(first)
+                trainer.start()
+            if not any(slots is not None and not slots.finished() for slots in groups):
+                counts = count_trials(study.get_trials(deepcopy=False))
+                if counts["done"] >= n_trials:
+                    return
+                # Other workers run the last trials: wait for them, or find them dead.
+                time.sleep(2.0)
+                recover_dead_trials(study)
+                continue
+            trainer.iteration()
+            for slots in groups:
+                if slots is not None and slots.pruned:
+                    slots.stop_rest()
+            if time.time() - seen > min(SEEN_EVERY, ctx.spec.heartbeat_interval):
                 seen = time.time()
                 for slots in groups:
                     if slots is not None and slots.state is None:
                         slots.trial.set_user_attr("last_seen", seen)
+                recover_dead_trials(study)
     except KeyboardInterrupt:
         for slots in groups:
             if slots is not None and slots.state is None:
