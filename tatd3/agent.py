@@ -476,6 +476,33 @@ class TATD3Agent:
         self._hyper = _MemberValues(self.cfgs, self.device)
         self._stale("actor", "critic", "actor_target", "critic_target")
 
+    def copy_member(self, src: int, dst: int) -> None:
+        """PBT's exploit: slot ``dst`` takes ``src``'s weights, targets, Adam moments, step
+        counts and update counter (it keeps its own hyperparameters and generator)."""
+        k = self.cfg.n_actors
+        with torch.no_grad():
+            nets = (("actor", k), ("critic", N_CRITICS))
+            nets += (("actor_target", k), ("critic_target", N_CRITICS))
+            for name, rows in nets:
+                for value in getattr(self, name).state_dict().values():
+                    value[dst * rows : (dst + 1) * rows] = value[src * rows : (src + 1) * rows]
+            for optimizer, rows in ((self.actor_optimizer, k), (self.critic_optimizer, N_CRITICS)):
+                for m, v in zip(optimizer.exp_avg, optimizer.exp_avg_sq, strict=True):
+                    m[dst * rows : (dst + 1) * rows] = m[src * rows : (src + 1) * rows]
+                    v[dst * rows : (dst + 1) * rows] = v[src * rows : (src + 1) * rows]
+                optimizer.steps[dst] = optimizer.steps[src]
+        self.member_updates[dst] = self.member_updates[src]
+        self._stale("actor", "critic", "actor_target", "critic_target")
+
+    def set_member_config(self, p: int, cfg: AgentConfig) -> None:
+        """PBT's explore: member ``p``'s hyperparameters change from now on."""
+        for key in SHARED_AGENT_KEYS:
+            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
+        self.cfgs[p] = cfg
+        self.actor_optimizer.lr[p] = cfg.actor_lr
+        self.critic_optimizer.lr[p] = cfg.critic_lr
+        self._hyper = _MemberValues(self.cfgs, self.device)
+
     def _adam_templates(self) -> tuple[dict, dict]:
         # The param groups a solo agent's fused Adam saves, so that member files load there.
         if not hasattr(self, "_templates"):

@@ -239,7 +239,7 @@ def summary_of_state(state: dict, **extra) -> dict:
 
 
 # --------------------------------------------------------------------------- populations
-def write_population(population_dir: Path, members, step: int) -> None:
+def write_population(population_dir: Path, members, step: int, extra: dict | None = None) -> None:
     """``population.json``: the members' run dirs, their states and the consistent step.
 
     A population checkpoint first stages every running member's ``.pending-latest.pt``,
@@ -262,7 +262,10 @@ def write_population(population_dir: Path, members, step: int) -> None:
                 "summary": m.summary if state == "finished" else None,
             }
         )
-    write_json(population_dir / POPULATION, {"step": step, "members": entries})
+    manifest = {"step": step, "members": entries}
+    if extra is not None:
+        manifest["extra"] = extra
+    write_json(population_dir / POPULATION, manifest)
 
 
 def read_population(population_dir: Path) -> dict:

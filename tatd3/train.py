@@ -330,6 +330,8 @@ class Trainer:
         )
         self.step = 0  # lockstep agent steps of this process (members may have more)
         self._batch = None
+        # More state to commit with each population checkpoint (PBT's rounds).
+        self.manifest_extra: Callable[[], dict] | None = None
 
     @property
     def solo(self) -> bool:
@@ -358,7 +360,8 @@ class Trainer:
         running = [m for m in self.members if not m.done]
         for m in running:
             save_checkpoint(m.paths.pending_latest, m.full_state(self.agent))
-        write_population(self.population_dir, self.members, self.step)
+        extra = self.manifest_extra() if self.manifest_extra else None
+        write_population(self.population_dir, self.members, self.step, extra)
         for m in running:
             os.replace(m.paths.pending_latest, m.paths.latest)
 

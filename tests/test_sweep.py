@@ -524,3 +524,55 @@ def test_every_sweep_spec_composes_at_its_bounds(name):
             sampled.append(f"{key}={format_value(value)}")
         config = load_config([*spec.base_overrides, *sampled])
         assert config.train.total_steps > 0
+
+
+def pbt_spec(path: Path) -> Path:
+    spec = yaml.safe_load((REPO / "sweeps" / "pbt.yaml").read_text())
+    spec["study"] = "p"
+    spec["pbt"].update({"population": 4, "interval": 400})
+    spec["base_overrides"] = ["tracking.video=false"]
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+PBT_ARGS = [*TINY, "train.total_steps=1200", "train.checkpoint_every=300"]
+
+
+def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    for d in (full, cut):
+        d.mkdir()
+        pbt_spec(d / "s.yaml")
+    out = run_cli("sweep", str(full / "s.yaml"), *PBT_ARGS, cwd=full)
+    assert out.returncode == 0, out.stderr
+    lineage = full / "runs/sweeps/p/pbt/lineage.csv"
+    rows = lineage.read_text().strip().splitlines()
+    assert len(rows) == 1 + 2  # header, then one copy per round (4 x 0.25) at 400 and 800
+    assert (full / "runs/sweeps/p/pbt/lineage.png").is_file()
+    done = trials(f"sqlite:///{full / 'optuna.db'}", "p")
+    assert [t.state.name for t in done] == ["COMPLETE"] * 4  # one trial per member
+    copied = [t for t in done if len(t.user_attrs["schedule"]) > 1]
+    assert copied and all(t.user_attrs["final_params"] for t in done)
+    client = MlflowClient(tracking_uri=f"sqlite:///{full / 'mlflow.db'}")
+    run = client.get_run(done[0].user_attrs["mlflow_run_id"])
+    assert len(client.get_metric_history(run.info.run_id, "pbt/agent.actor_lr")) == 2
+    # Killed after a checkpoint and run again: the same rounds, the same members' results.
+    proc = subprocess.Popen(
+        [*TATD3, "sweep", str(cut / "s.yaml"), *PBT_ARGS], cwd=cut, stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    manifest = cut / "runs/sweeps/p/pbt/population.json"
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if manifest.exists() and yaml.safe_load(manifest.read_text())["step"] >= 600:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, cwd=cut)
+    assert again.returncode == 0, again.stderr
+    assert (cut / "runs/sweeps/p/pbt/lineage.csv").read_text() == lineage.read_text()
+    for m in range(4):
+        a = yaml.safe_load((full / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
+        b = yaml.safe_load((cut / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
+        assert a["evals"] == b["evals"], m

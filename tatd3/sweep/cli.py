@@ -51,6 +51,11 @@ def cmd_sweep(args: list[str]) -> int:
     from tatd3.sweep.population import check_population_spec
 
     check_population_spec(spec, opts["population"])
+    if spec.mode == "pbt":
+        if opts["workers"] != 1:
+            raise UserError(f"workers={opts['workers']} is invalid for mode: pbt; allowed: 1")
+        opts["population"] = spec.pbt.population
+        opts["n_trials"] = spec.pbt.population  # one trial per member
     storage = opts["storage"] or DEFAULT_STORAGE
     study_name = opts["study"] or spec.study
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
@@ -106,7 +111,12 @@ def cmd_sweep(args: list[str]) -> int:
 
     status = "FINISHED"
     try:
-        workers.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
+        if spec.mode == "pbt":
+            from tatd3.sweep.pbt import PbtRun
+
+            PbtRun(ctx).run()
+        else:
+            workers.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
     except KeyboardInterrupt:
         status = "KILLED"
         raise

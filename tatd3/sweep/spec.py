@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,80 @@ class SweepSpec:
     heartbeat_interval: int = 10
     grace_period: int = 30
     max_retry: int = 3
+    mode: str = "search"
+    """search (trials from the sampler) or pbt (population-based training)."""
+    pbt: PbtSpec | None = None
+
+
+# Keys PBT may change during training: per-member values of the stacked update.
+PBT_KEYS = (
+    "agent.actor_lr",
+    "agent.critic_lr",
+    "agent.exploration_noise",
+    "agent.policy_noise",
+    "agent.noise_clip",
+    "agent.tau",
+    "agent.gamma",
+    "agent.batch_size",
+)
+
+
+@dataclass
+class PbtSpec:
+    """``pbt:`` of a ``mode: pbt`` spec (Jaderberg et al. 2017, exploit by truncation)."""
+
+    population: int = 8
+    interval: int = 30_000
+    """Env frames between exploit/explore rounds (a multiple of the members' eval_every)."""
+    quantile: float = 0.25
+    """The bottom quantile copies a member of the top quantile."""
+    perturb: dict[str, list[float]] = field(default_factory=dict)
+    """Per key, the factors a copied value is multiplied by (one picked at random)."""
+    resample: float = 0.25
+    """Probability that a key is drawn again from its distribution instead."""
+    copy_buffer: bool = False
+    seed: int = 0
+
+
+def _pbt_spec(path: Path, raw, params: dict) -> PbtSpec:
+    if not isinstance(raw, dict):
+        raise _spec_error(path, f"pbt={raw!r} is invalid; allowed: a mapping")
+    allowed = {f.name for f in dataclasses.fields(PbtSpec)}
+    extra = sorted(set(raw) - allowed)
+    if extra:
+        raise _spec_error(path, f"pbt: unknown field {extra[0]!r}; allowed: {sorted(allowed)}")
+    try:
+        pbt = PbtSpec(**raw)
+        checks = [
+            (int(pbt.population) >= 2, "population", "an integer >= 2"),
+            (int(pbt.interval) >= 1, "interval", "an integer >= 1 (env frames)"),
+            (0 < float(pbt.quantile) <= 0.5, "quantile", "a number in (0, 0.5]"),
+            (0 <= float(pbt.resample) <= 1, "resample", "a probability in [0, 1]"),
+        ]
+    except (TypeError, ValueError):
+        raise _spec_error(path, f"pbt: {raw!r} has a value of the wrong type") from None
+    for ok, name, allowed_text in checks:
+        if not ok:
+            raise _spec_error(
+                path, f"pbt.{name}={getattr(pbt, name)!r} is invalid; allowed: {allowed_text}"
+            )
+    for key in params:
+        if key not in PBT_KEYS:
+            raise _spec_error(
+                path, f"pbt cannot change {key} during training; allowed: {', '.join(PBT_KEYS)}"
+            )
+    for key, factors in pbt.perturb.items():
+        if key not in params:
+            raise _spec_error(path, f"pbt.perturb: {key!r} is not in params")
+        if (
+            not isinstance(factors, list)
+            or not factors
+            or not all(isinstance(f, int | float) and f > 0 for f in factors)
+        ):
+            raise _spec_error(
+                path, f"pbt.perturb.{key}={factors!r}; allowed: a list of numbers > 0"
+            )
+    return pbt
 
 
 def searchable_keys() -> list[str]:
@@ -123,6 +198,8 @@ def load_spec(path: str | Path) -> SweepSpec:
         "params",
         "heartbeat",
         "max_retry",
+        "mode",
+        "pbt",
     }
     extra = sorted(set(raw) - allowed)
     if extra:
@@ -155,6 +232,13 @@ def load_spec(path: str | Path) -> SweepSpec:
         grace_period=int((raw.get("heartbeat") or {}).get("grace", 30)),
         max_retry=int(raw.get("max_retry", 3)),
     )
+    spec.mode = str(raw.get("mode", "search"))
+    if spec.mode not in ("search", "pbt"):
+        raise _spec_error(path, f"mode={spec.mode!r} is invalid; allowed: search, pbt")
+    if spec.mode == "pbt":
+        spec.pbt = _pbt_spec(path, raw.get("pbt") or {}, params)
+    elif "pbt" in raw:
+        raise _spec_error(path, "pbt: needs mode: pbt")
     checks = [
         ("objective.metric", spec.metric, METRICS),
         ("objective.aggregate", spec.aggregate, AGGREGATES),
