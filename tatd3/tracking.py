@@ -64,18 +64,41 @@ def artifact_location(uri: str, experiment: str) -> str | None:
     return None  # a server decides (its --artifacts-destination)
 
 
+# The MLflow UI opens an experiment in its model-training view (the runs table) only when
+# this tag says so; otherwise it shows its GenAI (traces) view.
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+
+
 def get_or_create_experiment(client, uri: str, name: str) -> str:
-    """Experiment id for ``name``, created on first use."""
+    """Experiment id for ``name``, created on first use, tagged as model development."""
     exp = client.get_experiment_by_name(name)
-    if exp is not None:
-        return exp.experiment_id
-    try:
-        return client.create_experiment(name, artifact_location=artifact_location(uri, name))
-    except Exception:  # created concurrently by another worker
-        exp = client.get_experiment_by_name(name)
-        if exp is None:
-            raise
-        return exp.experiment_id
+    if exp is None:
+        try:
+            exp_id = client.create_experiment(name, artifact_location=artifact_location(uri, name))
+        except Exception:  # created concurrently by another worker
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+            exp_id = exp.experiment_id
+    else:
+        exp_id = exp.experiment_id
+    if exp is None or exp.tags.get(EXPERIMENT_KIND[0]) != EXPERIMENT_KIND[1]:
+        client.set_experiment_tag(exp_id, *EXPERIMENT_KIND)
+    return exp_id
+
+
+def default_run_name(config: Config) -> str:
+    """``tatd3-BipedalWalker-v3-s0`` (``td3-...`` for one actor): what the run is."""
+    algo = "td3" if config.agent.n_actors == 1 else "tatd3"
+    return f"{algo}-{config.env.id}-s{config.train.seed}"
+
+
+def run_note(command: str, params: dict[str, str]) -> str:
+    """``mlflow.note.content``: the command that started the run, and any sampled values."""
+    lines = [f"`{command}`"] if command else []
+    if params:
+        lines += ["", "sampled values:", *[f"- {k} = {v}" for k, v in params.items()]]
+    return "\n".join(lines)
 
 
 def git_tags() -> dict[str, str]:
@@ -159,7 +182,14 @@ class MlflowLogger(RunLogger):
         }
         if parent_run_id:
             tags["mlflow.parentRunId"] = parent_run_id
-        run = self.client.create_run(exp_id, tags=tags, run_name=cfg.tracking.run_name)
+        command = tags.get("command", "")
+        sampled = {k.removeprefix("param."): v for k, v in tags.items() if k.startswith("param.")}
+        tags["mlflow.note.content"] = run_note(command, sampled)
+        tags["mlflow.source.name"] = " ".join(command.split()[:2]) or "tatd3"
+        tags["mlflow.source.type"] = "LOCAL"
+        name = cfg.tracking.run_name or tags.pop("run_name", None) or default_run_name(cfg)
+        tags.pop("run_name", None)
+        run = self.client.create_run(exp_id, tags=tags, run_name=name)
         params = [Param(k, v[:6000]) for k, v in run_params(cfg).items()]
         for i in range(0, len(params), 100):
             self.client.log_batch(run.info.run_id, params=params[i : i + 100])
@@ -279,7 +309,13 @@ class MlflowLogger(RunLogger):
 
 # --------------------------------------------------------------------------- sweeps
 def start_study_run(
-    uri: str, experiment: str, study: str, spec_path: Path, storage: str, n_trials: int
+    uri: str,
+    experiment: str,
+    study: str,
+    spec_path: Path,
+    storage: str,
+    n_trials: int,
+    command: str = "",
 ) -> str:
     """The study's parent run: created once, reopened when the sweep is resumed."""
     from mlflow.tracking import MlflowClient
@@ -295,7 +331,15 @@ def start_study_run(
         run_id = found[0].info.run_id
         client.update_run(run_id, status="RUNNING")
     else:
-        tags = {"study": study, "role": "sweep", "command": "", **git_tags()}
+        tags = {
+            "study": study,
+            "role": "sweep",
+            "command": mask_text(command),
+            "mlflow.note.content": run_note(mask_text(command), {}),
+            "mlflow.source.name": "tatd3 sweep",
+            "mlflow.source.type": "LOCAL",
+            **git_tags(),
+        }
         run_id = client.create_run(exp_id, tags=tags, run_name=f"sweep-{study}").info.run_id
         client.log_param(run_id, "storage", mask_uri(storage))
         client.log_param(run_id, "spec", str(spec_path))

@@ -97,7 +97,12 @@ def run_population(config: Config, population_dir: Path) -> list[dict]:
         make_logger(
             c,
             d,
-            tags={"command": command.COMMAND_LINE[0], "population": pop_id, "member": str(i)},
+            tags={
+                "command": command.COMMAND_LINE[0],
+                "population": pop_id,
+                "member": str(i),
+                "run_name": f"pop-{pop_id}/m{i}",
+            },
         )
         for i, (c, d) in enumerate(zip(members, dirs, strict=True))
     ]

@@ -290,3 +290,54 @@ def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
     assert err.count("is unreachable") == 1, err
     assert "could not close MLflow run" in err
     assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
+
+
+def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, mlflow_server):
+    """What the MLflow UI reads, checked at the REST level of a real server."""
+    import requests
+    import yaml
+
+    port, _ = mlflow_server
+    uri = f"http://127.0.0.1:{port}"
+    train = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
+                    f"hydra.run.dir={tmp_path / 'solo'}", cwd=tmp_path)  # fmt: skip
+    assert train.returncode == 0, train.stderr
+    pop_dir = f"hydra.run.dir={tmp_path / 'pop'}"
+    pop = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
+                  "train.seeds=[4,5]", pop_dir, cwd=tmp_path)  # fmt: skip
+    assert pop.returncode == 0, pop.stderr
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({
+        "study": "names", "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
+    }))  # fmt: skip
+    sweep = run_cli("sweep", str(spec), "n_trials=1", *FAST, "tracking.enabled=true",
+                    f"tracking.uri={uri}", cwd=tmp_path)  # fmt: skip
+    assert sweep.returncode == 0, sweep.stderr
+    api = f"{uri}/api/2.0/mlflow"
+    exp = requests.get(f"{api}/experiments/get-by-name", params={"experiment_name": "tatd3"})
+    exp = exp.json()["experiment"]
+    assert {"key": "mlflow.experimentKind", "value": "custom_model_development"} in exp["tags"]
+    found = requests.post(f"{api}/runs/search", json={"experiment_ids": [exp["experiment_id"]]})
+    runs = {}
+    for run in found.json()["runs"]:
+        tags = {t["key"]: t["value"] for t in run["data"]["tags"]}
+        runs[run["info"]["run_name"]] = tags
+    names = set(runs)
+    assert "tatd3-Pendulum-v1-s0" in names and "sweep-names" in names and "names/t0-s0" in names
+    pop_names = sorted(n for n in names if n.startswith("pop-"))
+    assert len(pop_names) == 2 and pop_names[0].endswith("/m0") and pop_names[1].endswith("/m1")
+    for name, tags in runs.items():
+        assert tags["mlflow.source.name"] in ("tatd3 train", "tatd3 sweep"), name
+        assert tags["mlflow.source.git.commit"], name
+        assert tags["mlflow.note.content"].startswith("`tatd3 "), name
+    assert "agent.actor_lr = " in runs["names/t0-s0"]["mlflow.note.content"]
+    import optuna
+
+    study = optuna.load_study(study_name="names", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert study.metric_names == ["eval/mean (last 3)"]
+    trial = study.trials[0]
+    assert runs["names/t0-s0"]["trial"] == "0"
+    run_id = trial.user_attrs["mlflow_run_id"]
+    got = requests.get(f"{api}/runs/get", params={"run_id": run_id}).json()
+    assert got["run"]["info"]["run_name"] == "names/t0-s0"

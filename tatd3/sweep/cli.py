@@ -72,6 +72,7 @@ def cmd_sweep(args: list[str]) -> int:
             spec.path,
             storage,
             opts["n_trials"],
+            command.COMMAND_LINE[0],
         )
     ctx = objective.SweepContext(
         spec=spec,
@@ -84,9 +85,11 @@ def cmd_sweep(args: list[str]) -> int:
         parent_run_id=parent,
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
         population=opts["population"],
+        command=command.COMMAND_LINE[0],
     )
     study = studies.create_study(ctx)
     study.set_user_attr("spec", spec_summary(spec))
+    study.set_metric_names([objective.metric_name(spec)])
     print(
         f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)"
     )

@@ -66,12 +66,32 @@ class SweepContext:
     tracking_uri: str | None
     population: int = 1
     """Trial members a worker trains in lockstep (1: one trial at a time, as ever)."""
+    command: str = ""
+    """The command line that started the sweep (password masked), for run notes."""
 
 
 def trial_overrides(ctx: SweepContext, params: dict[str, Any]) -> list[str]:
     """Spec budget, then the user's overrides, then the sampled values (last one wins)."""
     sampled = [f"{k}={format_value(v)}" for k, v in params.items()]
     return [*ctx.spec.base_overrides, *ctx.cli_overrides, *sampled]
+
+
+def trial_tags(ctx: SweepContext, number: int, seed: int, params: dict[str, Any]) -> dict:
+    """A trial run's MLflow tags: study, trial, seed, sampled values, name and command."""
+    return {
+        "study": ctx.study_name,
+        "trial": str(number),
+        "trial_seed": str(seed),
+        "run_name": f"{ctx.study_name}/t{number}-s{seed}",
+        "command": ctx.command,
+        **{f"param.{k}": format_value(v) for k, v in params.items()},
+    }
+
+
+def metric_name(spec: SweepSpec) -> str:
+    """What the objective is, for Optuna's dashboard: ``eval/mean (last 3)``."""
+    how = {"last_k_mean": f"last {spec.k}", "best": "best", "final": "final"}[spec.aggregate]
+    return f"{spec.metric} ({how})"
 
 
 def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
@@ -101,15 +121,12 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
             if trial.should_prune():
                 raise TrialPrunedStop(f"pruned at step {offset + step}")
 
-        tags = {
-            "study": ctx.study_name,
-            "trial": str(trial.number),
-            "trial_seed": str(seed),
-            **{f"param.{k}": format_value(v) for k, v in params.items()},
-        }
+        tags = trial_tags(ctx, trial.number, seed, params)
         logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
         if logger.run_id is not None:
             trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
+            if s == 0:
+                trial.set_user_attr("mlflow_run_id", logger.run_id)
         try:
             summary = train(config, run_dir, report=report, logger=logger)
         except TrialPrunedStop:

@@ -83,7 +83,13 @@ class PbtRun:
             [*overrides, f"train.seed={p}", f"train.threads={ctx.threads}", "train.progress=false"]
         )
         run_dir = self.dir / f"m{p}"
-        tags = {"study": ctx.study_name, "trial": str(trial_number), "pbt_member": str(p)}
+        tags = {
+            "study": ctx.study_name,
+            "trial": str(trial_number),
+            "pbt_member": str(p),
+            "run_name": f"pbt-m{p}",
+            "command": ctx.command,
+        }
         logger = make_logger(
             config, run_dir, run_id=run_id, parent_run_id=ctx.parent_run_id, tags=tags
         )

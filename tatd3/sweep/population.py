@@ -23,7 +23,7 @@ import optuna
 
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
-from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
+from tatd3.sweep.objective import SweepContext, aggregate, trial_overrides, trial_tags
 from tatd3.sweep.study import count_trials, create_study, retried_numbers
 from tatd3.train import Member, StopTraining, Trainer
 
@@ -92,15 +92,14 @@ class TrialSlots:
                 ctx.out_dir / ctx.study_name / f"trial_{self.trial.number:04d}" / f"seed_{seed}"
             )
             tags = {
-                "study": ctx.study_name,
-                "trial": str(self.trial.number),
-                "trial_seed": str(seed),
+                **trial_tags(ctx, self.trial.number, seed, self.params),
                 "population_slot": str(slot),
-                **{f"param.{k}": format_value(v) for k, v in self.params.items()},
             }
             logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
             if logger.run_id is not None:
                 self.trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
+                if seed == self.seeds[0]:
+                    self.trial.set_user_attr("mlflow_run_id", logger.run_id)
             self.members.append(Member(slot, config, run_dir, self.report, logger))
         return self.members
 
