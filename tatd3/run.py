@@ -280,6 +280,53 @@ def read_population(population_dir: Path) -> dict:
     return json.loads(path.read_text())
 
 
+LOCK = ".lock"
+
+
+class RunLock:
+    """An exclusive ``flock`` on a run directory for a run's whole life: one writer."""
+
+    def __init__(self, run_dir: Path) -> None:
+        import fcntl
+
+        from tatd3.errors import UserError
+
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = run_dir / LOCK
+        self.file = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        try:
+            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.file.seek(0)
+            holder = self.file.read().strip() or "another process"
+            self.file.close()
+            raise UserError(
+                f"run dir {str(run_dir)!r} is in use by {holder}; allowed: one tatd3 process "
+                "per run dir (wait for it, or stop it first)"
+            ) from None
+        self.file.seek(0)
+        self.file.truncate()
+        self.file.write(f"tatd3 pid {os.getpid()}\n")
+        self.file.flush()
+
+    def release(self) -> None:
+        self.file.truncate(0)  # no stale pid for the next writer's message
+        self.file.close()
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def holds_run(run_dir: Path) -> bool:
+    """Whether ``run_dir`` already holds a run (checkpoints, a summary or a population)."""
+    paths = RunPaths(run_dir)
+    return paths.checkpoints.exists() or paths.summary.exists() or is_population(run_dir)
+
+
 def is_population(run_dir: Path) -> bool:
     """Whether ``run_dir`` is a population's directory (it holds ``population.json``)."""
     return (Path(run_dir) / POPULATION).is_file()

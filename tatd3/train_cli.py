@@ -193,14 +193,45 @@ def cmd_train(args: list[str]) -> int:
     for config in configs:
         if is_population(config):
             member_configs(config)  # a key members may not differ in fails before any run
+    from tatd3.run import RunLock, holds_run
+
+    if not multirun:
+        if not any(o.startswith("hydra.run.dir=") for o in overrides):
+            dirs[0] = _unique(dirs[0])  # two runs started in the same second: two names
+        elif holds_run(dirs[0]):
+            raise UserError(
+                f"hydra.run.dir={str(dirs[0])!r} already holds a run; continue it with "
+                f"tatd3 train resume={dirs[0]}, or give another hydra.run.dir"
+            )
+    for d in dirs:
+        if multirun and holds_run(d):
+            raise UserError(
+                f"hydra.sweep.dir job {str(d)!r} already holds a run; allowed: a new dir"
+            )
     for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
-        with job_log(run_dir):
+        with RunLock(run_dir), job_log(run_dir):
             write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
             if is_population(config):
                 run_population(config, run_dir)
             else:
                 run_training(config, run_dir)
     return 0
+
+
+def _unique(run_dir: Path) -> Path:
+    """Create ``run_dir``, or ``run_dir_2``, ``_3``, ... if taken: the first new one.
+
+    ``mkdir`` is atomic, so two processes that start in the same second get two dirs.
+    """
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    n, candidate = 2, run_dir
+    while True:
+        try:
+            candidate.mkdir()
+            return candidate
+        except FileExistsError:
+            candidate = run_dir.with_name(f"{run_dir.name}_{n}")
+            n += 1
 
 
 def cmd_resume(run_dir: str, overrides: list[str]) -> int:
@@ -212,15 +243,17 @@ def cmd_resume(run_dir: str, overrides: list[str]) -> int:
     path = Path(run_dir)
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
+    from tatd3.run import RunLock
+
     if is_population(path):
         interrupt_on_signals()
-        with job_log(path):
+        with RunLock(path), job_log(path):
             resume_population(path, overrides)
         return 0
     state = load_state(latest_checkpoint(path))
     config = _resumed_config(state, path, overrides)
     interrupt_on_signals()
-    with job_log(path):
+    with RunLock(path), job_log(path):
         run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
     return 0
 

@@ -1,0 +1,65 @@
+"""Faults a user meets, tested the way they happen: two writers, same-second runs, budgets."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+
+from conftest import FAST, TATD3, _one_thread_env, run_cli, start_cli
+
+
+def test_second_writer_of_a_run_dir_gets_one_line_and_exit_2(tmp_path):
+    run_dir = tmp_path / "run"
+    first = run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    # A long resume holds the dir; a second resume of the same dir must not start.
+    holder = start_cli("train", f"resume={run_dir}", "train.total_steps=100000", cwd=tmp_path)
+    try:
+        lock = run_dir / ".lock"
+        deadline = time.time() + 60
+        holding = f"tatd3 pid {holder.pid}"
+        while time.time() < deadline and holding not in (lock.read_text() if lock.exists() else ""):
+            time.sleep(0.1)
+        second = run_cli("train", f"resume={run_dir}", "train.total_steps=2000", cwd=tmp_path)
+        assert second.returncode == 2
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and "in use by tatd3 pid" in lines[0], second.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_two_fresh_runs_started_together_get_two_dirs(tmp_path):
+    args = [*TATD3, "train", *FAST]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    procs = [subprocess.Popen(args, cwd=tmp_path, env=_one_thread_env(), **pipes) for _ in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    summaries = list((tmp_path / "runs").glob("*/*/summary.json"))
+    assert len(summaries) == 2 and len({s.parent for s in summaries}) == 2
+
+
+def test_fresh_run_into_a_dir_that_holds_a_run_is_refused(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    before = (run_dir / "summary.json").read_text()
+    again = run_cli("train", *FAST, "train.seed=5", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
+    assert (run_dir / "summary.json").read_text() == before
+
+
+def test_resume_extends_the_budget_and_refuses_a_shrink(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    shrink = run_cli("train", f"resume={run_dir}", "train.total_steps=100", cwd=tmp_path)
+    assert (
+        shrink.returncode == 2 and "train.total_steps=100 is below the 600 steps" in shrink.stderr
+    )
+    assert "Traceback" not in shrink.stderr
+    more = run_cli("train", f"resume={run_dir}", "train.total_steps=900", cwd=tmp_path)
+    assert more.returncode == 0, more.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["total_steps"] == 900
