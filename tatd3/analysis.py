@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from tatd3.errors import UserError
+from tatd3.masking import mask_uri
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
 DEFAULT_URI = "sqlite:///mlflow.db"
@@ -29,7 +30,8 @@ def tracking_uri(uri: str | None = None) -> str:
         path = Path(uri.removeprefix("sqlite:///")).expanduser()
         if not path.is_file():
             raise UserError(
-                f"no MLflow store at {uri} (run tatd3 train first, or set MLFLOW_TRACKING_URI)"
+                f"no MLflow store at {mask_uri(uri)} (run tatd3 train first, or set "
+                "MLFLOW_TRACKING_URI)"
             )
     return uri
 

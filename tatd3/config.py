@@ -9,6 +9,7 @@ values the library works with: the CLI converts the composed ``DictConfig`` with
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -198,6 +199,8 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
 def _number(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise UserError(f"{name}={value!r} is not a number")
+    if not math.isfinite(value):
+        raise UserError(f"{name}={value!r} is invalid; allowed: a finite number")
     return float(value)
 
 

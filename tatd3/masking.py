@@ -5,24 +5,31 @@ from __future__ import annotations
 import re
 
 # scheme://user:password@host -> scheme://user:***@host (fallback when SQLAlchemy can't parse)
-_USERINFO = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.\-]*://[^:/@\s]+):(?P<pw>[^@\s/]+)@")
+_USERINFO = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.\-]*://[^:/@\s]*):(?P<pw>[^@\s/]+)@")
+# ?password=secret (libpq and SQLAlchemy query parameters)
+_QUERY = re.compile(r"(?P<head>[?&](?:password|passwd|pwd)=)(?P<pw>[^&\s#]+)", re.IGNORECASE)
 
 
 def mask_uri(uri: str | None) -> str | None:
-    """``postgresql://user:secret@host/db`` -> ``postgresql://user:***@host/db``."""
-    if not uri or "@" not in uri:
+    """``postgresql://user:secret@host/db`` -> ``postgresql://user:***@host/db``; also an
+    empty user (``postgresql://:secret@host``) and ``?password=secret`` query parameters."""
+    if not uri:
         return uri
-    try:
-        from sqlalchemy.engine import make_url
+    masked = uri
+    if "@" in uri:
+        try:
+            from sqlalchemy.engine import make_url
 
-        return make_url(uri).render_as_string(hide_password=True)
-    except Exception:  # not a URL SQLAlchemy understands; fall back to the regex
-        return _USERINFO.sub(r"\g<head>:***@", uri)
+            masked = make_url(uri).render_as_string(hide_password=True)
+        except Exception:  # not a URL SQLAlchemy understands; the regex below still applies
+            masked = uri
+    return mask_text(masked)
 
 
 def mask_text(text: str) -> str:
-    """Mask every ``scheme://user:password@`` occurrence inside free text."""
-    return _USERINFO.sub(r"\g<head>:***@", text)
+    """Mask every ``scheme://[user]:password@`` and ``password=`` query value in free text."""
+    text = _USERINFO.sub(r"\g<head>:***@", text)
+    return _QUERY.sub(r"\g<head>***", text)
 
 
 def has_password(uri: str | None) -> bool:

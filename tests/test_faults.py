@@ -6,6 +6,7 @@ import json
 import subprocess
 import time
 
+import pytest
 from conftest import FAST, TATD3, _one_thread_env, run_cli, start_cli
 
 
@@ -63,3 +64,67 @@ def test_resume_extends_the_budget_and_refuses_a_shrink(tmp_path):
     assert more.returncode == 0, more.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["total_steps"] == 900
+
+
+def _spec(tmp_path, **fields):
+    import yaml
+
+    spec = {
+        "study": "bad",
+        "sampler": {"name": "random", "seed": 0},
+        "pruner": {"name": "none"},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-6, "high": 5e-5, "log": True}},
+        **fields,
+    }
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+@pytest.mark.parametrize(
+    "fields,needle",
+    [
+        ({"objective": 5}, "objective=5"),
+        ({"sampler": "tpe"}, "sampler='tpe'"),
+        ({"objective": {"k": "x"}}, "objective.k='x'"),
+        ({"study": "it's/bad"}, 'study="it\'s/bad"'),
+    ],
+)
+def test_bad_spec_shapes_are_one_line(tmp_path, fields, needle):
+    out = run_cli("sweep", str(_spec(tmp_path, **fields)), *FAST, cwd=tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+
+
+@pytest.mark.parametrize(
+    "override", ["agent.actor_lr=inf", "agent.critic_lr=nan", "env.reward_scale=inf",
+                 "env.fall_penalty=-inf"],
+)  # fmt: skip
+def test_non_finite_values_are_refused(tmp_path, override):
+    out = run_cli("train", *FAST, override, cwd=tmp_path)
+    assert out.returncode == 2 and "finite" in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_best_exports_a_small_learning_rate_as_a_float(tmp_path):
+    import yaml
+
+    spec = _spec(tmp_path, study="tiny_lr")
+    tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
+    assert run_cli("sweep", str(spec), "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    out = tmp_path / "best.yaml"
+    best = run_cli("best", "study=tiny_lr", f"out={out}", cwd=tmp_path)
+    assert best.returncode == 0, best.stderr
+    lr = yaml.safe_load(out.read_text())["agent"]["actor_lr"]
+    assert isinstance(lr, float) and lr < 1e-4
+
+
+def test_masking_covers_empty_users_and_query_passwords():
+    from tatd3.masking import mask_text, mask_uri
+
+    assert mask_uri("postgresql://:pw@db/x") == "postgresql://:***@db/x"
+    assert mask_uri("postgresql://db/x?password=pw&sslmode=require") == (
+        "postgresql://db/x?password=***&sslmode=require"
+    )
+    assert "pw" not in mask_text("storage=postgresql://u:pw@db/x tracking.uri=http://:pw@h")

@@ -58,6 +58,10 @@ def cmd_sweep(args: list[str]) -> int:
         opts["n_trials"] = spec.pbt.population  # one trial per member
     storage = opts["storage"] or DEFAULT_STORAGE
     study_name = opts["study"] or spec.study
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
+        raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
     # A bad override fails here, before any worker or trial starts.
     probe = command.load_config([*spec.base_overrides, *overrides])

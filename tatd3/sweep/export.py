@@ -18,6 +18,20 @@ from tatd3.sweep.study import best_table
 from tatd3.train import train
 
 
+def parse_value(text: str):
+    """An override's value as Hydra reads it: PyYAML alone reads ``1e-05`` as a string."""
+    if text == "":
+        return None
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        for kind in (int, float):
+            try:
+                return kind(text)
+            except ValueError:
+                pass
+    return value
+
+
 def overrides_to_yaml_tree(overrides: list[str]) -> dict:
     """``["env=pendulum", "agent.tau=0.01"]`` -> a Hydra experiment file's contents.
 
@@ -28,6 +42,8 @@ def overrides_to_yaml_tree(overrides: list[str]) -> dict:
     for item in overrides:
         key, _, value = item.partition("=")
         key = key.lstrip("+")
+        if key.startswith("tracking."):
+            continue  # where this machine tracks runs is not part of the experiment
         if key in CONFIG_GROUPS:
             groups[key] = value
             continue
@@ -35,7 +51,7 @@ def overrides_to_yaml_tree(overrides: list[str]) -> dict:
         parts = key.split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
-        node[parts[-1]] = yaml.safe_load(value) if value != "" else None
+        node[parts[-1]] = parse_value(value)
     if groups:
         tree = {"defaults": [{f"override /{g}": v} for g, v in groups.items()], **tree}
     return tree
@@ -77,7 +93,8 @@ def validate_top(
         for seed in range(first_seed, first_seed + seeds):
             config = make_config(
                 [
-                    *row["overrides"],
+                    # Stored overrides are masked: tracking comes from this command instead.
+                    *[o for o in row["overrides"] if not o.lstrip("+").startswith("tracking.")],
                     *(extra_overrides or []),
                     f"train.seed={seed}",
                     "train.progress=false",

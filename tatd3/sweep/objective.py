@@ -19,7 +19,7 @@ import optuna
 
 from tatd3.config import Config
 from tatd3.logger import RunLogger, make_logger
-from tatd3.masking import mask_uri
+from tatd3.masking import mask_text, mask_uri
 from tatd3.sweep.spec import SweepSpec
 from tatd3.train import NonFiniteError, StopTraining, train
 
@@ -99,7 +99,7 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
     spec = ctx.spec
     params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
     overrides = trial_overrides(ctx, params)
-    trial.set_user_attr("overrides", overrides)
+    trial.set_user_attr("overrides", [mask_text(o) for o in overrides])
     trial.set_user_attr("worker_pid", os.getpid())
     base = ctx.make_config(overrides)
     values = []

@@ -25,6 +25,7 @@ import numpy as np
 import optuna
 
 from tatd3.logger import make_logger
+from tatd3.masking import mask_text
 from tatd3.run import is_population, read_population
 from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
 from tatd3.sweep.study import create_study
@@ -101,7 +102,7 @@ class PbtRun:
             trial = self.study.ask()
             params = {key: dist.suggest(trial) for key, dist in self.spec.params.items()}
             overrides = trial_overrides(self.ctx, params)
-            trial.set_user_attr("overrides", overrides)
+            trial.set_user_attr("overrides", [mask_text(o) for o in overrides])
             trial.set_user_attr("pbt_member", p)
             member = self._member(p, trial.number, overrides)
             if member.logger.run_id is not None:
@@ -125,7 +126,7 @@ class PbtRun:
         members = []
         for p, entry in enumerate(manifest["members"]):
             state = load_state(RunPaths(self.dir / entry["dir"]).checkpoint_at(manifest["step"]))
-            overrides = by_number[self.trials[p]].user_attrs["overrides"]
+            overrides = trial_overrides(self.ctx, by_number[self.trials[p]].params)
             member = self._member(p, self.trials[p], overrides, state["mlflow_run_id"])
             # The values PBT gave the member are in its checkpoint, not in its overrides.
             member.config = dataclasses.replace(

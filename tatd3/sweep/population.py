@@ -23,6 +23,7 @@ import optuna
 
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
+from tatd3.masking import mask_text
 from tatd3.sweep.objective import SweepContext, aggregate, trial_overrides, trial_tags
 from tatd3.sweep.study import count_trials, create_study, retried_numbers
 from tatd3.train import Member, StopTraining, Trainer
@@ -62,7 +63,7 @@ class TrialSlots:
         self.params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
         self.overrides = trial_overrides(ctx, self.params)
         for key, value in (
-            ("overrides", self.overrides),
+            ("overrides", [mask_text(o) for o in self.overrides]),
             ("worker_pid", os.getpid()),
             ("worker_host", socket.gethostname()),
             ("last_seen", time.time()),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -215,10 +216,29 @@ def load_spec(path: str | Path) -> SweepSpec:
         if key not in valid:
             raise _spec_error(path, f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
         params[key] = _distribution(path, key, dist)
+    for name, kind in (("objective", dict), ("sampler", dict), ("pruner", dict),
+                       ("heartbeat", dict), ("base_overrides", list)):  # fmt: skip
+        if raw.get(name) is not None and not isinstance(raw[name], kind):
+            what = "a mapping" if kind is dict else "a list"
+            raise _spec_error(path, f"{name}={raw[name]!r} is invalid; allowed: {what}")
     objective = raw.get("objective") or {}
+    for name, value in (
+        ("objective.k", objective.get("k", 3)),
+        ("seeds_per_trial", raw.get("seeds_per_trial", 1)),
+        ("max_retry", raw.get("max_retry", 3)),
+        ("heartbeat.interval", (raw.get("heartbeat") or {}).get("interval", 10)),
+        ("heartbeat.grace", (raw.get("heartbeat") or {}).get("grace", 30)),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _spec_error(path, f"{name}={value!r} is invalid; allowed: an integer")
+    study_name = str(raw.get("study") or path.stem)
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
+        raise _spec_error(
+            path, f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'"
+        )
     spec = SweepSpec(
         path=path,
-        study=str(raw.get("study") or path.stem),
+        study=study_name,
         params=params,
         metric=objective.get("metric", "eval/mean"),
         aggregate=objective.get("aggregate", "last_k_mean"),
