@@ -341,3 +341,37 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
     run_id = trial.user_attrs["mlflow_run_id"]
     got = requests.get(f"{api}/runs/get", params={"run_id": run_id}).json()
     assert got["run"]["info"]["run_name"] == "names/t0-s0"
+
+
+def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_server):
+    import sqlite3
+
+    import yaml
+
+    port, _ = mlflow_server
+    secret = "hunter2"
+    uri = f"http://u:{secret}@127.0.0.1:{port}"
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({
+        "study": "secret", "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
+    }))  # fmt: skip
+    args = [*FAST, "tracking.enabled=true", f"tracking.uri={uri}", "train.total_steps=300",
+            "train.eval_every=300", "train.learning_starts=100"]  # fmt: skip
+    sweep = run_cli("sweep", str(spec), "n_trials=2", "population=2", *args, cwd=tmp_path)
+    assert sweep.returncode == 0, sweep.stderr
+    best = run_cli("best", "study=secret", f"out={tmp_path / 'best.yaml'}", cwd=tmp_path)
+    assert best.returncode == 0, best.stderr
+    multi = run_cli("train", "-m", *args, "train.seed=1,2",
+                    f"hydra.sweep.dir={tmp_path / 'multi'}", cwd=tmp_path)  # fmt: skip
+    assert multi.returncode == 0, multi.stderr
+    printed = sweep.stdout + sweep.stderr + best.stdout + best.stderr + multi.stdout + multi.stderr
+    assert secret not in printed
+    with sqlite3.connect(tmp_path / "optuna.db") as db:  # every user and system attr
+        for table in ("trial_user_attributes", "trial_system_attributes", "study_user_attributes"):
+            for row in db.execute(f"select * from {table}"):
+                assert secret not in str(row), (table, row)
+    for path in tmp_path.rglob("*"):
+        if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt", ".csv"):
+            assert secret not in path.read_text(errors="ignore"), path
+    assert (tmp_path / "multi" / "multirun.yaml").is_file()
