@@ -82,6 +82,14 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
         fig = (ax.flat[0] if hasattr(ax, "flat") else ax).figure
         path = _savefig(fig, out / f"study_{study_name}_{name}.png")
         lines += [f"![{name}]({path.name})", ""]
+    trials = study.get_trials(deepcopy=False)
+    if any("population_slot" in t.user_attrs for t in trials):
+        lines += [
+            f"![slots]({slots_figure(trials, out / f'study_{study_name}_slots.png').name})",
+            "",
+        ]
+    if any("schedule" in t.user_attrs for t in trials):
+        lines += pbt_figures(study, trials, out, study_name)
     rows = [
         {
             "trial": r["trial"],
@@ -94,6 +102,85 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
     import pandas as pd
 
     lines += ["Top trials:", "", analysis.markdown_table(pd.DataFrame(rows), digits=4), ""]
+    return lines
+
+
+def slots_figure(trials, path: Path) -> Path:
+    """A population sweep over time: one row per slot, a bar per trial, by its state."""
+    import matplotlib.pyplot as plt
+
+    colors = {"COMPLETE": "tab:green", "PRUNED": "tab:orange", "FAIL": "tab:red"}
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    starts = [t.datetime_start for t in trials if t.datetime_start]
+    t0 = min(starts) if starts else None
+    for t in trials:
+        if "population_slot" not in t.user_attrs or t.datetime_start is None:
+            continue
+        end = t.datetime_complete or t.datetime_start
+        left = (t.datetime_start - t0).total_seconds() / 60
+        width = max((end - t.datetime_start).total_seconds() / 60, 1e-3)
+        slot = int(t.user_attrs["population_slot"]) + 0.1 * int(
+            t.user_attrs.get("worker_pid", 0) % 7
+        )
+        ax.barh(slot, width, left=left, color=colors.get(t.state.name, "tab:gray"), alpha=0.8)
+        ax.text(left + width / 2, slot, str(t.number), ha="center", va="center", fontsize=7)
+    for state, color in colors.items():
+        ax.barh([], [], color=color, label=state.lower())
+    ax.set(xlabel="minutes since the first trial", ylabel="population slot",
+           title="trials per slot over time: pruned, completed, failed")  # fmt: skip
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _savefig(fig, path)
+
+
+def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
+    """PBT: each hyperparameter's schedule per member, the lineage and the members' evals."""
+    import matplotlib.pyplot as plt
+
+    members = sorted((t for t in trials if "schedule" in t.user_attrs),
+                     key=lambda t: t.user_attrs.get("pbt_member", t.number))  # fmt: skip
+    keys = [k for k in members[0].user_attrs["schedule"][0] if k != "step"]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.5), squeeze=False)
+    for ax, key in zip(axes[0], keys, strict=True):
+        for t in members:
+            schedule = t.user_attrs["schedule"]
+            end = max([*t.intermediate_values, *(row["step"] for row in schedule)], default=0)
+            steps = [row["step"] for row in schedule] + [end]
+            values = [float(row[key]) for row in schedule]
+            values.append(values[-1])  # held to the end of the run
+            ax.step(steps, values, where="post", label=f"m{t.user_attrs.get('pbt_member')}")
+        ax.set(xlabel="agent step", ylabel=key, title=f"{key} schedule")
+        if "lr" in key:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    lines = [
+        f"![pbt schedules]({_savefig(fig, out / f'study_{study_name}_pbt_schedules.png').name})",
+        "",
+    ]
+    lineage = study.user_attrs.get("pbt_lineage", [])
+    fig, (ax_eval, ax_tree) = plt.subplots(1, 2, figsize=(12, 4))
+    run_ids = [t.user_attrs.get("mlflow_run_id") for t in members]
+    if all(run_ids):
+        history = analysis.load_histories(run_ids, keys=(analysis.EVAL,))
+        for t, run_id in zip(members, run_ids, strict=True):
+            h = history[history["run_id"] == run_id].sort_values("step")
+            ax_eval.plot(h["step"], h["value"], label=f"m{t.user_attrs.get('pbt_member')}")
+    ax_eval.set(xlabel="env frames", ylabel="eval return", title="population eval curves")
+    ax_eval.legend(fontsize=7)
+    for row in lineage:
+        x = row["env_step"]
+        arrow = {"arrowstyle": "->", "color": "tab:blue"}
+        ax_tree.annotate("", xy=(x, row["member"]), xytext=(x, row["parent"]), arrowprops=arrow)
+    ax_tree.set(xlabel="env frames", ylabel="member", title="lineage: parent -> member")
+    ax_tree.set_ylim(-0.5, len(members) - 0.5)
+    ax_tree.set_xlim(0, max([r["env_step"] for r in lineage] + [1]) * 1.05)
+    for ax in (ax_eval, ax_tree):
+        ax.grid(alpha=0.3)
+    lines += [
+        f"![pbt lineage]({_savefig(fig, out / f'study_{study_name}_pbt_lineage.png').name})",
+        "",
+    ]
     return lines
 
 
@@ -122,6 +209,16 @@ def cmd_report(args: list[str]) -> int:
 
 def run_figures_or_error(out: Path, opts: dict) -> list[str]:
     """Make the output folder only once the store has been read successfully."""
-    analysis.load_runs(experiment=opts["experiment"] or None)  # fails early, writes nothing
+    try:
+        analysis.load_runs(experiment=opts["experiment"] or None)  # fails early, writes nothing
+    except UserError:
+        if not opts["study"]:
+            raise
+        # A store with sweep trials only: the study's figures are the report.
+        from tatd3.sweep.study import DEFAULT_STORAGE, load_study
+
+        load_study(opts["storage"] or DEFAULT_STORAGE, opts["study"])  # or its one-line error
+        out.mkdir(parents=True, exist_ok=True)
+        return []
     out.mkdir(parents=True, exist_ok=True)
     return run_figures(out, opts["experiment"], opts["group_by"], opts["env"])

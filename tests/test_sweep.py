@@ -493,6 +493,10 @@ def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path):
     for t in final:
         if t.state.name == "COMPLETE":
             assert sorted(t.intermediate_values) == [200, 400, 600]
+    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
+    report = run_cli("report", "out=rep", "study=t", cwd=tmp_path, env=env)
+    assert report.returncode == 0, report.stderr
+    assert (tmp_path / "rep" / "study_t_slots.png").is_file()
     assert len({t.params["agent.actor_lr"] for t in final}) == 5  # constant liar: no repeats
     parents, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert sorted(int(r.data.tags["trial"]) for r in kids) == list(range(5))
@@ -556,6 +560,11 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
     client = MlflowClient(tracking_uri=f"sqlite:///{full / 'mlflow.db'}")
     run = client.get_run(done[0].user_attrs["mlflow_run_id"])
     assert len(client.get_metric_history(run.info.run_id, "pbt/agent.actor_lr")) == 2
+    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{full / 'mlflow.db'}"}
+    report = run_cli("report", "out=rep", "study=p", cwd=full, env=env)
+    assert report.returncode == 0, report.stderr
+    for name in ("pbt_schedules", "pbt_lineage"):
+        assert (full / "rep" / f"study_p_{name}.png").is_file()
     # Killed after a checkpoint and run again: the same rounds, the same members' results.
     proc = subprocess.Popen(
         [*TATD3, "sweep", str(cut / "s.yaml"), *PBT_ARGS], cwd=cut, stdout=subprocess.DEVNULL,

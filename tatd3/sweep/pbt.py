@@ -221,6 +221,7 @@ class PbtRun:
         csv = self.dir / LINEAGE_CSV
         lineage.to_csv(csv, index=False)
         png = lineage_figure(lineage, self.trainer.members, self.dir / LINEAGE_PNG)
+        self.study.set_user_attr("pbt_lineage", self.lineage)
         for p, m in enumerate(self.trainer.members):
             trial = _running_trial(self.study, self.trials[p])
             trial.set_user_attr(

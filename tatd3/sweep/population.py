@@ -80,6 +80,7 @@ class TrialSlots:
 
     def make_members(self, slots: list[int]) -> list[Member]:
         ctx = self.ctx
+        self.trial.set_user_attr("population_slot", slots[0])
         for slot, seed in zip(slots, self.seeds, strict=True):
             config = ctx.make_config(
                 [
