@@ -29,11 +29,24 @@ def raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def interrupt_on_signals() -> None:
+def interrupt_on_signals(once: bool = False) -> None:
     """SIGINT and SIGTERM both raise ``KeyboardInterrupt``, so runs close as KILLED.
 
     SIGINT gets Python's handler back even when the process inherited it as ignored (a
     shell's background job, a test runner): ``kill -INT`` must still stop a run cleanly.
+    With ``once``, only the first signal interrupts: a sweep worker that gets Ctrl-C from the
+    terminal and again from its parent must not have its clean-up interrupted.
     """
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, raise_interrupt)
+    if not once:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, raise_interrupt)
+        return
+    seen = []
+
+    def first_only(signum, frame) -> None:
+        if not seen:
+            seen.append(signum)
+            raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGINT, first_only)
+    signal.signal(signal.SIGTERM, first_only)

@@ -366,6 +366,16 @@ def finish_study_run(
     client.set_terminated(run_id, status=status)
 
 
+def close_run(uri: str, run_id: str, status: str) -> None:
+    """Close a run, if the store is reachable (a best effort on the way out)."""
+    from mlflow.tracking import MlflowClient
+
+    try:
+        MlflowClient(tracking_uri=uri).set_terminated(run_id, status=status)
+    except Exception as exc:
+        print(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})", file=sys.stderr)
+
+
 def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
     """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
     from mlflow.tracking import MlflowClient

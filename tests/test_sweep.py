@@ -585,3 +585,55 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
         a = yaml.safe_load((full / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
         b = yaml.safe_load((cut / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
         assert a["evals"] == b["evals"], m
+
+
+@pytest.mark.parametrize("how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent"])
+def test_every_signal_ends_a_sweep_cleanly(tmp_path, how):
+    spec = write_spec(tmp_path / "s.yaml")
+    workers = "workers=2" if how != "sigterm_1_worker" else "workers=1"
+    args = [
+        str(spec),
+        "n_trials=4",
+        workers,
+        *TINY,
+        "train.total_steps=20000",
+        "train.eval_every=500",
+    ]
+    proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    need = 1 if how == "sigterm_1_worker" else 2
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        try:
+            if sum(bool(t.intermediate_values) for t in trials(storage)) >= need:
+                break
+        except Exception:
+            pass
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL if how == "sigkill_parent" else signal.SIGTERM)
+    proc.wait(timeout=300)
+    deadline = time.time() + 120  # workers of a SIGKILLed parent notice within a second or so
+    while time.time() < deadline and any(t.state.name == "RUNNING" for t in trials(storage)):
+        time.sleep(0.5)
+    final = trials(storage)
+    assert "RUNNING" not in [t.state.name for t in final]
+    failed = [t for t in final if t.state.name == "FAIL"]
+    assert len(failed) == need
+    for t in failed:  # each interrupted trial is queued again once, with its params
+        again = [w for w in final if w.user_attrs.get("retry_of") == t.number]
+        assert len(again) == 1 and again[0].system_attrs["fixed_params"] == t.params
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        parent, kids = children(uri)
+        if all(r.info.status != "RUNNING" for r in [*parent, *kids]):
+            break
+        time.sleep(0.5)
+    assert all(r.info.status != "RUNNING" for r in [*parent, *kids])
+    client = MlflowClient(tracking_uri=uri)
+    by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    for t in failed:  # the run's last eval is the trial's last report
+        history = client.get_metric_history(by_trial[t.number].info.run_id, "eval/mean")
+        last_step = max(t.intermediate_values)
+        assert history[-1].value == t.intermediate_values[last_step]

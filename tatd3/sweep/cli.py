@@ -116,6 +116,9 @@ def cmd_sweep(args: list[str]) -> int:
         bar.n = min(counts["done"], opts["n_trials"])
         bar.set_postfix(shown)
 
+    from tatd3.process import interrupt_on_signals
+
+    interrupt_on_signals()  # SIGTERM ends a sweep as Ctrl-C does, with workers=1 too
     status = "FINISHED"
     try:
         if spec.mode == "pbt":

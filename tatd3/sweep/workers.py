@@ -61,16 +61,35 @@ def requeue_interrupted(study: optuna.Study) -> None:
             study.enqueue_trial(t.params, user_attrs={"retry_of": t.number}, skip_if_exists=False)
 
 
-def _worker_main(ctx: SweepContext, n_trials: int, worker: int) -> None:
+def _watch_parent(parent: int) -> None:
+    """A worker ends (as on SIGTERM: trials re-queued, runs closed) when its parent dies,
+    even by SIGKILL, which the parent cannot pass on."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="tatd3-parent-watch", daemon=True).start()
+
+
+def _worker_main(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> None:
     from tatd3.config import register_configs
 
     limit_threads(ctx.threads)
     register_configs()
-    interrupt_on_signals()
+    interrupt_on_signals(once=True)
+    _watch_parent(parent)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         worker_loop(ctx, n_trials, worker)
     except KeyboardInterrupt:
+        if os.getppid() != parent and ctx.parent_run_id and ctx.tracking_uri:
+            # The parent was killed outright: nobody else will close the study's run.
+            from tatd3.tracking import close_run
+
+            close_run(ctx.tracking_uri, ctx.parent_run_id, "KILLED")
         sys.exit(130)
 
 
@@ -99,19 +118,28 @@ def run_workers(
     spawn = mp.get_context("spawn")
     limit_threads(ctx.threads)  # inherited by the spawned workers through the environment
     procs = [
-        spawn.Process(target=_worker_main, args=(ctx, n_trials, i), name=f"tatd3-worker-{i}")
+        spawn.Process(
+            target=_worker_main, args=(ctx, n_trials, i, os.getpid()), name=f"tatd3-worker-{i}"
+        )
         for i in range(workers)
     ]
     for p in procs:
         p.start()
-    previous = signal.signal(signal.SIGTERM, lambda s, f: _forward(procs, signal.SIGTERM))
+    forwarded = []
+
+    def on_sigterm(signum, frame) -> None:
+        forwarded.append(signum)
+        _forward(procs, signal.SIGTERM)
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         while any(p.is_alive() for p in procs):
             on_poll()
             for p in procs:
                 p.join(timeout=2.0 / workers)
     except KeyboardInterrupt:
-        _forward(procs, signal.SIGINT)
+        if not forwarded:  # each worker gets one signal, not one per path it reached us by
+            _forward(procs, signal.SIGINT)
         for p in procs:
             p.join(timeout=120)
         raise
