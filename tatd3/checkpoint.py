@@ -34,7 +34,13 @@ def _atomic_write(path: Path, write) -> None:
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """Write ``state`` to a temporary file, then rename it over ``path``."""
+    """Write ``state`` to a temporary file, then rename it over ``path``.
+
+    Temporary files a killed process left behind for ``path`` are removed first.
+    """
+    path = Path(path)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
     _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **state}, f))
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 
 from tatd3 import analysis
@@ -193,17 +195,27 @@ def cmd_report(args: list[str]) -> int:
         print(cmd_report.__doc__)
         return 0
     opts = parse_kv(args, REPORT_KEYS, "report")
-    out = Path(opts["out"])
+    final = Path(opts["out"])
     uri = analysis.tracking_uri()
-    sections = run_figures_or_error(out, opts)
-    if opts["study"]:
-        sections += study_figures(out, opts["study"], opts["storage"] or DEFAULT_STORAGE)
-    from tatd3.masking import mask_uri
+    # Built in a temporary folder beside ``out`` and moved into place whole: a report that
+    # fails halfway leaves no half-written folder (and an older report stays as it was).
+    final.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+    try:
+        sections = run_figures_or_error(out, opts)
+        if opts["study"]:
+            sections += study_figures(out, opts["study"], opts["storage"] or DEFAULT_STORAGE)
+        from tatd3.masking import mask_uri
 
-    text = "\n".join(["# tatd3 report", "", f"Store: `{mask_uri(uri)}`", "", *sections])
-    (out / "report.md").write_text(text + "\n")
-    pngs = sorted(p.name for p in out.glob("*.png"))
-    print(f"report: {out / 'report.md'} with {len(pngs)} figures: {', '.join(pngs)}")
+        text = "\n".join(["# tatd3 report", "", f"Store: `{mask_uri(uri)}`", "", *sections])
+        (out / "report.md").write_text(text + "\n")
+        if final.exists():
+            shutil.rmtree(final)
+        out.rename(final)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    pngs = sorted(p.name for p in final.glob("*.png"))
+    print(f"report: {final / 'report.md'} with {len(pngs)} figures: {', '.join(pngs)}")
     return 0
 
 

@@ -112,8 +112,12 @@ def test_report_on_missing_or_bad_store(tmp_path, in_store):
     out = run_cli("report", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": ""})
     assert out.returncode == 2 and "no MLflow store" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "reports").exists()
-    out = run_cli("report", "study=nope", cwd=in_store)
+    out = run_cli("report", "out=reports/nope", "study=nope", cwd=in_store)
     assert out.returncode == 2 and "study='nope' not found" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+    leftovers = (
+        list((in_store / "reports").glob("*nope*")) if (in_store / "reports").exists() else []
+    )
+    assert leftovers == []  # a failed report leaves no half-written folder
     out = run_cli("report", "experiment=nope", cwd=in_store)
     assert out.returncode == 2 and "experiment='nope'" in out.stderr

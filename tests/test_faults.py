@@ -128,3 +128,13 @@ def test_masking_covers_empty_users_and_query_passwords():
         "postgresql://db/x?password=***&sslmode=require"
     )
     assert "pw" not in mask_text("storage=postgresql://u:pw@db/x tracking.uri=http://:pw@h")
+
+
+def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):
+    from tatd3.checkpoint import load_checkpoint, save_checkpoint
+
+    stale = tmp_path / ".latest.pt.k1ll3d.tmp"  # what a SIGKILL mid-write leaves
+    stale.write_bytes(b"half a checkpoint")
+    save_checkpoint(tmp_path / "latest.pt", {"config": {}, "step": 1})
+    assert not stale.exists() and load_checkpoint(tmp_path / "latest.pt")["step"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.pt"]
