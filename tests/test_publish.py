@@ -93,21 +93,37 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
 def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     run_dir = tmp_path / "run"
-    fast = [o for o in FAST if not o.startswith(("tracking.", "train.total_steps"))]
+    drop = ("tracking.", "train.total_steps", "train.checkpoint_every")
+    fast = [o for o in FAST if not o.startswith(drop)]
     proc = start_cli(
         "train",
         *fast,
         "train.total_steps=100000",
+        "train.checkpoint_every=1000",  # 5 Pendulum episodes between checkpoints
         f"tracking.uri={uri}",
         f"hydra.run.dir={run_dir}",
         cwd=tmp_path,
     )
+    from mlflow.tracking import MlflowClient
+
     try:
         wait_for_file(run_dir / "checkpoints/latest.pt")
-        time.sleep(3)  # episodes past the checkpoint reach MLflow
+        # Wait until MLflow holds episodes past the checkpoint, then kill outright: the
+        # published CSVs must hold what the checkpoint holds, not what MLflow had.
+        client = MlflowClient(tracking_uri=uri)
+        deadline = time.time() + 120
+        past = []
+        while time.time() < deadline and not past:
+            time.sleep(0.5)
+            saved = load_checkpoint(run_dir / "checkpoints/latest.pt")["env_steps"]
+            runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+            if runs:
+                history = client.get_metric_history(runs[0].info.run_id, "train/episode_return")
+                past = [m for m in history if m.step > saved]
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
+    assert past, "no episode past the checkpoint reached MLflow"
     checkpoint = load_checkpoint(run_dir / "checkpoints/latest.pt")
     script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(tmp_path)]
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
