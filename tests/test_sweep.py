@@ -315,6 +315,49 @@ def postgres(tmp_path):
     shutil.rmtree(base, ignore_errors=True)
 
 
+class Workers:
+    """``tatd3 sweep`` worker processes against one storage, and waits that fail loudly."""
+
+    def __init__(self, tmp_path: Path, args: list[str], storage: str) -> None:
+        self.tmp_path, self.args, self.storage = tmp_path, args, storage
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [*TATD3, "sweep", *self.args],
+            cwd=self.tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def running(self) -> list:
+        try:
+            return [t for t in trials(self.storage) if t.state.name == "RUNNING"]
+        except Exception:  # the study does not exist yet
+            return []
+
+    def wait_for(self, condition, what: str) -> None:
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            for w in self.procs:
+                if w.poll() is not None:
+                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
+            if condition():
+                return
+            time.sleep(0.3)
+        pytest.fail(f"timed out waiting for {what}")
+
+    def both_mid_trial(self, victim: subprocess.Popen) -> bool:
+        running = self.running()
+        return len({t.user_attrs.get("worker_pid") for t in running}) == 2 and any(
+            t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values for t in running
+        )
+
+
 def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     spec = write_spec(tmp_path / "s.yaml")
     args = [
@@ -327,53 +370,17 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    def start_worker():
-        return subprocess.Popen(
-            [*TATD3, "sweep", *args],
-            cwd=tmp_path,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-
-    def running_trials():
-        try:
-            return [t for t in trials(postgres) if t.state.name == "RUNNING"]
-        except Exception:  # the study does not exist yet
-            return []
-
-    def wait_for(condition, what):
-        deadline = time.time() + 180
-        while time.time() < deadline:
-            for w in workers:
-                if w.poll() is not None:
-                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
-            if condition():
-                return
-            time.sleep(0.3)
-        pytest.fail(f"timed out waiting for {what}")
-
+    pool = Workers(tmp_path, args, postgres)
     # The first worker creates the study, its schema and the MLflow parent run; the second
     # joins once it runs (as a second machine would).
-    workers = [start_worker()]
-    victim = workers[0]
-    wait_for(lambda: running_trials(), "the first trial")
-    workers.append(start_worker())
-    wait_for(
-        lambda: (
-            len({t.user_attrs.get("worker_pid") for t in running_trials()}) == 2
-            and any(
-                t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values
-                for t in running_trials()
-            )
-        ),
-        "both workers mid-trial",
-    )
+    victim = pool.start()
+    pool.wait_for(pool.running, "the first trial")
+    survivor = pool.start()
+    pool.wait_for(lambda: pool.both_mid_trial(victim), "both workers mid-trial")
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
-    out, err = workers[1].communicate(timeout=400)
-    assert workers[1].returncode == 0, err
+    out, err = survivor.communicate(timeout=400)
+    assert survivor.returncode == 0, err
     assert "pgsecret" not in out + err
     final = trials(postgres)
     numbers = [t.number for t in final]
@@ -408,51 +415,15 @@ def kill_one_of_two_population_workers(tmp_path, storage: str, secret: str | Non
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    def start_worker():
-        return subprocess.Popen(
-            [*TATD3, "sweep", *args],
-            cwd=tmp_path,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-
-    def running():
-        try:
-            return [t for t in trials(storage) if t.state.name == "RUNNING"]
-        except Exception:  # the study does not exist yet
-            return []
-
-    def wait_for(condition, what):
-        deadline = time.time() + 180
-        while time.time() < deadline:
-            for w in workers:
-                if w.poll() is not None:
-                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
-            if condition():
-                return
-            time.sleep(0.3)
-        pytest.fail(f"timed out waiting for {what}")
-
-    workers = [start_worker()]
-    victim = workers[0]
-    wait_for(lambda: running(), "the first trials")
-    workers.append(start_worker())
-    wait_for(
-        lambda: (
-            len({t.user_attrs.get("worker_pid") for t in running()}) == 2
-            and any(
-                t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values
-                for t in running()
-            )
-        ),
-        "both workers mid-trial",
-    )
+    pool = Workers(tmp_path, args, storage)
+    victim = pool.start()
+    pool.wait_for(pool.running, "the first trials")
+    survivor = pool.start()
+    pool.wait_for(lambda: pool.both_mid_trial(victim), "both workers mid-trial")
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
-    out, err = workers[1].communicate(timeout=400)
-    assert workers[1].returncode == 0, err
+    out, err = survivor.communicate(timeout=400)
+    assert survivor.returncode == 0, err
     if secret:
         assert secret not in out + err
     final = trials(storage)
