@@ -334,6 +334,13 @@ class Workers:
         self.procs.append(proc)
         return proc
 
+    def close(self) -> None:
+        """Kill what is still running (a failed test must not leave workers behind)."""
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
     def running(self) -> list:
         try:
             return [t for t in trials(self.storage) if t.state.name == "RUNNING"]
@@ -358,7 +365,21 @@ class Workers:
         )
 
 
-def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
+@pytest.fixture
+def pools():
+    """Make :class:`Workers`; whatever a test leaves running is killed at its end."""
+    made: list[Workers] = []
+
+    def make(*args) -> Workers:
+        made.append(Workers(*args))
+        return made[-1]
+
+    yield make
+    for pool in made:
+        pool.close()
+
+
+def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools):
     spec = write_spec(tmp_path / "s.yaml")
     args = [
         str(spec),
@@ -370,7 +391,7 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    pool = Workers(tmp_path, args, postgres)
+    pool = pools(tmp_path, args, postgres)
     # The first worker creates the study, its schema and the MLflow parent run; the second
     # joins once it runs (as a second machine would).
     victim = pool.start()
@@ -401,7 +422,7 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres):
     assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
 
 
-def kill_one_of_two_population_workers(tmp_path, storage: str, secret: str | None = None):
+def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: str | None = None):
     """Two population=2 workers share ``storage``; SIGKILL one mid-trial; check the study."""
     spec = write_spec(tmp_path / "s.yaml")
     args = [
@@ -415,7 +436,7 @@ def kill_one_of_two_population_workers(tmp_path, storage: str, secret: str | Non
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    pool = Workers(tmp_path, args, storage)
+    pool = pools(tmp_path, args, storage)
     victim = pool.start()
     pool.wait_for(pool.running, "the first trials")
     survivor = pool.start()
@@ -447,12 +468,12 @@ def kill_one_of_two_population_workers(tmp_path, storage: str, secret: str | Non
     assert all(by_trial[t.number].info.status == "KILLED" for t in killed)
 
 
-def test_population_workers_one_killed_mid_trial_sqlite(tmp_path):
-    kill_one_of_two_population_workers(tmp_path, f"sqlite:///{tmp_path / 'optuna.db'}")
+def test_population_workers_one_killed_mid_trial_sqlite(tmp_path, pools):
+    kill_one_of_two_population_workers(tmp_path, pools, f"sqlite:///{tmp_path / 'optuna.db'}")
 
 
-def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres):
-    kill_one_of_two_population_workers(tmp_path, postgres, secret="pgsecret")
+def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, pools):
+    kill_one_of_two_population_workers(tmp_path, pools, postgres, secret="pgsecret")
 
 
 def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path):
@@ -558,8 +579,15 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
         assert a["evals"] == b["evals"], m
 
 
+def _kill_group(pid: int) -> None:
+    try:
+        os.killpg(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
 @pytest.mark.parametrize("how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent"])
-def test_every_signal_ends_a_sweep_cleanly(tmp_path, how):
+def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
     spec = write_spec(tmp_path / "s.yaml")
     workers = "workers=2" if how != "sigterm_1_worker" else "workers=1"
     args = [
@@ -572,6 +600,7 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how):
     ]
     proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    request.addfinalizer(lambda: _kill_group(proc.pid))
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
     need = 1 if how == "sigterm_1_worker" else 2
     deadline = time.time() + 180
