@@ -44,6 +44,9 @@ def main() -> None:
     members = []
     for member in sorted(args.population_dir.glob("m*-s*")):
         paths = RunPaths(member)
+        if not paths.final.is_file():
+            print(f"{member.name}: not finished yet, left out")
+            continue
         state = load_state(paths.final)
         result = evaluate_checkpoint(paths.final, args.episodes, seed=0)
         returns = state["episode_returns"]
