@@ -187,8 +187,8 @@ class MlflowLogger(RunLogger):
         tags["mlflow.note.content"] = run_note(command, sampled)
         tags["mlflow.source.name"] = " ".join(command.split()[:2]) or "tatd3"
         tags["mlflow.source.type"] = "LOCAL"
-        name = cfg.tracking.run_name or tags.pop("run_name", None) or default_run_name(cfg)
-        tags.pop("run_name", None)
+        given = tags.pop("run_name", None)  # the caller's name for what the run is
+        name = cfg.tracking.run_name or given or default_run_name(cfg)
         run = self.client.create_run(exp_id, tags=tags, run_name=name)
         params = [Param(k, v[:6000]) for k, v in run_params(cfg).items()]
         for i in range(0, len(params), 100):
