@@ -426,11 +426,11 @@ class Trainer:
         )
         if not active.any():
             return
-        factors = []
-        for m in members:
-            t, a = m.config.train, m.config.agent
-            factors.append(lr_factor(a.lr_schedule, m.step, t.total_steps))
         if any(m.config.agent.lr_schedule != "constant" for m in members):
+            factors = [
+                lr_factor(m.config.agent.lr_schedule, m.step, m.config.train.total_steps)
+                for m in members
+            ]
             self.agent.set_lr_factor(factors[0] if self.solo else factors)
         for _ in range(members[0].config.train.utd):
             if self.solo:
