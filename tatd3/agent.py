@@ -495,12 +495,22 @@ class TATD3Agent:
         self._stale("actor", "critic", "actor_target", "critic_target")
 
     def set_member_config(self, p: int, cfg: AgentConfig) -> None:
-        """PBT's explore: member ``p``'s hyperparameters change from now on."""
+        """Member ``p``'s hyperparameters change from now on (PBT's explore, a
+        ``train.schedule`` entry); an lr schedule's factor applies on top at the next step."""
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
         self.cfgs[p] = cfg
-        self.actor_optimizer.lr[p] = cfg.actor_lr
-        self.critic_optimizer.lr[p] = cfg.critic_lr
+        if self.n_members == 1:
+            self.cfg = cfg
+            for optimizer, lr in (
+                (self.actor_optimizer, cfg.actor_lr),
+                (self.critic_optimizer, cfg.critic_lr),
+            ):
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+        else:
+            self.actor_optimizer.lr[p] = cfg.actor_lr
+            self.critic_optimizer.lr[p] = cfg.critic_lr
         self._hyper = _MemberValues(self.cfgs, self.device)
 
     def _adam_templates(self) -> tuple[dict, dict]:

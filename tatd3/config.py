@@ -92,6 +92,9 @@ class TrainConfig:
     progress: bool = True
     log_every: int = 1_000
     """Env steps between loss/Q/steps-per-second metrics."""
+    schedule: list[dict[str, Any]] = field(default_factory=list)
+    """Hyperparameter changes during training, e.g. ``[{step: 10000, agent.actor_lr: 2.0e-4}]``:
+    from agent step ``step`` on, the listed values hold (a PBT member's schedule replayed)."""
 
 
 @dataclass
@@ -121,6 +124,57 @@ class Config:
     population: list[dict[str, Any]] = field(default_factory=list)
     """Members of a population, each a mapping of config keys to its own values (e.g.
     ``{agent.actor_lr: 3.0e-4}``); combined with every seed of ``train.seeds``."""
+
+
+SCHEDULE_KEYS = (
+    "agent.actor_lr",
+    "agent.critic_lr",
+    "agent.exploration_noise",
+    "agent.policy_noise",
+    "agent.noise_clip",
+    "agent.tau",
+    "agent.gamma",
+    "agent.batch_size",
+)
+"""What may change during training (``train.schedule``, PBT's explore)."""
+
+
+def scheduled_agent(agent: AgentConfig, schedule: list[dict], step: int) -> AgentConfig:
+    """The agent's values at agent step ``step``: every schedule entry up to it applied."""
+    for entry in schedule:
+        if entry["step"] > step:
+            break
+        changes = {k.split(".", 1)[1]: v for k, v in entry.items() if k != "step"}
+        agent = dataclasses.replace(agent, **changes)
+    return agent
+
+
+def _check_schedule(config: Config) -> None:
+    schedule = config.train.schedule
+    _check(isinstance(schedule, list), "train.schedule", schedule, "a list of mappings")
+    last = -1
+    for entry in schedule:
+        _check(
+            isinstance(entry, dict) and isinstance(entry.get("step"), int),
+            "train.schedule",
+            entry,
+            "mappings with an integer 'step' and agent values, e.g. {step: 10000, agent.tau: 0.01}",
+        )
+        step = entry["step"]
+        _check(step > last, "train.schedule step", step, f"an integer > {last} (steps increase)")
+        last = step
+        for key in entry:
+            if key != "step":
+                _check(key in SCHEDULE_KEYS, "train.schedule key", key, ", ".join(SCHEDULE_KEYS))
+    if schedule:
+        # Every scheduled value must pass the checks its key has at the start.
+        for entry in schedule:
+            agent = scheduled_agent(config.agent, schedule, entry["step"])
+            train = dataclasses.replace(config.train, schedule=[])
+            try:
+                validate(dataclasses.replace(config, agent=agent, train=train))
+            except UserError as exc:
+                raise UserError(f"train.schedule step {entry['step']}: {exc}") from None
 
 
 def register_configs() -> None:
@@ -284,3 +338,4 @@ def validate(config: Config) -> None:
     _positive("env.reward_scale", e.reward_scale)
     _positive_int("env.action_repeat", e.action_repeat)
     _choice("device", config.device, ("auto", "cpu", "cuda"))
+    _check_schedule(config)

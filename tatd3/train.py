@@ -12,6 +12,7 @@ run is the case P = 1, and it runs exactly the ops it ran before populations exi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from tatd3.agent import Batch, TATD3Agent, resolve_device
 from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
-from tatd3.config import Config, from_dict, to_dict
+from tatd3.config import Config, from_dict, scheduled_agent, to_dict
 from tatd3.envs import make_env
 from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
@@ -116,6 +117,20 @@ class Member:
         self.failed: str | None = None  # why a population member failed (NaN loss, say)
         self.terminal = False  # the last step ended an episode
         self.summary: dict | None = None
+        self.schedule_steps = {e["step"] for e in t.schedule}
+        self.apply_schedule(None)  # a step-0 entry holds from the start
+
+    def apply_schedule(self, agent: TATD3Agent | None) -> bool:
+        """Give this member the agent values ``train.schedule`` sets up to its current step
+        (and the agent too, once it exists); True when they changed."""
+        schedule = self.config.train.schedule
+        new = scheduled_agent(self.config.agent, schedule, self.step) if schedule else None
+        if new is None or new == self.config.agent:
+            return False
+        self.config = dataclasses.replace(self.config, agent=new)
+        if agent is not None:
+            agent.set_member_config(self.index, new)
+        return True
 
     # ------------------------------------------------------------ env
     def wall(self) -> float:
@@ -224,6 +239,7 @@ class Member:
         self.wall_before = float(state["wall_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
         self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
+        self.apply_schedule(agent)
         self.replay_episode(state["env_rng"], state["episode_actions"].numpy())
 
     def end_episode(self) -> None:
@@ -311,10 +327,18 @@ class Member:
 class Trainer:
     """P members in lockstep, one stacked agent; :meth:`run` is the loop."""
 
-    def __init__(self, members: list[Member], population_dir: Path | None = None) -> None:
-        """``population_dir``: where a population's manifest goes (None: no checkpoints)."""
+    def __init__(
+        self,
+        members: list[Member],
+        population_dir: Path | None = None,
+        member_checkpoints: bool = False,
+    ) -> None:
+        """``population_dir``: where a population's manifest goes. Without one, a population
+        checkpoints only with ``member_checkpoints``: each member's own ``latest.pt``
+        (a sweep's members are independent trials; a re-queued one continues from it)."""
         self.members = members
         self.population_dir = population_dir
+        self.member_checkpoints = member_checkpoints
         first = members[0].config
         torch.set_num_threads(first.train.threads or os.cpu_count() or 1)
         self.device = resolve_device(first.device)
@@ -343,6 +367,8 @@ class Trainer:
         self.agent.reset_member(p, member.config.agent, member.config.train.seed)
         self.members[p] = member
         self._batch = None  # batch sizes may have changed
+        every = member.config.train.checkpoint_every
+        member.next_checkpoint = (self.step // every + 1) * every  # the population's grid
         member.t_start = time.perf_counter()
         member.reset_env()
 
@@ -354,7 +380,11 @@ class Trainer:
             save_checkpoint(member.paths.latest, member.full_state(self.agent))
             return
         if self.population_dir is None:
-            return  # a sweep's population: a killed trial is retried, not resumed
+            if self.member_checkpoints:
+                for m in self.members:
+                    if not m.done:
+                        save_checkpoint(m.paths.latest, m.full_state(self.agent))
+            return
         # Stage every member's file, commit the step in the manifest, then rename: a kill
         # at any point leaves one consistent set (see tatd3.run.read_population).
         running = [m for m in self.members if not m.done]
@@ -537,6 +567,9 @@ class Trainer:
         end episodes, finish members, checkpoint."""
         members = self.members
         first = members[0].config.train
+        for m in members:
+            if m.step in m.schedule_steps and not m.done and m.apply_schedule(self.agent):
+                self._batch = None  # its batch size may have changed
         for m, action in zip(members, self._actions(), strict=True):
             if action is None:
                 continue

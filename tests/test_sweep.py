@@ -17,6 +17,8 @@ from conftest import REPO, TATD3, TINY, run_cli
 from mlflow.tracking import MlflowClient
 from tests_support import free_port
 
+from tatd3.checkpoint import load_checkpoint
+
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 
@@ -433,6 +435,7 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
         *TINY,
         "train.total_steps=1500",
         "train.eval_every=300",
+        "train.checkpoint_every=300",  # right after each evaluation
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
@@ -456,16 +459,74 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
     killed = [t for t in final if t.state.name == "FAIL"]
     assert 1 <= len(killed) <= 2
     assert all(t.user_attrs["worker_pid"] == victim.pid for t in killed)
+    parents, kids = children(mlflow_uri)
+    by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    client = MlflowClient(tracking_uri=mlflow_uri)
     for dead in killed:
         retry = [t for t in final if t.user_attrs.get("retry_of") == dead.number]
         assert len(retry) == 1 and retry[0].params == dead.params
         assert retry[0].state.name in ("COMPLETE", "PRUNED")
-    parents, kids = children(mlflow_uri)
+        assert retry[0].user_attrs["seed_trial"] == dead.user_attrs["seed_trial"]
+        # A kill can land between a report and the checkpoint after it: the retry continued
+        # from the killed trial's last checkpoint if there was one.
+        dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"
+        if any(dead_dir.glob("seed_*/checkpoints/latest.pt")):
+            check_continued(dead, retry[0], dead_dir, client, by_trial)
     assert len(parents) == 1
     assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers  # one run per trial
     assert all(r.info.status != "RUNNING" for r in [*parents, *kids])
-    by_trial = {int(r.data.tags["trial"]): r for r in kids}
     assert all(by_trial[t.number].info.status == "KILLED" for t in killed)
+
+
+def check_continued(dead, retry, dead_dir, client, by_trial) -> None:
+    """The retry continued from the killed trial's last checkpoint, with its seed: the
+    reports up to there are the killed trial's, and so is the retry run's eval curve."""
+    step = load_checkpoint(next(dead_dir.glob("seed_*/checkpoints/latest.pt")))["step"]
+    assert retry.user_attrs["continued_from"] == {"trial": dead.number, "step": step}
+    before = {s: v for s, v in dead.intermediate_values.items() if s <= step}
+    assert {s: retry.intermediate_values[s] for s in before} == before
+    curve = client.get_metric_history(by_trial[retry.number].info.run_id, "eval/mean")
+    assert set(before.values()) <= {m.value for m in curve}
+    return before
+
+
+def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml")
+    args = [str(spec), "n_trials=2", "population=2", *TINY, "train.total_steps=1500",
+            "train.eval_every=300", "train.checkpoint_every=300"]  # fmt: skip
+    proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    latest = tmp_path / "runs/sweeps/t/trial_0000"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        files = list(latest.glob("seed_*/checkpoints/latest.pt"))
+        try:
+            if files and load_checkpoint(files[0])["step"] >= 600:
+                break
+        except Exception:  # mid-rename
+            pass
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # as a session's end or a power cut would
+    proc.wait()
+    again = run_cli("sweep", *args, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    final = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert [t.state.name for t in final] == ["FAIL", "FAIL", "COMPLETE", "COMPLETE"]
+    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    parents, kids = children(mlflow_uri)
+    by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    client = MlflowClient(tracking_uri=mlflow_uri)
+    for dead in final[:2]:
+        retry = next(t for t in final if t.user_attrs.get("retry_of") == dead.number)
+        dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"
+        before = check_continued(dead, retry, dead_dir, client, by_trial)
+        assert max(before) >= 600  # two evaluations not trained again
+        summary = yaml.safe_load(
+            next(
+                (tmp_path / f"runs/sweeps/t/trial_{retry.number:04d}").glob("seed_*/summary.json")
+            ).read_text()
+        )
+        assert summary["total_steps"] == 1500 and len(summary["evals"]) == 5
 
 
 def test_population_workers_one_killed_mid_trial_sqlite(tmp_path, pools):
@@ -557,6 +618,35 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
     assert report.returncode == 0, report.stderr
     for name in ("pbt_schedules", "pbt_lineage"):
         assert (full / "rep" / f"study_p_{name}.png").is_file()
+    # tatd3 best: the best member's lineage as start values + train.schedule, replayable.
+    exported = REPO / "conf" / "experiment" / "best" / "p.yaml"
+    try:
+        best = run_cli("best", "study=p", cwd=full)
+        assert best.returncode == 0, best.stderr
+        tree = yaml.safe_load(exported.read_text())
+        top = max(done, key=lambda t: t.value)
+        schedule, final = top.user_attrs["schedule"], top.user_attrs["final_params"]
+        assert tree["tags"]["best_trial"] == str(top.number)
+        assert tree.get("train", {}).get("schedule", []) == schedule[1:]
+        assert tree["agent"]["actor_lr"] == schedule[0]["agent.actor_lr"]
+        assert "agent.actor_lr=" in tree["tags"]["pbt_final"]
+        replay = full / "replay"
+        again = run_cli("train", "+experiment=best/p", "tracking.enabled=false",
+                        "train.progress=false", f"hydra.run.dir={replay}", cwd=full)  # fmt: skip
+        assert again.returncode == 0, again.stderr
+        ended = load_checkpoint(replay / "checkpoints/final.pt")["config"]["agent"]
+        assert {k: ended[k.split(".", 1)[1]] for k in final} == final
+    finally:
+        exported.unlink(missing_ok=True)
+    from tatd3.command import load_config
+    from tatd3.sweep.export import replay_overrides
+    from tatd3.sweep.study import best_table
+
+    study = optuna.load_study(study_name="p", storage=f"sqlite:///{full / 'optuna.db'}")
+    row = next(r for r in best_table(study, 4) if r["trial"] == copied[0].number)
+    cfg = load_config(replay_overrides(row))
+    assert cfg.train.schedule == row["schedule"][1:]
+    assert cfg.agent.actor_lr == row["schedule"][0]["agent.actor_lr"]
     # Killed after a checkpoint and run again: the same rounds, the same members' results.
     proc = subprocess.Popen(
         [*TATD3, "sweep", str(cut / "s.yaml"), *PBT_ARGS], cwd=cut, stdout=subprocess.DEVNULL,

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from tatd3.checkpoint import load_checkpoint
+from tatd3.errors import UserError
 from tatd3.logger import RunLogger
 from tatd3.train import StopTraining, episodes_to_threshold, train
 
@@ -162,3 +163,53 @@ def test_pendulum_learns(make_config, tmp_path):
     # A random or untrained policy scores about -1200 to -1500 on Pendulum.
     evals = [e["mean"] for e in summary["evals"]]
     assert evals[-1] > -800 and evals[-1] > evals[0] + 300, summary["evals"]
+
+
+def test_schedule_changes_values_at_its_step_and_resumes_exactly(make_config, tmp_path):
+    schedule = (
+        "train.schedule=[{step:500,agent.actor_lr:1.0e-4,agent.batch_size:16,"
+        "agent.exploration_noise:0.3}]"
+    )
+    base = ("train.total_steps=1000", "train.log_every=100", "train.eval_every=500")
+    plain_log, sched_log = RecordingLogger(), RecordingLogger()
+    train(make_config(*base), tmp_path / "plain", logger=plain_log)
+    cfg = make_config(*base, schedule)
+    full = train(cfg, tmp_path / "full", logger=sched_log)
+
+    def losses(log, before):
+        return [
+            (s, v) for s, k, v in log.metrics if k == "train/critic_loss" and (s <= 500) == before
+        ]
+
+    # The same run up to the step; from then on the new values train it.
+    assert losses(plain_log, True) == losses(sched_log, True)
+    assert losses(plain_log, False) != losses(sched_log, False)
+    final = load_checkpoint(tmp_path / "full/checkpoints/final.pt")
+    assert final["config"]["agent"]["actor_lr"] == 1.0e-4
+    assert final["config"]["agent"]["batch_size"] == 16
+    assert final["agent"]["actor_optimizer"]["param_groups"][0]["lr"] == 1.0e-4
+    # config.yaml keeps what was asked for: the start values and the schedule.
+    asked = (tmp_path / "full/config.yaml").read_text()
+    assert "actor_lr: 0.001" in asked and "step: 500" in asked
+
+    def stop_at_900(step, value):  # the checkpoint at 800 is past the change
+        if step >= 900:
+            raise StopTraining("simulated kill")
+
+    cfg_cut = make_config(*base, schedule, "train.eval_every=100")
+    cfg_full = make_config(*base, schedule, "train.eval_every=100")
+    full = train(cfg_full, tmp_path / "full100")
+    with pytest.raises(StopTraining):
+        train(cfg_cut, tmp_path / "cut", report=stop_at_900)
+    assert load_checkpoint(tmp_path / "cut/checkpoints/latest.pt")["step"] == 800
+    resumed = train(cfg_cut, tmp_path / "cut", resume=True)
+    assert resumed["evals"] == full["evals"]
+
+
+def test_schedule_refuses_keys_it_cannot_change(make_config):
+    with pytest.raises(UserError, match="train.schedule key='agent.n_actors'"):
+        make_config("train.schedule=[{step:5,agent.n_actors:3}]")
+    with pytest.raises(UserError, match="agent.tau=3"):
+        make_config("train.schedule=[{step:5,agent.tau:3}]")
+    with pytest.raises(UserError, match="steps increase"):
+        make_config("train.schedule=[{step:5,agent.tau:0.1},{step:5,agent.tau:0.2}]")

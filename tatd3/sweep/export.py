@@ -13,7 +13,7 @@ from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_uri
-from tatd3.sweep.objective import MakeConfig, aggregate
+from tatd3.sweep.objective import MakeConfig, aggregate, format_value
 from tatd3.sweep.study import best_table
 from tatd3.train import train
 
@@ -57,23 +57,73 @@ def overrides_to_yaml_tree(overrides: list[str]) -> dict:
     return tree
 
 
+def replay_overrides(row: dict) -> list[str]:
+    """The overrides that train ``row``'s trial again. A PBT member's lineage started from
+    its first ancestor's values and changed them at each copy: those become the agent
+    values and ``train.schedule``."""
+    overrides = [o for o in row["overrides"] if not o.lstrip("+").startswith("tracking.")]
+    schedule = row.get("schedule")
+    if not schedule:
+        return overrides
+    start, changes = schedule[0], schedule[1:]
+    overrides = [o for o in overrides if o.partition("=")[0] not in start]
+    overrides += [f"{k}={format_value(v)}" for k, v in start.items() if k != "step"]
+    if changes:
+        overrides.append(f"train.schedule={schedule_override(changes)}")
+    return overrides
+
+
+def schedule_override(changes: list[dict]) -> str:
+    """``[{step: 400, agent.tau: 0.01}]`` as Hydra's override grammar writes it."""
+    items = (",".join(f"{k}:{format_value(v)}" for k, v in entry.items()) for entry in changes)
+    return "[" + ",".join("{" + item + "}" for item in items) + "]"
+
+
 def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
-    """Write the best trial as a Hydra experiment file holding only overrides."""
+    """Write the best trial as a Hydra experiment file holding only overrides (for a PBT
+    member: its lineage's start values and their schedule, and its final values as tags)."""
     rows = best_table(study, 1)
     if not rows or rows[0]["value"] is None:
         raise UserError(f"study={study.study_name!r} has no completed trial to export yet")
     best = rows[0]
-    tree = overrides_to_yaml_tree(best["overrides"])
+    schedule = best.get("schedule")
+    start = schedule[0] if schedule else {}
+    tree = overrides_to_yaml_tree(
+        [o for o in best["overrides"] if o.partition("=")[0] not in start]
+    )
     tree.setdefault("tags", {})
     tree["tags"].update({"best_of_study": study.study_name, "best_trial": str(best["trial"])})
+    how = ""
+    if schedule:
+        for key, value in schedule[0].items():
+            if key != "step":
+                _set(tree, key, value)
+        if len(schedule) > 1:
+            tree.setdefault("train", {})["schedule"] = schedule[1:]
+        final = best.get("final_params") or {}
+        tree["tags"]["pbt_final"] = ", ".join(f"{k}={format_value(v)}" for k, v in final.items())
+        how = (
+            f"# PBT member: its lineage's start values, then train.schedule ({len(schedule) - 1}"
+            " change(s)) replays its hyperparameters on a fresh run.\n"
+            f"# Final values: {tree['tags']['pbt_final']}\n"
+        )
     header = (
         "# @package _global_\n"
         f"# Best trial {best['trial']} of study '{study.study_name}' "
         f"({mask_uri(storage_url)}): value {best['value']:.4g}.\n"
+        f"{how}"
         f"# Reproduce: tatd3 train +experiment=best/{out.stem}\n"
     )
     atomic_write_text(out, header + yaml.safe_dump(tree, sort_keys=False))
     return best
+
+
+def _set(tree: dict, key: str, value) -> None:
+    node = tree
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
 
 
 def validate_top(
@@ -94,7 +144,7 @@ def validate_top(
             config = make_config(
                 [
                     # Stored overrides are masked: tracking comes from this command instead.
-                    *[o for o in row["overrides"] if not o.lstrip("+").startswith("tracking.")],
+                    *replay_overrides(row),
                     *(extra_overrides or []),
                     f"train.seed={seed}",
                     "train.progress=false",

@@ -24,6 +24,7 @@ import optuna
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_text
+from tatd3.run import RunPaths
 from tatd3.sweep.objective import SweepContext, aggregate, trial_overrides, trial_tags
 from tatd3.sweep.study import count_trials, create_study, retried_numbers
 from tatd3.train import Member, StopTraining, Trainer
@@ -74,9 +75,67 @@ class TrialSlots:
         self.pending: dict[int, list[float]] = {}
         self.state: str | None = None  # COMPLETE, PRUNED or FAIL once told
         self.pruned = False
-        self.seeds = [
-            base.train.seed + trial.number * 1000 + s for s in range(spec.seeds_per_trial)
-        ]
+        # A re-queued trial keeps the seeds of the trial it retries, and continues from its
+        # last checkpoint when there is one (see warm_start).
+        root = int(trial.user_attrs.get("seed_trial", trial.number))
+        trial.set_user_attr("seed_trial", root)
+        self.seeds = [base.train.seed + root * 1000 + s for s in range(spec.seeds_per_trial)]
+        self.warm: tuple[int, list[dict]] | None = self._checkpoints_to_continue()
+
+    def _run_dir(self, number: int, seed: int):
+        ctx = self.ctx
+        return ctx.out_dir / ctx.study_name / f"trial_{number:04d}" / f"seed_{seed}"
+
+    def _checkpoints_to_continue(self) -> tuple[int, list[dict]] | None:
+        """The newest checkpoints of the trials this one retries (a chain of retries), as
+        (trial number, one state per seed at one step); None when there are none."""
+        from tatd3.run import RunPaths, load_state
+
+        number = self.trial.user_attrs.get("retry_of")
+        by_number = None
+        while number is not None:
+            paths = [RunPaths(self._run_dir(int(number), seed)).latest for seed in self.seeds]
+            if all(p.is_file() for p in paths):
+                states = [load_state(p) for p in paths]
+                if len({int(st["step"]) for st in states}) == 1:
+                    return int(number), states
+            if by_number is None:
+                by_number = {t.number: t for t in self.study.get_trials(deepcopy=False)}
+            before = by_number.get(int(number))
+            number = before.user_attrs.get("retry_of") if before is not None else None
+        return None
+
+    def warm_start(self, agent) -> None:
+        """Continue a retried trial's members from their checkpoints: their state, their
+        evaluations logged again to the new runs and reported again to the pruner."""
+        if self.warm is None:
+            return
+        import shutil
+
+        number, states = self.warm
+        self.warm = None
+        for m, state in zip(self.members, states, strict=True):
+            m.load(state, agent)
+            best = RunPaths(self._run_dir(number, m.config.train.seed)).best
+            if best.is_file():
+                m.paths.checkpoints.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(best, m.paths.best)
+            for e in m.evals:
+                m.logger.log_metrics({"eval/mean": e["mean"], "eval/std": e["std"]}, e["env_step"])
+            m.logger.set_tags({"continued_from": f"trial {number} at step {m.step}"})
+        step = int(states[0]["step"])
+        self.trial.set_user_attr("continued_from", {"trial": number, "step": step})
+        by_step: dict[int, list[float]] = {}
+        for m in self.members:
+            for e in m.evals:
+                by_step.setdefault(int(e["step"]), []).append(float(e["mean"]))
+        for s, values in sorted(by_step.items()):
+            self.trial.report(float(np.mean(values)), s)
+        if by_step and self.trial.should_prune():
+            self.pruned = True
+            for m in self.members:
+                m.stopped = PrunedTrial(f"pruned at step {max(by_step)}")
+            self.stop_rest()
 
     def make_members(self, slots: list[int]) -> list[Member]:
         ctx = self.ctx
@@ -90,9 +149,7 @@ class TrialSlots:
                     "train.progress=false",
                 ]
             )
-            run_dir = (
-                ctx.out_dir / ctx.study_name / f"trial_{self.trial.number:04d}" / f"seed_{seed}"
-            )
+            run_dir = self._run_dir(self.trial.number, seed)
             tags = {
                 **trial_tags(ctx, self.trial.number, seed, self.params),
                 "population_slot": str(slot),
@@ -164,10 +221,15 @@ class TrialSlots:
 
 
 def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
-    """Queue a failed trial's params again, once."""
-    if number in retried_numbers(study.get_trials(deepcopy=False)):
+    """Queue a failed trial's params again, once (with its seeds: see TrialSlots)."""
+    trials = study.get_trials(deepcopy=False)
+    if number in retried_numbers(trials):
         return
-    study.enqueue_trial(params, user_attrs={"retry_of": number}, skip_if_exists=False)
+    failed = next((t for t in trials if t.number == number), None)
+    root = failed.user_attrs.get("seed_trial", number) if failed is not None else number
+    study.enqueue_trial(
+        params, user_attrs={"retry_of": number, "seed_trial": root}, skip_if_exists=False
+    )
 
 
 def _alive(pid: int) -> bool:
@@ -248,8 +310,12 @@ def population_worker_loop(
                 else:
                     for member in members:
                         trainer.replace_member(member.index, member)
+                    fresh.warm_start(trainer.agent)
             if trainer is None and first:
-                trainer = Trainer(first)
+                trainer = Trainer(first, member_checkpoints=True)
+                for slots in groups:
+                    if slots is not None:
+                        slots.warm_start(trainer.agent)
                 trainer.start()
             if not any(slots is not None and not slots.finished() for slots in groups):
                 counts = count_trials(study.get_trials(deepcopy=False))

@@ -11,7 +11,7 @@ from typing import Any
 import optuna
 import yaml
 
-from tatd3.config import Config, flatten, to_dict
+from tatd3.config import SCHEDULE_KEYS, Config, flatten, to_dict
 from tatd3.errors import UserError
 
 SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
@@ -67,16 +67,7 @@ class SweepSpec:
 
 
 # Keys PBT may change during training: per-member values of the stacked update.
-PBT_KEYS = (
-    "agent.actor_lr",
-    "agent.critic_lr",
-    "agent.exploration_noise",
-    "agent.policy_noise",
-    "agent.noise_clip",
-    "agent.tau",
-    "agent.gamma",
-    "agent.batch_size",
-)
+PBT_KEYS = SCHEDULE_KEYS  # what PBT may change during training
 
 
 @dataclass

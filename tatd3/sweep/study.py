@@ -121,6 +121,9 @@ def best_table(study: optuna.Study, top: int) -> list[dict]:
                 "duration_s": duration,
                 "params": dict(t.params),
                 "overrides": list(t.user_attrs.get("overrides", [])),
+                # PBT members: the values their lineage trained with, and where they ended.
+                "schedule": t.user_attrs.get("schedule"),
+                "final_params": t.user_attrs.get("final_params"),
             }
         )
     return rows
