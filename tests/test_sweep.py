@@ -204,16 +204,28 @@ def test_best_validate_ranks_with_interval(tmp_path):
         "seeds=2",
         f"out={tmp_path / 'b.yaml'}",
         "train.total_steps=400",
+        "test_episodes=2",
         cwd=tmp_path,
     )
     assert out.returncode == 0, out.stderr
-    ranking = out.stdout.split("95% interval")[1].strip().splitlines()
+    ranking = out.stdout.split("95% interval")[1].strip().splitlines()[1:]
     assert [ln.split()[0] for ln in ranking] == ["1", "2"]
     means = [float(ln.split()[3]) for ln in ranking]
     assert means == sorted(means, reverse=True)
     for ln in ranking:  # the interval brackets the mean
-        lo, hi = (float(x) for x in ln.split("[")[1].rstrip("]").split(","))
+        lo, hi = (float(x) for x in ln.split("[")[1].split("]")[0].split(","))
         assert lo <= float(ln.split()[3]) <= hi
+    # All 2 x 2 runs trained as one population; the table is saved beside them.
+    where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
+    manifest = yaml.safe_load((where / "population.json").read_text())
+    assert len(manifest["members"]) == 4
+    assert all(m["state"] == "finished" for m in manifest["members"])
+    import pandas as pd
+
+    table = pd.read_csv(where / "validation.csv")
+    assert list(table["rank"]) == [1, 2]
+    assert [round(v, 2) for v in table["validate_mean"]] == means
+    assert all(len(str(v).split()) == 2 for v in table["test_values"])  # 2 seeds each
 
 
 def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):

@@ -20,7 +20,15 @@ SWEEP_KEYS = {
     "threads": 0,
     "out": "",
 }
-BEST_KEYS = {"study": "", "storage": "", "top": 5, "out": "", "validate": False, "seeds": 3}
+BEST_KEYS = {
+    "study": "",
+    "storage": "",
+    "top": 5,
+    "out": "",
+    "validate": False,
+    "seeds": 3,
+    "test_episodes": 0,
+}
 
 
 def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
@@ -201,21 +209,40 @@ def cmd_best(args: list[str]) -> int:
     if opts["validate"]:
         if opts["seeds"] < 1:
             raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
-        results = validate_top(
+        if opts["test_episodes"] < 0:
+            raise UserError(
+                f"test_episodes={opts['test_episodes']} is invalid; allowed: an integer >= 0"
+            )
+        results, where = validate_top(
             study,
             opts["top"],
             opts["seeds"],
             command.load_config,
             Path("runs/sweeps"),
             extra_overrides=overrides,
+            test_episodes=opts["test_episodes"],
         )
         print(
             f"\nvalidation: top {len(results)} trials x {opts['seeds']} fresh seeds, ranked by mean"
+            f" (runs and validation.csv in {where})"
         )
-        print(f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  95% interval")
+        print(
+            f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
+            f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'ep->300':>7}  "
+            f"{'frames->eval 300':>16}"
+        )
+
+        def show(v, fmt="{:.1f}"):
+            return fmt.format(v) if v is not None else "-"
+
         for i, r in enumerate(results, 1):
+            solved = f"{r['solved_seeds']}/{len(r['seeds'])}"
+            interval = f"[{show(r['ci_low'], '{:.2f}')}, {show(r['ci_high'], '{:.2f}')}]"
+            to_300 = show(r["episodes_to_300_median"], "{:.0f}")
+            frames = show(r["frames_to_eval_300_median"], "{:.0f}")
             print(
                 f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
-                f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+                f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
+                f"{show(r['test_iqm']):>8}  {to_300:>7}  {frames:>16}  ({solved} seeds reached 300)"
             )
     return 0

@@ -134,32 +134,76 @@ def validate_top(
     out_dir: Path,
     first_seed: int = 1000,
     extra_overrides: list[str] | None = None,
-) -> list[dict]:
-    """Retrain the top trials with fresh seeds; rank by mean final evaluation with a 95% CI."""
-    spec_attrs = study.user_attrs.get("spec", {})
-    results = []
-    for row in [r for r in best_table(study, top) if r["value"] is not None]:
-        values = []
-        for seed in range(first_seed, first_seed + seeds):
-            config = make_config(
-                [
-                    # Stored overrides are masked: tracking comes from this command instead.
-                    *replay_overrides(row),
-                    *(extra_overrides or []),
-                    f"train.seed={seed}",
-                    "train.progress=false",
-                    f"+tags.validate_of={study.study_name}",
-                    f"+tags.validate_trial={row['trial']}",
-                ]
-            )
-            run_dir = out_dir / study.study_name / "validate" / f"trial_{row['trial']:04d}_s{seed}"
-            logger = make_logger(config, run_dir)
-            summary = train(config, run_dir, logger=logger)
-            how = spec_attrs.get("aggregate", "last_k_mean")
-            values.append(aggregate(summary["evals"], how, int(spec_attrs.get("k", 3))))
-        from tatd3.analysis import bootstrap_mean_ci
+    test_episodes: int = 0,
+) -> tuple[list[dict], Path]:
+    """Retrain the top trials with fresh seeds, all of them as one population when their
+    configs can share one (else one after another); rank by the mean objective with a 95%
+    CI. Also per config: median and IQM of the final evaluation, of the best policy's
+    ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300
+    and frames to the first evaluation of 300. Returns the rows and the validation dir
+    (``validation.csv`` in it; a killed validation goes on with ``tatd3 train resume=``)."""
+    from tatd3.analysis import bootstrap_mean_ci, iqm
+    from tatd3.population import check_shared, new_population_id
+    from tatd3.run import SOLVED_THRESHOLD, RunPaths
+    from tatd3.train import train_population
 
+    spec_attrs = study.user_attrs.get("spec", {})
+    how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
+    rows = [r for r in best_table(study, top) if r["value"] is not None]
+    vid = new_population_id()
+    where = out_dir / study.study_name / f"validate-{vid}"
+    configs, dirs, owners, names = [], [], [], []
+    for row in rows:
+        for seed in range(first_seed, first_seed + seeds):
+            configs.append(
+                make_config(
+                    [
+                        # Stored overrides are masked: tracking comes from this command.
+                        *replay_overrides(row),
+                        *(extra_overrides or []),
+                        f"train.seed={seed}",
+                        "train.progress=false",
+                        f"+tags.validate_of={study.study_name}",
+                        f"+tags.validate_trial={row['trial']}",
+                    ]
+                )
+            )
+            dirs.append(where / f"trial_{row['trial']:04d}_s{seed}")
+            owners.append(row)
+            names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
+    loggers = [
+        make_logger(c, d, tags={"run_name": n, "validate_id": vid})
+        for c, d, n in zip(configs, dirs, names, strict=True)
+    ]
+    try:
+        check_shared(configs)
+        together = len(configs) > 1
+    except UserError:
+        together = False  # e.g. a population=1 sweep over hidden sizes
+    if together:
+        summaries = train_population(configs, where, dirs, loggers=loggers)
+    else:
+        summaries = [
+            train(c, d, logger=lg) for c, d, lg in zip(configs, dirs, loggers, strict=True)
+        ]
+    results = []
+    for row in rows:
+        mine = [(s, d) for s, d, o in zip(summaries, dirs, owners, strict=True) if o is row]
+        values = [aggregate(s["evals"], how, k) for s, _ in mine]
+        finals = [s["final_eval_mean"] for s, _ in mine]
         _, lo, hi = bootstrap_mean_ci(values, n=10_000)
+        tests = []
+        if test_episodes:
+            from tatd3.evaluation import evaluate_checkpoint
+
+            for _, d in mine:
+                tests.append(evaluate_checkpoint(RunPaths(d).best, test_episodes, 0)["mean"])
+        solved = [s["episodes_to_300"] for s, _ in mine if s["episodes_to_300"] is not None]
+        first = [
+            next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
+            for s, _ in mine
+        ]
+        reached = [f for f in first if f is not None]
         results.append(
             {
                 **row,
@@ -167,7 +211,58 @@ def validate_top(
                 "ci_low": lo,
                 "ci_high": hi,
                 "validate_values": values,
+                "final_median": float(np.median(finals)),
+                "final_iqm": iqm(finals),
+                "test_median": float(np.median(tests)) if tests else None,
+                "test_iqm": iqm(tests) if tests else None,
+                "test_values": tests,
+                "solved_seeds": len(solved),
+                "episodes_to_300_median": float(np.median(solved)) if solved else None,
+                "frames_to_eval_300_median": float(np.median(reached)) if reached else None,
+                "episodes_to_300": [s["episodes_to_300"] for s, _ in mine],
+                "frames_to_eval_300": first,
+                "seeds": [s["seed"] for s, _ in mine],
             }
         )
     reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
-    return sorted(results, key=lambda r: r["validate_mean"], reverse=reverse)
+    results.sort(key=lambda r: r["validate_mean"], reverse=reverse)
+    _write_validation(results, where / "validation.csv")
+    return results, where
+
+
+def _write_validation(results: list[dict], path: Path) -> None:
+    import pandas as pd
+
+    from tatd3.sweep.objective import format_value
+
+    table = pd.DataFrame(
+        [
+            {
+                "rank": i,
+                "trial": r["trial"],
+                "sweep_value": r["value"],
+                **{k: format_value(v) for k, v in r["params"].items()},
+                **{
+                    key: r[key]
+                    for key in (
+                        "validate_mean",
+                        "ci_low",
+                        "ci_high",
+                        "final_median",
+                        "final_iqm",
+                        "test_median",
+                        "test_iqm",
+                        "solved_seeds",
+                        "episodes_to_300_median",
+                        "frames_to_eval_300_median",
+                    )
+                },  # fmt: skip
+                "seeds": " ".join(map(str, r["seeds"])),
+                "episodes_to_300": " ".join(map(str, r["episodes_to_300"])),
+                "frames_to_eval_300": " ".join(map(str, r["frames_to_eval_300"])),
+                "test_values": " ".join(f"{v:.1f}" for v in r["test_values"]),
+            }
+            for i, r in enumerate(results, 1)
+        ]
+    )
+    atomic_write_text(path, table.to_csv(index=False))
