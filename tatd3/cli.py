@@ -66,6 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tatd3: interrupted", file=sys.stderr)
         return 130
+    except Exception:  # a bug or a broken service: the traceback, but never a password
+        import traceback
+
+        sys.stderr.write(mask_text(traceback.format_exc()))
+        return 1
 
 
 if __name__ == "__main__":

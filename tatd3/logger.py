@@ -44,16 +44,23 @@ def make_logger(
     run_id: str | None = None,
     parent_run_id: str | None = None,
     tags: dict[str, str] | None = None,
+    retry_s: float = 0.0,
 ) -> RunLogger:
     """The tracker of a run: an MLflow run when ``tracking.enabled``, else :class:`NullLogger`.
 
     ``run_id`` continues an existing MLflow run (resume); ``parent_run_id`` nests the run
-    under a sweep's parent run.
+    under a sweep's parent run; ``retry_s`` > 0 rides out a tracking server's restart while
+    the run is created (sweep trials), else an unreachable server is refused at once.
     """
     if not config.tracking.enabled:
         return NullLogger()
     from tatd3.tracking import MlflowLogger
 
     return MlflowLogger(
-        config, run_dir, run_id=run_id, parent_run_id=parent_run_id, extra_tags=tags or {}
+        config,
+        run_dir,
+        run_id=run_id,
+        parent_run_id=parent_run_id,
+        extra_tags=tags or {},
+        retry_s=retry_s,
     )

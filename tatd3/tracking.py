@@ -132,6 +132,13 @@ def run_params(config: Config) -> dict[str, str]:
     return {k: str(v) for k, v in params.items() if not k.startswith("tags.")}
 
 
+CREATE_TOKEN = "tatd3.create_token"
+
+
+class TrackingUnavailable(RuntimeError):
+    """The tracking store did not answer while a run was being created (message masked)."""
+
+
 class MlflowLogger(RunLogger):
     """A :class:`RunLogger` that writes one MLflow run (or continues one on resume)."""
 
@@ -142,25 +149,34 @@ class MlflowLogger(RunLogger):
         run_id: str | None = None,
         parent_run_id: str | None = None,
         extra_tags: dict[str, str] | None = None,
+        retry_s: float = 0.0,
     ) -> None:
+        """``retry_s`` > 0 (sweep trials): a store that does not answer while the run is
+        created (a server restart) is retried for that long, then :class:`TrackingUnavailable`;
+        0: an unreachable server is refused at once (one line)."""
         from mlflow.tracking import MlflowClient
 
         uri = config.tracking.uri
         _configure_mlflow_env(uri)
-        check_reachable(uri)
+        if retry_s <= 0:
+            check_reachable(uri)
         self.config = config
+        self._retry_s = float(retry_s)
         self.run_dir = Path(run_dir)
         self.client = MlflowClient(tracking_uri=uri)
         self._queue: list = []
         self._lock = threading.Lock()
         self._warned = False
         self._skip_until: dict[str, int] = {}
-        if run_id is None:
-            self.run_id = self._create_run(parent_run_id, extra_tags or {})
-        else:
-            self.run_id = run_id
+
+        def start() -> str:
+            if run_id is None:
+                return self._create_run(parent_run_id, extra_tags or {})
             self.client.update_run(run_id, status="RUNNING")
             self._skip_until = self._logged_steps()
+            return run_id
+
+        self.run_id = start() if retry_s <= 0 else self._retrying(start, retry_s)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._flush_loop, name="mlflow-flush", daemon=True)
         self._thread.start()
@@ -189,11 +205,45 @@ class MlflowLogger(RunLogger):
         tags["mlflow.source.type"] = "LOCAL"
         given = tags.pop("run_name", None)  # the caller's name for what the run is
         name = cfg.tracking.run_name or given or default_run_name(cfg)
-        run = self.client.create_run(exp_id, tags=tags, run_name=name)
+        token = getattr(self, "_token", None)
+        found = []
+        if token:  # a try whose answer was lost may have created the run already
+            tags[CREATE_TOKEN] = token
+            found = self.client.search_runs(
+                [exp_id], filter_string=f"tags.`{CREATE_TOKEN}` = '{token}'", max_results=1
+            )
+        run = found[0] if found else self.client.create_run(exp_id, tags=tags, run_name=name)
         params = [Param(k, v[:6000]) for k, v in run_params(cfg).items()]
         for i in range(0, len(params), 100):
             self.client.log_batch(run.info.run_id, params=params[i : i + 100])
         return run.info.run_id
+
+    def _retrying(self, start, retry_s: float) -> str:
+        # A run half made by a failed try would be a second run for one trial: each try
+        # first looks for the run an earlier try created (tagged with a token).
+        import uuid
+
+        token = uuid.uuid4().hex
+        deadline, wait, told = time.monotonic() + retry_s, 1.0, False
+        self._token = token
+        while True:
+            try:
+                return start()
+            except Exception as exc:
+                if time.monotonic() + wait > deadline:
+                    raise TrackingUnavailable(
+                        f"MLflow at {mask_uri(self.config.tracking.uri)} did not answer for "
+                        f"{retry_s:.0f} s ({type(exc).__name__})"
+                    ) from None
+                if not told:
+                    told = True
+                    print(
+                        f"tatd3: MLflow at {mask_uri(self.config.tracking.uri)} did not answer "
+                        f"({type(exc).__name__}); retrying for up to {retry_s:.0f} s",
+                        file=sys.stderr,
+                    )
+                time.sleep(wait)
+                wait = min(wait * 2, 15.0)
 
     def _logged_steps(self) -> dict[str, int]:
         # A resumed run replays from its checkpoint; skip what the killed process already sent.
@@ -278,31 +328,47 @@ class MlflowLogger(RunLogger):
         """Set tags (masked); a store that is gone costs the tags, not the run."""
         from mlflow.entities import RunTag
 
-        try:
-            self.client.log_batch(
-                self.run_id, tags=[RunTag(k, mask_text(str(v))) for k, v in tags.items()]
-            )
-        except Exception as exc:
-            self._lost(exc)
+        deadline, wait = time.monotonic() + self._retry_s, 1.0
+        while True:
+            try:
+                self.client.log_batch(
+                    self.run_id, tags=[RunTag(k, mask_text(str(v))) for k, v in tags.items()]
+                )
+                return
+            except Exception as exc:
+                self._lost(exc)
+                if time.monotonic() + wait > deadline:
+                    return
+            time.sleep(wait)
+            wait = min(wait * 2, 15.0)
 
     # ------------------------------------------------------------ end
     def finish(self, status: str, error: str | None = None) -> None:
         """Flush, record the error (masked) and close the run with ``status``."""
         self._stop.set()
         self._thread.join(timeout=30)
-        sent = self.flush()
-        try:
-            if error:
-                self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
-            self.client.set_terminated(self.run_id, status=status)
-        except Exception as exc:
-            self._lost(exc)
-            print(
-                f"tatd3: could not close MLflow run {self.run_id} as {status} "
-                f"({type(exc).__name__})",
-                file=sys.stderr,
-            )
-            return
+        # A sweep's trial waits out a server restart (retry_s) so that its run is not left
+        # RUNNING; a plain run tries once and says so.
+        deadline, wait = time.monotonic() + self._retry_s, 1.0
+        while True:
+            sent = self.flush()
+            try:
+                if error:
+                    self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
+                self.client.set_terminated(self.run_id, status=status)
+                if sent or time.monotonic() + wait > deadline:
+                    break
+            except Exception as exc:
+                self._lost(exc)
+                if time.monotonic() + wait > deadline:
+                    print(
+                        f"tatd3: could not close MLflow run {self.run_id} as {status} "
+                        f"({type(exc).__name__})",
+                        file=sys.stderr,
+                    )
+                    return
+            time.sleep(wait)
+            wait = min(wait * 2, 15.0)
         if not sent:
             print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)
 

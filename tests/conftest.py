@@ -83,9 +83,12 @@ def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None
     )
 
 
-def start_cli(*args: str, cwd: Path, output: bool = False) -> subprocess.Popen:
+def start_cli(
+    *args: str, cwd: Path, output: bool = False, env: dict | None = None
+) -> subprocess.Popen:
     """Start ``tatd3`` in the background (to kill it); ``output`` pipes stdout and stderr."""
     stream = subprocess.PIPE if output else subprocess.DEVNULL
     return subprocess.Popen(
-        [*TATD3, *args], cwd=cwd, stdout=stream, stderr=stream, text=True, env=_one_thread_env()
-    )
+        [*TATD3, *args], cwd=cwd, stdout=stream, stderr=stream, text=True,
+        env=_one_thread_env(env),
+    )  # fmt: skip

@@ -182,9 +182,8 @@ def test_mask_uri_and_text():
 
 
 # --------------------------------------------------------------------------- real server
-@pytest.fixture
-def mlflow_server(tmp_path):
-    port = free_port()
+def start_mlflow_server(tmp_path, port: int) -> subprocess.Popen:
+    """A real ``mlflow server`` on 127.0.0.1:port with its store in tmp_path (once healthy)."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -212,12 +211,17 @@ def mlflow_server(tmp_path):
     while time.time() < deadline:
         try:
             if requests.get(f"http://127.0.0.1:{port}/health", timeout=1).ok:
-                break
+                return proc
         except requests.RequestException:
             time.sleep(0.5)
-    else:
-        os.killpg(proc.pid, signal.SIGKILL)
-        pytest.fail("mlflow server did not start")
+    os.killpg(proc.pid, signal.SIGKILL)
+    pytest.fail("mlflow server did not start")
+
+
+@pytest.fixture
+def mlflow_server(tmp_path):
+    port = free_port()
+    proc = start_mlflow_server(tmp_path, port)
     yield port, proc
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
@@ -375,3 +379,89 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
         if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt", ".csv"):
             assert secret not in path.read_text(errors="ignore"), path
     assert (tmp_path / "multi" / "multirun.yaml").is_file()
+
+
+def test_trial_logger_waits_for_a_server_that_is_starting(tmp_path, make_config):
+    """A sweep trial's run is created once the server is back (retry_s), not lost."""
+    import threading
+
+    port = free_port()
+    servers = []
+    thread = threading.Thread(
+        target=lambda: (time.sleep(3), servers.append(start_mlflow_server(tmp_path, port)))
+    )
+    thread.start()
+    try:
+        cfg = make_config(
+            "tracking.enabled=true", f"tracking.uri=http://u:hunter2@127.0.0.1:{port}"
+        )
+        logger = MlflowLogger(cfg, tmp_path / "run", retry_s=120)
+        logger.log_metrics({"eval/mean": 1.0}, 10)
+        logger.finish("FINISHED")
+        thread.join()
+        client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
+        exp = client.get_experiment_by_name("tatd3")
+        (run,) = client.search_runs([exp.experiment_id])  # one run, however many tries
+        assert run.info.run_id == logger.run_id and run.info.status == "FINISHED"
+        assert steps_of(client, run.info.run_id, "eval/mean") == [10]
+    finally:
+        thread.join()
+        for proc in servers:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, request):
+    import sqlite3
+
+    import optuna
+    import yaml
+
+    port, server = mlflow_server
+    secret = "hunter2"
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({
+        "study": "hiccup", "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
+    }))  # fmt: skip
+    args = [*FAST, "tracking.enabled=true", f"tracking.uri=http://u:{secret}@127.0.0.1:{port}",
+            "tracking.video=false", "train.total_steps=1200", "train.eval_every=300",
+            "train.learning_starts=100"]  # fmt: skip
+    proc = start_cli("sweep", str(spec), "n_trials=4", "population=2", *args, cwd=tmp_path,
+                     output=True, env={"TATD3_TRACKING_RETRY_S": "120"})  # fmt: skip
+    db = tmp_path / "optuna.db"
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            with sqlite3.connect(db) as con:
+                if con.execute("select count(*) from trial_intermediate_values").fetchone()[0]:
+                    break
+        except sqlite3.Error:
+            pass
+        time.sleep(0.2)
+    os.killpg(server.pid, signal.SIGKILL)  # the server restarts: down for a few seconds
+    server.wait()
+    time.sleep(6)
+    server = start_mlflow_server(tmp_path, port)
+    request.addfinalizer(lambda: os.killpg(server.pid, signal.SIGKILL))
+    started = time.time()
+    out, err = proc.communicate(timeout=400)
+    print(f"sweep ended {time.time() - started:.0f} s after the restart")
+    assert proc.returncode == 0, err
+    assert secret not in out + err
+    study = optuna.load_study(study_name="hiccup", storage=f"sqlite:///{db}")
+    trials = study.get_trials()
+    assert [t.state.name for t in trials].count("COMPLETE") == 4
+    for t in trials:  # a trial the outage cost is queued again, not failed for good
+        if t.state.name == "FAIL":
+            assert any(r.user_attrs.get("retry_of") == t.number for r in trials)
+    client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
+    exp = client.get_experiment_by_name("tatd3")
+    kids = client.search_runs([exp.experiment_id], "tags.study = 'hiccup'")
+    kids = [r for r in kids if "trial" in r.data.tags]
+    assert sorted(int(r.data.tags["trial"]) for r in kids) == [t.number for t in trials]
+    assert all(r.info.status != "RUNNING" for r in kids)
+    for t in trials:
+        if t.state.name == "COMPLETE":  # every evaluation reached the store
+            run = client.get_run(t.user_attrs["mlflow_run_id"])
+            assert steps_of(client, run.info.run_id, "eval/mean") == [300, 600, 900, 1200]

@@ -70,6 +70,11 @@ class SweepContext:
     """The command line that started the sweep (password masked), for run notes."""
 
 
+# How long a trial waits for a tracking server that does not answer (a restart) before it
+# is failed and queued again.
+TRACKING_RETRY_S = float(os.environ.get("TATD3_TRACKING_RETRY_S", "120"))
+
+
 def trial_overrides(ctx: SweepContext, params: dict[str, Any]) -> list[str]:
     """Spec budget, then the user's overrides, then the sampled values (last one wins)."""
     sampled = [f"{k}={format_value(v)}" for k, v in params.items()]
@@ -122,7 +127,9 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
                 raise TrialPrunedStop(f"pruned at step {offset + step}")
 
         tags = trial_tags(ctx, trial.number, seed, params)
-        logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
+        logger = make_logger(
+            config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags, retry_s=TRACKING_RETRY_S
+        )
         if logger.run_id is not None:
             trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
             if s == 0:

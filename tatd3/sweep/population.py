@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import sys
 import time
 
 import numpy as np
@@ -25,8 +26,15 @@ from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_text
 from tatd3.run import RunPaths
-from tatd3.sweep.objective import SweepContext, aggregate, trial_overrides, trial_tags
+from tatd3.sweep.objective import (
+    TRACKING_RETRY_S,
+    SweepContext,
+    aggregate,
+    trial_overrides,
+    trial_tags,
+)
 from tatd3.sweep.study import count_trials, create_study, retried_numbers
+from tatd3.tracking import TrackingUnavailable
 from tatd3.train import Member, StopTraining, Trainer
 
 # Searched keys that change the stacked tensors' shapes cannot share one population.
@@ -154,7 +162,13 @@ class TrialSlots:
                 **trial_tags(ctx, self.trial.number, seed, self.params),
                 "population_slot": str(slot),
             }
-            logger = make_logger(config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags)
+            logger = make_logger(
+                config,
+                run_dir,
+                parent_run_id=ctx.parent_run_id,
+                tags=tags,
+                retry_s=TRACKING_RETRY_S,
+            )
             if logger.run_id is not None:
                 self.trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
                 if seed == self.seeds[0]:
@@ -304,7 +318,18 @@ def population_worker_loop(
                 groups[g] = fresh = ask()
                 if fresh is None:
                     continue
-                members = fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
+                try:
+                    members = fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
+                except TrackingUnavailable as exc:
+                    # The store is down for longer than a restart: this trial waits in the
+                    # queue, the others go on.
+                    print(f"tatd3 sweep: trial {fresh.trial.number}: {exc}; queued again",
+                          file=sys.stderr)  # fmt: skip
+                    fresh.fail(str(exc), requeue=True)
+                    if trainer is None:  # the first members must fill slots 0, 1, ... in order
+                        groups[g] = None
+                        break
+                    continue
                 if trainer is None:
                     first += members
                 else:
@@ -339,4 +364,12 @@ def population_worker_loop(
         for slots in groups:
             if slots is not None and slots.state is None:
                 slots.fail("interrupted", requeue=True)
+        raise
+    except Exception as exc:
+        # Not the trials' fault: they wait in the queue for a worker that works.
+        reason = mask_text(f"worker error: {type(exc).__name__}: {exc}")
+        print(f"tatd3 sweep: {reason}; its running trials are queued again", file=sys.stderr)
+        for slots in groups:
+            if slots is not None and slots.state is None:
+                slots.fail(reason, requeue=True)
         raise

@@ -16,6 +16,8 @@ from collections.abc import Callable
 
 import optuna
 
+from tatd3.errors import UserError
+from tatd3.masking import mask_text
 from tatd3.process import interrupt_on_signals, limit_threads
 from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
 from tatd3.sweep.study import count_trials, create_study, retried_numbers
@@ -29,6 +31,7 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
         population_worker_loop(ctx, n_trials, ctx.population, worker)
         return
     study = create_study(ctx, worker)
+    errors = 0  # trials in a row that ended in an exception other than NaN or inf
     while True:
         optuna.storages.fail_stale_trials(study)
         counts = count_trials(study.get_trials(deepcopy=False))
@@ -45,9 +48,39 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
                 catch=(NonFiniteError,),
                 gc_after_trial=True,
             )
+            errors = 0
         except KeyboardInterrupt:
             requeue_interrupted(study)
             raise
+        except UserError:
+            raise  # a bad value: one line, the same for every trial
+        except Exception as exc:
+            # A tracking server's restart, a full disk: Optuna has failed the trial; it is
+            # queued again (once) and the worker goes on, unless it keeps happening.
+            errors += 1
+            reason = mask_text(f"{type(exc).__name__}: {exc}")
+            mine = [
+                t
+                for t in study.get_trials(deepcopy=False)
+                if t.user_attrs.get("worker_pid") == os.getpid()
+            ]
+            last = max(mine, key=lambda t: t.number) if mine else None
+            if last is None:
+                raise
+            if last.state == optuna.trial.TrialState.FAIL and errors < MAX_ERRORS:
+                if last.number not in retried_numbers(study.get_trials(deepcopy=False)):
+                    study.enqueue_trial(
+                        last.params, user_attrs={"retry_of": last.number}, skip_if_exists=False
+                    )
+                print(f"tatd3 sweep: trial {last.number}: {reason}; queued again", file=sys.stderr)
+                time.sleep(min(30.0, 2.0**errors))
+                continue
+            print(f"tatd3 sweep: worker stopped after {errors} failed trials in a row: {reason}",
+                  file=sys.stderr)  # fmt: skip
+            raise
+
+
+MAX_ERRORS = 3  # failed trials in a row (not NaN) after which a worker gives up
 
 
 def requeue_interrupted(study: optuna.Study) -> None:
@@ -84,6 +117,11 @@ def _worker_main(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         worker_loop(ctx, n_trials, worker)
+    except Exception:  # what failed, for the log; never a password
+        import traceback
+
+        sys.stderr.write(mask_text(traceback.format_exc()))
+        sys.exit(1)
     except KeyboardInterrupt:
         if os.getppid() != parent and ctx.parent_run_id and ctx.tracking_uri:
             # The parent was killed outright: nobody else will close the study's run.
