@@ -33,6 +33,11 @@ def tracking_uri(uri: str | None = None) -> str:
                 f"no MLflow store at {mask_uri(uri)} (run tatd3 train first, or set "
                 "MLFLOW_TRACKING_URI)"
             )
+    elif uri.startswith(("http://", "https://")):
+        from tatd3.tracking import _configure_mlflow_env, check_reachable
+
+        _configure_mlflow_env(uri)
+        check_reachable(uri)  # a server that is down or refuses us: one line, masked
     return uri
 
 
@@ -89,7 +94,7 @@ def load_runs(
         runs = runs[runs["tags.study"].isna()]
     if runs.empty:
         what = ", ".join(clauses) or "any filter"
-        raise UserError(f"no runs in {uri} match {what}")
+        raise UserError(f"no runs in {mask_uri(uri)} match {what}")
     return runs.reset_index(drop=True)
 
 

@@ -46,14 +46,36 @@ def check_reachable(uri: str) -> None:
         return
     import requests
 
+    base = uri.rstrip("/")
     try:
-        requests.get(uri.rstrip("/") + "/health", timeout=5).raise_for_status()
+        requests.get(base + "/health", timeout=5).raise_for_status()
+        # An authenticated server (mlflow server --app-name basic-auth): the credentials come
+        # from MLflow's own variables (best: no password in argv) or user:password in the URI.
+        user = os.environ.get("MLFLOW_TRACKING_USERNAME")
+        password = os.environ.get("MLFLOW_TRACKING_PASSWORD")
+        token = os.environ.get("MLFLOW_TRACKING_TOKEN")
+        answer = requests.get(
+            base + "/api/2.0/mlflow/experiments/get-by-name",
+            params={"experiment_name": "tatd3"},
+            auth=(user, password) if user and password else None,
+            headers={"Authorization": f"Bearer {token}"} if token else None,
+            timeout=5,
+        )
     except requests.RequestException as exc:
         reason = type(exc).__name__
         raise UserError(
             f"tracking.uri={mask_uri(uri)!r} is unreachable ({reason}); "
             "start the MLflow server or set tracking.enabled=false"
         ) from None
+    if answer.status_code in (401, 403):
+        given = (
+            "were refused" if (user and password) or has_password(uri) or token else "are missing"
+        )
+        raise UserError(
+            f"tracking.uri={mask_uri(uri)!r}: the server's credentials {given} "
+            f"(HTTP {answer.status_code}); set MLFLOW_TRACKING_USERNAME and "
+            "MLFLOW_TRACKING_PASSWORD"
+        )
 
 
 def artifact_location(uri: str, experiment: str) -> str | None:

@@ -226,6 +226,16 @@ def test_best_validate_ranks_with_interval(tmp_path):
     assert list(table["rank"]) == [1, 2]
     assert [round(v, 2) for v in table["validate_mean"]] == means
     assert all(len(str(v).split()) == 2 for v in table["test_values"])  # 2 seeds each
+    # The study goes on only with the spec it started with.
+    changed = yaml.safe_load(spec.read_text())
+    changed["params"]["agent.actor_lr"]["high"] = 0.01
+    changed["objective"]["k"] = 3
+    spec.write_text(yaml.safe_dump(changed))
+    again = run_cli("sweep", str(spec), "n_trials=3", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    assert again.returncode == 2
+    (line,) = again.stderr.strip().splitlines()
+    assert "k: 2 -> 3" in line and "space.agent.actor_lr" in line and "0.003" in line
+    assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
 
 
 def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
@@ -275,6 +285,9 @@ def _pg_bin(name: str) -> str:
     pytest.fail(f"{name} not found: .ci/run installs Debian's postgresql")
 
 
+PG_PASSWORD = "pgsecret"
+
+
 @pytest.fixture
 def postgres(tmp_path):
     # pytest's tmp dirs are private to root; PostgreSQL runs as the postgres user.
@@ -285,11 +298,18 @@ def postgres(tmp_path):
     as_pg = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
     if as_pg:
         shutil.chown(data, "postgres")
+    # A real password, checked (scram-sha-256): a wrong one fails.
+    pwfile = base / "pw"
+    pwfile.write_text(PG_PASSWORD + "\n")
+    if as_pg:
+        shutil.chown(pwfile, "postgres")
     subprocess.run(
-        [*as_pg, _pg_bin("initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
+        [*as_pg, _pg_bin("initdb"), "-D", str(data), "-A", "scram-sha-256", "-U", "postgres",
+         f"--pwfile={pwfile}"],
         check=True,
         capture_output=True,
-    )
+    )  # fmt: skip
+    pwfile.unlink()
     port = free_port()
     subprocess.run(
         [
@@ -321,8 +341,9 @@ def postgres(tmp_path):
         ],
         check=True,
         capture_output=True,
+        env={**os.environ, "PGPASSWORD": PG_PASSWORD},
     )
-    yield f"postgresql://postgres:pgsecret@127.0.0.1:{port}/optuna"
+    yield f"postgresql://postgres:{PG_PASSWORD}@127.0.0.1:{port}/optuna"
     subprocess.run(
         [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True
     )
@@ -543,6 +564,31 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
 
 def test_population_workers_one_killed_mid_trial_sqlite(tmp_path, pools):
     kill_one_of_two_population_workers(tmp_path, pools, f"sqlite:///{tmp_path / 'optuna.db'}")
+
+
+def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp_path, postgres):
+    where = postgres.split("@")[1]  # 127.0.0.1:<port>/optuna
+    port = where.split(":")[1].split("/")[0]
+    spec = write_spec(tmp_path / "s.yaml")
+    args = [str(spec), *TINY, "train.total_steps=300", "tracking.enabled=false"]
+    wrong = run_cli("sweep", *args, "n_trials=1", f"storage=postgresql://postgres:wr0ng@{where}",
+                    cwd=tmp_path)  # fmt: skip
+    assert wrong.returncode == 2
+    (line,) = wrong.stderr.strip().splitlines()
+    assert "password authentication failed" in line and "wr0ng" not in line
+    # No password in argv: libpq takes it from PGPASSWORD, or from ~/.pgpass.
+    bare = f"storage=postgresql://postgres@{where}"
+    first = run_cli(
+        "sweep", *args, "n_trials=1", bare, cwd=tmp_path, env={"PGPASSWORD": PG_PASSWORD}
+    )
+    assert first.returncode == 0, first.stderr
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / ".pgpass").write_text(f"127.0.0.1:{port}:optuna:postgres:{PG_PASSWORD}\n")
+    (home / ".pgpass").chmod(0o600)
+    second = run_cli("sweep", *args, "n_trials=2", bare, cwd=tmp_path, env={"HOME": str(home)})
+    assert second.returncode == 0, second.stderr
+    assert [t.state.name for t in trials(postgres)] == ["COMPLETE", "COMPLETE"]
 
 
 def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, pools):

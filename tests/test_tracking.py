@@ -182,8 +182,16 @@ def test_mask_uri_and_text():
 
 
 # --------------------------------------------------------------------------- real server
-def start_mlflow_server(tmp_path, port: int) -> subprocess.Popen:
-    """A real ``mlflow server`` on 127.0.0.1:port with its store in tmp_path (once healthy)."""
+ADMIN_PASSWORD = "adm1n-Secret-42"
+
+
+def start_mlflow_server(tmp_path, port: int, auth: bool = False) -> subprocess.Popen:
+    """A real ``mlflow server`` on 127.0.0.1:port with its store in tmp_path (once healthy);
+    ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``."""
+    env = {**os.environ}
+    if auth:
+        env["MLFLOW_AUTH_ADMIN_PASSWORD"] = ADMIN_PASSWORD
+        env["MLFLOW_FLASK_SERVER_SECRET_KEY"] = "tatd3-tests"
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -200,10 +208,13 @@ def start_mlflow_server(tmp_path, port: int) -> subprocess.Popen:
             str(tmp_path / "server-artifacts"),
             "--workers",
             "1",
+            *(["--app-name", "basic-auth"] if auth else []),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
+        env=env,
+        cwd=tmp_path,  # basic-auth keeps its users in ./basic_auth.db
     )
     import requests
 
@@ -369,14 +380,28 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
     multi = run_cli("train", "-m", *args, "train.seed=1,2",
                     f"hydra.sweep.dir={tmp_path / 'multi'}", cwd=tmp_path)  # fmt: skip
     assert multi.returncode == 0, multi.stderr
+    # The report and the notebooks' loader read the store through the same URI.
+    env = {"MLFLOW_TRACKING_URI": uri}
+    report = run_cli("report", "out=rep", "study=secret", cwd=tmp_path, env=env)
+    assert report.returncode == 0, report.stderr
+    load = ("from tatd3 import analysis; runs = analysis.load_runs(study='secret'); "
+            "print(runs.to_csv()); print(analysis.load_histories(runs['run_id']).to_csv())")  # fmt: skip
+    loader = subprocess.run([sys.executable, "-c", load], cwd=tmp_path, capture_output=True,
+                            text=True, env={**os.environ, **env})  # fmt: skip
+    assert loader.returncode == 0 and "eval/mean" in loader.stdout, loader.stderr
+    gone = {"MLFLOW_TRACKING_URI": f"http://u:{secret}@127.0.0.1:{free_port()}"}
+    lost = subprocess.run([sys.executable, "-c", load], cwd=tmp_path, capture_output=True,
+                          text=True, env={**os.environ, **gone})  # fmt: skip
+    assert lost.returncode != 0 and "u:***@" in lost.stderr
     printed = sweep.stdout + sweep.stderr + best.stdout + best.stderr + multi.stdout + multi.stderr
+    printed += report.stdout + report.stderr + loader.stdout + loader.stderr + lost.stderr
     assert secret not in printed
     with sqlite3.connect(tmp_path / "optuna.db") as db:  # every user and system attr
         for table in ("trial_user_attributes", "trial_system_attributes", "study_user_attributes"):
             for row in db.execute(f"select * from {table}"):
                 assert secret not in str(row), (table, row)
     for path in tmp_path.rglob("*"):
-        if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt", ".csv"):
+        if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt", ".csv", ".md"):
             assert secret not in path.read_text(errors="ignore"), path
     assert (tmp_path / "multi" / "multirun.yaml").is_file()
 
@@ -465,3 +490,40 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
         if t.state.name == "COMPLETE":  # every evaluation reached the store
             run = client.get_run(t.user_attrs["mlflow_run_id"])
             assert steps_of(client, run.info.run_id, "eval/mean") == [300, 600, 900, 1200]
+
+
+def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
+    port = free_port()
+    server = start_mlflow_server(tmp_path, port, auth=True)
+    try:
+        args = [*FAST, "tracking.enabled=true", f"tracking.uri=http://127.0.0.1:{port}",
+                "tracking.video=false"]  # fmt: skip
+        creds = {"MLFLOW_TRACKING_USERNAME": "admin", "MLFLOW_TRACKING_PASSWORD": ADMIN_PASSWORD}
+        run_dir = tmp_path / "run"
+        out = run_cli("train", *args, f"hydra.run.dir={run_dir}", cwd=tmp_path, env=creds)
+        assert out.returncode == 0, out.stderr
+        assert ADMIN_PASSWORD not in out.stdout + out.stderr
+        for path in run_dir.rglob("*"):
+            if path.is_file() and path.suffix in (".yaml", ".json", ".log"):
+                assert ADMIN_PASSWORD not in path.read_text(), path
+        import requests
+
+        found = requests.post(
+            f"http://127.0.0.1:{port}/api/2.0/mlflow/runs/search",
+            json={"experiment_ids": ["1"]}, auth=("admin", ADMIN_PASSWORD), timeout=10,
+        ).json()["runs"]  # fmt: skip
+        assert [r["info"]["status"] for r in found] == ["FINISHED"]
+        # No credentials, or a wrong one: one line, exit 2, no run dir.
+        for env, word in (
+            ({}, "are missing"),
+            ({**creds, "MLFLOW_TRACKING_PASSWORD": "nope"}, "were refused"),
+        ):
+            bad = tmp_path / f"bad_{word.split()[1]}"
+            out = run_cli("train", *args, f"hydra.run.dir={bad}", cwd=tmp_path, env=env)
+            assert out.returncode == 2 and not bad.exists()
+            (line,) = out.stderr.strip().splitlines()
+            assert f"credentials {word}" in line and "MLFLOW_TRACKING_USERNAME" in line
+            assert "nope" not in line
+    finally:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait()

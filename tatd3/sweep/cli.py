@@ -70,6 +70,7 @@ def cmd_sweep(args: list[str]) -> int:
 
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
         raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
+    _refuse_changed_spec(storage, study_name, spec)
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
     # A bad override fails here, before any worker or trial starts.
     probe = command.load_config([*spec.base_overrides, *overrides])
@@ -145,6 +146,26 @@ def cmd_sweep(args: list[str]) -> int:
         bar.close()
         _close_sweep(ctx, study, status)
     return 0
+
+
+def _refuse_changed_spec(storage: str, study_name: str, spec) -> None:
+    """A rerun resumes the study: with the spec it started with, or not at all."""
+    import optuna
+
+    from tatd3.sweep.spec import spec_changes
+    from tatd3.sweep.study import make_storage
+
+    rdb = make_storage(storage, heartbeat=False)
+    names = {s.study_name for s in optuna.get_all_study_summaries(rdb)}
+    if study_name not in names:
+        return
+    stored = optuna.load_study(study_name=study_name, storage=rdb).user_attrs.get("spec", {})
+    changes = spec_changes(stored, spec)
+    if changes:
+        raise UserError(
+            f"sweep spec {spec.path} differs from the one study {study_name!r} started with "
+            f"({'; '.join(changes)}); allowed: the same spec, or a new study=<name>"
+        )
 
 
 def _close_sweep(ctx, study, status: str) -> None:

@@ -319,4 +319,39 @@ def spec_summary(spec: SweepSpec) -> dict:
         "direction": spec.direction,
         "seeds_per_trial": spec.seeds_per_trial,
         "params": sorted(spec.params),
+        "space": {
+            key: {k: v for k, v in dataclasses.asdict(d).items() if k != "key" and v is not None}
+            for key, d in sorted(spec.params.items())
+        },
+        "base_overrides": list(spec.base_overrides),
+        "mode": spec.mode,
     }
+
+
+# What may not change while a study runs: its trials would no longer be comparable.
+FIXED_SPEC_KEYS = (
+    "metric", "aggregate", "k", "direction", "seeds_per_trial", "params", "space",
+    "base_overrides", "mode",
+)  # fmt: skip
+
+
+def spec_changes(stored: dict, spec: SweepSpec) -> list[str]:
+    """``key: before -> now`` for each fixed part of the spec that differs from what the
+    study stored when it started (parts an older study did not store are not compared)."""
+    now = spec_summary(spec)
+    changes = []
+    for key in FIXED_SPEC_KEYS:
+        if key not in stored or stored[key] == now[key]:
+            continue
+        before, after = stored[key], now[key]
+        if isinstance(before, dict) and isinstance(after, dict):
+            for name in sorted(set(before) | set(after)):
+                if before.get(name) != after.get(name):
+                    changes.append(f"{key}.{name}: {before.get(name)} -> {after.get(name)}")
+        elif isinstance(before, list) and isinstance(after, list):
+            gone = [x for x in before if x not in after]
+            new = [x for x in after if x not in before]
+            changes.append(f"{key}: " + ", ".join([f"-{x}" for x in gone] + [f"+{x}" for x in new]))
+        else:
+            changes.append(f"{key}: {before!r} -> {after!r}")
+    return changes

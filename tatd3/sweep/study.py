@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import optuna
 
 from tatd3.errors import UserError
-from tatd3.masking import mask_uri
+from tatd3.masking import mask_text, mask_uri
 from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
 
 if TYPE_CHECKING:
@@ -49,7 +49,9 @@ def make_storage(
         )
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"storage={mask_uri(url)!r} cannot be opened ({first[:160]})") from None
+        raise UserError(
+            f"storage={mask_uri(url)!r} cannot be opened ({mask_text(first)[:160]})"
+        ) from None
 
 
 def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
