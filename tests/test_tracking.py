@@ -384,8 +384,10 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
     env = {"MLFLOW_TRACKING_URI": uri}
     report = run_cli("report", "out=rep", "study=secret", cwd=tmp_path, env=env)
     assert report.returncode == 0, report.stderr
-    load = ("from tatd3 import analysis; runs = analysis.load_runs(study='secret'); "
-            "print(runs.to_csv()); print(analysis.load_histories(runs['run_id']).to_csv())")  # fmt: skip
+    load = (
+        "from tatd3 import analysis; runs = analysis.load_runs(study='secret'); "
+        "print(runs.to_csv()); print(analysis.load_histories(runs['run_id']).to_csv())"
+    )
     loader = subprocess.run([sys.executable, "-c", load], cwd=tmp_path, capture_output=True,
                             text=True, env={**os.environ, **env})  # fmt: skip
     assert loader.returncode == 0 and "eval/mean" in loader.stdout, loader.stderr
