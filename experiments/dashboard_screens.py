@@ -1,0 +1,138 @@
+"""Screenshots of what a user sees: MLflow's runs table and charts, Optuna's study pages.
+
+    python experiments/dashboard_screens.py \
+        --mlflow sqlite:///runs/study/mlflow.db --storage sqlite:///runs/study/optuna.db \
+        --study future_work --out experiments/results/future_work/screens
+
+Starts ``mlflow ui`` and ``optuna-dashboard`` on the stores (127.0.0.1, free ports), opens
+each page in headless Chromium (Debian's ``chromium`` package) and writes:
+
+- ``mlflow_runs.png``: the experiment's runs table (it opens there: the experiment is
+  tagged as model training);
+- ``mlflow_charts.png``: the chart view (eval/mean and the losses against env frames);
+- ``optuna_history.png``: the study's page (optimization history, trials);
+- ``optuna_importances.png``: the study's analytics (hyperparameter importances).
+
+Without Chromium it stops with one line; the test suite does not need it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, timeout: float = 90) -> None:
+    import requests
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if requests.get(url, timeout=2).status_code < 500:
+                return
+        except requests.RequestException:
+            pass
+        time.sleep(0.5)
+    raise SystemExit(f"dashboard_screens: {url} did not answer within {timeout:.0f} s")
+
+
+def chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    raise SystemExit(
+        "dashboard_screens: Chromium not found; install Debian's package: apt-get install chromium"
+    )
+
+
+def shoot(browser: str, url: str, path: Path, size: str = "1600,1000", wait_ms: int = 60000):
+    """One headless screenshot of ``url`` after ``wait_ms`` of page time."""
+    with tempfile.TemporaryDirectory() as profile:
+        subprocess.run(
+            [
+                browser, "--headless=new", "--no-sandbox", "--disable-gpu",
+                "--hide-scrollbars", f"--user-data-dir={profile}", f"--window-size={size}",
+                f"--virtual-time-budget={wait_ms}", f"--screenshot={path}", url,
+            ],
+            check=True, capture_output=True, timeout=180,
+        )  # fmt: skip
+    print(f"{path}  <- {url}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mlflow", default="sqlite:///mlflow.db", help="MLflow backend store URI")
+    ap.add_argument("--storage", default="sqlite:///optuna.db", help="Optuna storage URL")
+    ap.add_argument("--study", required=True)
+    ap.add_argument("--experiment", default="tatd3")
+    ap.add_argument("--out", type=Path, default=Path("screens"))
+    args = ap.parse_args()
+    browser = chromium()
+    if not shutil.which("optuna-dashboard"):
+        raise SystemExit(
+            "dashboard_screens: optuna-dashboard not found; pip install -e '.[dashboard]'"
+        )
+    import optuna
+    from mlflow.tracking import MlflowClient
+
+    exp = MlflowClient(tracking_uri=args.mlflow).get_experiment_by_name(args.experiment)
+    if exp is None:
+        raise SystemExit(f"dashboard_screens: no experiment {args.experiment!r} in {args.mlflow}")
+    summaries = optuna.get_all_study_summaries(args.storage)
+    ids = {s.study_name: s._study_id for s in summaries}
+    if args.study not in ids:
+        raise SystemExit(f"dashboard_screens: no study {args.study!r}; studies: {sorted(ids)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    m_port, o_port = free_port(), free_port()
+    servers = [
+        subprocess.Popen(
+            [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", args.mlflow,
+             "--host", "127.0.0.1", "--port", str(m_port), "--workers", "1"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        ),
+        subprocess.Popen(
+            ["optuna-dashboard", args.storage, "--host", "127.0.0.1", "--port", str(o_port)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        ),
+    ]  # fmt: skip
+    try:
+        mlflow_url, optuna_url = f"http://127.0.0.1:{m_port}", f"http://127.0.0.1:{o_port}"
+        wait_http(mlflow_url + "/health")
+        wait_http(optuna_url + "/api/studies")
+        # MLflow 3.18's UI starts in its GenAI view (a browser setting, whatever the
+        # experiment's kind tag says); workflowType=machine_learning is the "Model training"
+        # toggle, as a link.
+        experiment = (
+            f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
+        )
+        shoot(browser, experiment, args.out / "mlflow_runs.png")
+        shoot(browser, experiment + "&compareRunsMode=CHART", args.out / "mlflow_charts.png")
+        study = f"{optuna_url}/dashboard/studies/{ids[args.study]}"
+        shoot(browser, study, args.out / "optuna_history.png", size="1600,1300")
+        shoot(browser, study + "/analytics", args.out / "optuna_importances.png", size="1600,1300")
+    finally:
+        for proc in servers:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
