@@ -194,6 +194,7 @@ class MlflowLogger(RunLogger):
         def start() -> str:
             if run_id is None:
                 return self._create_run(parent_run_id, extra_tags or {})
+            self.run_id = run_id
             self.client.update_run(run_id, status="RUNNING")
             self._skip_until = self._logged_steps()
             return run_id
