@@ -28,9 +28,11 @@ from tatd3.bench import machine
 REPO = Path(__file__).resolve().parent.parent
 
 
-def spec_file(folder: Path, steps: int) -> Path:
+def spec_file(folder: Path, steps: int, fixed_batch: int | None = None) -> Path:
     spec = yaml.safe_load((REPO / "sweeps" / "future_work.yaml").read_text())
     spec["pruner"] = {"name": "none"}  # the same work in both runs
+    if fixed_batch:  # without the batch-size search: no member pads to a larger batch
+        spec["params"].pop("agent.batch_size")
     spec["base_overrides"] = [
         "env.action_repeat=3",
         "env.fall_penalty=-10.0",
@@ -39,15 +41,18 @@ def spec_file(folder: Path, steps: int) -> Path:
         f"train.eval_every={steps}",
         "train.eval_episodes=2",
         "tracking.enabled=false",
+        *([f"agent.batch_size={fixed_batch}"] if fixed_batch else []),
     ]
     path = folder / "spec.yaml"
     path.write_text(yaml.safe_dump(spec))
     return path
 
 
-def run(label: str, trials: int, steps: int, population: int, workers: int) -> dict:
+def run(
+    label: str, trials: int, steps: int, population: int, workers: int, fixed_batch=None
+) -> dict:
     folder = Path(tempfile.mkdtemp(prefix=f"tatd3-throughput-{label}-"))
-    spec = spec_file(folder, steps)
+    spec = spec_file(folder, steps, fixed_batch)
     cmd = [sys.executable, "-m", "tatd3.cli", "sweep", str(spec), f"n_trials={trials}",
            f"population={population}", f"workers={workers}"]  # fmt: skip
     start = time.perf_counter()
@@ -68,16 +73,21 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10_000, help="agent steps per trial")
     parser.add_argument("--population", type=int, default=8)
     parser.add_argument(
+        "--fixed-batch", type=int, default=None,
+        help="search only the lrs and noise, with this batch size for every trial",
+    )  # fmt: skip
+    parser.add_argument(
         "--out", type=Path, default=REPO / "experiments/results/population_sweep_throughput.json"
     )
     args = parser.parse_args()
     os.environ.setdefault("PYTHONWARNINGS", "ignore")
-    pop = run("population", args.trials, args.steps, args.population, 1)
-    today = run("today", args.trials, args.steps, 1, 2)
+    pop = run("population", args.trials, args.steps, args.population, 1, args.fixed_batch)
+    today = run("today", args.trials, args.steps, 1, 2, args.fixed_batch)
     result = {
         "trials": args.trials,
         "steps_per_trial": args.steps,
         "env": "BipedalWalker-v3, action_repeat 3, fall_penalty -10",
+        "batch_size": args.fixed_batch or "searched: 64, 128, 256, 512, 1024",
         "population_sweep": pop,
         "two_workers": today,
         "ratio": today["wall_s"] / pop["wall_s"],

@@ -727,6 +727,14 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
         assert a["evals"] == b["evals"], m
 
 
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def _kill_group(pid: int) -> None:
     try:
         os.killpg(pid, signal.SIGKILL)
@@ -761,9 +769,12 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
         time.sleep(0.5)
     proc.send_signal(signal.SIGKILL if how == "sigkill_parent" else signal.SIGTERM)
     proc.wait(timeout=300)
-    deadline = time.time() + 120  # workers of a SIGKILLed parent notice within a second or so
-    while time.time() < deadline and any(t.state.name == "RUNNING" for t in trials(storage)):
+    # Workers of a SIGKILLed parent notice within a second or so; wait until every process
+    # of the sweep has exited (a worker fails its trial first, then queues it again).
+    deadline = time.time() + 180
+    while time.time() < deadline and _group_alive(proc.pid):
         time.sleep(0.5)
+    assert not _group_alive(proc.pid), "sweep workers still running"
     final = trials(storage)
     assert "RUNNING" not in [t.state.name for t in final]
     failed = [t for t in final if t.state.name == "FAIL"]
@@ -776,11 +787,6 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
             for w in final
             if t.number in (w.user_attrs.get("retry_of"), w.system_attrs.get("failed_trial"))
         ]
-        if how == "sigkill_parent":
-            # Known gap: under load, one of the two workers of a SIGKILLed parent sometimes
-            # fails its trial without queueing it again; never twice.
-            assert len(again) <= 1
-            continue
         assert len(again) == 1 and again[0].system_attrs["fixed_params"] == t.params
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     deadline = time.time() + 60
