@@ -4,7 +4,7 @@
 # 48 trials of 40k agent steps (120k frames) with paper_normal's env settings, 8 trials per
 # process in lockstep, successive halving at 10k and 30k steps, TPE.
 # A quick try of the machinery:
-#   tatd3 sweep sweeps/future_work.yaml population=4 n_trials=8 env.id=Pendulum-v1 \
+#   tatd3 sweep sweeps/future_work.yaml population=4 n_trials=8 study=try env.id=Pendulum-v1 \
 #     train.total_steps=3000 train.eval_every=500 train.learning_starts=500 env.action_repeat=1
 study: future_work
 
