@@ -157,6 +157,17 @@ def run_params(config: Config) -> dict[str, str]:
 CREATE_TOKEN = "tatd3.create_token"
 
 
+def _tries(retry_s: float):
+    """Yield once per try: now, then after waits of 1 s doubling to 15 s while ``retry_s``
+    lasts (``retry_s`` <= 0: one try)."""
+    deadline, wait = time.monotonic() + retry_s, 1.0
+    yield
+    while time.monotonic() + wait <= deadline:
+        time.sleep(wait)
+        yield
+        wait = min(wait * 2, 15.0)
+
+
 class TrackingUnavailable(RuntimeError):
     """The tracking store did not answer while a run was being created (message masked)."""
 
@@ -246,27 +257,23 @@ class MlflowLogger(RunLogger):
         # first looks for the run an earlier try created (tagged with a token).
         import uuid
 
-        token = uuid.uuid4().hex
-        deadline, wait, told = time.monotonic() + retry_s, 1.0, False
-        self._token = token
-        while True:
+        self._token = uuid.uuid4().hex
+        failure = None
+        for _ in _tries(retry_s):
             try:
                 return start()
             except Exception as exc:
-                if time.monotonic() + wait > deadline:
-                    raise TrackingUnavailable(
-                        f"MLflow at {mask_uri(self.config.tracking.uri)} did not answer for "
-                        f"{retry_s:.0f} s ({type(exc).__name__})"
-                    ) from None
-                if not told:
-                    told = True
+                if failure is None:
                     print(
                         f"tatd3: MLflow at {mask_uri(self.config.tracking.uri)} did not answer "
                         f"({type(exc).__name__}); retrying for up to {retry_s:.0f} s",
                         file=sys.stderr,
                     )
-                time.sleep(wait)
-                wait = min(wait * 2, 15.0)
+                failure = exc
+        raise TrackingUnavailable(
+            f"MLflow at {mask_uri(self.config.tracking.uri)} did not answer for "
+            f"{retry_s:.0f} s ({type(failure).__name__})"
+        )
 
     def _logged_steps(self) -> dict[str, int]:
         # A resumed run replays from its checkpoint; skip what the killed process already sent.
@@ -351,8 +358,7 @@ class MlflowLogger(RunLogger):
         """Set tags (masked); a store that is gone costs the tags, not the run."""
         from mlflow.entities import RunTag
 
-        deadline, wait = time.monotonic() + self._retry_s, 1.0
-        while True:
+        for _ in _tries(self._retry_s):
             try:
                 self.client.log_batch(
                     self.run_id, tags=[RunTag(k, mask_text(str(v))) for k, v in tags.items()]
@@ -360,10 +366,6 @@ class MlflowLogger(RunLogger):
                 return
             except Exception as exc:
                 self._lost(exc)
-                if time.monotonic() + wait > deadline:
-                    return
-            time.sleep(wait)
-            wait = min(wait * 2, 15.0)
 
     # ------------------------------------------------------------ end
     def finish(self, status: str, error: str | None = None) -> None:
@@ -372,26 +374,27 @@ class MlflowLogger(RunLogger):
         self._thread.join(timeout=30)
         # A sweep's trial waits out a server restart (retry_s) so that its run is not left
         # RUNNING; a plain run tries once and says so.
-        deadline, wait = time.monotonic() + self._retry_s, 1.0
-        while True:
+        closed = sent = False
+        failure = None
+        for _ in _tries(self._retry_s):
             sent = self.flush()
             try:
                 if error:
                     self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
                 self.client.set_terminated(self.run_id, status=status)
-                if sent or time.monotonic() + wait > deadline:
-                    break
+                closed = True
             except Exception as exc:
                 self._lost(exc)
-                if time.monotonic() + wait > deadline:
-                    print(
-                        f"tatd3: could not close MLflow run {self.run_id} as {status} "
-                        f"({type(exc).__name__})",
-                        file=sys.stderr,
-                    )
-                    return
-            time.sleep(wait)
-            wait = min(wait * 2, 15.0)
+                failure = exc
+            if closed and sent:
+                break
+        if not closed:
+            print(
+                f"tatd3: could not close MLflow run {self.run_id} as {status} "
+                f"({type(failure).__name__})",
+                file=sys.stderr,
+            )
+            return
         if not sent:
             print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)
 
