@@ -33,7 +33,7 @@ from tatd3.sweep.objective import (
     trial_overrides,
     trial_tags,
 )
-from tatd3.sweep.study import count_trials, create_study, retried_numbers
+from tatd3.sweep.study import count_trials, create_study, requeue_trial
 from tatd3.tracking import TrackingUnavailable
 from tatd3.train import Member, StopTraining, Trainer
 
@@ -97,7 +97,7 @@ class TrialSlots:
     def _checkpoints_to_continue(self) -> tuple[int, list[dict]] | None:
         """The newest checkpoints of the trials this one retries (a chain of retries), as
         (trial number, one state per seed at one step); None when there are none."""
-        from tatd3.run import RunPaths, load_state
+        from tatd3.run import load_state
 
         number = self.trial.user_attrs.get("retry_of")
         by_number = None
@@ -232,18 +232,6 @@ class TrialSlots:
             m.logger.set_tags({"trial_state": "FAIL"})
         if requeue:
             requeue_trial(self.study, self.trial.number, self.trial.params)
-
-
-def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
-    """Queue a failed trial's params again, once (with its seeds: see TrialSlots)."""
-    trials = study.get_trials(deepcopy=False)
-    if number in retried_numbers(trials):
-        return
-    failed = next((t for t in trials if t.number == number), None)
-    root = failed.user_attrs.get("seed_trial", number) if failed is not None else number
-    study.enqueue_trial(
-        params, user_attrs={"retry_of": number, "seed_trial": root}, skip_if_exists=False
-    )
 
 
 def _alive(pid: int) -> bool:

@@ -129,3 +129,15 @@ def best_table(study: optuna.Study, top: int) -> list[dict]:
             }
         )
     return rows
+
+
+def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
+    """Queue a failed trial's params again, once (with its seeds: see TrialSlots)."""
+    trials = study.get_trials(deepcopy=False)
+    if number in retried_numbers(trials):
+        return
+    failed = next((t for t in trials if t.number == number), None)
+    root = failed.user_attrs.get("seed_trial", number) if failed is not None else number
+    study.enqueue_trial(
+        params, user_attrs={"retry_of": number, "seed_trial": root}, skip_if_exists=False
+    )

@@ -20,7 +20,7 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_text
 from tatd3.process import interrupt_on_signals, limit_threads
 from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
-from tatd3.sweep.study import count_trials, create_study, retried_numbers
+from tatd3.sweep.study import count_trials, create_study, requeue_trial
 
 
 def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
@@ -68,10 +68,7 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
             if last is None:
                 raise
             if last.state == optuna.trial.TrialState.FAIL and errors < MAX_ERRORS:
-                if last.number not in retried_numbers(study.get_trials(deepcopy=False)):
-                    study.enqueue_trial(
-                        last.params, user_attrs={"retry_of": last.number}, skip_if_exists=False
-                    )
+                requeue_trial(study, last.number, last.params)
                 print(f"tatd3 sweep: trial {last.number}: {reason}; queued again", file=sys.stderr)
                 time.sleep(min(30.0, 2.0**errors))
                 continue
@@ -86,12 +83,9 @@ MAX_ERRORS = 3  # failed trials in a row (not NaN) after which a worker gives up
 def requeue_interrupted(study: optuna.Study) -> None:
     """Queue this worker's interrupted (now failed) trials again, same params, for a rerun."""
     pid = os.getpid()
-    retried = retried_numbers(study.get_trials(deepcopy=False))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.FAIL,)):
-        if t.user_attrs.get("worker_pid") == pid and t.number not in retried:
-            if "fail_reason" in t.user_attrs:
-                continue
-            study.enqueue_trial(t.params, user_attrs={"retry_of": t.number}, skip_if_exists=False)
+        if t.user_attrs.get("worker_pid") == pid and "fail_reason" not in t.user_attrs:
+            requeue_trial(study, t.number, t.params)  # once: it skips a trial already retried
 
 
 def _watch_parent(parent: int) -> None:
