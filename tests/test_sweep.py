@@ -393,6 +393,19 @@ class Workers:
             time.sleep(0.3)
         pytest.fail(f"timed out waiting for {what}")
 
+    def kill_one_mid_trial(self) -> tuple[subprocess.Popen, str, str]:
+        """Start a worker, a second once the first runs a trial, SIGKILL the first once both
+        are mid-trial; return the victim and the survivor's stdout and stderr at its end."""
+        victim = self.start()
+        self.wait_for(self.running, "the first trial")
+        survivor = self.start()
+        self.wait_for(lambda: self.both_mid_trial(victim), "both workers mid-trial")
+        os.killpg(victim.pid, signal.SIGKILL)
+        victim.wait()
+        out, err = survivor.communicate(timeout=400)
+        assert survivor.returncode == 0, err
+        return victim, out, err
+
     def both_mid_trial(self, victim: subprocess.Popen) -> bool:
         running = self.running()
         return len({t.user_attrs.get("worker_pid") for t in running}) == 2 and any(
@@ -426,17 +439,9 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools):
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    pool = pools(tmp_path, args, postgres)
     # The first worker creates the study, its schema and the MLflow parent run; the second
     # joins once it runs (as a second machine would).
-    victim = pool.start()
-    pool.wait_for(pool.running, "the first trial")
-    survivor = pool.start()
-    pool.wait_for(lambda: pool.both_mid_trial(victim), "both workers mid-trial")
-    os.killpg(victim.pid, signal.SIGKILL)
-    victim.wait()
-    out, err = survivor.communicate(timeout=400)
-    assert survivor.returncode == 0, err
+    victim, out, err = pools(tmp_path, args, postgres).kill_one_mid_trial()
     assert "pgsecret" not in out + err
     final = trials(postgres)
     numbers = [t.number for t in final]
@@ -472,15 +477,7 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
     ]
     mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
-    pool = pools(tmp_path, args, storage)
-    victim = pool.start()
-    pool.wait_for(pool.running, "the first trials")
-    survivor = pool.start()
-    pool.wait_for(lambda: pool.both_mid_trial(victim), "both workers mid-trial")
-    os.killpg(victim.pid, signal.SIGKILL)
-    victim.wait()
-    out, err = survivor.communicate(timeout=400)
-    assert survivor.returncode == 0, err
+    victim, out, err = pools(tmp_path, args, storage).kill_one_mid_trial()
     if secret:
         assert secret not in out + err
     final = trials(storage)
