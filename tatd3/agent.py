@@ -6,8 +6,12 @@ With ``n_actors=1`` and ``actor_q="q1"`` the update below is exactly TD3
 One agent object also trains a *population*: P members with their own hyperparameters,
 stacked into one ensemble of P x K actors and P x 2 critics (one batched matmul per layer
 for all of them). Batches are then ``(P, B, ...)``: member p's rows come from member p's
-buffer. A solo agent (P = 1) takes ``(B, ...)`` batches and runs exactly the ops it ran
-before populations existed, so solo runs are unchanged to the last bit.
+buffer. Members whose batch sizes differ come as :class:`MemberGroup` s, one per batch size:
+each group's forward uses its members' rows of the stacked weights (a gather), and one
+backward over the sum of the groups' losses gives every member the gradient of its own
+batch, with no padding rows computed. A solo agent (P = 1) takes ``(B, ...)`` batches and
+runs exactly the ops it ran before populations existed, so solo runs are unchanged to the
+last bit.
 """
 
 from __future__ import annotations
@@ -30,18 +34,37 @@ SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action
 
 @dataclass
 class Batch:
-    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit.
-
-    ``weight`` (population batches only): ``(P, B)`` of 1/b_p on member p's first b_p rows
-    and 0 on the padding, when members' batch sizes differ; ``None`` means plain means.
-    """
+    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit."""
 
     obs: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
-    weight: torch.Tensor | None = None
+
+
+@dataclass
+class MemberGroup:
+    """Some members of a population (indices, increasing) and their minibatch, shaped
+    ``(len(members), b, ...)``: member ``members[i]``'s rows are row ``i``."""
+
+    members: list[int]
+    batch: Batch
+
+
+@dataclass
+class _Rows:
+    """Which rows of the stacked networks a group of members owns (``None``: all of them,
+    in order, so no gather is needed), and its members' update hyperparameters."""
+
+    index: torch.Tensor | None
+    actor: torch.Tensor | None
+    critic: torch.Tensor | None
+    q1: torch.Tensor | slice
+    gamma: float | torch.Tensor
+    policy_noise: float | torch.Tensor
+    noise_clip: float | torch.Tensor
+    members: list[int]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -105,7 +128,7 @@ class TATD3Agent:
             )
         self.noise_generators = [torch.Generator(device=device).manual_seed(s) for s in seeds]
         self.member_updates = [0] * self.n_members
-        self._hyper = _MemberValues(cfgs, device)
+        self._set_hyper()
         # Last losses as tensors: read (and synchronised) only when logged; per member.
         self.last_critic_loss = torch.zeros(() if solo else (self.n_members,), device=device)
         self.last_actor_loss = torch.zeros_like(self.last_critic_loss)
@@ -121,8 +144,9 @@ class TATD3Agent:
         return self.member_updates[0]
 
     def _split(self, x: torch.Tensor, n: int) -> torch.Tensor:
-        """``(P * n, ...)`` -> ``(P, n, ...)`` for a population; a solo agent's is unchanged."""
-        return x if self.n_members == 1 else x.view(self.n_members, n, *x.shape[1:])
+        """``(G * n, ...)`` -> ``(G, n, ...)`` for (G members of) a population; a solo agent's
+        is unchanged."""
+        return x if self.n_members == 1 else x.view(-1, n, *x.shape[1:])
 
     # ----------------------------------------------------------------- acting
     def _autocast(self):
@@ -218,52 +242,94 @@ class TATD3Agent:
                 torch.tensor([getattr(c, key) * f for c, f in zip(self.cfgs, factors, strict=True)])
             )
 
-    def _target_noise(self, shape: torch.Size) -> torch.Tensor:
+    def _set_hyper(self) -> None:
+        """Members' hyperparameters changed (or were set): the update's values follow."""
+        self._hyper = _MemberValues(self.cfgs, self.device)
+        self.__dict__.pop("_row_cache", None)
+
+    def _rows(self, members: list[int] | None = None) -> _Rows:
+        """The rows and hyperparameters of ``members`` (default: every member)."""
+        h, p = self._hyper, self.n_members
+        if members is None or list(members) == list(range(p)):
+            q1 = slice(0, 1) if p == 1 else slice(0, None, N_CRITICS)
+            everyone = list(range(p))
+            return _Rows(None, None, None, q1, h.gamma, h.policy_noise, h.noise_clip, everyone)
+        cache = self.__dict__.setdefault("_row_cache", {})
+        key = tuple(members)
+        if key not in cache:
+            index = torch.as_tensor(members, dtype=torch.long, device=self.device)
+            k = self.cfg.n_actors
+
+            def rows(n: int) -> torch.Tensor:
+                return (index[:, None] * n + torch.arange(n, device=self.device)).flatten()
+
+            def pick(value):
+                return value if isinstance(value, float) else value[index]
+
+            cache[key] = _Rows(
+                index, rows(k), rows(N_CRITICS), index * N_CRITICS,
+                pick(h.gamma), pick(h.policy_noise), pick(h.noise_clip), list(members),
+            )  # fmt: skip
+        return cache[key]
+
+    def _target_noise(self, shape: torch.Size, rows: _Rows) -> torch.Tensor:
         """Each member's target-smoothing noise from its own generator, clipped."""
-        h = self._hyper
         if self.n_members == 1:
             noise = torch.randn(shape, generator=self.noise_generator, device=self.device)
         else:
+            gens = [self.noise_generators[p] for p in rows.members]
             noise = torch.stack(
-                [
-                    torch.randn(shape[1:], generator=g, device=self.device)
-                    for g in self.noise_generators
-                ]
+                [torch.randn(shape[1:], generator=g, device=self.device) for g in gens]
             )
-        noise = noise * h.policy_noise
-        if isinstance(h.noise_clip, float):
-            return noise.clamp(-h.noise_clip, h.noise_clip)
-        return torch.maximum(torch.minimum(noise, h.noise_clip), -h.noise_clip)
+        noise = noise * rows.policy_noise
+        if isinstance(rows.noise_clip, float):
+            return noise.clamp(-rows.noise_clip, rows.noise_clip)
+        return torch.maximum(torch.minimum(noise, rows.noise_clip), -rows.noise_clip)
 
-    def critic_target_value(self, batch: Batch) -> torch.Tensor:
-        """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy."""
+    def critic_target_value(self, batch: Batch, rows: _Rows | None = None) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy.
+
+        ``rows``: the group of members ``batch`` belongs to (default: all of them).
+        """
+        rows = rows or self._rows()
         with torch.no_grad(), self._autocast():
-            noise = self._target_noise(batch.action.shape)
-            actions = self.actor_target(batch.next_obs, weights=self._low("actor_target"))
+            noise = self._target_noise(batch.action.shape, rows)
+            actions = self.actor_target(
+                batch.next_obs, members=rows.actor, weights=self._low("actor_target")
+            )
             mean_action = self._split(actions.float(), self.cfg.n_actors).mean(-3)
             next_action = (mean_action + noise).clamp(-1, 1)
             next_x = torch.cat([batch.next_obs, next_action], dim=-1)
-            next_q = self.critic_target(next_x, weights=self._low("critic_target")).float()
+            next_q = self.critic_target(
+                next_x, members=rows.critic, weights=self._low("critic_target")
+            ).float()
             min_next_q = self._split(next_q.squeeze(-1), N_CRITICS).amin(-2)  # ([P,] B)
-            return batch.reward + self._hyper.gamma * (1.0 - batch.terminated) * min_next_q
+            return batch.reward + rows.gamma * (1.0 - batch.terminated) * min_next_q
 
-    def critic_loss(self, batch: Batch, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sum over both critics (and members) of the mean squared TD error; also Q(s, a)."""
+    def critic_loss(
+        self, batch: Batch, target: torch.Tensor, rows: _Rows | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sum over both critics (and members) of the mean squared TD error; also Q(s, a).
+
+        A population's per-member losses (of ``rows``' members) go to ``_member_critic_loss``.
+        """
+        rows = rows or self._rows()
         with self._autocast():
-            q = self.critic(torch.cat([batch.obs, batch.action], dim=-1)).float().squeeze(-1)
-        q = self._split(q, N_CRITICS)  # ([P,] 2, B)
+            x = torch.cat([batch.obs, batch.action], dim=-1)
+            q = self.critic(x, members=rows.critic).float().squeeze(-1)
+        q = self._split(q, N_CRITICS)  # ([G,] 2, B)
         if self.n_members == 1:
             return ((q - target) ** 2).mean(dim=1).sum(), q
-        err = (q - target.unsqueeze(-2)) ** 2
-        per_member = err.mean(-1) if batch.weight is None else (err * batch.weight[:, None]).sum(-1)
+        per_member = ((q - target.unsqueeze(-2)) ** 2).mean(-1)
         self._member_critic_loss = per_member.detach().sum(-1)
         return per_member.sum(), q
 
-    def actor_loss(self, obs: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    def actor_loss(self, obs: torch.Tensor, rows: _Rows | None = None) -> torch.Tensor:
         """Sum over actors k of -mean Q(s, mu_k(s)), Q = min_j Q_j (``min``) or Q_1 (``q1``)."""
+        rows = rows or self._rows()
         with self._autocast():
             k = self.cfg.n_actors
-            actions = self._split(self.actor(obs).float(), k)  # ([P,] K, B, A)
+            actions = self._split(self.actor(obs, members=rows.actor).float(), k)  # ([G,] K, B, A)
             prefix, b = actions.shape[:-3], actions.shape[-2]
             obs_k = (
                 obs.expand(k, b, -1) if not prefix else obs.unsqueeze(-3).expand(*prefix, k, b, -1)
@@ -271,26 +337,32 @@ class TATD3Agent:
             x = torch.cat([obs_k, actions], dim=-1).reshape(*prefix, k * b, -1)
             frozen = self._low("critic")  # the critics take no weight gradient here
             if self.cfg.actor_q == "q1":
-                q1 = slice(0, 1) if not prefix else slice(0, None, N_CRITICS)
-                q = self.critic(x, members=q1, weights=frozen).float().view(*prefix, k, b)
+                q = self.critic(x, members=rows.q1, weights=frozen).float().view(*prefix, k, b)
             else:
-                q = self.critic(x, weights=frozen).float()
+                q = self.critic(x, members=rows.critic, weights=frozen).float()
                 q = q.view(*prefix, N_CRITICS, k, b).amin(-3)
         if not prefix:
             return -q.mean(dim=1).sum()
-        per_member = q.mean(-1) if weight is None else (q * weight[:, None]).sum(-1)
+        per_member = q.mean(-1)
         self._member_actor_loss = -per_member.detach().sum(-1)
         return -per_member.sum()
 
-    def update(self, batch: Batch, active: np.ndarray | None = None) -> bool:
+    def update(self, batch: Batch | list[MemberGroup], active: np.ndarray | None = None) -> bool:
         """One critic step and, every ``policy_delay`` calls, one actor step and Polyak update.
 
-        A population's ``active`` (``(P,)`` bools, default all) says which members learn
-        this step; the others keep their weights, moments and counters exactly. Returns
-        whether any actor (and its targets) was updated.
+        A population takes one ``(P, B, ...)`` batch, or :class:`MemberGroup` s (members with
+        different batch sizes). Its ``active`` (``(P,)`` bools, default all) says which
+        members learn this step; the others keep their weights, moments and counters
+        exactly (with groups, every active member must be in one). Returns whether any
+        actor (and its targets) was updated.
         """
         if self.n_members > 1:
-            return self._update_population(batch, active)
+            groups = (
+                [MemberGroup(list(range(self.n_members)), batch)]
+                if isinstance(batch, Batch)
+                else batch
+            )
+            return self._update_population(groups, active)
         target = self.critic_target_value(batch)
         critic_loss, q = self.critic_loss(batch, target)
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -314,19 +386,29 @@ class TATD3Agent:
         self.polyak_update()
         return True
 
-    def _update_population(self, batch: Batch, active: np.ndarray | None) -> bool:
+    def _update_population(self, groups: list[MemberGroup], active: np.ndarray | None) -> bool:
         active = np.ones(self.n_members, bool) if active is None else np.asarray(active, bool)
         if not active.any():
             return False
+        grouped = np.zeros(self.n_members, bool)
+        for group in groups:
+            grouped[group.members] = True
+        assert grouped[active].all(), "an active member has no batch"
         mask = None if active.all() else self._on_device(active)
-        target = self.critic_target_value(batch)
-        critic_loss, q = self.critic_loss(batch, target)
+        rows = [self._rows(group.members) for group in groups]
+        critic_loss = 0.0
+        member_loss, q_mean = self.last_critic_loss.clone(), self.last_q_mean.clone()
+        for group, r in zip(groups, rows, strict=True):
+            target = self.critic_target_value(group.batch, r)
+            loss, q = self.critic_loss(group.batch, target, r)
+            critic_loss = critic_loss + loss
+            _put(member_loss, r.index, self._member_critic_loss)
+            _put(q_mean, r.index, q.detach().mean(dim=(-2, -1)))
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         self.critic_optimizer.step(mask)
         self._stale("critic")
-        self.last_critic_loss = self._member_critic_loss
-        self.last_q_mean = q.detach().mean(dim=(-2, -1))
+        self.last_critic_loss, self.last_q_mean = member_loss, q_mean
         ticks = np.zeros(self.n_members, bool)
         for p in np.flatnonzero(active):
             self.member_updates[p] += 1
@@ -335,14 +417,19 @@ class TATD3Agent:
             return False
         tick_mask = None if ticks.all() else self._on_device(ticks)
         self.critic.requires_grad_(False)
-        actor_loss = self.actor_loss(batch.obs, batch.weight)
+        actor_loss = 0.0
+        member_loss = self.last_actor_loss.clone()
+        for group, r in zip(groups, rows, strict=True):
+            if ticks[group.members].any():
+                actor_loss = actor_loss + self.actor_loss(group.batch.obs, r)
+                _put(member_loss, r.index, self._member_actor_loss)
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step(tick_mask)
         self._stale("actor")
         self.critic.requires_grad_(True)
         self.last_actor_loss = torch.where(
-            self._on_device(ticks) > 0, self._member_actor_loss, self.last_actor_loss
+            self._on_device(ticks) > 0, member_loss, self.last_actor_loss
         )
         self.polyak_update(tick_mask)
         return True
@@ -473,7 +560,7 @@ class TATD3Agent:
         self.noise_generators[p] = torch.Generator(device=self.device).manual_seed(seed)
         self.member_updates[p] = 0
         self.cfgs[p] = cfg
-        self._hyper = _MemberValues(self.cfgs, self.device)
+        self._set_hyper()
         self._stale("actor", "critic", "actor_target", "critic_target")
 
     def copy_member(self, src: int, dst: int) -> None:
@@ -511,7 +598,7 @@ class TATD3Agent:
         else:
             self.actor_optimizer.lr[p] = cfg.actor_lr
             self.critic_optimizer.lr[p] = cfg.critic_lr
-        self._hyper = _MemberValues(self.cfgs, self.device)
+        self._set_hyper()
 
     def _adam_templates(self) -> tuple[dict, dict]:
         # The param groups a solo agent's fused Adam saves, so that member files load there.
@@ -541,6 +628,14 @@ class _MemberValues:
         self.noise_clip = value("noise_clip", (p, 1, 1))
         self.tau = value("tau", (p,))
         self.tau_vector = torch.tensor([float(c.tau) for c in cfgs], device=device)
+
+
+def _put(values: torch.Tensor, index: torch.Tensor | None, new: torch.Tensor) -> None:
+    """``values[index] = new`` (``index`` None: all of ``values``)."""
+    if index is None:
+        values.copy_(new)
+    else:
+        values[index] = new.to(values.dtype)
 
 
 def _stack(members: list[EnsembleMLP], output_activation: str | None) -> EnsembleMLP:

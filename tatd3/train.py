@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tatd3.agent import Batch, TATD3Agent, resolve_device
+from tatd3.agent import Batch, MemberGroup, TATD3Agent, resolve_device
 from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
 from tatd3.config import Config, from_dict, scheduled_agent, to_dict
@@ -439,14 +439,13 @@ class Trainer:
         return actions
 
     def _sample(self) -> Batch:
-        """Each member's minibatch from its own buffer; padded to the largest batch size."""
+        """Each learning member's minibatch from its own buffer (grouped by batch size)."""
         members = self.members
         if self.solo:
             m = members[0]
             return m.buffer.sample(m.config.agent.batch_size, self.device)
-        sizes = [m.config.agent.batch_size for m in members]
         if self._batch is None:
-            self._batch = PopulationBatch(members, max(sizes), self.device)
+            self._batch = PopulationBatch(members, self.device)
         return self._batch.sample([not m.done and not m.random_phase() for m in members])
 
     def _learn(self) -> None:
@@ -637,43 +636,54 @@ class Trainer:
 
 
 class PopulationBatch:
-    """Preallocated ``(P, B_max, ...)`` minibatch arrays that members sample into.
+    """Preallocated minibatch arrays that members sample into, one set per batch size.
 
-    Members with a smaller batch size fill their first ``b_p`` rows; the rest is padding
-    that ``weight`` (1/b_p on real rows, 0 on padding) leaves out of every loss, so member
-    p's gradient is what its own batch size gives. Each member draws its indices from its
-    own buffer's generator, exactly as a solo run of it would. Sampling the largest and
-    masking keeps one stacked update for all members (grouping by batch size would split
-    the ensemble); the cost is computing the padding rows.
+    Members sharing a batch size form one group, ``(G, b, ...)``; the agent runs each
+    group's forward on its members' rows of the stacked ensemble and one backward for all,
+    so member p's gradient is its own batch's, and no rows are computed for padding. Only
+    members that learn this step are sampled and computed (not those still collecting
+    random experience, nor finished ones). Each member draws its indices from its own
+    buffer's generator, exactly as a solo run of it would.
     """
 
-    def __init__(self, members: list[Member], max_batch: int, device: torch.device) -> None:
+    def __init__(self, members: list[Member], device: torch.device) -> None:
         from tatd3.buffer import FIELDS
 
         self.members, self.device = members, device
         first = members[0].buffer
-        p = len(members)
+        self.by_size: dict[int, list[int]] = {}
+        for p, m in enumerate(members):
+            self.by_size.setdefault(m.config.agent.batch_size, []).append(p)
         self.arrays = {
-            name: np.zeros((p, max_batch, *getattr(first, name).shape[1:]), np.float32)
-            for name in FIELDS
+            b: {
+                name: np.zeros((len(ps), b, *getattr(first, name).shape[1:]), np.float32)
+                for name in FIELDS
+            }
+            for b, ps in self.by_size.items()
         }
-        self.tensors = {name: torch.from_numpy(a) for name, a in self.arrays.items()}
-        sizes = [m.config.agent.batch_size for m in members]
-        self.weight = None
-        if len(set(sizes)) > 1:
-            weight = np.zeros((p, max_batch), np.float32)
-            for i, b in enumerate(sizes):
-                weight[i, :b] = 1.0 / b
-            self.weight = torch.from_numpy(weight).to(device)
+        self.tensors = {
+            b: {name: torch.from_numpy(a) for name, a in arrays.items()}
+            for b, arrays in self.arrays.items()
+        }
 
-    def sample(self, sampling: list[bool]) -> Batch:
-        for p, m in enumerate(self.members):
-            if sampling[p]:
-                m.buffer.sample_into(m.config.agent.batch_size, self.arrays, p)
-        tensors = self.tensors
-        if self.device.type != "cpu":
-            tensors = {k: v.to(self.device, non_blocking=True) for k, v in tensors.items()}
-        return Batch(**tensors, weight=self.weight)
+    def sample(self, sampling: list[bool]) -> Batch | list[MemberGroup]:
+        """The sampling members' minibatches: one ``(P, B, ...)`` batch when that is every
+        member at one batch size, else one group per batch size."""
+        groups = []
+        for b, ps in self.by_size.items():
+            chosen = [p for p in ps if sampling[p]]
+            for row, p in enumerate(chosen):
+                self.members[p].buffer.sample_into(b, self.arrays[b], row)
+            if chosen:
+                n = len(chosen)
+                tensors = {k: v[:n] for k, v in self.tensors[b].items()}
+                if self.device.type != "cpu":
+                    tensors = {k: v.to(self.device, non_blocking=True) for k, v in tensors.items()}
+                groups.append(MemberGroup(chosen, Batch(**tensors)))
+        groups.sort(key=lambda g: g.members[0])
+        if len(groups) == 1 and len(groups[0].members) == len(self.members):
+            return groups[0].batch
+        return groups
 
 
 def saved_config(config: Config) -> dict:

@@ -12,7 +12,7 @@ import pytest
 import torch
 from conftest import FAST, run_cli, start_cli
 
-from tatd3.agent import Batch, TATD3Agent
+from tatd3.agent import Batch, MemberGroup, TATD3Agent
 from tatd3.config import AgentConfig
 from tatd3.evaluation import agent_from_checkpoint, evaluate_policy
 from tatd3.run import load_state
@@ -32,14 +32,14 @@ MEMBERS = [
 SEEDS = [0, 7, 11, 12]
 
 
-def member_batch(seed: int) -> Batch:
+def member_batch(seed: int, b: int = B) -> Batch:
     g = torch.Generator().manual_seed(seed)
     return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.randn(B, generator=g),
-        next_obs=torch.randn(B, OBS, generator=g),
-        terminated=(torch.rand(B, generator=g) < 0.2).float(),
+        obs=torch.randn(b, OBS, generator=g),
+        action=torch.rand(b, ACT, generator=g) * 2 - 1,
+        reward=torch.randn(b, generator=g),
+        next_obs=torch.randn(b, OBS, generator=g),
+        terminated=(torch.rand(b, generator=g) < 0.2).float(),
     )
 
 
@@ -48,7 +48,6 @@ def stacked(batches: list[Batch]) -> Batch:
         **{
             f.name: torch.stack([getattr(b, f.name) for b in batches])
             for f in dataclasses.fields(Batch)
-            if f.name != "weight"
         }
     )
 
@@ -84,6 +83,45 @@ def test_population_member_matches_solo_agent_after_updates():
             pop.last_actor_loss[p], solo.last_actor_loss, rtol=1e-5, atol=1e-5
         )
         assert pop.member_updates[p] == solo.updates == 6
+
+
+@pytest.mark.parametrize("actor_q", ["min", "q1"])
+def test_members_with_different_batch_sizes_match_solo_agents(actor_q):
+    # Groups by batch size (members 0 and 2 share one), and member 3 sits out the first
+    # steps as a member still collecting random experience does: it is in no group, and
+    # must not move, while the others learn exactly as solo agents with their batch size.
+    sizes = [B, 12, B, 6]
+    cfgs = [dataclasses.replace(c, batch_size=b, actor_q=actor_q) for c, b in zip(MEMBERS, sizes)]
+    cpu = torch.device("cpu")
+    pop = TATD3Agent(OBS, ACT, cfgs, cpu, SEEDS)
+    solos = [TATD3Agent(OBS, ACT, c, cpu, s) for c, s in zip(cfgs, SEEDS, strict=True)]
+    waiting = pop.member_state_dict(3)
+    for step in range(6):
+        learning = [0, 1, 2] if step < 3 else [0, 1, 2, 3]
+        batches = {p: member_batch(100 * step + p, sizes[p]) for p in learning}
+        groups = []
+        for b in sorted(set(sizes)):
+            members = [p for p in learning if sizes[p] == b]
+            if members:
+                groups.append(MemberGroup(members, stacked([batches[p] for p in members])))
+        pop.update(groups, np.isin(np.arange(4), learning))
+        for p in learning:
+            solos[p].update(batches[p])
+        if step == 2:
+            assert pop.member_state_dict(3)["updates"] == 0
+            for net in ("actor", "critic", "actor_target", "critic_target"):
+                for key, value in waiting[net].items():
+                    assert torch.equal(pop.member_state_dict(3)[net][key], value)
+            solos[3].load_state_dict(pop.member_state_dict(3))
+    for p, solo in enumerate(solos):
+        state = pop.member_state_dict(p)
+        for net in ("actor", "critic", "actor_target", "critic_target"):
+            for key, value in getattr(solo, net).state_dict().items():
+                torch.testing.assert_close(state[net][key], value, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(pop.last_critic_loss[p], solo.last_critic_loss)
+        torch.testing.assert_close(pop.last_actor_loss[p], solo.last_actor_loss)
+        torch.testing.assert_close(pop.last_q_mean[p], solo.last_q_mean)
+        assert state["updates"] == solo.updates == (6 if p < 3 else 3)
 
 
 def test_member_with_lr_zero_does_not_move_while_the_others_do():
