@@ -367,10 +367,16 @@ class Trainer:
         self.agent.reset_member(p, member.config.agent, member.config.train.seed)
         self.members[p] = member
         self._batch = None  # batch sizes may have changed
-        every = member.config.train.checkpoint_every
-        member.next_checkpoint = (self.step // every + 1) * every  # the population's grid
+        self.put_on_grid(member)
         member.t_start = time.perf_counter()
         member.reset_env()
+
+    def put_on_grid(self, member: Member) -> None:
+        """``member`` checkpoints next when the population does: ``next_checkpoint`` counts
+        this process's lockstep steps, which a member that joined (or was continued from a
+        checkpoint) does not share."""
+        every = member.config.train.checkpoint_every
+        member.next_checkpoint = (self.step // every + 1) * every
 
     # ------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:

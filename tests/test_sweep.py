@@ -551,6 +551,12 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
         dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"
         before = check_continued(dead, retry, dead_dir, client, by_trial)
         assert max(before) >= 600  # two evaluations not trained again
+        # The retry checkpoints every 300 steps from where it was continued (its last one
+        # at 1200), not 300 steps plus the killed trial's progress later.
+        if retry.user_attrs["continued_from"]["step"] < 1200:
+            retry_dir = tmp_path / "runs/sweeps/t" / f"trial_{retry.number:04d}"
+            latest = list(retry_dir.glob("seed_*/checkpoints/latest.pt"))
+            assert latest and load_checkpoint(latest[0])["step"] == 1200
         summary = yaml.safe_load(
             next(
                 (tmp_path / f"runs/sweeps/t/trial_{retry.number:04d}").glob("seed_*/summary.json")

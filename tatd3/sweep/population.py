@@ -113,7 +113,7 @@ class TrialSlots:
             number = before.user_attrs.get("retry_of") if before is not None else None
         return None
 
-    def warm_start(self, agent) -> None:
+    def warm_start(self, trainer) -> None:
         """Continue a retried trial's members from their checkpoints: their state, their
         evaluations logged again to the new runs and reported again to the pruner."""
         if self.warm is None:
@@ -123,7 +123,8 @@ class TrialSlots:
         number, states = self.warm
         self.warm = None
         for m, state in zip(self.members, states, strict=True):
-            m.load(state, agent)
+            m.load(state, trainer.agent)
+            trainer.put_on_grid(m)  # the loaded next_checkpoint counts the member's steps
             best = RunPaths(self._run_dir(number, m.config.train.seed)).best
             if best.is_file():
                 m.paths.checkpoints.mkdir(parents=True, exist_ok=True)
@@ -323,12 +324,12 @@ def population_worker_loop(
                 else:
                     for member in members:
                         trainer.replace_member(member.index, member)
-                    fresh.warm_start(trainer.agent)
+                    fresh.warm_start(trainer)
             if trainer is None and first:
                 trainer = Trainer(first, member_checkpoints=True)
                 for slots in groups:
                     if slots is not None:
-                        slots.warm_start(trainer.agent)
+                        slots.warm_start(trainer)
                 trainer.start()
             if not any(slots is not None and not slots.finished() for slots in groups):
                 counts = count_trials(study.get_trials(deepcopy=False))
