@@ -1,0 +1,232 @@
+"""Publish an Optuna study and its MLflow runs into ``experiments/results/<study>/``.
+
+    python experiments/publish_study.py future_work \\
+        --storage sqlite:///runs/study/optuna.db --tracking sqlite:///runs/study/mlflow.db
+
+Writes:
+
+- ``trials.csv``: every trial (number, state, objective, params, the steps it reached, each
+  reported evaluation as ``eval@<step>``, what it was retried from, its MLflow run id);
+- ``importances.csv`` / ``importances.png``: fANOVA importances (Optuna's
+  ``FanovaImportanceEvaluator``, seed 0) of each target with 3 trials or more: the
+  objective of the completed trials (``final``), and the evaluation at each rung (``--rungs``) over every trial that reached it
+  (pruned ones included: a halving study completes few trials, and the rungs are where
+  most of its evidence is);
+- ``parallel_<target>.png``: parallel coordinates of each target;
+- ``slice_<param>.png``: one slice plot per param, every target on it;
+- ``by_batch_size.csv``: per batch size, the number of trials and median of each target;
+- ``history.png``: the optimisation history;
+- ``mlflow.db``: the study's MLflow runs (parent and trials: params, tags, every metric
+  point; no artifacts), so ``mlflow ui --backend-store-uri sqlite:///.../mlflow.db``
+  browses them without the original store.
+
+Failed trials (killed and queued again as a retry with the same params) stay in
+``trials.csv`` and are left out of every figure, so no params are counted twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import optuna  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from tatd3.masking import mask_uri  # noqa: E402
+from tatd3.sweep.study import load_study  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+FAIL, COMPLETE = optuna.trial.TrialState.FAIL, optuna.trial.TrialState.COMPLETE
+
+
+def trials_frame(trials) -> pd.DataFrame:
+    rows = []
+    for t in trials:
+        iv = t.intermediate_values
+        cont = t.user_attrs.get("continued_from") or {}
+        row = {
+            "trial": t.number,
+            "state": t.state.name,
+            "value": t.value,
+            **{f"param.{k}": v for k, v in t.params.items()},
+            "steps_reached": max(iv) if iv else 0,
+            "retry_of": t.user_attrs.get("retry_of"),
+            "continued_from_step": cont.get("step"),
+            "mlflow_run_id": t.user_attrs.get("mlflow_run_id"),
+            "duration_s": t.duration.total_seconds() if t.duration else None,
+        }
+        row.update({f"eval@{s}": v for s, v in sorted(iv.items())})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def target_study(study, trials, target: str):
+    """An in-memory study with one trial per (non-failed) trial that has ``target``: the
+    objective (``final``) or the evaluation reported at a rung (``eval@<step>``)."""
+    derived = optuna.create_study(direction=study.direction)
+    for t in trials:
+        if t.state == FAIL or (target == "final" and t.state != COMPLETE):
+            continue  # a pruned trial's value is its last report, not the objective
+        value = t.value if target == "final" else t.intermediate_values.get(int(target[5:]))
+        if value is None or not math.isfinite(value):
+            continue
+        derived.add_trial(
+            optuna.trial.create_trial(params=t.params, distributions=t.distributions, value=value)
+        )
+    return derived
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking: str | None):
+    from optuna.importance import FanovaImportanceEvaluator, get_param_importances
+    from optuna.visualization import matplotlib as ovm
+
+    out.mkdir(parents=True, exist_ok=True)
+    study = load_study(storage, name)
+    trials = study.get_trials(deepcopy=False)
+    frame = trials_frame(trials)
+    frame.to_csv(out / "trials.csv", index=False)
+    params = sorted({k for t in trials for k in t.params})
+    targets = {"final": target_study(study, trials, "final")}
+    for r in rungs:
+        targets[f"eval@{r}"] = target_study(study, trials, f"eval@{r}")
+    targets = {k: s for k, s in targets.items() if len(s.trials) >= 3}
+    rows = []
+    for target, derived in targets.items():
+        evaluator = FanovaImportanceEvaluator(seed=0)
+        for param, value in get_param_importances(derived, evaluator=evaluator).items():
+            rows.append({"target": target, "n_trials": len(derived.trials), "param": param,
+                         "importance": value})  # fmt: skip
+    importances = pd.DataFrame(rows)
+    importances.to_csv(out / "importances.csv", index=False)
+    if not importances.empty:
+        table = importances.pivot(index="param", columns="target", values="importance")
+        table = table[[t for t in targets if t in table.columns]]
+        fig, ax = plt.subplots(figsize=(8, 4))
+        labels = [f"{t} ({len(targets[t].trials)} trials)" for t in table.columns]
+        table.set_axis(labels, axis=1).plot.barh(ax=ax)
+        ax.set(xlabel="fANOVA importance (sums to 1 per target)",
+               title=f"study {name}: what the return depends on")  # fmt: skip
+        ax.grid(alpha=0.3, axis="x")
+        _save(fig, out / "importances.png")
+    for target, derived in targets.items():
+        ax = ovm.plot_parallel_coordinate(derived)
+        ax.figure.set_size_inches(10, 5)
+        ax.set_title(f"parallel coordinates: {target} ({len(derived.trials)} trials)")
+        _save(ax.figure, out / f"parallel_{target.replace('@', '_')}.png")
+    for param in params:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for target, derived in targets.items():
+            xs = [t.params[param] for t in derived.trials if param in t.params]
+            ys = [t.value for t in derived.trials if param in t.params]
+            ax.scatter(xs, ys, s=18, alpha=0.75, label=f"{target} ({len(xs)})")
+        dist = next(t.distributions[param] for t in trials if param in t.distributions)
+        if getattr(dist, "log", False) or param == "agent.batch_size":
+            ax.set_xscale("log", base=2 if param == "agent.batch_size" else 10)
+        ax.set(xlabel=param, ylabel="evaluation return", title=f"{name}: {param}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        _save(fig, out / f"slice_{param.split('.')[-1]}.png")
+    if "agent.batch_size" in params:
+        rows = []
+        for target, derived in targets.items():
+            for t in derived.trials:
+                rows.append({"target": target, "batch_size": t.params["agent.batch_size"],
+                             "value": t.value})  # fmt: skip
+        by = pd.DataFrame(rows).groupby(["batch_size", "target"])["value"]
+        summary = by.agg(["count", "median", "max"]).unstack("target")
+        summary.to_csv(out / "by_batch_size.csv")
+    ax = ovm.plot_optimization_history(study)
+    _save(ax.figure, out / "history.png")
+    if tracking:
+        export_runs(tracking, f"sqlite:///{(out / 'mlflow.db').resolve()}", name)
+    return frame
+
+
+def export_runs(src_uri: str, dst_uri: str, study: str) -> int:
+    """Copy the study's MLflow runs (parents named ``sweep-<study>`` and runs tagged
+    ``study=<study>``) with their params, tags and metric histories to ``dst_uri``."""
+    from mlflow.entities import Metric, Param
+    from mlflow.tracking import MlflowClient
+
+    src, dst = MlflowClient(tracking_uri=src_uri), MlflowClient(tracking_uri=dst_uri)
+    runs = []
+    for exp in src.search_experiments():
+        for filt in (f"tags.study = '{study}'", f"attributes.run_name = 'sweep-{study}'"):
+            token = None
+            while True:
+                page = src.search_runs([exp.experiment_id], filt, max_results=500,
+                                       page_token=token)  # fmt: skip
+                runs += [(exp, r) for r in page]
+                token = page.token
+                if not token:
+                    break
+    seen, unique = set(), []
+    for exp, r in runs:
+        if r.info.run_id not in seen:
+            seen.add(r.info.run_id)
+            unique.append((exp, r))
+    # Parents first, so that children can point at their copies.
+    unique.sort(key=lambda er: "mlflow.parentRunId" in er[1].data.tags)
+    experiments, copies = {}, {}
+    for exp, r in unique:
+        if exp.experiment_id not in experiments:
+            found = dst.get_experiment_by_name(exp.name)
+            experiments[exp.experiment_id] = (
+                found.experiment_id if found else dst.create_experiment(exp.name, tags=exp.tags)
+            )
+        tags = dict(r.data.tags)
+        parent = tags.get("mlflow.parentRunId")
+        if parent:
+            if parent not in copies:
+                tags.pop("mlflow.parentRunId")
+            else:
+                tags["mlflow.parentRunId"] = copies[parent]
+        tags["tatd3.exported_from"] = r.info.run_id
+        new = dst.create_run(experiments[exp.experiment_id], start_time=r.info.start_time,
+                             tags=tags, run_name=r.info.run_name)  # fmt: skip
+        copies[r.info.run_id] = new.info.run_id
+        params = [Param(k, v) for k, v in r.data.params.items()]
+        for i in range(0, len(params), 100):
+            dst.log_batch(new.info.run_id, params=params[i : i + 100])
+        metrics = []
+        for key in r.data.metrics:
+            metrics += [
+                Metric(m.key, m.value, m.timestamp, m.step)
+                for m in src.get_metric_history(r.info.run_id, key)
+            ]
+        for i in range(0, len(metrics), 1000):
+            dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
+        dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
+    print(f"exported {len(copies)} MLflow runs of study {study!r} to {mask_uri(dst_uri)}")
+    return len(copies)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study")
+    parser.add_argument("--storage", required=True)
+    parser.add_argument("--tracking", help="the MLflow store the study logged to")
+    parser.add_argument("--rungs", default="10000,30000", help="steps of the pruner's rungs")
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    out = args.out or RESULTS / args.study
+    rungs = [int(r) for r in args.rungs.split(",") if r]
+    frame = publish_study(args.study, args.storage, out, rungs, args.tracking)
+    counts = frame["state"].value_counts().to_dict()
+    print(f"study {args.study}: {len(frame)} trials {counts} -> {out}")
+
+
+if __name__ == "__main__":
+    main()
