@@ -9,9 +9,9 @@ Writes:
   reported evaluation as ``eval@<step>``, what it was retried from, its MLflow run id);
 - ``importances.csv`` / ``importances.png``: fANOVA importances (Optuna's
   ``FanovaImportanceEvaluator``, seed 0) of each target with 3 trials or more: the
-  objective of the completed trials (``final``), and the evaluation at each rung (``--rungs``) over every trial that reached it
-  (pruned ones included: a halving study completes few trials, and the rungs are where
-  most of its evidence is);
+  objective of the completed trials (``final``), and the evaluation at each rung
+  (``--rungs``) over every trial that reached it (pruned ones included: a halving study
+  completes few trials, and the rungs are where most of its evidence is);
 - ``parallel_<target>.png``: parallel coordinates of each target;
 - ``slice_<param>.png``: one slice plot per param, every target on it;
 - ``by_batch_size.csv``: per batch size, the number of trials and median of each target;
