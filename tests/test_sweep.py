@@ -236,6 +236,19 @@ def test_best_validate_ranks_with_interval(tmp_path):
     (line,) = again.stderr.strip().splitlines()
     assert "k: 2 -> 3" in line and "space.agent.actor_lr" in line and "0.003" in line
     assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
+    # ... and with the command line's train overrides it started with; keys that change how
+    # trials run here, not what they learn, may differ.
+    write_spec(spec)
+    tiny = [o for o in TINY if not o.startswith("train.total_steps")]
+    budget = run_cli("sweep", str(spec), "n_trials=2", *tiny, "train.total_steps=800",
+                     "tracking.enabled=false", cwd=tmp_path)  # fmt: skip
+    assert budget.returncode == 2
+    (line,) = budget.stderr.strip().splitlines()
+    assert "overrides: -train.total_steps=600, +train.total_steps=800" in line, line
+    run_only = ["train.progress=false", "train.checkpoint_every=100", "tracking.enabled=false"]
+    same = run_cli("sweep", str(spec), "n_trials=2", *TINY, *run_only, cwd=tmp_path)
+    assert same.returncode == 0, same.stderr
+    assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
 
 
 def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):

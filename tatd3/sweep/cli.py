@@ -70,7 +70,7 @@ def cmd_sweep(args: list[str]) -> int:
 
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
         raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
-    _refuse_changed_spec(storage, study_name, spec)
+    _refuse_changed_spec(storage, study_name, spec, overrides)
     threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
     # A bad override fails here, before any worker or trial starts.
     probe = command.load_config([*spec.base_overrides, *overrides])
@@ -101,7 +101,8 @@ def cmd_sweep(args: list[str]) -> int:
         command=command.COMMAND_LINE[0],
     )
     study = studies.create_study(ctx)
-    study.set_user_attr("spec", spec_summary(spec))
+    # (A study started before it remembered its command line learns it here.)
+    study.set_user_attr("spec", spec_summary(spec, overrides))
     study.set_metric_names([objective.metric_name(spec)])
     print(
         f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)"
@@ -148,8 +149,9 @@ def cmd_sweep(args: list[str]) -> int:
     return 0
 
 
-def _refuse_changed_spec(storage: str, study_name: str, spec) -> None:
-    """A rerun resumes the study: with the spec it started with, or not at all."""
+def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[str]) -> None:
+    """A rerun resumes the study: with the spec (and the command line's train overrides) it
+    started with, or not at all."""
     import optuna
 
     from tatd3.sweep.spec import spec_changes
@@ -160,11 +162,13 @@ def _refuse_changed_spec(storage: str, study_name: str, spec) -> None:
     if study_name not in names:
         return
     stored = optuna.load_study(study_name=study_name, storage=rdb).user_attrs.get("spec", {})
-    changes = spec_changes(stored, spec)
+    changes = spec_changes(stored, spec, overrides)
     if changes:
         raise UserError(
-            f"sweep spec {spec.path} differs from the one study {study_name!r} started with "
-            f"({'; '.join(changes)}); allowed: the same spec, or a new study=<name>"
+            f"sweep spec {spec.path} or its overrides differ from what study {study_name!r} "
+            f"started with ({'; '.join(changes)}); allowed: the same spec and overrides "
+            "(tracking, threads, device, progress and checkpoint keys may change), or a new "
+            "study=<name>"
         )
 
 

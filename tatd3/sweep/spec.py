@@ -309,9 +309,28 @@ def _build(kind: str, classes: dict, name: str, kwargs: dict):
         raise UserError(f"{kind} {name}: {exc}") from None
 
 
-def spec_summary(spec: SweepSpec) -> dict:
-    """What the study remembers of its spec (for ``best`` and resumption checks)."""
-    return {
+# Command-line overrides that change how trials run here, not what they learn: a study may
+# go on with other values of these (another machine, another store, quieter logs).
+RUN_ONLY_KEYS = (
+    "tracking", "hydra", "device", "train.progress", "train.threads", "train.checkpoint_every",
+    "train.log_every", "train.keep_eval_policies",
+)  # fmt: skip
+
+
+def trial_overrides(overrides: list[str]) -> list[str]:
+    """The command-line overrides that shape what every trial learns (not RUN_ONLY_KEYS)."""
+    kept = []
+    for override in overrides:
+        key = override.partition("=")[0].lstrip("+~")
+        if not any(key == k or key.startswith(k + ".") for k in RUN_ONLY_KEYS):
+            kept.append(override)
+    return kept
+
+
+def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
+    """What the study remembers of its spec (for ``best`` and resumption checks), with the
+    command line's train overrides that shape what trials learn."""
+    summary = {
         "path": str(spec.path),
         "metric": spec.metric,
         "aggregate": spec.aggregate,
@@ -326,22 +345,26 @@ def spec_summary(spec: SweepSpec) -> dict:
         "base_overrides": list(spec.base_overrides),
         "mode": spec.mode,
     }
+    if overrides is not None:
+        summary["overrides"] = trial_overrides(overrides)
+    return summary
 
 
 # What may not change while a study runs: its trials would no longer be comparable.
 FIXED_SPEC_KEYS = (
     "metric", "aggregate", "k", "direction", "seeds_per_trial", "params", "space",
-    "base_overrides", "mode",
+    "base_overrides", "mode", "overrides",
 )  # fmt: skip
 
 
-def spec_changes(stored: dict, spec: SweepSpec) -> list[str]:
-    """``key: before -> now`` for each fixed part of the spec that differs from what the
-    study stored when it started (parts an older study did not store are not compared)."""
-    now = spec_summary(spec)
+def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = None) -> list[str]:
+    """``key: before -> now`` for each fixed part of the spec (and of the command line's
+    ``overrides``) that differs from what the study stored when it started (parts an
+    older study did not store are not compared)."""
+    now = spec_summary(spec, overrides)
     changes = []
     for key in FIXED_SPEC_KEYS:
-        if key not in stored or stored[key] == now[key]:
+        if key not in stored or key not in now or stored[key] == now[key]:
             continue
         before, after = stored[key], now[key]
         if isinstance(before, dict) and isinstance(after, dict):
