@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pandas as pd
 import pytest
 from conftest import FAST, REPO, run_cli, start_cli, wait_for_file
@@ -137,3 +138,78 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
     assert episodes["return"].tolist() == pytest.approx(checkpoint["episode_returns"])
     assert (tmp_path / "killed_s0/learning_curve.png").is_file()
     assert not (tmp_path / "killed_s0/policy.pt").exists()
+
+
+def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
+    import optuna
+    from mlflow.tracking import MlflowClient
+    from optuna.distributions import CategoricalDistribution, FloatDistribution
+    from optuna.trial import TrialState, create_trial
+
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
+    dists = {
+        "agent.actor_lr": FloatDistribution(1e-5, 3e-3, log=True),
+        "agent.batch_size": CategoricalDistribution([64, 256, 1024]),
+        "agent.exploration_noise": FloatDistribution(0.05, 0.5),
+    }
+    rng = np.random.default_rng(0)
+    for i in range(12):
+        params = {
+            "agent.actor_lr": float(10 ** rng.uniform(-5, -2.6)),
+            "agent.batch_size": [64, 256, 1024][i % 3],
+            "agent.exploration_noise": float(rng.uniform(0.05, 0.5)),
+        }
+        at_10k = -100 + 20 * np.log2(params["agent.batch_size"] / 64) + rng.normal()
+        state = [TrialState.COMPLETE] * 6 + [TrialState.PRUNED] * 4 + [TrialState.FAIL] * 2
+        iv = (
+            {10000: at_10k}
+            if state[i] != TrialState.COMPLETE
+            else {10000: at_10k, 30000: 2 * at_10k}
+        )
+        study.add_trial(create_trial(
+            state=state[i], params=params, distributions=dists, intermediate_values=iv,
+            value=2 * at_10k if state[i] == TrialState.COMPLETE else None,
+            user_attrs={"mlflow_run_id": f"run{i}"},
+        ))  # fmt: skip
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("tatd3")
+    parent = client.create_run(exp, run_name="sweep-s", tags={"role": "sweep"}).info.run_id
+    kids = []
+    for i, study_name in enumerate(["s", "s", "other"]):
+        tags = {"study": study_name, "trial": str(i), "mlflow.parentRunId": parent}
+        kid = client.create_run(exp, run_name=f"{study_name}/t{i}-s0", tags=tags).info.run_id
+        for step in (600, 1200, 1800):
+            client.log_metric(kid, "eval/mean", step / 100 + i, step=step)
+        client.set_terminated(kid, "FINISHED")
+        kids.append(kid)
+    out = tmp_path / "published"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    script = [sys.executable, str(REPO / "experiments/publish_study.py"), "s"]
+    pub = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
+                         capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert pub.returncode == 0, pub.stderr
+    table = pd.read_csv(out / "trials.csv")
+    assert len(table) == 12 and (table["state"] == "FAIL").sum() == 2
+    importances = pd.read_csv(out / "importances.csv")
+    # Failed trials are in no figure; a pruned trial's value is not an objective.
+    counts = importances.groupby("target")["n_trials"].first().to_dict()
+    assert counts == {"final": 6, "eval@10000": 10, "eval@30000": 6}
+    top = importances[importances["target"] == "eval@10000"].nlargest(1, "importance")
+    assert top["param"].item() == "agent.batch_size"  # what the values were made of
+    for name in ("importances.png", "history.png", "parallel_final.png",
+                 "parallel_eval_10000.png", "slice_actor_lr.png", "slice_batch_size.png",
+                 "slice_exploration_noise.png", "by_batch_size.csv"):  # fmt: skip
+        assert (out / name).is_file(), name
+    copied = MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}")
+    runs = copied.search_runs([e.experiment_id for e in copied.search_experiments()])
+    by_name = {r.info.run_name: r for r in runs}
+    assert sorted(by_name) == ["s/t0-s0", "s/t1-s0", "sweep-s"]  # not the other study's
+    new_parent = by_name["sweep-s"].info.run_id
+    for i in (0, 1):
+        run = by_name[f"s/t{i}-s0"]
+        assert run.data.tags["mlflow.parentRunId"] == new_parent
+        assert run.data.tags["tatd3.exported_from"] == kids[i] and run.info.status == "FINISHED"
+        history = copied.get_metric_history(run.info.run_id, "eval/mean")
+        assert [(m.step, m.value) for m in history] == [(s, s / 100 + i) for s in (600, 1200, 1800)]
