@@ -253,7 +253,9 @@ def test_best_validate_ranks_with_interval(tmp_path):
 
 def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
     spec = write_spec(tmp_path / "s.yaml")
-    args = [str(spec), "n_trials=2", *TINY, "train.total_steps=20000", "train.eval_every=500"]
+    # 1500 steps: interrupted after the first report (200), well before the end; the rerun
+    # must use the same budget (a study refuses other train overrides).
+    args = [str(spec), "n_trials=2", *TINY, "train.total_steps=1500"]
     proc = subprocess.Popen(
         [*TATD3, "sweep", *args],
         cwd=tmp_path,
@@ -281,7 +283,7 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
     parent, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert parent[0].info.status == "KILLED"
     assert [r.info.status for r in kids] == ["KILLED"]
-    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, cwd=tmp_path)
+    out = run_cli("sweep", *args, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     final = trials(storage)
     assert [t.state.name for t in final] == ["FAIL", "COMPLETE", "COMPLETE"]
