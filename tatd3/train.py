@@ -444,7 +444,7 @@ class Trainer:
                 actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
         return actions
 
-    def _sample(self) -> Batch:
+    def _sample(self) -> Batch | list[MemberGroup]:
         """Each learning member's minibatch from its own buffer (grouped by batch size)."""
         members = self.members
         if self.solo:
