@@ -495,7 +495,7 @@ def cmd_bench(args: list[str]) -> int:
     """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
     eval_episodes=20 population=1,4,8,16]``."""
     from tatd3.command import parse_kv
-    from tatd3.process import limit_threads
+    from tatd3.process import default_threads, limit_threads
 
     as_json = "--json" in args
     rest = [a for a in args if a != "--json"]
@@ -507,7 +507,7 @@ def cmd_bench(args: list[str]) -> int:
         {
             "steps": 2000,
             "rounds": 3,
-            "threads": os.cpu_count() or 1,
+            "threads": default_threads(),
             "learning_starts": 1000,
             "precision": "fp32",
             "eval_episodes": 20,

@@ -88,7 +88,7 @@ class TrainConfig:
     keep_eval_policies: bool = False
     """Also save each evaluated policy as checkpoints/evals/<env frames>.pt (actor only)."""
     threads: int = 0
-    """torch threads; 0 means all cores."""
+    """torch threads; 0 means all cores, or ``$OMP_NUM_THREADS`` when that is set and smaller."""
     progress: bool = True
     log_every: int = 1_000
     """Env steps between loss/Q/steps-per-second metrics."""

@@ -138,13 +138,12 @@ def evaluate_checkpoint(
     path: Path, episodes: int, seed: int, video: bool = False, threads: int = 1
 ) -> dict:
     """``tatd3 evaluate``: deterministic evaluation of a checkpoint, written to ``eval.json``."""
-    import os
-
     import torch
 
     from tatd3.checkpoint import write_json
+    from tatd3.process import default_threads
 
-    torch.set_num_threads(threads or os.cpu_count() or 1)
+    torch.set_num_threads(threads or default_threads())
     state = load_state(path)
     agent, config = agent_from_checkpoint(state)
     result = evaluate_policy(agent.policy, config.env, episodes, seed)

@@ -11,6 +11,20 @@ import signal
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
+def default_threads(share: int = 1) -> int:
+    """Threads for a process that gets ``1/share`` of the machine when none are asked for.
+
+    That is the cores divided by ``share``, but never more than ``$OMP_NUM_THREADS`` when
+    it is set: a user (or a test runner, or a job scheduler) who capped OpenMP meant it, and
+    two processes that each take every core run more than 10x slower than one thread each.
+    """
+    threads = max(1, (os.cpu_count() or 1) // max(1, share))
+    cap = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if cap.isdigit() and int(cap) > 0:
+        threads = min(threads, int(cap))
+    return threads
+
+
 def limit_threads(threads: int) -> None:
     """Cap torch/OpenMP/MKL threads of this process and of the processes it spawns.
 

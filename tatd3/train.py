@@ -33,6 +33,7 @@ from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import mask_uri
+from tatd3.process import default_threads
 from tatd3.run import (
     MEAN_WINDOW,
     RunPaths,
@@ -340,7 +341,7 @@ class Trainer:
         self.population_dir = population_dir
         self.member_checkpoints = member_checkpoints
         first = members[0].config
-        torch.set_num_threads(first.train.threads or os.cpu_count() or 1)
+        torch.set_num_threads(first.train.threads or default_threads())
         self.device = resolve_device(first.device)
         cfgs = [m.config.agent for m in members]
         seeds = [m.config.train.seed for m in members]

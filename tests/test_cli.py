@@ -158,3 +158,21 @@ def test_every_experiment_file_composes(name):
     config = load_config([f"+experiment={name}"])
     assert config.tags.get("group") == name
     assert config.env.id.startswith("BipedalWalker")
+
+
+@pytest.mark.parametrize(
+    ("omp", "share", "expected"),
+    [(None, 1, 8), (None, 2, 4), (None, 16, 1), ("1", 1, 1), ("3", 2, 3), ("2", 1, 2), ("x", 1, 8)],
+)
+def test_default_threads_take_a_share_of_the_cores_capped_by_omp(monkeypatch, omp, share, expected):
+    import os
+
+    from tatd3.process import default_threads
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    if omp is None:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OMP_NUM_THREADS", omp)
+    assert default_threads(share) == expected
+

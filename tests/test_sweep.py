@@ -90,6 +90,8 @@ def test_pruner_prunes_and_rerun_resumes(tmp_path):
     args = [str(spec), *TINY, "tracking.enabled=false"]
     first = run_cli("sweep", *args, "n_trials=3", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
+    # One worker may take every core, but run_cli caps OpenMP at one thread, and that wins.
+    assert "1 worker(s) x 1 thread(s)" in first.stdout + first.stderr
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
     before = trials(storage)
     assert len(before) == 3

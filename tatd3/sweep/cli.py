@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from tatd3 import command
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
+from tatd3.process import default_threads
 from tatd3.sweep.study import DEFAULT_STORAGE
 
 SWEEP_KEYS = {
@@ -71,7 +71,7 @@ def cmd_sweep(args: list[str]) -> int:
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
         raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
     _refuse_changed_spec(storage, study_name, spec, overrides)
-    threads = opts["threads"] or max(1, (os.cpu_count() or 1) // opts["workers"])
+    threads = opts["threads"] or default_threads(opts["workers"])
     # A bad override fails here, before any worker or trial starts.
     probe = command.load_config([*spec.base_overrides, *overrides])
     parent = None
