@@ -175,4 +175,3 @@ def test_default_threads_take_a_share_of_the_cores_capped_by_omp(monkeypatch, om
     else:
         monkeypatch.setenv("OMP_NUM_THREADS", omp)
     assert default_threads(share) == expected
-
