@@ -138,3 +138,68 @@ def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):
     save_checkpoint(tmp_path / "latest.pt", {"config": {}, "step": 1})
     assert not stale.exists() and load_checkpoint(tmp_path / "latest.pt")["step"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.pt"]
+
+
+def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp_path):
+    """``tatd3 best validate=true`` of the top 2 x 2 seeds, SIGKILLed after a population
+    checkpoint; ``resume=<validation dir>`` finishes the same 4 runs (the same MLflow runs,
+    none left RUNNING) and writes the table, and bad resumes are one line each."""
+    import yaml
+    from mlflow.tracking import MlflowClient
+
+    spec = _spec(tmp_path, study="val")
+    tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
+    assert run_cli("sweep", str(spec), "n_trials=2", *tiny, cwd=tmp_path).returncode == 0
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    validate = [
+        "best",
+        "study=val",
+        "top=2",
+        "validate=true",
+        "seeds=2",
+        f"out={tmp_path / 'b.yaml'}",
+    ]
+    budget = ["train.total_steps=1500", "train.checkpoint_every=300", "train.eval_every=500",
+              "tracking.enabled=true", f"tracking.uri={uri}", "tracking.video=false"]  # fmt: skip
+    proc = start_cli(*validate, *budget, cwd=tmp_path)
+    try:
+        deadline = time.time() + 240
+        manifest = None
+        while time.time() < deadline:
+            found = list((tmp_path / "runs/sweeps/val").glob("validate-*/population.json"))
+            if found and yaml.safe_load(found[0].read_text())["step"] >= 600:
+                manifest = found[0]
+                break
+            time.sleep(0.2)
+        assert manifest is not None, "the validation wrote no population checkpoint"
+    finally:
+        proc.kill()
+        proc.wait()
+    where = manifest.parent
+    assert not (where / "validation.csv").exists()
+    # Bad resumes: one line each, nothing trained.
+    for args, needle in [
+        (["best", "study=val", f"resume={where}"], "needs validate=true"),
+        ([*validate, f"resume={where}", "train.total_steps=900"], "cannot be given with resume="),
+        ([*validate, f"resume={tmp_path / 'nope'}"], "is not a directory"),
+        ([*validate, f"resume={tmp_path}"], "has no validation_plan.json"),
+    ]:
+        out = run_cli(*args, cwd=tmp_path)
+        assert out.returncode == 2 and needle in out.stderr, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    again = run_cli(*validate, f"resume={where}", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "top 2 trials x 2 fresh seeds" in again.stdout
+    import pandas as pd
+
+    table = pd.read_csv(where / "validation.csv")
+    assert list(table["rank"]) == [1, 2] and all(len(str(s).split()) == 2 for s in table["seeds"])
+    for run in sorted(p for p in where.iterdir() if p.is_dir()):
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["total_steps"] == 1500 and len(summary["evals"]) == 3, run.name
+    client = MlflowClient(tracking_uri=uri)
+    runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
+    validation = [r for r in runs if r.data.tags.get("validate_of") == "val"]
+    assert len(validation) == 4  # resumed into the same runs, not 4 new ones
+    assert {r.info.status for r in validation} == {"FINISHED"}
+    assert all(r.info.run_name.startswith("val/validate-t") for r in validation)

@@ -28,6 +28,7 @@ BEST_KEYS = {
     "validate": False,
     "seeds": 3,
     "test_episodes": 0,
+    "resume": "",
 }
 
 
@@ -196,7 +197,8 @@ def _close_sweep(ctx, study, status: str) -> None:
 
 
 def cmd_best(args: list[str]) -> int:
-    """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 + overrides]"""
+    """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 test_episodes=0
+    + overrides] [validate=true resume=<validation dir>]"""
     from tatd3.sweep.export import export_best, validate_top
     from tatd3.sweep.objective import format_value
     from tatd3.sweep.study import best_table, load_study
@@ -207,6 +209,19 @@ def cmd_best(args: list[str]) -> int:
     opts, overrides = _split(args, BEST_KEYS, "best")
     if not opts["study"]:
         raise UserError("best needs study=<name>")
+    if opts["resume"]:
+        if not opts["validate"]:
+            raise UserError(f"resume={opts['resume']!r} needs validate=true")
+        if overrides:
+            raise UserError(
+                f"{overrides[0]!r} cannot be given with resume=; the validation goes on with "
+                "the settings it started with"
+            )
+        if not Path(opts["resume"]).is_dir():
+            raise UserError(
+                f"resume={opts['resume']!r} is not a directory; allowed: a validation dir "
+                "(runs/sweeps/<study>/validate-<id>)"
+            )
     if overrides and not opts["validate"]:
         raise UserError(
             f"unknown argument {overrides[0]!r}; allowed: " + ", ".join(f"{k}=" for k in BEST_KEYS)
@@ -246,9 +261,11 @@ def cmd_best(args: list[str]) -> int:
             Path("runs/sweeps"),
             extra_overrides=overrides,
             test_episodes=opts["test_episodes"],
+            resume=Path(opts["resume"]) if opts["resume"] else None,
         )
+        per = len(results[0]["seeds"]) if results else opts["seeds"]
         print(
-            f"\nvalidation: top {len(results)} trials x {opts['seeds']} fresh seeds, ranked by mean"
+            f"\nvalidation: top {len(results)} trials x {per} fresh seeds, ranked by mean"
             f" (runs and validation.csv in {where})"
         )
         print(

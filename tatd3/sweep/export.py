@@ -126,6 +126,9 @@ def _set(tree: dict, key: str, value) -> None:
     node[parts[-1]] = value
 
 
+PLAN = "validation_plan.json"
+
+
 def validate_top(
     study: optuna.Study,
     top: int,
@@ -135,25 +138,33 @@ def validate_top(
     first_seed: int = 1000,
     extra_overrides: list[str] | None = None,
     test_episodes: int = 0,
+    resume: Path | None = None,
 ) -> tuple[list[dict], Path]:
     """Retrain the top trials with fresh seeds, all of them as one population when their
     configs can share one (else one after another); rank by the mean objective with a 95%
     CI. Also per config: median and IQM of the final evaluation, of the best policy's
     ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300
     and frames to the first evaluation of 300. Returns the rows and the validation dir
-    (``validation.csv`` in it; a killed validation goes on with ``tatd3 train resume=``)."""
-    from tatd3.analysis import bootstrap_mean_ci, iqm
+    (``validation.csv`` in it). The dir's ``validation_plan.json`` says what it trains, so
+    that ``resume=<validation dir>`` continues a killed validation from its checkpoints and
+    then writes the table."""
+    from tatd3.checkpoint import write_json
     from tatd3.population import check_shared, new_population_id
-    from tatd3.run import SOLVED_THRESHOLD, RunPaths
     from tatd3.train import train_population
 
-    spec_attrs = study.user_attrs.get("spec", {})
-    how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
+    if resume is not None:
+        where = Path(resume)
+        plan = _read_plan(where, study.study_name)
+        rows, test_episodes = plan["rows"], plan["test_episodes"]
+        dirs = [where / d for d in plan["dirs"]]
+        owners = [rows[i] for i in plan["owners"]]
+        summaries = _resume_validation(where, plan, dirs)
+        return _rank_validation(study, rows, dirs, owners, summaries, test_episodes), where
     rows = [r for r in best_table(study, top) if r["value"] is not None]
     vid = new_population_id()
     where = out_dir / study.study_name / f"validate-{vid}"
     configs, dirs, owners, names = [], [], [], []
-    for row in rows:
+    for i, row in enumerate(rows):
         for seed in range(first_seed, first_seed + seeds):
             configs.append(
                 make_config(
@@ -169,23 +180,114 @@ def validate_top(
                 )
             )
             dirs.append(where / f"trial_{row['trial']:04d}_s{seed}")
-            owners.append(row)
+            owners.append(i)
             names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
-    loggers = [
-        make_logger(c, d, tags={"run_name": n, "validate_id": vid})
-        for c, d, n in zip(configs, dirs, names, strict=True)
-    ]
     try:
         check_shared(configs)
         together = len(configs) > 1
     except UserError:
         together = False  # e.g. a population=1 sweep over hidden sizes
-    if together:
-        summaries = train_population(configs, where, dirs, loggers=loggers)
-    else:
-        summaries = [
-            train(c, d, logger=lg) for c, d, lg in zip(configs, dirs, loggers, strict=True)
-        ]
+    where.mkdir(parents=True, exist_ok=True)
+    write_json(
+        where / PLAN,
+        {
+            "study": study.study_name,
+            "rows": rows,
+            "dirs": [d.name for d in dirs],
+            "owners": owners,
+            "together": together,
+            "test_episodes": test_episodes,
+            "extra_overrides": [mask_uri(o) for o in (extra_overrides or [])],
+        },
+    )
+    loggers = [
+        make_logger(c, d, tags={"run_name": n, "validate_id": vid})
+        for c, d, n in zip(configs, dirs, names, strict=True)
+    ]
+    try:
+        if together:
+            summaries = train_population(configs, where, dirs, loggers=loggers)
+        else:
+            summaries = [
+                train(c, d, logger=lg) for c, d, lg in zip(configs, dirs, loggers, strict=True)
+            ]
+    except KeyboardInterrupt:
+        print(_resume_hint(study.study_name, where))
+        raise
+    owned = [rows[i] for i in owners]
+    return _rank_validation(study, rows, dirs, owned, summaries, test_episodes), where
+
+
+def _resume_hint(study_name: str, where: Path) -> str:
+    return (
+        f"tatd3 best: validation stopped; continue it with: tatd3 best study={study_name} "
+        f"validate=true resume={where}"
+    )
+
+
+def _read_plan(where: Path, study_name: str) -> dict:
+    import json
+
+    path = where / PLAN
+    if not path.is_file():
+        raise UserError(
+            f"resume={str(where)!r} has no {PLAN}; allowed: a validation dir that "
+            f"tatd3 best validate=true made (runs/sweeps/{study_name}/validate-<id>)"
+        )
+    plan = json.loads(path.read_text())
+    if plan.get("study") != study_name:
+        raise UserError(
+            f"resume={str(where)!r} validates study {plan.get('study')!r}, not {study_name!r}; "
+            f"allowed: study={plan.get('study')}"
+        )
+    return plan
+
+
+def _resume_validation(where: Path, plan: dict, dirs: list[Path]) -> list[dict]:
+    """Continue each run from its last checkpoint (the population from its consistent step);
+    a finished run's summary is read back."""
+    import json
+
+    from tatd3.run import RunPaths, load_state
+    from tatd3.train_cli import _resumed_config, resume_population, run_training
+
+    try:
+        if plan["together"]:
+            return resume_population(where, [])
+        summaries = []
+        for d in dirs:
+            paths = RunPaths(d)
+            if paths.summary.is_file():
+                summaries.append(json.loads(paths.summary.read_text()))
+            elif paths.latest.is_file():
+                state = load_state(paths.latest)
+                config = _resumed_config(state, d, [])
+                summaries.append(
+                    run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
+                )
+            else:
+                raise UserError(
+                    f"resume: {d} has no checkpoint; allowed: a validation whose runs checkpointed"
+                )
+        return summaries
+    except KeyboardInterrupt:
+        print(_resume_hint(plan["study"], where))
+        raise
+
+
+def _rank_validation(
+    study: optuna.Study,
+    rows: list[dict],
+    dirs: list[Path],
+    owners: list[dict],
+    summaries: list[dict],
+    test_episodes: int,
+) -> list[dict]:
+    from tatd3.analysis import bootstrap_mean_ci, iqm
+    from tatd3.run import SOLVED_THRESHOLD, RunPaths
+
+    spec_attrs = study.user_attrs.get("spec", {})
+    how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
     results = []
     for row in rows:
         mine = [(s, d) for s, d, o in zip(summaries, dirs, owners, strict=True) if o is row]
@@ -226,8 +328,8 @@ def validate_top(
         )
     reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
     results.sort(key=lambda r: r["validate_mean"], reverse=reverse)
-    _write_validation(results, where / "validation.csv")
-    return results, where
+    _write_validation(results, dirs[0].parent / "validation.csv")
+    return results
 
 
 def _write_validation(results: list[dict], path: Path) -> None:
