@@ -47,11 +47,7 @@ def overrides_to_yaml_tree(overrides: list[str]) -> dict:
         if key in CONFIG_GROUPS:
             groups[key] = value
             continue
-        node = tree
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = parse_value(value)
+        _set(tree, key, parse_value(value))
     if groups:
         tree = {"defaults": [{f"override /{g}": v} for g, v in groups.items()], **tree}
     return tree
