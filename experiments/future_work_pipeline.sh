@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# The future-work study and what follows it (issue 15), on a 2-core machine, resumable:
+# rerun this script after any stop (a killed session, Ctrl-C) and every stage goes on from its
+# checkpoints or is skipped when done. One torch thread per process, two lanes at most.
+#
+#   nohup experiments/future_work_pipeline.sh >> runs/study/pipeline.log 2>&1 &
+#
+# 1. the study: 48 trials x 40k agent steps, halving, TPE, two workers of 8 (both cores);
+# 2. publish it (experiments/results/future_work/) and export the best trial
+#    (conf/experiment/best/future_work.yaml);
+# 3. then two lanes side by side, one core each:
+#    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population;
+#    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames: 3 seeds on our env settings
+#       ("same") and 3 on the raw env.
+set -uo pipefail
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+RUNS="${RUNS:-$REPO/runs/study}"
+BIN="$REPO/.venv/bin"
+ST="sqlite:///$RUNS/optuna.db"
+export MLFLOW_TRACKING_URI="sqlite:///$RUNS/mlflow.db"
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+mkdir -p "$RUNS" && cd "$RUNS" || exit 1
+say() { echo "$(date -Is) $*"; }
+
+say "stage 1: the study"
+"$BIN/tatd3" sweep "$REPO/sweeps/future_work.yaml" population=8 workers=2 n_trials=48 threads=1 \
+  storage="$ST" out="$RUNS/future_work" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
+  || { say "the study stopped (rc $?); rerun this script to go on"; exit 1; }
+
+say "stage 2: publish the study and export its best trial"
+"$BIN/python" "$REPO/experiments/publish_study.py" future_work --storage "$ST" \
+  --tracking "$MLFLOW_TRACKING_URI" --out "$REPO/experiments/results/future_work" || exit 1
+"$BIN/tatd3" best study=future_work storage="$ST" top=10 || exit 1
+
+lane_a() {
+  local done_csv
+  done_csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
+  if [ -n "$done_csv" ]; then say "lane A: validation done: $done_csv"; return 0; fi
+  local plan
+  plan=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/validation_plan.json 2>/dev/null | head -1)
+  if [ -n "$plan" ]; then
+    say "lane A: validation resumes $(dirname "$plan")"
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")"
+  else
+    say "lane A: validation starts"
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true seeds=5 top=3 \
+      test_episodes=100 +experiment=paper_normal train.total_steps=150000 \
+      train.max_episodes=null train.eval_episodes=20 train.threads=1 \
+      tracking.uri="$MLFLOW_TRACKING_URI"
+  fi
+  say "lane A: rc $?"
+}
+
+lane_b() {
+  local job
+  for job in "same 2" "raw 0" "raw 1" "raw 2"; do
+    set -- $job
+    local out="$RUNS/sb3_$1_s$2"
+    [ -f "$out/summary.json" ] && continue
+    rm -rf "$out"  # an SB3 run has no checkpoint: a killed one starts again
+    say "lane B: SB3 $1 seed $2 starts"
+    "$BIN/python" "$REPO/experiments/baselines/sb3_td3.py" --env-settings "$1" --steps 300000 \
+      --seed "$2" --eval-every 15000 --eval-episodes 10 --threads 1 --out "$out"
+    say "lane B: SB3 $1 seed $2 rc $?"
+  done
+}
+
+lane_a &
+lane_b &
+wait
+say "pipeline: every stage has run"
