@@ -213,3 +213,46 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
         assert run.data.tags["tatd3.exported_from"] == kids[i] and run.info.status == "FINISHED"
         history = copied.get_metric_history(run.info.run_id, "eval/mean")
         assert [(m.step, m.value) for m in history] == [(s, s / 100 + i) for s in (600, 1200, 1800)]
+
+
+def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
+    """sweeps/pbt_future_work.yaml (shrunk to Pendulum) against a 2-seed population of the
+    same budget: the table's figures are the runs' own, and bad dirs are one line."""
+    import yaml
+    from conftest import TINY
+
+    spec = yaml.safe_load((REPO / "sweeps" / "pbt_future_work.yaml").read_text())
+    spec["pbt"].update({"population": 4, "interval": 400})
+    spec["base_overrides"] = ["tracking.video=false"]
+    (tmp_path / "pbt.yaml").write_text(yaml.safe_dump(spec))
+    budget = [*TINY, "train.total_steps=1200", "tracking.enabled=false"]
+    pbt = run_cli("sweep", str(tmp_path / "pbt.yaml"), *budget, cwd=tmp_path)
+    assert pbt.returncode == 0, pbt.stderr
+    static = run_cli("train", *budget, "train.seeds=[0,1]", f"hydra.run.dir={tmp_path / 'static'}",
+                     cwd=tmp_path)  # fmt: skip
+    assert static.returncode == 0, static.stderr
+    members = tmp_path / "runs/sweeps/pbt_future_work/pbt"
+    script = [sys.executable, str(REPO / "experiments/pbt_vs_static.py"), "--pbt", str(members)]
+    out = subprocess.run([*script, "--static", str(tmp_path / "static"), "--out",
+                          str(tmp_path / "cmp")], capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    table = pd.read_csv(tmp_path / "cmp/table.csv")
+    assert list(table["runs"]) == [4, 1, 2]
+    sides = {
+        "pbt": sorted(members.glob("m*/summary.json")),
+        "static": sorted((tmp_path / "static").glob("*/summary.json")),
+    }
+    for group, paths in sides.items():
+        finals = [json.loads(p.read_text())["final_eval_mean"] for p in paths]
+        row = table[table["group"] == group].iloc[0]
+        assert row["final_eval_median"] == pytest.approx(np.median(finals))
+        assert row["final_eval_min"] == pytest.approx(min(finals))
+        assert row["env_frames_per_run"] == 1200 and row["env_frames_total"] == 1200 * len(paths)
+    best_final = max(json.loads(p.read_text())["final_eval_mean"] for p in sides["pbt"])
+    assert table.iloc[1]["final_eval_median"] == pytest.approx(best_final)
+    assert (tmp_path / "cmp/curves.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "cmp/sources.json").read_text())["static"]
+    bad = subprocess.run([*script, "--static", str(tmp_path / "nope"), "--out",
+                          str(tmp_path / "bad")], capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "is not a directory" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()

@@ -1,0 +1,150 @@
+"""PBT against a static config at the same frames per run: a table and a figure.
+
+    python experiments/pbt_vs_static.py \\
+        --pbt runs/study/runs/sweeps/pbt_future_work/pbt \\
+        --static runs/study/runs/sweeps/future_work/validate-<id> \\
+        --out experiments/results/pbt_vs_static
+
+``--pbt`` is a PBT sweep's member dir (``m0``, ``m1``, ... with ``summary.json``; the
+``lineage.csv`` beside them says who copied whom). ``--static`` is a validation dir
+(``tatd3 best validate=true``: its rank-1 trial's seeds, or ``--static-trial N``) or any dir
+whose sub-dirs are finished runs. Both sides are read from their ``summary.json`` files,
+so every number is the deterministic evaluation that training logged.
+
+Writes into ``--out``:
+
+- ``table.csv``: per group (PBT, PBT's best member, static): runs, env frames per run and in
+  all, final evaluation (median, IQM, min), best evaluation (median), runs whose evaluation
+  reached 300 and the median env frames to the first such evaluation;
+- ``curves.png``: evaluation return against env frames, each run thin, the median bold;
+- ``sources.json``: the dirs and runs that were read, and this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from tatd3.analysis import iqm  # noqa: E402
+from tatd3.checkpoint import atomic_write_text, write_json  # noqa: E402
+from tatd3.run import SOLVED_THRESHOLD  # noqa: E402
+
+
+def finished_runs(root: Path) -> list[Path]:
+    """Sub-dirs of ``root`` that hold a finished run (``summary.json``), sorted."""
+    return sorted(p for p in root.iterdir() if (p / "summary.json").is_file())
+
+
+def static_runs(root: Path, trial: int | None) -> tuple[list[Path], str]:
+    """The runs of the static side: a validation's chosen trial, else every finished run."""
+    table = root / "validation.csv"
+    if table.is_file():
+        ranked = pd.read_csv(table)
+        if trial is None:
+            trial = int(ranked.sort_values("rank")["trial"].iloc[0])
+        elif trial not in set(ranked["trial"]):
+            raise SystemExit(
+                f"pbt_vs_static: --static-trial {trial} is not in {table}; "
+                f"allowed: {', '.join(map(str, ranked['trial']))}"
+            )
+        runs = [p for p in finished_runs(root) if p.name.startswith(f"trial_{trial:04d}_")]
+        return runs, f"static: trial {trial}"
+    return finished_runs(root), "static"
+
+
+def describe(name: str, summaries: list[dict]) -> dict:
+    finals = [s["final_eval_mean"] for s in summaries]
+    firsts = [
+        next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
+        for s in summaries
+    ]
+    reached = [f for f in firsts if f is not None]
+    frames = [s["env_steps"] for s in summaries]
+    return {
+        "group": name,
+        "runs": len(summaries),
+        "env_frames_per_run": int(np.median(frames)),
+        "env_frames_total": int(np.sum(frames)),
+        "final_eval_median": float(np.median(finals)),
+        "final_eval_iqm": iqm(finals),
+        "final_eval_min": float(np.min(finals)),
+        "best_eval_median": float(np.median([s["best_eval_mean"] for s in summaries])),
+        "runs_reaching_300": len(reached),
+        "frames_to_eval_300_median": float(np.median(reached)) if reached else None,
+    }
+
+
+def draw(groups: dict[str, list[dict]], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    for (name, summaries), color in zip(groups.items(), ["tab:orange", "tab:blue"], strict=False):
+        grid = sorted({e["env_step"] for s in summaries for e in s["evals"]})
+        curves = []
+        for s in summaries:
+            x = [e["env_step"] for e in s["evals"]]
+            y = [e["mean"] for e in s["evals"]]
+            ax.plot(x, y, color=color, alpha=0.25, linewidth=0.8)
+            curves.append(np.interp(grid, x, y, right=np.nan))
+        ax.plot(grid, np.nanmedian(np.array(curves), axis=0), color=color, linewidth=2.2,
+                label=f"{name} (median of {len(summaries)})")  # fmt: skip
+    ax.axhline(SOLVED_THRESHOLD, color="grey", linestyle=":", linewidth=1)
+    ax.set_xlabel("env frames")
+    ax.set_ylabel("deterministic evaluation return")
+    ax.legend(loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pbt", type=Path, required=True, help="the PBT sweep's pbt/ dir")
+    parser.add_argument("--static", type=Path, required=True, help="a validation dir or runs")
+    parser.add_argument("--static-trial", type=int, help="the validation's trial (rank 1)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    for flag, root in (("--pbt", args.pbt), ("--static", args.static)):
+        if not root.is_dir():
+            print(f"pbt_vs_static: {flag} {root} is not a directory", file=sys.stderr)
+            return 2
+    pbt = finished_runs(args.pbt)
+    static, static_name = static_runs(args.static, args.static_trial)
+    for flag, runs, root in (("--pbt", pbt, args.pbt), ("--static", static, args.static)):
+        if not runs:
+            print(f"pbt_vs_static: {flag} {root} holds no finished run (summary.json)",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+    load = [json.loads((p / "summary.json").read_text()) for p in pbt]
+    keep = [json.loads((p / "summary.json").read_text()) for p in static]
+    best = max(range(len(load)), key=lambda i: load[i]["final_eval_mean"])
+    rows = [
+        describe("pbt", load),
+        {**describe(f"pbt: best member ({pbt[best].name})", [load[best]])},
+        describe(static_name, keep),
+    ]
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))
+    draw({"pbt": load, static_name: keep}, args.out / "curves.png")
+    write_json(
+        args.out / "sources.json",
+        {
+            "command": " ".join(["python experiments/pbt_vs_static.py", *(argv or sys.argv[1:])]),
+            "pbt": [str(p) for p in pbt],
+            "static": [str(p) for p in static],
+        },
+    )
+    print(pd.DataFrame(rows).to_string(index=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

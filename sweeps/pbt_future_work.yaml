@@ -1,0 +1,50 @@
+# Issue 15 item 3: population-based training over the future-work study's keys (actor and
+# critic lr, batch size, exploration noise, the same ranges), against the study's validated
+# static winner at the same frames per run: 150k agent steps (450k frames) per member, with
+# the validation's protocol (paper_normal's env settings, bf16, 20-episode evaluations).
+#   tatd3 sweep sweeps/pbt_future_work.yaml threads=1
+#   python experiments/pbt_vs_static.py --pbt runs/sweeps/pbt_future_work/pbt \
+#     --static runs/sweeps/future_work/validate-<id> --out experiments/results/pbt_vs_static
+study: pbt_future_work
+mode: pbt
+
+objective:
+  metric: eval/mean
+  aggregate: last_k_mean
+  k: 3
+  direction: maximize
+
+sampler:
+  name: random          # the members' initial values, drawn from the study's ranges
+  seed: 0
+
+pruner:
+  name: none
+
+pbt:
+  population: 8
+  interval: 30000       # env frames between exploit/explore rounds: every 2 evaluations
+  quantile: 0.25        # the bottom quarter copies a member of the top quarter
+  resample: 0.25        # else each value is multiplied by one of its factors
+  copy_buffer: false
+  seed: 0
+  perturb:
+    agent.actor_lr: [0.8, 1.25]
+    agent.critic_lr: [0.8, 1.25]
+    agent.exploration_noise: [0.8, 1.25]
+    # agent.batch_size, a categorical, steps to a neighbouring choice or stays
+
+base_overrides:
+  - +experiment=paper_normal
+  - train.max_episodes=null     # the step budget binds, as in the validation
+  - train.total_steps=150000    # 450k frames
+  - train.eval_every=5000
+  - train.eval_episodes=20
+  - agent.precision=bf16
+  - tracking.video=false
+
+params:
+  agent.actor_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
+  agent.critic_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
+  agent.batch_size: {type: categorical, choices: [64, 128, 256, 512, 1024]}
+  agent.exploration_noise: {type: float, low: 0.02, high: 0.5}
