@@ -9,7 +9,8 @@
 # 2. publish it (experiments/results/future_work/) and export the best trial
 #    (conf/experiment/best/future_work.yaml);
 # 3. then two lanes side by side, one core each:
-#    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population;
+#    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
+#       (the trials' own overrides bring paper_normal's env settings and bf16);
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames: 3 seeds on our env settings
 #       ("same") and 3 on the raw env.
 set -uo pipefail
@@ -44,7 +45,7 @@ lane_a() {
   else
     say "lane A: validation starts"
     "$BIN/tatd3" best study=future_work storage="$ST" validate=true seeds=5 top=3 \
-      test_episodes=100 +experiment=paper_normal train.total_steps=150000 \
+      test_episodes=100 train.total_steps=150000 \
       train.max_episodes=null train.eval_episodes=20 train.threads=1 \
       tracking.uri="$MLFLOW_TRACKING_URI"
   fi
