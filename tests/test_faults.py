@@ -203,3 +203,39 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     assert len(validation) == 4  # resumed into the same runs, not 4 new ones
     assert {r.info.status for r in validation} == {"FINISHED"}
     assert all(r.info.run_name.startswith("val/validate-t") for r in validation)
+
+
+def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
+    """A study whose base overrides hold ``+experiment=paper_normal`` (sweeps/future_work.yaml)
+    exports a file that includes that experiment: composing it gives the trial's own config
+    (it used to write ``experiment: paper_normal`` as a key, which does not compose)."""
+    import uuid
+
+    import yaml
+
+    from tatd3.command import BEST_DIR, load_config
+    from tatd3.config import register_configs, to_dict
+    from tatd3.sweep.export import overrides_to_yaml_tree
+
+    register_configs()
+    trial = [
+        "+experiment=paper_normal",
+        "train.max_episodes=null",
+        "train.total_steps=40000",
+        "agent.precision=bf16",
+        "tracking.uri=sqlite:///elsewhere.db",
+        "agent.batch_size=1024",
+        "agent.actor_lr=0.000134",
+    ]
+    name = f"test_{uuid.uuid4().hex[:8]}"
+    path = BEST_DIR / f"{name}.yaml"
+    tree = overrides_to_yaml_tree(trial)
+    assert tree["defaults"] == ["/experiment/paper_normal", "_self_"] and "experiment" not in tree
+    path.write_text("# @package _global_\n" + yaml.safe_dump(tree, sort_keys=False))
+    try:
+        exported = to_dict(load_config([f"+experiment=best/{name}"]))
+    finally:
+        path.unlink()
+    direct = to_dict(load_config([o for o in trial if not o.startswith("tracking.")]))
+    assert exported == direct
+    assert exported["env"]["action_repeat"] == 3 and exported["train"]["max_episodes"] is None

@@ -14,6 +14,7 @@ from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_uri
 from tatd3.sweep.objective import MakeConfig, aggregate, format_value
+from tatd3.sweep.spec import trial_overrides
 from tatd3.sweep.study import best_table
 from tatd3.train import train
 
@@ -35,21 +36,30 @@ def parse_value(text: str):
 def overrides_to_yaml_tree(overrides: list[str]) -> dict:
     """``["env=pendulum", "agent.tau=0.01"]`` -> a Hydra experiment file's contents.
 
-    Group choices become ``defaults: [override /env: pendulum]``; values become a nested dict.
+    Group choices become ``defaults: [override /env: pendulum]``, an experiment the study ran
+    on (``+experiment=paper_normal``) becomes ``defaults: [/experiment/paper_normal]``; values
+    become a nested dict, composed after them (``_self_`` last).
     """
     tree: dict = {}
     groups: dict[str, str] = {}
+    included: list[str] = []
     for item in overrides:
         key, _, value = item.partition("=")
         key = key.lstrip("+")
         if key.startswith("tracking."):
             continue  # where this machine tracks runs is not part of the experiment
+        if key == "experiment":
+            # A study run on top of an experiment (``+experiment=paper_normal``): this file
+            # includes that one, and its own values come after it.
+            included.append(f"/experiment/{value}")
+            continue
         if key in CONFIG_GROUPS:
             groups[key] = value
             continue
         _set(tree, key, parse_value(value))
-    if groups:
-        tree = {"defaults": [{f"override /{g}": v} for g, v in groups.items()], **tree}
+    if groups or included:
+        defaults = [*included, *({f"override /{g}": v} for g, v in groups.items())]
+        tree = {"defaults": [*defaults, *(["_self_"] if included else [])], **tree}
     return tree
 
 
@@ -84,8 +94,10 @@ def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
     best = rows[0]
     schedule = best.get("schedule")
     start = schedule[0] if schedule else {}
+    # How the study ran here (threads, progress, checkpoint interval, device) is not part of
+    # the experiment: a user's machine decides those.
     tree = overrides_to_yaml_tree(
-        [o for o in best["overrides"] if o.partition("=")[0] not in start]
+        trial_overrides([o for o in best["overrides"] if o.partition("=")[0] not in start])
     )
     tree.setdefault("tags", {})
     tree["tags"].update({"best_of_study": study.study_name, "best_trial": str(best["trial"])})
