@@ -2,7 +2,8 @@
 
     python experiments/dashboard_screens.py \
         --mlflow sqlite:///runs/study/mlflow.db --storage sqlite:///runs/study/optuna.db \
-        --study future_work --out experiments/results/future_work/screens
+        --study future_work --out experiments/results/future_work/screens \
+        --filter 'metrics.`eval/mean` > 100'
 
 Starts ``mlflow ui`` and ``optuna-dashboard`` on the stores (127.0.0.1, free ports), opens
 each page in headless Chromium (Debian's ``chromium`` package) and writes:
@@ -81,6 +82,12 @@ def main() -> int:
     ap.add_argument("--study", required=True)
     ap.add_argument("--experiment", default="tatd3")
     ap.add_argument("--out", type=Path, default=Path("screens"))
+    ap.add_argument(
+        "--filter",
+        default="",
+        help="an MLflow search filter for the runs table and charts, e.g. "
+        '"metrics.`eval/mean` > 100" (a study\'s leading trials, shown flat)',
+    )
     args = ap.parse_args()
     browser = chromium()
     if not shutil.which("optuna-dashboard"):
@@ -120,6 +127,10 @@ def main() -> int:
         experiment = (
             f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
         )
+        if args.filter:
+            from urllib.parse import quote
+
+            experiment += "&searchFilter=" + quote(args.filter, safe="")
         shoot(browser, experiment, args.out / "mlflow_runs.png")
         shoot(browser, experiment + "&compareRunsMode=CHART", args.out / "mlflow_charts.png")
         study = f"{optuna_url}/dashboard/studies/{ids[args.study]}"

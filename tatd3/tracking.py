@@ -484,8 +484,29 @@ def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int])
     for run in children:
         if int(run.data.tags.get("trial", -1)) in live_trials:
             continue
-        client.set_tag(run.info.run_id, "error", "worker died (trial failed and re-queued)")
-        client.set_tag(run.info.run_id, "trial_state", "FAIL")
-        client.set_terminated(run.info.run_id, status="KILLED")
+        _close_dead(client, run.info.run_id)
         closed += 1
     return closed
+
+
+def _close_dead(client, run_id: str) -> None:
+    client.set_tag(run_id, "error", "worker died (trial failed and re-queued)")
+    client.set_tag(run_id, "trial_state", "FAIL")
+    client.set_terminated(run_id, status="KILLED")
+
+
+def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
+    """The runs of a dead worker's trials, found when a worker recovers them: KILLED, with
+    why, at once (a best effort: the sweep's end closes what is left)."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    for run_id in sorted(run_ids):
+        try:
+            if client.get_run(run_id).info.status == "RUNNING":
+                _close_dead(client, run_id)
+        except Exception as exc:
+            print(
+                f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})",
+                file=sys.stderr,
+            )

@@ -13,7 +13,7 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
-from conftest import REPO, TATD3, TINY, run_cli
+from conftest import REPO, TATD3, TINY, run_cli, start_cli
 from mlflow.tracking import MlflowClient
 from tests_support import free_port
 
@@ -555,14 +555,28 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)  # as a session's end or a power cut would
     proc.wait()
-    again = run_cli("sweep", *args, cwd=tmp_path)
-    assert again.returncode == 0, again.stderr
+    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=mlflow_uri)
+    killed = [t.user_attrs["mlflow_run_id"] for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}")]
+    assert {client.get_run(r).info.status for r in killed} == {"RUNNING"}  # SIGKILL: no goodbye
+    rerun = start_cli("sweep", *args, cwd=tmp_path, output=True)
+    # The rerun's worker fails the dead trials and closes their runs before it asks for the
+    # retries: once a retry has its MLflow run, the killed ones are KILLED, while it trains.
+    deadline = time.time() + 240
+    while time.time() < deadline and rerun.poll() is None:
+        now = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+        if any(t.user_attrs.get("retry_of") is not None and "mlflow_run_id" in t.user_attrs
+               for t in now):  # fmt: skip
+            break
+        time.sleep(0.1)
+    mid = {client.get_run(r).info.status for r in killed}
+    out, err = rerun.communicate(timeout=300)
+    assert rerun.returncode == 0, err
+    assert mid == {"KILLED"}, mid
     final = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
     assert [t.state.name for t in final] == ["FAIL", "FAIL", "COMPLETE", "COMPLETE"]
-    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     parents, kids = children(mlflow_uri)
     by_trial = {int(r.data.tags["trial"]): r for r in kids}
-    client = MlflowClient(tracking_uri=mlflow_uri)
     for dead in final[:2]:
         retry = next(t for t in final if t.user_attrs.get("retry_of") == dead.number)
         dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"

@@ -245,8 +245,9 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def recover_dead_trials(study: optuna.Study) -> list[int]:
-    """Fail the RUNNING trials whose worker is gone and queue each again once.
+def recover_dead_trials(study: optuna.Study, tracking_uri: str | None = None) -> list[int]:
+    """Fail the RUNNING trials whose worker is gone and queue each again once; with
+    ``tracking_uri``, close their MLflow runs as KILLED (a SIGKILLed worker could not).
 
     A trial of this host is dead when its worker's pid is; one of another host when its
     worker has not marked it ``last_seen`` for ``STALE_SECONDS``.
@@ -269,6 +270,11 @@ def recover_dead_trials(study: optuna.Study) -> list[int]:
             continue
         requeue_trial(study, t.number, t.params)
         recovered.append(t.number)
+        if tracking_uri:
+            from tatd3.tracking import close_dead_trial_runs
+
+            runs = {v for k, v in t.user_attrs.items() if k.startswith("mlflow_run_id") and v}
+            close_dead_trial_runs(tracking_uri, runs)
     return recovered
 
 
@@ -278,7 +284,7 @@ def population_worker_loop(
     """Fill ``population`` slots with asked trials and train them in lockstep, refilling
     each trial's slots as it ends, until the study has ``n_trials`` finished trials."""
     study = create_study(ctx, worker)
-    recover_dead_trials(study)
+    recover_dead_trials(study, ctx.tracking_uri)
     per_trial = ctx.spec.seeds_per_trial
     n_groups = max(1, population // per_trial)
     groups: list[TrialSlots | None] = [None] * n_groups
@@ -337,7 +343,7 @@ def population_worker_loop(
                     return
                 # Other workers run the last trials: wait for them, or find them dead.
                 time.sleep(2.0)
-                recover_dead_trials(study)
+                recover_dead_trials(study, ctx.tracking_uri)
                 continue
             trainer.iteration()
             for slots in groups:
@@ -348,7 +354,7 @@ def population_worker_loop(
                 for slots in groups:
                     if slots is not None and slots.state is None:
                         slots.trial.set_user_attr("last_seen", seen)
-                recover_dead_trials(study)
+                recover_dead_trials(study, ctx.tracking_uri)
     except KeyboardInterrupt:
         for slots in groups:
             if slots is not None and slots.state is None:
