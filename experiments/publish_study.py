@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 
 import matplotlib
@@ -150,7 +151,12 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
     ax = ovm.plot_optimization_history(study)
     _save(ax.figure, out / "history.png")
     if tracking:
-        export_runs(tracking, f"sqlite:///{(out / 'mlflow.db').resolve()}", name)
+        # Into a fresh store, then renamed over the old one: a second publish of the same
+        # study replaces its runs instead of adding a second copy of each.
+        fresh = out / "mlflow.db.partial"
+        fresh.unlink(missing_ok=True)
+        export_runs(tracking, f"sqlite:///{fresh.resolve()}", name)
+        os.replace(fresh, out / "mlflow.db")
     return frame
 
 

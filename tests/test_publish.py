@@ -213,6 +213,14 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
         assert run.data.tags["tatd3.exported_from"] == kids[i] and run.info.status == "FINISHED"
         history = copied.get_metric_history(run.info.run_id, "eval/mean")
         assert [(m.step, m.value) for m in history] == [(s, s / 100 + i) for s in (600, 1200, 1800)]
+    # Publishing again (the study went on) replaces the copies; it does not add a second set.
+    again = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
+                           capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    copied = MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}")
+    runs = copied.search_runs([e.experiment_id for e in copied.search_experiments()])
+    assert sorted(r.info.run_name for r in runs) == ["s/t0-s0", "s/t1-s0", "sweep-s"]
+    assert not (out / "mlflow.db.partial").exists()
 
 
 def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
