@@ -12,7 +12,11 @@
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
 #       (the trials' own overrides bring paper_normal's env settings and bf16);
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames: 3 seeds on our env settings
-#       ("same") and 3 on the raw env.
+#       ("same") and 3 on the raw env; then PBT over the study's keys (sweeps/pbt_future_work.yaml,
+#       8 members x 150k agent steps, resumable);
+# 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
+# By this machine's rates (about 32 member steps/s per core in bf16) lane A is ~20 h of one
+# core and lane B ~13 h: several sessions.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
@@ -64,9 +68,20 @@ lane_b() {
       --seed "$2" --eval-every 15000 --eval-episodes 10 --threads 1 --out "$out"
     say "lane B: SB3 $1 seed $2 rc $?"
   done
+  say "lane B: PBT over the future-work keys"
+  "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
+    out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
+  say "lane B: PBT rc $?"
 }
 
 lane_a &
 lane_b &
 wait
+validation=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/ 2>/dev/null | head -1)
+if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
+   && [ -d "$RUNS/runs/sweeps/pbt_future_work/pbt" ]; then
+  say "stage 4: PBT against the validated winner"
+  "$BIN/python" "$REPO/experiments/pbt_vs_static.py" --pbt "$RUNS/runs/sweeps/pbt_future_work/pbt" \
+    --static "$validation" --out "$REPO/experiments/results/pbt_vs_static"
+fi
 say "pipeline: every stage has run"
