@@ -1,5 +1,5 @@
 # @package _global_
-# Best trial 50 of study 'future_work' (sqlite:///runs/study/optuna.db): value 264.4.
+# Best trial 57 of study 'future_work' (sqlite:///runs/study/optuna.db): value 312.8.
 # Reproduce: tatd3 train +experiment=best/future_work
 defaults:
 - /experiment/paper_normal
@@ -11,10 +11,10 @@ train:
   eval_episodes: 5
 agent:
   precision: bf16
-  actor_lr: 0.00013487755457302524
-  critic_lr: 0.0002559056158856219
-  batch_size: 1024
-  exploration_noise: 0.34727374356967206
+  actor_lr: 0.0014822525172354475
+  critic_lr: 0.0016445579472294685
+  batch_size: 512
+  exploration_noise: 0.222131660002425
 tags:
   best_of_study: future_work
-  best_trial: '50'
+  best_trial: '57'
