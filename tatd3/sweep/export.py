@@ -166,27 +166,26 @@ def validate_top(
         rows, test_episodes = plan["rows"], plan["test_episodes"]
         dirs = [where / d for d in plan["dirs"]]
         owners = [rows[i] for i in plan["owners"]]
-        summaries = _resume_validation(where, plan, dirs)
+        summaries = _resume_validation(where, plan, dirs, make_config)
         return _rank_validation(study, rows, dirs, owners, summaries, test_episodes), where
     rows = [r for r in best_table(study, top) if r["value"] is not None]
     vid = new_population_id()
     where = out_dir / study.study_name / f"validate-{vid}"
-    configs, dirs, owners, names = [], [], [], []
+    configs, dirs, owners, names, run_overrides = [], [], [], [], []
     for i, row in enumerate(rows):
         for seed in range(first_seed, first_seed + seeds):
-            configs.append(
-                make_config(
-                    [
-                        # Stored overrides are masked: tracking comes from this command.
-                        *replay_overrides(row),
-                        *(extra_overrides or []),
-                        f"train.seed={seed}",
-                        "train.progress=false",
-                        f"+tags.validate_of={study.study_name}",
-                        f"+tags.validate_trial={row['trial']}",
-                    ]
-                )
+            run_overrides.append(
+                [
+                    # Stored overrides are masked: tracking comes from this command.
+                    *replay_overrides(row),
+                    *(extra_overrides or []),
+                    f"train.seed={seed}",
+                    "train.progress=false",
+                    f"+tags.validate_of={study.study_name}",
+                    f"+tags.validate_trial={row['trial']}",
+                ]
             )
+            configs.append(make_config(run_overrides[-1]))
             dirs.append(where / f"trial_{row['trial']:04d}_s{seed}")
             owners.append(i)
             names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
@@ -202,7 +201,13 @@ def validate_top(
             "study": study.study_name,
             "rows": rows,
             "dirs": [d.name for d in dirs],
+            "names": names,
             "owners": owners,
+            # What makes each run again (a sequential validation's runs not started yet);
+            # the tracking URI is not kept: it comes from the resuming command.
+            "overrides": [
+                [o for o in ov if not o.lstrip("+").startswith("tracking.")] for ov in run_overrides
+            ],
             "together": together,
             "test_episodes": test_episodes,
             "extra_overrides": [mask_uri(o) for o in (extra_overrides or [])],
@@ -251,9 +256,12 @@ def _read_plan(where: Path, study_name: str) -> dict:
     return plan
 
 
-def _resume_validation(where: Path, plan: dict, dirs: list[Path]) -> list[dict]:
+def _resume_validation(
+    where: Path, plan: dict, dirs: list[Path], make_config: MakeConfig
+) -> list[dict]:
     """Continue each run from its last checkpoint (the population from its consistent step);
-    a finished run's summary is read back."""
+    a finished run's summary is read back, and a sequential validation's runs that had not
+    started train from the start."""
     import json
 
     from tatd3.run import RunPaths, load_state
@@ -274,9 +282,20 @@ def _resume_validation(where: Path, plan: dict, dirs: list[Path]) -> list[dict]:
                     run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
                 )
             else:
-                raise UserError(
-                    f"resume: {d} has no checkpoint; allowed: a validation whose runs checkpointed"
+                import shutil
+
+                shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
+                i = plan["dirs"].index(d.name)
+                config = make_config(plan["overrides"][i])
+                logger = make_logger(
+                    config,
+                    d,
+                    tags={
+                        "run_name": plan["names"][i],
+                        "validate_id": where.name.removeprefix("validate-"),
+                    },
                 )
+                summaries.append(train(config, d, logger=logger))
         return summaries
     except KeyboardInterrupt:
         print(_resume_hint(plan["study"], where))
