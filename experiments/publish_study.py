@@ -38,7 +38,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import optuna  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from tatd3.masking import mask_uri  # noqa: E402
 from tatd3.sweep.study import load_study  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -155,8 +154,9 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
         # study replaces its runs instead of adding a second copy of each.
         fresh = out / "mlflow.db.partial"
         fresh.unlink(missing_ok=True)
-        export_runs(tracking, f"sqlite:///{fresh.resolve()}", name)
+        copied = export_runs(tracking, f"sqlite:///{fresh.resolve()}", name)
         os.replace(fresh, out / "mlflow.db")
+        print(f"exported {copied} MLflow runs of study {name!r} to {out / 'mlflow.db'}")
     return frame
 
 
@@ -215,7 +215,6 @@ def export_runs(src_uri: str, dst_uri: str, study: str) -> int:
         for i in range(0, len(metrics), 1000):
             dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
         dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
-    print(f"exported {len(copies)} MLflow runs of study {study!r} to {mask_uri(dst_uri)}")
     return len(copies)
 
 
