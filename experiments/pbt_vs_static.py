@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     best = max(range(len(load)), key=lambda i: load[i]["final_eval_mean"])
     rows = [
         describe("pbt", load),
-        {**describe(f"pbt: best member ({pbt[best].name})", [load[best]])},
+        describe(f"pbt: best member ({pbt[best].name})", [load[best]]),
         describe(static_name, keep),
     ]
     args.out.mkdir(parents=True, exist_ok=True)

@@ -163,11 +163,14 @@ def validate_top(
     if resume is not None:
         where = Path(resume)
         plan = _read_plan(where, study.study_name)
-        rows, test_episodes = plan["rows"], plan["test_episodes"]
+        rows, owners, test_episodes = plan["rows"], plan["owners"], plan["test_episodes"]
         dirs = [where / d for d in plan["dirs"]]
-        owners = [rows[i] for i in plan["owners"]]
-        summaries = _resume_validation(where, plan, dirs, make_config)
-        return _rank_validation(study, rows, dirs, owners, summaries, test_episodes), where
+        try:
+            summaries = _resume_validation(where, plan, dirs, make_config)
+        except KeyboardInterrupt:
+            print(_resume_hint(study.study_name, where))
+            raise
+        return _rank_validation(study, rows, dirs, owners, summaries, test_episodes, where), where
     rows = [r for r in best_table(study, top) if r["value"] is not None]
     vid = new_population_id()
     where = out_dir / study.study_name / f"validate-{vid}"
@@ -210,12 +213,10 @@ def validate_top(
             ],
             "together": together,
             "test_episodes": test_episodes,
-            "extra_overrides": [mask_uri(o) for o in (extra_overrides or [])],
         },
     )
     loggers = [
-        make_logger(c, d, tags={"run_name": n, "validate_id": vid})
-        for c, d, n in zip(configs, dirs, names, strict=True)
+        _validation_logger(c, d, n, vid) for c, d, n in zip(configs, dirs, names, strict=True)
     ]
     try:
         if together:
@@ -227,8 +228,11 @@ def validate_top(
     except KeyboardInterrupt:
         print(_resume_hint(study.study_name, where))
         raise
-    owned = [rows[i] for i in owners]
-    return _rank_validation(study, rows, dirs, owned, summaries, test_episodes), where
+    return _rank_validation(study, rows, dirs, owners, summaries, test_episodes, where), where
+
+
+def _validation_logger(config, run_dir: Path, name: str, vid: str):
+    return make_logger(config, run_dir, tags={"run_name": name, "validate_id": vid})
 
 
 def _resume_hint(study_name: str, where: Path) -> str:
@@ -267,57 +271,48 @@ def _resume_validation(
     from tatd3.run import RunPaths, load_state
     from tatd3.train_cli import _resumed_config, resume_population, run_training
 
-    try:
-        if plan["together"]:
-            return resume_population(where, [])
-        summaries = []
-        for d in dirs:
-            paths = RunPaths(d)
-            if paths.summary.is_file():
-                summaries.append(json.loads(paths.summary.read_text()))
-            elif paths.latest.is_file():
-                state = load_state(paths.latest)
-                config = _resumed_config(state, d, [])
-                summaries.append(
-                    run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
-                )
-            else:
-                import shutil
+    if plan["together"]:
+        return resume_population(where, [])
+    summaries = []
+    for i, d in enumerate(dirs):
+        paths = RunPaths(d)
+        if paths.summary.is_file():
+            summaries.append(json.loads(paths.summary.read_text()))
+        elif paths.latest.is_file():
+            state = load_state(paths.latest)
+            config = _resumed_config(state, d, [])
+            summaries.append(
+                run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
+            )
+        else:
+            import shutil
 
-                shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
-                i = plan["dirs"].index(d.name)
-                config = make_config(plan["overrides"][i])
-                logger = make_logger(
-                    config,
-                    d,
-                    tags={
-                        "run_name": plan["names"][i],
-                        "validate_id": where.name.removeprefix("validate-"),
-                    },
-                )
-                summaries.append(train(config, d, logger=logger))
-        return summaries
-    except KeyboardInterrupt:
-        print(_resume_hint(plan["study"], where))
-        raise
+            shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
+            config = make_config(plan["overrides"][i])
+            vid = where.name.removeprefix("validate-")
+            logger = _validation_logger(config, d, plan["names"][i], vid)
+            summaries.append(train(config, d, logger=logger))
+    return summaries
 
 
 def _rank_validation(
     study: optuna.Study,
     rows: list[dict],
     dirs: list[Path],
-    owners: list[dict],
+    owners: list[int],
     summaries: list[dict],
     test_episodes: int,
+    where: Path,
 ) -> list[dict]:
+    """The ranked rows; ``owners[j]`` is the index in ``rows`` of run ``dirs[j]``."""
     from tatd3.analysis import bootstrap_mean_ci, iqm
     from tatd3.run import SOLVED_THRESHOLD, RunPaths
 
     spec_attrs = study.user_attrs.get("spec", {})
     how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
     results = []
-    for row in rows:
-        mine = [(s, d) for s, d, o in zip(summaries, dirs, owners, strict=True) if o is row]
+    for i, row in enumerate(rows):
+        mine = [(s, d) for s, d, o in zip(summaries, dirs, owners, strict=True) if o == i]
         values = [aggregate(s["evals"], how, k) for s, _ in mine]
         finals = [s["final_eval_mean"] for s, _ in mine]
         _, lo, hi = bootstrap_mean_ci(values, n=10_000)
@@ -355,7 +350,7 @@ def _rank_validation(
         )
     reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
     results.sort(key=lambda r: r["validate_mean"], reverse=reverse)
-    _write_validation(results, dirs[0].parent / "validation.csv")
+    _write_validation(results, where / "validation.csv")
     return results
 
 
