@@ -13,7 +13,9 @@ from nbclient import NotebookClient
 from tatd3 import analysis
 from tatd3.errors import UserError
 
-pytestmark = pytest.mark.filterwarnings("ignore")
+# One worker builds the session's store of runs once; every other test goes to whichever
+# worker is free (--dist loadgroup).
+pytestmark = [pytest.mark.filterwarnings("ignore"), pytest.mark.xdist_group("analysis_store")]
 
 
 @pytest.fixture(scope="session")

@@ -42,10 +42,12 @@ def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_confi
     losses = [v for _, k, v in logs[0] if k == "train/critic_loss"]
     returns = [v for _, k, v in logs[0] if k == "train/episode_return"]
     assert len(losses) >= 15 and len(returns) == 25
-    other = make_config("train.total_steps=5000", "train.learning_starts=500", "train.seed=1")
+    # Another seed parts from it within its first 1500 steps (7 episodes).
+    other = make_config("train.total_steps=1500", "train.learning_starts=500", "train.seed=1")
     logger = RecordingLogger()
     train(other, tmp_path / "c", logger=logger)
-    assert [v for _, k, v in logger.metrics if k == "train/episode_return"] != returns
+    others = [v for _, k, v in logger.metrics if k == "train/episode_return"]
+    assert len(others) == 7 and others != returns[:7]
 
 
 def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
