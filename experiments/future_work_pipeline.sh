@@ -11,12 +11,13 @@
 # 3. then two lanes side by side, one core each:
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
 #       (the trials' own overrides bring paper_normal's env settings and bf16);
-#    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames: 3 seeds on our env settings
-#       ("same") and 3 on the raw env; then PBT over the study's keys (sweeps/pbt_future_work.yaml,
+#    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
+#       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
+#       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
 #       8 members x 150k agent steps, resumable);
 # 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
 # By this machine's rates (about 32 member steps/s per core in bf16) lane A is ~20 h of one
-# core and lane B ~13 h: several sessions.
+# core and lane B ~20 h (SB3 ~4 h, Hardcore ~6 h, PBT ~10 h): several sessions.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
@@ -56,18 +57,44 @@ lane_a() {
   say "lane A: rc $?"
 }
 
+sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
+  "$BIN/python" -c 'import json, sys; print(json.load(open(sys.argv[1])).get("eval_episodes", 10))' "$1"
+}
+
 lane_b() {
   local job
-  for job in "same 2" "raw 0" "raw 1" "raw 2"; do
+  # Every run on the validation's protocol: a 20-episode eval every 15k frames. A finished run
+  # on another protocol is kept beside, as <dir>_eval<N>.
+  for job in "same 2" "same 0" "same 1" "raw 0" "raw 1" "raw 2"; do
     set -- $job
     local out="$RUNS/sb3_$1_s$2"
-    [ -f "$out/summary.json" ] && continue
+    if [ -f "$out/summary.json" ]; then
+      local eps
+      eps=$(sb3_protocol "$out/summary.json")
+      [ "$eps" = 20 ] && continue
+      mv "$out" "${out}_eval$eps"
+    fi
     rm -rf "$out"  # an SB3 run has no checkpoint: a killed one starts again
     say "lane B: SB3 $1 seed $2 starts"
     "$BIN/python" "$REPO/experiments/baselines/sb3_td3.py" --env-settings "$1" --steps 300000 \
-      --seed "$2" --eval-every 15000 --eval-episodes 10 --threads 1 --out "$out"
+      --seed "$2" --eval-every 15000 --eval-episodes 20 --threads 1 --out "$out"
     say "lane B: SB3 $1 seed $2 rc $?"
   done
+  # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
+  local hc="$RUNS/hardcore_pop3"
+  if ls "$hc"/m*/summary.json >/dev/null 2>&1; then
+    say "lane B: Hardcore done"
+  elif ls "$hc"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
+    say "lane B: Hardcore resumes"
+    "$BIN/tatd3" train resume="$hc"
+    say "lane B: Hardcore rc $?"
+  else
+    say "lane B: Hardcore starts"
+    rm -rf "$hc"  # killed before its first checkpoint: nothing to keep
+    "$BIN/tatd3" train +experiment=paper_hardcore 'train.seeds=[0,1,2]' train.progress=false \
+      hydra.run.dir="$hc" tracking.uri="$MLFLOW_TRACKING_URI"
+    say "lane B: Hardcore rc $?"
+  fi
   say "lane B: PBT over the future-work keys"
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
     out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false

@@ -155,6 +155,8 @@ def main() -> None:
         "train.total_steps": args.steps,
         "env.action_repeat": env_cfg.action_repeat,
         "env.fall_penalty": env_cfg.fall_penalty,
+        "train.eval_every": args.eval_every,
+        "train.eval_episodes": args.eval_episodes,
         **{f"sb3.{k}": v for k, v in ZOO.items()},
     }.items():
         client.log_param(run_id, key, str(value))
@@ -206,6 +208,8 @@ def main() -> None:
             wall_s=wall,
             mlflow_run_id=run_id,
         )
+        # The eval protocol, so that a table can check that runs it compares share one.
+        summary.update(eval_every=args.eval_every, eval_episodes=args.eval_episodes)
         write_json(RunPaths(out).summary, summary)
         client.log_metric(run_id, "final_eval/mean", final["mean"], step=frames)
         status = "FINISHED"
