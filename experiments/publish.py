@@ -23,7 +23,14 @@ CSVs, a ``progress.json`` from its last checkpoint and the figure):
   ``--top`` kept evaluation policies with the best training evals: whichever scores highest
   on 50 validation episodes with other seeds (``--select-episodes``), so the test episodes
   play no part in picking it (``selection.json`` records the choice);
-- ``summary.json``, ``config.yaml`` and ``learning_curve.png`` from the run directory.
+- ``summary.json``, ``config.yaml`` and ``learning_curve.png`` from the run directory;
+
+and copies the run's MLflow record (params, tags, every metric point) into the published store
+``experiments/results/mlflow.db``, tagged ``published=<name>`` and ``published_group=<name
+without _s<seed>>``, with the 100-episode test evaluations as metrics ``test/final_mean`` and
+``test/policy_mean``. Publishing a name again replaces its copy. ``analysis/
+paper_reproduction.ipynb`` draws from that store: ``mlflow ui --backend-store-uri
+sqlite:///experiments/results/mlflow.db`` browses it.
 
 A run dir written by ``experiments/baselines/sb3_td3.py`` has no tatd3 checkpoints: its
 own ``eval.json`` (final policy, 100 episodes, seed 0) becomes ``eval_final.json``.
@@ -58,6 +65,7 @@ from tatd3.run import (
 )
 
 RESULTS = Path(__file__).resolve().parent / "results"
+STORE = "mlflow.db"  # the published runs' MLflow store, in the results folder
 VALIDATION_SEED = 100_000  # policy selection episodes, disjoint from the test seeds 0..99
 EPISODE_KEYS = {
     "train/episode_return": "return",
@@ -125,7 +133,8 @@ def publish_run(
         summary = progress_summary(latest)
     out = out_root / name
     out.mkdir(parents=True, exist_ok=True)
-    client = MlflowClient(tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
+    src_uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
+    client = MlflowClient(tracking_uri=src_uri)
     run_id = summary["mlflow_run_id"]
     frame = metric_frame(client, run_id, EPISODE_KEYS)
     # A killed run logged past its last checkpoint; publish what the checkpoint holds.
@@ -193,7 +202,38 @@ def publish_run(
         result = json.loads((run_dir / "eval.json").read_text())
         result["checkpoint"] = Path(result["checkpoint"]).name  # no path of this machine
         write_json(out / "eval_final.json", result)
+    store_run(src_uri, run_id, out.name, out, out_root / STORE, int(summary["env_steps"]))
     return out
+
+
+def group_of(name: str) -> str:
+    return re.sub(r"_s\d+$", "", name)
+
+
+def store_run(src_uri: str, run_id: str, name: str, out: Path, store: Path, step: int) -> str:
+    """Copy the run's MLflow record into the published store, replacing an earlier copy of
+    ``name``. The store is changed in a copy and renamed over, so a crash leaves the old one."""
+    from mlflow.tracking import MlflowClient
+
+    from tatd3.tracking import copy_runs
+
+    run = MlflowClient(tracking_uri=src_uri).get_run(run_id)
+    partial = store.with_name(store.name + ".partial")
+    partial.unlink(missing_ok=True)
+    if store.is_file():
+        shutil.copy2(store, partial)
+    uri = f"sqlite:///{partial}"
+    dst = MlflowClient(tracking_uri=uri)
+    for exp in dst.search_experiments():
+        for old in dst.search_runs([exp.experiment_id], f"tags.published = '{name}'"):
+            dst.delete_run(old.info.run_id)
+    tags = {"published": name, "published_group": group_of(name)}
+    (copy_id,) = copy_runs(src_uri, uri, [run], {run_id: tags}).values()
+    for key, file in (("test/final_mean", "eval_final.json"), ("test/policy_mean", "eval.json")):
+        if (out / file).is_file():
+            dst.log_metric(copy_id, key, json.loads((out / file).read_text())["mean"], step=step)
+    os.replace(partial, store)
+    return copy_id
 
 
 def _fmt(values: list, digits: int = 0, unit: str = "") -> str:
@@ -209,7 +249,7 @@ def table(out_root: Path) -> str:
     """Markdown rows, one per group of published runs (name without ``_s<seed>``)."""
     groups: dict[str, list[Path]] = {}
     for summary in sorted(out_root.glob("*/summary.json")):
-        group = re.sub(r"_s\d+$", "", summary.parent.name)
+        group = group_of(summary.parent.name)
         groups.setdefault(group, []).append(summary.parent)
     lines = [
         "| runs | seeds | episodes to 100-ep training mean 300 | env frames to it "

@@ -163,59 +163,23 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
 def export_runs(src_uri: str, dst_uri: str, study: str) -> int:
     """Copy the study's MLflow runs (parents named ``sweep-<study>`` and runs tagged
     ``study=<study>``) with their params, tags and metric histories to ``dst_uri``."""
-    from mlflow.entities import Metric, Param
     from mlflow.tracking import MlflowClient
 
-    src, dst = MlflowClient(tracking_uri=src_uri), MlflowClient(tracking_uri=dst_uri)
-    runs = []
+    from tatd3.tracking import copy_runs
+
+    src = MlflowClient(tracking_uri=src_uri)
+    runs = {}
     for exp in src.search_experiments():
         for filt in (f"tags.study = '{study}'", f"attributes.run_name = 'sweep-{study}'"):
             token = None
             while True:
                 page = src.search_runs([exp.experiment_id], filt, max_results=500,
                                        page_token=token)  # fmt: skip
-                runs += [(exp, r) for r in page]
+                runs.update((r.info.run_id, r) for r in page)
                 token = page.token
                 if not token:
                     break
-    seen, unique = set(), []
-    for exp, r in runs:
-        if r.info.run_id not in seen:
-            seen.add(r.info.run_id)
-            unique.append((exp, r))
-    # Parents first, so that children can point at their copies.
-    unique.sort(key=lambda er: "mlflow.parentRunId" in er[1].data.tags)
-    experiments, copies = {}, {}
-    for exp, r in unique:
-        if exp.experiment_id not in experiments:
-            found = dst.get_experiment_by_name(exp.name)
-            experiments[exp.experiment_id] = (
-                found.experiment_id if found else dst.create_experiment(exp.name, tags=exp.tags)
-            )
-        tags = dict(r.data.tags)
-        parent = tags.get("mlflow.parentRunId")
-        if parent:
-            if parent not in copies:
-                tags.pop("mlflow.parentRunId")
-            else:
-                tags["mlflow.parentRunId"] = copies[parent]
-        tags["tatd3.exported_from"] = r.info.run_id
-        new = dst.create_run(experiments[exp.experiment_id], start_time=r.info.start_time,
-                             tags=tags, run_name=r.info.run_name)  # fmt: skip
-        copies[r.info.run_id] = new.info.run_id
-        params = [Param(k, v) for k, v in r.data.params.items()]
-        for i in range(0, len(params), 100):
-            dst.log_batch(new.info.run_id, params=params[i : i + 100])
-        metrics = []
-        for key in r.data.metrics:
-            metrics += [
-                Metric(m.key, m.value, m.timestamp, m.step)
-                for m in src.get_metric_history(r.info.run_id, key)
-            ]
-        for i in range(0, len(metrics), 1000):
-            dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
-        dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
-    return len(copies)
+    return len(copy_runs(src_uri, dst_uri, list(runs.values())))
 
 
 def main() -> None:

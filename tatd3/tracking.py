@@ -510,3 +510,48 @@ def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
                 f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})",
                 file=sys.stderr,
             )
+
+
+def copy_runs(src_uri: str, dst_uri: str, runs: list, tags: dict[str, dict] | None = None) -> dict:
+    """Copy MLflow runs (``Run`` objects of ``src_uri``) with their params, tags, status and
+    every metric point (no artifacts) into ``dst_uri``, under experiments of the same names.
+
+    A run whose parent is copied too points at the parent's copy (parents are copied first);
+    one whose parent is not loses the link. ``tags[run_id]`` adds tags to that run's copy.
+    Every copy gets ``tatd3.exported_from=<source run id>``. Returns {source id: copy id}.
+    """
+    from mlflow.entities import Metric, Param
+    from mlflow.tracking import MlflowClient
+
+    src, dst = MlflowClient(tracking_uri=src_uri), MlflowClient(tracking_uri=dst_uri)
+    experiments: dict[str, str] = {}
+    copies: dict[str, str] = {}
+    for r in sorted(runs, key=lambda r: "mlflow.parentRunId" in r.data.tags):
+        exp_id = r.info.experiment_id
+        if exp_id not in experiments:
+            exp = src.get_experiment(exp_id)
+            found = dst.get_experiment_by_name(exp.name)
+            experiments[exp_id] = (
+                found.experiment_id if found else dst.create_experiment(exp.name, tags=exp.tags)
+            )
+        run_tags = dict(r.data.tags)
+        parent = run_tags.pop("mlflow.parentRunId", None)
+        if parent in copies:
+            run_tags["mlflow.parentRunId"] = copies[parent]
+        run_tags.update((tags or {}).get(r.info.run_id, {}))
+        run_tags["tatd3.exported_from"] = r.info.run_id
+        new = dst.create_run(experiments[exp_id], start_time=r.info.start_time, tags=run_tags,
+                             run_name=r.info.run_name)  # fmt: skip
+        copies[r.info.run_id] = new.info.run_id
+        params = [Param(k, v) for k, v in r.data.params.items()]
+        for i in range(0, len(params), 100):
+            dst.log_batch(new.info.run_id, params=params[i : i + 100])
+        metrics = [
+            Metric(m.key, m.value, m.timestamp, m.step)
+            for key in r.data.metrics
+            for m in src.get_metric_history(r.info.run_id, key)
+        ]
+        for i in range(0, len(metrics), 1000):
+            dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
+        dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
+    return copies

@@ -89,6 +89,42 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert table.returncode == 0, table.stderr
     row = [line for line in table.stdout.splitlines() if line.startswith("| pend_tatd3 |")]
     assert len(row) == 1 and "not reached" in row[0]
+    # The published store holds the run's copy, whole, with the test evaluations; publishing
+    # the name again replaces the copy rather than adding one.
+    from mlflow.tracking import MlflowClient
+
+    sys.path.insert(0, str(REPO / "experiments"))
+    import publish
+
+    store = f"sqlite:///{results / 'mlflow.db'}"
+    source, dst = MlflowClient(tracking_uri=uri), MlflowClient(tracking_uri=store)
+
+    def copies():
+        ids = [e.experiment_id for e in dst.search_experiments()]
+        return dst.search_runs(ids, "tags.published = 'pend_tatd3_s0'")
+
+    (copy,) = copies()
+    assert copy.data.tags["published_group"] == "pend_tatd3"
+    assert copy.data.tags["tatd3.exported_from"] == summary["mlflow_run_id"]
+    assert copy.data.params == source.get_run(summary["mlflow_run_id"]).data.params
+    for key in ("eval/mean", "train/episode_return"):
+        ours = [(m.step, m.value) for m in dst.get_metric_history(copy.info.run_id, key)]
+        theirs = source.get_metric_history(summary["mlflow_run_id"], key)
+        assert sorted(ours) == sorted((m.step, m.value) for m in theirs)
+    assert copy.data.metrics["test/policy_mean"] == pytest.approx(published["mean"])
+    final = json.loads((got / "eval_final.json").read_text())["mean"]
+    assert copy.data.metrics["test/final_mean"] == pytest.approx(final)
+    new_id = publish.store_run(uri, summary["mlflow_run_id"], "pend_tatd3_s0", got,
+                               results / "mlflow.db", summary["env_steps"])  # fmt: skip
+    import sqlite3  # MLflow's client caches its engine per URI: read the renamed file anew
+
+    with sqlite3.connect(results / "mlflow.db") as db:
+        active = db.execute(
+            "select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid where "
+            "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
+        ).fetchall()
+    assert active == [(new_id,)] and new_id != copy.info.run_id
+    assert not (results / "mlflow.db.partial").exists()
 
 
 def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
