@@ -254,6 +254,57 @@ def summary_table(
     return pd.DataFrame(rows)
 
 
+def mean100_at(returns, episode: int, window: int = 100) -> float:
+    """The training mean of the ``window`` episodes ending at ``episode`` (1-based); NaN when
+    the run has fewer episodes."""
+    returns = list(returns)
+    if episode > len(returns) or episode < 1:
+        return np.nan
+    return float(np.mean(returns[max(0, episode - window) : episode]))
+
+
+def seed_table(
+    runs: pd.DataFrame,
+    history: pd.DataFrame,
+    group_by: str = "agent.n_actors",
+    threshold: float = SOLVED_THRESHOLD,
+    at_episodes: Iterable[int] = (300,),
+) -> pd.DataFrame:
+    """One row per run, the issue's per-seed figures: episodes to a 100-episode training mean
+    of ``threshold``, the training mean at ``at_episodes``, env frames to the first eval of
+    ``threshold`` (with the eval's episodes), the best and last eval, and the published test
+    evaluations (``test/policy_mean``, ``test/final_mean``) where the run has them.
+    NaN means not reached (or not logged)."""
+    labels = group_labels(runs, group_by)
+    at_episodes = list(at_episodes)
+    rows = []
+    for label, (_, run) in zip(labels, runs.iterrows(), strict=True):
+        mine = history[history["run_id"] == run["run_id"]]
+        returns = list(mine[mine["key"] == EPISODE].sort_values("step")["value"])
+        evals = mine[mine["key"] == EVAL].sort_values("step")
+        hits = evals[evals["value"] >= threshold]
+        reached = episodes_to_threshold(returns, threshold)
+        row = {
+            group_by: label,
+            "seed": run.get("params.train.seed"),
+            "episodes": len(returns),
+            f"episodes_to_{threshold:g}": np.nan if reached is None else float(reached),
+        }
+        for n in at_episodes:
+            row[f"mean100_at_{n}"] = mean100_at(returns, n)
+        row[f"frames_to_eval_{threshold:g}"] = (
+            float(hits["step"].iloc[0]) if len(hits) else np.nan
+        )
+        row["eval_episodes"] = run.get("params.train.eval_episodes")
+        row["best_eval"] = float(evals["value"].max()) if len(evals) else np.nan
+        row["last_eval"] = float(evals["value"].iloc[-1]) if len(evals) else np.nan
+        for key in ("test/policy_mean", "test/final_mean"):
+            value = run.get(f"metrics.{key}")
+            row[key] = float(value) if value is not None and pd.notna(value) else np.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def plot_curves(table: pd.DataFrame, ax=None, title: str = "", ylabel: str = "return"):
     """Mean with shaded 95% interval per group (and the 300 'solved' line)."""
     import matplotlib.pyplot as plt

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import nbformat
+import numpy as np
 import pytest
 from conftest import REPO, TINY, run_cli
 from mlflow.tracking import MlflowClient
@@ -67,6 +68,24 @@ def test_loaders_match_what_was_logged(in_store):
     assert set(curve["group"]) == {"agent.n_actors=1", "agent.n_actors=2"}
     with pytest.raises(UserError, match="no run has metric 'nope'"):
         analysis.require_metric(history, "nope")
+
+
+def test_seed_table_gives_each_runs_figures(in_store):
+    runs = analysis.load_runs()
+    history = analysis.load_histories(runs["run_id"])
+    first = runs["run_id"].iloc[0]
+    evals = history[(history.run_id == first) & (history.key == analysis.EVAL)]
+    returns = list(history[(history.run_id == first) & (history.key == analysis.EPISODE)]["value"])
+    bar = float(evals["value"].max())
+    table = analysis.seed_table(runs, history, threshold=bar, at_episodes=(2, 50))
+    assert len(table) == 4 and set(table["agent.n_actors"]) == {"1", "2"}
+    row = table.iloc[0]
+    assert row["episodes"] == len(returns) == 3
+    assert row[f"frames_to_eval_{bar:g}"] == evals[evals["value"] >= bar]["step"].iloc[0]
+    assert row["mean100_at_2"] == pytest.approx(np.mean(returns[:2]))
+    assert np.isnan(row["mean100_at_50"]) and np.isnan(row[f"episodes_to_{bar:g}"])
+    assert row["eval_episodes"] == "1" and np.isnan(row["test/policy_mean"])
+    assert row["best_eval"] == bar and row["last_eval"] == evals["value"].iloc[-1]
 
 
 def test_iqm_and_bootstrap():
