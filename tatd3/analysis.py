@@ -292,9 +292,7 @@ def seed_table(
         }
         for n in at_episodes:
             row[f"mean100_at_{n}"] = mean100_at(returns, n)
-        row[f"frames_to_eval_{threshold:g}"] = (
-            float(hits["step"].iloc[0]) if len(hits) else np.nan
-        )
+        row[f"frames_to_eval_{threshold:g}"] = float(hits["step"].iloc[0]) if len(hits) else np.nan
         row["eval_episodes"] = run.get("params.train.eval_episodes")
         row["best_eval"] = float(evals["value"].max()) if len(evals) else np.nan
         row["last_eval"] = float(evals["value"].iloc[-1]) if len(evals) else np.nan
