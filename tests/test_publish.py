@@ -124,6 +124,24 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
             "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
         ).fetchall()
     assert active == [(new_id,)] and new_id != copy.info.run_id
+    # A folder published before the store existed goes in from its CSVs, in place of the copy.
+    imported = publish.import_folder(got, results / "mlflow.db", {"train.utd": "1"}, "tatd3")
+    with sqlite3.connect(results / "mlflow.db") as db:
+        active = db.execute(
+            "select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid where "
+            "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
+        ).fetchall()
+        evals_logged = db.execute(
+            "select step, value from metrics where run_uuid = ? and key = 'eval/mean' "
+            "order by step",
+            (imported,),
+        ).fetchall()
+        params = dict(db.execute("select key, value from params where run_uuid = ?", (imported,)))
+        tags = dict(db.execute("select key, value from tags where run_uuid = ?", (imported,)))
+    assert active == [(imported,)]
+    assert evals_logged == list(zip(evals["env_step"], evals["mean"], strict=True))
+    assert params["env.action_repeat"] == "2" and params["train.utd"] == "1"
+    assert tags["tatd3.imported_from"] == "csv" and tags["published_group"] == "pend_tatd3"
     assert not (results / "mlflow.db.partial").exists()
 
 
