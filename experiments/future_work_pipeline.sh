@@ -10,14 +10,16 @@
 #    (conf/experiment/best/future_work.yaml);
 # 3. then two lanes side by side, one core each:
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
-#       (the trials' own overrides bring paper_normal's env settings and bf16);
+#       (the trials' own overrides bring paper_normal's env settings and bf16); then the
+#       validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode;
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
 #       8 members x 150k agent steps, resumable);
 # 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
-# By this machine's rates (about 32 member steps/s per core in bf16) lane A is ~20 h of one
-# core and lane B ~20 h (SB3 ~4 h, Hardcore ~6 h, PBT ~10 h): several sessions.
+# By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
+# is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~15 h (SB3
+# ~2.5 h, Hardcore ~5 h, PBT ~8 h): several sessions.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
@@ -33,28 +35,82 @@ say "stage 1: the study"
   storage="$ST" out="$RUNS/future_work" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
   || { say "the study stopped (rc $?); rerun this script to go on"; exit 1; }
 
-say "stage 2: publish the study and export its best trial"
-"$BIN/python" "$REPO/experiments/publish_study.py" future_work --storage "$ST" \
-  --tracking "$MLFLOW_TRACKING_URI" --out "$REPO/experiments/results/future_work" || exit 1
-"$BIN/tatd3" best study=future_work storage="$ST" top=10 || exit 1
+if [ -f "$RUNS/future_work.published" ]; then
+  say "stage 2: the study is published"
+else
+  say "stage 2: publish the study and export its best trial"
+  "$BIN/python" "$REPO/experiments/publish_study.py" future_work --storage "$ST" \
+    --tracking "$MLFLOW_TRACKING_URI" --out "$REPO/experiments/results/future_work" || exit 1
+  "$BIN/tatd3" best study=future_work storage="$ST" top=10 || exit 1
+  touch "$RUNS/future_work.published"
+fi
+
+all_done() {  # every member dir of the population dir $1 has its summary.json
+  local m n=0
+  for m in "$1"/m*/; do
+    [ -f "$m/summary.json" ] || return 1
+    n=$((n + 1))
+  done
+  [ "$n" -gt 0 ]
+}
+
+# population <label> <dir> <train args...>: train a population into <dir>, or resume it from
+# its checkpoints, or skip it when every member has its summary.json.
+population() {
+  local label="$1" dir="$2"
+  shift 2
+  if all_done "$dir"; then
+    say "$label: done"
+  elif ls "$dir"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
+    say "$label: resumes"
+    "$BIN/tatd3" train resume="$dir"
+    say "$label: rc $?"
+  else
+    say "$label: starts"
+    rm -rf "$dir"  # killed before its first checkpoint: nothing to keep
+    "$BIN/tatd3" train "$@" train.progress=false hydra.run.dir="$dir" \
+      tracking.uri="$MLFLOW_TRACKING_URI"
+    say "$label: rc $?"
+  fi
+}
 
 lane_a() {
   local done_csv
   done_csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
-  if [ -n "$done_csv" ]; then say "lane A: validation done: $done_csv"; return 0; fi
   local plan
   plan=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/validation_plan.json 2>/dev/null | head -1)
-  if [ -n "$plan" ]; then
+  if [ -n "$done_csv" ]; then
+    say "lane A: validation done: $done_csv"
+  elif [ -n "$plan" ]; then
     say "lane A: validation resumes $(dirname "$plan")"
     "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")"
+    say "lane A: rc $?"
   else
     say "lane A: validation starts"
     "$BIN/tatd3" best study=future_work storage="$ST" validate=true seeds=5 top=3 \
       test_episodes=100 train.total_steps=150000 \
       train.max_episodes=null train.eval_episodes=20 train.threads=1 \
       tracking.uri="$MLFLOW_TRACKING_URI"
+    say "lane A: rc $?"
   fi
-  say "lane A: rc $?"
+  # Items 4 and 5: the validated winner (validation.csv's rank 1, its four values, bf16 as it
+  # was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, as TATD3 and
+  # in TD3 mode, one population each.
+  local csv
+  csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
+  [ -n "$csv" ] || { say "lane A: no validation.csv; rerun this script"; return 1; }
+  local winner
+  winner=$("$BIN/python" -c 'import sys, pandas as pd
+r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
+print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv")
+  say "lane A: the validated winner: $winner"
+  # shellcheck disable=SC2086  # $winner is several overrides
+  population "lane A: tuned TATD3, 5 seeds" "$RUNS/normal_tuned" +experiment=paper_normal \
+    $winner agent.precision=bf16 'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
+  # shellcheck disable=SC2086
+  population "lane A: tuned TD3 mode, 5 seeds" "$RUNS/normal_tuned_td3" \
+    +experiment=paper_normal_td3 $winner agent.precision=bf16 'train.seeds=[0,1,2,3,4]' \
+    train.eval_episodes=20
 }
 
 sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
@@ -81,20 +137,8 @@ lane_b() {
     say "lane B: SB3 $1 seed $2 rc $?"
   done
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
-  local hc="$RUNS/hardcore_pop3"
-  if ls "$hc"/m*/summary.json >/dev/null 2>&1; then
-    say "lane B: Hardcore done"
-  elif ls "$hc"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
-    say "lane B: Hardcore resumes"
-    "$BIN/tatd3" train resume="$hc"
-    say "lane B: Hardcore rc $?"
-  else
-    say "lane B: Hardcore starts"
-    rm -rf "$hc"  # killed before its first checkpoint: nothing to keep
-    "$BIN/tatd3" train +experiment=paper_hardcore 'train.seeds=[0,1,2]' train.progress=false \
-      hydra.run.dir="$hc" tracking.uri="$MLFLOW_TRACKING_URI"
-    say "lane B: Hardcore rc $?"
-  fi
+  population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
+    'train.seeds=[0,1,2]'
   say "lane B: PBT over the future-work keys"
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
     out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
