@@ -228,6 +228,16 @@ def test_best_validate_ranks_with_interval(tmp_path):
     assert list(table["rank"]) == [1, 2]
     assert [round(v, 2) for v in table["validate_mean"]] == means
     assert all(len(str(v).split()) == 2 for v in table["test_values"])  # 2 seeds each
+    # ... and the final policies on the same test episodes, as `tatd3 evaluate` scores them.
+    assert all(len(str(v).split()) == 2 for v in table["test_final_values"])
+    first = next(where.glob("trial_*_s*"))
+    again = run_cli("evaluate", f"checkpoint={first / 'checkpoints/final.pt'}", "episodes=2",
+                    cwd=tmp_path)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    score = yaml.safe_load((first / "checkpoints/eval.json").read_text())["mean"]
+    owner = table[table["trial"] == int(first.name.split("_")[1])].iloc[0]
+    assert any(abs(float(v) - score) < 0.06 for v in owner["test_final_values"].split())
+    assert {"test_final_median", "test_final_iqm"} <= set(table.columns)
     # The study goes on only with the spec it started with.
     changed = yaml.safe_load(spec.read_text())
     changed["params"]["agent.actor_lr"]["high"] = 0.01

@@ -270,7 +270,8 @@ def cmd_best(args: list[str]) -> int:
         )
         print(
             f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
-            f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'ep->300':>7}  "
+            f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'final test':>10}"
+            f"  {'ep->300':>7}  "
             f"{'frames->eval 300':>16}"
         )
 
@@ -285,6 +286,7 @@ def cmd_best(args: list[str]) -> int:
             print(
                 f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
                 f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
-                f"{show(r['test_iqm']):>8}  {to_300:>7}  {frames:>16}  ({solved} seeds reached 300)"
+                f"{show(r['test_iqm']):>8}  {show(r['test_final_iqm']):>10}  {to_300:>7}  "
+                f"{frames:>16}  ({solved} seeds reached 300)"
             )
     return 0

@@ -316,12 +316,16 @@ def _rank_validation(
         values = [aggregate(s["evals"], how, k) for s, _ in mine]
         finals = [s["final_eval_mean"] for s, _ in mine]
         _, lo, hi = bootstrap_mean_ci(values, n=10_000)
-        tests = []
+        tests, final_tests = [], []
         if test_episodes:
             from tatd3.evaluation import evaluate_checkpoint
 
+            # The same test episodes (seeds 0..n-1) for the final policy and for the best
+            # periodic one (best.pt, picked by the training evals, not by these episodes).
             for _, d in mine:
-                tests.append(evaluate_checkpoint(RunPaths(d).best, test_episodes, 0)["mean"])
+                paths = RunPaths(d)
+                final_tests.append(evaluate_checkpoint(paths.final, test_episodes, 0)["mean"])
+                tests.append(evaluate_checkpoint(paths.best, test_episodes, 0)["mean"])
         solved = [s["episodes_to_300"] for s, _ in mine if s["episodes_to_300"] is not None]
         first = [
             next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
@@ -340,6 +344,9 @@ def _rank_validation(
                 "test_median": float(np.median(tests)) if tests else None,
                 "test_iqm": iqm(tests) if tests else None,
                 "test_values": tests,
+                "test_final_median": float(np.median(final_tests)) if final_tests else None,
+                "test_final_iqm": iqm(final_tests) if final_tests else None,
+                "test_final_values": final_tests,
                 "solved_seeds": len(solved),
                 "episodes_to_300_median": float(np.median(solved)) if solved else None,
                 "frames_to_eval_300_median": float(np.median(reached)) if reached else None,
@@ -376,6 +383,8 @@ def _write_validation(results: list[dict], path: Path) -> None:
                         "final_iqm",
                         "test_median",
                         "test_iqm",
+                        "test_final_median",
+                        "test_final_iqm",
                         "solved_seeds",
                         "episodes_to_300_median",
                         "frames_to_eval_300_median",
@@ -385,6 +394,7 @@ def _write_validation(results: list[dict], path: Path) -> None:
                 "episodes_to_300": " ".join(map(str, r["episodes_to_300"])),
                 "frames_to_eval_300": " ".join(map(str, r["frames_to_eval_300"])),
                 "test_values": " ".join(f"{v:.1f}" for v in r["test_values"]),
+                "test_final_values": " ".join(f"{v:.1f}" for v in r["test_final_values"]),
             }
             for i, r in enumerate(results, 1)
         ]
