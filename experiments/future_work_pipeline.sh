@@ -17,6 +17,9 @@
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
 #       8 members x 150k agent steps, resumable);
 # 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
+# Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
+# normal_tuned_s<seed>, normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>) and the published
+# MLflow store; commit them.
 # By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
 # is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~15 h (SB3
 # ~2.5 h, Hardcore ~5 h, PBT ~8 h): several sessions.
@@ -44,6 +47,22 @@ else
   "$BIN/tatd3" best study=future_work storage="$ST" top=10 || exit 1
   touch "$RUNS/future_work.published"
 fi
+
+# publish <run dir> <name>: experiments/results/<name>/ and the published MLflow store, once
+# (skipped when the folder already holds this run's summary.json).
+publish() {
+  [ -f "$1/summary.json" ] || return 0
+  cmp -s "$1/summary.json" "$REPO/experiments/results/$2/summary.json" && return 0
+  "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" >/dev/null \
+    && say "published $1 as experiments/results/$2" || say "publishing $1 as $2 failed"
+}
+
+publish_members() {  # publish_members <population dir> <prefix>: <prefix>_s<seed> each
+  local m
+  for m in "$1"/m*-s*/; do
+    [ -d "$m" ] && publish "${m%/}" "$2_s$(basename "$m" | sed 's/.*-s//')"
+  done
+}
 
 all_done() {  # every member dir of the population dir $1 has its summary.json
   local m n=0
@@ -111,6 +130,8 @@ print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv
   population "lane A: tuned TD3 mode, 5 seeds" "$RUNS/normal_tuned_td3" \
     +experiment=paper_normal_td3 $winner agent.precision=bf16 'train.seeds=[0,1,2,3,4]' \
     train.eval_episodes=20
+  publish_members "$RUNS/normal_tuned" normal_tuned
+  publish_members "$RUNS/normal_tuned_td3" normal_tuned_td3
 }
 
 sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
@@ -136,9 +157,14 @@ lane_b() {
       --seed "$2" --eval-every 15000 --eval-episodes 20 --threads 1 --out "$out"
     say "lane B: SB3 $1 seed $2 rc $?"
   done
+  for job in "same 0" "same 1" "same 2" "raw 0" "raw 1" "raw 2"; do
+    set -- $job
+    publish "$RUNS/sb3_$1_s$2" "normal_sb3_$1_s$2"
+  done
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
   population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
     'train.seeds=[0,1,2]'
+  publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
   say "lane B: PBT over the future-work keys"
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
     out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
