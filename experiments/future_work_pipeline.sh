@@ -49,12 +49,15 @@ else
 fi
 
 # publish <run dir> <name>: experiments/results/<name>/ and the published MLflow store, once
-# (skipped when the folder already holds this run's summary.json).
+# per finished run (a marker in the run dir, written when publish.py has done all of it).
 publish() {
-  [ -f "$1/summary.json" ] || return 0
-  cmp -s "$1/summary.json" "$REPO/experiments/results/$2/summary.json" && return 0
-  "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" >/dev/null \
-    && say "published $1 as experiments/results/$2" || say "publishing $1 as $2 failed"
+  [ -f "$1/summary.json" ] && [ ! -f "$1/published_as_$2" ] || return 0
+  if "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" >/dev/null; then
+    touch "$1/published_as_$2"
+    say "published $1 as experiments/results/$2"
+  else
+    say "publishing $1 as $2 failed"
+  fi
 }
 
 publish_members() {  # publish_members <population dir> <prefix>: <prefix>_s<seed> each
