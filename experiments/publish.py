@@ -450,6 +450,9 @@ def main() -> None:
         )
         print(out)
     elif args.cmd == "import":
+        bad = [item for item in args.param if "=" not in item or item.startswith("=")]
+        if bad:
+            raise SystemExit(f"--param {bad[0]!r} is not KEY=VALUE (e.g. env.action_repeat=3)")
         params = dict(item.partition("=")[::2] for item in args.param)
         for name in args.names:
             folder = args.results / name
