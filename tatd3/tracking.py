@@ -555,3 +555,18 @@ def copy_runs(src_uri: str, dst_uri: str, runs: list, tags: dict[str, dict] | No
             dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
         dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
     return copies
+
+
+def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:
+    """Close as KILLED the RUNNING runs that logged from ``run_dir`` (tag ``run_dir``): a run
+    killed before its first checkpoint, whose run id no file kept. Returns how many."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    where = str(Path(run_dir).resolve()).replace("'", "\\'")
+    ids = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(ids, f"tags.run_dir = '{where}' and attributes.status = 'RUNNING'")
+    for run in runs:
+        client.set_tag(run.info.run_id, "error", why)
+        client.set_terminated(run.info.run_id, status="KILLED")
+    return len(runs)

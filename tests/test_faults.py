@@ -205,6 +205,52 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     assert all(r.info.run_name.startswith("val/validate-t") for r in validation)
 
 
+def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path):
+    """A validation that trains its runs one after another (here one config: no population),
+    SIGKILLed before the run's first checkpoint: ``resume=`` closes the MLflow run the kill
+    left RUNNING (KILLED, with why) and trains the run anew."""
+    import sqlite3
+
+    spec = _spec(tmp_path, study="seq")
+    tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
+    assert run_cli("sweep", str(spec), "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    validate = ["best", "study=seq", "top=1", "validate=true", "seeds=1", "test_episodes=2",
+                f"out={tmp_path / 'b.yaml'}"]  # fmt: skip
+    budget = ["train.total_steps=1500", "train.checkpoint_every=100000", "train.eval_every=500",
+              "tracking.enabled=true", f"tracking.uri={uri}", "tracking.video=false"]  # fmt: skip
+    query = "select count(*) from runs where status = 'RUNNING' and name like 'seq/validate-%'"
+    proc = start_cli(*validate, *budget, cwd=tmp_path)
+    try:
+        deadline, started = time.time() + 120, False
+        while time.time() < deadline and proc.poll() is None and not started:
+            try:
+                with sqlite3.connect(tmp_path / "mlflow.db") as db:
+                    started = db.execute(query).fetchone()[0] == 1
+            except sqlite3.Error:
+                pass
+            time.sleep(0.1)
+        assert started, "the validation's run never started"
+    finally:
+        proc.kill()
+        proc.wait()
+    (where,) = (tmp_path / "runs/sweeps/seq").glob("validate-*")
+    (name,) = json.loads((where / "validation_plan.json").read_text())["dirs"]
+    run_dir = where / name
+    assert not (run_dir / "checkpoints" / "latest.pt").exists()
+    again = run_cli(*validate, f"resume={where}", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": uri})
+    assert again.returncode == 0, again.stderr
+    assert (where / "validation.csv").is_file()
+    assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
+    with sqlite3.connect(tmp_path / "mlflow.db") as db:
+        rows = db.execute(
+            "select r.status, t.value from runs r left join tags t on t.run_uuid = r.run_uuid "
+            "and t.key = 'error' where r.name like 'seq/validate-%' order by r.start_time"
+        ).fetchall()
+    assert [r[0] for r in rows] == ["KILLED", "FINISHED"], rows
+    assert "killed before its first checkpoint" in rows[0][1]
+
+
 def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
     """A study whose base overrides hold ``+experiment=paper_normal`` (sweeps/future_work.yaml)
     exports a file that includes that experiment: composing it gives the trial's own config

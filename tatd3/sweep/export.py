@@ -287,8 +287,13 @@ def _resume_validation(
         else:
             import shutil
 
-            shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
             config = make_config(plan["overrides"][i])
+            if config.tracking.enabled:  # its first run, left RUNNING by the kill
+                from tatd3.tracking import close_runs_of_dir
+
+                why = "killed before its first checkpoint; the validation's resume started anew"
+                close_runs_of_dir(config.tracking.uri, d, why)
+            shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
             vid = where.name.removeprefix("validate-")
             logger = _validation_logger(config, d, plan["names"][i], vid)
             summaries.append(train(config, d, logger=logger))
