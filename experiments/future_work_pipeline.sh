@@ -3,7 +3,11 @@
 # rerun this script after any stop (a killed session, Ctrl-C) and every stage goes on from its
 # checkpoints or is skipped when done. One torch thread per process, two lanes at most.
 #
+#   date -d '+175 min' +%s > runs/study/stop_at   # when this session ends (optional)
 #   nohup experiments/future_work_pipeline.sh >> runs/study/pipeline.log 2>&1 &
+#
+# With runs/study/stop_at, a run that cannot resume (SB3) starts only if it can finish before
+# then; lane B trains the resumable ones (Hardcore, PBT) meanwhile.
 #
 # 1. the study: 48 trials x 40k agent steps, halving, TPE, two workers of 8 (both cores);
 # 2. publish it (experiments/results/future_work/) and export the best trial
@@ -141,7 +145,15 @@ sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they we
   "$BIN/python" -c 'import json, sys; print(json.load(open(sys.argv[1])).get("eval_episodes", 10))' "$1"
 }
 
-lane_b() {
+minutes_left() {  # to the epoch second in $RUNS/stop_at (when the session ends), if there is one
+  if [ -f "$RUNS/stop_at" ]; then
+    echo $((($(cat "$RUNS/stop_at") - $(date +%s)) / 60))
+  else
+    echo 100000
+  fi
+}
+
+sb3_runs() {  # the SB3 baselines not done yet; returns 1 when one had to wait for more time
   local job
   # Every run on the validation's protocol: a 20-episode eval every 15k frames. A finished run
   # on another protocol is kept beside, as <dir>_eval<N>.
@@ -151,19 +163,32 @@ lane_b() {
     if [ -f "$out/summary.json" ]; then
       local eps
       eps=$(sb3_protocol "$out/summary.json")
-      [ "$eps" = 20 ] && continue
+      if [ "$eps" = 20 ]; then
+        publish "$out" "normal_sb3_$1_s$2"
+        continue
+      fi
       mv "$out" "${out}_eval$eps"
     fi
-    rm -rf "$out"  # an SB3 run has no checkpoint: a killed one starts again
+    # An SB3 run has no checkpoint: one killed at a session's end starts again, so it starts
+    # only with time to finish (on this machine ~35 min "same", ~90 min raw, one core).
+    local need=45
+    [ "$1" = raw ] && need=100
+    if [ "$(minutes_left)" -lt "$need" ]; then
+      say "lane B: SB3 $1 seed $2 waits for a session with $need min left"
+      return 1
+    fi
+    rm -rf "$out"
     say "lane B: SB3 $1 seed $2 starts"
     "$BIN/python" "$REPO/experiments/baselines/sb3_td3.py" --env-settings "$1" --steps 300000 \
       --seed "$2" --eval-every 15000 --eval-episodes 20 --threads 1 --out "$out"
     say "lane B: SB3 $1 seed $2 rc $?"
+    publish "$out" "normal_sb3_$1_s$2"
   done
-  for job in "same 0" "same 1" "same 2" "raw 0" "raw 1" "raw 2"; do
-    set -- $job
-    publish "$RUNS/sb3_$1_s$2" "normal_sb3_$1_s$2"
-  done
+}
+
+lane_b() {
+  local waiting=0
+  sb3_runs || waiting=1
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
   population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
     'train.seeds=[0,1,2]'
@@ -172,6 +197,7 @@ lane_b() {
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
     out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
   say "lane B: PBT rc $?"
+  [ "$waiting" = 0 ] || sb3_runs
 }
 
 lane_a &
