@@ -38,6 +38,7 @@ from tatd3.checkpoint import write_json
 from tatd3.config import EnvConfig
 from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
+from tatd3.process import interrupt_on_signals
 from tatd3.run import RunPaths, build_summary
 from tatd3.tracking import get_or_create_experiment
 from tatd3.train import EVAL_SEED_OFFSET
@@ -129,6 +130,9 @@ def main() -> None:
         "--out", type=Path, default=None, help="run dir (default runs/sb3_td3_s<seed>)"
     )
     args = parser.parse_args()
+    # SIGINT (even when a shell's background job inherited it ignored) and SIGTERM close the
+    # MLflow run as KILLED instead of leaving it RUNNING.
+    interrupt_on_signals()
     torch.set_num_threads(args.threads)
     env_cfg = EnvConfig(id=args.env, **ENV_SETTINGS[args.env_settings])
     out = args.out or Path("runs") / f"sb3_td3_{args.env_settings}_s{args.seed}"
