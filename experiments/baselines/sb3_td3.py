@@ -225,4 +225,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt as exc:
+        raise SystemExit(f"sb3_td3: stopped ({exc}); its MLflow run is KILLED") from None
