@@ -29,6 +29,11 @@ class RunLogger:
     def log_run_outputs(self, run_dir: Path) -> None:
         """Upload the files a finished run wrote into its run directory."""
 
+    def sync(self) -> None:
+        """Send what is queued, if the store answers. Called before a checkpoint is written, so
+        that a killed run's store is not behind its checkpoint (a resume logs only what comes
+        after the checkpoint: a gap would stay)."""
+
     def finish(self, status: str, error: str | None = None) -> None:
         """Close the run as FINISHED, FAILED or KILLED."""
 

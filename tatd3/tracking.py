@@ -199,6 +199,7 @@ class MlflowLogger(RunLogger):
         self.client = MlflowClient(tracking_uri=uri)
         self._queue: list = []
         self._lock = threading.Lock()
+        self._send_lock = threading.Lock()  # one sender at a time: sync() waits for the thread
         self._warned = False
         self._skip_until: dict[str, int] = {}
 
@@ -300,8 +301,17 @@ class MlflowLogger(RunLogger):
         while not self._stop.wait(FLUSH_SECONDS):
             self.flush()
 
+    def sync(self) -> None:
+        # A store known to be down is not waited for: training goes on, the thread retries.
+        if not self._warned:
+            self.flush()
+
     def flush(self) -> bool:
         """Send queued metrics; on failure keep them for the next try and warn once."""
+        with self._send_lock:
+            return self._send()
+
+    def _send(self) -> bool:
         with self._lock:
             pending, self._queue = self._queue, []
         sent = 0

@@ -382,6 +382,9 @@ class Trainer:
     # ------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:
         """Every member's ``latest.pt``; for a population, then its manifest."""
+        for m in self.members:
+            if not m.done:
+                m.logger.sync()  # the store holds at least what the checkpoint holds
         if self.solo:
             member = self.members[0]
             save_checkpoint(member.paths.latest, member.full_state(self.agent))
