@@ -253,6 +253,9 @@ def cmd_best(args: list[str]) -> int:
             raise UserError(
                 f"test_episodes={opts['test_episodes']} is invalid; allowed: an integer >= 0"
             )
+        from tatd3.process import interrupt_on_signals
+
+        interrupt_on_signals()  # SIGTERM stops a validation as Ctrl-C does: runs KILLED
         results, where = validate_top(
             study,
             opts["top"],
