@@ -499,10 +499,14 @@ def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int])
     return closed
 
 
-def _close_dead(client, run_id: str) -> None:
-    client.set_tag(run_id, "error", "worker died (trial failed and re-queued)")
-    client.set_tag(run_id, "trial_state", "FAIL")
+def _kill(client, run_id: str, why: str) -> None:
+    client.set_tag(run_id, "error", why)
     client.set_terminated(run_id, status="KILLED")
+
+
+def _close_dead(client, run_id: str) -> None:
+    client.set_tag(run_id, "trial_state", "FAIL")
+    _kill(client, run_id, "worker died (trial failed and re-queued)")
 
 
 def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
@@ -577,6 +581,5 @@ def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:
     ids = [e.experiment_id for e in client.search_experiments()]
     runs = client.search_runs(ids, f"tags.run_dir = '{where}' and attributes.status = 'RUNNING'")
     for run in runs:
-        client.set_tag(run.info.run_id, "error", why)
-        client.set_terminated(run.info.run_id, status="KILLED")
+        _kill(client, run.info.run_id, why)
     return len(runs)

@@ -118,19 +118,16 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
                                results / "mlflow.db", summary["env_steps"])  # fmt: skip
     import sqlite3  # MLflow's client caches its engine per URI: read the renamed file anew
 
+    active = (
+        "select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid where "
+        "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
+    )
     with sqlite3.connect(results / "mlflow.db") as db:
-        active = db.execute(
-            "select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid where "
-            "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
-        ).fetchall()
-    assert active == [(new_id,)] and new_id != copy.info.run_id
+        assert db.execute(active).fetchall() == [(new_id,)] and new_id != copy.info.run_id
     # A folder published before the store existed goes in from its CSVs, in place of the copy.
     imported = publish.import_folder(got, results / "mlflow.db", {"train.utd": "1"}, "tatd3")
     with sqlite3.connect(results / "mlflow.db") as db:
-        active = db.execute(
-            "select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid where "
-            "t.key = 'published' and t.value = 'pend_tatd3_s0' and r.lifecycle_stage = 'active'"
-        ).fetchall()
+        now_active = db.execute(active).fetchall()
         evals_logged = db.execute(
             "select step, value from metrics where run_uuid = ? and key = 'eval/mean' "
             "order by step",
@@ -138,7 +135,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
         ).fetchall()
         params = dict(db.execute("select key, value from params where run_uuid = ?", (imported,)))
         tags = dict(db.execute("select key, value from tags where run_uuid = ?", (imported,)))
-    assert active == [(imported,)]
+    assert now_active == [(imported,)]
     assert evals_logged == list(zip(evals["env_step"], evals["mean"], strict=True))
     assert params["env.action_repeat"] == "2" and params["train.utd"] == "1"
     assert tags["tatd3.imported_from"] == "csv" and tags["published_group"] == "pend_tatd3"
