@@ -239,6 +239,9 @@ class Member:
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
+        every = self.config.train.checkpoint_every
+        if every != int(state["config"]["train"]["checkpoint_every"]):  # changed on resume
+            self.next_checkpoint = (self.step // every + 1) * every
         self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
         self.apply_schedule(agent)
         self.replay_episode(state["env_rng"], state["episode_actions"].numpy())

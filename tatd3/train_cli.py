@@ -268,6 +268,9 @@ def _resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
         key, sep, value = item.partition("=")
         if sep and key == "tracking.uri":
             raw["tracking"]["uri"] = value
+        elif sep and key == "train.checkpoint_every":
+            # How often state is saved: it does not change what is trained.
+            raw["train"]["checkpoint_every"] = command.parse_int(key, value)
         elif sep and key in ("train.total_steps", "train.max_episodes"):
             number = None if value == "null" else command.parse_int(key, value)
             done = (
@@ -285,7 +288,7 @@ def _resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
         else:
             raise UserError(
                 f"{item!r} cannot change on resume; allowed: train.total_steps=, "
-                "train.max_episodes=, tracking.uri="
+                "train.max_episodes=, train.checkpoint_every=, tracking.uri="
             )
     if ":***@" in raw["tracking"]["uri"]:
         if not os.environ.get("MLFLOW_TRACKING_URI"):

@@ -9,6 +9,8 @@ import time
 import pytest
 from conftest import FAST, TATD3, _one_thread_env, run_cli, start_cli
 
+from tatd3.run import load_state
+
 
 def test_second_writer_of_a_run_dir_gets_one_line_and_exit_2(tmp_path):
     run_dir = tmp_path / "run"
@@ -187,7 +189,8 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
         out = run_cli(*args, cwd=tmp_path)
         assert out.returncode == 2 and needle in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
-    again = run_cli(*validate, f"resume={where}", cwd=tmp_path)
+    # How often it checkpoints may change on resume (the one setting that may).
+    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "top 2 trials x 2 fresh seeds" in again.stdout
     import pandas as pd
@@ -197,6 +200,8 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     for run in sorted(p for p in where.iterdir() if p.is_dir()):
         summary = json.loads((run / "summary.json").read_text())
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 3, run.name
+        final = load_state(run / "checkpoints" / "final.pt")["config"]
+        assert final["train"]["checkpoint_every"] == 400, run.name
     client = MlflowClient(tracking_uri=uri)
     runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
     validation = [r for r in runs if r.data.tags.get("validate_of") == "val"]
@@ -238,9 +243,12 @@ def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path):
     (name,) = json.loads((where / "validation_plan.json").read_text())["dirs"]
     run_dir = where / name
     assert not (run_dir / "checkpoints" / "latest.pt").exists()
-    again = run_cli(*validate, f"resume={where}", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": uri})
+    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=700", cwd=tmp_path,
+                    env={"MLFLOW_TRACKING_URI": uri})  # fmt: skip
     assert again.returncode == 0, again.stderr
     assert (where / "validation.csv").is_file()
+    final = load_state(run_dir / "checkpoints" / "final.pt")["config"]
+    assert final["train"]["checkpoint_every"] == 700  # the anew run takes the resume's setting
     assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
     with sqlite3.connect(tmp_path / "mlflow.db") as db:
         rows = db.execute(

@@ -215,8 +215,15 @@ def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(
     proc.wait()
     step = json.loads(manifest.read_text())["step"]
     assert 0 < step < 1000, step
-    out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
+    # The resume checkpoints on a new grid (every 350 steps, not 200: 700 next, where the
+    # old grid would give 600 or 800) and trains exactly what the uninterrupted run did.
+    proc = start_cli("train", f"resume={pop_dir}", "train.checkpoint_every=350", cwd=tmp_path)
+    seen = set()
+    while proc.poll() is None:
+        seen.add(json.loads(manifest.read_text())["step"])
+        time.sleep(0.02)
+    assert proc.returncode == 0
+    assert 700 in seen and not (seen - {step}) & {600, 800}, (step, seen)
     names = sorted(p.name for p in (tmp_path / "full").glob("m*"))
     assert len(names) == 4
     for name in names:

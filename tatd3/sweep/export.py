@@ -166,7 +166,7 @@ def validate_top(
         rows, owners, test_episodes = plan["rows"], plan["owners"], plan["test_episodes"]
         dirs = [where / d for d in plan["dirs"]]
         try:
-            summaries = _resume_validation(where, plan, dirs, make_config)
+            summaries = _resume_validation(where, plan, dirs, make_config, extra_overrides or [])
         except KeyboardInterrupt:
             print(_resume_hint(study.study_name, where))
             raise
@@ -261,18 +261,19 @@ def _read_plan(where: Path, study_name: str) -> dict:
 
 
 def _resume_validation(
-    where: Path, plan: dict, dirs: list[Path], make_config: MakeConfig
+    where: Path, plan: dict, dirs: list[Path], make_config: MakeConfig, overrides: list[str]
 ) -> list[dict]:
     """Continue each run from its last checkpoint (the population from its consistent step);
     a finished run's summary is read back, and a sequential validation's runs that had not
-    started train from the start."""
+    started train from the start. ``overrides``: what a resume may change
+    (``train.checkpoint_every=``)."""
     import json
 
     from tatd3.run import RunPaths, load_state
     from tatd3.train_cli import _resumed_config, resume_population, run_training
 
     if plan["together"]:
-        return resume_population(where, [])
+        return resume_population(where, overrides)
     summaries = []
     for i, d in enumerate(dirs):
         paths = RunPaths(d)
@@ -280,14 +281,14 @@ def _resume_validation(
             summaries.append(json.loads(paths.summary.read_text()))
         elif paths.latest.is_file():
             state = load_state(paths.latest)
-            config = _resumed_config(state, d, [])
+            config = _resumed_config(state, d, overrides)
             summaries.append(
                 run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
             )
         else:
             import shutil
 
-            config = make_config(plan["overrides"][i])
+            config = make_config([*plan["overrides"][i], *overrides])
             if config.tracking.enabled:  # its first run, left RUNNING by the kill
                 from tatd3.tracking import close_runs_of_dir
 
