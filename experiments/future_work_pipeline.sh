@@ -109,7 +109,10 @@ lane_a() {
     say "lane A: validation done: $done_csv"
   elif [ -n "$plan" ]; then
     say "lane A: validation resumes $(dirname "$plan")"
-    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")"
+    # 15 members at ~3 agent steps/s each: 5000 steps between checkpoints is ~28 min, where
+    # the 20k it started with lost up to ~1.9 h at each session's end.
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")" \
+      train.checkpoint_every=5000
     say "lane A: rc $?"
   else
     say "lane A: validation starts"
@@ -200,8 +203,10 @@ lane_b() {
   [ "$waiting" = 0 ] || sb3_runs
 }
 
-lane_a &
-lane_b &
+# LANES=a or LANES=b runs one lane (e.g. to restart one while the other runs on).
+LANES=${LANES:-ab}
+case "$LANES" in *a*) lane_a & ;; esac
+case "$LANES" in *b*) lane_b & ;; esac
 wait
 validation=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/ 2>/dev/null | head -1)
 if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
