@@ -130,7 +130,7 @@ def resume_population(population_dir: Path, overrides: list[str]) -> list[dict]:
             paths.final if entry["state"] == "finished" else paths.checkpoint_at(manifest["step"])
         )
         state = load_state(path)
-        configs.append(_resumed_config(state, member_dir, overrides))
+        configs.append(resumed_config(state, member_dir, overrides))
         dirs.append(member_dir)
         run_ids.append(state.get("mlflow_run_id"))
     loggers = [
@@ -251,14 +251,14 @@ def cmd_resume(run_dir: str, overrides: list[str]) -> int:
             resume_population(path, overrides)
         return 0
     state = load_state(latest_checkpoint(path))
-    config = _resumed_config(state, path, overrides)
+    config = resumed_config(state, path, overrides)
     interrupt_on_signals()
     with RunLock(path), job_log(path):
         run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
     return 0
 
 
-def _resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
+def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
     """A checkpoint's config with the changes a resume may make (budget, tracking URI)."""
     from tatd3.config import from_dict, to_dict
 

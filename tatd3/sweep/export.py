@@ -270,7 +270,7 @@ def _resume_validation(
     import json
 
     from tatd3.run import RunPaths, load_state
-    from tatd3.train_cli import _resumed_config, resume_population, run_training
+    from tatd3.train_cli import resume_population, resumed_config, run_training
 
     if plan["together"]:
         return resume_population(where, overrides)
@@ -281,7 +281,7 @@ def _resume_validation(
             summaries.append(json.loads(paths.summary.read_text()))
         elif paths.latest.is_file():
             state = load_state(paths.latest)
-            config = _resumed_config(state, d, overrides)
+            config = resumed_config(state, d, overrides)
             summaries.append(
                 run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
             )
