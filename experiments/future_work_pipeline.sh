@@ -109,10 +109,9 @@ lane_a() {
     say "lane A: validation done: $done_csv"
   elif [ -n "$plan" ]; then
     say "lane A: validation resumes $(dirname "$plan")"
-    # 15 members at ~3 agent steps/s each: 5000 steps between checkpoints is ~28 min, where
-    # the 20k it started with lost up to ~1.9 h at each session's end.
-    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")" \
-      train.checkpoint_every=5000
+    # It checkpoints every 2500 steps (the study's setting): ~14 min at ~3 agent steps/s per
+    # member. train.checkpoint_every=N here would change that.
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")"
     say "lane A: rc $?"
   else
     say "lane A: validation starts"
