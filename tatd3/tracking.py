@@ -450,6 +450,71 @@ def start_study_run(
     return run_id
 
 
+class StudyHistory:
+    """The study's history on its parent run, for MLflow's charts: one point per finished
+    trial at step = its trial number, ``trial/value`` for a complete trial and
+    ``trial/pruned_value`` (its last reported value) for a pruned one, and ``best_value``
+    whenever the best changes, at step = finished trials so far. Idempotent: a resumed sweep
+    (or a rerun of a finished one) logs only the trials the run does not hold yet."""
+
+    KEYS = ("trial/value", "trial/pruned_value")
+
+    def __init__(self, uri: str, run_id: str) -> None:
+        self.uri, self.run_id = uri, run_id
+        self.logged: set[int] | None = None  # read from the run on the first update
+        self.best: float | None = None
+        self.warned = False
+
+    def update(self, trials: list, maximize: bool) -> None:
+        """Log what finished since the last call; a store that is down is retried next time
+        (one warning), never fatal to the sweep."""
+        try:
+            self._update(trials, maximize)
+        except Exception as exc:
+            if not self.warned:
+                self.warned = True
+                print(
+                    f"tatd3 sweep: could not log the study's history to MLflow "
+                    f"({type(exc).__name__}); retrying at the next poll",
+                    file=sys.stderr,
+                )
+
+    def _update(self, trials: list, maximize: bool) -> None:
+        import optuna
+        from mlflow.entities import Metric
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking_uri=self.uri)
+        if self.logged is None:
+            self.logged = {
+                m.step for key in self.KEYS for m in client.get_metric_history(self.run_id, key)
+            }
+            best = client.get_metric_history(self.run_id, "best_value")
+            self.best = best[-1].value if best else None
+        states = optuna.trial.TrialState
+        finished = [t for t in trials if t.state in (states.COMPLETE, states.PRUNED)]
+        now = int(time.time() * 1000)
+        metrics, numbers = [], []
+        for t in sorted(finished, key=lambda t: t.number):
+            if t.number in self.logged:
+                continue
+            if t.state == states.COMPLETE and t.value is not None:
+                metrics.append(Metric("trial/value", float(t.value), now, t.number))
+            elif t.intermediate_values:
+                last = t.intermediate_values[max(t.intermediate_values)]
+                metrics.append(Metric("trial/pruned_value", float(last), now, t.number))
+            numbers.append(t.number)
+        values = [t.value for t in finished if t.state == states.COMPLETE and t.value is not None]
+        best = (max(values) if maximize else min(values)) if values else None
+        if best is not None and best != self.best:
+            metrics.append(Metric("best_value", float(best), now, len(finished)))
+        for i in range(0, len(metrics), 1000):  # MLflow takes at most 1000 per batch
+            client.log_batch(self.run_id, metrics=metrics[i : i + 1000])
+        self.logged.update(numbers)  # only once sent: a failed batch is sent again next time
+        if best is not None:
+            self.best = best
+
+
 def finish_study_run(
     uri: str, run_id: str, status: str, best: dict | None, counts: dict[str, int]
 ) -> None:

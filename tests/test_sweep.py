@@ -75,6 +75,16 @@ def test_four_trials_two_workers_tracked_in_mlflow(tmp_path):
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert [a.path for a in client.list_artifacts(parent[0].info.run_id)] == ["s.yaml"]
     assert "done 4" in out.stdout
+    # The study's history on the parent run, for MLflow's charts: each trial's value at its
+    # number; the best as it improved. A rerun of the finished study logs nothing twice.
+    again = run_cli("sweep", str(spec), "n_trials=4", "workers=2", *TINY, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    run_id = parent[0].info.run_id
+    values = client.get_metric_history(run_id, "trial/value")
+    assert sorted((m.step, m.value) for m in values) == [(t.number, t.value) for t in done]
+    best_history = [m.value for m in client.get_metric_history(run_id, "best_value")]
+    assert best_history[-1] == pytest.approx(best.value)
+    assert best_history == sorted(best_history)  # maximize: it only goes up
 
 
 def test_pruner_prunes_and_rerun_resumes(tmp_path):

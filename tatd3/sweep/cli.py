@@ -111,9 +111,20 @@ def cmd_sweep(args: list[str]) -> int:
     bar = tqdm(total=opts["n_trials"], desc=f"sweep {study_name}", unit="trial")
 
     last = {}
+    history = None
+    if parent:
+        from tatd3.tracking import StudyHistory
+
+        history = StudyHistory(probe.tracking.uri, parent)
+    import optuna
+
+    maximize = study.direction == optuna.study.StudyDirection.MAXIMIZE
 
     def poll() -> None:
-        counts = studies.count_trials(study.get_trials(deepcopy=False))
+        trials = study.get_trials(deepcopy=False)
+        if history is not None:
+            history.update(trials, maximize)
+        counts = studies.count_trials(trials)
         best = studies.best_table(study, 1)
         shown = {
             "pruned": counts["pruned"],
