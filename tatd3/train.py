@@ -336,13 +336,17 @@ class Trainer:
         members: list[Member],
         population_dir: Path | None = None,
         member_checkpoints: bool = False,
+        status: bool = False,
     ) -> None:
         """``population_dir``: where a population's manifest goes. Without one, a population
         checkpoints only with ``member_checkpoints``: each member's own ``latest.pt``
-        (a sweep's members are independent trials; a re-queued one continues from it)."""
+        (a sweep's members are independent trials; a re-queued one continues from it).
+        ``status``: where no progress bar runs (``train.progress=false``), print one plain
+        line at each checkpoint (a log file's view of a long run)."""
         self.members = members
         self.population_dir = population_dir
         self.member_checkpoints = member_checkpoints
+        self.status = status and not members[0].config.train.progress
         first = members[0].config
         torch.set_num_threads(first.train.threads or default_threads())
         self.device = resolve_device(first.device)
@@ -546,6 +550,7 @@ class Trainer:
             if m.obs is None and not m.done:
                 m.reset_env()
         self._window = (now, self.step)
+        self._status_start = (now, self.step)
         self._sps = 0.0
 
     def run(self) -> list[dict]:
@@ -616,6 +621,8 @@ class Trainer:
                 m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
                 m.episode_actions = []
                 self.checkpoint()
+                if self.status:
+                    print(self.status_line(), flush=True)
             if bar is not None:
                 bar.set_postfix(
                     ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
@@ -632,6 +639,53 @@ class Trainer:
                 m.next_checkpoint = (self.step // every + 1) * every
             if any(not m.done for m in members):
                 self.checkpoint()
+                if self.status:
+                    print(self.status_line(), flush=True)
+
+    def status_line(self) -> str:
+        """Where the run stands: steps, rate since this process started, a time left, the
+        training means and last evaluations of the members still running."""
+        running = [m for m in self.members if not m.done]
+        t0, s0 = self._status_start
+        rate = (self.step - s0) / max(time.perf_counter() - t0, 1e-9)  # lockstep steps/s
+        left = 0.0
+        for m in running:
+            t = m.config.train
+            steps = t.total_steps - m.step
+            if t.max_episodes is not None and m.episode_lengths:
+                recent = m.episode_lengths[-MEAN_WINDOW:]
+                steps = min(steps, (t.max_episodes - len(m.episode_returns)) * np.mean(recent))
+            left = max(left, steps)
+        seconds = left / rate if rate > 0 else None
+        if seconds is None:
+            eta = "-"
+        elif seconds < 5400:
+            eta = f"{seconds / 60:.0f} min"
+        else:
+            eta = f"{seconds / 3600:.1f} h"
+        total = max(m.config.train.total_steps for m in self.members)
+        line = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} step {self.step}/{total}"
+        if not self.solo:
+            line += f", {len(running)}/{len(self.members)} members running"
+        line += f", {rate * max(len(running), 1):.1f} member-steps/s, about {eta} left"
+
+        def spread(values: list[float]) -> str:
+            if len(values) == 1:
+                return f"{values[0]:.1f}"
+            return f"median {np.median(values):.1f} ({min(values):.1f} to {max(values):.1f})"
+
+        episodes = [len(m.episode_returns) for m in running]
+        if episodes:
+            line += f"; episodes {min(episodes)}" + (
+                f"-{max(episodes)}" if max(episodes) != min(episodes) else ""
+            )
+        means = [float(np.mean(m.recent)) for m in running if m.recent]
+        if means:
+            line += f"; 100-ep training mean {spread(means)}"
+        evals = [m.evals[-1]["mean"] for m in running if m.evals]
+        if evals:
+            line += f"; last eval {spread(evals)}"
+        return line + "; checkpoint written"
 
     def _next_checkpoint(self) -> int:
         return min(m.next_checkpoint for m in self.members)
@@ -719,6 +773,7 @@ def train(
     report: Report | None = None,
     logger: RunLogger | None = None,
     resume: bool = False,
+    status: bool = False,
 ) -> dict:
     """Run one training run in ``run_dir`` and return its ``summary.json`` contents.
 
@@ -730,7 +785,7 @@ def train(
     logger = logger or NullLogger()
     try:
         member = Member(0, config, run_dir, report, logger)
-        trainer = Trainer([member])
+        trainer = Trainer([member], status=status)
         if resume:
             trainer.load()
         else:
@@ -756,6 +811,7 @@ def train_population(
     reports: list[Report | None] | None = None,
     loggers: list[RunLogger] | None = None,
     resume: bool = False,
+    status: bool = False,
 ) -> list[dict]:
     """Train P members in lockstep in one process; return their summaries.
 
@@ -777,7 +833,7 @@ def train_population(
         for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
     ]
     try:
-        trainer = Trainer(members, Path(population_dir))
+        trainer = Trainer(members, Path(population_dir), status=status)
         if resume:
             trainer.load()
         else:

@@ -72,7 +72,7 @@ def run_training(
 
     logger = make_logger(config, run_dir, run_id=run_id, tags={"command": command.COMMAND_LINE[0]})
     try:
-        summary = train(config, run_dir, logger=logger, resume=resume)
+        summary = train(config, run_dir, logger=logger, resume=resume, status=True)
     except NonFiniteError as exc:
         print(f"tatd3: training diverged: {exc} (run {run_dir})", file=sys.stderr)
         raise SystemExit(1) from None
@@ -107,7 +107,7 @@ def run_population(config: Config, population_dir: Path) -> list[dict]:
         for i, (c, d) in enumerate(zip(members, dirs, strict=True))
     ]
     try:
-        summaries = train_population(members, population_dir, dirs, loggers=loggers)
+        summaries = train_population(members, population_dir, dirs, loggers=loggers, status=True)
     except NonFiniteError as exc:
         print(f"tatd3: training diverged: {exc} (population {population_dir})", file=sys.stderr)
         raise SystemExit(1) from None
@@ -137,7 +137,9 @@ def resume_population(population_dir: Path, overrides: list[str]) -> list[dict]:
         make_logger(c, d, run_id=r, tags={"command": command.COMMAND_LINE[0]})
         for c, d, r in zip(configs, dirs, run_ids, strict=True)
     ]
-    summaries = train_population(configs, population_dir, dirs, loggers=loggers, resume=True)
+    summaries = train_population(
+        configs, population_dir, dirs, loggers=loggers, resume=True, status=True
+    )
     _print_population(population_dir, dirs, summaries)
     return summaries
 

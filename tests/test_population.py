@@ -240,6 +240,12 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
     assert out.returncode == 0, out.stderr
     members = sorted(pop_dir.glob("m*-s*"))
     assert [m.name for m in members] == ["m0-s0", "m1-s1", "m2-s2"]
+    # No progress bar (train.progress=false): one plain line at each checkpoint, for a log.
+    status = [line for line in out.stdout.splitlines() if "checkpoint written" in line]
+    assert [line.split()[2].rstrip(",") for line in status] == ["200/1000", "400/1000", "600/1000",
+                                                    "800/1000"], out.stdout  # fmt: skip
+    assert all("3/3 members running" in line and " left; " in line for line in status)
+    assert "last eval median" in status[-1] and "100-ep training mean median" in status[-1]
     finals = []
     for member in members:
         summary = json.loads((member / "summary.json").read_text())

@@ -75,6 +75,7 @@ def test_four_trials_two_workers_tracked_in_mlflow(tmp_path):
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert [a.path for a in client.list_artifacts(parent[0].info.run_id)] == ["s.yaml"]
     assert "done 4" in out.stdout
+    assert "checkpoint written" not in out.stdout  # trials' status lines would break the bar
     # The study's history on the parent run, for MLflow's charts: each trial's value at its
     # number; the best as it improved. A rerun of the finished study logs nothing twice.
     again = run_cli("sweep", str(spec), "n_trials=4", "workers=2", *TINY, cwd=tmp_path)

@@ -220,10 +220,11 @@ def validate_top(
     ]
     try:
         if together:
-            summaries = train_population(configs, where, dirs, loggers=loggers)
+            summaries = train_population(configs, where, dirs, loggers=loggers, status=True)
         else:
             summaries = [
-                train(c, d, logger=lg) for c, d, lg in zip(configs, dirs, loggers, strict=True)
+                train(c, d, logger=lg, status=True)
+                for c, d, lg in zip(configs, dirs, loggers, strict=True)
             ]
     except KeyboardInterrupt:
         print(_resume_hint(study.study_name, where))
@@ -297,7 +298,7 @@ def _resume_validation(
             shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
             vid = where.name.removeprefix("validate-")
             logger = _validation_logger(config, d, plan["names"][i], vid)
-            summaries.append(train(config, d, logger=logger))
+            summaries.append(train(config, d, logger=logger, status=True))
     return summaries
 
 
