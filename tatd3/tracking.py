@@ -464,6 +464,7 @@ class StudyHistory:
         self.logged: set[int] | None = None  # read from the run on the first update
         self.best: float | None = None
         self.warned = False
+        self.client = None
 
     def update(self, trials: list, maximize: bool) -> None:
         """Log what finished since the last call; a store that is down is retried next time
@@ -484,7 +485,9 @@ class StudyHistory:
         from mlflow.entities import Metric
         from mlflow.tracking import MlflowClient
 
-        client = MlflowClient(tracking_uri=self.uri)
+        if self.client is None:
+            self.client = MlflowClient(tracking_uri=self.uri)
+        client = self.client
         if self.logged is None:
             self.logged = {
                 m.step for key in self.KEYS for m in client.get_metric_history(self.run_id, key)
