@@ -190,9 +190,11 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
         assert out.returncode == 2 and needle in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
     # How often it checkpoints may change on resume (the one setting that may).
+    (tmp_path / "b.yaml").unlink()
     again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "top 2 trials x 2 fresh seeds" in again.stdout
+    assert not (tmp_path / "b.yaml").exists()  # a resume does not export the config again
     import pandas as pd
 
     table = pd.read_csv(where / "validation.csv")

@@ -254,10 +254,15 @@ def cmd_best(args: list[str]) -> int:
         print(f"{r['trial']:>5}  {value:>10}  {r['state']:<8}  {duration:>9}  {params}")
     # By default into the package's own config tree, wherever the command runs.
     out = Path(opts["out"]) if opts["out"] else command.BEST_DIR / f"{opts['study']}.yaml"
-    best = export_best(study, out, storage)
-    print(
-        f"best trial {best['trial']} exported to {out}  (tatd3 train +experiment=best/{out.stem})"
-    )
+    if opts["resume"]:
+        # The validation's start exported it; a resume leaves the config tree alone.
+        print(f"validation resumes {opts['resume']} (the best config is not exported again)")
+    else:
+        best = export_best(study, out, storage)
+        print(
+            f"best trial {best['trial']} exported to {out}  "
+            f"(tatd3 train +experiment=best/{out.stem})"
+        )
     if opts["validate"]:
         if opts["seeds"] < 1:
             raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
