@@ -45,6 +45,33 @@ class RewardShaping(gym.Wrapper):
         return obs, shaped_total, terminated, truncated, info
 
 
+class FreshBox2DWorld(gym.Wrapper):
+    """Each episode in a new Box2D world, so that an episode depends only on its reset's RNG
+    and its actions.
+
+    gymnasium's Box2D envs (BipedalWalker, LunarLander) make one ``b2World`` in ``__init__``
+    and reuse it for every episode. Box2D's solver order follows the world's history (its
+    broad-phase tree and proxy ids), so the same reset and actions in a world that has run
+    other episodes drift apart within a few dozen steps. That broke two things: a resumed
+    population rebuilds each member's episode in progress by replaying its actions in a new
+    env, and drifted (a replay could fall where the original had not); and an evaluation
+    episode's return depended on the episodes before it.
+    """
+
+    def reset(self, **kwargs):
+        import Box2D
+
+        u = self.env.unwrapped
+        u._destroy()  # its bodies belong to the old world
+        u.world = Box2D.b2World(gravity=u.world.gravity)
+        return self.env.reset(**kwargs)
+
+
+def _is_box2d(env: gym.Env) -> bool:
+    world = getattr(env.unwrapped, "world", None)
+    return type(world).__name__ == "b2World" and hasattr(env.unwrapped, "_destroy")
+
+
 def check_env_id(env_id: str) -> None:
     """Fail with one line unless ``env_id`` is a registered env with Box spaces."""
     env = make_env(EnvConfig(id=env_id))
@@ -80,6 +107,8 @@ def make_env(cfg: EnvConfig, shaping: bool = True, render_mode: str | None = Non
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         env.close()
         raise UserError(f"env.id={cfg.id!r} has unbounded actions; TATD3 needs finite bounds")
+    if _is_box2d(env):
+        env = FreshBox2DWorld(env)
     if not (np.allclose(low, -1.0) and np.allclose(high, 1.0)):
         ones = np.ones(env.action_space.shape, dtype=np.float32)
         env = RescaleAction(env, -ones, ones)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -161,11 +162,24 @@ class Member:
             self.obs, _ = self.env.reset()
         self.episode_actions = []
         self.ep_return, self.ep_len = 0.0, 0
-        for action in actions:
-            self.obs, _, _, _, info = self.env.step(action)
+        for i, action in enumerate(actions):
+            self.obs, _, terminated, truncated, info = self.env.step(action)
             self.episode_actions.append(action)
             self.ep_return += info["raw_reward"]
             self.ep_len += 1
+            if terminated or truncated:
+                # The checkpoint was taken mid-episode, so the replay drifted from it (an env
+                # whose episodes depend on more than their reset and actions; a checkpoint
+                # made before Box2D worlds were fresh per episode). Stepping on would log an
+                # episode of -100 a frame: this member starts its next episode instead.
+                print(
+                    f"tatd3: {self.run_dir.name}: the episode in progress at the checkpoint "
+                    f"did not replay exactly (it ended at action {i + 1} of {len(actions)}); "
+                    "it is dropped and a new episode starts",
+                    file=sys.stderr,
+                )
+                self.reset_env()
+                return
 
     def random_phase(self) -> bool:
         return self.step < self.config.train.learning_starts

@@ -187,6 +187,32 @@ def test_per_member_exploration_noise_takes_effect(make_config, tmp_path):
     assert np.abs(actions[1] - greedy[1]).max() > 0.05
 
 
+def test_a_replay_that_ends_early_starts_a_new_episode(make_config, tmp_path, capsys):
+    """A checkpoint's episode whose replay ends before its last action (it drifted: a
+    checkpoint from before Box2D worlds were fresh per episode) is dropped with one line,
+    not stepped on at -100 a frame."""
+    from tatd3.train import Member
+
+    config = make_config("env=bipedal_walker", "env.action_repeat=3")
+    member = Member(0, config, tmp_path / "m0", None, _null())
+    member.step = 1  # not the run's first episode
+    member.reset_env()
+    rng = member.episode_rng
+    actions = []
+    for _ in range(2000):  # full torque one way: it falls
+        action = np.array([1.0, -1.0, 1.0, -1.0], dtype=np.float32)
+        actions.append(action)
+        _, _, terminated, truncated, _ = member.env.step(action)
+        if terminated or truncated:
+            break
+    assert terminated or truncated
+    extra = np.stack(actions + actions[:20])  # 20 actions past the episode's end
+    member.replay_episode(rng, extra)
+    assert member.ep_len == 0 and member.ep_return == 0.0 and member.episode_actions == []
+    err = capsys.readouterr().err
+    assert f"ended at action {len(actions)} of {len(extra)}" in err and "dropped" in err
+
+
 def _null():
     from tatd3.logger import NullLogger
 
@@ -231,6 +257,43 @@ def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(
         b = json.loads((pop_dir / name / "summary.json").read_text())
         for key in ("total_steps", "episodes", "final_eval_mean", "best_eval_mean", "evals"):
             assert a[key] == b[key], (name, key)
+
+
+def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_result(tmp_path):
+    """BipedalWalker with action repeat, SIGKILLed: each member's episode in progress is
+    replayed in a new env on resume. It used to drift (gymnasium reuses one Box2D world for
+    every episode, and the solver follows the world's history), so the resumed run differed,
+    and a replay that fell logged an episode of -100 a frame (seen at -40,093)."""
+    args = [
+        "env.id=BipedalWalker-v3", "env.action_repeat=3", "env.fall_penalty=-10",
+        "agent.hidden_sizes=[32,32]", "agent.batch_size=32", "train.total_steps=900",
+        "train.learning_starts=100", "train.eval_every=450", "train.eval_episodes=1",
+        "train.checkpoint_every=150", "train.threads=1", "train.progress=false",
+        "tracking.enabled=false", "train.seeds=[0,1]",
+    ]  # fmt: skip
+    full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
+    assert full.returncode == 0, full.stderr
+    pop_dir = tmp_path / "killed"
+    proc = start_cli("train", *args, f"hydra.run.dir={pop_dir}", cwd=tmp_path)
+    manifest = pop_dir / "population.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if manifest.exists() and json.loads(manifest.read_text())["step"] >= 450:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    step = json.loads(manifest.read_text())["step"]
+    assert 0 < step < 900, step
+    out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "did not replay exactly" not in out.stderr, out.stderr
+    for name in ("m0-s0", "m1-s1"):
+        a = json.loads((tmp_path / "full" / name / "summary.json").read_text())
+        b = json.loads((pop_dir / name / "summary.json").read_text())
+        assert a["episodes"] > 5, a  # episodes ended before the checkpoint: an aged world
+        for key in ("total_steps", "episodes", "final_eval_mean", "evals"):
+            assert a[key] == b[key], (name, key, step)
 
 
 def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp_path):
