@@ -254,7 +254,7 @@ class Member:
         self.wall_before = float(state["wall_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
         every = self.config.train.checkpoint_every
-        if every != int(state["config"]["train"]["checkpoint_every"]):  # changed on resume
+        if every != int(state["config"]["train"].get("checkpoint_every", every)):  # on resume
             self.next_checkpoint = (self.step // every + 1) * every
         self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
         self.apply_schedule(agent)
