@@ -222,11 +222,10 @@ def _null():
 POP = [*FAST, "train.total_steps=1000", "train.eval_every=500"]
 
 
-def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
-    # Members with different hyperparameters and batch sizes, so that masks and padding
-    # are part of what must replay exactly.
-    per_member = "population=[{agent.batch_size:32},{agent.batch_size:16,agent.actor_lr:3.0e-4}]"
-    args = [*POP, "train.seeds=[0,1]", per_member]
+def _full_and_killed(tmp_path, args: list[str], kill_at: int, total: int):
+    """Train ``args`` uninterrupted into ``full/``, and again into ``killed/``, SIGKILLed at
+    the first population checkpoint at or after step ``kill_at``; return the killed dir, its
+    manifest and the step its checkpoint holds."""
     full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
     assert full.returncode == 0, full.stderr
     pop_dir = tmp_path / "killed"
@@ -234,13 +233,22 @@ def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(
     manifest = pop_dir / "population.json"
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
-        if manifest.exists() and json.loads(manifest.read_text())["step"] >= 400:
+        if manifest.exists() and json.loads(manifest.read_text())["step"] >= kill_at:
             break
-        time.sleep(0.05)
+        time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     step = json.loads(manifest.read_text())["step"]
-    assert 0 < step < 1000, step
+    assert 0 < step < total, step
+    return pop_dir, manifest, step
+
+
+def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
+    # Members with different hyperparameters and batch sizes, so that masks and padding
+    # are part of what must replay exactly.
+    per_member = "population=[{agent.batch_size:32},{agent.batch_size:16,agent.actor_lr:3.0e-4}]"
+    args = [*POP, "train.seeds=[0,1]", per_member]
+    pop_dir, manifest, step = _full_and_killed(tmp_path, args, kill_at=400, total=1000)
     # The resume checkpoints on a new grid (every 350 steps, not 200: 700 next, where the
     # old grid would give 600 or 800) and trains exactly what the uninterrupted run did.
     proc = start_cli("train", f"resume={pop_dir}", "train.checkpoint_every=350", cwd=tmp_path)
@@ -271,20 +279,7 @@ def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_resul
         "train.checkpoint_every=150", "train.threads=1", "train.progress=false",
         "tracking.enabled=false", "train.seeds=[0,1]",
     ]  # fmt: skip
-    full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
-    assert full.returncode == 0, full.stderr
-    pop_dir = tmp_path / "killed"
-    proc = start_cli("train", *args, f"hydra.run.dir={pop_dir}", cwd=tmp_path)
-    manifest = pop_dir / "population.json"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if manifest.exists() and json.loads(manifest.read_text())["step"] >= 450:
-            break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    step = json.loads(manifest.read_text())["step"]
-    assert 0 < step < 900, step
+    pop_dir, _, step = _full_and_killed(tmp_path, args, kill_at=450, total=900)
     out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "did not replay exactly" not in out.stderr, out.stderr
