@@ -402,7 +402,13 @@ class Trainer:
 
     # ------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:
-        """Every member's ``latest.pt``; for a population, then its manifest."""
+        """Every member's ``latest.pt``; for a population, then its manifest; then the status
+        line where one is printed."""
+        self._save_checkpoint()
+        if self.status:
+            print(self.status_line(), flush=True)
+
+    def _save_checkpoint(self) -> None:
         for m in self.members:
             if not m.done:
                 m.logger.sync()  # the store holds at least what the checkpoint holds
@@ -635,8 +641,6 @@ class Trainer:
                 m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
                 m.episode_actions = []
                 self.checkpoint()
-                if self.status:
-                    print(self.status_line(), flush=True)
             if bar is not None:
                 bar.set_postfix(
                     ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
@@ -653,8 +657,6 @@ class Trainer:
                 m.next_checkpoint = (self.step // every + 1) * every
             if any(not m.done for m in members):
                 self.checkpoint()
-                if self.status:
-                    print(self.status_line(), flush=True)
 
     def status_line(self) -> str:
         """Where the run stands: steps, rate since this process started, a time left, the
