@@ -52,6 +52,7 @@ import pandas as pd
 
 from tatd3.checkpoint import save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
+from tatd3.masking import mask_uri
 from tatd3.run import (
     BEST,
     CONFIG,
@@ -124,20 +125,61 @@ def publish_run(
     select_episodes: int = 50,
     top: int = 5,
 ) -> Path:
+    """Publish ``run_dir`` as ``out_root/name`` (built aside, then swapped in) and its MLflow
+    record into the published store."""
+    paths = RunPaths(run_dir)
+    latest = None if paths.summary.is_file() else load_state(paths.latest)
+    out_root.mkdir(parents=True, exist_ok=True)
+    with building(out_root / name) as out:
+        _publish_into(out, name, paths, latest, episodes, threads, select_episodes, top)
+    return out_root / name
+
+
+@contextlib.contextmanager
+def building(final: Path):
+    """A fresh folder to fill, which replaces ``final`` when the block succeeds: a failed
+    publish leaves the earlier copy (or nothing), never a half-written folder."""
+    work = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".partial"))
+    work.chmod(0o755)  # a published folder, not mkdtemp's private 0700
+    try:
+        yield work
+        old = final.with_name(f".{final.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(work, final)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _publish_into(
+    out: Path,
+    name: str,
+    paths: RunPaths,
+    latest: dict | None,
+    episodes: int,
+    threads: int,
+    select_episodes: int,
+    top: int,
+) -> None:
+    """Everything :func:`publish_run` writes, into ``out``; ``latest`` is the checkpoint of an
+    unfinished run (None for a finished one)."""
     from mlflow.tracking import MlflowClient
 
-    paths = RunPaths(run_dir)
-    finished = paths.summary.is_file()
-    if finished:
-        summary = json.loads(paths.summary.read_text())
-    else:
-        latest = load_state(paths.latest)
-        summary = progress_summary(latest)
-    out = out_root / name
-    out.mkdir(parents=True, exist_ok=True)
+    run_dir = paths.root
+    finished = latest is None
+    summary = json.loads(paths.summary.read_text()) if finished else progress_summary(latest)
     src_uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
     client = MlflowClient(tracking_uri=src_uri)
     run_id = summary["mlflow_run_id"]
+    if not client.search_runs(
+        [e.experiment_id for e in client.search_experiments()], f"attributes.run_id = {run_id!r}"
+    ):
+        raise SystemExit(
+            f"{name}: MLflow run {run_id} is not in {mask_uri(src_uri)}; set "
+            "MLFLOW_TRACKING_URI to the store it logged to (tracking.uri in its config.yaml)"
+        )
     frame = metric_frame(client, run_id, EPISODE_KEYS)
     # A killed run logged past its last checkpoint; publish what the checkpoint holds.
     frame = frame[frame["env_step"] <= summary["env_steps"]].reset_index(drop=True)
@@ -176,23 +218,23 @@ def publish_run(
         # Pick the published policy on validation episodes (seeds VALIDATION_SEED + k), then
         # report it on the test episodes (seeds 0..episodes-1) that `tatd3 evaluate` uses.
         validation = {
-            name: evaluate_checkpoint(path, select_episodes, VALIDATION_SEED, threads=threads)
-            for name, path in candidates.items()
+            policy: evaluate_checkpoint(path, select_episodes, VALIDATION_SEED, threads=threads)
+            for policy, path in candidates.items()
         }
-        chosen = max(validation, key=lambda name: validation[name]["mean"])
+        chosen = max(validation, key=lambda policy: validation[policy]["mean"])
         tests = {
-            name: evaluate_checkpoint(candidates[name], episodes, seed=0, threads=threads)
-            for name in dict.fromkeys((FINAL, chosen))
+            policy: evaluate_checkpoint(candidates[policy], episodes, seed=0, threads=threads)
+            for policy in dict.fromkeys((FINAL, chosen))
         }
         selection = {
             "selected": chosen,
             "validation_seed": VALIDATION_SEED,
             "validation_episodes": select_episodes,
-            "validation_means": {name: v["mean"] for name, v in validation.items()},
+            "validation_means": {policy: v["mean"] for policy, v in validation.items()},
         }
-        for name, result in tests.items():
+        for policy, result in tests.items():
             result.pop("eval_json")
-            result["checkpoint"] = name
+            result["checkpoint"] = policy
         write_json(out / "eval_final.json", tests[FINAL])
         shutil.copy2(candidates[chosen], out / "policy.pt")
         # eval.json is what `tatd3 evaluate checkpoint=policy.pt` writes (and rewrites) beside
@@ -204,8 +246,7 @@ def publish_run(
         result = json.loads((run_dir / "eval.json").read_text())
         result["checkpoint"] = Path(result["checkpoint"]).name  # no path of this machine
         write_json(out / "eval_final.json", result)
-    store_run(src_uri, run_id, out.name, out, out_root / STORE, int(summary["env_steps"]))
-    return out
+    store_run(src_uri, run_id, name, out, out.parent / STORE, int(summary["env_steps"]))
 
 
 def group_of(name: str) -> str:

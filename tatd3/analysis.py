@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tatd3.config import DEFAULT_TRACKING_URI
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
-DEFAULT_URI = "sqlite:///mlflow.db"
+DEFAULT_URI = DEFAULT_TRACKING_URI
 EVAL = "eval/mean"
 EPISODE = "train/episode_return"
 BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)

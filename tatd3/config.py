@@ -97,12 +97,16 @@ class TrainConfig:
     from agent step ``step`` on, the listed values hold (a PBT member's schedule replayed)."""
 
 
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+
 @dataclass
 class TrackingConfig:
     """Where runs are recorded."""
 
     enabled: bool = True
-    uri: str = "sqlite:///mlflow.db"
+    uri: str = DEFAULT_TRACKING_URI
+    """Where runs go; conf/tracking/mlflow.yaml defaults it to ``$MLFLOW_TRACKING_URI``."""
     experiment: str = "tatd3"
     video: bool = True
     run_name: str | None = None
@@ -217,6 +221,8 @@ def from_dict(raw: dict) -> Config:
                 + ", ".join(f"{name}.{k}" for k in sorted(allowed))
             )
         sections[name] = cls(**values)
+    if not sections["tracking"].uri:  # MLFLOW_TRACKING_URI set but empty: unset, as in MLflow
+        sections["tracking"].uri = DEFAULT_TRACKING_URI
     rest = {k: v for k, v in raw.items() if k not in sections}
     config = Config(**sections, **rest)
     validate(config)

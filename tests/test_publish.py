@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 from conftest import FAST, REPO, run_cli, start_cli, wait_for_file
 
 from tatd3.checkpoint import load_checkpoint
@@ -30,14 +31,21 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
         "train.eval_every=200",
         "train.keep_eval_policies=true",
         "tracking.video=false",
-        f"tracking.uri={uri}",
         f"hydra.run.dir={run_dir}",
         cwd=tmp_path,
+        env={"MLFLOW_TRACKING_URI": uri},  # MLflow's variable names the store, as for MLflow
     )
     assert out.returncode == 0, out.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["tracking"]["uri"] == uri
     results = tmp_path / "results"
     script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(results)]
+    # Published from the wrong store: one line naming the run, and no folder, not half of one.
+    wrong = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'other.db'}"}
+    miss = subprocess.run([*script, "run", str(run_dir), "pend_tatd3_s0"], capture_output=True,
+                          text=True, env=wrong, timeout=120)  # fmt: skip
+    assert miss.returncode != 0 and summary["mlflow_run_id"] in miss.stderr, miss.stderr
+    assert "Traceback" not in miss.stderr and list(results.iterdir()) == [], miss.stderr
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
     pub = subprocess.run(
         [
