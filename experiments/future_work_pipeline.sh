@@ -22,8 +22,8 @@
 #       8 members x 150k agent steps, resumable);
 # 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
-# normal_tuned_s<seed>, normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>) and the published
-# MLflow store; commit them.
+# future_work_validate_t<trial>_s<seed> with future_work/validation.csv, normal_tuned_s<seed>,
+# normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>) and the published MLflow store; commit them.
 # By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
 # is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~15 h (SB3
 # ~2.5 h, Hardcore ~5 h, PBT ~8 h): several sessions.
@@ -100,6 +100,19 @@ population() {
   fi
 }
 
+publish_validation() {  # publish_validation <validation dir>: its table and its 15 runs
+  local m t
+  mkdir -p "$REPO/experiments/results/future_work"
+  cp "$1/validation.csv" "$REPO/experiments/results/future_work/validation.csv"
+  for m in "$1"/trial_*_s*/; do
+    m=${m%/}
+    t=$(basename "$m")
+    t=${t#trial_}
+    t=$((10#${t%%_s*}))
+    publish "$m" "future_work_validate_t${t}_s${m##*_s}"
+  done
+}
+
 lane_a() {
   local done_csv
   done_csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
@@ -127,6 +140,9 @@ lane_a() {
   local csv
   csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
   [ -n "$csv" ] || { say "lane A: no validation.csv; rerun this script"; return 1; }
+  # Item 2's table (experiments/results/future_work/validation.csv) and every validation run
+  # (future_work_validate_t<trial>_s<seed>, in the published store for the notebooks).
+  publish_validation "$(dirname "$csv")"
   local winner
   winner=$("$BIN/python" -c 'import sys, pandas as pd
 r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
