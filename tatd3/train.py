@@ -701,6 +701,17 @@ class Trainer:
         evals = [m.evals[-1]["mean"] for m in running if m.evals]
         if evals:
             line += f"; last eval {spread(evals)}"
+        # A validation's members train several trials' configs: which one leads, so far.
+        by_trial: dict[str, list[float]] = {}
+        for m in running:
+            trial = m.config.tags.get("validate_trial")
+            if trial is not None and m.evals:
+                by_trial.setdefault(str(trial), []).append(m.evals[-1]["mean"])
+        if len(by_trial) > 1:
+            order = sorted(by_trial, key=lambda t: (len(t), t))
+            line += "; last eval median by trial: " + ", ".join(
+                f"{t} {np.median(by_trial[t]):.1f}" for t in order
+            )
         return line + "; checkpoint written"
 
     def _next_checkpoint(self) -> int:

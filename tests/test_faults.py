@@ -194,6 +194,8 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "top 2 trials x 2 fresh seeds" in again.stdout
+    status = [line for line in again.stdout.splitlines() if "checkpoint written" in line]
+    assert status and all("; last eval median by trial: " in line for line in status), status
     assert not (tmp_path / "b.yaml").exists()  # a resume does not export the config again
     import pandas as pd
 
