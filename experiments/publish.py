@@ -165,21 +165,28 @@ def _publish_into(
 ) -> None:
     """Everything :func:`publish_run` writes, into ``out``; ``latest`` is the checkpoint of an
     unfinished run (None for a finished one)."""
+    from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
+
+    from tatd3.analysis import tracking_uri
+    from tatd3.errors import UserError
 
     run_dir = paths.root
     finished = latest is None
     summary = json.loads(paths.summary.read_text()) if finished else progress_summary(latest)
-    src_uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
+    try:
+        src_uri = tracking_uri()  # $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db; it must exist
+    except UserError as exc:
+        raise SystemExit(f"{name}: {exc}") from None
     client = MlflowClient(tracking_uri=src_uri)
     run_id = summary["mlflow_run_id"]
-    if not client.search_runs(
-        [e.experiment_id for e in client.search_experiments()], f"attributes.run_id = {run_id!r}"
-    ):
+    try:
+        client.get_run(run_id)
+    except MlflowException:
         raise SystemExit(
             f"{name}: MLflow run {run_id} is not in {mask_uri(src_uri)}; set "
             "MLFLOW_TRACKING_URI to the store it logged to (tracking.uri in its config.yaml)"
-        )
+        ) from None
     frame = metric_frame(client, run_id, EPISODE_KEYS)
     # A killed run logged past its last checkpoint; publish what the checkpoint holds.
     frame = frame[frame["env_step"] <= summary["env_steps"]].reset_index(drop=True)

@@ -18,7 +18,6 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
-DEFAULT_URI = DEFAULT_TRACKING_URI
 EVAL = "eval/mean"
 EPISODE = "train/episode_return"
 BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)
@@ -26,7 +25,7 @@ BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)
 
 def tracking_uri(uri: str | None = None) -> str:
     """The store to read: ``uri``, else ``$MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``."""
-    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     if uri.startswith("sqlite:///"):
         path = Path(uri.removeprefix("sqlite:///")).expanduser()
         if not path.is_file():

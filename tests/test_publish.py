@@ -40,12 +40,19 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["tracking"]["uri"] == uri
     results = tmp_path / "results"
     script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(results)]
-    # Published from the wrong store: one line naming the run, and no folder, not half of one.
-    wrong = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'other.db'}"}
-    miss = subprocess.run([*script, "run", str(run_dir), "pend_tatd3_s0"], capture_output=True,
-                          text=True, env=wrong, timeout=120)  # fmt: skip
-    assert miss.returncode != 0 and summary["mlflow_run_id"] in miss.stderr, miss.stderr
-    assert "Traceback" not in miss.stderr and list(results.iterdir()) == [], miss.stderr
+    # Published from no store, or from a store without the run: one line, and no folder (not
+    # half of one).
+    from mlflow.tracking import MlflowClient
+
+    other = f"sqlite:///{tmp_path / 'other.db'}"
+    for needle in ("no MLflow store at", summary["mlflow_run_id"]):
+        wrong = {**os.environ, "MLFLOW_TRACKING_URI": other}
+        miss = subprocess.run([*script, "run", str(run_dir), "pend_tatd3_s0"],
+                              capture_output=True, text=True, env=wrong, timeout=120)  # fmt: skip
+        assert miss.returncode != 0 and needle in miss.stderr, miss.stderr
+        assert len(miss.stderr.strip().splitlines()) == 1, miss.stderr
+        assert list(results.iterdir()) == [], miss.stderr
+        MlflowClient(tracking_uri=other).search_experiments()  # now a store, without the run
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
     pub = subprocess.run(
         [
@@ -99,8 +106,6 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert len(row) == 1 and "not reached" in row[0]
     # The published store holds the run's copy, whole, with the test evaluations; publishing
     # the name again replaces the copy rather than adding one.
-    from mlflow.tracking import MlflowClient
-
     sys.path.insert(0, str(REPO / "experiments"))
     import publish
 

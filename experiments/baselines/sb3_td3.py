@@ -35,7 +35,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
 from tatd3.checkpoint import write_json
-from tatd3.config import EnvConfig
+from tatd3.config import DEFAULT_TRACKING_URI, EnvConfig
 from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
 from tatd3.process import interrupt_on_signals
@@ -137,7 +137,7 @@ def main() -> None:
     env_cfg = EnvConfig(id=args.env, **ENV_SETTINGS[args.env_settings])
     out = args.out or Path("runs") / f"sb3_td3_{args.env_settings}_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    uri = os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI  # as tatd3 train's
     client = MlflowClient(tracking_uri=uri)
     exp_id = get_or_create_experiment(client, uri, args.experiment)
     run = client.create_run(
