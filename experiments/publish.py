@@ -5,6 +5,8 @@
         python experiments/publish.py run runs/normal_tatd3_s0 normal_tatd3_s0
     # the table of every published run, grouped by name without its _s<seed> suffix
     python experiments/publish.py table
+    # a validation's table (tatd3 best validate=true) for the README
+    python experiments/publish.py validation experiments/results/future_work/validation.csv
     # one figure: every seed's eval and training curves, one colour per group
     python experiments/publish.py figures normal_tatd3 normal_td3 normal_sb3_td3
 
@@ -411,6 +413,41 @@ def table(out_root: Path) -> str:
     return "\n".join(lines)
 
 
+def validation_table(csv: Path) -> str:
+    """Markdown rows of a ``tatd3 best validate=true`` table (``validation.csv``), one per
+    config: its values, the validation score, both policies' 100-episode test medians and IQMs,
+    and per seed the episode of a 100-episode training mean of 300 and the frames to the first
+    periodic eval of 300 ("—": never)."""
+    frame = pd.read_csv(csv, dtype=str)
+    keys = [c for c in frame.columns if c.startswith("agent.")]
+
+    def num(value: str | None, digits: int = 1) -> str:
+        if value is None or pd.isna(value) or value in ("None", "nan", ""):
+            return "—"
+        return f"{float(value):,.{digits}f}"
+
+    def per_seed(cell: str, digits: int = 0) -> str:
+        return " / ".join(num(v, digits) for v in str(cell).split())
+
+    lines = [
+        "| rank | trial | " + " | ".join(f"`{k}`" for k in keys) + " | validation score (95% CI) "
+        "| `best.pt` test, median / IQM | final policy test, median / IQM | seeds "
+        "| episodes to a training mean of 300 | frames to the first eval ≥ 300 (median) |",
+        "|---" * (len(keys) + 8) + "|",
+    ]
+    for _, r in frame.iterrows():
+        values = " | ".join(f"{float(r[k]):.3g}" for k in keys)
+        lines.append(
+            f"| {r['rank']} | {r['trial']} | {values} "
+            f"| {num(r['validate_mean'])} ({num(r['ci_low'])} to {num(r['ci_high'])}) "
+            f"| {num(r['test_median'])} / {num(r['test_iqm'])} "
+            f"| {num(r.get('test_final_median'))} / {num(r.get('test_final_iqm'))} "
+            f"| {r['seeds'].replace(' ', ' / ')} | {per_seed(r['episodes_to_300'])} "
+            f"| {per_seed(r['frames_to_eval_300'])} ({num(r['frames_to_eval_300_median'], 0)}) |"
+        )
+    return "\n".join(lines)
+
+
 def figures(out_root: Path, groups: list[str]) -> list[Path]:
     """Every published run of ``groups``: eval vs env frames, training mean vs episode."""
     import matplotlib
@@ -483,6 +520,8 @@ def main() -> None:
     )
     imp.add_argument("--experiment", default="tatd3")
     sub.add_parser("table", help="print the markdown results table")
+    val = sub.add_parser("validation", help="print a validation.csv as a markdown table")
+    val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
     fig.add_argument("groups", nargs="+", help="run name prefixes, e.g. normal_tatd3")
     parser.add_argument("--results", type=Path, default=RESULTS)
@@ -508,6 +547,10 @@ def main() -> None:
                 raise SystemExit(f"{folder} has no episodes.csv; give a published results folder")
             run_id = import_folder(folder, args.results / STORE, params, args.experiment)
             print(f"{name}: run {run_id} in {args.results / STORE}")
+    elif args.cmd == "validation":
+        if not args.csv.is_file():
+            raise SystemExit(f"{args.csv} is not a file; give a validation dir's validation.csv")
+        print(validation_table(args.csv))
     elif args.cmd == "figures":
         print(*figures(args.results, args.groups), sep="\n")
     else:

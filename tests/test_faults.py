@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 import time
 
 import pytest
-from conftest import FAST, TATD3, _one_thread_env, run_cli, start_cli
+from conftest import FAST, REPO, TATD3, _one_thread_env, run_cli, start_cli
 
 from tatd3.run import load_state
 
@@ -201,6 +202,17 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
 
     table = pd.read_csv(where / "validation.csv")
     assert list(table["rank"]) == [1, 2] and all(len(str(s).split()) == 2 for s in table["seeds"])
+    # The README's form of it: a header, a rule, one row per config, every cell filled.
+    md = subprocess.run(
+        [sys.executable, str(REPO / "experiments/publish.py"), "validation",
+         str(where / "validation.csv")], capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert md.returncode == 0, md.stderr
+    rows = md.stdout.strip().splitlines()
+    assert len(rows) == 4 and len({row.count("|") for row in rows}) == 1, md.stdout
+    for row, trial in zip(rows[2:], table["trial"], strict=True):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[1] == str(trial) and all(cells) and "nan" not in row, row
     for run in sorted(p for p in where.iterdir() if p.is_dir()):
         summary = json.loads((run / "summary.json").read_text())
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 3, run.name
