@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import yaml
 
 from tatd3.checkpoint import save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
@@ -317,7 +318,6 @@ def import_folder(folder: Path, store: Path, params: dict[str, str], experiment:
     the test evaluations. Tagged ``tatd3.imported_from=csv``: its source run is gone."""
     import time
 
-    import yaml
     from mlflow.entities import Metric, Param
     from mlflow.tracking import MlflowClient
 
@@ -376,6 +376,13 @@ def _fmt(values: list, digits: int = 0, unit: str = "") -> str:
     return text + (f" ({missed} not reached)" if missed else "")
 
 
+def _eval_episodes(folder: Path, summary: dict) -> int:
+
+    if (folder / CONFIG).is_file():
+        return int(yaml.safe_load((folder / CONFIG).read_text())["train"]["eval_episodes"])
+    return int(summary.get("eval_episodes", 10))
+
+
 def table(out_root: Path) -> str:
     """Markdown rows, one per group of published runs (name without ``_s<seed>``)."""
     groups: dict[str, list[Path]] = {}
@@ -384,9 +391,9 @@ def table(out_root: Path) -> str:
         groups.setdefault(group, []).append(summary.parent)
     lines = [
         "| runs | seeds | episodes to 100-ep training mean 300 | env frames to it "
-        "| first 10-ep eval ≥ 300 at (frames) | final policy, 100-ep eval "
+        "| first eval ≥ 300 at (frames) | eval episodes | final policy, 100-ep eval "
         "| policy.pt, 100-ep eval | frames used | wall time |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     for group, dirs in groups.items():
@@ -397,6 +404,9 @@ def table(out_root: Path) -> str:
             for d in dirs
             if (d / "eval.json").exists()
         ]
+        # The periodic evals' episodes: train.eval_episodes in config.yaml, or an SB3 run's
+        # summary key (10 where neither says, as SB3 runs before it was recorded).
+        protocols = [_eval_episodes(d, x) for d, x in zip(dirs, s, strict=True)]
         first_300 = []
         for d in dirs:
             evals = pd.read_csv(d / "evals.csv")
@@ -405,7 +415,7 @@ def table(out_root: Path) -> str:
         lines.append(
             f"| {group} | {len(dirs)} | {_fmt([x['episodes_to_300'] for x in s])} "
             f"| {_fmt([x.get('env_steps_to_300') for x in s])} "
-            f"| {_fmt(first_300)} "
+            f"| {_fmt(first_300)} | {' / '.join(sorted(set(map(str, protocols))))} "
             f"| {_fmt(finals, 1)} | {_fmt(bests, 1) if bests else '—'} "
             f"| {_fmt([x['env_steps'] for x in s])} "
             f"| {_fmt([x['wall_s'] / 60 for x in s], 1, ' min')} |"

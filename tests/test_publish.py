@@ -104,6 +104,8 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert table.returncode == 0, table.stderr
     row = [line for line in table.stdout.splitlines() if line.startswith("| pend_tatd3 |")]
     assert len(row) == 1 and "not reached" in row[0]
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert row[0].split("|")[6].strip() == str(config["train"]["eval_episodes"])  # its protocol
     # The published store holds the run's copy, whole, with the test evaluations; publishing
     # the name again replaces the copy rather than adding one.
     sys.path.insert(0, str(REPO / "experiments"))
