@@ -14,9 +14,12 @@
 CSVs, a ``progress.json`` from its last checkpoint and the figure):
 
 - ``episodes.csv``: every training episode (episode, env_step at its end, original return,
-  length in agent steps, 100-episode mean),
-  exported from the run's MLflow metric history;
-- ``evals.csv``: the periodic deterministic evaluations (env_step, mean, std);
+  length in agent steps, 100-episode mean), from the run's checkpoint (``final.pt``, or
+  ``latest.pt`` of an unfinished run), which is its record; they equal the run's MLflow
+  history except where a resume replayed differently (before every Box2D episode ran in a
+  new world): then one line says so and the published copy takes the checkpoint's histories
+  too. An SB3 run, with no checkpoint, is exported from its MLflow history;
+- ``evals.csv``: the periodic deterministic evaluations (env_step, mean, std), the same way;
 - ``eval_final.json``: the final policy over 100 deterministic episodes (seed 0);
 - ``policy.pt`` and ``eval.json``: the published policy, actor weights only, and its
   100-episode evaluation (seed 0): ``tatd3 evaluate checkpoint=.../policy.pt episodes=100``
@@ -46,6 +49,7 @@ import json
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -62,6 +66,7 @@ from tatd3.run import (
     CURVE,
     EVAL_POLICY_DIR,
     FINAL,
+    MEAN_WINDOW,
     SOLVED_THRESHOLD,
     SUMMARY,
     RunPaths,
@@ -78,6 +83,36 @@ EPISODE_KEYS = {
     "train/episode_length": "length",
     "train/return_mean100": "mean100",
 }
+
+
+EVAL_KEYS = {"eval/mean": "mean", "eval/std": "std"}
+
+
+def _final_state(paths: RunPaths) -> dict | None:
+    """A finished tatd3 run's full final state (None for an SB3 run, which has none)."""
+    return load_state(paths.final) if paths.final.is_file() else None
+
+
+def episodes_of_state(state: dict) -> pd.DataFrame:
+    """A checkpoint's episodes as ``metric_frame`` gives them: env_step, return, length and
+    the mean of the last 100 returns (as the trainer logs it)."""
+    returns = pd.Series(state["episode_returns"], dtype=float)
+    return pd.DataFrame(
+        {
+            "env_step": np.asarray(state["episode_end_env_steps"], dtype=int),
+            "return": returns,
+            "length": np.asarray(state["episode_lengths"], dtype=float),
+            "mean100": returns.rolling(MEAN_WINDOW, min_periods=1).mean(),
+        }
+    )
+
+
+def evals_of_state(state: dict) -> pd.DataFrame:
+    """A checkpoint's periodic evaluations: env_step, mean, std."""
+    return pd.DataFrame(
+        [(e["env_step"], e["mean"], e["std"]) for e in state["evals"]],
+        columns=["env_step", "mean", "std"],
+    )
 
 
 def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
@@ -190,19 +225,38 @@ def _publish_into(
             f"{name}: MLflow run {run_id} is not in {mask_uri(src_uri)}; set "
             "MLFLOW_TRACKING_URI to the store it logged to (tracking.uri in its config.yaml)"
         ) from None
-    frame = metric_frame(client, run_id, EPISODE_KEYS)
+    logged = metric_frame(client, run_id, EPISODE_KEYS)
     # A killed run logged past its last checkpoint; publish what the checkpoint holds.
-    frame = frame[frame["env_step"] <= summary["env_steps"]].reset_index(drop=True)
+    logged = logged[logged["env_step"] <= summary["env_steps"]].reset_index(drop=True)
+    evals = metric_frame(client, run_id, EVAL_KEYS)
+    state = latest if latest is not None else _final_state(paths)
+    replace = None
+    if state is None:  # an SB3 run: MLflow's record is all there is
+        frame = logged
+        if len(frame) != summary["episodes"]:
+            raise SystemExit(
+                f"{name}: MLflow has {len(frame)} episodes, summary.json {summary['episodes']}"
+            )
+    else:
+        # The run's checkpoint is its record. MLflow's differs where a resume replayed
+        # differently from the killed process (before every Box2D episode ran in a new world),
+        # as the resumed logger skips the steps the killed one sent.
+        frame, evals = episodes_of_state(state), evals_of_state(state)
+        stray = set(logged["env_step"]) ^ set(frame["env_step"])
+        if stray:
+            print(f"{name}: MLflow's episode history differs from the run's checkpoint at "
+                  f"{len(stray)} steps (a resume before every Box2D episode ran in a new world); "
+                  "episodes.csv, evals.csv and the published copy follow the checkpoint",
+                  file=sys.stderr)  # fmt: skip
+            replace = {
+                key: list(zip(table["env_step"], table[col], strict=True))
+                for table, keys in ((frame, EPISODE_KEYS), (evals, EVAL_KEYS))
+                for key, col in keys.items()
+            }
     frame.insert(0, "episode", np.arange(1, len(frame) + 1))
     frame["length"] = frame["length"].astype(int)
     frame.to_csv(out / "episodes.csv", index=False)
-    metric_frame(client, run_id, {"eval/mean": "mean", "eval/std": "std"}).to_csv(
-        out / "evals.csv", index=False
-    )
-    if len(frame) != summary["episodes"]:
-        raise SystemExit(
-            f"{name}: MLflow has {len(frame)} episodes, summary.json {summary['episodes']}"
-        )
+    evals.to_csv(out / "evals.csv", index=False)
     for extra in (SUMMARY, CONFIG, CURVE):
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
@@ -256,7 +310,7 @@ def _publish_into(
         result = json.loads((run_dir / "eval.json").read_text())
         result["checkpoint"] = Path(result["checkpoint"]).name  # no path of this machine
         write_json(out / "eval_final.json", result)
-    store_run(src_uri, run_id, name, out, out.parent / STORE, int(summary["env_steps"]))
+    store_run(src_uri, run_id, name, out, out.parent / STORE, int(summary["env_steps"]), replace)
 
 
 def group_of(name: str) -> str:
@@ -294,9 +348,18 @@ def _log_tests(client, run_id: str, out: Path, step: int) -> None:
             client.log_metric(run_id, key, json.loads((out / file).read_text())["mean"], step=step)
 
 
-def store_run(src_uri: str, run_id: str, name: str, out: Path, store: Path, step: int) -> str:
+def store_run(
+    src_uri: str,
+    run_id: str,
+    name: str,
+    out: Path,
+    store: Path,
+    step: int,
+    replace: dict[str, list] | None = None,
+) -> str:
     """Copy the run's MLflow record into the published store, replacing an earlier copy of
-    ``name``."""
+    ``name``; ``replace`` gives some keys' (step, value) histories instead of the record's
+    (tagged ``tatd3.histories_from=checkpoint``)."""
     from mlflow.tracking import MlflowClient
 
     from tatd3.tracking import copy_runs
@@ -306,7 +369,10 @@ def store_run(src_uri: str, run_id: str, name: str, out: Path, store: Path, step
         dst = MlflowClient(tracking_uri=uri)
         _unpublish(dst, name)
         tags = {"published": name, "published_group": group_of(name)}
-        (copy_id,) = copy_runs(src_uri, uri, [run], {run_id: tags}).values()
+        if replace:
+            tags["tatd3.histories_from"] = "checkpoint"
+        (copy_id,) = copy_runs(src_uri, uri, [run], {run_id: tags},
+                               replace={run_id: replace} if replace else None).values()  # fmt: skip
         _log_tests(dst, copy_id, out, step)
     return copy_id
 

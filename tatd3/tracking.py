@@ -594,9 +594,17 @@ def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
             )
 
 
-def copy_runs(src_uri: str, dst_uri: str, runs: list, tags: dict[str, dict] | None = None) -> dict:
+def copy_runs(
+    src_uri: str,
+    dst_uri: str,
+    runs: list,
+    tags: dict[str, dict] | None = None,
+    replace: dict[str, dict[str, list]] | None = None,
+) -> dict:
     """Copy MLflow runs (``Run`` objects of ``src_uri``) with their params, tags, status and
     every metric point (no artifacts) into ``dst_uri``, under experiments of the same names.
+    ``replace[run_id][key]``: (step, value) points that the copy gets for ``key`` instead of
+    the source's history of it.
 
     A run whose parent is copied too points at the parent's copy (parents are copied first);
     one whose parent is not loses the link. ``tags[run_id]`` adds tags to that run's copy.
@@ -628,10 +636,18 @@ def copy_runs(src_uri: str, dst_uri: str, runs: list, tags: dict[str, dict] | No
         params = [Param(k, v) for k, v in r.data.params.items()]
         for i in range(0, len(params), 100):
             dst.log_batch(new.info.run_id, params=params[i : i + 100])
+        given = (replace or {}).get(r.info.run_id, {})
+        now = int(time.time() * 1000)
         metrics = [
             Metric(m.key, m.value, m.timestamp, m.step)
             for key in r.data.metrics
+            if key not in given
             for m in src.get_metric_history(r.info.run_id, key)
+        ]
+        metrics += [
+            Metric(key, float(value), now, int(step))
+            for key, points in given.items()
+            for step, value in points
         ]
         for i in range(0, len(metrics), 1000):
             dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])

@@ -192,18 +192,34 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
         proc.wait(timeout=60)
     assert past, "no episode past the checkpoint reached MLflow"
     checkpoint = load_checkpoint(run_dir / "checkpoints/latest.pt")
-    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(tmp_path)]
+    # What a resume that replayed differently left before the Box2D fix: an episode in MLflow
+    # at a step where none of the checkpoint's ended (and the resumed logger skipped the rest).
+    run_id = checkpoint["mlflow_run_id"]
+    ghost = checkpoint["episode_end_env_steps"][-1] - 7
+    client.log_metric(run_id, "train/episode_return", -5000.0, step=ghost)
+    pub_dir = tmp_path / "results"
+    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(pub_dir)]
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
     pub = subprocess.run(
         [*script, "run", str(run_dir), "killed_s0"], capture_output=True, text=True, env=env
     )
     assert pub.returncode == 0, pub.stderr
-    progress = json.loads((tmp_path / "killed_s0/progress.json").read_text())
+    assert "killed_s0: MLflow's episode history differs from the run's checkpoint at 1 steps" in (
+        pub.stderr
+    )
+    progress = json.loads((pub_dir / "killed_s0/progress.json").read_text())
     assert progress["finished"] is False and progress["env_steps"] == checkpoint["env_steps"]
-    episodes = pd.read_csv(tmp_path / "killed_s0/episodes.csv")
+    episodes = pd.read_csv(pub_dir / "killed_s0/episodes.csv")
     assert episodes["return"].tolist() == pytest.approx(checkpoint["episode_returns"])
-    assert (tmp_path / "killed_s0/learning_curve.png").is_file()
-    assert not (tmp_path / "killed_s0/policy.pt").exists()
+    assert episodes["env_step"].tolist() == checkpoint["episode_end_env_steps"]
+    # The published copy follows the checkpoint too, for the notebooks that read it.
+    store = MlflowClient(tracking_uri=f"sqlite:///{pub_dir / 'mlflow.db'}")
+    (copy,) = store.search_runs([e.experiment_id for e in store.search_experiments()])
+    points = store.get_metric_history(copy.info.run_id, "train/episode_return")
+    assert sorted(m.step for m in points) == checkpoint["episode_end_env_steps"]
+    assert copy.data.tags["tatd3.histories_from"] == "checkpoint"
+    assert (pub_dir / "killed_s0/learning_curve.png").is_file()
+    assert not (pub_dir / "killed_s0/policy.pt").exists()
 
 
 def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
