@@ -225,14 +225,15 @@ def _publish_into(
             f"{name}: MLflow run {run_id} is not in {mask_uri(src_uri)}; set "
             "MLFLOW_TRACKING_URI to the store it logged to (tracking.uri in its config.yaml)"
         ) from None
-    logged = metric_frame(client, run_id, EPISODE_KEYS)
     # A killed run logged past its last checkpoint; publish what the checkpoint holds.
-    logged = logged[logged["env_step"] <= summary["env_steps"]].reset_index(drop=True)
-    evals = metric_frame(client, run_id, EVAL_KEYS)
+    logged, logged_evals = (
+        f[f["env_step"] <= summary["env_steps"]].reset_index(drop=True)
+        for f in (metric_frame(client, run_id, keys) for keys in (EPISODE_KEYS, EVAL_KEYS))
+    )
     state = latest if latest is not None else _final_state(paths)
     replace = None
     if state is None:  # an SB3 run: MLflow's record is all there is
-        frame = logged
+        frame, evals = logged, logged_evals
         if len(frame) != summary["episodes"]:
             raise SystemExit(
                 f"{name}: MLflow has {len(frame)} episodes, summary.json {summary['episodes']}"
@@ -242,7 +243,9 @@ def _publish_into(
         # differently from the killed process (before every Box2D episode ran in a new world),
         # as the resumed logger skips the steps the killed one sent.
         frame, evals = episodes_of_state(state), evals_of_state(state)
-        stray = set(logged["env_step"]) ^ set(frame["env_step"])
+        stray = (set(logged["env_step"]) ^ set(frame["env_step"])) | (
+            set(logged_evals["env_step"]) ^ set(evals["env_step"])
+        )
         if stray:
             print(f"{name}: MLflow's episode history differs from the run's checkpoint at "
                   f"{len(stray)} steps (a resume before every Box2D episode ran in a new world); "
@@ -274,7 +277,7 @@ def _publish_into(
         work = out / "candidates"
         work.mkdir(exist_ok=True)
         candidates = {FINAL: work / FINAL, BEST: work / BEST}
-        final = policy_from_full(load_state(paths.final))
+        final = policy_from_full(state)  # the run's final.pt, loaded above
         save_checkpoint(candidates[FINAL], final)
         shutil.copy2(paths.best, candidates[BEST])
         skip = {final["step"], load_state(paths.best)["step"]}
@@ -443,7 +446,6 @@ def _fmt(values: list, digits: int = 0, unit: str = "") -> str:
 
 
 def _eval_episodes(folder: Path, summary: dict) -> int:
-
     if (folder / CONFIG).is_file():
         return int(yaml.safe_load((folder / CONFIG).read_text())["train"]["eval_episodes"])
     return int(summary.get("eval_episodes", 10))
