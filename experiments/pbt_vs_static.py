@@ -34,7 +34,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from tatd3.analysis import iqm  # noqa: E402
+from tatd3.analysis import iqm, median_reached  # noqa: E402
 from tatd3.checkpoint import atomic_write_text, write_json  # noqa: E402
 from tatd3.run import SOLVED_THRESHOLD  # noqa: E402
 
@@ -67,7 +67,6 @@ def describe(name: str, summaries: list[dict]) -> dict:
         next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
         for s in summaries
     ]
-    reached = [f for f in firsts if f is not None]
     frames = [s["env_steps"] for s in summaries]
     return {
         "group": name,
@@ -78,8 +77,10 @@ def describe(name: str, summaries: list[dict]) -> dict:
         "final_eval_iqm": iqm(finals),
         "final_eval_min": float(np.min(finals)),
         "best_eval_median": float(np.median([s["best_eval_mean"] for s in summaries])),
-        "runs_reaching_300": len(reached),
-        "frames_to_eval_300_median": float(np.median(reached)) if reached else None,
+        "runs_reaching_300": sum(f is not None for f in firsts),
+        # Over all the runs, one that never got there counting as never (None: the median
+        # run never did).
+        "frames_to_eval_300_median": median_reached(firsts),
     }
 
 

@@ -165,6 +165,22 @@ def bootstrap_mean_ci(values, level: float = 0.95, n: int = 2000, seed: int = 0)
     return float(arr.mean()), float(lo), float(hi)
 
 
+def median_reached(values) -> float | None:
+    """The median over every run of a first-hit value (frames, episodes), a run that never
+    got there counting as never (``None`` or NaN: infinitely late); ``None`` when the median
+    run never got there. A median over only the runs that got there would flatter a config
+    that one seed in five solved.
+    """
+    arr = np.array(
+        [np.inf if v is None or (isinstance(v, float) and np.isnan(v)) else v for v in values],
+        dtype=float,
+    )
+    if len(arr) == 0:
+        return None
+    med = float(np.median(arr))
+    return None if np.isinf(med) else med
+
+
 def iqm(values) -> float:
     """Interquartile mean (rliable's recommended aggregate for few runs)."""
     arr = np.sort(np.asarray(values, dtype=float))

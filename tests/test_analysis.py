@@ -89,6 +89,11 @@ def test_seed_table_gives_each_runs_figures(in_store):
 
 
 def test_iqm_and_bootstrap():
+    # A median of first-hit frames counts a run that never got there as never.
+    assert analysis.median_reached([100, None, None, None, None]) is None
+    assert analysis.median_reached([300, 100, 200, None, float("nan")]) == 300
+    assert analysis.median_reached([100, 200, 300, 400]) == 250
+    assert analysis.median_reached([100, None]) is None and analysis.median_reached([]) is None
     assert analysis.iqm([0, 1, 2, 3, 100, -100, 4, 5]) == pytest.approx(2.5)
     mean, lo, hi = analysis.bootstrap_mean_ci([1.0, 2.0, 3.0, 4.0])
     assert mean == 2.5 and 1.0 <= lo < mean < hi <= 4.0

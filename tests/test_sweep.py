@@ -249,6 +249,14 @@ def test_best_validate_ranks_with_interval(tmp_path):
     owner = table[table["trial"] == int(first.name.split("_")[1])].iloc[0]
     assert any(abs(float(v) - score) < 0.06 for v in owner["test_final_values"].split())
     assert {"test_final_median", "test_final_iqm"} <= set(table.columns)
+    from tatd3.analysis import median_reached
+
+    for _, r in table.iterrows():  # medians over every seed, a seed that never got there: never
+        per = [None if v == "None" else float(v) for v in str(r["frames_to_eval_300"]).split()]
+        want = median_reached(per)
+        got = r["frames_to_eval_300_median"]
+        assert pd.isna(got) if want is None else got == pytest.approx(want)
+        assert r["reached_eval_300_seeds"] == sum(v is not None for v in per)
     # The study goes on only with the spec it started with.
     changed = yaml.safe_load(spec.read_text())
     changed["params"]["agent.actor_lr"]["high"] = 0.01

@@ -299,7 +299,9 @@ def cmd_best(args: list[str]) -> int:
             return fmt.format(v) if v is not None else "-"
 
         for i, r in enumerate(results, 1):
-            solved = f"{r['solved_seeds']}/{len(r['seeds'])}"
+            n = len(r["seeds"])
+            reached = r.get("reached_eval_300_seeds", "?")
+            solved = f"training mean 300: {r['solved_seeds']}/{n}, eval 300: {reached}/{n}"
             interval = f"[{show(r['ci_low'], '{:.2f}')}, {show(r['ci_high'], '{:.2f}')}]"
             to_300 = show(r["episodes_to_300_median"], "{:.0f}")
             frames = show(r["frames_to_eval_300_median"], "{:.0f}")
@@ -307,6 +309,6 @@ def cmd_best(args: list[str]) -> int:
                 f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
                 f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
                 f"{show(r['test_iqm']):>8}  {show(r['test_final_iqm']):>10}  {to_300:>7}  "
-                f"{frames:>16}  ({solved} seeds reached 300)"
+                f"{frames:>16}  ({solved})"
             )
     return 0

@@ -312,7 +312,7 @@ def _rank_validation(
     where: Path,
 ) -> list[dict]:
     """The ranked rows; ``owners[j]`` is the index in ``rows`` of run ``dirs[j]``."""
-    from tatd3.analysis import bootstrap_mean_ci, iqm
+    from tatd3.analysis import bootstrap_mean_ci, iqm, median_reached
     from tatd3.run import SOLVED_THRESHOLD, RunPaths
 
     spec_attrs = study.user_attrs.get("spec", {})
@@ -333,12 +333,11 @@ def _rank_validation(
                 paths = RunPaths(d)
                 final_tests.append(evaluate_checkpoint(paths.final, test_episodes, 0)["mean"])
                 tests.append(evaluate_checkpoint(paths.best, test_episodes, 0)["mean"])
-        solved = [s["episodes_to_300"] for s, _ in mine if s["episodes_to_300"] is not None]
+        episodes = [s["episodes_to_300"] for s, _ in mine]
         first = [
             next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
             for s, _ in mine
         ]
-        reached = [f for f in first if f is not None]
         results.append(
             {
                 **row,
@@ -354,10 +353,12 @@ def _rank_validation(
                 "test_final_median": float(np.median(final_tests)) if final_tests else None,
                 "test_final_iqm": iqm(final_tests) if final_tests else None,
                 "test_final_values": final_tests,
-                "solved_seeds": len(solved),
-                "episodes_to_300_median": float(np.median(solved)) if solved else None,
-                "frames_to_eval_300_median": float(np.median(reached)) if reached else None,
-                "episodes_to_300": [s["episodes_to_300"] for s, _ in mine],
+                "solved_seeds": sum(e is not None for e in episodes),
+                "reached_eval_300_seeds": sum(f is not None for f in first),
+                # Over all the seeds, one that never got there counting as never.
+                "episodes_to_300_median": median_reached(episodes),
+                "frames_to_eval_300_median": median_reached(first),
+                "episodes_to_300": episodes,
                 "frames_to_eval_300": first,
                 "seeds": [s["seed"] for s, _ in mine],
             }
@@ -393,6 +394,7 @@ def _write_validation(results: list[dict], path: Path) -> None:
                         "test_final_median",
                         "test_final_iqm",
                         "solved_seeds",
+                        "reached_eval_300_seeds",
                         "episodes_to_300_median",
                         "frames_to_eval_300_median",
                     )
