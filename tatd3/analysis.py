@@ -234,7 +234,8 @@ def curves(
 def summary_table(
     runs: pd.DataFrame, history: pd.DataFrame, group_by: str = "agent.n_actors"
 ) -> pd.DataFrame:
-    """Per group: final eval mean ± 95% CI, IQM, best eval, episodes to 300 and wall time."""
+    """Per group: final eval mean ± 95% CI, IQM, best eval, episodes to 300 (the median run's,
+    NaN when the median run never got there) and wall time."""
     evals = require_metric(history, EVAL)
     labels = group_labels(runs, group_by)
     rows = []
@@ -252,7 +253,7 @@ def summary_table(
             if pd.notna(run.get("end_time")) and pd.notna(run.get("start_time")):
                 walls.append((run["end_time"] - run["start_time"]).total_seconds())
         mean, lo, hi = bootstrap_mean_ci(finals)
-        reached = [e for e in episodes if e is not None]
+        median_episode = median_reached(episodes)  # a run that never got there: never
         rows.append(
             {
                 group_by: label,
@@ -262,8 +263,8 @@ def summary_table(
                 "ci_high": hi,
                 "final_eval_iqm": iqm(finals),
                 "best_eval": float(np.max(bests)) if bests else np.nan,
-                "episodes_to_300": float(np.median(reached)) if reached else np.nan,
-                "runs_reaching_300": len(reached),
+                "episodes_to_300": np.nan if median_episode is None else median_episode,
+                "runs_reaching_300": sum(e is not None for e in episodes),
                 "wall_s": float(np.mean(walls)) if walls else np.nan,
             }
         )
