@@ -19,14 +19,15 @@
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
-#       8 members x 150k agent steps, resumable);
-# 4. PBT against the validated winner (experiments/results/pbt_vs_static/).
+#       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable);
+# 4. PBT against the validated winner at the same total frames
+#    (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
 # future_work_validate_t<trial>_s<seed> with future_work/validation.csv, normal_tuned_s<seed>,
 # normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>) and the published MLflow store; commit them.
 # By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
-# is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~15 h (SB3
-# ~2.5 h, Hardcore ~5 h, PBT ~8 h): several sessions.
+# is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~12 h (SB3
+# ~2.5 h, Hardcore ~5 h, PBT ~5 h): several sessions.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"

@@ -1,4 +1,4 @@
-"""PBT against a static config at the same frames per run: a table and a figure.
+"""PBT against a static config at the same total frames: a table and a figure.
 
     python experiments/pbt_vs_static.py \\
         --pbt runs/study/runs/sweeps/pbt_future_work/pbt \\
@@ -11,11 +11,19 @@
 whose sub-dirs are finished runs. Both sides are read from their ``summary.json`` files,
 so every number is the deterministic evaluation that training logged.
 
+The comparison is at the same *total* env frames: PBT's 8 members together against the
+static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
+a static run's frames). A line on stderr says so when the totals differ by more than 5%.
+The static runs are also cut at PBT's frames per run (each run's evaluations up to then,
+its last one as "final"), for the same frames per run.
+
 Writes into ``--out``:
 
-- ``table.csv``: per group (PBT, PBT's best member, static): runs, env frames per run and in
-  all, final evaluation (median, IQM, min), best evaluation (median), runs whose evaluation
-  reached 300 and the median env frames to the first such evaluation;
+- ``table.csv``: per group (PBT, PBT's best member by its final evaluation, static, static
+  cut at PBT's frames per run): runs, env frames per run and in all, final evaluation
+  (median, IQM, min), best evaluation (median), runs whose evaluation reached 300 and the
+  median env frames to the first such evaluation (over every run, one that never got there
+  counting as never);
 - ``curves.png``: evaluation return against env frames, each run thin, the median bold;
 - ``sources.json``: the dirs and runs that were read, and this command.
 """
@@ -84,7 +92,22 @@ def describe(name: str, summaries: list[dict]) -> dict:
     }
 
 
-def draw(groups: dict[str, list[dict]], path: Path) -> None:
+def cut(summary: dict, frames: int) -> dict:
+    """``summary`` as if the run had stopped at ``frames`` env frames: its evaluations up to
+    then, the last of them as its final one."""
+    evals = [e for e in summary["evals"] if e["env_step"] <= frames]
+    if not evals:
+        raise SystemExit(f"pbt_vs_static: a static run has no evaluation by {frames} frames")
+    return {
+        **summary,
+        "evals": evals,
+        "env_steps": min(summary["env_steps"], frames),
+        "final_eval_mean": evals[-1]["mean"],
+        "best_eval_mean": max(e["mean"] for e in evals),
+    }
+
+
+def draw(groups: dict[str, list[dict]], path: Path, per_run: int) -> None:
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for (name, summaries), color in zip(groups.items(), ["tab:orange", "tab:blue"], strict=False):
         grid = sorted({e["env_step"] for s in summaries for e in s["evals"]})
@@ -97,6 +120,8 @@ def draw(groups: dict[str, list[dict]], path: Path) -> None:
         ax.plot(grid, np.nanmedian(np.array(curves), axis=0), color=color, linewidth=2.2,
                 label=f"{name} (median of {len(summaries)})")  # fmt: skip
     ax.axhline(SOLVED_THRESHOLD, color="grey", linestyle=":", linewidth=1)
+    ax.axvline(per_run, color="grey", linestyle="--", linewidth=1,
+               label=f"PBT's frames per run ({per_run:,})")  # fmt: skip
     ax.set_xlabel("env frames")
     ax.set_ylabel("deterministic evaluation return")
     ax.legend(loc="lower right")
@@ -127,14 +152,20 @@ def main(argv: list[str] | None = None) -> int:
     load = [json.loads((p / "summary.json").read_text()) for p in pbt]
     keep = [json.loads((p / "summary.json").read_text()) for p in static]
     best = max(range(len(load)), key=lambda i: load[i]["final_eval_mean"])
+    totals = [sum(s["env_steps"] for s in side) for side in (load, keep)]
+    if abs(totals[0] - totals[1]) > 0.05 * totals[1]:
+        print(f"pbt_vs_static: PBT's runs have {totals[0]:,} env frames in all and the static "
+              f"ones {totals[1]:,}: not the same total", file=sys.stderr)  # fmt: skip
+    per_run = int(np.median([s["env_steps"] for s in load]))
     rows = [
         describe("pbt", load),
         describe(f"pbt: best member ({pbt[best].name})", [load[best]]),
         describe(static_name, keep),
+        describe(f"{static_name}, cut at pbt's frames per run", [cut(s, per_run) for s in keep]),
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))
-    draw({"pbt": load, static_name: keep}, args.out / "curves.png")
+    draw({"pbt": load, static_name: keep}, args.out / "curves.png", per_run)
     write_json(
         args.out / "sources.json",
         {

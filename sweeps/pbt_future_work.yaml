@@ -1,7 +1,8 @@
 # Issue 15 item 3: population-based training over the future-work study's keys (actor and
 # critic lr, batch size, exploration noise, the same ranges), against the study's validated
-# static winner at the same frames per run: 150k agent steps (450k frames) per member, with
-# the validation's protocol (paper_normal's env settings, bf16, 20-episode evaluations).
+# static winner at the same total frames: its 5 seeds x 150k agent steps (2.25M frames) are
+# 8 members x 93,750 agent steps (281,250 frames each) here, with the validation's protocol
+# (paper_normal's env settings, bf16, 20-episode evaluations).
 #   tatd3 sweep sweeps/pbt_future_work.yaml threads=1
 #   python experiments/pbt_vs_static.py --pbt runs/sweeps/pbt_future_work/pbt \
 #     --static runs/sweeps/future_work/validate-<id> --out experiments/results/pbt_vs_static
@@ -23,7 +24,7 @@ pruner:
 
 pbt:
   population: 8
-  interval: 30000       # env frames between exploit/explore rounds: every 2 evaluations
+  interval: 30000       # env frames between exploit/explore rounds: every 2 evaluations (9)
   quantile: 0.25        # the bottom quarter copies a member of the top quarter
   resample: 0.25        # else each value is multiplied by one of its factors
   copy_buffer: false
@@ -37,7 +38,7 @@ pbt:
 base_overrides:
   - +experiment=paper_normal
   - train.max_episodes=null     # the step budget binds, as in the validation
-  - train.total_steps=150000    # 450k frames
+  - train.total_steps=93750     # 281,250 frames: 8 of these = 5 validation runs of 450k
   - train.eval_every=5000
   - train.eval_episodes=20
   - agent.precision=bf16

@@ -318,16 +318,19 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
     budget = [*TINY, "train.total_steps=1200", "tracking.enabled=false"]
     pbt = run_cli("sweep", str(tmp_path / "pbt.yaml"), *budget, cwd=tmp_path)
     assert pbt.returncode == 0, pbt.stderr
-    static = run_cli("train", *budget, "train.seeds=[0,1]", f"hydra.run.dir={tmp_path / 'static'}",
-                     cwd=tmp_path)  # fmt: skip
+    # The static side runs longer, as the validation's 5 seeds against PBT's 8 members.
+    static = run_cli("train", *budget, "train.total_steps=2000", "train.seeds=[0,1]",
+                     f"hydra.run.dir={tmp_path / 'static'}", cwd=tmp_path)  # fmt: skip
     assert static.returncode == 0, static.stderr
     members = tmp_path / "runs/sweeps/pbt_future_work/pbt"
     script = [sys.executable, str(REPO / "experiments/pbt_vs_static.py"), "--pbt", str(members)]
     out = subprocess.run([*script, "--static", str(tmp_path / "static"), "--out",
                           str(tmp_path / "cmp")], capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
+    # 4 x 1200 frames against 2 x 2000: not the same total, and the line says so.
+    assert "4,800 env frames in all and the static ones 4,000: not the same total" in out.stderr
     table = pd.read_csv(tmp_path / "cmp/table.csv")
-    assert list(table["runs"]) == [4, 1, 2]
+    assert list(table["runs"]) == [4, 1, 2, 2]
     sides = {
         "pbt": sorted(members.glob("m*/summary.json")),
         "static": sorted((tmp_path / "static").glob("*/summary.json")),
@@ -337,7 +340,18 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
         row = table[table["group"] == group].iloc[0]
         assert row["final_eval_median"] == pytest.approx(np.median(finals))
         assert row["final_eval_min"] == pytest.approx(min(finals))
-        assert row["env_frames_per_run"] == 1200 and row["env_frames_total"] == 1200 * len(paths)
+        frames = 1200 if group == "pbt" else 2000
+        assert row["env_frames_per_run"] == frames
+        assert row["env_frames_total"] == frames * len(paths)
+    # The static runs cut at PBT's 1200 frames per run: their evaluations up to then.
+    cut = table.iloc[3]
+    assert cut["env_frames_per_run"] == 1200 and cut["env_frames_total"] == 2400
+    at_1200 = [
+        [e["mean"] for e in json.loads(p.read_text())["evals"] if e["env_step"] <= 1200]
+        for p in sides["static"]
+    ]
+    assert cut["final_eval_median"] == pytest.approx(np.median([v[-1] for v in at_1200]))
+    assert cut["best_eval_median"] == pytest.approx(np.median([max(v) for v in at_1200]))
     best_final = max(json.loads(p.read_text())["final_eval_mean"] for p in sides["pbt"])
     assert table.iloc[1]["final_eval_median"] == pytest.approx(best_final)
     assert (tmp_path / "cmp/curves.png").stat().st_size > 10_000
