@@ -24,7 +24,8 @@
 #    (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
 # future_work_validate_t<trial>_s<seed> with future_work/validation.csv, normal_tuned_s<seed>,
-# normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>) and the published MLflow store; commit them.
+# normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>, pbt_future_work_s<member>) and the
+# published MLflow store; commit them.
 # By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
 # is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~12 h (SB3
 # ~2.5 h, Hardcore ~5 h, PBT ~5 h): several sessions.
@@ -230,5 +231,11 @@ if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
   say "stage 4: PBT against the validated winner"
   "$BIN/python" "$REPO/experiments/pbt_vs_static.py" --pbt "$RUNS/runs/sweeps/pbt_future_work/pbt" \
     --static "$validation" --out "$REPO/experiments/results/pbt_vs_static"
+  # The 8 members into the published store too (pbt_future_work_s<member>; member p trains
+  # with seed p), for the notebook's PBT section.
+  for m in "$RUNS"/runs/sweeps/pbt_future_work/pbt/m*/; do
+    m=${m%/}
+    publish "$m" "pbt_future_work_s${m##*/m}"
+  done
 fi
 say "pipeline: every stage has run"

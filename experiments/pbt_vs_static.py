@@ -42,7 +42,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from tatd3.analysis import iqm, median_reached  # noqa: E402
+from tatd3.analysis import cut_evals, eval_group_row  # noqa: E402
 from tatd3.checkpoint import atomic_write_text, write_json  # noqa: E402
 from tatd3.run import SOLVED_THRESHOLD  # noqa: E402
 
@@ -69,42 +69,21 @@ def static_runs(root: Path, trial: int | None) -> tuple[list[Path], str]:
     return finished_runs(root), "static"
 
 
-def describe(name: str, summaries: list[dict]) -> dict:
-    finals = [s["final_eval_mean"] for s in summaries]
-    firsts = [
-        next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
-        for s in summaries
-    ]
-    frames = [s["env_steps"] for s in summaries]
-    return {
-        "group": name,
-        "runs": len(summaries),
-        "env_frames_per_run": int(np.median(frames)),
-        "env_frames_total": int(np.sum(frames)),
-        "final_eval_median": float(np.median(finals)),
-        "final_eval_iqm": iqm(finals),
-        "final_eval_min": float(np.min(finals)),
-        "best_eval_median": float(np.median([s["best_eval_mean"] for s in summaries])),
-        "runs_reaching_300": sum(f is not None for f in firsts),
-        # Over all the runs, one that never got there counting as never (None: the median
-        # run never did).
-        "frames_to_eval_300_median": median_reached(firsts),
-    }
+def evals_of(summary: dict) -> list[tuple[float, float]]:
+    return [(e["env_step"], e["mean"]) for e in summary["evals"]]
 
 
-def cut(summary: dict, frames: int) -> dict:
-    """``summary`` as if the run had stopped at ``frames`` env frames: its evaluations up to
-    then, the last of them as its final one."""
-    evals = [e for e in summary["evals"] if e["env_step"] <= frames]
-    if not evals:
-        raise SystemExit(f"pbt_vs_static: a static run has no evaluation by {frames} frames")
-    return {
-        **summary,
-        "evals": evals,
-        "env_steps": min(summary["env_steps"], frames),
-        "final_eval_mean": evals[-1]["mean"],
-        "best_eval_mean": max(e["mean"] for e in evals),
-    }
+def row(name: str, summaries: list[dict], frames: int | None = None) -> dict:
+    """One group's row; ``frames``: as if its runs had stopped there (their evaluations up
+    to then, the last of them as the final one)."""
+    runs = [evals_of(s) for s in summaries]
+    per_run = [s["env_steps"] for s in summaries]
+    if frames is not None:
+        runs = [cut_evals(r, frames) for r in runs]
+        if not all(runs):
+            raise SystemExit(f"pbt_vs_static: a static run has no evaluation by {frames} frames")
+        per_run = [min(n, frames) for n in per_run]
+    return eval_group_row(name, runs, per_run)
 
 
 def draw(groups: dict[str, list[dict]], path: Path, per_run: int) -> None:
@@ -158,10 +137,10 @@ def main(argv: list[str] | None = None) -> int:
               f"ones {totals[1]:,}: not the same total", file=sys.stderr)  # fmt: skip
     per_run = int(np.median([s["env_steps"] for s in load]))
     rows = [
-        describe("pbt", load),
-        describe(f"pbt: best member ({pbt[best].name})", [load[best]]),
-        describe(static_name, keep),
-        describe(f"{static_name}, cut at pbt's frames per run", [cut(s, per_run) for s in keep]),
+        row("pbt", load),
+        row(f"pbt: best member ({pbt[best].name})", [load[best]]),
+        row(static_name, keep),
+        row(f"{static_name}, cut at pbt's frames per run", keep, per_run),
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))

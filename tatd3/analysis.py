@@ -271,6 +271,51 @@ def summary_table(
     return pd.DataFrame(rows)
 
 
+Evals = list[tuple[float, float]]  # one run's (env frames, eval mean), in order
+
+
+def run_evals(history: pd.DataFrame, run_ids: Iterable[str], key: str = EVAL) -> list[Evals]:
+    """Each run's evaluations from MLflow histories (``load_histories``), as (frames, mean)."""
+    out = []
+    for run_id in run_ids:
+        e = history[(history["run_id"] == run_id) & (history["key"] == key)].sort_values("step")
+        out.append(list(zip(e["step"].astype(float), e["value"].astype(float), strict=True)))
+    return out
+
+
+def cut_evals(evals: Evals, frames: float) -> Evals:
+    """A run's evaluations as if it had stopped at ``frames`` env frames."""
+    return [(f, v) for f, v in evals if f <= frames]
+
+
+def eval_group_row(name: str, runs: list[Evals], frames: list[float] | None = None) -> dict:
+    """One group of runs in a side-by-side table (PBT against a static config): runs, env
+    frames per run (median) and in all, final evaluation (median, IQM, min), best
+    evaluation (median), runs whose evaluation reached 300 and the median frames to the
+    first such evaluation (over every run, one that never got there counting as never).
+
+    ``frames``: each run's env frames (default: its last evaluation's).
+    """
+    runs = [r for r in runs if r]
+    if not runs:
+        raise UserError(f"{name}: no run has an evaluation")
+    frames = frames if frames is not None else [r[-1][0] for r in runs]
+    finals = [r[-1][1] for r in runs]
+    firsts = [next((f for f, v in r if v >= SOLVED_THRESHOLD), None) for r in runs]
+    return {
+        "group": name,
+        "runs": len(runs),
+        "env_frames_per_run": int(np.median(frames)),
+        "env_frames_total": int(np.sum(frames)),
+        "final_eval_median": float(np.median(finals)),
+        "final_eval_iqm": iqm(finals),
+        "final_eval_min": float(np.min(finals)),
+        "best_eval_median": float(np.median([max(v for _, v in r) for r in runs])),
+        "runs_reaching_300": sum(f is not None for f in firsts),
+        "frames_to_eval_300_median": median_reached(firsts),
+    }
+
+
 def mean100_at(returns, episode: int, window: int = 100) -> float:
     """The training mean of the ``window`` episodes ending at ``episode`` (1-based); NaN when
     the run has fewer episodes."""

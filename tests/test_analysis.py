@@ -103,6 +103,7 @@ def test_iqm_and_bootstrap():
 def test_notebook_runs_headless(in_store, name, monkeypatch):
     monkeypatch.setenv("TATD3_STUDY", "future_work")
     monkeypatch.setenv("TATD3_ENVS", "Pendulum-v1")
+    monkeypatch.setenv("TATD3_PBT", "Pendulum-v1,2,1")  # its PBT section on two-actor runs
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     path = REPO / "analysis" / f"{name}.ipynb"
     nb = nbformat.read(path, as_version=4)
@@ -119,6 +120,16 @@ def test_notebook_runs_headless(in_store, name, monkeypatch):
         if "image/png" in o.get("data", {})
     ]
     assert images, f"{name} drew no figure"
+    if name == "paper_reproduction":  # the PBT section's table, from the same histories
+        text = "".join(o.get("text", "") for o in nb.cells[-1].outputs)
+        assert "| 1, cut at 600 frames | 2 |" in text
+        assert any("image/png" in o.get("data", {}) for o in nb.cells[-1].outputs)
+        runs = analysis.load_runs(params={"env.id": "Pendulum-v1"})
+        history = analysis.load_histories(runs["run_id"])
+        ones = analysis.run_evals(history, runs.loc[runs["params.agent.n_actors"] == "1", "run_id"])
+        line = next(ln for ln in text.splitlines() if ln.startswith("| 1 |"))
+        final_median = float(np.median([r[-1][1] for r in ones]))
+        assert line.split("|")[5].strip() == f"{final_median:.1f}"
 
 
 def test_report_writes_figures(in_store):
