@@ -15,11 +15,13 @@
 # 3. then two lanes side by side, one core each:
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
 #       (the trials' own overrides bring paper_normal's env settings and bf16); then the
-#       validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode;
+#       validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode
+#       (lane B takes the TD3 one if it gets there first);
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
-#       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable);
+#       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable); then
+#       the tuned TD3 mode runs if lane A has not started them;
 # 4. PBT against the validated winner at the same total frames
 #    (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
@@ -136,29 +138,45 @@ lane_a() {
       tracking.uri="$MLFLOW_TRACKING_URI"
     say "lane A: rc $?"
   fi
-  # Items 4 and 5: the validated winner (validation.csv's rank 1, its four values, bf16 as it
-  # was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, as TATD3 and
-  # in TD3 mode, one population each.
   local csv
   csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
   [ -n "$csv" ] || { say "lane A: no validation.csv; rerun this script"; return 1; }
   # Item 2's table (experiments/results/future_work/validation.csv) and every validation run
   # (future_work_validate_t<trial>_s<seed>, in the published store for the notebooks).
   publish_validation "$(dirname "$csv")"
-  local winner
-  winner=$("$BIN/python" -c 'import sys, pandas as pd
+  say "lane A: the validated winner: $(winner)"
+  tuned "lane A" tatd3
+  tuned "lane A" td3
+}
+
+winner() {  # the validated winner's overrides (validation.csv's rank 1); empty before that
+  local csv
+  csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
+  [ -n "$csv" ] || return 0
+  "$BIN/python" -c 'import sys, pandas as pd
 r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
-print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv")
-  say "lane A: the validated winner: $winner"
-  # shellcheck disable=SC2086  # $winner is several overrides
-  population "lane A: tuned TATD3, 5 seeds" "$RUNS/normal_tuned" +experiment=paper_normal \
-    $winner agent.precision=bf16 'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
-  # shellcheck disable=SC2086
-  population "lane A: tuned TD3 mode, 5 seeds" "$RUNS/normal_tuned_td3" \
-    +experiment=paper_normal_td3 $winner agent.precision=bf16 'train.seeds=[0,1,2,3,4]' \
-    train.eval_episodes=20
-  publish_members "$RUNS/normal_tuned" normal_tuned
-  publish_members "$RUNS/normal_tuned_td3" normal_tuned_td3
+print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv"
+}
+
+# tuned <lane> tatd3|td3 (items 4 and 5): the validated winner (its four values, bf16 as it
+# was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, one
+# population, then published as normal_tuned[_td3]_s<seed>. Lane A trains both after the
+# validation; lane B takes the TD3 one when it gets there first (after PBT): a lock, held as
+# long as the training runs, says which lane has it.
+tuned() {
+  local lane=$1 w dir=$RUNS/normal_tuned experiment=paper_normal label="tuned TATD3, 5 seeds"
+  if [ "$2" = td3 ]; then
+    dir=$RUNS/normal_tuned_td3 experiment=paper_normal_td3 label="tuned TD3 mode, 5 seeds"
+  fi
+  w=$(winner)
+  [ -n "$w" ] || { say "$lane: $label waits for the validation's winner"; return 0; }
+  (
+    flock -n 9 || { say "$lane: $label: the other lane has it"; exit 0; }
+    # shellcheck disable=SC2086  # $w is several overrides
+    population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=bf16 \
+      'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
+    publish_members "$dir" "$(basename "$dir")"
+  ) 9>"$dir.lock"
 }
 
 sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
@@ -217,6 +235,7 @@ lane_b() {
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
     out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
   say "lane B: PBT rc $?"
+  tuned "lane B" td3
   [ "$waiting" = 0 ] || sb3_runs
 }
 
