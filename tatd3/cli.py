@@ -63,8 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         return _load_verb(verb)(rest) or 0
     except UserError as exc:
         return command.fail(str(exc))
-    except KeyboardInterrupt:
-        print("tatd3: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        from tatd3.process import StopAtCheckpoint
+
+        why = f"{exc}; it resumes from there" if isinstance(exc, StopAtCheckpoint) else ""
+        print(f"tatd3: {why or 'interrupted'}", file=sys.stderr)
         return 130
     except Exception:  # a bug or a broken service: the traceback, but never a password
         import traceback

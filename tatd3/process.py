@@ -43,14 +43,37 @@ def raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+class StopAtCheckpoint(KeyboardInterrupt):
+    """Raised by a run that stopped at a checkpoint it wrote on SIGUSR1; it closes as KILLED
+    and resumes from there (``tatd3 train resume=<dir>``, or the sweep's command again)."""
+
+
+_stop_requests: list[int] = []
+
+
+def stop_requested() -> bool:
+    """Whether this process got SIGUSR1: checkpoint at the next chance, then stop."""
+    return bool(_stop_requests)
+
+
+def _request_stop(signum, frame) -> None:
+    _stop_requests.append(signum)
+
+
 def interrupt_on_signals(once: bool = False) -> None:
     """SIGINT and SIGTERM both raise ``KeyboardInterrupt``, so runs close as KILLED.
+
+    SIGUSR1 asks a run to write a checkpoint at the next chance (a population's next step, a
+    single run's next episode end) and then stop, as a scheduler's warning before a
+    preemption would (e.g. SLURM's ``--signal=USR1@120``): nothing after the last interval
+    checkpoint is lost.
 
     SIGINT gets Python's handler back even when the process inherited it as ignored (a
     shell's background job, a test runner): ``kill -INT`` must still stop a run cleanly.
     With ``once``, only the first signal interrupts: a sweep worker that gets Ctrl-C from the
     terminal and again from its parent must not have its clean-up interrupted.
     """
+    signal.signal(signal.SIGUSR1, _request_stop)
     if not once:
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, raise_interrupt)

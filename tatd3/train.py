@@ -34,7 +34,7 @@ from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import mask_uri
-from tatd3.process import default_threads
+from tatd3.process import StopAtCheckpoint, default_threads, stop_requested
 from tatd3.run import (
     MEAN_WINDOW,
     RunPaths,
@@ -630,11 +630,14 @@ class Trainer:
         due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
         if due:
             self._evaluate(due)
+        stop = stop_requested()  # SIGUSR1: checkpoint now (a solo run: at its episode end)
+        stopped = False
         for m in members:
             if m.done or not m.terminal:
                 continue
             m.end_episode()
-            if self.solo and self.step >= m.next_checkpoint:
+            if self.solo and (self.step >= m.next_checkpoint or stop):
+                stopped = stop
                 # A solo run checkpoints at episode boundaries, as it always did.
                 every = m.config.train.checkpoint_every
                 m.next_checkpoint = (self.step // every + 1) * every
@@ -651,12 +654,15 @@ class Trainer:
         for m in members:
             if not m.done and m.budget_reached():
                 self._finish(m)
-        if not self.solo and self.step >= self._next_checkpoint():
+        if not self.solo and (self.step >= self._next_checkpoint() or stop):
             every = first.checkpoint_every
             for m in members:
                 m.next_checkpoint = (self.step // every + 1) * every
             if any(not m.done for m in members):
                 self.checkpoint()
+                stopped = stop
+        if stopped and any(not m.done for m in members):
+            raise StopAtCheckpoint(f"stopped at a checkpoint on SIGUSR1 (step {self.step})")
 
     def status_line(self) -> str:
         """Where the run stands: steps, rate since this process started, a time left, the

@@ -309,3 +309,49 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
     direct = to_dict(load_config([o for o in trial if not o.startswith("tracking.")]))
     assert exported == direct
     assert exported["env"]["action_repeat"] == 3 and exported["train"]["max_episodes"] is None
+
+
+@pytest.mark.parametrize("seeds", ["[0,1]", None], ids=["population", "single"])
+def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds):
+    """SIGUSR1 (a scheduler's warning before preemption): the run writes a checkpoint off its
+    interval (a population at its next step, a single run at its next episode end), stops
+    as KILLED with one line, and ``resume=`` ends where an unstopped run ends."""
+    import signal
+
+    from conftest import wait_for_file
+    from mlflow.tracking import MlflowClient
+
+    from tatd3.run import read_population
+
+    drop = ("train.total_steps", "train.checkpoint_every", "tracking.")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = [o for o in FAST if not o.startswith(drop)]
+    args += ["train.total_steps=1500", "train.checkpoint_every=100000", f"tracking.uri={uri}"]
+    if seeds:
+        args.append(f"train.seeds={seeds}")
+    stopped, whole = tmp_path / "stopped", tmp_path / "whole"
+    proc = start_cli("train", *args, f"hydra.run.dir={stopped}", cwd=tmp_path, output=True)
+    best = stopped / ("m0-s0" if seeds else "") / "checkpoints/best.pt"
+    wait_for_file(best)  # its first evaluation (step 300): past any interval checkpoint's
+    proc.send_signal(signal.SIGUSR1)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    (line,) = [ln for ln in err.strip().splitlines() if ln.startswith("tatd3:")]
+    assert "stopped at a checkpoint on SIGUSR1 (step" in line and "resumes from there" in line
+    if seeds:
+        step = read_population(stopped)["step"]
+    else:
+        step = load_state(stopped / "checkpoints/latest.pt")["step"]
+    assert 300 <= step < 1500, step
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert runs and {r.info.status for r in runs} == {"KILLED"}
+    again = run_cli("train", f"resume={stopped}", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert run_cli("train", *args, f"hydra.run.dir={whole}", cwd=tmp_path).returncode == 0
+    finals = [sorted(d.glob("**/checkpoints/final.pt")) for d in (stopped, whole)]
+    assert len(finals[0]) == len(finals[1]) == (2 if seeds else 1)
+    for a, b in zip(*finals, strict=True):
+        left, right = load_state(a), load_state(b)
+        assert left["episode_returns"] == right["episode_returns"]
+        assert [e["mean"] for e in left["evals"]] == [e["mean"] for e in right["evals"]]
