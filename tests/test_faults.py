@@ -326,9 +326,9 @@ def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds):
     drop = ("train.total_steps", "train.checkpoint_every", "tracking.")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     args = [o for o in FAST if not o.startswith(drop)]
-    args += ["train.total_steps=1500", "train.checkpoint_every=100000", f"tracking.uri={uri}"]
-    if seeds:
-        args.append(f"train.seeds={seeds}")
+    args += ["train.total_steps=1000", "train.checkpoint_every=100000"]
+    # MLflow for the population only (the runs' state is the same code path for both).
+    args += [f"train.seeds={seeds}", f"tracking.uri={uri}"] if seeds else ["tracking.enabled=false"]
     stopped, whole = tmp_path / "stopped", tmp_path / "whole"
     proc = start_cli("train", *args, f"hydra.run.dir={stopped}", cwd=tmp_path, output=True)
     best = stopped / ("m0-s0" if seeds else "") / "checkpoints/best.pt"
@@ -342,10 +342,11 @@ def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds):
         step = read_population(stopped)["step"]
     else:
         step = load_state(stopped / "checkpoints/latest.pt")["step"]
-    assert 300 <= step < 1500, step
-    client = MlflowClient(tracking_uri=uri)
-    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-    assert runs and {r.info.status for r in runs} == {"KILLED"}
+    assert 300 <= step < 1000, step
+    if seeds:
+        client = MlflowClient(tracking_uri=uri)
+        runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+        assert len(runs) == 2 and {r.info.status for r in runs} == {"KILLED"}
     again = run_cli("train", f"resume={stopped}", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert run_cli("train", *args, f"hydra.run.dir={whole}", cwd=tmp_path).returncode == 0
