@@ -14,7 +14,8 @@
 #    (conf/experiment/best/future_work.yaml);
 # 3. then two lanes side by side, one core each:
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
-#       (the trials' own overrides bring paper_normal's env settings and bf16); then the
+#       (the trials' own overrides bring paper_normal's env settings; fp32, not the study's bf16:
+#       it runs on whatever CPU a session gets, and bf16 is 12x slower where it is emulated); then the
 #       validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode
 #       (lane B takes the TD3 one if it gets there first);
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
@@ -28,7 +29,7 @@
 # future_work_validate_t<trial>_s<seed> with future_work/validation.csv, normal_tuned_s<seed>,
 # normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>, pbt_future_work_s<member>) and the
 # published MLflow store; commit them.
-# By this machine's rates (the validation: about 55 member steps/s on one core in bf16) lane A
+# By this machine's rates (the validation: about 41 member steps/s on one core in fp32) lane A
 # is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~12 h (SB3
 # ~2.5 h, Hardcore ~5 h, PBT ~5 h): several sessions.
 set -uo pipefail
@@ -41,10 +42,23 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS" && cd "$RUNS" || exit 1
 say() { echo "$(date -Is) $*"; }
 
+PUBLISHED="$REPO/experiments/results/future_work"
+if [ ! -f "$RUNS/optuna.db" ] && [ -f "$PUBLISHED/optuna.db" ]; then
+  # A new checkout (runs/ is not in git): the study goes on from its published storage.
+  cp "$PUBLISHED/optuna.db" "$RUNS/optuna.db" && touch "$RUNS/future_work.published"
+  say "the study's storage comes from $PUBLISHED/optuna.db"
+fi
+# Published (its trials table committed) is done, even where its storage is gone: lane A then
+# waits for $PUBLISHED/optuna.db.
+[ -f "$PUBLISHED/trials.csv" ] && touch "$RUNS/future_work.published"
+if [ -f "$RUNS/future_work.published" ]; then
+  say "stage 1: the study is done and published"
+else
 say "stage 1: the study"
 "$BIN/tatd3" sweep "$REPO/sweeps/future_work.yaml" population=8 workers=2 n_trials=48 threads=1 \
   storage="$ST" out="$RUNS/future_work" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
   || { say "the study stopped (rc $?); rerun this script to go on"; exit 1; }
+fi
 
 if [ -f "$RUNS/future_work.published" ]; then
   say "stage 2: the study is published"
@@ -134,7 +148,7 @@ lane_a() {
     say "lane A: validation starts"
     "$BIN/tatd3" best study=future_work storage="$ST" validate=true seeds=5 top=3 \
       test_episodes=100 train.total_steps=150000 \
-      train.max_episodes=null train.eval_episodes=20 train.threads=1 \
+      train.max_episodes=null train.eval_episodes=20 train.threads=1 agent.precision=fp32 \
       tracking.uri="$MLFLOW_TRACKING_URI"
     say "lane A: rc $?"
   fi
@@ -158,7 +172,7 @@ r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
 print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv"
 }
 
-# tuned <lane> tatd3|td3 (items 4 and 5): the validated winner (its four values, bf16 as it
+# tuned <lane> tatd3|td3 (items 4 and 5): the validated winner (its four values, fp32 as it
 # was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, one
 # population, then published as normal_tuned[_td3]_s<seed>. Lane A trains both after the
 # validation; lane B takes the TD3 one when it gets there first (after PBT): a lock, held as
@@ -173,7 +187,7 @@ tuned() {
   (
     flock -n 9 || { say "$lane: $label: the other lane has it"; exit 0; }
     # shellcheck disable=SC2086  # $w is several overrides
-    population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=bf16 \
+    population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=fp32 \
       'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
     publish_members "$dir" "$(basename "$dir")"
   ) 9>"$dir.lock"
@@ -198,6 +212,12 @@ sb3_runs() {  # the SB3 baselines not done yet; returns 1 when one had to wait f
   for job in "same 2" "same 0" "same 1" "raw 0" "raw 1" "raw 2"; do
     set -- $job
     local out="$RUNS/sb3_$1_s$2"
+    # Published (in experiments/results/, committed) is done, even where this run dir is gone
+    # (a new checkout: runs/ is not in git).
+    if [ -f "$REPO/experiments/results/normal_sb3_$1_s$2/summary.json" ] \
+       && [ "$(sb3_protocol "$REPO/experiments/results/normal_sb3_$1_s$2/summary.json")" = 20 ]; then
+      continue
+    fi
     if [ -f "$out/summary.json" ]; then
       local eps
       eps=$(sb3_protocol "$out/summary.json")

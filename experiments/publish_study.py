@@ -16,6 +16,9 @@ Writes:
 - ``slice_<param>.png``: one slice plot per param, every target on it;
 - ``by_batch_size.csv``: per batch size, the number of trials and median of each target;
 - ``history.png``: the optimisation history;
+- ``optuna.db``: the study itself (a copy of its storage: trials, params, reported values,
+  user attrs), so that a clone can rank, export and validate it with
+  ``tatd3 best study=<study> storage=sqlite:///experiments/results/<study>/optuna.db``;
 - ``mlflow.db``: the study's MLflow runs (parent and trials: params, tags, every metric
   point; no artifacts), so ``mlflow ui --backend-store-uri sqlite:///.../mlflow.db``
   browses them without the original store.
@@ -149,6 +152,12 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
         summary.to_csv(out / "by_batch_size.csv")
     ax = ovm.plot_optimization_history(study)
     _save(ax.figure, out / "history.png")
+    # The storage (only this study) into a fresh file, then renamed over the old one.
+    fresh = out / "optuna.db.partial"
+    fresh.unlink(missing_ok=True)
+    optuna.copy_study(from_study_name=name, from_storage=storage,
+                      to_storage=f"sqlite:///{fresh.resolve()}")  # fmt: skip
+    os.replace(fresh, out / "optuna.db")
     if tracking:
         # Into a fresh store, then renamed over the old one: a second publish of the same
         # study replaces its runs instead of adding a second copy of each.

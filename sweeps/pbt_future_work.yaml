@@ -2,7 +2,7 @@
 # critic lr, batch size, exploration noise, the same ranges), against the study's validated
 # static winner at the same total frames: its 5 seeds x 150k agent steps (2.25M frames) are
 # 8 members x 93,750 agent steps (281,250 frames each) here, with the validation's protocol
-# (paper_normal's env settings, bf16, 20-episode evaluations).
+# (paper_normal's env settings, fp32, 20-episode evaluations).
 #   tatd3 sweep sweeps/pbt_future_work.yaml threads=1
 #   python experiments/pbt_vs_static.py --pbt runs/sweeps/pbt_future_work/pbt \
 #     --static runs/sweeps/future_work/validate-<id> --out experiments/results/pbt_vs_static
@@ -41,7 +41,7 @@ base_overrides:
   - train.total_steps=93750     # 281,250 frames: 8 of these = 5 validation runs of 450k
   - train.eval_every=5000
   - train.eval_episodes=20
-  - agent.precision=bf16
+  - agent.precision=fp32
   - tracking.video=false
 
 params:

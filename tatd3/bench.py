@@ -86,9 +86,12 @@ def machine() -> str:
         pass
     threads = torch.get_num_threads()
     capability = torch.backends.cpu.get_cpu_capability()  # e.g. AVX512, or AMX where present
+    from tatd3.process import native_bf16
+
+    bf16 = {True: "yes", False: "no (emulated: slow)", None: "unknown"}[native_bf16()]
     return (
         f"{model}, {os.cpu_count()} cores, {threads} threads, torch {torch.__version__}, "
-        f"cpu capability {capability}"
+        f"cpu capability {capability}, bf16 instructions {bf16}"
     )
 
 

@@ -25,6 +25,36 @@ def default_threads(share: int = 1) -> int:
     return threads
 
 
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def native_bf16(cpuinfo: str | None = None) -> bool | None:
+    """Whether this CPU has bf16 matmul instructions (``avx512_bf16`` or ``amx_bf16`` in
+    ``/proc/cpuinfo``'s flags); None where that cannot be read (not Linux)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return None
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return any(flag in line.split(":", 1)[-1].split() for flag in BF16_FLAGS)
+    return None
+
+
+def bf16_warning(precisions, native: bool | None) -> str | None:
+    """One line for training in bf16 on a CPU that emulates it, else None."""
+    if "bf16" not in set(precisions) or native is not False:
+        return None
+    return (
+        "tatd3: warning: agent.precision=bf16 on a CPU without bf16 instructions (no "
+        + " or ".join(BF16_FLAGS)
+        + " in /proc/cpuinfo): it trains the same, but about 10x slower than agent.precision=fp32"
+        " here (tatd3 bench population=1 measures both)"
+    )
+
+
 def limit_threads(threads: int) -> None:
     """Cap torch/OpenMP/MKL threads of this process and of the processes it spawns.
 

@@ -577,6 +577,11 @@ class Trainer:
         """Train every member to its budget; return their summaries."""
         members = self.members
         first = members[0].config.train
+        from tatd3.process import bf16_warning, native_bf16
+
+        warning = bf16_warning((m.config.agent.precision for m in members), native_bf16())
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
         self.start()
         bar = tqdm(
             total=max(m.config.train.total_steps for m in members),

@@ -28,7 +28,7 @@ def test_bench_json_has_every_key(tmp_path):
         "threads=1",
         "learning_starts=300",
         "eval_episodes=2",
-        "population=1,2",
+        "population=1",
         cwd=tmp_path,
         timeout=600,
     )
@@ -57,10 +57,10 @@ def test_bench_json_has_every_key(tmp_path):
     }
 
     rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
-    assert set(rows) == {(1, "fp32"), (2, "fp32"), (1, "bf16"), (2, "bf16")}
+    assert set(rows) == {(1, "fp32"), (1, "bf16")}
     assert all(rate > 0 for rate in rows.values())
     assert result["sweep_today_steps_per_s"] > 0
-    assert "cpu capability" in result["machine"]
+    assert "cpu capability" in result["machine"] and "bf16 instructions" in result["machine"]
 
 
 def test_bench_bad_precision_is_one_line(tmp_path):

@@ -295,6 +295,34 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
         assert run.data.tags["tatd3.exported_from"] == kids[i] and run.info.status == "FINISHED"
         history = copied.get_metric_history(run.info.run_id, "eval/mean")
         assert [(m.step, m.value) for m in history] == [(s, s / 100 + i) for s in (600, 1200, 1800)]
+    # The storage is published too, and a lost one comes back from trials.csv alone.
+    published = optuna.load_study(study_name="s", storage=f"sqlite:///{out / 'optuna.db'}")
+    restored_uri = f"sqlite:///{tmp_path / 'restored.db'}"
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({
+        "study": "s", "base_overrides": ["+experiment=paper_normal"],
+        "params": {
+            "agent.actor_lr": {"type": "float", "low": 1e-5, "high": 3e-3, "log": True},
+            "agent.batch_size": {"type": "categorical", "choices": [64, 256, 1024]},
+            "agent.exploration_noise": {"type": "float", "low": 0.05, "high": 0.5},
+        },
+    }))  # fmt: skip
+    restore = [sys.executable, str(REPO / "experiments/restore_study.py"), str(out / "trials.csv"),
+               str(spec), "--storage", restored_uri, "train.progress=false"]  # fmt: skip
+    done = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0 and "12 trials" in done.stdout, done.stderr
+    restored = optuna.load_study(study_name="s", storage=restored_uri)
+
+    def rows(s):
+        return [(t.number, t.state, t.value, t.params, t.intermediate_values) for t in s.trials]
+
+    assert rows(published) == rows(study) and rows(restored) == rows(study)
+    best = restored.best_trial
+    assert best.user_attrs["overrides"][:2] == ["+experiment=paper_normal", "train.progress=false"]
+    assert f"agent.batch_size={best.params['agent.batch_size']}" in best.user_attrs["overrides"]
+    again = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
+    assert again.returncode == 2 and again.stderr.strip().count("\n") == 0
+    assert "already exists" in again.stderr and "Traceback" not in again.stderr
     # Publishing again (the study went on) replaces the copies; it does not add a second set.
     again = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
                            capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
@@ -302,7 +330,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
     copied = MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}")
     runs = copied.search_runs([e.experiment_id for e in copied.search_experiments()])
     assert sorted(r.info.run_name for r in runs) == ["s/t0-s0", "s/t1-s0", "sweep-s"]
-    assert not (out / "mlflow.db.partial").exists()
+    assert not (out / "mlflow.db.partial").exists() and not (out / "optuna.db.partial").exists()
 
 
 def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):

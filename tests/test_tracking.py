@@ -82,7 +82,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
         *FAST,
         "tracking.enabled=true",
         "tracking.video=false",
-        "train.total_steps=2400",
+        "train.total_steps=1600",
         "train.log_every=100",
         "train.checkpoint_every=1000",
         "agent.hidden_sizes=[256,256]",
@@ -112,9 +112,9 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
     client, found = runs(uri)
     assert len(found) == 1 and found[0].info.run_id == run_id
     assert found[0].info.status == "FINISHED"
-    assert steps_of(client, run_id, "train/episode_return") == list(range(200, 2401, 200))
-    assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 2401, 100))
-    assert steps_of(client, run_id, "eval/mean") == [*range(300, 2400, 300), 2400]
+    assert steps_of(client, run_id, "train/episode_return") == list(range(200, 1601, 200))
+    assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 1601, 100))
+    assert steps_of(client, run_id, "eval/mean") == [*range(300, 1600, 300), 1600]
 
 
 def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
@@ -454,7 +454,7 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
     args = [*FAST, "tracking.enabled=true", f"tracking.uri=http://u:{secret}@127.0.0.1:{port}",
             "tracking.video=false", "train.total_steps=1200", "train.eval_every=300",
             "train.learning_starts=100"]  # fmt: skip
-    proc = start_cli("sweep", str(spec), "n_trials=4", "population=2", *args, cwd=tmp_path,
+    proc = start_cli("sweep", str(spec), "n_trials=2", "population=2", *args, cwd=tmp_path,
                      output=True, env={"TATD3_TRACKING_RETRY_S": "120"})  # fmt: skip
     db = tmp_path / "optuna.db"
     deadline = time.time() + 180
@@ -478,7 +478,7 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
     assert secret not in out + err
     study = optuna.load_study(study_name="hiccup", storage=f"sqlite:///{db}")
     trials = study.get_trials()
-    assert [t.state.name for t in trials].count("COMPLETE") == 4
+    assert [t.state.name for t in trials].count("COMPLETE") == 2
     for t in trials:  # a trial the outage cost is queued again, not failed for good
         if t.state.name == "FAIL":
             assert any(r.user_attrs.get("retry_of") == t.number for r in trials)

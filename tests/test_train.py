@@ -9,6 +9,7 @@ import pytest
 from tatd3.checkpoint import load_checkpoint
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
+from tatd3.process import bf16_warning, native_bf16
 from tatd3.train import StopTraining, episodes_to_threshold, train
 
 
@@ -123,7 +124,7 @@ def test_max_episodes_stops_first(make_config, tmp_path):
     assert summary["episodes"] == 2 and summary["total_steps"] == 400
 
 
-def test_schedules_and_options_run(make_config, tmp_path):
+def test_schedules_and_options_run(make_config, tmp_path, capsys):
     cfg = make_config(
         "agent.noise_schedule=exponential",
         "agent.exploration_noise_final=0.01",
@@ -138,12 +139,27 @@ def test_schedules_and_options_run(make_config, tmp_path):
     )
     logger = RecordingLogger()
     summary = train(cfg, tmp_path, logger=logger)
+    # bf16 on a CPU that emulates it says so, once (this machine's /proc/cpuinfo decides).
+    warned = capsys.readouterr().err.count("agent.precision=bf16 on a CPU without bf16")
+    assert warned == (1 if native_bf16() is False else 0)
     assert summary["total_steps"] == 600 and summary["episodes"] == 6  # 100 steps x 2 frames
     # Metrics and the summary count environment frames, which is what peers report.
     assert summary["env_steps"] == 1200
     assert [e["env_step"] for e in summary["evals"]] == [600, 1200]
     ends = [s for s, k, _ in logger.metrics if k == "train/episode_return"]
     assert ends == [200, 400, 600, 800, 1000, 1200]
+
+
+def test_bf16_warning_names_the_missing_instructions():
+    assert native_bf16("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16\n") is True
+    assert native_bf16("flags\t\t: fpu avx2 amx_tile amx_bf16\n") is True
+    assert native_bf16("flags\t\t: fpu avx2 fma avx512f\n") is False  # Zen 2/3, Skylake
+    assert native_bf16("processor\t: 0\n") is None  # no flags line: unknown, no warning
+    for precisions, native in ((["fp32", "fp32"], False), (["fp32", "bf16"], True),
+                               (["bf16"], None)):  # fmt: skip
+        assert bf16_warning(precisions, native) is None
+    line = bf16_warning(["fp32", "bf16"], False)
+    assert "\n" not in line and "avx512_bf16 or amx_bf16" in line and "agent.precision=fp32" in line
 
 
 def test_episodes_to_300():

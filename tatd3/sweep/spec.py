@@ -42,6 +42,18 @@ class Distribution:
             )
         return trial.suggest_categorical(self.key, self.choices)
 
+    def optuna(self) -> optuna.distributions.BaseDistribution:
+        """This key's distribution as Optuna stores it (what :meth:`suggest` samples from)."""
+        from optuna import distributions as d
+
+        if self.type == "float":
+            return d.FloatDistribution(self.low, self.high, log=self.log, step=self.step)
+        if self.type == "int":
+            return d.IntDistribution(
+                int(self.low), int(self.high), log=self.log, step=int(self.step or 1)
+            )
+        return d.CategoricalDistribution(self.choices)
+
 
 @dataclass
 class SweepSpec:
