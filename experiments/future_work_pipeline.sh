@@ -5,6 +5,7 @@
 #
 #   date -d '+175 min' +%s > runs/study/stop_at   # when this session ends (optional)
 #   nohup experiments/future_work_pipeline.sh >> runs/study/pipeline.log 2>&1 &
+#   nohup experiments/stop_pipeline.sh <from epoch s> <hard epoch s> >> runs/study/pipeline.log 2>&1 &
 #
 # With runs/study/stop_at, a run that cannot resume (SB3) starts only if it can finish before
 # then; lane B trains the resumable ones (Hardcore, PBT) meanwhile.

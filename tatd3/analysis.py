@@ -165,6 +165,12 @@ def bootstrap_mean_ci(values, level: float = 0.95, n: int = 2000, seed: int = 0)
     return float(arr.mean()), float(lo), float(hi)
 
 
+def first_reached(points, threshold: float = SOLVED_THRESHOLD):
+    """The step (frames) of the first ``(step, value)`` point at or above ``threshold``, in
+    the order given; None if none is."""
+    return next((step for step, value in points if value >= threshold), None)
+
+
 def median_reached(values) -> float | None:
     """The median over every run of a first-hit value (frames, episodes), a run that never
     got there counting as never (``None`` or NaN: infinitely late); ``None`` when the median
@@ -301,7 +307,7 @@ def eval_group_row(name: str, runs: list[Evals], frames: list[float] | None = No
         raise UserError(f"{name}: no run has an evaluation")
     frames = frames if frames is not None else [r[-1][0] for r in runs]
     finals = [r[-1][1] for r in runs]
-    firsts = [next((f for f, v in r if v >= SOLVED_THRESHOLD), None) for r in runs]
+    firsts = [first_reached(r) for r in runs]
     return {
         "group": name,
         "runs": len(runs),
@@ -344,7 +350,7 @@ def seed_table(
         mine = history[history["run_id"] == run["run_id"]]
         returns = list(mine[mine["key"] == EPISODE].sort_values("step")["value"])
         evals = mine[mine["key"] == EVAL].sort_values("step")
-        hits = evals[evals["value"] >= threshold]
+        first = first_reached(zip(evals["step"], evals["value"], strict=True), threshold)
         reached = episodes_to_threshold(returns, threshold)
         row = {
             group_by: label,
@@ -354,7 +360,7 @@ def seed_table(
         }
         for n in at_episodes:
             row[f"mean100_at_{n}"] = mean100_at(returns, n)
-        row[f"frames_to_eval_{threshold:g}"] = float(hits["step"].iloc[0]) if len(hits) else np.nan
+        row[f"frames_to_eval_{threshold:g}"] = np.nan if first is None else float(first)
         row["eval_episodes"] = run.get("params.train.eval_episodes")
         row["best_eval"] = float(evals["value"].max()) if len(evals) else np.nan
         row["last_eval"] = float(evals["value"].iloc[-1]) if len(evals) else np.nan

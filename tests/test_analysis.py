@@ -93,6 +93,10 @@ def test_iqm_and_bootstrap():
     assert analysis.median_reached([100, None, None, None, None]) is None
     assert analysis.median_reached([300, 100, 200, None, float("nan")]) == 300
     assert analysis.median_reached([100, 200, 300, 400]) == 250
+    # The first evaluation at 300 or above, in the order given; none: None.
+    assert analysis.first_reached([(100, 250.0), (200, 300.0), (300, 310.0)]) == 200
+    assert analysis.first_reached([(100, 299.9)]) is None and analysis.first_reached([]) is None
+    assert analysis.first_reached([(5, 1.0), (9, 2.0)], threshold=2.0) == 9
     assert analysis.median_reached([100, None]) is None and analysis.median_reached([]) is None
     assert analysis.iqm([0, 1, 2, 3, 100, -100, 4, 5]) == pytest.approx(2.5)
     mean, lo, hi = analysis.bootstrap_mean_ci([1.0, 2.0, 3.0, 4.0])

@@ -274,12 +274,12 @@ def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_resul
     and a replay that fell logged an episode of -100 a frame (seen at -40,093)."""
     args = [
         "env.id=BipedalWalker-v3", "env.action_repeat=3", "env.fall_penalty=-10",
-        "agent.hidden_sizes=[32,32]", "agent.batch_size=32", "train.total_steps=600",
-        "train.learning_starts=100", "train.eval_every=300", "train.eval_episodes=1",
+        "agent.hidden_sizes=[32,32]", "agent.batch_size=32", "train.total_steps=900",
+        "train.learning_starts=100", "train.eval_every=450", "train.eval_episodes=1",
         "train.checkpoint_every=150", "train.threads=1", "train.progress=false",
         "tracking.enabled=false", "train.seeds=[0,1]",
     ]  # fmt: skip
-    pop_dir, _, step = _full_and_killed(tmp_path, args, kill_at=300, total=600)
+    pop_dir, _, step = _full_and_killed(tmp_path, args, kill_at=450, total=900)
     out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "did not replay exactly" not in out.stderr, out.stderr

@@ -312,8 +312,8 @@ def _rank_validation(
     where: Path,
 ) -> list[dict]:
     """The ranked rows; ``owners[j]`` is the index in ``rows`` of run ``dirs[j]``."""
-    from tatd3.analysis import bootstrap_mean_ci, iqm, median_reached
-    from tatd3.run import SOLVED_THRESHOLD, RunPaths
+    from tatd3.analysis import bootstrap_mean_ci, first_reached, iqm, median_reached
+    from tatd3.run import RunPaths
 
     spec_attrs = study.user_attrs.get("spec", {})
     how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
@@ -334,10 +334,7 @@ def _rank_validation(
                 final_tests.append(evaluate_checkpoint(paths.final, test_episodes, 0)["mean"])
                 tests.append(evaluate_checkpoint(paths.best, test_episodes, 0)["mean"])
         episodes = [s["episodes_to_300"] for s, _ in mine]
-        first = [
-            next((e["env_step"] for e in s["evals"] if e["mean"] >= SOLVED_THRESHOLD), None)
-            for s, _ in mine
-        ]
+        first = [first_reached((e["env_step"], e["mean"]) for e in s["evals"]) for s, _ in mine]
         results.append(
             {
                 **row,
