@@ -76,6 +76,23 @@ def resume_config(run_dir: Path) -> Config:
     return from_dict(load_state(latest_checkpoint(run_dir))["config"])
 
 
+STUCK_SPREAD = 1.0  # returns within this of each other over MEAN_WINDOW episodes: stuck
+
+
+def stuck_note(returns_by_member: dict[str, list[float]]) -> str:
+    """The members whose last ``MEAN_WINDOW`` episodes all returned within ``STUCK_SPREAD``
+    of each other: a policy that does the same thing every episode (falls at once, or
+    stands until the time limit), which more training rarely mends. Empty if none."""
+    stuck = []
+    for name, returns in returns_by_member.items():
+        last = returns[-MEAN_WINDOW:]
+        if len(last) == MEAN_WINDOW and max(last) - min(last) < STUCK_SPREAD:
+            stuck.append(f"{name} at {np.mean(last):.1f}")
+    if not stuck:
+        return ""
+    return f"stuck (the same return for {MEAN_WINDOW} episodes): " + ", ".join(stuck)
+
+
 class Member:
     """One run of a population (or the solo run): everything it owns but the agent."""
 
@@ -712,6 +729,9 @@ class Trainer:
         evals = [m.evals[-1]["mean"] for m in running if m.evals]
         if evals:
             line += f"; last eval {spread(evals)}"
+        stuck = stuck_note({m.paths.root.name: m.episode_returns for m in running})
+        if stuck:
+            line += f"; {stuck}"
         # A validation's members train several trials' configs: which one leads, so far.
         by_trial: dict[str, list[float]] = {}
         for m in running:

@@ -10,7 +10,7 @@ from tatd3.checkpoint import load_checkpoint
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
 from tatd3.process import bf16_warning, native_bf16
-from tatd3.train import StopTraining, episodes_to_threshold, train
+from tatd3.train import StopTraining, episodes_to_threshold, stuck_note, train
 
 
 class RecordingLogger(RunLogger):
@@ -160,6 +160,16 @@ def test_bf16_warning_names_the_missing_instructions():
         assert bf16_warning(precisions, native) is None
     line = bf16_warning(["fp32", "bf16"], False)
     assert "\n" not in line and "avx512_bf16 or amx_bf16" in line and "agent.precision=fp32" in line
+
+
+def test_stuck_note_names_members_with_the_same_return_for_100_episodes():
+    falls = [-116.0 + 0.01 * (i % 7) for i in range(150)]  # falls at once, every episode
+    walking = [-100.0 + i for i in range(150)]
+    short = [-116.0] * 99  # too few episodes to say
+    note = stuck_note({"t57-s1002": falls, "t57-s1000": walking, "m3-s3": short})
+    assert note == "stuck (the same return for 100 episodes): t57-s1002 at -116.0"
+    # One episode that differs among the last 100 is enough to not be stuck.
+    assert stuck_note({"a": [*falls, 5.0]}) == "" and stuck_note({}) == ""
 
 
 def test_episodes_to_300():
