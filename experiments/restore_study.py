@@ -5,13 +5,13 @@
 
 Every trial comes back with its number, state, objective value, params (with the spec's
 distributions), every reported evaluation (``eval@<step>``: the halving pruner's rungs), its
-duration and what it was retried from, and the overrides the sweep gave it (the spec's
-``base_overrides``, then the overrides given here: those of the sweep's command line, then
-its sampled values), so that ``tatd3 best study=<name> storage=...`` ranks, exports and
-validates it as it did the original. What the table does not hold is not made up: the
-sampler's internal state (TPE's), the trials' start times (each trial ends at the time of the
-restore, its start is that minus its duration) and their workers. The study records where it
-came from (user attr ``restored_from``).
+duration, what it was retried from (and so which trial's seeds it trains with), and the
+overrides the sweep gave it (the spec's ``base_overrides``, then the overrides given here:
+those of the sweep's command line, then its sampled values), so that ``tatd3 best`` ranks,
+exports and validates it as it did the original. What the table does not hold is not made
+up: the sampler's internal state (TPE's), the trials' start times (each trial ends at the
+time of the restore, its start is that minus its duration) and their workers. The study
+records where it came from (user attr ``restored_from``).
 
 It refuses a storage that already holds a study of that name, a trials table that does not
 match the spec (a param not in it, a value outside its range), and a table with a gap in its
@@ -89,6 +89,11 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
             value = _number(row.get(column))
             if value is not None:
                 user_attrs[key] = int(value) if key == "retry_of" else value
+        if "retry_of" in user_attrs:  # a retry trains with its first attempt's seeds
+            root = user_attrs["retry_of"]
+            while _number(frame.at[root, "retry_of"]) is not None:
+                root = int(frame.at[root, "retry_of"])
+            user_attrs["seed_trial"] = root
         step = _number(row.get("continued_from_step"))
         if step is not None and "retry_of" in user_attrs:
             user_attrs["continued_from"] = {"trial": user_attrs["retry_of"], "step": int(step)}
