@@ -805,7 +805,9 @@ def _kill_group(pid: int) -> None:
         pass
 
 
-@pytest.mark.parametrize("how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent"])
+@pytest.mark.parametrize(
+    "how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"]
+)
 def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
     spec = write_spec(tmp_path / "s.yaml")
     workers = "workers=2" if how != "sigterm_1_worker" else "workers=1"
@@ -816,6 +818,7 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
         *TINY,
         "train.total_steps=20000",
         "train.eval_every=500",
+        *(["train.checkpoint_every=100000"] if how == "sigusr1_2_workers" else []),
     ]
     proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
@@ -830,8 +833,10 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
         except Exception:
             pass
         time.sleep(0.5)
-    proc.send_signal(signal.SIGKILL if how == "sigkill_parent" else signal.SIGTERM)
+    sig = {"sigkill_parent": signal.SIGKILL, "sigusr1_2_workers": signal.SIGUSR1}
+    proc.send_signal(sig.get(how, signal.SIGTERM))
     proc.wait(timeout=300)
+    assert proc.returncode != 0
     # Workers of a SIGKILLed parent notice within a second or so; wait until every process
     # of the sweep has exited (a worker fails its trial first, then queues it again).
     deadline = time.time() + 180
@@ -865,3 +870,9 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
         history = client.get_metric_history(by_trial[t.number].info.run_id, "eval/mean")
         last_step = max(t.intermediate_values)
         assert history[-1].value == t.intermediate_values[last_step]
+        if how == "sigusr1_2_workers":  # each worker wrote a checkpoint on the signal (no
+            # interval one is due in 20k steps), so its retry loses nothing
+            (latest,) = (tmp_path / f"runs/sweeps/t/trial_{t.number:04d}").glob(
+                "seed_*/checkpoints/latest.pt"
+            )
+            assert load_checkpoint(latest)["step"] >= last_step > 0

@@ -163,7 +163,14 @@ def run_workers(
         forwarded.append(signum)
         _forward(procs, signal.SIGTERM)
 
+    def on_sigusr1(signum, frame) -> None:
+        # Each worker writes a checkpoint at its next chance and stops; its trial is queued
+        # again and a rerun goes on from that checkpoint.
+        forwarded.append(signum)
+        _forward(procs, signal.SIGUSR1)
+
     previous = signal.signal(signal.SIGTERM, on_sigterm)
+    previous_usr1 = signal.signal(signal.SIGUSR1, on_sigusr1)
     try:
         while any(p.is_alive() for p in procs):
             on_poll()
@@ -177,10 +184,17 @@ def run_workers(
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGUSR1, previous_usr1)
     on_poll()
     bad = [p.exitcode for p in procs if p.exitcode not in (0, None)]
     if bad:
         if any(code == 130 for code in bad):
+            if signal.SIGUSR1 in forwarded:
+                from tatd3.process import StopAtCheckpoint
+
+                raise StopAtCheckpoint(
+                    "stopped at a checkpoint on SIGUSR1 (each worker's trial, queued again)"
+                )
             raise KeyboardInterrupt
         raise RuntimeError(f"sweep workers exited with codes {bad}")
 
