@@ -34,6 +34,7 @@ FAST = [
     "train.threads=1",
     "train.progress=false",
     "tracking.enabled=false",
+    "tracking.video=false",  # the final episode's GIF: 80% of a 900-step walker run's time
 ]
 
 # Smaller still, for sweeps and the analysis store: many short runs.

@@ -41,6 +41,7 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
         "train",
         *FAST,
         "tracking.enabled=true",
+        "tracking.video=true",
         "train.total_steps=1000",
         "train.eval_every=400",
         f"hydra.run.dir={run_dir}",
