@@ -187,6 +187,10 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
         top = max(done, key=lambda t: t.value)
         assert tree["agent"]["actor_lr"] == top.params["agent.actor_lr"]
         assert tree["defaults"] == [{"override /env": "pendulum"}]
+        # The same best trial through another spelling of the storage: the file stays as is.
+        again = run_cli("best", "study=pytest_best_export",
+                        f"storage=sqlite:///{tmp_path / 'optuna.db'}", cwd=tmp_path)  # fmt: skip
+        assert again.returncode == 0 and exported.read_text() == text, again.stderr
         run_dir = tmp_path / "repro"
         train = run_cli(
             "train",

@@ -122,8 +122,19 @@ def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
         f"{how}"
         f"# Reproduce: tatd3 train +experiment=best/{out.stem}\n"
     )
-    atomic_write_text(out, header + yaml.safe_dump(tree, sort_keys=False))
+    body = yaml.safe_dump(tree, sort_keys=False)
+    if out.is_file() and _body(out.read_text()) == body:
+        return best  # the same experiment (from another spelling of the storage, say): as is
+    atomic_write_text(out, header + body)
     return best
+
+
+def _body(text: str) -> str:
+    """An exported experiment's YAML without its header comments."""
+    lines = text.splitlines(keepends=True)
+    while lines and lines[0].startswith("#"):
+        lines.pop(0)
+    return "".join(lines)
 
 
 def _set(tree: dict, key: str, value) -> None:
