@@ -30,9 +30,10 @@
 # future_work_validate_t<trial>_s<seed> with future_work/validation.csv, normal_tuned_s<seed>,
 # normal_tuned_td3_s<seed>, hardcore_tatd3_s<seed>, pbt_future_work_s<member>) and the
 # published MLflow store; commit them.
-# By this machine's rates (the validation: about 41 member steps/s on one core in fp32) lane A
-# is ~14 h of one core (validation ~11 h, the two 5-seed runs ~3 h) and lane B ~12 h (SB3
-# ~2.5 h, Hardcore ~5 h, PBT ~5 h): several sessions.
+# Cost, one core per lane: in bf16 on a Zen 4 (session 11) the validation trained about 41
+# member steps/s (~15 h); in fp32 on a Zen 2 (2026-12-16, beside the other lane) about 19
+# (~31 h), Hardcore's 3 members ~18 (~12 h). Then PBT (~5 h on the Zen 4) and the two 5-seed
+# runs (~3 h each): many sessions, each of which must find runs/ as the last one left it.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
