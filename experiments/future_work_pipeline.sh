@@ -32,8 +32,9 @@
 # published MLflow store; commit them.
 # Cost, one core per lane: in bf16 on a Zen 4 (session 11) the validation trained about 41
 # member steps/s (~15 h); in fp32 on a Zen 2 (2026-12-16, beside the other lane) about 19
-# (~31 h), Hardcore's 3 members ~18 (its status line: ~9 h left at episode 300). Then PBT (~5 h on the Zen 4) and the two 5-seed
-# runs (~3 h each): many sessions, each of which must find runs/ as the last one left it.
+# (~31 h), and Hardcore's 3 members ~18 (its status line: ~9 h left at episode 300). Then PBT
+# (~5 h on the Zen 4) and the two 5-seed runs (~3 h each): many sessions, each of which must
+# find runs/ as the last one left it.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
