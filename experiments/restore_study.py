@@ -116,6 +116,11 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
                 trial_id=0,
             )
         )
+    for t in trials:  # every trial checked before anything is written
+        try:
+            t._validate()
+        except ValueError as exc:
+            raise UserError(f"{trials_csv}: trial {t.number}: {exc}") from None
     study = optuna.create_study(
         storage=storage, study_name=spec.study, direction=spec.direction, load_if_exists=False
     )

@@ -323,6 +323,14 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
     again = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and again.stderr.strip().count("\n") == 0
     assert "already exists" in again.stderr and "Traceback" not in again.stderr
+    broken = table.copy()
+    broken.loc[broken["state"] == "COMPLETE", "value"] = None  # a hand-edited table
+    broken.to_csv(tmp_path / "broken.csv", index=False)
+    bad = subprocess.run([*restore[:2], str(tmp_path / "broken.csv"), *restore[3:4], "--storage",
+                          f"sqlite:///{tmp_path / 'broken.db'}"], capture_output=True, text=True,
+                         env=env, timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "values should be set" in bad.stderr, bad.stderr
+    assert not (tmp_path / "broken.db").exists()  # checked before anything is written
     # Publishing again (the study went on) replaces the copies; it does not add a second set.
     again = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
                            capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
