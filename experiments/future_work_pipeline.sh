@@ -15,9 +15,9 @@
 #    (conf/experiment/best/future_work.yaml);
 # 3. then two lanes side by side, one core each:
 #    A: validate the top 3 on 5 fresh seeds to 150k agent steps (450k frames), one population
-#       (the trials' own overrides bring paper_normal's env settings; fp32, not the study's bf16:
-#       it runs on whatever CPU a session gets, and bf16 is 12x slower where it is emulated); then the
-#       validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode
+#       (the trials' own overrides bring paper_normal's env settings; fp32, not the study's
+#       bf16: it runs on whatever CPU a session gets, and bf16 is 12x slower where it is
+#       emulated); then the validated winner on 5 seeds with the 300-episode protocol, as TATD3 and in TD3 mode
 #       (lane B takes the TD3 one if it gets there first);
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
