@@ -111,28 +111,62 @@ def load_histories(
     """Long-format metric histories: columns ``run_id, key, step, value``.
 
     Fetched per metric key for up to 100 runs at a time (bulk queries), not run by run.
+    Points that a resume superseded (a killed process's, after its checkpoint, where the
+    resumed run's replay differed: ``tatd3.tracking.RESUMED_KEY``) are left out.
     """
     import mlflow
+
+    from tatd3.tracking import RESUMED_KEY, live_points
 
     uri = tracking_uri(uri)
     run_ids = list(run_ids)
     store = _bulk_store(uri)
+    client = mlflow.tracking.MlflowClient(tracking_uri=uri)
+
+    def fetch(key: str, chunk: list[str]) -> list:
+        if store is not None:
+            return list(store.get_metric_history_bulk(chunk, key, max_results=10**7))
+        # A store without the bulk call: one request per run.
+        return [
+            _RunPoint(run_id, m.step, m.timestamp, m.value)
+            for run_id in chunk
+            for m in client.get_metric_history(run_id, key)
+        ]
+
     rows = []
-    for key in keys:
-        for i in range(0, len(run_ids), BATCH_RUNS):
-            chunk = run_ids[i : i + BATCH_RUNS]
-            if store is not None:
-                metrics = store.get_metric_history_bulk(chunk, key, max_results=10**7)
-                rows.extend((m.run_id, key, m.step, m.value) for m in metrics)
-            else:  # a store without the bulk call: fall back to one request per run
-                client = mlflow.tracking.MlflowClient(tracking_uri=uri)
-                for run_id in chunk:
-                    rows.extend(
-                        (run_id, key, m.step, m.value)
-                        for m in client.get_metric_history(run_id, key)
-                    )
-    frame = pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
-    return frame.sort_values(["run_id", "key", "step"]).reset_index(drop=True)
+    for i in range(0, len(run_ids), BATCH_RUNS):
+        chunk = run_ids[i : i + BATCH_RUNS]
+        markers: dict[str, list[tuple[int, int]]] = {}
+        for m in fetch(RESUMED_KEY, chunk):
+            markers.setdefault(m.run_id, []).append((m.step, m.timestamp))
+        for key in keys:
+            points = fetch(key, chunk)
+            if markers:
+                points = [
+                    p
+                    for run_id, mine in _by_run(points).items()
+                    for p in live_points(mine, markers.get(run_id, []))
+                ]
+            rows.extend((m.run_id, key, m.step, m.timestamp, m.value) for m in points)
+    frame = pd.DataFrame(rows, columns=["run_id", "key", "step", "timestamp", "value"])
+    frame = frame.sort_values(["run_id", "key", "step", "timestamp"])
+    # One value per step: a point logged twice at a step counts as its latest.
+    frame = frame.drop_duplicates(["run_id", "key", "step"], keep="last")
+    return frame.drop(columns="timestamp").reset_index(drop=True)
+
+
+class _RunPoint:
+    __slots__ = ("run_id", "step", "timestamp", "value")
+
+    def __init__(self, run_id: str, step: int, timestamp: int, value: float) -> None:
+        self.run_id, self.step, self.timestamp, self.value = run_id, step, timestamp, value
+
+
+def _by_run(points: list) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for p in points:
+        out.setdefault(p.run_id, []).append(p)
+    return out
 
 
 def require_metric(history: pd.DataFrame, key: str) -> pd.DataFrame:

@@ -23,6 +23,9 @@ class RunLogger:
     def set_tags(self, tags: dict[str, str]) -> None:
         """Set (or overwrite) tags of the run."""
 
+    def resumed_from(self, step: int) -> None:
+        """The run continues from its checkpoint at env step ``step`` (a resume)."""
+
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
         """Attach a file to the run."""
 

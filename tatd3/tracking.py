@@ -23,7 +23,26 @@ from tatd3.run import CHECKPOINTS, RunPaths
 
 FLUSH_SECONDS = 2.0
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics per call
+# A resume whose replay differs from what the killed process had sent (another CPU type or
+# torch build: GEMM and bf16 results differ) logs this metric at step S (the checkpoint's env
+# step) with timestamp T (when the resumed process started): the run's points with a step
+# after S sent before T are superseded, and readers drop them (``live_points``). MLflow cannot
+# delete single metric points, so the superseded ones stay in the store, and its own charts
+# show both.
+RESUMED_KEY = "tatd3/resumed_at_step"
+# Wall-clock metrics differ on every replay: a resume checks their steps, not their values.
+UNCHECKED_KEYS = frozenset({"train/steps_per_s"})
 SOURCE_ROOT = Path(__file__).resolve().parent.parent  # the checkout, for git tags
+
+
+def live_points(points, markers) -> list:
+    """``points`` (with ``.step`` and ``.timestamp``) less those that a resume superseded:
+    a step after S sent before T, for any marker ``(S, T)`` (``RESUMED_KEY``'s points)."""
+    return [p for p in points if not any(p.step > s and p.timestamp < t for s, t in markers)]
+
+
+def _same(a: float, b: float) -> bool:
+    return a == b or (a != a and b != b)  # NaN sent, NaN replayed
 
 
 def _configure_mlflow_env(uri: str) -> None:
@@ -201,14 +220,23 @@ class MlflowLogger(RunLogger):
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()  # one sender at a time: sync() waits for the thread
         self._warned = False
-        self._skip_until: dict[str, int] = {}
+        # A resumed run: what the store holds of it (live points), the points the replay
+        # after the checkpoint must reproduce (key -> [(step, value)], in order), how far each
+        # key's replay got, and the replayed points held back while they match.
+        self._sent: dict[str, list[tuple[int, float]]] = {}
+        self._replay: dict[str, list[tuple[int, float]]] = {}
+        self._replayed: dict[str, int] = {}
+        self._held: list = []
+        self._resume_step = -1
+        self._started_ms = int(time.time() * 1000)
 
         def start() -> str:
             if run_id is None:
                 return self._create_run(parent_run_id, extra_tags or {})
             self.run_id = run_id
             self.client.update_run(run_id, status="RUNNING")
-            self._skip_until = self._logged_steps()
+            self._sent = self._live_history()
+            self.resumed_from(-1)  # until the checkpoint's step is known
             return run_id
 
         self.run_id = start() if retry_s <= 0 else self._retrying(start, retry_s)
@@ -276,24 +304,77 @@ class MlflowLogger(RunLogger):
             f"{retry_s:.0f} s ({type(failure).__name__})"
         )
 
-    def _logged_steps(self) -> dict[str, int]:
-        # A resumed run replays from its checkpoint; skip what the killed process already sent.
+    def _live_history(self) -> dict[str, list[tuple[int, float]]]:
+        """The run's points in the store, less any an earlier resume superseded."""
         run = self.client.get_run(self.run_id)
+        markers = [
+            (m.step, m.timestamp)
+            for m in (self.client.get_metric_history(self.run_id, RESUMED_KEY)
+                      if RESUMED_KEY in run.data.metrics else [])
+        ]  # fmt: skip
         return {
-            key: max(m.step for m in self.client.get_metric_history(self.run_id, key))
+            key: sorted(
+                (m.step, m.value)
+                for m in live_points(self.client.get_metric_history(self.run_id, key), markers)
+            )
             for key in run.data.metrics
+            if key != RESUMED_KEY
         }
+
+    def resumed_from(self, step: int) -> None:
+        """The run goes on from its checkpoint at env step ``step``: what the killed process
+        sent after it is what an exact replay logs again, so those points are held back while
+        they match; at the first that does not, the run is marked (``RESUMED_KEY``) and sends
+        them all."""
+        self._resume_step = int(step)
+        self._replay = {
+            key: [(s, v) for s, v in points if s > step] for key, points in self._sent.items()
+        }
+        self._replay = {key: points for key, points in self._replay.items() if points}
+        self._replayed = dict.fromkeys(self._replay, 0)
+        self._held = []
+
+    def _check_replay(self, batch: list) -> list:
+        """The points of ``batch`` to send now."""
+        send, held = [], []
+        for m in batch:
+            points, i = self._replay.get(m.key), self._replayed.get(m.key, 0)
+            if points is None or i == len(points):
+                send.append(m)  # after what the killed process sent of this key
+                continue
+            step, value = points[i]
+            if m.step != step or not (m.key in UNCHECKED_KEYS or _same(m.value, value)):
+                return self._diverged(batch)
+            self._replayed[m.key] = i + 1
+            held.append(m)
+        self._held.extend(held)
+        if all(self._replayed[k] == len(p) for k, p in self._replay.items()):
+            self._replay, self._held = {}, []  # an exact replay: the store had all of it
+        return send
+
+    def _diverged(self, batch: list) -> list:
+        from mlflow.entities import Metric
+
+        s, t = self._resume_step, self._started_ms
+        out = [Metric(RESUMED_KEY, float(s), t, s), *self._held, *batch]
+        self._replay, self._held = {}, []
+        when = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t / 1000))
+        self.set_tags(
+            {
+                "tatd3.superseded": f"points after env step {s} sent before {when} UTC (by the "
+                f"killed process; this resume's replay differed); readers drop them"
+            }
+        )
+        return out
 
     # ------------------------------------------------------------ metrics
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        batch = [
-            Metric(key, float(value), now, step)
-            for key, value in metrics.items()
-            if step > self._skip_until.get(key, -1)
-        ]
+        batch = [Metric(key, float(value), now, step) for key, value in metrics.items()]
+        if self._replay:
+            batch = self._check_replay(batch)
         with self._lock:
             self._queue.extend(batch)
 

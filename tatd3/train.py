@@ -274,6 +274,7 @@ class Member:
         if every != int(state["config"]["train"].get("checkpoint_every", every)):  # on resume
             self.next_checkpoint = (self.step // every + 1) * every
         self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
+        self.logger.resumed_from(self.env_steps)
         self.apply_schedule(agent)
         self.replay_episode(state["env_rng"], state["episode_actions"].numpy())
 

@@ -118,6 +118,57 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
     assert steps_of(client, run_id, "eval/mean") == [*range(300, 1600, 300), 1600]
 
 
+def test_resume_whose_replay_differs_supersedes_the_killed_process_points(make_config, tmp_path):
+    # The killed process sent episodes up to 500 (checkpoint at 200). A resume on another
+    # CPU replays 300 exactly but ends its next episode at 400 with another return: from
+    # there its points count, and the killed process's after 200 (300, 500) do not.
+    from tatd3.analysis import EPISODE, load_histories
+    from tatd3.tracking import RESUMED_KEY
+
+    uri = store(tmp_path)
+    cfg = make_config("tracking.enabled=true", f"tracking.uri={uri}", "tracking.video=false")
+    killed = MlflowLogger(cfg, tmp_path / "run")
+    for step in (100, 200, 300, 500):
+        killed.log_metrics({EPISODE: -step, "train/steps_per_s": 50.0}, step)
+    killed.finish("KILLED")
+    run_id = killed.run_id
+
+    def history():
+        h = load_histories([run_id], keys=(EPISODE, "train/steps_per_s"), uri=uri)
+        return {k: dict(zip(g["step"], g["value"], strict=True)) for k, g in h.groupby("key")}
+
+    time.sleep(0.01)  # the resumed process starts after the killed one's last point
+    resumed = MlflowLogger(cfg, tmp_path / "run", run_id=run_id)
+    resumed.resumed_from(200)
+    resumed.log_metrics({EPISODE: -300, "train/steps_per_s": 61.0}, 300)  # the same episode
+    resumed.flush()
+    client = MlflowClient(uri)
+    assert steps_of(client, run_id, EPISODE) == [100, 200, 300, 500]  # nothing sent twice yet
+    resumed.log_metrics({EPISODE: -390, "train/steps_per_s": 62.0}, 400)  # differs
+    resumed.log_metrics({EPISODE: -450, "train/steps_per_s": 63.0}, 450)
+    resumed.finish("KILLED")
+    assert history() == {
+        EPISODE: {100: -100, 200: -200, 300: -300, 400: -390, 450: -450},
+        "train/steps_per_s": {100: 50, 200: 50, 300: 61, 400: 62, 450: 63},
+    }
+    assert [(m.step, m.value) for m in client.get_metric_history(run_id, RESUMED_KEY)] == [
+        (200, 200)
+    ]
+    assert "after env step 200" in client.get_run(run_id).data.tags["tatd3.superseded"]
+
+    # A second resume (checkpoint at 400) that replays 450 exactly sends nothing twice, and
+    # what it sends after that counts.
+    again = MlflowLogger(cfg, tmp_path / "run", run_id=run_id)
+    again.resumed_from(400)
+    again.log_metrics({EPISODE: -450, "train/steps_per_s": 70.0}, 450)
+    again.log_metrics({EPISODE: -600, "train/steps_per_s": 71.0}, 600)
+    again.finish("FINISHED")
+    assert steps_of(client, run_id, EPISODE).count(450) == 1
+    assert history()[EPISODE] == {100: -100, 200: -200, 300: -300, 400: -390, 450: -450,
+                                  600: -600}  # fmt: skip
+    assert len(client.get_metric_history(run_id, RESUMED_KEY)) == 1
+
+
 def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
     cfg = make_config(
         "tracking.enabled=true", f"tracking.uri={store(tmp_path)}", "tracking.video=false"
