@@ -298,13 +298,21 @@ def two_processes(kind: str, steps: int, learning_starts: int) -> float | None:
 
 
 def population_rows(sizes: list[int], steps: int, learning_starts: int, threads: int) -> list:
-    """Member env steps/s of the training loop for each population size, fp32 and bf16."""
+    """Member env steps/s of the training loop for each population size, fp32 and bf16.
+
+    Where this CPU emulates bf16 (no ``avx512_bf16``/``amx_bf16``: ~12x slower than fp32),
+    its rows measure a tenth of ``steps`` (at least 10), about the same time as fp32's."""
+    from tatd3.process import native_bf16
+
     rows = []
     for precision in ("fp32", "bf16"):
+        n = max(10, steps // 10) if precision == "bf16" and native_bf16() is False else steps
         for size in sizes:
             contender = PopulationContender(size, precision, learning_starts, threads)
-            rate = contender.run(steps)
-            rows.append({"size": size, "precision": precision, "member_steps_per_s": rate})
+            rate = contender.run(n)
+            rows.append(
+                {"size": size, "precision": precision, "member_steps_per_s": rate, "steps": n}
+            )
             print(f"bench population {size} {precision}: {rate:.1f} member steps/s", flush=True)
             torch.set_num_threads(threads)
     return rows

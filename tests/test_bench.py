@@ -59,6 +59,10 @@ def test_bench_json_has_every_key(tmp_path):
     rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
     assert set(rows) == {(1, "fp32"), (1, "bf16")}
     assert all(rate > 0 for rate in rows.values())
+    from tatd3.process import native_bf16
+
+    measured = {r["precision"]: r["steps"] for r in result["population"]}
+    assert measured == {"fp32": 100, "bf16": 10 if native_bf16() is False else 100}
     assert result["sweep_today_steps_per_s"] > 0
     assert "cpu capability" in result["machine"] and "bf16 instructions" in result["machine"]
 
