@@ -116,10 +116,15 @@ def evals_of_state(state: dict) -> pd.DataFrame:
 
 
 def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
-    """The run's histories of ``keys`` side by side, one row per step, renamed."""
+    """The run's histories of ``keys`` side by side, one row per step, renamed; without the
+    points a resume superseded (``tatd3.tracking.live_points``), the latest at a step."""
+    from tatd3.tracking import RESUMED_KEY, live_points
+
+    markers = [(m.step, m.timestamp) for m in client.get_metric_history(run_id, RESUMED_KEY)]
     columns = {}
     for key, name in keys.items():
-        history = client.get_metric_history(run_id, key)
+        history = live_points(client.get_metric_history(run_id, key), markers)
+        history.sort(key=lambda m: (m.step, m.timestamp))
         columns[name] = pd.Series({m.step: m.value for m in history}, dtype=float)
     frame = pd.DataFrame(columns)
     frame.index.name = "env_step"
@@ -240,8 +245,8 @@ def _publish_into(
             )
     else:
         # The run's checkpoint is its record. MLflow's differs where a resume replayed
-        # differently from the killed process (before every Box2D episode ran in a new world),
-        # as the resumed logger skips the steps the killed one sent.
+        # differently from the killed process before the resumed logger checked its replay
+        # (a store written before 2026-12-16; before every Box2D episode ran in a new world).
         frame, evals = episodes_of_state(state), evals_of_state(state)
         stray = (set(logged["env_step"]) ^ set(frame["env_step"])) | (
             set(logged_evals["env_step"]) ^ set(evals["env_step"])

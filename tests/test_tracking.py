@@ -75,8 +75,11 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
     assert (run_dir / "video.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
 
-def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
+@pytest.mark.parametrize("replay", ["exact", "differs"])
+def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay):
+    from tatd3.analysis import load_histories
     from tatd3.checkpoint import load_checkpoint
+    from tatd3.tracking import RESUMED_KEY
 
     # Bigger networks slow the run so the kill lands between two checkpoints (every 1000).
     args = [
@@ -108,14 +111,33 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path):
     run_id = found[0].info.run_id
     sent_before = steps_of(client, run_id, "train/critic_loss")
     assert max(sent_before) > load_checkpoint(latest)["step"]  # so replay must skip them
+    if replay == "differs":
+        # What the killed process would have sent on another CPU type: an episode the replay
+        # here does not reproduce, after the checkpoint (Pendulum's end every 200 steps).
+        client.log_metric(run_id, "train/episode_return", -5000.0, step=1050)
+        time.sleep(0.01)
     out = run_cli("train", f"resume={run_dir}", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     client, found = runs(uri)
     assert len(found) == 1 and found[0].info.run_id == run_id
     assert found[0].info.status == "FINISHED"
-    assert steps_of(client, run_id, "train/episode_return") == list(range(200, 1601, 200))
-    assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 1601, 100))
-    assert steps_of(client, run_id, "eval/mean") == [*range(300, 1600, 300), 1600]
+    episodes = list(range(200, 1601, 200))
+    if replay == "exact":  # nothing sent twice, no marker
+        assert steps_of(client, run_id, "train/episode_return") == episodes
+        assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 1601, 100))
+        assert steps_of(client, run_id, "eval/mean") == [*range(300, 1600, 300), 1600]
+        assert RESUMED_KEY not in found[0].data.metrics
+    else:  # the killed process's points after the checkpoint are superseded, and dropped
+        assert steps_of(client, run_id, RESUMED_KEY) == [1000]
+        assert "after env step 1000" in found[0].data.tags["tatd3.superseded"]
+        assert 1050 in steps_of(client, run_id, "train/episode_return")  # still in the store
+    final = load_checkpoint(run_dir / "checkpoints" / "final.pt")
+    history = load_histories([run_id], uri=uri)
+    mine = history[history.key == "train/episode_return"]
+    assert mine["step"].tolist() == episodes == final["episode_end_env_steps"]
+    assert mine["value"].tolist() == pytest.approx(final["episode_returns"])
+    evals = history[history.key == "eval/mean"]
+    assert evals["value"].tolist() == pytest.approx([e["mean"] for e in final["evals"]])
 
 
 def test_resume_whose_replay_differs_supersedes_the_killed_process_points(make_config, tmp_path):
