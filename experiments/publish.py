@@ -496,6 +496,33 @@ def table(out_root: Path) -> str:
     return "\n".join(lines)
 
 
+def progress_table(out_root: Path) -> str:
+    """Markdown rows, one per unfinished published run (its ``progress.json``): where it
+    stands at its last checkpoint."""
+    lines = [
+        "| run | env | agent steps done / budget | episodes | 100-ep training mean "
+        "| positive episodes of the last 100 | last eval (episodes) | best eval | wall time |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(out_root.glob("*/progress.json")):
+        p = json.loads(path.read_text())
+        config = yaml.safe_load((path.parent / CONFIG).read_text())
+        train = config.get("train", {})
+        budget = f"{p['total_steps']:,} / {train.get('total_steps', 0):,}"
+        if train.get("max_episodes"):
+            budget += f" (or {train['max_episodes']} episodes)"
+        last = "—"
+        if p["evals"]:
+            e = p["evals"][-1]
+            last = f"{e['mean']:.1f} at {e['env_step']:,} frames ({train.get('eval_episodes')})"
+        lines.append(
+            f"| {path.parent.name} | {p['env_id']} | {budget} | {p['episodes']} "
+            f"| {p['return_mean100']:.1f} | {p['positive_episodes_last100']} | {last} "
+            f"| {p['best_eval_mean']:.1f} | {p['wall_s'] / 3600:.1f} h |"
+        )
+    return "\n".join(lines)
+
+
 def validation_table(csv: Path) -> str:
     """Markdown rows of a ``tatd3 best validate=true`` table (``validation.csv``), one per
     config: its values, the validation score, both policies' 100-episode test medians and IQMs,
@@ -603,6 +630,7 @@ def main() -> None:
     )
     imp.add_argument("--experiment", default="tatd3")
     sub.add_parser("table", help="print the markdown results table")
+    sub.add_parser("progress", help="print a table of the unfinished runs published")
     val = sub.add_parser("validation", help="print a validation.csv as a markdown table")
     val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
@@ -636,6 +664,8 @@ def main() -> None:
         print(validation_table(args.csv))
     elif args.cmd == "figures":
         print(*figures(args.results, args.groups), sep="\n")
+    elif args.cmd == "progress":
+        print(progress_table(args.results))
     else:
         print(table(args.results))
 

@@ -4,7 +4,8 @@
 # killed) and every tatd3 run of the pipeline gets SIGUSR1, which makes it write a checkpoint
 # at its next step (a population) or episode end (a solo run) and stop, resumable; whatever
 # still runs at <hard> gets SIGTERM (it stops as after Ctrl-C: resumable from its last
-# checkpoint). Rerunning the pipeline then resumes every stage.
+# checkpoint). Rerunning the pipeline then resumes every stage. Then it snapshots the unfinished
+# runs into experiments/results/in_progress/ (experiments/snapshot_progress.sh).
 #
 #   nohup experiments/stop_pipeline.sh $(date -d '+160 min' +%s) $(date -d '+172 min' +%s) \
 #     >> runs/study/pipeline.log 2>&1 &
@@ -28,6 +29,10 @@ if [ -n "$pids" ]; then
   say "still running at the hard stop: SIGTERM to $pids"
   # shellcheck disable=SC2086
   kill -TERM $pids
+  for _ in $(seq 24); do [ -n "$(runs)" ] || break; sleep 5; done
 else
   say "every run stopped at a checkpoint"
 fi
+# Where they stand, into experiments/results/in_progress/ (commit it): runs/ may not outlive
+# this checkout.
+RUNS="$RUNS" "$REPO/experiments/snapshot_progress.sh"

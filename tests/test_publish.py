@@ -220,6 +220,15 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
     assert copy.data.tags["tatd3.histories_from"] == "checkpoint"
     assert (pub_dir / "killed_s0/learning_curve.png").is_file()
     assert not (pub_dir / "killed_s0/policy.pt").exists()
+    # Where the unfinished run stands, one row (experiments/snapshot_progress.sh's table.md).
+    rows = subprocess.run([*script, "progress"], capture_output=True, text=True, env=env)
+    assert rows.returncode == 0, rows.stderr
+    (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| killed_s0 ")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "Pendulum-v1"
+    assert cells[2] == f"{checkpoint['step']:,} / 100,000"
+    assert cells[3] == str(len(checkpoint["episode_returns"]))
+    assert float(cells[4]) == pytest.approx(np.mean(checkpoint["episode_returns"][-100:]), abs=0.05)
 
 
 def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):

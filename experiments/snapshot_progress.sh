@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# The pipeline's unfinished runs (experiments/future_work_pipeline.sh) as they stand at their
+# last checkpoints, into experiments/results/in_progress/: per run the CSVs, progress.json,
+# config and figure that `publish.py run` writes for a killed run (not its MLflow copy: the
+# published store stays the finished runs'), and table.md (`publish.py progress`). runs/ is not
+# in git and a new checkout has lost it before: this keeps the curves so far. Each snapshot
+# replaces the last; a run that finished is published by the pipeline and left out here.
+#
+#   experiments/snapshot_progress.sh        # stop_pipeline.sh runs it once everything stopped
+set -uo pipefail
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+RUNS="${RUNS:-$REPO/runs/study}"
+OUT="${OUT:-$REPO/experiments/results/in_progress}"
+PY="$REPO/.venv/bin/python"
+export MLFLOW_TRACKING_URI="sqlite:///$RUNS/mlflow.db"
+export OMP_NUM_THREADS=1
+say() { echo "$(date -Is) snapshot: $*"; }
+
+tmp=$(mktemp -d "$(dirname "$OUT")/.in_progress.XXXXXX") || exit 1
+trap 'rm -rf "$tmp"' EXIT
+n=0
+
+snap() {  # snap <run dir> <name>: an unfinished run with a checkpoint
+  [ -f "$1/checkpoints/latest.pt" ] && [ ! -f "$1/summary.json" ] || return 0
+  if "$PY" "$REPO/experiments/publish.py" --results "$tmp" run "$1" "$2" >/dev/null; then
+    n=$((n + 1))
+  else
+    say "$1 as $2 failed"
+  fi
+}
+
+members() {  # members <population dir> <prefix>: <prefix>_s<seed> each
+  local m
+  for m in "$1"/m*-s*/; do
+    [ -d "$m" ] && snap "${m%/}" "$2_s$(basename "$m" | sed 's/.*-s//')"
+  done
+}
+
+members "$RUNS/hardcore_pop3" hardcore_tatd3
+for m in "$RUNS"/runs/sweeps/future_work/validate-*/trial_*_s*/; do
+  [ -d "$m" ] || continue
+  m=${m%/}
+  t=$(basename "$m")
+  t=${t#trial_}
+  snap "$m" "future_work_validate_t$((10#${t%%_s*}))_s${m##*_s}"
+done
+for m in "$RUNS"/runs/sweeps/pbt_future_work/pbt/m*/; do
+  [ -d "$m" ] && snap "${m%/}" "pbt_future_work_s$(basename "$m" | sed 's/^m//')"
+done
+members "$RUNS/normal_tuned" normal_tuned
+members "$RUNS/normal_tuned_td3" normal_tuned_td3
+
+if [ "$n" = 0 ]; then
+  rm -rf "$OUT"
+  say "no unfinished run; $OUT removed"
+  exit 0
+fi
+{
+  echo "# Runs in progress, $(date -u '+%Y-%m-%d %H:%M') UTC"
+  echo
+  echo "Written by \`experiments/snapshot_progress.sh\` from the last checkpoints of the"
+  echo "unfinished runs of \`experiments/future_work_pipeline.sh\` (CPU: $(lscpu | sed -n 's/^Model name: *//p' | head -1),"
+  echo "family $(lscpu | sed -n 's/^CPU family: *//p') model $(lscpu | sed -n 's/^Model: *//p'), $(nproc --all) cores). Not results: the runs go on, and the pipeline"
+  echo "publishes each into \`experiments/results/<name>/\` when it finishes."
+  echo
+  "$PY" "$REPO/experiments/publish.py" --results "$tmp" progress
+} > "$tmp/table.md" || say "table.md failed"
+rm -f "$tmp/mlflow.db"
+rm -rf "$OUT.old"
+[ -d "$OUT" ] && mv "$OUT" "$OUT.old"
+mv "$tmp" "$OUT" && rm -rf "$OUT.old"
+trap - EXIT
+say "$n unfinished runs in $OUT"
