@@ -228,6 +228,7 @@ class MlflowLogger(RunLogger):
         self._replayed: dict[str, int] = {}
         self._held: list = []
         self._resume_step = -1
+        self._skip_until: dict[str, int] = {}
         self._started_ms = int(time.time() * 1000)
 
         def start() -> str:
@@ -236,7 +237,9 @@ class MlflowLogger(RunLogger):
             self.run_id = run_id
             self.client.update_run(run_id, status="RUNNING")
             self._sent = self._live_history()
-            self.resumed_from(-1)  # until the checkpoint's step is known
+            # Until the checkpoint's step is known (resumed_from), nothing is sent at or
+            # before a key's last step in the store: never a replay check from step 0.
+            self._skip_until = {k: p[-1][0] for k, p in self._sent.items() if p}
             return run_id
 
         self.run_id = start() if retry_s <= 0 else self._retrying(start, retry_s)
@@ -327,6 +330,7 @@ class MlflowLogger(RunLogger):
         they match; at the first that does not, the run is marked (``RESUMED_KEY``) and sends
         them all."""
         self._resume_step = int(step)
+        self._skip_until = {}
         self._replay = {
             key: [(s, v) for s, v in points if s > step] for key, points in self._sent.items()
         }
@@ -375,6 +379,8 @@ class MlflowLogger(RunLogger):
         batch = [Metric(key, float(value), now, step) for key, value in metrics.items()]
         if self._replay:
             batch = self._check_replay(batch)
+        elif self._skip_until:
+            batch = [m for m in batch if m.step > self._skip_until.get(m.key, -1)]
         with self._lock:
             self._queue.extend(batch)
 

@@ -190,6 +190,16 @@ def test_resume_whose_replay_differs_supersedes_the_killed_process_points(make_c
                                   600: -600}  # fmt: skip
     assert len(client.get_metric_history(run_id, RESUMED_KEY)) == 1
 
+    # Reopened without a checkpoint step (no resumed_from): it never checks a replay from
+    # step 0 (which would supersede the whole run); what the store has is kept, as it was.
+    reopened = MlflowLogger(cfg, tmp_path / "run", run_id=run_id)
+    reopened.log_metrics({EPISODE: -1.0}, 600)
+    reopened.log_metrics({EPISODE: -700}, 700)
+    reopened.finish("FINISHED")
+    assert history()[EPISODE] == {100: -100, 200: -200, 300: -300, 400: -390, 450: -450,
+                                  600: -600, 700: -700}  # fmt: skip
+    assert len(client.get_metric_history(run_id, RESUMED_KEY)) == 1
+
 
 def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
     cfg = make_config(
