@@ -273,6 +273,14 @@ def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
         elif sep and key == "train.checkpoint_every":
             # How often state is saved: it does not change what is trained.
             raw["train"]["checkpoint_every"] = command.parse_int(key, value)
+        elif sep and key == "train.threads":
+            # How many cores: the same numbers where the GEMM library splits its work the same
+            # way (it did here, 1 and 2 threads, bit for bit); where not, the last bits differ
+            # and the resumed logger marks the killed process's points as superseded.
+            threads = command.parse_int(key, value)
+            if threads < 0:
+                raise UserError(f"train.threads={threads} is invalid; allowed: an integer >= 0")
+            raw["train"]["threads"] = threads
         elif sep and key in ("train.total_steps", "train.max_episodes"):
             number = None if value == "null" else command.parse_int(key, value)
             done = (
@@ -290,7 +298,7 @@ def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
         else:
             raise UserError(
                 f"{item!r} cannot change on resume; allowed: train.total_steps=, "
-                "train.max_episodes=, train.checkpoint_every=, tracking.uri="
+                "train.max_episodes=, train.checkpoint_every=, train.threads=, tracking.uri="
             )
     if ":***@" in raw["tracking"]["uri"]:
         if not os.environ.get("MLFLOW_TRACKING_URI"):

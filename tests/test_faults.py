@@ -63,10 +63,20 @@ def test_resume_extends_the_budget_and_refuses_a_shrink(tmp_path):
         shrink.returncode == 2 and "train.total_steps=100 is below the 600 steps" in shrink.stderr
     )
     assert "Traceback" not in shrink.stderr
-    more = run_cli("train", f"resume={run_dir}", "train.total_steps=900", cwd=tmp_path)
+    bad = run_cli("train", f"resume={run_dir}", "train.threads=-1", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.strip() == (
+        "tatd3: error: train.threads=-1 is invalid; allowed: an integer >= 0"
+    )
+    # More steps, on more cores (a core freed by another run): both may change on resume.
+    more = run_cli(
+        "train", f"resume={run_dir}", "train.total_steps=900", "train.threads=2", cwd=tmp_path
+    )
     assert more.returncode == 0, more.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["total_steps"] == 900
+    from tatd3.checkpoint import load_checkpoint
+
+    assert load_checkpoint(run_dir / "checkpoints" / "final.pt")["config"]["train"]["threads"] == 2
 
 
 def _spec(tmp_path, **fields):
@@ -190,10 +200,16 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
         out = run_cli(*args, cwd=tmp_path)
         assert out.returncode == 2 and needle in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
-    # How often it checkpoints may change on resume (the one setting that may).
+    # How often it checkpoints, and on how many cores, may change on resume (nothing else).
     (tmp_path / "b.yaml").unlink()
-    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", cwd=tmp_path)
+    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", "train.threads=2",
+                    cwd=tmp_path)  # fmt: skip
     assert again.returncode == 0, again.stderr
+    from tatd3.checkpoint import load_checkpoint
+
+    finals = sorted(where.glob("trial_*_s*/checkpoints/final.pt"))
+    assert len(finals) == 4
+    assert {load_checkpoint(f)["config"]["train"]["threads"] for f in finals} == {2}
     assert "top 2 trials x 2 fresh seeds" in again.stdout
     status = [line for line in again.stdout.splitlines() if "checkpoint written" in line]
     assert status and all("; last eval median by trial: " in line for line in status), status

@@ -223,11 +223,13 @@ def cmd_best(args: list[str]) -> int:
     if opts["resume"]:
         if not opts["validate"]:
             raise UserError(f"resume={opts['resume']!r} needs validate=true")
-        fixed = [a for a in overrides if not a.startswith("train.checkpoint_every=")]
+        fixed = [
+            a for a in overrides if not a.startswith(("train.checkpoint_every=", "train.threads="))
+        ]
         if fixed:
             raise UserError(
                 f"{fixed[0]!r} cannot be given with resume=; the validation goes on with "
-                "the settings it started with; allowed: train.checkpoint_every="
+                "the settings it started with; allowed: train.checkpoint_every=, train.threads="
             )
         if not Path(opts["resume"]).is_dir():
             raise UserError(
