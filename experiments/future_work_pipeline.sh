@@ -145,7 +145,9 @@ lane_a() {
     say "lane A: validation resumes $(dirname "$plan")"
     # It checkpoints every 2500 steps (the study's setting): ~14 min at ~3 agent steps/s per
     # member. train.checkpoint_every=N here would change that.
-    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")"
+    # THREADS_A=2 gives it both cores where lane B has nothing left to train (LANES=a).
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")" \
+      train.threads="${THREADS_A:-1}"
     say "lane A: rc $?"
   else
     say "lane A: validation starts"
@@ -262,7 +264,8 @@ lane_b() {
   [ "$waiting" = 0 ] || sb3_runs
 }
 
-# LANES=a or LANES=b runs one lane (e.g. to restart one while the other runs on).
+# LANES=a or LANES=b runs one lane (e.g. to restart one while the other runs on); THREADS_A=2
+# resumes the validation on 2 threads (when lane B is done: ~1.4-1.75x faster on the Zen 2).
 LANES=${LANES:-ab}
 case "$LANES" in *a*) lane_a & ;; esac
 case "$LANES" in *b*) lane_b & ;; esac
