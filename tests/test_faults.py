@@ -67,16 +67,17 @@ def test_resume_extends_the_budget_and_refuses_a_shrink(tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip() == (
         "tatd3: error: train.threads=-1 is invalid; allowed: an integer >= 0"
     )
-    # More steps, on more cores (a core freed by another run): both may change on resume.
+    # More steps, and other cores (0: as many as $OMP_NUM_THREADS, 1 here, so the suite's two
+    # workers do not oversubscribe): both may change on resume.
     more = run_cli(
-        "train", f"resume={run_dir}", "train.total_steps=900", "train.threads=2", cwd=tmp_path
+        "train", f"resume={run_dir}", "train.total_steps=900", "train.threads=0", cwd=tmp_path
     )
     assert more.returncode == 0, more.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["total_steps"] == 900
     from tatd3.checkpoint import load_checkpoint
 
-    assert load_checkpoint(run_dir / "checkpoints" / "final.pt")["config"]["train"]["threads"] == 2
+    assert load_checkpoint(run_dir / "checkpoints" / "final.pt")["config"]["train"]["threads"] == 0
 
 
 def _spec(tmp_path, **fields):
@@ -202,14 +203,14 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
     # How often it checkpoints, and on how many cores, may change on resume (nothing else).
     (tmp_path / "b.yaml").unlink()
-    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", "train.threads=2",
+    again = run_cli(*validate, f"resume={where}", "train.checkpoint_every=400", "train.threads=0",
                     cwd=tmp_path)  # fmt: skip
     assert again.returncode == 0, again.stderr
     from tatd3.checkpoint import load_checkpoint
 
     finals = sorted(where.glob("trial_*_s*/checkpoints/final.pt"))
     assert len(finals) == 4
-    assert {load_checkpoint(f)["config"]["train"]["threads"] for f in finals} == {2}
+    assert {load_checkpoint(f)["config"]["train"]["threads"] for f in finals} == {0}
     assert "top 2 trials x 2 fresh seeds" in again.stdout
     status = [line for line in again.stdout.splitlines() if "checkpoint written" in line]
     assert status and all("; last eval median by trial: " in line for line in status), status
