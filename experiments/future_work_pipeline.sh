@@ -35,6 +35,7 @@
 # (~31 h), and Hardcore's 3 members ~18 (its status line: ~9 h left at episode 300). Then PBT
 # (~5 h on the Zen 4) and the two 5-seed runs (~3 h each): many sessions, each of which must
 # find runs/ as the last one left it.
+{ # the whole script is read before it runs: editing this file cannot upset a running copy
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
@@ -284,3 +285,5 @@ if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
   done
 fi
 say "pipeline: every stage has run"
+exit
+}

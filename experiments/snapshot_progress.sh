@@ -7,6 +7,7 @@
 # replaces the last; a run that finished is published by the pipeline and left out here.
 #
 #   experiments/snapshot_progress.sh        # stop_pipeline.sh runs it once everything stopped
+{ # the whole script is read before it runs: editing this file cannot upset a running copy
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 RUNS="${RUNS:-$REPO/runs/study}"
@@ -71,3 +72,5 @@ rm -rf "$OUT.old"
 mv "$tmp" "$OUT" && rm -rf "$OUT.old"
 trap - EXIT
 say "$n unfinished runs in $OUT"
+exit
+}

@@ -9,6 +9,7 @@
 #
 #   nohup experiments/stop_pipeline.sh $(date -d '+160 min' +%s) $(date -d '+172 min' +%s) \
 #     >> runs/study/pipeline.log 2>&1 &
+{ # the whole script is read before it runs: editing this file cannot upset a running copy
 set -uo pipefail
 [ $# -eq 2 ] || { echo "usage: $0 <from epoch s> <hard epoch s>" >&2; exit 2; }
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
@@ -36,3 +37,5 @@ fi
 # Where they stand, into experiments/results/in_progress/ (commit it): runs/ may not outlive
 # this checkout.
 RUNS="$RUNS" "$REPO/experiments/snapshot_progress.sh"
+exit
+}
