@@ -45,6 +45,8 @@ export MLFLOW_TRACKING_URI="sqlite:///$RUNS/mlflow.db"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$RUNS" && cd "$RUNS" || exit 1
 say() { echo "$(date -Is) $*"; }
+# shellcheck source=experiments/pipeline_runs.sh
+. "$REPO/experiments/pipeline_runs.sh"  # member_runs, validation_runs, pbt_runs: dirs and names
 
 PUBLISHED="$REPO/experiments/results/future_work"
 if [ ! -f "$RUNS/optuna.db" ] && [ -f "$PUBLISHED/optuna.db" ]; then
@@ -78,7 +80,7 @@ fi
 # per finished run (a marker in the run dir, written when publish.py has done all of it).
 publish() {
   [ -f "$1/summary.json" ] && [ ! -f "$1/published_as_$2" ] || return 0
-  if "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" >/dev/null; then
+  if "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" </dev/null >/dev/null; then
     touch "$1/published_as_$2"
     say "published $1 as experiments/results/$2"
   else
@@ -87,10 +89,8 @@ publish() {
 }
 
 publish_members() {  # publish_members <population dir> <prefix>: <prefix>_s<seed> each
-  local m
-  for m in "$1"/m*-s*/; do
-    [ -d "$m" ] && publish "${m%/}" "$2_s$(basename "$m" | sed 's/.*-s//')"
-  done
+  local d n
+  while IFS=$'\t' read -r d n; do publish "$d" "$n"; done < <(member_runs "$1" "$2")
 }
 
 all_done() {  # every member dir of the population dir $1 has its summary.json
@@ -123,16 +123,10 @@ population() {
 }
 
 publish_validation() {  # publish_validation <validation dir>: its table and its 15 runs
-  local m t
+  local d n
   mkdir -p "$REPO/experiments/results/future_work"
   cp "$1/validation.csv" "$REPO/experiments/results/future_work/validation.csv"
-  for m in "$1"/trial_*_s*/; do
-    m=${m%/}
-    t=$(basename "$m")
-    t=${t#trial_}
-    t=$((10#${t%%_s*}))
-    publish "$m" "future_work_validate_t${t}_s${m##*_s}"
-  done
+  while IFS=$'\t' read -r d n; do publish "$d" "$n"; done < <(validation_runs "$1")
 }
 
 lane_a() {
@@ -277,12 +271,11 @@ if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
   say "stage 4: PBT against the validated winner"
   "$BIN/python" "$REPO/experiments/pbt_vs_static.py" --pbt "$RUNS/runs/sweeps/pbt_future_work/pbt" \
     --static "$validation" --out "$REPO/experiments/results/pbt_vs_static"
-  # The 8 members into the published store too (pbt_future_work_s<member>; member p trains
-  # with seed p), for the notebook's PBT section.
-  for m in "$RUNS"/runs/sweeps/pbt_future_work/pbt/m*/; do
-    m=${m%/}
-    publish "$m" "pbt_future_work_s${m##*/m}"
-  done
+  # The 8 members into the published store too (pbt_future_work_s<member>), for the
+  # notebook's PBT section.
+  while IFS=$'\t' read -r d n; do
+    publish "$d" "$n"
+  done < <(pbt_runs "$RUNS/runs/sweeps/pbt_future_work/pbt")
 fi
 say "pipeline: every stage has run"
 exit

@@ -118,9 +118,9 @@ def evals_of_state(state: dict) -> pd.DataFrame:
 def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
     """The run's histories of ``keys`` side by side, one row per step, renamed; without the
     points a resume superseded (``tatd3.tracking.live_points``), the latest at a step."""
-    from tatd3.tracking import RESUMED_KEY, live_points
+    from tatd3.tracking import live_points, resume_markers
 
-    markers = [(m.step, m.timestamp) for m in client.get_metric_history(run_id, RESUMED_KEY)]
+    markers = resume_markers(client, run_id)
     columns = {}
     for key, name in keys.items():
         history = live_points(client.get_metric_history(run_id, key), markers)

@@ -23,33 +23,24 @@ n=0
 
 snap() {  # snap <run dir> <name>: an unfinished run with a checkpoint
   [ -f "$1/checkpoints/latest.pt" ] && [ ! -f "$1/summary.json" ] || return 0
-  if "$PY" "$REPO/experiments/publish.py" --results "$tmp" run "$1" "$2" >/dev/null; then
+  if "$PY" "$REPO/experiments/publish.py" --results "$tmp" run "$1" "$2" </dev/null >/dev/null; then
     n=$((n + 1))
   else
     say "$1 as $2 failed"
   fi
 }
 
-members() {  # members <population dir> <prefix>: <prefix>_s<seed> each
-  local m
-  for m in "$1"/m*-s*/; do
-    [ -d "$m" ] && snap "${m%/}" "$2_s$(basename "$m" | sed 's/.*-s//')"
-  done
-}
-
-members "$RUNS/hardcore_pop3" hardcore_tatd3
-for m in "$RUNS"/runs/sweeps/future_work/validate-*/trial_*_s*/; do
-  [ -d "$m" ] || continue
-  m=${m%/}
-  t=$(basename "$m")
-  t=${t#trial_}
-  snap "$m" "future_work_validate_t$((10#${t%%_s*}))_s${m##*_s}"
-done
-for m in "$RUNS"/runs/sweeps/pbt_future_work/pbt/m*/; do
-  [ -d "$m" ] && snap "${m%/}" "pbt_future_work_s$(basename "$m" | sed 's/^m//')"
-done
-members "$RUNS/normal_tuned" normal_tuned
-members "$RUNS/normal_tuned_td3" normal_tuned_td3
+# shellcheck source=experiments/pipeline_runs.sh
+. "$REPO/experiments/pipeline_runs.sh"  # the names the pipeline publishes them under
+while IFS=$'\t' read -r d name; do
+  snap "$d" "$name"
+done < <(
+  member_runs "$RUNS/hardcore_pop3" hardcore_tatd3
+  for v in "$RUNS"/runs/sweeps/future_work/validate-*/; do validation_runs "${v%/}"; done
+  pbt_runs "$RUNS/runs/sweeps/pbt_future_work/pbt"
+  member_runs "$RUNS/normal_tuned" normal_tuned
+  member_runs "$RUNS/normal_tuned_td3" normal_tuned_td3
+)
 
 if [ "$n" = 0 ]; then
   rm -rf "$OUT"

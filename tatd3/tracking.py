@@ -41,6 +41,11 @@ def live_points(points, markers) -> list:
     return [p for p in points if not any(p.step > s and p.timestamp < t for s, t in markers)]
 
 
+def resume_markers(client, run_id: str) -> list[tuple[int, int]]:
+    """The run's ``(S, T)`` resume markers (``RESUMED_KEY``'s points), for ``live_points``."""
+    return [(m.step, m.timestamp) for m in client.get_metric_history(run_id, RESUMED_KEY)]
+
+
 def _same(a: float, b: float) -> bool:
     return a == b or (a != a and b != b)  # NaN sent, NaN replayed
 
@@ -310,11 +315,7 @@ class MlflowLogger(RunLogger):
     def _live_history(self) -> dict[str, list[tuple[int, float]]]:
         """The run's points in the store, less any an earlier resume superseded."""
         run = self.client.get_run(self.run_id)
-        markers = [
-            (m.step, m.timestamp)
-            for m in (self.client.get_metric_history(self.run_id, RESUMED_KEY)
-                      if RESUMED_KEY in run.data.metrics else [])
-        ]  # fmt: skip
+        markers = resume_markers(self.client, self.run_id)
         return {
             key: sorted(
                 (m.step, m.value)
