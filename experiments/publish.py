@@ -51,6 +51,7 @@ import re
 import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -496,16 +497,55 @@ def table(out_root: Path) -> str:
     return "\n".join(lines)
 
 
+SNAPSHOT = "snapshot.json"  # when, and on which CPU, a run's progress.json was taken
+
+
+def merge_progress(new_root: Path, old_root: Path, published: Path, at: str, cpu: str) -> list:
+    """Make ``new_root`` (a snapshot of the unfinished runs just taken) hold, per run name, the
+    further of it and the last snapshot ``old_root``: a checkout that lost ``runs/`` starts its
+    runs again, and its first snapshots must not replace further ones. A run of the last
+    snapshot that this one lacks is kept; one published as finished (``published/<name>/``
+    has its summary) is left out. The runs taken now get ``snapshot.json`` (``at``, ``cpu``).
+    Returns one line per run kept from ``old_root``."""
+    for path in new_root.glob("*/progress.json"):
+        if not (path.parent / SNAPSHOT).exists():
+            write_json(path.parent / SNAPSHOT, {"at": at, "cpu": cpu})
+    kept = []
+    for path in sorted(old_root.glob("*/progress.json")) if old_root.is_dir() else []:
+        name = path.parent.name
+        if (published / name / SUMMARY).is_file():
+            continue
+        old_steps = json.loads(path.read_text())["total_steps"]
+        now = new_root / name / "progress.json"
+        if now.is_file():
+            new_steps = json.loads(now.read_text())["total_steps"]
+            if new_steps >= old_steps:
+                continue
+            shutil.rmtree(now.parent)
+            why = f"further than this snapshot's {new_steps:,}"
+        else:
+            why = "not in this snapshot"
+        shutil.copytree(path.parent, new_root / name)
+        kept.append(f"{name}: the last snapshot's {old_steps:,} steps kept ({why})")
+    return kept
+
+
 def progress_table(out_root: Path) -> str:
     """Markdown rows, one per unfinished published run (its ``progress.json``): where it
-    stands at its last checkpoint."""
+    stands at its last checkpoint, and when and where that was (its ``snapshot.json``)."""
     lines = [
         "| run | env | agent steps done / budget | episodes | 100-ep training mean "
-        "| positive episodes of the last 100 | last eval (episodes) | best eval | wall time |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| positive episodes of the last 100 | last eval (episodes) | best eval | wall time "
+        "| snapshot |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(out_root.glob("*/progress.json")):
         p = json.loads(path.read_text())
+        stamp = path.parent / SNAPSHOT
+        taken = "—"
+        if stamp.is_file():
+            s = json.loads(stamp.read_text())
+            taken = f"{s['at']}, {s['cpu']}"
         config = yaml.safe_load((path.parent / CONFIG).read_text())
         train = config.get("train", {})
         budget = f"{p['total_steps']:,} / {train.get('total_steps', 0):,}"
@@ -518,7 +558,7 @@ def progress_table(out_root: Path) -> str:
         lines.append(
             f"| {path.parent.name} | {p['env_id']} | {budget} | {p['episodes']} "
             f"| {p['return_mean100']:.1f} | {p['positive_episodes_last100']} | {last} "
-            f"| {p['best_eval_mean']:.1f} | {p['wall_s'] / 3600:.1f} h |"
+            f"| {p['best_eval_mean']:.1f} | {p['wall_s'] / 3600:.1f} h | {taken} |"
         )
     return "\n".join(lines)
 
@@ -631,6 +671,15 @@ def main() -> None:
     imp.add_argument("--experiment", default="tatd3")
     sub.add_parser("table", help="print the markdown results table")
     sub.add_parser("progress", help="print a table of the unfinished runs published")
+    merge = sub.add_parser(
+        "merge-progress",
+        help="keep, per run, the further of this snapshot (--results) and the last one",
+    )
+    merge.add_argument("last", type=Path, help="the last one (experiments/results/in_progress)")
+    merge.add_argument("--cpu", required=True, help="this machine's CPU, for snapshot.json")
+    merge.add_argument(
+        "--published", type=Path, default=RESULTS, help="where finished runs are published"
+    )
     val = sub.add_parser("validation", help="print a validation.csv as a markdown table")
     val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
@@ -666,6 +715,10 @@ def main() -> None:
         print(*figures(args.results, args.groups), sep="\n")
     elif args.cmd == "progress":
         print(progress_table(args.results))
+    elif args.cmd == "merge-progress":
+        at = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        for line in merge_progress(args.results, args.last, args.published, at, args.cpu):
+            print(line)
     else:
         print(table(args.results))
 

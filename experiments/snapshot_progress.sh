@@ -4,7 +4,8 @@
 # config and figure that `publish.py run` writes for a killed run (not its MLflow copy: the
 # published store stays the finished runs'), and table.md (`publish.py progress`). runs/ is not
 # in git and a new checkout has lost it before: this keeps the curves so far. Each snapshot
-# replaces the last; a run that finished is published by the pipeline and left out here.
+# replaces the last run by run where it is further (see below); a run that finished is
+# published by the pipeline and left out here.
 #
 #   experiments/snapshot_progress.sh        # stop_pipeline.sh runs it once everything stopped
 { # the whole script is read before it runs: editing this file cannot upset a running copy
@@ -42,7 +43,12 @@ done < <(
   member_runs "$RUNS/normal_tuned_td3" normal_tuned_td3
 )
 
-if [ "$n" = 0 ]; then
+# Per run, the further of this snapshot and the last: a checkout that lost runs/ starts its
+# runs again, and their first checkpoints must not replace the last snapshot's further ones.
+cpu="$(lscpu | sed -n 's/^Model name: *//p' | head -1), family $(lscpu | sed -n 's/^CPU family: *//p') model $(lscpu | sed -n 's/^Model: *//p'), $(nproc --all) cores"
+"$PY" "$REPO/experiments/publish.py" --results "$tmp" merge-progress "$OUT" --cpu "$cpu" \
+  </dev/null | while read -r line; do say "$line"; done
+if ! ls "$tmp"/*/progress.json >/dev/null 2>&1; then
   rm -rf "$OUT"
   say "no unfinished run; $OUT removed"
   exit 0
@@ -51,9 +57,10 @@ fi
   echo "# Runs in progress, $(date -u '+%Y-%m-%d %H:%M') UTC"
   echo
   echo "Written by \`experiments/snapshot_progress.sh\` from the last checkpoints of the"
-  echo "unfinished runs of \`experiments/future_work_pipeline.sh\` (CPU: $(lscpu | sed -n 's/^Model name: *//p' | head -1),"
-  echo "family $(lscpu | sed -n 's/^CPU family: *//p') model $(lscpu | sed -n 's/^Model: *//p'), $(nproc --all) cores). Not results: the runs go on, and the pipeline"
-  echo "publishes each into \`experiments/results/<name>/\` when it finishes."
+  echo "unfinished runs of \`experiments/future_work_pipeline.sh\`; each row says when and on"
+  echo "which CPU its checkpoint was read (a row of an earlier snapshot stays while it is further"
+  echo "than the run that replaced it). Not results: the runs go on, and the pipeline publishes"
+  echo "each into \`experiments/results/<name>/\` when it finishes."
   echo
   "$PY" "$REPO/experiments/publish.py" --results "$tmp" progress
 } > "$tmp/table.md" || say "table.md failed"
@@ -62,6 +69,6 @@ rm -rf "$OUT.old"
 [ -d "$OUT" ] && mv "$OUT" "$OUT.old"
 mv "$tmp" "$OUT" && rm -rf "$OUT.old"
 trap - EXIT
-say "$n unfinished runs in $OUT"
+say "$n unfinished runs read now; $(ls -d "$OUT"/*/ | wc -l) in $OUT"
 exit
 }

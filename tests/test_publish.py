@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -229,6 +230,51 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
     assert cells[2] == f"{checkpoint['step']:,} / 100,000"
     assert cells[3] == str(len(checkpoint["episode_returns"]))
     assert float(cells[4]) == pytest.approx(np.mean(checkpoint["episode_returns"][-100:]), abs=0.05)
+    _check_merge_progress(tmp_path, pub_dir / "killed_s0", script, env)
+
+
+def _check_merge_progress(tmp_path, snapped, script, env):
+    """snapshot_progress.sh's merge: per run, the further of this snapshot and the last."""
+    steps = json.loads((snapped / "progress.json").read_text())["total_steps"]
+    last, now, published = tmp_path / "last", tmp_path / "now", tmp_path / "published"
+
+    def put(root, name, total_steps):
+        shutil.copytree(snapped, root / name)
+        progress = json.loads((root / name / "progress.json").read_text())
+        progress["total_steps"] = total_steps
+        (root / name / "progress.json").write_text(json.dumps(progress))
+
+    # The last snapshot, from a checkout that has gone: one run further than it is now, one
+    # behind, one this checkout has not started again, and one that has finished since.
+    put(last, "further_s0", steps + 5000)
+    put(last, "behind_s0", steps - 1)
+    put(last, "not_restarted_s0", steps)
+    put(last, "finished_s0", steps)
+    (last / "further_s0/snapshot.json").write_text('{"at": "then", "cpu": "other CPU"}')
+    for name in ("further_s0", "behind_s0"):
+        put(now, name, steps)
+    (published / "finished_s0").mkdir(parents=True)
+    (published / "finished_s0/summary.json").write_text("{}")
+    merge = [*script[:-1], str(now), "merge-progress", str(last), "--cpu", "this CPU"]
+    out = subprocess.run(
+        [*merge, "--published", str(published)], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    assert sorted(p.name for p in now.iterdir()) == ["behind_s0", "further_s0", "not_restarted_s0"]
+
+    def total(name):
+        return json.loads((now / name / "progress.json").read_text())["total_steps"]
+
+    assert (total("further_s0"), total("behind_s0")) == (steps + 5000, steps)
+    assert f"further_s0: the last snapshot's {steps + 5000:,} steps kept" in out.stdout
+    assert "behind_s0" not in out.stdout
+    stamps = {p.parent.name: json.loads(p.read_text())["cpu"] for p in now.glob("*/snapshot.json")}
+    assert stamps == {"further_s0": "other CPU", "behind_s0": "this CPU"}
+    rows = subprocess.run(
+        [*script[:-1], str(now), "progress"], capture_output=True, text=True, env=env
+    )
+    (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| further_s0 ")]
+    assert row.rstrip().endswith("| then, other CPU |")
 
 
 def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
