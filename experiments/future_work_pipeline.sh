@@ -80,6 +80,8 @@ fi
 # per finished run (a marker in the run dir, written when publish.py has done all of it).
 publish() {
   [ -f "$1/summary.json" ] && [ ! -f "$1/published_as_$2" ] || return 0
+  # A validation run restored from its published folder (no checkpoints): published already.
+  [ -d "$1/checkpoints" ] || return 0
   if "$BIN/python" "$REPO/experiments/publish.py" run "$1" "$2" </dev/null >/dev/null; then
     touch "$1/published_as_$2"
     say "published $1 as experiments/results/$2"
@@ -129,29 +131,91 @@ publish_validation() {  # publish_validation <validation dir>: its table and its
   while IFS=$'\t' read -r d n; do publish "$d" "$n"; done < <(validation_runs "$1")
 }
 
-lane_a() {
-  local done_csv
-  done_csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
-  local plan
+# validation_chunk <validation dir>: how many of its runs (the cheapest first, as chunk=
+# picks them) fit before runs/study/stop_at, at RATE_A batch rows x agent steps per second per
+# thread (default 8000: the 15-member fp32 validation trained ~10,600 on one Zen 2 core);
+# at least 1 (a run that does not fit checkpoints and goes on if runs/ outlives the session);
+# 0 (all) without a stop_at.
+validation_chunk() {
+  [ -f "$RUNS/stop_at" ] || { echo 0; return; }
+  "$BIN/python" - "$1" "$(cat "$RUNS/stop_at")" "${THREADS_A:-1}" "${RATE_A:-8000}" <<'PY'
+import json, sys, time
+from pathlib import Path
+
+where, stop, threads, rate = Path(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+plan = json.loads((where / "validation_plan.json").read_text())
+costs = plan.get("costs")
+if not costs:
+    print(0)
+    sys.exit()
+left = sorted(c for d, c in zip(plan["dirs"], costs) if not (where / d / "summary.json").exists())
+budget = 0.85 * (stop - time.time()) * rate * (1 + 0.6 * (threads - 1))  # 2 threads: ~1.6x
+n, spent = 0, 0
+for c in left:
+    if spent + c > budget:
+        break
+    n, spent = n + 1, spent + c
+print(max(n, 1))
+PY
+}
+
+# validation_dir: this checkout's validation dir, or one restored from the committed plan
+# (experiments/results/future_work/validation_plan.json) and the runs published so far; empty
+# when the validation has not started.
+validation_dir() {
+  local plan id
   plan=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/validation_plan.json 2>/dev/null | head -1)
-  if [ -n "$done_csv" ]; then
-    say "lane A: validation done: $done_csv"
-  elif [ -n "$plan" ]; then
-    say "lane A: validation resumes $(dirname "$plan")"
-    # It checkpoints every 2500 steps (the study's setting): ~14 min at ~3 agent steps/s per
-    # member. train.checkpoint_every=N here would change that.
-    # THREADS_A=2 gives it both cores where lane B has nothing left to train (LANES=a).
-    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$(dirname "$plan")" \
-      train.threads="${THREADS_A:-1}"
-    say "lane A: rc $?"
-  else
-    say "lane A: validation starts"
+  if [ -z "$plan" ] && [ -f "$PUBLISHED/validation_plan.json" ]; then
+    id=$("$BIN/python" -c 'import json, sys; print(json.load(open(sys.argv[1])).get("id", "restored"))' \
+      "$PUBLISHED/validation_plan.json")
+    "$BIN/python" "$REPO/experiments/publish.py" restore-validation \
+      "$PUBLISHED/validation_plan.json" "$RUNS/runs/sweeps/future_work/validate-$id" </dev/null >&2 \
+      || return 1
+    plan="$RUNS/runs/sweeps/future_work/validate-$id/validation_plan.json"
+  fi
+  [ -n "$plan" ] && dirname "$plan"
+  return 0
+}
+
+publish_validation_runs() {  # each finished run of the validation dir $1, as it finishes
+  local d n
+  while IFS=$'\t' read -r d n; do publish "$d" "$n"; done < <(validation_runs "$1")
+}
+
+lane_a() {
+  local v n
+  v=$(validation_dir)
+  if [ -z "$v" ]; then
+    # The validation in chunks that each finish within a session (runs/ has not always outlived
+    # one): a new checkout restores the finished runs from experiments/results/ and trains on.
+    say "lane A: validation starts (chunk=${CHUNK_A:-1}, the cheapest runs first)"
     "$BIN/tatd3" best study=future_work storage="$ST" validate=true seeds=5 top=3 \
       test_episodes=100 train.total_steps=150000 \
-      train.max_episodes=null train.eval_episodes=20 train.threads=1 agent.precision=fp32 \
-      tracking.uri="$MLFLOW_TRACKING_URI"
+      train.max_episodes=null train.eval_episodes=20 train.threads="${THREADS_A:-1}" \
+      agent.precision=fp32 tracking.uri="$MLFLOW_TRACKING_URI" chunk="${CHUNK_A:-1}"
     say "lane A: rc $?"
+    v=$(validation_dir)
+    [ -n "$v" ] || { say "lane A: the validation did not start"; return 1; }
   fi
+  cp -n "$v/validation_plan.json" "$PUBLISHED/validation_plan.json"
+  publish_validation_runs "$v"
+  while [ ! -f "$v/validation.csv" ]; do
+    if [ -f "$RUNS/stop_at" ] && [ $(($(cat "$RUNS/stop_at") - $(date +%s))) -lt 900 ]; then
+      say "lane A: under 15 min left before stop_at: no new chunk"
+      return 1
+    fi
+    n=$(validation_chunk "$v")
+    say "lane A: validation resumes $v (chunk=$n)"
+    # It checkpoints every 2500 steps (the study's setting); train.checkpoint_every=N here
+    # would change that. THREADS_A=2 gives it both cores where lane B has nothing left
+    # to train (LANES=a).
+    "$BIN/tatd3" best study=future_work storage="$ST" validate=true resume="$v" chunk="$n" \
+      train.threads="${THREADS_A:-1}"
+    local rc=$?
+    say "lane A: rc $rc"
+    publish_validation_runs "$v"
+    [ "$rc" = 0 ] || return 1
+  done
   local csv
   csv=$(ls "$RUNS"/runs/sweeps/future_work/validate-*/validation.csv 2>/dev/null | head -1)
   [ -n "$csv" ] || { say "lane A: no validation.csv; rerun this script"; return 1; }

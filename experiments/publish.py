@@ -75,6 +75,7 @@ from tatd3.run import (
     policy_from_full,
     summary_of_state,
 )
+from tatd3.sweep.export import PLAN, TESTS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STORE = "mlflow.db"  # the published runs' MLflow store, in the results folder
@@ -266,7 +267,7 @@ def _publish_into(
     frame["length"] = frame["length"].astype(int)
     frame.to_csv(out / "episodes.csv", index=False)
     evals.to_csv(out / "evals.csv", index=False)
-    for extra in (SUMMARY, CONFIG, CURVE):
+    for extra in (SUMMARY, CONFIG, CURVE, TESTS):  # TESTS: a validation run's test episodes
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
     if not finished:
@@ -497,6 +498,33 @@ def table(out_root: Path) -> str:
     return "\n".join(lines)
 
 
+def published_name(plan_name: str) -> str:
+    """What a validation run (``future_work/validate-t57-s1000`` in its plan) is published as:
+    ``future_work_validate_t57_s1000`` (experiments/pipeline_runs.sh's ``validation_runs``)."""
+    return plan_name.replace("/", "_").replace("-", "_")
+
+
+def restore_validation(plan_path: Path, dest: Path, published: Path) -> list[str]:
+    """A new checkout's validation dir from a validation's committed ``validation_plan.json``
+    and its runs published so far: each finished run gets back its ``summary.json`` and
+    ``validation_test.json``, all that ``tatd3 best validate=true resume=<dest>`` needs of a
+    finished run to rank it, and it trains the rest. Returns the names restored."""
+    if (dest / PLAN).exists():
+        raise SystemExit(f"{dest} already holds a validation; give a new dir")
+    plan = json.loads(plan_path.read_text())
+    dest.mkdir(parents=True)
+    restored = []
+    for run, name in zip(plan["dirs"], plan["names"], strict=True):
+        folder = published / published_name(name)
+        if (folder / SUMMARY).is_file() and (folder / TESTS).is_file():
+            (dest / run).mkdir()
+            for part in (SUMMARY, TESTS):
+                shutil.copy2(folder / part, dest / run / part)
+            restored.append(published_name(name))
+    shutil.copy2(plan_path, dest / PLAN)  # last: a dir with its plan is a whole one
+    return restored
+
+
 SNAPSHOT = "snapshot.json"  # when, and on which CPU, a run's progress.json was taken
 
 
@@ -680,6 +708,12 @@ def main() -> None:
     merge.add_argument(
         "--published", type=Path, default=RESULTS, help="where finished runs are published"
     )
+    restore = sub.add_parser(
+        "restore-validation",
+        help="a validation dir from a committed validation_plan.json and the runs published",
+    )
+    restore.add_argument("plan", type=Path, help="e.g. results/future_work/validation_plan.json")
+    restore.add_argument("dest", type=Path, help="the new validation dir (validate-<id>)")
     val = sub.add_parser("validation", help="print a validation.csv as a markdown table")
     val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
@@ -715,6 +749,11 @@ def main() -> None:
         print(*figures(args.results, args.groups), sep="\n")
     elif args.cmd == "progress":
         print(progress_table(args.results))
+    elif args.cmd == "restore-validation":
+        if not args.plan.is_file():
+            raise SystemExit(f"{args.plan} is not a file; give a validation_plan.json")
+        names = restore_validation(args.plan, args.dest, args.results)
+        print(f"{args.dest}: {len(names)} finished runs restored", *names, sep="\n  ")
     elif args.cmd == "merge-progress":
         at = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         for line in merge_progress(args.results, args.last, args.published, at, args.cpu):

@@ -6,6 +6,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -211,20 +212,55 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
 
 
 def test_best_validate_ranks_with_interval(tmp_path):
+    import json
+
     spec = write_spec(tmp_path / "s.yaml")
     run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
-    out = run_cli(
-        "best",
-        "study=t",
-        "top=2",
-        "validate=true",
-        "seeds=2",
-        f"out={tmp_path / 'b.yaml'}",
-        "train.total_steps=400",
-        "test_episodes=2",
-        cwd=tmp_path,
-    )
+    validate = ["best", "study=t", "top=2", "validate=true", "seeds=2"]
+    for bad, needle in (("chunk=-1", "chunk=-1 is invalid; allowed: an integer >= 0"),
+                        ("top=2", "chunk=3 needs validate=true")):  # fmt: skip
+        args = [*validate, bad] if bad != "top=2" else ["best", "study=t", "chunk=3"]
+        out = run_cli(*args, f"out={tmp_path / 'b.yaml'}", cwd=tmp_path)
+        assert out.returncode == 2 and out.stderr.splitlines() == [f"tatd3: error: {needle}"]
+        assert not (tmp_path / "b.yaml").exists()
+    # In chunks of 3 runs, the cheapest first: 3 runs now, one population.
+    out = run_cli(*validate, f"out={tmp_path / 'b.yaml'}", "train.total_steps=400",
+                  "test_episodes=2", "chunk=3", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
+    first_where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
+    hint = f"validation: 1 run left in {first_where.relative_to(tmp_path)}; go on with: tatd3 best"
+    assert hint in out.stdout
+    assert not (first_where / "validation.csv").exists()
+    plan = json.loads((first_where / "validation_plan.json").read_text())
+    cheapest = sorted(range(4), key=lambda i: plan["costs"][i])[:3]
+    done = sorted(d.parent.name for d in first_where.glob("trial_*/summary.json"))
+    assert done == sorted(plan["dirs"][i] for i in cheapest)
+    assert len(yaml.safe_load((first_where / "population.json").read_text())["members"]) == 3
+    # runs/ lost: a new checkout gets the validation back from its plan and the published runs
+    # (experiments/publish.py) and trains what is left.
+    publish = [sys.executable, str(REPO / "experiments/publish.py"), "--results",
+               str(tmp_path / "results")]  # fmt: skip
+    for d, name in zip(plan["dirs"], plan["names"], strict=True):
+        if (first_where / d / "summary.json").is_file():
+            pub = subprocess.run([*publish, "run", str(first_where / d), name.replace("/", "_")
+                                  .replace("-", "_"), "--episodes", "2", "--select-episodes", "1",
+                                  "--top", "1"], capture_output=True, text=True,
+                                 cwd=tmp_path)  # fmt: skip
+            assert pub.returncode == 0, pub.stderr
+    where = tmp_path / "checkout2" / first_where.name
+    restore = subprocess.run([*publish, "restore-validation", str(first_where /
+                              "validation_plan.json"), str(where)], capture_output=True,
+                             text=True)  # fmt: skip
+    assert restore.returncode == 0, restore.stderr
+    assert f"{where}: 3 finished runs restored" in restore.stdout
+    out = run_cli(*validate, f"resume={where}", "chunk=3", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    for d in plan["dirs"]:  # a restored run keeps the test episodes it was published with
+        if (first_where / d / "summary.json").is_file():
+            assert (where / d / "validation_test.json").read_text() == (
+                first_where / d / "validation_test.json"
+            ).read_text()
+            assert not (where / d / "checkpoints").exists()
     ranking = out.stdout.split("95% interval")[1].strip().splitlines()[1:]
     assert [ln.split()[0] for ln in ranking] == ["1", "2"]
     means = [float(ln.split()[3]) for ln in ranking]
@@ -232,11 +268,7 @@ def test_best_validate_ranks_with_interval(tmp_path):
     for ln in ranking:  # the interval brackets the mean
         lo, hi = (float(x) for x in ln.split("[")[1].split("]")[0].split(","))
         assert lo <= float(ln.split()[3]) <= hi
-    # All 2 x 2 runs trained as one population; the table is saved beside them.
-    where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
-    manifest = yaml.safe_load((where / "population.json").read_text())
-    assert len(manifest["members"]) == 4
-    assert all(m["state"] == "finished" for m in manifest["members"])
+    # The table is saved beside the runs.
     import pandas as pd
 
     table = pd.read_csv(where / "validation.csv")
@@ -245,7 +277,7 @@ def test_best_validate_ranks_with_interval(tmp_path):
     assert all(len(str(v).split()) == 2 for v in table["test_values"])  # 2 seeds each
     # ... and the final policies on the same test episodes, as `tatd3 evaluate` scores them.
     assert all(len(str(v).split()) == 2 for v in table["test_final_values"])
-    first = next(where.glob("trial_*_s*"))
+    first = first_where / plan["dirs"][cheapest[0]]  # restored: its checkpoints stayed behind
     again = run_cli("evaluate", f"checkpoint={first / 'checkpoints/final.pt'}", "episodes=2",
                     cwd=tmp_path)  # fmt: skip
     assert again.returncode == 0, again.stderr

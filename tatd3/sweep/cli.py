@@ -29,6 +29,7 @@ BEST_KEYS = {
     "seeds": 3,
     "test_episodes": 0,
     "resume": "",
+    "chunk": 0,
 }
 
 
@@ -209,7 +210,10 @@ def _close_sweep(ctx, study, status: str) -> None:
 
 def cmd_best(args: list[str]) -> int:
     """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 test_episodes=0
-    + overrides] [validate=true resume=<validation dir>]"""
+    chunk=0 + overrides] [validate=true resume=<validation dir> chunk=0]
+
+    chunk=N trains at most N of the validation's runs now (the cheapest first) and says how
+    to go on; each later resume= trains the next N, and the last writes validation.csv."""
     from tatd3.sweep.export import export_best, validate_top
     from tatd3.sweep.objective import format_value
     from tatd3.sweep.study import best_table, load_study
@@ -220,6 +224,13 @@ def cmd_best(args: list[str]) -> int:
     opts, overrides = _split(args, BEST_KEYS, "best")
     if not opts["study"]:
         raise UserError("best needs study=<name>")
+    if opts["seeds"] < 1:  # before anything is exported or trained
+        raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
+    for key in ("test_episodes", "chunk"):
+        if opts[key] < 0:
+            raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 0")
+    if opts["chunk"] and not opts["validate"]:
+        raise UserError(f"chunk={opts['chunk']} needs validate=true")
     if opts["resume"]:
         if not opts["validate"]:
             raise UserError(f"resume={opts['resume']!r} needs validate=true")
@@ -266,16 +277,10 @@ def cmd_best(args: list[str]) -> int:
             f"(tatd3 train +experiment=best/{out.stem})"
         )
     if opts["validate"]:
-        if opts["seeds"] < 1:
-            raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
-        if opts["test_episodes"] < 0:
-            raise UserError(
-                f"test_episodes={opts['test_episodes']} is invalid; allowed: an integer >= 0"
-            )
         from tatd3.process import interrupt_on_signals
 
         interrupt_on_signals()  # SIGTERM stops a validation as Ctrl-C does: runs KILLED
-        results, where = validate_top(
+        results, where, left = validate_top(
             study,
             opts["top"],
             opts["seeds"],
@@ -284,7 +289,16 @@ def cmd_best(args: list[str]) -> int:
             extra_overrides=overrides,
             test_episodes=opts["test_episodes"],
             resume=Path(opts["resume"]) if opts["resume"] else None,
+            chunk=opts["chunk"],
         )
+        if results is None:
+            again = f" chunk={opts['chunk']}" if opts["chunk"] else ""
+            runs = f"{left} run{'s' * (left != 1)}"
+            print(
+                f"\nvalidation: {runs} left in {where}; go on with: tatd3 best "
+                f"study={opts['study']} validate=true resume={where}{again}"
+            )
+            return 0
         per = len(results[0]["seeds"]) if results else opts["seeds"]
         print(
             f"\nvalidation: top {len(results)} trials x {per} fresh seeds, ranked by mean"

@@ -146,6 +146,7 @@ def _set(tree: dict, key: str, value) -> None:
 
 
 PLAN = "validation_plan.json"
+TESTS = "validation_test.json"  # a validation run's test episodes, once it has finished
 
 
 def validate_top(
@@ -158,93 +159,92 @@ def validate_top(
     extra_overrides: list[str] | None = None,
     test_episodes: int = 0,
     resume: Path | None = None,
-) -> tuple[list[dict], Path]:
+    chunk: int = 0,
+) -> tuple[list[dict] | None, Path, int]:
     """Retrain the top trials with fresh seeds, all of them as one population when their
     configs can share one (else one after another); rank by the mean objective with a 95%
     CI. Also per config: median and IQM of the final evaluation, of the best policy's
     ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300
-    and frames to the first evaluation of 300. Returns the rows and the validation dir
-    (``validation.csv`` in it). The dir's ``validation_plan.json`` says what it trains, so
-    that ``resume=<validation dir>`` continues a killed validation from its checkpoints and
-    then writes the table."""
+    and frames to the first evaluation of 300. The dir's ``validation_plan.json`` says what
+    it trains, so that ``resume=<validation dir>`` continues a killed validation from its
+    checkpoints and then writes the table.
+
+    ``chunk`` > 0 trains at most that many runs now, the cheapest first (batch size x agent
+    steps), so that a validation too long for one sitting goes on in parts that each finish;
+    a population in progress is always resumed first, whatever its size. Returns the ranked
+    rows (None while runs are left), the validation dir (``validation.csv`` in it once every
+    run has finished) and how many runs are left."""
     from tatd3.checkpoint import write_json
     from tatd3.population import check_shared, new_population_id
-    from tatd3.train import train_population
 
     if resume is not None:
         where = Path(resume)
         plan = _read_plan(where, study.study_name)
-        rows, owners, test_episodes = plan["rows"], plan["owners"], plan["test_episodes"]
-        dirs = [where / d for d in plan["dirs"]]
+        run_overrides = [[*ov, *(extra_overrides or [])] for ov in plan["overrides"]]
+    else:
+        rows = [r for r in best_table(study, top) if r["value"] is not None]
+        vid = new_population_id()
+        where = out_dir / study.study_name / f"validate-{vid}"
+        configs, names, run_overrides, dir_names, owners = [], [], [], [], []
+        for i, row in enumerate(rows):
+            for seed in range(first_seed, first_seed + seeds):
+                run_overrides.append(
+                    [
+                        # Stored overrides are masked: tracking comes from this command.
+                        *replay_overrides(row),
+                        *(extra_overrides or []),
+                        f"train.seed={seed}",
+                        "train.progress=false",
+                        f"+tags.validate_of={study.study_name}",
+                        f"+tags.validate_trial={row['trial']}",
+                    ]
+                )
+                configs.append(make_config(run_overrides[-1]))
+                dir_names.append(f"trial_{row['trial']:04d}_s{seed}")
+                owners.append(i)
+                names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
         try:
-            summaries = _resume_validation(where, plan, dirs, make_config, extra_overrides or [])
-        except KeyboardInterrupt:
-            print(_resume_hint(study.study_name, where))
-            raise
-        return _rank_validation(study, rows, dirs, owners, summaries, test_episodes, where), where
-    rows = [r for r in best_table(study, top) if r["value"] is not None]
-    vid = new_population_id()
-    where = out_dir / study.study_name / f"validate-{vid}"
-    configs, dirs, owners, names, run_overrides = [], [], [], [], []
-    for i, row in enumerate(rows):
-        for seed in range(first_seed, first_seed + seeds):
-            run_overrides.append(
-                [
-                    # Stored overrides are masked: tracking comes from this command.
-                    *replay_overrides(row),
-                    *(extra_overrides or []),
-                    f"train.seed={seed}",
-                    "train.progress=false",
-                    f"+tags.validate_of={study.study_name}",
-                    f"+tags.validate_trial={row['trial']}",
-                ]
-            )
-            configs.append(make_config(run_overrides[-1]))
-            dirs.append(where / f"trial_{row['trial']:04d}_s{seed}")
-            owners.append(i)
-            names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
-    try:
-        check_shared(configs)
-        together = len(configs) > 1
-    except UserError:
-        together = False  # e.g. a population=1 sweep over hidden sizes
-    where.mkdir(parents=True, exist_ok=True)
-    write_json(
-        where / PLAN,
-        {
+            check_shared(configs)
+            together = len(configs) > 1
+        except UserError:
+            together = False  # e.g. a population=1 sweep over hidden sizes
+        plan = {
             "study": study.study_name,
+            "id": vid,
             "rows": rows,
-            "dirs": [d.name for d in dirs],
+            "dirs": dir_names,
             "names": names,
             "owners": owners,
-            # What makes each run again (a sequential validation's runs not started yet);
-            # the tracking URI is not kept: it comes from the resuming command.
+            # What makes each run again (the runs of later chunks, a sequential validation's
+            # runs not started yet); the tracking URI is not kept: it comes from the command.
             "overrides": [
                 [o for o in ov if not o.lstrip("+").startswith("tracking.")] for ov in run_overrides
             ],
+            # Per run, batch size x agent steps: what its updates cost, for chunk=.
+            "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
             "together": together,
             "test_episodes": test_episodes,
-        },
-    )
-    loggers = [
-        _validation_logger(c, d, n, vid) for c, d, n in zip(configs, dirs, names, strict=True)
-    ]
+        }
+        where.mkdir(parents=True, exist_ok=True)
+        write_json(where / PLAN, plan)
+    dirs = [where / d for d in plan["dirs"]]
     try:
-        if together:
-            summaries = train_population(configs, where, dirs, loggers=loggers, status=True)
-        else:
-            summaries = [
-                train(c, d, logger=lg, status=True)
-                for c, d, lg in zip(configs, dirs, loggers, strict=True)
-            ]
+        summaries = _train_validation(
+            where, plan, dirs, make_config, run_overrides, extra_overrides or [], chunk
+        )
     except KeyboardInterrupt:
         print(_resume_hint(study.study_name, where))
         raise
-    return _rank_validation(study, rows, dirs, owners, summaries, test_episodes, where), where
+    left = sum(s is None for s in summaries)
+    if left:
+        return None, where, left
+    rows, owners = plan["rows"], plan["owners"]
+    ranked = _rank_validation(study, rows, dirs, owners, summaries, plan["test_episodes"], where)
+    return ranked, where, 0
 
 
-def _validation_logger(config, run_dir: Path, name: str, vid: str):
-    return make_logger(config, run_dir, tags={"run_name": name, "validate_id": vid})
+def _validation_logger(config, run_dir: Path, name: str, vid: str, run_id: str | None = None):
+    return make_logger(config, run_dir, run_id=run_id, tags={"run_name": name, "validate_id": vid})
 
 
 def _resume_hint(study_name: str, where: Path) -> str:
@@ -272,45 +272,110 @@ def _read_plan(where: Path, study_name: str) -> dict:
     return plan
 
 
-def _resume_validation(
-    where: Path, plan: dict, dirs: list[Path], make_config: MakeConfig, overrides: list[str]
-) -> list[dict]:
-    """Continue each run from its last checkpoint (the population from its consistent step);
-    a finished run's summary is read back, and a sequential validation's runs that had not
-    started train from the start. ``overrides``: what a resume may change
-    (``train.checkpoint_every=``)."""
+def _finished(run_dir: Path) -> dict | None:
     import json
 
-    from tatd3.run import RunPaths, load_state
+    from tatd3.run import RunPaths
+
+    path = RunPaths(run_dir).summary
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _fresh(config, run_dir: Path) -> None:
+    """A run killed before its first checkpoint: close its MLflow run, start it anew."""
+    import shutil
+
+    if run_dir.exists() and config.tracking.enabled:  # its first run, left RUNNING by the kill
+        from tatd3.tracking import close_runs_of_dir
+
+        why = "killed before its first checkpoint; the validation's resume started anew"
+        close_runs_of_dir(config.tracking.uri, run_dir, why)
+    shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _train_validation(
+    where: Path,
+    plan: dict,
+    dirs: list[Path],
+    make_config: MakeConfig,
+    run_overrides: list[list[str]],
+    overrides: list[str],
+    chunk: int,
+) -> list[dict | None]:
+    """Train what is left of the plan now: a population in progress first (from its last
+    consistent checkpoint), else the next ``chunk`` unfinished runs (0: all), cheapest first;
+    a run with a checkpoint resumes from it. A finished run is read back, also one that only
+    has its ``summary.json`` and ``validation_test.json`` (restored into a new checkout from
+    where they were published). Then every finished run gets its test episodes. Returns every
+    run's summary, None for the runs left. ``run_overrides[i]``: what makes run ``i``;
+    ``overrides``: what a resume may change (``train.checkpoint_every=``, ``train.threads=``)."""
+    from tatd3.run import POPULATION, RunPaths, load_state, read_population
+    from tatd3.train import train_population
     from tatd3.train_cli import resume_population, resumed_config, run_training
 
-    if plan["together"]:
-        return resume_population(where, overrides)
-    summaries = []
-    for i, d in enumerate(dirs):
-        paths = RunPaths(d)
-        if paths.summary.is_file():
-            summaries.append(json.loads(paths.summary.read_text()))
-        elif paths.latest.is_file():
-            state = load_state(paths.latest)
-            config = resumed_config(state, d, overrides)
-            summaries.append(
-                run_training(config, d, resume=True, run_id=state.get("mlflow_run_id"))
-            )
+    vid = plan.get("id") or where.name.removeprefix("validate-")
+    summaries = [_finished(d) for d in dirs]
+    in_progress = False
+    if plan["together"] and (where / POPULATION).is_file():
+        manifest = read_population(where)
+        in_progress = manifest["step"] > 0 and any(
+            m["state"] != "finished" for m in manifest["members"]
+        )
+    if in_progress:
+        resume_population(where, overrides)
+    else:
+        todo = [i for i, s in enumerate(summaries) if s is None]
+        if chunk:
+            costs = plan.get("costs") or [0] * len(dirs)
+            todo = sorted(todo, key=lambda i: costs[i])[:chunk]  # stable among equal costs
+        if plan["together"] and len(todo) > 1:
+            configs = [make_config(run_overrides[i]) for i in todo]
+            for i, c in zip(todo, configs, strict=True):
+                _fresh(c, dirs[i])
+            loggers = [
+                _validation_logger(c, dirs[i], plan["names"][i], vid)
+                for i, c in zip(todo, configs, strict=True)
+            ]
+            train_population(configs, where, [dirs[i] for i in todo], loggers=loggers, status=True)
         else:
-            import shutil
-
-            config = make_config([*plan["overrides"][i], *overrides])
-            if config.tracking.enabled:  # its first run, left RUNNING by the kill
-                from tatd3.tracking import close_runs_of_dir
-
-                why = "killed before its first checkpoint; the validation's resume started anew"
-                close_runs_of_dir(config.tracking.uri, d, why)
-            shutil.rmtree(d, ignore_errors=True)  # killed before its first checkpoint
-            vid = where.name.removeprefix("validate-")
-            logger = _validation_logger(config, d, plan["names"][i], vid)
-            summaries.append(train(config, d, logger=logger, status=True))
+            for i in todo:
+                paths = RunPaths(dirs[i])
+                if paths.latest.is_file():
+                    state = load_state(paths.latest)
+                    config = resumed_config(state, dirs[i], overrides)
+                    run_training(config, dirs[i], resume=True, run_id=state.get("mlflow_run_id"))
+                else:
+                    config = make_config(run_overrides[i])
+                    _fresh(config, dirs[i])
+                    logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
+                    train(config, dirs[i], logger=logger, status=True)
+    summaries = [_finished(d) for d in dirs]
+    for d, s in zip(dirs, summaries, strict=True):
+        if s is not None:
+            _test_run(d, plan["test_episodes"])
     return summaries
+
+
+def _test_run(run_dir: Path, episodes: int) -> dict:
+    """``validation_test.json`` of a finished run: its best periodic policy (``best.pt``,
+    picked by the training evals) and its final one, on the same test episodes (seeds
+    0..n-1). Written once; a restored run brings its own."""
+    import json
+
+    from tatd3.checkpoint import write_json
+    from tatd3.evaluation import evaluate_checkpoint
+    from tatd3.run import RunPaths
+
+    path = run_dir / TESTS
+    if path.is_file():
+        return json.loads(path.read_text())
+    tests = {"episodes": episodes, "best": None, "final": None}
+    if episodes:
+        paths = RunPaths(run_dir)
+        tests["final"] = evaluate_checkpoint(paths.final, episodes, 0)["mean"]
+        tests["best"] = evaluate_checkpoint(paths.best, episodes, 0)["mean"]
+    write_json(path, tests)
+    return tests
 
 
 def _rank_validation(
@@ -324,7 +389,6 @@ def _rank_validation(
 ) -> list[dict]:
     """The ranked rows; ``owners[j]`` is the index in ``rows`` of run ``dirs[j]``."""
     from tatd3.analysis import bootstrap_mean_ci, first_reached, iqm, median_reached
-    from tatd3.run import RunPaths
 
     spec_attrs = study.user_attrs.get("spec", {})
     how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
@@ -336,14 +400,10 @@ def _rank_validation(
         _, lo, hi = bootstrap_mean_ci(values, n=10_000)
         tests, final_tests = [], []
         if test_episodes:
-            from tatd3.evaluation import evaluate_checkpoint
-
-            # The same test episodes (seeds 0..n-1) for the final policy and for the best
-            # periodic one (best.pt, picked by the training evals, not by these episodes).
             for _, d in mine:
-                paths = RunPaths(d)
-                final_tests.append(evaluate_checkpoint(paths.final, test_episodes, 0)["mean"])
-                tests.append(evaluate_checkpoint(paths.best, test_episodes, 0)["mean"])
+                done = _test_run(d, test_episodes)
+                final_tests.append(done["final"])
+                tests.append(done["best"])
         episodes = [s["episodes_to_300"] for s, _ in mine]
         first = [first_reached((e["env_step"], e["mean"]) for e in s["evals"]) for s, _ in mine]
         results.append(
