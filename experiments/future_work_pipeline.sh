@@ -132,24 +132,33 @@ publish_validation() {  # publish_validation <validation dir>: its table and its
 }
 
 # validation_chunk <validation dir>: how many of its runs (the cheapest first, as chunk=
-# picks them) fit before runs/study/stop_at, at RATE_A batch rows x agent steps per second per
-# thread (default 8000: the 15-member fp32 validation trained ~10,600 on one Zen 2 core);
-# at least 1 (a run that does not fit checkpoints and goes on if runs/ outlives the session);
-# 0 (all) without a stop_at.
+# picks them) fit before runs/study/stop_at, at the rate its last finished part trained
+# (batch rows x agent steps per second: the sum of its runs' costs over their wall time),
+# else RATE_A per thread (default 8000: the 15-member fp32 validation trained ~10,600 on one
+# Zen 2 core; a 3-member part ~18,000 on one Zen 3 core); at least 1 (a run that does not fit
+# checkpoints and goes on if runs/ outlives the session); 0 (all) without a stop_at.
 validation_chunk() {
   [ -f "$RUNS/stop_at" ] || { echo 0; return; }
   "$BIN/python" - "$1" "$(cat "$RUNS/stop_at")" "${THREADS_A:-1}" "${RATE_A:-8000}" <<'PY'
 import json, sys, time
 from pathlib import Path
 
-where, stop, threads, rate = Path(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+where, stop = Path(sys.argv[1]), float(sys.argv[2])
+threads, rate = int(sys.argv[3]), float(sys.argv[4]) * (1 + 0.6 * (int(sys.argv[3]) - 1))
 plan = json.loads((where / "validation_plan.json").read_text())
 costs = plan.get("costs")
 if not costs:
     print(0)
     sys.exit()
-left = sorted(c for d, c in zip(plan["dirs"], costs) if not (where / d / "summary.json").exists())
-budget = 0.85 * (stop - time.time()) * rate * (1 + 0.6 * (threads - 1))  # 2 threads: ~1.6x
+cost = dict(zip(plan["dirs"], costs))
+part = where / "population.json"
+if part.is_file():  # the last part, if it finished here: its own rate
+    members = json.loads(part.read_text())["members"]
+    if all(m["state"] == "finished" for m in members):
+        walls = [m["summary"]["wall_s"] for m in members]
+        rate = sum(cost[Path(m["dir"]).name] for m in members) / max(walls)
+left = sorted(c for d, c in cost.items() if not (where / d / "summary.json").exists())
+budget = 0.85 * (stop - time.time()) * rate
 n, spent = 0, 0
 for c in left:
     if spent + c > budget:
@@ -198,6 +207,11 @@ lane_a() {
     [ -n "$v" ] || { say "lane A: the validation did not start"; return 1; }
   fi
   cp -n "$v/validation_plan.json" "$PUBLISHED/validation_plan.json"
+  # A part still training in a process that this script's earlier copy started (it was
+  # restarted): wait for it (its runs are locked while it lives).
+  while pgrep -f "tatd3 best study=future_work storage=$ST" >/dev/null; do
+    sleep 30
+  done
   publish_validation_runs "$v"
   while [ ! -f "$v/validation.csv" ]; do
     if [ -f "$RUNS/stop_at" ] && [ $(($(cat "$RUNS/stop_at") - $(date +%s))) -lt 900 ]; then

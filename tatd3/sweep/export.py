@@ -230,7 +230,14 @@ def validate_top(
     dirs = [where / d for d in plan["dirs"]]
     try:
         summaries = _train_validation(
-            where, plan, dirs, make_config, run_overrides, extra_overrides or [], chunk
+            where,
+            plan,
+            dirs,
+            make_config,
+            run_overrides,
+            extra_overrides or [],
+            chunk,
+            resume is not None,
         )
     except KeyboardInterrupt:
         print(_resume_hint(study.study_name, where))
@@ -281,11 +288,12 @@ def _finished(run_dir: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _fresh(config, run_dir: Path) -> None:
-    """A run killed before its first checkpoint: close its MLflow run, start it anew."""
+def _fresh(config, run_dir: Path, resumed: bool) -> None:
+    """A run about to start: on a resume, one killed before its first checkpoint may have
+    left its MLflow run RUNNING (made before its dir): close it; start the run anew."""
     import shutil
 
-    if run_dir.exists() and config.tracking.enabled:  # its first run, left RUNNING by the kill
+    if resumed and config.tracking.enabled:
         from tatd3.tracking import close_runs_of_dir
 
         why = "killed before its first checkpoint; the validation's resume started anew"
@@ -301,6 +309,7 @@ def _train_validation(
     run_overrides: list[list[str]],
     overrides: list[str],
     chunk: int,
+    resumed: bool,
 ) -> list[dict | None]:
     """Train what is left of the plan now: a population in progress first (from its last
     consistent checkpoint), else the next ``chunk`` unfinished runs (0: all), cheapest first;
@@ -308,7 +317,8 @@ def _train_validation(
     has its ``summary.json`` and ``validation_test.json`` (restored into a new checkout from
     where they were published). Then every finished run gets its test episodes. Returns every
     run's summary, None for the runs left. ``run_overrides[i]``: what makes run ``i``;
-    ``overrides``: what a resume may change (``train.checkpoint_every=``, ``train.threads=``)."""
+    ``overrides``: what a resume may change (``train.checkpoint_every=``, ``train.threads=``);
+    ``resumed``: this command resumes the validation."""
     from tatd3.run import POPULATION, RunPaths, load_state, read_population
     from tatd3.train import train_population
     from tatd3.train_cli import resume_population, resumed_config, run_training
@@ -331,7 +341,7 @@ def _train_validation(
         if plan["together"] and len(todo) > 1:
             configs = [make_config(run_overrides[i]) for i in todo]
             for i, c in zip(todo, configs, strict=True):
-                _fresh(c, dirs[i])
+                _fresh(c, dirs[i], resumed)
             loggers = [
                 _validation_logger(c, dirs[i], plan["names"][i], vid)
                 for i, c in zip(todo, configs, strict=True)
@@ -346,7 +356,7 @@ def _train_validation(
                     run_training(config, dirs[i], resume=True, run_id=state.get("mlflow_run_id"))
                 else:
                     config = make_config(run_overrides[i])
-                    _fresh(config, dirs[i])
+                    _fresh(config, dirs[i], resumed)
                     logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
                     train(config, dirs[i], logger=logger, status=True)
     summaries = [_finished(d) for d in dirs]
