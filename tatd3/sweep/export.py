@@ -250,8 +250,8 @@ def validate_top(
     return ranked, where, 0
 
 
-def _validation_logger(config, run_dir: Path, name: str, vid: str, run_id: str | None = None):
-    return make_logger(config, run_dir, run_id=run_id, tags={"run_name": name, "validate_id": vid})
+def _validation_logger(config, run_dir: Path, name: str, vid: str):
+    return make_logger(config, run_dir, tags={"run_name": name, "validate_id": vid})
 
 
 def _resume_hint(study_name: str, where: Path) -> str:
