@@ -335,10 +335,15 @@ def _train_validation(
         resume_population(where, overrides)
     else:
         todo = [i for i, s in enumerate(summaries) if s is None]
-        if chunk:
+        # A run stopped while it trained alone (a part of one run) goes on from its checkpoint
+        # first, alone: a new part must not start it again.
+        started = [i for i in todo if RunPaths(dirs[i]).latest.is_file()]
+        if started and chunk:
+            todo = started
+        elif chunk:
             costs = plan.get("costs") or [0] * len(dirs)
             todo = sorted(todo, key=lambda i: costs[i])[:chunk]  # stable among equal costs
-        if plan["together"] and len(todo) > 1:
+        if plan["together"] and len(todo) > 1 and not started:
             configs = [make_config(run_overrides[i]) for i in todo]
             for i, c in zip(todo, configs, strict=True):
                 _fresh(c, dirs[i], resumed)
