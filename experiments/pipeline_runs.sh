@@ -11,14 +11,8 @@ member_runs() {  # member_runs <population dir> <prefix>: <prefix>_s<seed> per m
 }
 
 validation_runs() {  # validation_runs <validation dir>: future_work_validate_t<trial>_s<seed>
-  local m t
-  for m in "$1"/trial_*_s*/; do
-    [ -d "$m" ] || continue
-    m=${m%/}
-    t=$(basename "$m")
-    t=${t#trial_}
-    printf '%s\t%s\n' "$m" "future_work_validate_t$((10#${t%%_s*}))_s${m##*_s}"
-  done
+  # from the plan's run names (publish.py's published_name, which restore-validation reads back)
+  "$REPO/.venv/bin/python" "$REPO/experiments/publish.py" validation-runs "$1" </dev/null
 }
 
 pbt_runs() {  # pbt_runs <pbt dir>: pbt_future_work_s<member> (member p trains with seed p)

@@ -500,8 +500,17 @@ def table(out_root: Path) -> str:
 
 def published_name(plan_name: str) -> str:
     """What a validation run (``future_work/validate-t57-s1000`` in its plan) is published as:
-    ``future_work_validate_t57_s1000`` (experiments/pipeline_runs.sh's ``validation_runs``)."""
+    ``future_work_validate_t57_s1000``. The one place that says so: the pipeline asks
+    ``publish.py validation-runs`` too."""
     return plan_name.replace("/", "_").replace("-", "_")
+
+
+def validation_runs(where: Path) -> list[tuple[Path, str]]:
+    """Each run dir of the validation dir ``where`` that exists, with its published name (from
+    the plan's run names, as ``restore_validation`` finds them again)."""
+    plan = json.loads((where / PLAN).read_text())
+    pairs = zip(plan["dirs"], plan["names"], strict=True)
+    return [(where / run, published_name(name)) for run, name in pairs if (where / run).is_dir()]
 
 
 def restore_validation(plan_path: Path, dest: Path, published: Path) -> list[str]:
@@ -714,6 +723,10 @@ def main() -> None:
     )
     restore.add_argument("plan", type=Path, help="e.g. results/future_work/validation_plan.json")
     restore.add_argument("dest", type=Path, help="the new validation dir (validate-<id>)")
+    runs = sub.add_parser(
+        "validation-runs", help="each run dir of a validation dir, a TAB, its published name"
+    )
+    runs.add_argument("dir", type=Path, help="a validation dir (validate-<id>)")
     val = sub.add_parser("validation", help="print a validation.csv as a markdown table")
     val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
@@ -754,6 +767,11 @@ def main() -> None:
             raise SystemExit(f"{args.plan} is not a file; give a validation_plan.json")
         names = restore_validation(args.plan, args.dest, args.results)
         print(f"{args.dest}: {len(names)} finished runs restored", *names, sep="\n  ")
+    elif args.cmd == "validation-runs":
+        if not (args.dir / PLAN).is_file():
+            raise SystemExit(f"{args.dir} has no {PLAN}; give a validation dir (validate-<id>)")
+        for run, name in validation_runs(args.dir):
+            print(f"{run}\t{name}")
     elif args.cmd == "merge-progress":
         at = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         for line in merge_progress(args.results, args.last, args.published, at, args.cpu):

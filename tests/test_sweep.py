@@ -240,11 +240,18 @@ def test_best_validate_ranks_with_interval(tmp_path):
     # (experiments/publish.py) and trains what is left.
     publish = [sys.executable, str(REPO / "experiments/publish.py"), "--results",
                str(tmp_path / "results")]  # fmt: skip
-    for d, name in zip(plan["dirs"], plan["names"], strict=True):
-        if (first_where / d / "summary.json").is_file():
-            pub = subprocess.run([*publish, "run", str(first_where / d), name.replace("/", "_")
-                                  .replace("-", "_"), "--episodes", "2", "--select-episodes", "1",
-                                  "--top", "1"], capture_output=True, text=True,
+    # The names the pipeline publishes them under (experiments/pipeline_runs.sh asks this too).
+    listed = subprocess.run([*publish, "validation-runs", str(first_where)], capture_output=True,
+                            text=True)  # fmt: skip
+    assert listed.returncode == 0, listed.stderr
+    names = dict(line.split("\t") for line in listed.stdout.splitlines())
+    first = cheapest[0]  # future_work/validate-t57-s1000 is published as ..._t57_s1000
+    want = plan["names"][first].replace("/", "_").replace("-", "_")
+    assert names[str(first_where / plan["dirs"][first])] == want, listed.stdout
+    for d, name in names.items():
+        if (Path(d) / "summary.json").is_file():
+            pub = subprocess.run([*publish, "run", d, name, "--episodes", "2", "--select-episodes",
+                                  "1", "--top", "1"], capture_output=True, text=True,
                                  cwd=tmp_path)  # fmt: skip
             assert pub.returncode == 0, pub.stderr
     where = tmp_path / "checkout2" / first_where.name

@@ -272,7 +272,9 @@ ADMIN_PASSWORD = "adm1n-Secret-42"
 def start_mlflow_server(tmp_path, port: int, auth: bool = False) -> subprocess.Popen:
     """A real ``mlflow server`` on 127.0.0.1:port with its store in tmp_path (once healthy);
     ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``."""
-    env = {**os.environ}
+    # MLflow 3's job runner starts 8 huey consumers that take ~0.6 of a core while idle (and
+    # ~11 CPU-seconds to start), stolen from the other test worker; no test runs a job.
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     if auth:
         env["MLFLOW_AUTH_ADMIN_PASSWORD"] = ADMIN_PASSWORD
         env["MLFLOW_FLASK_SERVER_SECRET_KEY"] = "tatd3-tests"
