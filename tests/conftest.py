@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -50,6 +51,19 @@ TINY = [
 ]
 
 
+# Longest first: the two workers take tests in this order (--dist loadgroup), so the suite
+# ends on short tests rather than on one worker's 80 s integration test while the other
+# waits. The analysis store (one worker builds it and runs its group) goes first of all.
+SLOW_FIRST = ["test_analysis.py", "test_sweep.py", "test_tracking.py", "test_faults.py",
+              "test_publish.py", "test_population.py", "test_train.py", "test_bench.py",
+              "test_cli.py"]  # fmt: skip
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
+
+
 @pytest.fixture
 def make_config():
     """Compose conf/config.yaml with the FAST overrides plus the test's own."""
@@ -59,6 +73,30 @@ def make_config():
         return load_config([*FAST, *overrides])
 
     return _make
+
+
+@pytest.fixture(scope="session")
+def _empty_mlflow_store(tmp_path_factory) -> Path:
+    from mlflow.tracking import MlflowClient
+
+    path = tmp_path_factory.mktemp("mlflow_template") / "mlflow.db"
+    MlflowClient(tracking_uri=f"sqlite:///{path}").search_experiments()
+    return path
+
+
+@pytest.fixture
+def mlflow_db(_empty_mlflow_store):
+    """``mlflow_db(path)`` puts an empty MLflow sqlite store at ``path`` (returns its URI): a
+    copy of one made once per worker by MLflow itself, the file a first run would make. A new
+    store runs MLflow's ~50 migrations, 2-3 s of a core; a test that is not about a store's
+    creation starts from this one (test_tracking's first test still creates one)."""
+
+    def put(path: Path) -> str:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(_empty_mlflow_store, path)
+        return f"sqlite:///{path}"
+
+    return put
 
 
 def wait_for_file(path: Path, timeout: float = 120) -> None:

@@ -154,10 +154,11 @@ def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.pt"]
 
 
-def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp_path):
+def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp_path, mlflow_db):
     """``tatd3 best validate=true`` of the top 2 x 2 seeds, SIGKILLed after a population
     checkpoint; ``resume=<validation dir>`` finishes the same 4 runs (the same MLflow runs,
     none left RUNNING) and writes the table, and bad resumes are one line each."""
+    mlflow_db(tmp_path / "mlflow.db")
     import yaml
     from mlflow.tracking import MlflowClient
 
@@ -243,10 +244,11 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     assert all(r.info.run_name.startswith("val/validate-t") for r in validation)
 
 
-def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path):
+def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path, mlflow_db):
     """A validation that trains its runs one after another (here one config: no population),
     SIGKILLed before the run's first checkpoint: ``resume=`` closes the MLflow run the kill
     left RUNNING (KILLED, with why) and trains the run anew."""
+    mlflow_db(tmp_path / "mlflow.db")
     import sqlite3
 
     spec = _spec(tmp_path, study="seq")
@@ -329,10 +331,11 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
 
 
 @pytest.mark.parametrize("seeds", ["[0,1]", None], ids=["population", "single"])
-def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds):
+def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds, mlflow_db):
     """SIGUSR1 (a scheduler's warning before preemption): the run writes a checkpoint off its
     interval (a population at its next step, a single run at its next episode end), stops
     as KILLED with one line, and ``resume=`` ends where an unstopped run ends."""
+    mlflow_db(tmp_path / "mlflow.db")
     import signal
 
     from conftest import wait_for_file

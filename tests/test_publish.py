@@ -21,7 +21,8 @@ from tatd3.checkpoint import load_checkpoint
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 
-def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
+def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     run_dir = tmp_path / "run"
     fast = [o for o in FAST if not o.startswith(("tracking.", "train.eval_every"))]
@@ -158,7 +159,8 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path):
     assert not (results / "mlflow.db.partial").exists()
 
 
-def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path):
+def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     run_dir = tmp_path / "run"
     drop = ("tracking.", "train.total_steps", "train.checkpoint_every")
@@ -277,7 +279,8 @@ def _check_merge_progress(tmp_path, snapped, script, env):
     assert row.rstrip().endswith("| then, other CPU |")
 
 
-def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path):
+def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     import optuna
     from mlflow.tracking import MlflowClient
     from optuna.distributions import CategoricalDistribution, FloatDistribution

@@ -55,7 +55,8 @@ def children(uri: str, study: str = "t"):
     return parent, [r for r in runs if r.data.tags.get("role") != "sweep"]
 
 
-def test_four_trials_two_workers_tracked_in_mlflow(tmp_path):
+def test_four_trials_two_workers_tracked_in_mlflow(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
     out = run_cli("sweep", str(spec), "n_trials=4", "workers=2", *TINY, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -117,7 +118,8 @@ def test_pruner_prunes_and_rerun_resumes(tmp_path):
     assert same.returncode == 0 and len(trials(storage)) == 5  # nothing left to do
 
 
-def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path):
+def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(
         tmp_path / "s.yaml",
         params={"agent.critic_lr": {"type": "categorical", "choices": [1.0e30, 1.0e-3]}},
@@ -211,7 +213,8 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
     assert missing.returncode == 2 and "pytest_best_export" in missing.stderr
 
 
-def test_best_validate_ranks_with_interval(tmp_path):
+def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     import json
 
     spec = write_spec(tmp_path / "s.yaml")
@@ -325,7 +328,8 @@ def test_best_validate_ranks_with_interval(tmp_path):
     assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
 
 
-def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path):
+def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
     # 1500 steps: interrupted after the first report (200), well before the end; the rerun
     # must use the same budget (a study refuses other train overrides).
@@ -516,7 +520,8 @@ def pools():
         pool.close()
 
 
-def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools):
+def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
     args = [
         str(spec),
@@ -552,7 +557,15 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools):
 
 
 def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: str | None = None):
-    """Two population=2 workers share ``storage``; SIGKILL one mid-trial; check the study."""
+    """Two population=2 workers share ``storage``; SIGKILL one mid-trial; check the study.
+
+    Run on PostgreSQL only (the storage that workers on several hosts share). On sqlite the
+    same parts are tested apart: a population sweep SIGKILLed whole (no goodbye from any
+    process) has its trials failed and continued from their checkpoints by the rerun
+    (test_killed_population_sweep_continues_its_trials_from_their_checkpoints), and two
+    workers share the file (test_four_trials_two_workers_tracked_in_mlflow,
+    test_every_signal_ends_a_sweep_cleanly). Running this on sqlite too cost ~45 s of a
+    suite that must stay under 15 minutes."""
     spec = write_spec(tmp_path / "s.yaml")
     args = [
         str(spec),
@@ -609,7 +622,8 @@ def check_continued(dead, retry, dead_dir, client, by_trial) -> None:
     return before
 
 
-def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path):
+def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
     args = [str(spec), "n_trials=2", "population=2", *TINY, "train.total_steps=1500",
             "train.eval_every=300", "train.checkpoint_every=300"]  # fmt: skip
@@ -668,10 +682,6 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 5
 
 
-def test_population_workers_one_killed_mid_trial_sqlite(tmp_path, pools):
-    kill_one_of_two_population_workers(tmp_path, pools, f"sqlite:///{tmp_path / 'optuna.db'}")
-
-
 def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp_path, postgres):
     where = postgres.split("@")[1]  # 127.0.0.1:<port>/optuna
     port = where.split(":")[1].split("/")[0]
@@ -697,11 +707,13 @@ def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp
     assert [t.state.name for t in trials(postgres)] == ["COMPLETE", "COMPLETE"]
 
 
-def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, pools):
+def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     kill_one_of_two_population_workers(tmp_path, pools, postgres, secret="pgsecret")
 
 
-def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path):
+def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml", pruner={"name": "halving", "min_resource": 200})
     out = run_cli("sweep", str(spec), "n_trials=5", "population=2", *TINY, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -759,11 +771,12 @@ def pbt_spec(path: Path) -> Path:
 PBT_ARGS = [*TINY, "train.total_steps=1200", "train.checkpoint_every=300"]
 
 
-def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path):
+def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     full, cut = tmp_path / "full", tmp_path / "cut"
     for d in (full, cut):
         d.mkdir()
         pbt_spec(d / "s.yaml")
+        mlflow_db(d / "mlflow.db")
     out = run_cli("sweep", str(full / "s.yaml"), *PBT_ARGS, cwd=full)
     assert out.returncode == 0, out.stderr
     lineage = full / "runs/sweeps/p/pbt/lineage.csv"
@@ -851,7 +864,8 @@ def _kill_group(pid: int) -> None:
 @pytest.mark.parametrize(
     "how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"]
 )
-def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request):
+def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
     workers = "workers=2" if how != "sigterm_1_worker" else "workers=1"
     args = [

@@ -76,7 +76,8 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
 
 
 @pytest.mark.parametrize("replay", ["exact", "differs"])
-def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay):
+def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     from tatd3.analysis import load_histories
     from tatd3.checkpoint import load_checkpoint
     from tatd3.tracking import RESUMED_KEY
@@ -140,7 +141,10 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay):
     assert evals["value"].tolist() == pytest.approx([e["mean"] for e in final["evals"]])
 
 
-def test_resume_whose_replay_differs_supersedes_the_killed_process_points(make_config, tmp_path):
+def test_resume_whose_replay_differs_supersedes_the_killed_process_points(
+    make_config, tmp_path, mlflow_db
+):
+    mlflow_db(tmp_path / "mlflow.db")
     # The killed process sent episodes up to 500 (checkpoint at 200). A resume on another
     # CPU replays 300 exactly but ends its next episode at 400 with another return: from
     # there its points count, and the killed process's after 200 (300, 500) do not.
@@ -201,7 +205,8 @@ def test_resume_whose_replay_differs_supersedes_the_killed_process_points(make_c
     assert len(client.get_metric_history(run_id, RESUMED_KEY)) == 1
 
 
-def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
+def test_failed_run_is_failed_with_error_tag(make_config, tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     cfg = make_config(
         "tracking.enabled=true", f"tracking.uri={store(tmp_path)}", "tracking.video=false"
     )
@@ -218,7 +223,8 @@ def test_failed_run_is_failed_with_error_tag(make_config, tmp_path):
     assert steps_of(client, found[0].info.run_id, "eval/mean") == [300]  # flushed on failure
 
 
-def test_stopped_run_is_killed(make_config, tmp_path):
+def test_stopped_run_is_killed(make_config, tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     cfg = make_config("tracking.enabled=true", f"tracking.uri={store(tmp_path)}")
 
     def interrupt(step, value):
@@ -236,7 +242,8 @@ def test_stopped_run_is_killed(make_config, tmp_path):
     assert [r.info.status for r in found] == ["KILLED", "KILLED"]
 
 
-def test_sigterm_ends_run_killed(tmp_path):
+def test_sigterm_ends_run_killed(tmp_path, mlflow_db):
+    mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
     proc = start_cli(
         "train",
