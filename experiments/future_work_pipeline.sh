@@ -114,14 +114,15 @@ population() {
   elif ls "$dir"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
     say "$label: resumes"
     "$BIN/tatd3" train resume="$dir"
-    say "$label: rc $?"
   else
     say "$label: starts"
     rm -rf "$dir"  # killed before its first checkpoint: nothing to keep
     "$BIN/tatd3" train "$@" train.progress=false hydra.run.dir="$dir" \
       tracking.uri="$MLFLOW_TRACKING_URI"
-    say "$label: rc $?"
   fi
+  local rc=$?
+  say "$label: rc $rc"
+  return "$rc"  # non-zero (stopped on a signal, or failed): the lane does not go on past it
 }
 
 publish_validation() {  # publish_validation <validation dir>: its table and its 15 runs
@@ -326,8 +327,10 @@ lane_b() {
   local waiting=0
   sb3_runs || waiting=1
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
+  # A Hardcore run stopped by hand (SIGUSR1/SIGTERM: it resumes) ends lane B here: PBT and
+  # the tuned TD3 runs start only after Hardcore has finished.
   population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
-    'train.seeds=[0,1,2]'
+    'train.seeds=[0,1,2]' || return 1
   publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
   say "lane B: PBT over the future-work keys"
   "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
