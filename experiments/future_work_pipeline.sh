@@ -341,7 +341,8 @@ lane_b() {
 }
 
 # LANES=a or LANES=b runs one lane (e.g. to restart one while the other runs on); THREADS_A=2
-# resumes the validation on 2 threads (when lane B is done: ~1.4-1.75x faster on the Zen 2).
+# resumes the validation on 2 threads (when lane B is done: ~1.4-1.75x faster on the Zen 2;
+# trial 57's solo run, batch 512, on a Zen 3: 25.0 steps/s on 2 threads, 16.0 on one).
 LANES=${LANES:-ab}
 case "$LANES" in *a*) lane_a & ;; esac
 case "$LANES" in *b*) lane_b & ;; esac
