@@ -88,7 +88,7 @@ def _empty_mlflow_store(tmp_path_factory) -> Path:
 def mlflow_db(_empty_mlflow_store):
     """``mlflow_db(path)`` puts an empty MLflow sqlite store at ``path`` (returns its URI): a
     copy of one made once per worker by MLflow itself, the file a first run would make. A new
-    store runs MLflow's ~50 migrations, 2-3 s of a core; a test that is not about a store's
+    store runs MLflow's 70 schema migrations, 2-3 s of a core; a test that is not about a store's
     creation starts from this one (test_tracking's first test still creates one)."""
 
     def put(path: Path) -> str:
