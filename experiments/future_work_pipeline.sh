@@ -111,6 +111,7 @@ population() {
   shift 2
   if all_done "$dir"; then
     say "$label: done"
+    return 0
   elif ls "$dir"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
     say "$label: resumes"
     "$BIN/tatd3" train resume="$dir"

@@ -22,8 +22,7 @@ pytestmark = pytest.mark.filterwarnings("ignore")
 
 
 def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_db):
-    mlflow_db(tmp_path / "mlflow.db")
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
     fast = [o for o in FAST if not o.startswith(("tracking.", "train.eval_every"))]
     out = run_cli(
@@ -160,8 +159,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
 
 
 def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
-    mlflow_db(tmp_path / "mlflow.db")
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
     drop = ("tracking.", "train.total_steps", "train.checkpoint_every")
     fast = [o for o in FAST if not o.startswith(drop)]
