@@ -270,6 +270,10 @@ def _publish_into(
     for extra in (SUMMARY, CONFIG, CURVE, TESTS):  # TESTS: a validation run's test episodes
         if (run_dir / extra).exists():
             shutil.copy2(run_dir / extra, out / extra)
+    if not (out / CONFIG).exists() and state is not None and "config" in state:
+        # A PBT member has no config.yaml (its values change at each exploit); its checkpoint
+        # holds the config it trains with now, password masked as in config.yaml.
+        (out / CONFIG).write_text(yaml.safe_dump(state["config"], sort_keys=False))
     if not finished:
         write_json(out / "progress.json", summary)
         from tatd3.plots import checkpoint_curve_png
@@ -592,10 +596,11 @@ def progress_table(out_root: Path) -> str:
         if p["evals"]:
             e = p["evals"][-1]
             last = f"{e['mean']:.1f} at {e['env_step']:,} frames ({train.get('eval_episodes')})"
+        best = "—" if p["best_eval_mean"] is None else f"{p['best_eval_mean']:.1f}"  # no eval yet
         lines.append(
             f"| {path.parent.name} | {p['env_id']} | {budget} | {p['episodes']} "
             f"| {p['return_mean100']:.1f} | {p['positive_episodes_last100']} | {last} "
-            f"| {p['best_eval_mean']:.1f} | {p['wall_s'] / 3600:.1f} h | {taken} |"
+            f"| {best} | {p['wall_s'] / 3600:.1f} h | {taken} |"
         )
     return "\n".join(lines)
 

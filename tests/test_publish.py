@@ -201,10 +201,14 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     pub_dir = tmp_path / "results"
     script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(pub_dir)]
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
+    # Without config.yaml (a PBT member has none), the checkpoint's config is published.
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    (run_dir / "config.yaml").unlink()
     pub = subprocess.run(
         [*script, "run", str(run_dir), "killed_s0"], capture_output=True, text=True, env=env
     )
     assert pub.returncode == 0, pub.stderr
+    assert yaml.safe_load((pub_dir / "killed_s0/config.yaml").read_text()) == config
     assert "killed_s0: MLflow's episode history differs from the run's checkpoint at 1 steps" in (
         pub.stderr
     )
