@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -120,6 +121,34 @@ def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None
         timeout=timeout,
         env=_one_thread_env(env),
     )
+
+
+def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``tatd3`` on input it must refuse before doing any work, run as ``tatd3.cli.main`` in
+    this process (what the console script exits with): a new process costs 2.4 s of a core
+    before it reads its arguments, and the suite checks a few dozen such inputs. Returns what
+    :func:`run_cli` does. A few tests keep the whole process (test_cli's exit-code test)."""
+    import contextlib
+    import io
+
+    from tatd3.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    saved = dict(os.environ)
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        os.environ.update(env or {})
+        with (
+            contextlib.chdir(cwd),
+            contextlib.redirect_stdout(out),
+            contextlib.redirect_stderr(err),
+        ):
+            rc = main(list(args))
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+        signal.signal(signal.SIGINT, previous)
+    return subprocess.CompletedProcess(["tatd3", *args], rc, out.getvalue(), err.getvalue())
 
 
 def start_cli(

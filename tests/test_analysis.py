@@ -7,7 +7,7 @@ import os
 import nbformat
 import numpy as np
 import pytest
-from conftest import REPO, TINY, run_cli
+from conftest import REPO, TINY, refused, run_cli
 from mlflow.tracking import MlflowClient
 from nbclient import NotebookClient
 
@@ -150,15 +150,15 @@ def test_report_writes_figures(in_store):
 
 
 def test_report_on_missing_or_bad_store(tmp_path, in_store):
-    out = run_cli("report", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": ""})
+    out = refused("report", cwd=tmp_path, env={"MLFLOW_TRACKING_URI": ""})
     assert out.returncode == 2 and "no MLflow store" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "reports").exists()
-    out = run_cli("report", "out=reports/nope", "study=nope", cwd=in_store)
+    out = refused("report", "out=reports/nope", "study=nope", cwd=in_store)
     assert out.returncode == 2 and "study='nope' not found" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
     leftovers = (
         list((in_store / "reports").glob("*nope*")) if (in_store / "reports").exists() else []
     )
     assert leftovers == []  # a failed report leaves no half-written folder
-    out = run_cli("report", "experiment=nope", cwd=in_store)
+    out = refused("report", "experiment=nope", cwd=in_store)
     assert out.returncode == 2 and "experiment='nope'" in out.stderr

@@ -2,7 +2,7 @@
 
 import json
 
-from conftest import run_cli
+from conftest import refused, run_cli
 
 DESIGN_KEYS = {
     "tatd3_steps_per_s",
@@ -68,8 +68,8 @@ def test_bench_json_has_every_key(tmp_path):
 
 
 def test_bench_bad_precision_is_one_line(tmp_path):
-    out = run_cli("bench", "precision=fp8", cwd=tmp_path)
+    out = refused("bench", "precision=fp8", cwd=tmp_path)
     assert out.returncode == 2
     assert out.stderr.strip() == "tatd3: error: precision='fp8' is not one of: fp32, bf16"
-    out = run_cli("bench", "population=4,x", cwd=tmp_path)
+    out = refused("bench", "population=4,x", cwd=tmp_path)
     assert out.returncode == 2 and "population='4,x'" in out.stderr

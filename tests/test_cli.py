@@ -7,7 +7,7 @@ import signal
 import time
 
 import pytest
-from conftest import FAST, REPO, run_cli, start_cli
+from conftest import FAST, REPO, refused, run_cli, start_cli
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -109,7 +109,7 @@ BAD_INPUTS = [
 
 @pytest.mark.parametrize("overrides,needle", BAD_INPUTS)
 def test_bad_train_input_is_one_line_and_leaves_nothing(tmp_path, overrides, needle):
-    out = run_cli("train", *FAST, *overrides, cwd=tmp_path)
+    out = refused("train", *FAST, *overrides, cwd=tmp_path)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
@@ -118,13 +118,16 @@ def test_bad_train_input_is_one_line_and_leaves_nothing(tmp_path, overrides, nee
 
 
 def test_misspelt_key_lists_valid_keys(tmp_path):
+    # The whole console script, once: the tests above call its main() in-process.
     out = run_cli("train", "agent.batchsize=64", cwd=tmp_path)
     assert out.returncode == 2 and "agent.batch_size" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_resume_without_checkpoint(tmp_path):
     (tmp_path / "empty").mkdir()
-    out = run_cli("train", f"resume={tmp_path / 'empty'}", cwd=tmp_path)
+    out = refused("train", f"resume={tmp_path / 'empty'}", cwd=tmp_path)
     assert out.returncode == 2 and "no checkpoint" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
     assert list((tmp_path / "empty").iterdir()) == []
@@ -133,16 +136,16 @@ def test_resume_without_checkpoint(tmp_path):
 def test_evaluate_corrupt_checkpoint(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x80\x02garbage")
-    out = run_cli("evaluate", f"checkpoint={bad}", cwd=tmp_path)
+    out = refused("evaluate", f"checkpoint={bad}", cwd=tmp_path)
     assert out.returncode == 2 and "corrupt" in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "eval.json").exists()
 
 
 def test_evaluate_bad_arguments(tmp_path):
-    out = run_cli("evaluate", "episodes=ten", "checkpoint=x.pt", cwd=tmp_path)
+    out = refused("evaluate", "episodes=ten", "checkpoint=x.pt", cwd=tmp_path)
     assert out.returncode == 2 and "episodes='ten'" in out.stderr
-    out = run_cli("evaluate", "episode=10", cwd=tmp_path)
+    out = refused("evaluate", "episode=10", cwd=tmp_path)
     assert out.returncode == 2 and "episodes=" in out.stderr
 
 

@@ -8,7 +8,7 @@ import sys
 import time
 
 import pytest
-from conftest import FAST, REPO, TATD3, _one_thread_env, run_cli, start_cli
+from conftest import FAST, REPO, TATD3, _one_thread_env, refused, run_cli, start_cli
 
 from tatd3.run import load_state
 
@@ -49,7 +49,7 @@ def test_fresh_run_into_a_dir_that_holds_a_run_is_refused(tmp_path):
     run_dir = tmp_path / "run"
     assert run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
     before = (run_dir / "summary.json").read_text()
-    again = run_cli("train", *FAST, "train.seed=5", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    again = refused("train", *FAST, "train.seed=5", f"hydra.run.dir={run_dir}", cwd=tmp_path)
     assert again.returncode == 2 and "already holds a run" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
     assert (run_dir / "summary.json").read_text() == before
@@ -58,12 +58,12 @@ def test_fresh_run_into_a_dir_that_holds_a_run_is_refused(tmp_path):
 def test_resume_extends_the_budget_and_refuses_a_shrink(tmp_path):
     run_dir = tmp_path / "run"
     assert run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
-    shrink = run_cli("train", f"resume={run_dir}", "train.total_steps=100", cwd=tmp_path)
+    shrink = refused("train", f"resume={run_dir}", "train.total_steps=100", cwd=tmp_path)
     assert (
         shrink.returncode == 2 and "train.total_steps=100 is below the 600 steps" in shrink.stderr
     )
     assert "Traceback" not in shrink.stderr
-    bad = run_cli("train", f"resume={run_dir}", "train.threads=-1", cwd=tmp_path)
+    bad = refused("train", f"resume={run_dir}", "train.threads=-1", cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.strip() == (
         "tatd3: error: train.threads=-1 is invalid; allowed: an integer >= 0"
     )
@@ -105,7 +105,7 @@ def _spec(tmp_path, **fields):
     ],
 )
 def test_bad_spec_shapes_are_one_line(tmp_path, fields, needle):
-    out = run_cli("sweep", str(_spec(tmp_path, **fields)), *FAST, cwd=tmp_path)
+    out = refused("sweep", str(_spec(tmp_path, **fields)), *FAST, cwd=tmp_path)
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
@@ -116,7 +116,7 @@ def test_bad_spec_shapes_are_one_line(tmp_path, fields, needle):
                  "env.fall_penalty=-inf"],
 )  # fmt: skip
 def test_non_finite_values_are_refused(tmp_path, override):
-    out = run_cli("train", *FAST, override, cwd=tmp_path)
+    out = refused("train", *FAST, override, cwd=tmp_path)
     assert out.returncode == 2 and "finite" in out.stderr, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
 
@@ -199,7 +199,7 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
         ([*validate, f"resume={tmp_path / 'nope'}"], "is not a directory"),
         ([*validate, f"resume={tmp_path}"], "has no validation_plan.json"),
     ]:
-        out = run_cli(*args, cwd=tmp_path)
+        out = refused(*args, cwd=tmp_path)
         assert out.returncode == 2 and needle in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
     # How often it checkpoints, and on how many cores, may change on resume (nothing else).

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import FAST, run_cli, start_cli
+from conftest import FAST, refused, run_cli, start_cli
 
 from tatd3.agent import Batch, MemberGroup, TATD3Agent
 from tatd3.config import AgentConfig
@@ -337,7 +337,7 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
     ],
 )
 def test_key_that_cannot_vary_is_refused_in_one_line(tmp_path, override, needle):
-    out = run_cli("train", *FAST, override, cwd=tmp_path)
+    out = refused("train", *FAST, override, cwd=tmp_path)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr

@@ -14,7 +14,7 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
-from conftest import REPO, TATD3, TINY, run_cli, start_cli
+from conftest import REPO, TATD3, TINY, refused, run_cli, start_cli
 from mlflow.tracking import MlflowClient
 from tests_support import free_port
 
@@ -156,7 +156,7 @@ def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path, mlflow_db):
 )
 def test_bad_spec_is_one_line(tmp_path, params, needle):
     spec = write_spec(tmp_path / "s.yaml", params=params)
-    out = run_cli("sweep", str(spec), "n_trials=2", cwd=tmp_path)
+    out = refused("sweep", str(spec), "n_trials=2", cwd=tmp_path)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
@@ -167,10 +167,10 @@ def test_bad_spec_is_one_line(tmp_path, params, needle):
 
 def test_bad_sampler_and_override(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", sampler={"name": "bayes"})
-    out = run_cli("sweep", str(spec), cwd=tmp_path)
+    out = refused("sweep", str(spec), cwd=tmp_path)
     assert out.returncode == 2 and "sampler.name='bayes'" in out.stderr
     spec = write_spec(tmp_path / "s.yaml")
-    out = run_cli("sweep", str(spec), "agent.batchsize=3", cwd=tmp_path)
+    out = refused("sweep", str(spec), "agent.batchsize=3", cwd=tmp_path)
     assert out.returncode == 2 and "agent.batchsize" in out.stderr
 
 
@@ -209,7 +209,7 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
         assert saved["env"]["id"] == "Pendulum-v1" and saved["train"]["total_steps"] == 600
     finally:
         exported.unlink(missing_ok=True)
-    missing = run_cli("best", "study=nope", cwd=tmp_path)
+    missing = refused("best", "study=nope", cwd=tmp_path)
     assert missing.returncode == 2 and "pytest_best_export" in missing.stderr
 
 
@@ -223,7 +223,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     for bad, needle in (("chunk=-1", "chunk=-1 is invalid; allowed: an integer >= 0"),
                         ("top=2", "chunk=3 needs validate=true")):  # fmt: skip
         args = [*validate, bad] if bad != "top=2" else ["best", "study=t", "chunk=3"]
-        out = run_cli(*args, f"out={tmp_path / 'b.yaml'}", cwd=tmp_path)
+        out = refused(*args, f"out={tmp_path / 'b.yaml'}", cwd=tmp_path)
         assert out.returncode == 2 and out.stderr.splitlines() == [f"tatd3: error: {needle}"]
         assert not (tmp_path / "b.yaml").exists()
     # In chunks of 3 runs, the cheapest first: 3 runs now, one population.
@@ -308,7 +308,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     changed["params"]["agent.actor_lr"]["high"] = 0.01
     changed["objective"]["k"] = 3
     spec.write_text(yaml.safe_dump(changed))
-    again = run_cli("sweep", str(spec), "n_trials=3", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    again = refused("sweep", str(spec), "n_trials=3", *TINY, "tracking.enabled=false", cwd=tmp_path)
     assert again.returncode == 2
     (line,) = again.stderr.strip().splitlines()
     assert "k: 2 -> 3" in line and "space.agent.actor_lr" in line and "0.003" in line
@@ -317,7 +317,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     # trials run here, not what they learn, may differ.
     write_spec(spec)
     tiny = [o for o in TINY if not o.startswith("train.total_steps")]
-    budget = run_cli("sweep", str(spec), "n_trials=2", *tiny, "train.total_steps=800",
+    budget = refused("sweep", str(spec), "n_trials=2", *tiny, "train.total_steps=800",
                      "tracking.enabled=false", cwd=tmp_path)  # fmt: skip
     assert budget.returncode == 2
     (line,) = budget.stderr.strip().splitlines()
@@ -734,7 +734,7 @@ def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_
 def test_population_sweep_refuses_shape_keys(tmp_path):
     params = {"agent.hidden_sizes": {"type": "categorical", "choices": [[16, 16], [32, 32]]}}
     spec = write_spec(tmp_path / "s.yaml", params=params)
-    out = run_cli("sweep", str(spec), "population=2", *TINY, cwd=tmp_path)
+    out = refused("sweep", str(spec), "population=2", *TINY, cwd=tmp_path)
     assert out.returncode == 2 and "agent.hidden_sizes" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
 
