@@ -49,8 +49,19 @@ from tatd3.run import (
 from tatd3.schedules import exploration_noise, lr_factor
 
 EVAL_SEED_OFFSET = 1_000_000
+# The status line (train.progress=false) gives the rate over its last few lines: at the default
+# checkpoint interval, the last ten minutes or so of a walker run on a CPU.
+STATUS_WINDOW = 5
 
 Report = Callable[[int, float], None]
+
+
+def window_rate(points: deque, now: float, step: int) -> float:
+    """Steps per second from the oldest of ``points`` (``(time, step)`` pairs, a bounded
+    deque) to now, which then joins them."""
+    t0, s0 = points[0]
+    points.append((now, step))
+    return (step - s0) / max(now - t0, 1e-9)
 
 
 class StopTraining(Exception):  # noqa: N818 - a control-flow signal, not an error
@@ -588,7 +599,9 @@ class Trainer:
             if m.obs is None and not m.done:
                 m.reset_env()
         self._window = (now, self.step)
-        self._status_start = (now, self.step)
+        # Where the last few status lines stood: their rate is the recent one, not one since
+        # the process started (inflated by the fast random-action steps before learning).
+        self._status_points = deque([(now, self.step)], maxlen=STATUS_WINDOW + 1)
         self._sps = 0.0
 
     def run(self) -> list[dict]:
@@ -688,11 +701,11 @@ class Trainer:
             raise StopAtCheckpoint(f"stopped at a checkpoint on SIGUSR1 (step {self.step})")
 
     def status_line(self) -> str:
-        """Where the run stands: steps, rate since this process started, a time left, the
-        training means and last evaluations of the members still running."""
+        """Where the run stands: steps, the rate over the last ``STATUS_WINDOW`` status lines
+        (since the process started, before that), a time left at that rate, the training
+        means and last evaluations of the members still running."""
         running = [m for m in self.members if not m.done]
-        t0, s0 = self._status_start
-        rate = (self.step - s0) / max(time.perf_counter() - t0, 1e-9)  # lockstep steps/s
+        rate = window_rate(self._status_points, time.perf_counter(), self.step)
         left = 0.0
         for m in running:
             t = m.config.train

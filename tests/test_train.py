@@ -10,7 +10,7 @@ from tatd3.checkpoint import load_checkpoint
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
 from tatd3.process import bf16_warning, native_bf16
-from tatd3.train import StopTraining, episodes_to_threshold, stuck_note, train
+from tatd3.train import StopTraining, episodes_to_threshold, stuck_note, train, window_rate
 
 
 class RecordingLogger(RunLogger):
@@ -241,3 +241,13 @@ def test_schedule_refuses_keys_it_cannot_change(make_config):
         make_config("train.schedule=[{step:5,agent.tau:3}]")
     with pytest.raises(UserError, match="steps increase"):
         make_config("train.schedule=[{step:5,agent.tau:0.1},{step:5,agent.tau:0.2}]")
+
+
+def test_status_rate_is_over_the_last_lines_not_since_the_start():
+    from collections import deque
+
+    # 1000 fast random-action steps in the first 10 s, then 100 steps per 10 s.
+    points = deque([(0.0, 0)], maxlen=3)  # a window of 2 lines
+    rates = [window_rate(points, t, s) for t, s in ((10, 1000), (20, 1100), (30, 1200), (40, 1300))]
+    assert rates[:3] == [100.0, 55.0, 40.0]  # since the start, until the window is full
+    assert rates[3] == 10.0  # then the last 2 lines' rate: the fast start has dropped out
