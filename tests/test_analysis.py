@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import nbformat
 import numpy as np
@@ -20,9 +21,10 @@ pytestmark = [pytest.mark.filterwarnings("ignore"), pytest.mark.xdist_group("ana
 
 
 @pytest.fixture(scope="session")
-def store(tmp_path_factory):
+def store(tmp_path_factory, _empty_mlflow_store):
     """Two n_actors values x two seeds, and a 3-trial sweep, all on Pendulum-v1."""
     root = tmp_path_factory.mktemp("store")
+    shutil.copyfile(_empty_mlflow_store, root / "mlflow.db")  # the runs' default store
     out = run_cli(
         "train",
         "-m",
