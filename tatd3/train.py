@@ -598,7 +598,7 @@ class Trainer:
             m.t_start = now
             if m.obs is None and not m.done:
                 m.reset_env()
-        self._window = (now, self.step)
+        self._window = deque([(now, self.step)], maxlen=1)  # since the last log line
         # Where the last few status lines stood: their rate is the recent one, not one since
         # the process started (inflated by the fast random-action steps before learning).
         self._status_points = deque([(now, self.step)], maxlen=STATUS_WINDOW + 1)
@@ -659,9 +659,7 @@ class Trainer:
         self._learn()
         if self.step % first.log_every == 0:
             now = time.perf_counter()
-            window_t, window_step = self._window
-            self._sps = (self.step - window_step) / max(now - window_t, 1e-9)
-            self._window = (now, self.step)
+            self._sps = window_rate(self._window, now, self.step)
             self._log_training(self._sps)
         due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
         if due:
