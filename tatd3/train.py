@@ -601,7 +601,7 @@ class Trainer:
         self._window = deque([(now, self.step)], maxlen=1)  # since the last log line
         # Where the last few status lines stood: their rate is the recent one, not one since
         # the process started (inflated by the fast random-action steps before learning).
-        self._status_points = deque([(now, self.step)], maxlen=STATUS_WINDOW + 1)
+        self._status_points = deque([(now, self.step)], maxlen=STATUS_WINDOW)
         self._sps = 0.0
 
     def run(self) -> list[dict]:
@@ -699,8 +699,8 @@ class Trainer:
             raise StopAtCheckpoint(f"stopped at a checkpoint on SIGUSR1 (step {self.step})")
 
     def status_line(self) -> str:
-        """Where the run stands: steps, the rate over the last ``STATUS_WINDOW`` status lines
-        (since the process started, before that), a time left at that rate, the training
+        """Where the run stands: steps, the rate since the status line ``STATUS_WINDOW`` lines
+        back (since the process started, before that), a time left at that rate, the training
         means and last evaluations of the members still running."""
         running = [m for m in self.members if not m.done]
         rate = window_rate(self._status_points, time.perf_counter(), self.step)

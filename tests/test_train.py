@@ -247,7 +247,7 @@ def test_status_rate_is_over_the_last_lines_not_since_the_start():
     from collections import deque
 
     # 1000 fast random-action steps in the first 10 s, then 100 steps per 10 s.
-    points = deque([(0.0, 0)], maxlen=3)  # the rate from the third point back
+    points = deque([(0.0, 0)], maxlen=3)  # the rate since the third line back
     rates = [window_rate(points, t, s) for t, s in ((10, 1000), (20, 1100), (30, 1200), (40, 1300))]
     assert rates[:3] == [100.0, 55.0, 40.0]  # since the start, until the window is full
-    assert rates[3] == 10.0  # then the last 2 lines' rate: the fast start has dropped out
+    assert rates[3] == 10.0  # then over the last 3 intervals: the fast start has dropped out
