@@ -400,17 +400,24 @@ class MlflowLogger(RunLogger):
             return self._send()
 
     def _send(self) -> bool:
-        with self._lock:
-            pending, self._queue = self._queue, []
+        pending: list = []
         sent = 0
         try:
+            with self._lock:
+                pending, self._queue = self._queue, []
             while sent < len(pending):
                 chunk = pending[sent : sent + MAX_BATCH]
                 self.client.log_batch(self.run_id, metrics=chunk)
                 sent += len(chunk)
-        except Exception as exc:
+        except BaseException as exc:
+            # What was not confirmed goes back to the queue, also on Ctrl-C or SIGTERM in
+            # the middle of a send (``sync`` runs on the main thread, where signals land):
+            # ``finish`` sends it then. A chunk the store took before the interrupt is sent
+            # again, and the store keeps one copy of a metric it already has.
             with self._lock:
                 self._queue = pending[sent:] + self._queue
+            if not isinstance(exc, Exception):
+                raise
             self._lost(exc)
             return False
         if self._warned and pending:

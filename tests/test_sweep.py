@@ -923,10 +923,14 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
     assert all(r.info.status != "RUNNING" for r in [*parent, *kids])
     client = MlflowClient(tracking_uri=uri)
     by_trial = {int(r.data.tags["trial"]): r for r in kids}
-    for t in failed:  # the run's last eval is the trial's last report
+    for t in failed:  # the run holds every eval the trial reported, and at most one more
         history = client.get_metric_history(by_trial[t.number].info.run_id, "eval/mean")
+        logged = {m.step: m.value for m in history}  # env step = agent step (no repeat)
+        assert len(logged) == len(history)  # nothing sent twice
         last_step = max(t.intermediate_values)
-        assert history[-1].value == t.intermediate_values[last_step]
+        assert {s: logged.get(s) for s in t.intermediate_values} == t.intermediate_values
+        # The signal can land between the eval's MLflow point and its Optuna report.
+        assert len([s for s in logged if s > last_step]) <= 1
         if how == "sigusr1_2_workers":  # each worker wrote a checkpoint on the signal (no
             # interval one is due in 20k steps), so its retry loses nothing
             (latest,) = (tmp_path / f"runs/sweeps/t/trial_{t.number:04d}").glob(

@@ -223,6 +223,37 @@ def test_failed_run_is_failed_with_error_tag(make_config, tmp_path, mlflow_db):
     assert steps_of(client, found[0].info.run_id, "eval/mean") == [300]  # flushed on failure
 
 
+@pytest.mark.parametrize("when", ["before_the_store_has_it", "after_the_store_took_it"])
+def test_interrupt_in_the_middle_of_a_send_loses_no_metric(make_config, tmp_path, mlflow_db, when):
+    # SIGTERM lands on the main thread; when that thread is in ``sync`` (before a
+    # checkpoint), KeyboardInterrupt comes out of the store call. Whatever the store had not
+    # confirmed must still reach it when the run closes, once.
+    mlflow_db(tmp_path / "mlflow.db")
+    uri = store(tmp_path)
+    cfg = make_config("tracking.enabled=true", f"tracking.uri={uri}", "tracking.video=false")
+    logger = MlflowLogger(cfg, tmp_path / "run")
+    real = logger.client.log_batch
+
+    def interrupted(run_id, metrics=(), **kw):
+        if when == "after_the_store_took_it":
+            real(run_id, metrics=metrics, **kw)
+        logger.client.log_batch = real  # one interrupt, as ``interrupt_on_signals(once)``
+        raise KeyboardInterrupt("signal 15")
+
+    logger.log_metrics({"eval/mean": -100.0}, 500)
+    logger.flush()
+    logger.log_metrics({"eval/mean": -50.0}, 1000)
+    logger.log_metrics({"eval/mean": -10.0}, 1500)
+    logger.client.log_batch = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        logger.sync()
+    logger.finish("KILLED", error="interrupted")
+    client = MlflowClient(uri)
+    history = client.get_metric_history(logger.run_id, "eval/mean")
+    assert sorted((m.step, m.value) for m in history) == [(500, -100), (1000, -50), (1500, -10)]
+    assert client.get_run(logger.run_id).info.status == "KILLED"
+
+
 def test_stopped_run_is_killed(make_config, tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     cfg = make_config("tracking.enabled=true", f"tracking.uri={store(tmp_path)}")
