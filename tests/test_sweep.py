@@ -610,7 +610,7 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
     assert all(by_trial[t.number].info.status == "KILLED" for t in killed)
 
 
-def check_continued(dead, retry, dead_dir, client, by_trial) -> None:
+def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]:
     """The retry continued from the killed trial's last checkpoint, with its seed: the
     reports up to there are the killed trial's, and so is the retry run's eval curve."""
     step = load_checkpoint(next(dead_dir.glob("seed_*/checkpoints/latest.pt")))["step"]
@@ -629,12 +629,15 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
             "train.eval_every=300", "train.checkpoint_every=300"]  # fmt: skip
     proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
-    latest = tmp_path / "runs/sweeps/t/trial_0000"
+    # The members write their checkpoints one after another: wait for both trials' (a kill
+    # between the two leaves trial 1 a checkpoint behind trial 0, which the retry rightly uses).
+    sweep_dir = tmp_path / "runs/sweeps/t"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        files = list(latest.glob("seed_*/checkpoints/latest.pt"))
+        files = [next(sweep_dir.glob(f"trial_{n:04d}/seed_*/checkpoints/latest.pt"), None)
+                 for n in (0, 1)]  # fmt: skip
         try:
-            if files and load_checkpoint(files[0])["step"] >= 600:
+            if all(f is not None and load_checkpoint(f)["step"] >= 600 for f in files):
                 break
         except Exception:  # mid-rename
             pass
