@@ -11,8 +11,6 @@ import os
 import tempfile
 from pathlib import Path
 
-import torch
-
 from tatd3.errors import UserError
 
 FORMAT = 1
@@ -41,6 +39,8 @@ def save_checkpoint(path: Path, state: dict) -> None:
     path = Path(path)
     for stale in path.parent.glob(f".{path.name}.*.tmp"):
         stale.unlink(missing_ok=True)
+    import torch  # imported here: a command refused for bad input need not load torch
+
     _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **state}, f))
 
 
@@ -59,6 +59,8 @@ def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"checkpoint={str(path)!r} does not exist")
+    import torch
+
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for truncated or foreign files

@@ -349,8 +349,6 @@ def cmd_evaluate(args: list[str]) -> int:
         print("tatd3 evaluate " + " ".join(f"{k}={v}" for k, v in EVALUATE_KEYS.items()))
         return 0
     opts = command.parse_kv(args, EVALUATE_KEYS, "evaluate")
-    from tatd3.evaluation import evaluate_checkpoint
-
     if bool(opts["run"]) == bool(opts["checkpoint"]):
         raise UserError("give exactly one of run=<run dir> or checkpoint=<file>")
     if opts["episodes"] < 1:
@@ -363,6 +361,10 @@ def cmd_evaluate(args: list[str]) -> int:
             raise UserError(f"run={opts['run']!r} holds no best checkpoint (looked for {path})")
     else:
         path = Path(opts["checkpoint"])
+    if not path.is_file():  # before torch and gymnasium load: a typo is answered at once
+        raise UserError(f"checkpoint={str(path)!r} does not exist")
+    from tatd3.evaluation import evaluate_checkpoint
+
     result = evaluate_checkpoint(
         path, opts["episodes"], opts["seed"], opts["video"], opts["threads"]
     )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -147,6 +149,17 @@ def test_evaluate_bad_arguments(tmp_path):
     assert out.returncode == 2 and "episodes='ten'" in out.stderr
     out = refused("evaluate", "episode=10", cwd=tmp_path)
     assert out.returncode == 2 and "episodes=" in out.stderr
+    out = refused("evaluate", "checkpoint=missing.pt", cwd=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.splitlines() == ["tatd3: error: checkpoint='missing.pt' does not exist"]
+
+
+@pytest.mark.parametrize("args", [["train", "bad_key=1"], ["train", "agent.batch_size=-1"],
+                                  ["evaluate", "checkpoint=missing.pt"]])  # fmt: skip
+def test_bad_input_is_answered_before_torch_loads(tmp_path, args):
+    code = f"import sys; from tatd3.cli import main; print(main({args!r}), 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.stdout.split() == ["2", "False"], out.stdout + out.stderr
 
 
 EXPERIMENTS = sorted(p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml"))
