@@ -54,11 +54,17 @@ def write_json(path: Path, data: dict) -> None:
     _atomic_write(Path(path), lambda f: f.write(json.dumps(data, indent=2).encode() + b"\n"))
 
 
-def load_checkpoint(path: Path) -> dict:
-    """Load a checkpoint with ``weights_only=True``; a bad file is a one-line :class:`UserError`."""
+def require_file(path: Path) -> Path:
+    """``path`` as a :class:`Path`; a missing checkpoint is a one-line :class:`UserError`."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"checkpoint={str(path)!r} does not exist")
+    return path
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Load a checkpoint with ``weights_only=True``; a bad file is a one-line :class:`UserError`."""
+    path = require_file(path)
     import torch
 
     try:

@@ -361,8 +361,9 @@ def cmd_evaluate(args: list[str]) -> int:
             raise UserError(f"run={opts['run']!r} holds no best checkpoint (looked for {path})")
     else:
         path = Path(opts["checkpoint"])
-    if not path.is_file():  # before torch and gymnasium load: a typo is answered at once
-        raise UserError(f"checkpoint={str(path)!r} does not exist")
+    from tatd3.checkpoint import require_file
+
+    require_file(path)  # before torch and gymnasium load: a typo is answered at once
     from tatd3.evaluation import evaluate_checkpoint
 
     result = evaluate_checkpoint(
