@@ -239,8 +239,8 @@ lane_a() {
   # (future_work_validate_t<trial>_s<seed>, in the published store for the notebooks).
   publish_validation "$(dirname "$csv")"
   say "lane A: the validated winner: $(winner)"
-  tuned "lane A" tatd3
-  tuned "lane A" td3
+  tuned "lane A" tatd3 "${THREADS_A:-1}"
+  tuned "lane A" td3 "${THREADS_A:-1}"
 }
 
 winner() {  # the validated winner's overrides (validation.csv's rank 1); empty before that
@@ -252,7 +252,7 @@ r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
 print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv"
 }
 
-# tuned <lane> tatd3|td3 (items 4 and 5): the validated winner (its four values, fp32 as it
+# tuned <lane> tatd3|td3 [threads] (items 4 and 5): the validated winner (its four values, fp32 as it
 # was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, one
 # population, then published as normal_tuned[_td3]_s<seed>. Lane A trains both after the
 # validation; lane B takes the TD3 one when it gets there first (after PBT): a lock, held as
@@ -268,7 +268,7 @@ tuned() {
     flock -n 9 || { say "$lane: $label: the other lane has it"; exit 0; }
     # shellcheck disable=SC2086  # $w is several overrides
     population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=fp32 \
-      'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
+      'train.seeds=[0,1,2,3,4]' train.eval_episodes=20 train.threads="${3:-1}"
     publish_members "$dir" "$(basename "$dir")"
   ) 9>"$dir.lock"
 }
