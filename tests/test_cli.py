@@ -154,12 +154,21 @@ def test_evaluate_bad_arguments(tmp_path):
     assert out.stderr.splitlines() == ["tatd3: error: checkpoint='missing.pt' does not exist"]
 
 
+SPEC = str(REPO / "sweeps" / "future_work.yaml")
+
+
 @pytest.mark.parametrize("args", [["train", "bad_key=1"], ["train", "agent.batch_size=-1"],
-                                  ["evaluate", "checkpoint=missing.pt"]])  # fmt: skip
+                                  ["evaluate", "checkpoint=missing.pt"],
+                                  ["sweep", SPEC, "n_trials=0"],
+                                  ["sweep", SPEC, "agent.batch_size=-1"],
+                                  ["best", "study=t", "seeds=0"],
+                                  ["best", "study=t", "chunk=2"],
+                                  ["best", "study=nope"]])  # fmt: skip
 def test_bad_input_is_answered_before_torch_loads(tmp_path, args):
     code = f"import sys; from tatd3.cli import main; print(main({args!r}), 'torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert out.stdout.split() == ["2", "False"], out.stdout + out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing written: no optuna.db, no runs/
 
 
 EXPERIMENTS = sorted(p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml"))

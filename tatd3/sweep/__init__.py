@@ -8,9 +8,21 @@
 - :mod:`~tatd3.sweep.cli`: the ``sweep`` and ``best`` verbs.
 """
 
-from tatd3.sweep.objective import aggregate, format_value
-from tatd3.sweep.spec import SweepSpec, load_spec, searchable_keys
-from tatd3.sweep.study import DEFAULT_STORAGE, best_table, count_trials, load_study
+import importlib
+
+# Where each name lives; imported on first use (PEP 562), so that ``tatd3 sweep``/``best``
+# answer bad input before torch loads (the objective imports the trainer).
+_HOMES = {
+    "aggregate": "objective",
+    "format_value": "objective",
+    "SweepSpec": "spec",
+    "load_spec": "spec",
+    "searchable_keys": "spec",
+    "DEFAULT_STORAGE": "study",
+    "best_table": "study",
+    "count_trials": "study",
+    "load_study": "study",
+}
 
 __all__ = [
     "DEFAULT_STORAGE",
@@ -23,3 +35,9 @@ __all__ = [
     "load_study",
     "searchable_keys",
 ]
+
+
+def __getattr__(name: str):
+    if name in _HOMES:
+        return getattr(importlib.import_module(f"tatd3.sweep.{_HOMES[name]}"), name)
+    raise AttributeError(f"module 'tatd3.sweep' has no attribute {name!r}")

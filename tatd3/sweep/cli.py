@@ -42,11 +42,7 @@ def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
 def cmd_sweep(args: list[str]) -> int:
     """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=]
     [overrides]"""
-    from tqdm import tqdm
-
-    from tatd3.sweep import objective, workers
-    from tatd3.sweep import study as studies
-    from tatd3.sweep.spec import load_spec, spec_summary
+    from tatd3.sweep.spec import check_population_spec, load_spec
 
     if not args or args[0] in ("-h", "--help") or "=" in args[0]:
         print(cmd_sweep.__doc__)
@@ -58,8 +54,6 @@ def cmd_sweep(args: list[str]) -> int:
     for key in ("n_trials", "workers", "population"):
         if opts[key] < 1:
             raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
-    from tatd3.sweep.population import check_population_spec
-
     check_population_spec(spec, opts["population"])
     if spec.mode == "pbt":
         if opts["workers"] != 1:
@@ -72,10 +66,18 @@ def cmd_sweep(args: list[str]) -> int:
 
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
         raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
+    # A bad override fails here, before the storage is opened (a refused sweep leaves no
+    # optuna.db behind) and before any worker or trial starts.
+    probe = command.load_config([*spec.base_overrides, *overrides])
     _refuse_changed_spec(storage, study_name, spec, overrides)
     threads = opts["threads"] or default_threads(opts["workers"])
-    # A bad override fails here, before any worker or trial starts.
-    probe = command.load_config([*spec.base_overrides, *overrides])
+    # Torch comes in here, after the last check of the command line.
+    from tqdm import tqdm
+
+    from tatd3.sweep import objective, workers
+    from tatd3.sweep import study as studies
+    from tatd3.sweep.spec import spec_summary
+
     parent = None
     if probe.tracking.enabled:
         from tatd3.tracking import start_study_run
@@ -214,8 +216,6 @@ def cmd_best(args: list[str]) -> int:
 
     chunk=N trains at most N of the validation's runs now (the cheapest first) and says how
     to go on; each later resume= trains the next N, and the last writes validation.csv."""
-    from tatd3.sweep.export import export_best, validate_top
-    from tatd3.sweep.objective import format_value
     from tatd3.sweep.study import best_table, load_study
 
     if any(a in ("-h", "--help") for a in args):
@@ -256,6 +256,10 @@ def cmd_best(args: list[str]) -> int:
     rows = best_table(study, opts["top"])
     if not rows:
         raise UserError(f"study={opts['study']!r} has no finished trial yet")
+    # Torch comes in here (export and validation train), after the last refusal.
+    from tatd3.sweep.export import export_best, validate_top
+    from tatd3.sweep.objective import format_value
+
     print(
         f"study {opts['study']!r} ({mask_uri(storage)}), direction {study.direction.name.lower()}"
     )

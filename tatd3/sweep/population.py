@@ -22,7 +22,6 @@ import time
 import numpy as np
 import optuna
 
-from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_text
 from tatd3.run import RunPaths
@@ -37,26 +36,8 @@ from tatd3.sweep.study import count_trials, create_study, requeue_trial
 from tatd3.tracking import TrackingUnavailable
 from tatd3.train import Member, StopTraining, Trainer
 
-# Searched keys that change the stacked tensors' shapes cannot share one population.
-SHAPE_KEYS = ("env.id", "agent.hidden_sizes", "agent.n_actors", "agent.precision")
 STALE_SECONDS = 300  # a trial of another host whose worker was not seen for this long is dead
 SEEN_EVERY = 30.0
-
-
-def check_population_spec(spec, population: int) -> None:
-    """Refuse, in one line, a spec that a population of ``population`` cannot run."""
-    if population < spec.seeds_per_trial:
-        raise UserError(
-            f"population={population} is below seeds_per_trial={spec.seeds_per_trial}; "
-            f"allowed: population >= {spec.seeds_per_trial}"
-        )
-    shaped = [k for k in spec.params if k in SHAPE_KEYS]
-    if shaped and population > 1:
-        raise UserError(
-            f"sweep spec {spec.path}: {shaped[0]} changes the ensemble's shape, so its trials "
-            "cannot share a population; use population=1 or take it out of params "
-            f"(shape keys: {', '.join(SHAPE_KEYS)})"
-        )
 
 
 class PrunedTrial(StopTraining):

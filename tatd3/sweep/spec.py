@@ -390,3 +390,23 @@ def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = No
         else:
             changes.append(f"{key}: {before!r} -> {after!r}")
     return changes
+
+
+# Searched keys that change the stacked tensors' shapes cannot share one population.
+SHAPE_KEYS = ("env.id", "agent.hidden_sizes", "agent.n_actors", "agent.precision")
+
+
+def check_population_spec(spec, population: int) -> None:
+    """Refuse, in one line, a spec that a population of ``population`` cannot run."""
+    if population < spec.seeds_per_trial:
+        raise UserError(
+            f"population={population} is below seeds_per_trial={spec.seeds_per_trial}; "
+            f"allowed: population >= {spec.seeds_per_trial}"
+        )
+    shaped = [k for k in spec.params if k in SHAPE_KEYS]
+    if shaped and population > 1:
+        raise UserError(
+            f"sweep spec {spec.path}: {shaped[0]} changes the ensemble's shape, so its trials "
+            "cannot share a population; use population=1 or take it out of params "
+            f"(shape keys: {', '.join(SHAPE_KEYS)})"
+        )

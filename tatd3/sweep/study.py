@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import optuna
@@ -19,6 +20,15 @@ FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 
 # Heartbeat retries and fail_stale_trials are marked experimental; we rely on them on purpose.
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+
+
+def sqlite_path(url: str) -> str | None:
+    """The file of a ``sqlite:///<path>`` URL (``sqlite:////abs`` is absolute); None for
+    another backend or an in-memory database."""
+    if not url.startswith("sqlite:///"):
+        return None
+    path = url[len("sqlite:///") :].split("?", 1)[0]
+    return path if path and path != ":memory:" else None
 
 
 def make_storage(
@@ -69,6 +79,13 @@ def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
 
 def load_study(storage_url: str, name: str) -> optuna.Study:
     """Load an existing study, or a one-line error listing the studies that exist."""
+    path = sqlite_path(storage_url)
+    if path is not None and not Path(path).is_file():  # opening it would create an empty one
+        raise UserError(
+            f"study={name!r} not found: storage={mask_uri(storage_url)!r} does not exist; "
+            f"allowed: the storage= a sweep wrote (default {DEFAULT_STORAGE}, relative to the "
+            "directory the command runs in)"
+        )
     storage = make_storage(storage_url)
     names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
     if name not in names:
