@@ -1,6 +1,6 @@
 """Is learning unharmed in a population? Its members against published solo runs.
 
-    tatd3 train +experiment=paper_normal 'train.seeds=[0,1,2,3]' agent.precision=bf16 \\
+    tatd3 train +experiment=paper_normal_untuned 'train.seeds=[0,1,2,3]' agent.precision=bf16 \\
         hydra.run.dir=runs/normal_bf16_pop4
     python experiments/population_learning_check.py runs/normal_bf16_pop4 \\
         --solo normal_tatd3 --out experiments/results/population_bf16_check
@@ -136,7 +136,9 @@ def figure(members: list[dict], solos: list[dict], path: Path) -> None:
         ax.axhline(300, color="tab:green", ls="--", lw=1)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle("paper_normal: fp32 solo runs against a bf16 population of 4 (BipedalWalker-v3)")
+    fig.suptitle(
+        "paper_normal_untuned: fp32 solo runs against a bf16 population of 4 (BipedalWalker-v3)"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -1,5 +1,6 @@
 # Solve BipedalWalker-v3 in as few frames as possible: the reward options and the paper's
-# hints (batch size, smaller learning rates) on top of +experiment=paper_normal.
+# hints (batch size, smaller learning rates) on top of +experiment=paper_normal_untuned
+# (TD3's default hyperparameters for the keys it does not search).
 # A trial is 40k agent steps (120k frames at action_repeat 3): about 15 min on one core.
 #   tatd3 sweep sweeps/solve_fast.yaml n_trials=24 workers=2
 study: solve_fast
@@ -23,7 +24,7 @@ pruner:
 seeds_per_trial: 1
 
 base_overrides:
-  - +experiment=paper_normal
+  - +experiment=paper_normal_untuned
   - train.max_episodes=null
   - train.total_steps=40000
   - tracking.video=false

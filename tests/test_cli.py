@@ -185,6 +185,29 @@ def test_every_experiment_file_composes(name):
     assert config.env.id.startswith("BipedalWalker")
 
 
+def test_paper_normal_is_the_validated_winner_and_untuned_keeps_td3_defaults():
+    """Issue 15 item 2: +experiment=paper_normal (make train) holds the rank-1 config of the
+    published validation; paper_normal_untuned, which the README's untuned rows ran, keeps
+    TD3's defaults, and both share the env settings and the 300-episode protocol."""
+    import pandas as pd
+
+    from tatd3.command import load_config
+    from tatd3.config import AgentConfig, register_configs
+
+    register_configs()
+    table = pd.read_csv(REPO / "experiments/results/future_work/validation.csv")
+    winner = table[table["rank"] == 1].iloc[0]
+    tuned, untuned = (
+        load_config([f"+experiment={n}"]) for n in ("paper_normal", "paper_normal_untuned")
+    )
+    for key in ("actor_lr", "critic_lr", "batch_size", "exploration_noise"):
+        assert getattr(tuned.agent, key) == pytest.approx(float(winner[f"agent.{key}"]), rel=1e-12)
+        assert getattr(untuned.agent, key) == getattr(AgentConfig(), key)
+    assert tuned.env == untuned.env and tuned.train == untuned.train
+    recipe = (REPO / "Makefile").read_text().split("\ntrain: $(STAMP)\n")[1].splitlines()[0]
+    assert "tatd3 train +experiment=paper_normal " in recipe  # make train runs it
+
+
 @pytest.mark.parametrize(
     ("omp", "share", "expected"),
     [(None, 1, 8), (None, 2, 4), (None, 16, 1), ("1", 1, 1), ("3", 2, 3), ("2", 1, 2), ("x", 1, 8)],
