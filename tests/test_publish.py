@@ -456,3 +456,35 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
                           str(tmp_path / "bad")], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
+    """experiments/episode_cut.py on the committed validation runs: each run's first 300
+    episodes, checked against its own CSVs; a bad --episodes is one line and exit 2."""
+    script = [sys.executable, str(REPO / "experiments/episode_cut.py")]
+    results = REPO / "experiments/results"
+    out = subprocess.run([*script, str(results), "--out", str(tmp_path / "cut.csv")],
+                         capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    table = pd.read_csv(tmp_path / "cut.csv")
+    assert len(table) == len(list(results.glob("future_work_validate_t*_s*")))
+    for row in table.itertuples():
+        folder = results / f"future_work_validate_t{row.trial}_s{row.seed}"
+        eps = pd.read_csv(folder / "episodes.csv")
+        evals = pd.read_csv(folder / "evals.csv")
+        assert row.frames_at_cut == eps.loc[eps["episode"] == 300, "env_step"].item()
+        inside = evals[evals["env_step"] <= row.frames_at_cut]
+        hits = inside.loc[inside["mean"] >= 300, "env_step"]
+        assert (pd.isna(row.frames_to_eval_300) and hits.empty) or row.frames_to_eval_300 == (
+            hits.iloc[0]
+        )
+        assert row.best_eval_by_cut == pytest.approx(inside["mean"].max())
+        if not pd.isna(row.frames_to_eval_300):  # a hit within the cut is the run's first
+            assert row.frames_to_eval_300 == evals.loc[evals["mean"] >= 300, "env_step"].iloc[0]
+    whole = pd.read_csv(results / "future_work/validation.csv")
+    assert set(table["trial"]) == set(whole["trial"])  # every validated config, 5 seeds each
+    assert table.groupby("trial").size().eq(5).all()
+    bad = subprocess.run([*script, str(results), "--episodes", "50"], capture_output=True,
+                         text=True)  # fmt: skip
+    assert bad.returncode == 2
+    assert bad.stderr.splitlines() == ["--episodes=50 is invalid; allowed: an integer >= 100"]
