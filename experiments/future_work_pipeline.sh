@@ -252,9 +252,10 @@ r = pd.read_csv(sys.argv[1], dtype=str).iloc[0]
 print(" ".join(f"{k}={r[k]}" for k in r.index if k.startswith("agent.")))' "$csv"
 }
 
-# tuned <lane> tatd3|td3 [threads] (items 4 and 5): the validated winner (its four values, fp32 as it
-# was validated) on 5 seeds with the 300-episode protocol and 20-episode evals, one
-# population, then published as normal_tuned[_td3]_s<seed>. Lane A trains both after the
+# tuned <lane> tatd3|td3 [threads] (items 4 and 5): the validated winner (its four values,
+# fp32 as it was validated) on 5 seeds with the 300-episode protocol and 20-episode evals,
+# one population on [threads] torch threads (default 1), then published as
+# normal_tuned[_td3]_s<seed>. Lane A trains both after the
 # validation; lane B takes the TD3 one when it gets there first (after PBT): a lock, held as
 # long as the training runs, says which lane has it.
 tuned() {
