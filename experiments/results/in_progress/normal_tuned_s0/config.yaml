@@ -27,14 +27,14 @@ agent:
   precision: fp32
 train:
   total_steps: 150000
-  max_episodes: null
+  max_episodes: 300
   learning_starts: 5000
   utd: 1
   eval_every: 5000
   eval_episodes: 20
-  seed: 1004
+  seed: 0
   seeds: null
-  checkpoint_every: 2500
+  checkpoint_every: 20000
   keep_eval_policies: false
   threads: 2
   progress: false
@@ -50,6 +50,4 @@ device: auto
 resume: null
 tags:
   group: paper_normal
-  validate_of: future_work
-  validate_trial: '81'
 population: []
