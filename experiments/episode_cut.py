@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from tatd3.analysis import SOLVED_THRESHOLD, first_reached, median_reached
+from tatd3.analysis import first_reached, median_reached
+from tatd3.run import episodes_to_threshold
 
 NAME = re.compile(r"future_work_validate_t(\d+)_s(\d+)$")
 
@@ -33,14 +34,14 @@ def cut_run(folder: Path, episodes: int) -> dict:
         raise SystemExit(f"{folder}: {len(eps)} episodes, fewer than --episodes={episodes}")
     last = eps[eps["episode"] == episodes].iloc[0]
     frames = int(last["env_step"])
-    seen = eps[(eps["episode"] <= episodes) & (eps["episode"] >= 100)]
-    solved = seen[seen["mean100"] >= SOLVED_THRESHOLD]
+    # summary.json's episodes_to_300, over the episodes before the cut
+    solved = episodes_to_threshold(list(eps.loc[eps["episode"] <= episodes, "return"]))
     inside = evals[evals["env_step"] <= frames]
     first = first_reached(zip(inside["env_step"], inside["mean"], strict=True))
     return {
         "frames_at_cut": frames,
         "mean100_at_cut": float(last["mean100"]),
-        "episodes_to_300": int(solved["episode"].iloc[0]) if len(solved) else None,
+        "episodes_to_300": solved,
         "best_eval_by_cut": float(inside["mean"].max()) if len(inside) else None,
         "frames_to_eval_300": first,
     }

@@ -24,17 +24,7 @@ _HOMES = {
     "load_study": "study",
 }
 
-__all__ = [
-    "DEFAULT_STORAGE",
-    "SweepSpec",
-    "aggregate",
-    "best_table",
-    "count_trials",
-    "format_value",
-    "load_spec",
-    "load_study",
-    "searchable_keys",
-]
+__all__ = sorted(_HOMES)
 
 
 def __getattr__(name: str):
