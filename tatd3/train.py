@@ -287,6 +287,11 @@ class Member:
         self.recent.extend(self.episode_returns[-MEAN_WINDOW:])
         self.logger.resumed_from(self.env_steps)
         self.apply_schedule(agent)
+        if self.budget_reached():
+            # A finished member takes no more steps; its last episode's actions (which its
+            # final state keeps) are not an episode in progress.
+            self.episode_actions = []
+            return
         self.replay_episode(state["env_rng"], state["episode_actions"].numpy())
 
     def end_episode(self) -> None:

@@ -213,6 +213,35 @@ def test_a_replay_that_ends_early_starts_a_new_episode(make_config, tmp_path, ca
     assert f"ended at action {len(actions)} of {len(extra)}" in err and "dropped" in err
 
 
+def test_a_finished_member_resumes_without_replaying_its_last_episode(
+    make_config, tmp_path, capsys
+):
+    """A member that reached its episode budget keeps its last episode's actions in its
+    final state; a resume of the population must not replay them as an episode in
+    progress (it used to, and warned that the replay did not match)."""
+    from tatd3.train import Member
+
+    config = make_config("env=bipedal_walker", "env.action_repeat=3", "train.max_episodes=1")
+    member = Member(0, config, tmp_path / "m0", None, _null())
+    member.t_start = time.perf_counter()
+    member.reset_env()
+    while True:  # full torque one way: it falls within the budget
+        action = np.array([1.0, -1.0, 1.0, -1.0], dtype=np.float32)
+        _, _, terminated, truncated, _ = member.env.step(action)
+        member.episode_actions.append(action)
+        member.step += 1
+        if terminated or truncated:
+            break
+    member.end_episode()
+    assert member.budget_reached() and member.episode_actions
+    agent = TATD3Agent(member.obs_dim, member.act_dim, config.agent, torch.device("cpu"), 0)
+    state = member.full_state(agent)
+    resumed = Member(0, config, tmp_path / "m0", None, _null())
+    resumed.load(state, agent)
+    assert resumed.episode_actions == [] and resumed.episode_returns == member.episode_returns
+    assert "did not replay exactly" not in capsys.readouterr().err
+
+
 def _null():
     from tatd3.logger import NullLogger
 
