@@ -79,6 +79,7 @@ class TATD3Agent:
 
     ``cfg`` and ``seed`` are one member's (a solo agent) or lists of P members' (a
     population). Member p is initialised exactly as a solo agent with ``seed[p]``.
+    ``optimizers=False`` builds one to act with only (it cannot update).
     """
 
     def __init__(
@@ -88,6 +89,7 @@ class TATD3Agent:
         cfg: AgentConfig | list[AgentConfig],
         device: torch.device,
         seed: int | list[int],
+        optimizers: bool = True,
     ) -> None:
         cfgs = list(cfg) if isinstance(cfg, list | tuple) else [cfg]
         seeds = list(seed) if isinstance(seed, list | tuple) else [seed]
@@ -109,7 +111,11 @@ class TATD3Agent:
         self.critic = (critics[0] if solo else _stack(critics, None)).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        if solo:
+        if not optimizers:
+            # A policy to act with (evaluation): the first optimizer a process builds imports
+            # torch._dynamo, 1-3 s of a core that `tatd3 evaluate` does not need.
+            self.actor_optimizer = self.critic_optimizer = None
+        elif solo:
             # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1
             # thread here, nothing measurable on 2).
             fused = device.type in ("cpu", "cuda")

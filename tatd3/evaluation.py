@@ -93,7 +93,12 @@ def agent_from_checkpoint(state: dict, device: str = "cpu"):
 
     config = from_dict(state["config"])
     agent = TATD3Agent(
-        int(state["obs_dim"]), int(state["act_dim"]), config.agent, resolve_device(device), 0
+        int(state["obs_dim"]),
+        int(state["act_dim"]),
+        config.agent,
+        resolve_device(device),
+        0,
+        optimizers=False,
     )
     weights = state["agent"] if state.get("kind") == "full" else state
     agent.actor.load_state_dict(weights["actor"])
