@@ -30,7 +30,7 @@ import optuna
 import pandas as pd
 
 from tatd3.errors import UserError
-from tatd3.masking import mask_text
+from tatd3.masking import mask_text, sqlite_file
 from tatd3.sweep.spec import load_spec, spec_summary
 
 STATES = {"COMPLETE", "PRUNED", "FAIL"}
@@ -133,9 +133,8 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
 
 
 def _has_storage(storage: str) -> bool:
-    if storage.startswith("sqlite:///"):
-        return Path(storage.removeprefix("sqlite:///")).is_file()
-    return True
+    path = sqlite_file(storage)
+    return path is None or path.is_file()
 
 
 def main(argv: list[str] | None = None) -> int:

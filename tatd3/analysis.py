@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from tatd3.config import DEFAULT_TRACKING_URI
 from tatd3.errors import UserError
-from tatd3.masking import mask_uri
+from tatd3.masking import mask_uri, sqlite_file
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
 EVAL = "eval/mean"
@@ -26,13 +25,12 @@ BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)
 def tracking_uri(uri: str | None = None) -> str:
     """The store to read: ``uri``, else ``$MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``."""
     uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
-    if uri.startswith("sqlite:///"):
-        path = Path(uri.removeprefix("sqlite:///")).expanduser()
-        if not path.is_file():
-            raise UserError(
-                f"no MLflow store at {mask_uri(uri)} (run tatd3 train first, or set "
-                "MLFLOW_TRACKING_URI)"
-            )
+    path = sqlite_file(uri)
+    if path is not None and not path.is_file():
+        raise UserError(
+            f"no MLflow store at {mask_uri(uri)} (run tatd3 train first, or set "
+            "MLFLOW_TRACKING_URI)"
+        )
     elif uri.startswith(("http://", "https://")):
         from tatd3.tracking import _configure_mlflow_env, check_reachable
 

@@ -1,8 +1,10 @@
-"""Hide passwords in storage and tracking URIs wherever they are logged or saved."""
+"""Storage and tracking URIs: passwords hidden wherever they are logged or saved, and the
+file a ``sqlite:///`` URI names."""
 
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 # scheme://user:password@host -> scheme://user:***@host (fallback when SQLAlchemy can't parse)
 _USERINFO = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.\-]*://[^:/@\s]*):(?P<pw>[^@\s/]+)@")
@@ -35,3 +37,13 @@ def mask_text(text: str) -> str:
 def has_password(uri: str | None) -> bool:
     """Whether ``uri`` carries a password that masking would hide."""
     return bool(uri) and mask_uri(uri) != uri
+
+
+def sqlite_file(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///<path>`` URI, as SQLAlchemy (so MLflow and Optuna)
+    opens it: relative to the working directory, ``sqlite:////abs`` absolute, a ``?query``
+    dropped, ``~`` not expanded. None for another backend or an in-memory database."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    path = uri[len("sqlite:///") :].split("?", 1)[0]
+    return Path(path) if path and path != ":memory:" else None

@@ -18,7 +18,7 @@ from pathlib import Path
 from tatd3.config import Config, flatten, to_dict
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
-from tatd3.masking import has_password, mask_text, mask_uri
+from tatd3.masking import has_password, mask_text, mask_uri, sqlite_file
 from tatd3.run import CHECKPOINTS, RunPaths
 
 FLUSH_SECONDS = 2.0
@@ -63,8 +63,9 @@ def _configure_mlflow_env(uri: str) -> None:
 def check_reachable(uri: str) -> None:
     """Refuse to start when an HTTP tracking server does not answer ``/health``."""
     if not uri.startswith(("http://", "https://")):
-        if uri.startswith("sqlite:///"):
-            parent = Path(uri.removeprefix("sqlite:///")).expanduser().resolve().parent
+        db = sqlite_file(uri)
+        if db is not None:
+            parent = db.resolve().parent
             if not parent.is_dir():
                 raise UserError(f"tracking.uri={uri!r}: folder {parent} does not exist")
         return
@@ -104,9 +105,9 @@ def check_reachable(uri: str) -> None:
 
 def artifact_location(uri: str, experiment: str) -> str | None:
     """For a sqlite store, artifacts go in ``mlartifacts/`` beside the database file."""
-    if uri.startswith("sqlite:///"):
-        db = Path(uri.removeprefix("sqlite:///")).expanduser().resolve()
-        return (db.parent / "mlartifacts" / experiment).as_uri()
+    db = sqlite_file(uri)
+    if db is not None:
+        return (db.resolve().parent / "mlartifacts" / experiment).as_uri()
     return None  # a server decides (its --artifacts-destination)
 
 

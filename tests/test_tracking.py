@@ -14,7 +14,7 @@ from conftest import FAST, run_cli, start_cli, wait_for_file
 from mlflow.tracking import MlflowClient
 from tests_support import free_port
 
-from tatd3.masking import mask_text, mask_uri
+from tatd3.masking import mask_text, mask_uri, sqlite_file
 from tatd3.tracking import MlflowLogger
 from tatd3.train import StopTraining, train
 
@@ -301,6 +301,23 @@ def test_mask_uri_and_text():
     assert mask_uri("sqlite:///mlflow.db") == "sqlite:///mlflow.db"
     text = "storage=postgresql://u:hunter2@h/d and tracking.uri=http://a:b@c:1"
     assert "hunter2" not in mask_text(text) and ":b@" not in mask_text(text)
+
+
+@pytest.mark.parametrize("uri", ["sqlite:///rel.db", "sqlite:///sub/q.db?timeout=5", "abs"])
+def test_sqlite_file_is_the_file_sqlalchemy_opens(tmp_path, monkeypatch, uri):
+    import sqlalchemy
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    uri = f"sqlite:///{tmp_path / 'abs.db'}" if uri == "abs" else uri
+    engine = sqlalchemy.create_engine(uri)
+    with engine.connect() as conn:  # SQLAlchemy creates the file on first connect
+        conn.execute(sqlalchemy.text("create table t (x int)"))
+    engine.dispose()
+    made = sorted(tmp_path.rglob("*.db"))
+    assert [sqlite_file(uri).resolve()] == made
+    assert sqlite_file("sqlite:///:memory:") is None and sqlite_file("sqlite://") is None
+    assert sqlite_file("postgresql://u:p@h/db") is None
 
 
 # --------------------------------------------------------------------------- real server

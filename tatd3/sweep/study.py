@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import optuna
 
 from tatd3.errors import UserError
-from tatd3.masking import mask_text, mask_uri
+from tatd3.masking import mask_text, mask_uri, sqlite_file
 from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
 
 if TYPE_CHECKING:
@@ -20,15 +19,6 @@ FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 
 # Heartbeat retries and fail_stale_trials are marked experimental; we rely on them on purpose.
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-
-
-def sqlite_path(url: str) -> str | None:
-    """The file of a ``sqlite:///<path>`` URL (``sqlite:////abs`` is absolute); None for
-    another backend or an in-memory database."""
-    if not url.startswith("sqlite:///"):
-        return None
-    path = url[len("sqlite:///") :].split("?", 1)[0]
-    return path if path and path != ":memory:" else None
 
 
 def make_storage(
@@ -79,8 +69,8 @@ def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
 
 def load_study(storage_url: str, name: str) -> optuna.Study:
     """Load an existing study, or a one-line error listing the studies that exist."""
-    path = sqlite_path(storage_url)
-    if path is not None and not Path(path).is_file():  # opening it would create an empty one
+    path = sqlite_file(storage_url)
+    if path is not None and not path.is_file():  # opening it would create an empty one
         raise UserError(
             f"study={name!r} not found: storage={mask_uri(storage_url)!r} does not exist; "
             f"allowed: the storage= a sweep wrote (default {DEFAULT_STORAGE}, relative to the "
