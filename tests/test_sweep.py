@@ -492,12 +492,22 @@ class Workers:
         victim = self.start()
         self.wait_for(self.running, "the first trial")
         survivor = self.start()
-        self.wait_for(lambda: self.both_mid_trial(victim), "both workers mid-trial")
+        self.wait_for(lambda: self.stopped_mid_trial(victim), "both workers mid-trial")
         os.killpg(victim.pid, signal.SIGKILL)
         victim.wait()
         out, err = survivor.communicate(timeout=400)
         assert survivor.returncode == 0, err
         return victim, out, err
+
+    def stopped_mid_trial(self, victim: subprocess.Popen) -> bool:
+        """Freeze ``victim`` and say whether both workers are mid-trial; if not, thaw it.
+        Frozen, its trial cannot end between this look and the kill (it did, under load,
+        and the test saw no killed trial)."""
+        os.killpg(victim.pid, signal.SIGSTOP)
+        if self.both_mid_trial(victim):
+            return True
+        os.killpg(victim.pid, signal.SIGCONT)
+        return False
 
     def both_mid_trial(self, victim: subprocess.Popen) -> bool:
         running = self.running()
@@ -554,6 +564,26 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, ml
     assert by_trial[killed[0].number].info.status == "KILLED"
     assert all(by_trial[t.number].info.status == "FINISHED" for t in final if t is not killed[0])
     assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
+
+
+@pytest.mark.parametrize("population", [1, 2])
+def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, population):
+    """A worker SIGKILLed between Optuna's ask and its objective's first lines leaves a
+    RUNNING trial with neither a heartbeat nor a worker pid. The next worker used to count
+    it as a trial that another worker runs and wait on it for ever; it fails it after the
+    grace period, queues it again once, and runs it."""
+    spec = write_spec(tmp_path / "s.yaml", heartbeat={"interval": 1, "grace": 2})
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="t", storage=storage, direction="maximize")
+    orphan = study.ask()  # what the killed worker left
+    orphan.suggest_categorical("agent.batch_size", [16, 32, 64])  # it got this far
+    out = run_cli("sweep", str(spec), "n_trials=1", f"population={population}", *TINY,
+                  "tracking.enabled=false", cwd=tmp_path, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    final = trials(storage)
+    assert [t.state.name for t in final] == ["FAIL", "COMPLETE"]
+    assert final[1].system_attrs.get("failed_trial", final[1].user_attrs.get("retry_of")) == 0
+    assert final[1].params["agent.batch_size"] == final[0].params["agent.batch_size"]
 
 
 def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: str | None = None):

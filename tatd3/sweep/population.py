@@ -32,7 +32,12 @@ from tatd3.sweep.objective import (
     trial_overrides,
     trial_tags,
 )
-from tatd3.sweep.study import count_trials, create_study, requeue_trial
+from tatd3.sweep.study import (
+    count_trials,
+    create_study,
+    fail_unclaimed_trials,
+    requeue_trial,
+)
 from tatd3.tracking import TrackingUnavailable
 from tatd3.train import Member, StopTraining, Trainer
 
@@ -226,12 +231,15 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def recover_dead_trials(study: optuna.Study, tracking_uri: str | None = None) -> list[int]:
+def recover_dead_trials(
+    study: optuna.Study, tracking_uri: str | None = None, grace: float | None = None
+) -> list[int]:
     """Fail the RUNNING trials whose worker is gone and queue each again once; with
     ``tracking_uri``, close their MLflow runs as KILLED (a SIGKILLed worker could not).
 
     A trial of this host is dead when its worker's pid is; one of another host when its
-    worker has not marked it ``last_seen`` for ``STALE_SECONDS``.
+    worker has not marked it ``last_seen`` for ``STALE_SECONDS``. With ``grace``, a trial
+    that no worker claimed within ``grace`` seconds is too (:func:`fail_unclaimed_trials`).
     """
     host, now = socket.gethostname(), time.time()
     recovered = []
@@ -256,6 +264,8 @@ def recover_dead_trials(study: optuna.Study, tracking_uri: str | None = None) ->
 
             runs = {v for k, v in t.user_attrs.items() if k.startswith("mlflow_run_id") and v}
             close_dead_trial_runs(tracking_uri, runs)
+    if grace is not None:
+        recovered += fail_unclaimed_trials(study, grace)
     return recovered
 
 
@@ -265,7 +275,7 @@ def population_worker_loop(
     """Fill ``population`` slots with asked trials and train them in lockstep, refilling
     each trial's slots as it ends, until the study has ``n_trials`` finished trials."""
     study = create_study(ctx, worker)
-    recover_dead_trials(study, ctx.tracking_uri)
+    recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
     per_trial = ctx.spec.seeds_per_trial
     n_groups = max(1, population // per_trial)
     groups: list[TrialSlots | None] = [None] * n_groups
@@ -324,7 +334,7 @@ def population_worker_loop(
                     return
                 # Other workers run the last trials: wait for them, or find them dead.
                 time.sleep(2.0)
-                recover_dead_trials(study, ctx.tracking_uri)
+                recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
                 continue
             trainer.iteration()
             for slots in groups:
@@ -335,7 +345,7 @@ def population_worker_loop(
                 for slots in groups:
                     if slots is not None and slots.state is None:
                         slots.trial.set_user_attr("last_seen", seen)
-                recover_dead_trials(study, ctx.tracking_uri)
+                recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
     except KeyboardInterrupt:
         for slots in groups:
             if slots is not None and slots.state is None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from datetime import datetime
 from typing import TYPE_CHECKING
 
 import optuna
@@ -148,3 +149,27 @@ def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
     study.enqueue_trial(
         params, user_attrs={"retry_of": number, "seed_trial": root}, skip_if_exists=False
     )
+
+
+def fail_unclaimed_trials(study: optuna.Study, grace: float) -> list[int]:
+    """Fail the RUNNING trials that no worker has claimed (no ``worker_pid``) within ``grace``
+    seconds of their start, and queue each again once; return their numbers.
+
+    A worker killed between Optuna's ``ask`` and the objective's first lines leaves such a
+    trial: it may have no heartbeat yet (Optuna's stale check passes it by) and no pid (nor
+    does :func:`tatd3.sweep.population.recover_dead_trials`), so it would stay RUNNING and
+    the other workers, counting it as one of the last trials, would wait on it for ever.
+    """
+    now, failed = datetime.now(), []
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        if "worker_pid" in t.user_attrs or t.datetime_start is None:
+            continue
+        if (now - t.datetime_start).total_seconds() <= grace:
+            continue
+        try:
+            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+        except (RuntimeError, ValueError):  # claimed, or failed by another worker, meanwhile
+            continue
+        requeue_trial(study, t.number, t.params)
+        failed.append(t.number)
+    return failed

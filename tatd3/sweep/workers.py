@@ -20,7 +20,7 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_text
 from tatd3.process import interrupt_on_signals, limit_threads
 from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
-from tatd3.sweep.study import count_trials, create_study, requeue_trial
+from tatd3.sweep.study import count_trials, create_study, fail_unclaimed_trials, requeue_trial
 
 
 def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
@@ -34,6 +34,7 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
     errors = 0  # trials in a row that ended in an exception other than NaN or inf
     while True:
         optuna.storages.fail_stale_trials(study)
+        fail_unclaimed_trials(study, ctx.spec.grace_period)
         counts = count_trials(study.get_trials(deepcopy=False))
         if counts["done"] >= n_trials:
             return
