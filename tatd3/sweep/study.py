@@ -162,8 +162,8 @@ def fail_unclaimed_trials(study: optuna.Study, grace: float) -> list[int]:
     """
     now, failed = datetime.now(), []
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        if "worker_pid" in t.user_attrs or t.datetime_start is None:
-            continue
+        if {"worker_pid", "pbt_member"} & t.user_attrs.keys() or t.datetime_start is None:
+            continue  # claimed (a PBT member's trial runs in its PBT process, without a pid)
         if (now - t.datetime_start).total_seconds() <= grace:
             continue
         try:
