@@ -640,8 +640,9 @@ def validation_table(csv: Path) -> str:
     return "\n".join(lines)
 
 
-def figures(out_root: Path, groups: list[str]) -> list[Path]:
-    """Every published run of ``groups``: eval vs env frames, training mean vs episode."""
+def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png") -> list[Path]:
+    """Every published run of ``groups``: eval vs env frames, training mean vs episode, drawn
+    into ``out_root/name``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -682,7 +683,7 @@ def figures(out_root: Path, groups: list[str]) -> list[Path]:
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("BipedalWalker-v3 on a 2-core CPU: each line is one seed")
     fig.tight_layout()
-    path = out_root / "learning_curves.png"
+    path = out_root / name
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return [path]
@@ -736,6 +737,7 @@ def main() -> None:
     val.add_argument("csv", type=Path, help="<validation dir>/validation.csv")
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
     fig.add_argument("groups", nargs="+", help="run name prefixes, e.g. normal_tatd3")
+    fig.add_argument("--name", default="learning_curves.png", help="the figure's file name")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.cmd == "run":
@@ -764,7 +766,7 @@ def main() -> None:
             raise SystemExit(f"{args.csv} is not a file; give a validation dir's validation.csv")
         print(validation_table(args.csv))
     elif args.cmd == "figures":
-        print(*figures(args.results, args.groups), sep="\n")
+        print(*figures(args.results, args.groups, args.name), sep="\n")
     elif args.cmd == "progress":
         print(progress_table(args.results))
     elif args.cmd == "restore-validation":
