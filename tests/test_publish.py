@@ -488,3 +488,20 @@ def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
                          text=True)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.splitlines() == ["--episodes=50 is invalid; allowed: an integer >= 100"]
+
+
+def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
+    """``publish.py figures <groups> --name``: every seed of each group, into its own file
+    (the README's main figure, learning_curves.png, is left alone)."""
+    for seed in (0, 2):
+        src = REPO / "experiments/results" / f"normal_tuned_s{seed}"
+        (tmp_path / src.name).mkdir()
+        for csv in ("episodes.csv", "evals.csv"):
+            shutil.copy(src / csv, tmp_path / src.name / csv)
+    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(tmp_path)]
+    out = subprocess.run([*script, "figures", "normal_tuned", "--name", "tuned.png"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(tmp_path / "tuned.png")
+    assert (tmp_path / "tuned.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (tmp_path / "learning_curves.png").exists()
