@@ -4,7 +4,7 @@ env:
   reward_scale: 1.0
   action_repeat: 3
 agent:
-  n_actors: 2
+  n_actors: 1
   actor_lr: 8.245479032019653e-05
   critic_lr: 0.0012479007251512532
   batch_size: 1024
@@ -21,7 +21,7 @@ agent:
   hidden_sizes:
   - 400
   - 300
-  actor_q: min
+  actor_q: q1
   action_selection: mean
   lr_schedule: constant
   precision: fp32
@@ -32,7 +32,7 @@ train:
   utd: 1
   eval_every: 5000
   eval_episodes: 20
-  seed: 4
+  seed: 0
   seeds: null
   checkpoint_every: 20000
   keep_eval_policies: false
@@ -49,5 +49,5 @@ tracking:
 device: auto
 resume: null
 tags:
-  group: paper_normal
+  group: paper_normal_td3
 population: []
