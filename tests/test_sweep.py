@@ -582,7 +582,7 @@ def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, populati
     assert out.returncode == 0, out.stderr
     final = trials(storage)
     assert [t.state.name for t in final] == ["FAIL", "COMPLETE"]
-    assert final[1].system_attrs.get("failed_trial", final[1].user_attrs.get("retry_of")) == 0
+    assert final[1].user_attrs["retry_of"] == 0  # queued again by fail_unclaimed_trials
     assert final[1].params["agent.batch_size"] == final[0].params["agent.batch_size"]
 
 
