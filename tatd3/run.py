@@ -147,6 +147,7 @@ def upgrade(state: dict) -> dict:
     state.setdefault("episode_actions", torch.zeros(0, int(state["act_dim"])))
     state.setdefault("episode_end_env_steps", list(state["episode_end_steps"]))
     state.setdefault("episode_end_wall", [])
+    state.setdefault("cpu_s", None)  # before CPU seconds were kept: unknown
     return state
 
 
@@ -194,6 +195,7 @@ def build_summary(
     evals: list[dict],
     wall_s: float,
     mlflow_run_id: str | None,
+    cpu_s: float | None = None,
     **extra,
 ) -> dict:
     """The ``summary.json`` dict: the contract keys, the frame counts and the eval history."""
@@ -209,6 +211,7 @@ def build_summary(
         "final_eval_std": evals[-1]["std"] if evals else None,
         "best_eval_mean": max((e["mean"] for e in evals), default=None),
         "wall_s": float(wall_s),
+        "cpu_s": None if cpu_s is None else float(cpu_s),
         "steps_per_s": total_steps / wall,
         "env_steps_per_s": env_steps / wall,
         "mlflow_run_id": mlflow_run_id,
@@ -233,6 +236,7 @@ def summary_of_state(state: dict, **extra) -> dict:
         episode_end_wall=state["episode_end_wall"],
         evals=state["evals"],
         wall_s=float(state["wall_s"]),
+        cpu_s=state["cpu_s"],
         mlflow_run_id=state["mlflow_run_id"],
         **extra,
     )

@@ -134,6 +134,9 @@ class Member:
         self.evals: list[dict] = []
         self.best_eval = -math.inf
         self.wall_before = 0.0
+        # Process CPU seconds (all threads: core-seconds), across resumes; None where a
+        # checkpoint from before they were kept was resumed (then unknown).
+        self.cpu_before: float | None = 0.0
         self.next_checkpoint = t.checkpoint_every
         # The env RNG state just before the current episode's reset (None: the seeded first
         # reset) and the actions since: a Box2D world cannot be saved, but it can be replayed.
@@ -163,9 +166,21 @@ class Member:
         return True
 
     # ------------------------------------------------------------ env
+    def start_clocks(self) -> None:
+        """This process's part of the run starts now (its wall and CPU seconds)."""
+        self.t_start = time.perf_counter()
+        self.cpu_start = time.process_time()
+
     def wall(self) -> float:
-        """Wall seconds of this run so far, across resumes."""
+        """Wall seconds of this run so far, across resumes (a stopped process's too)."""
         return self.wall_before + (time.perf_counter() - self.t_start)
+
+    def cpu(self) -> float | None:
+        """CPU seconds of the processes that trained this run (every thread's, so core-seconds;
+        a population's members share their process's), across resumes; None if unknown."""
+        if self.cpu_before is None:
+            return None
+        return self.cpu_before + (time.process_time() - self.cpu_start)
 
     def reset_env(self) -> None:
         """Start the next episode (the first one is seeded with ``train.seed``)."""
@@ -249,6 +264,7 @@ class Member:
             "evals": list(self.evals),
             "best_eval": self.best_eval,
             "wall_s": self.wall(),
+            "cpu_s": self.cpu(),
             "next_checkpoint": self.next_checkpoint,
             "mlflow_run_id": self.logger.run_id,
         }
@@ -280,6 +296,7 @@ class Member:
         self.evals = list(state["evals"])
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
+        self.cpu_before = None if state["cpu_s"] is None else float(state["cpu_s"])
         self.next_checkpoint = int(state["next_checkpoint"])
         every = self.config.train.checkpoint_every
         if every != int(state["config"]["train"].get("checkpoint_every", every)):  # on resume
@@ -352,6 +369,7 @@ class Member:
             episode_end_wall=self.episode_end_wall,
             evals=self.evals,
             wall_s=self.wall(),
+            cpu_s=self.cpu(),
             mlflow_run_id=self.logger.run_id,
         )
         write_json(self.paths.summary, self.summary)
@@ -424,7 +442,7 @@ class Trainer:
         self.members[p] = member
         self._batch = None  # batch sizes may have changed
         self.put_on_grid(member)
-        member.t_start = time.perf_counter()
+        member.start_clocks()
         member.reset_env()
 
     def put_on_grid(self, member: Member) -> None:
@@ -600,7 +618,7 @@ class Trainer:
         """Start the clocks and every member's first episode (or its replayed one)."""
         now = time.perf_counter()
         for m in self.members:
-            m.t_start = now
+            m.start_clocks()
             if m.obs is None and not m.done:
                 m.reset_env()
         self._window = deque([(now, self.step)], maxlen=1)  # since the last log line

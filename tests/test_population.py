@@ -179,7 +179,7 @@ def test_per_member_exploration_noise_takes_effect(make_config, tmp_path):
     members = [Member(i, c, tmp_path / f"m{i}", None, _null()) for i, c in enumerate([quiet, loud])]
     trainer = Trainer(members, tmp_path)
     for m in members:
-        m.t_start = time.perf_counter()
+        m.start_clocks()
         m.reset_env()
     greedy = trainer.agent.policy(np.stack([m.obs for m in members])[:, None])[:, 0]
     actions = trainer._actions()
@@ -223,7 +223,7 @@ def test_a_finished_member_resumes_without_replaying_its_last_episode(
 
     config = make_config("env=bipedal_walker", "env.action_repeat=3", "train.max_episodes=1")
     member = Member(0, config, tmp_path / "m0", None, _null())
-    member.t_start = time.perf_counter()
+    member.start_clocks()
     member.reset_env()
     while True:  # full torque one way: it falls within the budget
         action = np.array([1.0, -1.0, 1.0, -1.0], dtype=np.float32)
@@ -333,9 +333,10 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
                                                     "800/1000"], out.stdout  # fmt: skip
     assert all("3/3 members running" in line and " left; " in line for line in status)
     assert "last eval median" in status[-1] and "100-ep training mean median" in status[-1]
-    finals = []
+    finals, cpus = [], []
     for member in members:
         summary = json.loads((member / "summary.json").read_text())
+        cpus.append(summary["cpu_s"])
         state = load_state(member / "checkpoints" / "final.pt")
         agent, config = agent_from_checkpoint(state)
         # A member's batched evaluation equals evaluating it alone, to the last bit.
@@ -349,9 +350,15 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
         assert (member / "learning_curve.png").is_file()
         finals.append(summary["final_eval_mean"])
     assert len(set(finals)) == 3  # three seeds, three different agents
+    # The members share their process's CPU seconds, each as it finished: at the same step,
+    # one after the other (each writes its own outputs, figure included).
+    assert 0 < cpus[0] <= cpus[1] <= cpus[2] < 2 * cpus[0], cpus
     # A member's directory resumes on its own as a solo run, with a larger budget.
+    latest = load_state(members[1] / "checkpoints" / "latest.pt")
     more = run_cli("train", f"resume={members[1]}", "train.total_steps=1100", cwd=tmp_path)
     assert more.returncode == 0, more.stderr
+    # It goes on from its latest checkpoint, and so do its CPU seconds.
+    assert json.loads((members[1] / "summary.json").read_text())["cpu_s"] > latest["cpu_s"] > 0
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tatd3.checkpoint import load_checkpoint
+from tatd3.checkpoint import load_checkpoint, save_checkpoint
 from tatd3.errors import UserError
 from tatd3.logger import RunLogger
 from tatd3.process import bf16_warning, native_bf16
@@ -65,8 +65,10 @@ def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
     with pytest.raises(StopTraining):
         train(cfg, tmp_path / "cut", report=stop_at_600, logger=logger)
     assert logger.status == "KILLED"
-    assert load_checkpoint(tmp_path / "cut/checkpoints/latest.pt")["step"] == 400
+    cut = load_checkpoint(tmp_path / "cut/checkpoints/latest.pt")
+    assert cut["step"] == 400 and cut["cpu_s"] > 0
     resumed = train(cfg, tmp_path / "cut", resume=True)
+    assert resumed["cpu_s"] > cut["cpu_s"]  # CPU seconds go on across the resume
     for key in ("total_steps", "episodes", "final_eval_mean", "best_eval_mean", "evals"):
         assert resumed[key] == full[key], key
     a = load_checkpoint(tmp_path / "full/checkpoints/final.pt")
@@ -99,6 +101,7 @@ def test_summary_and_run_directory(make_config, tmp_path):
         "final_eval_mean",
         "best_eval_mean",
         "wall_s",
+        "cpu_s",
         "steps_per_s",
         "mlflow_run_id",
         "episodes_to_300",
@@ -117,6 +120,26 @@ def test_summary_and_run_directory(make_config, tmp_path):
         "final.pt",
     }
     assert load_checkpoint(tmp_path / "checkpoints/best.pt")["kind"] == "policy"
+
+
+def test_a_checkpoint_without_cpu_seconds_resumes_with_them_unknown(make_config, tmp_path):
+    """Checkpoints from before cpu_s was kept resume; the run's CPU seconds are then unknown
+    (null), not this process's alone."""
+    cfg = make_config("train.total_steps=600", "train.checkpoint_every=200", "train.eval_every=200")
+
+    def stop_at_400(step, value):
+        if step == 400:
+            raise StopTraining("simulated kill")
+
+    with pytest.raises(StopTraining):
+        train(cfg, tmp_path, report=stop_at_400, logger=RecordingLogger())
+    latest = tmp_path / "checkpoints/latest.pt"
+    state = load_checkpoint(latest)
+    del state["cpu_s"]
+    save_checkpoint(latest, state)
+    summary = train(cfg, tmp_path, resume=True)
+    assert summary["total_steps"] == 600 and summary["cpu_s"] is None
+    assert summary["wall_s"] > 0
 
 
 def test_max_episodes_stops_first(make_config, tmp_path):

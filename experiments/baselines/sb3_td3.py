@@ -73,6 +73,7 @@ class Tracker(BaseCallback):
         self.end_wall: list[float] = []
         self.evals: list[dict] = []
         self.t0 = time.perf_counter()
+        self.cpu0 = time.process_time()
 
     def policy(self, obs):
         return self.model.predict(obs, deterministic=True)[0]
@@ -185,6 +186,7 @@ def main() -> None:
         # learn() counts agent steps; the callback stops it at the frame budget.
         model.learn(args.steps, callback=tracker)
         wall = time.perf_counter() - tracker.t0
+        cpu = time.process_time() - tracker.cpu0
         frames = tracker.frames
         if not tracker.evals or tracker.evals[-1]["step"] != frames:
             tracker.evaluate(frames)
@@ -210,6 +212,7 @@ def main() -> None:
             episode_end_wall=tracker.end_wall,
             evals=tracker.evals,
             wall_s=wall,
+            cpu_s=cpu,
             mlflow_run_id=run_id,
         )
         # The eval protocol, so that a table can check that runs it compares share one.
