@@ -75,7 +75,8 @@ from tatd3.run import (
     policy_from_full,
     summary_of_state,
 )
-from tatd3.sweep.export import PLAN, TESTS
+from tatd3.run import VALIDATION_PLAN as PLAN  # not tatd3.sweep.export's: no optuna import
+from tatd3.run import VALIDATION_TESTS as TESTS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STORE = "mlflow.db"  # the published runs' MLflow store, in the results folder

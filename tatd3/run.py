@@ -28,6 +28,8 @@ POPULATION = "population.json"
 SUMMARY = "summary.json"
 CONFIG = "config.yaml"
 CURVE = "learning_curve.png"
+VALIDATION_PLAN = "validation_plan.json"  # a validation dir's (tatd3 best validate=true)
+VALIDATION_TESTS = "validation_test.json"  # a validation run's test episodes, once finished
 VIDEO = "video.gif"
 
 

@@ -13,6 +13,7 @@ from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_uri
+from tatd3.run import VALIDATION_PLAN, VALIDATION_TESTS
 from tatd3.sweep.objective import MakeConfig, aggregate, format_value
 from tatd3.sweep.spec import trial_overrides
 from tatd3.sweep.study import best_table
@@ -145,8 +146,8 @@ def _set(tree: dict, key: str, value) -> None:
     node[parts[-1]] = value
 
 
-PLAN = "validation_plan.json"
-TESTS = "validation_test.json"  # a validation run's test episodes, once it has finished
+PLAN = VALIDATION_PLAN
+TESTS = VALIDATION_TESTS
 
 
 def validate_top(
