@@ -23,7 +23,8 @@
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
 #       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable); then
-#       the tuned TD3 mode runs if lane A has not started them;
+#       the tuned TD3 mode runs if lane A has not started them; lane A takes PBT once its own
+#       runs are done (whichever lane gets there first: a lock), so both cores train;
 # 4. PBT against the validated winner at the same total frames
 #    (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
@@ -239,8 +240,9 @@ lane_a() {
   # (future_work_validate_t<trial>_s<seed>, in the published store for the notebooks).
   publish_validation "$(dirname "$csv")"
   say "lane A: the validated winner: $(winner)"
-  tuned "lane A" tatd3 "${THREADS_A:-1}"
-  tuned "lane A" td3 "${THREADS_A:-1}"
+  tuned "lane A" tatd3 "${THREADS_A:-1}" || return 1
+  tuned "lane A" td3 "${THREADS_A:-1}" || return 1
+  pbt "lane A"
 }
 
 winner() {  # the validated winner's overrides (validation.csv's rank 1); empty before that
@@ -270,8 +272,24 @@ tuned() {
     # shellcheck disable=SC2086  # $w is several overrides
     population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=fp32 \
       'train.seeds=[0,1,2,3,4]' train.eval_episodes=20 train.threads="${3:-1}"
-    publish_members "$dir" "$(basename "$dir")"
+    rc=$?
+    publish_members "$dir" "$(basename "$dir")"  # its finished members, even if it stopped
+    exit "$rc"
   ) 9>"$dir.lock"
+}
+
+# pbt <lane>: PBT over the future-work keys (item 3; resumable: rerunning the sweep goes on
+# from its members' checkpoints), on one thread. Lane A takes it once its own runs are done,
+# lane B after Hardcore: a lock, held as long as the sweep runs, says which lane has it, so
+# both cores train while Hardcore does.
+pbt() {
+  (
+    flock -n 9 || { say "$1: PBT: the other lane has it"; exit 0; }
+    say "$1: PBT over the future-work keys"
+    "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
+      out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
+    say "$1: PBT rc $?"
+  ) 9>"$RUNS/pbt.lock"
 }
 
 sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
@@ -334,10 +352,7 @@ lane_b() {
   population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
     'train.seeds=[0,1,2]' || return 1
   publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
-  say "lane B: PBT over the future-work keys"
-  "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
-    out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
-  say "lane B: PBT rc $?"
+  pbt "lane B"
   tuned "lane B" td3
   [ "$waiting" = 0 ] || sb3_runs
 }
