@@ -40,6 +40,10 @@ class RunLogger:
     def finish(self, status: str, error: str | None = None) -> None:
         """Close the run as FINISHED, FAILED or KILLED."""
 
+    def leave(self) -> None:
+        """This process does not go on with the run it opened again (a population member that
+        had finished or stopped before a resume): it keeps the status and end time it had."""
+
 
 class NullLogger(RunLogger):
     """Tracking turned off."""

@@ -236,11 +236,13 @@ class MlflowLogger(RunLogger):
         self._resume_step = -1
         self._skip_until: dict[str, int] = {}
         self._started_ms = int(time.time() * 1000)
+        self._status_before: str | None = None  # a continued run's, before it was opened
 
         def start() -> str:
             if run_id is None:
                 return self._create_run(parent_run_id, extra_tags or {})
             self.run_id = run_id
+            self._status_before = self.client.get_run(run_id).info.status
             self.client.update_run(run_id, status="RUNNING")
             self._sent = self._live_history()
             # Until the checkpoint's step is known (resumed_from), nothing is sent at or
@@ -474,6 +476,25 @@ class MlflowLogger(RunLogger):
                 self._lost(exc)
 
     # ------------------------------------------------------------ end
+    def leave(self) -> None:
+        """Put back the status the run had before this process opened it (update_run keeps
+        its end time), for a population member that takes no more steps after a resume."""
+        self._stop.set()
+        self._thread.join(timeout=30)
+        before = self._status_before
+        if before is None or before == "RUNNING":
+            return
+        for _ in _tries(self._retry_s):
+            try:
+                self.client.update_run(self.run_id, status=before)
+                return
+            except Exception as exc:
+                self._lost(exc)
+        print(
+            f"tatd3: could not set MLflow run {self.run_id} back to {before}; it shows RUNNING",
+            file=sys.stderr,
+        )
+
     def finish(self, status: str, error: str | None = None) -> None:
         """Flush, record the error (masked) and close the run with ``status``."""
         self._stop.set()

@@ -497,8 +497,10 @@ class Trainer:
             if entry["state"] == "finished":
                 m.load(load_state(m.paths.final), self.agent)
                 m.done, m.summary = True, entry["summary"]
+                m.logger.leave()  # closed before the resume: it stays as it was
             elif entry["state"] == "stopped":
                 m.done, m.stopped = True, StopTraining("stopped before the resume")
+                m.logger.leave()
             else:
                 m.load(load_state(m.paths.checkpoint_at(self.step)), self.agent)
 
@@ -512,7 +514,10 @@ class Trainer:
             return [self.agent.explore(m.obs, m.noise_std(), m.rng)]
         greedy = None
         if any(not m.done and not m.random_phase() for m in members):
-            greedy = self.agent.policy(np.stack([m.obs for m in members])[:, None])[:, 0]
+            # A member that is done takes no action (its row is dropped): zeros stand in for
+            # its observation, which a member resumed as finished or stopped does not have.
+            obs = [np.zeros(m.obs_dim, np.float32) if m.done else m.obs for m in members]
+            greedy = self.agent.policy(np.stack(obs)[:, None])[:, 0]
         actions = []
         for p, m in enumerate(members):
             if m.done:

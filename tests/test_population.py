@@ -251,12 +251,13 @@ def _null():
 POP = [*FAST, "train.total_steps=1000", "train.eval_every=500"]
 
 
-def _full_and_killed(tmp_path, args: list[str], kill_at: int, total: int):
-    """Train ``args`` uninterrupted into ``full/``, and again into ``killed/``, SIGKILLed at
-    the first population checkpoint at or after step ``kill_at``; return the killed dir, its
-    manifest and the step its checkpoint holds."""
-    full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
-    assert full.returncode == 0, full.stderr
+def _full_and_killed(tmp_path, args: list[str], kill_at: int, total: int, full: bool = True):
+    """Train ``args`` uninterrupted into ``full/`` (unless not ``full``), and again into
+    ``killed/``, SIGKILLed at the first population checkpoint at or after step ``kill_at``;
+    return the killed dir, its manifest and the step its checkpoint holds."""
+    if full:
+        out = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
     pop_dir = tmp_path / "killed"
     proc = start_cli("train", *args, f"hydra.run.dir={pop_dir}", cwd=tmp_path)
     manifest = pop_dir / "population.json"
@@ -378,3 +379,31 @@ def test_key_that_cannot_vary_is_refused_in_one_line(tmp_path, override, needle)
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_finished_member_s_mlflow_run_stays_finished_across_a_resume(tmp_path, mlflow_db):
+    """A population with a member that finished before the kill resumes (the resume crashed:
+    a finished member had no observation to stack), and that member's MLflow run, which the
+    resume opens again but no step closes, keeps the status and end time it had (it stayed
+    RUNNING for ever: item 5's seed 2 did); the others close FINISHED as usual."""
+    from mlflow.tracking import MlflowClient
+
+    uri = mlflow_db(tmp_path / "mlflow.db")
+    args = [*POP, "train.seeds=[0,1]", "population=[{train.total_steps:400},{}]",
+            "tracking.enabled=true", f"tracking.uri={uri}"]  # fmt: skip
+    pop_dir, manifest, _ = _full_and_killed(tmp_path, args, 600, 1000, full=False)
+    first = json.loads(manifest.read_text())["members"][0]
+    assert first["state"] == "finished", first
+    client = MlflowClient(tracking_uri=uri)
+    runs = {
+        r.data.tags["run_dir"]: r
+        for r in client.search_runs([e.experiment_id for e in client.search_experiments()])
+    }
+    done = runs[str((pop_dir / "m0-s0").resolve())]
+    assert done.info.status == "FINISHED"
+    out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    for name in ("m0-s0", "m1-s1"):
+        run = client.get_run(runs[str((pop_dir / name).resolve())].info.run_id)
+        assert run.info.status == "FINISHED", (name, run.info.status)
+    assert client.get_run(done.info.run_id).info.end_time == done.info.end_time
