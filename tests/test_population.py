@@ -389,9 +389,10 @@ def test_a_finished_member_s_mlflow_run_stays_finished_across_a_resume(tmp_path,
     from mlflow.tracking import MlflowClient
 
     uri = mlflow_db(tmp_path / "mlflow.db")
-    args = [*POP, "train.seeds=[0,1]", "population=[{train.total_steps:400},{}]",
-            "tracking.enabled=true", f"tracking.uri={uri}"]  # fmt: skip
-    pop_dir, manifest, _ = _full_and_killed(tmp_path, args, 600, 1000, full=False)
+    args = [*POP, "train.seeds=[0,1]", "train.total_steps=600",
+            "population=[{train.total_steps:200},{}]", "tracking.enabled=true",
+            f"tracking.uri={uri}"]  # fmt: skip
+    pop_dir, manifest, _ = _full_and_killed(tmp_path, args, 400, 600, full=False)
     first = json.loads(manifest.read_text())["members"][0]
     assert first["state"] == "finished", first
     client = MlflowClient(tracking_uri=uri)
