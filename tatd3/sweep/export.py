@@ -13,7 +13,8 @@ from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
 from tatd3.logger import make_logger
 from tatd3.masking import mask_uri
-from tatd3.run import VALIDATION_PLAN, VALIDATION_TESTS
+from tatd3.run import VALIDATION_PLAN as PLAN
+from tatd3.run import VALIDATION_TESTS as TESTS
 from tatd3.sweep.objective import MakeConfig, aggregate, format_value
 from tatd3.sweep.spec import trial_overrides
 from tatd3.sweep.study import best_table
@@ -144,10 +145,6 @@ def _set(tree: dict, key: str, value) -> None:
     for part in parts[:-1]:
         node = node.setdefault(part, {})
     node[parts[-1]] = value
-
-
-PLAN = VALIDATION_PLAN
-TESTS = VALIDATION_TESTS
 
 
 def validate_top(
