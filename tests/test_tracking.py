@@ -324,57 +324,59 @@ def test_sqlite_file_is_the_file_sqlalchemy_opens(tmp_path, monkeypatch, uri):
 ADMIN_PASSWORD = "adm1n-Secret-42"
 
 
-def start_mlflow_server(tmp_path, port: int, auth: bool = False) -> subprocess.Popen:
-    """A real ``mlflow server`` on 127.0.0.1:port with its store in tmp_path (once healthy);
-    ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``."""
+def start_mlflow_server(tmp_path, port: int = 0, auth: bool = False) -> subprocess.Popen:
+    """A real ``mlflow server`` on 127.0.0.1 with its store in tmp_path, once healthy; its
+    port is ``proc.port`` (``port=0``: one the OS picks, so no other test can take it first).
+    ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``.
+
+    Healthy means that *this* process logged that it listens: a health check alone can be
+    answered by another test's server that took the same free port (the server binds it seconds
+    after ``free_port`` let it go), whose end would then cut this test off mid-way."""
     # MLflow 3's job runner starts 8 huey consumers that take ~0.6 of a core while idle (and
     # ~11 CPU-seconds to start), stolen from the other test worker; no test runs a job.
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     if auth:
         env["MLFLOW_AUTH_ADMIN_PASSWORD"] = ADMIN_PASSWORD
         env["MLFLOW_FLASK_SERVER_SECRET_KEY"] = "tatd3-tests"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mlflow",
-            "server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--backend-store-uri",
-            f"sqlite:///{tmp_path / 'server.db'}",
-            "--artifacts-destination",
-            str(tmp_path / "server-artifacts"),
-            "--workers",
-            "1",
-            *(["--app-name", "basic-auth"] if auth else []),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-        env=env,
-        cwd=tmp_path,  # basic-auth keeps its users in ./basic_auth.db
-    )
+    log = tmp_path / f"mlflow-server-{time.monotonic_ns()}.out"  # not a file the run writes
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1",
+             "--port", str(port), "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1",
+             *(["--app-name", "basic-auth"] if auth else [])],
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+            cwd=tmp_path,  # basic-auth keeps its users in ./basic_auth.db
+        )  # fmt: skip
+    import re
+
     import requests
 
     deadline = time.time() + 90
-    while time.time() < deadline:
-        try:
-            if requests.get(f"http://127.0.0.1:{port}/health", timeout=1).ok:
-                return proc
-        except requests.RequestException:
-            time.sleep(0.5)
-    os.killpg(proc.pid, signal.SIGKILL)
-    pytest.fail("mlflow server did not start")
+    while time.time() < deadline and proc.poll() is None:
+        bound = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", log.read_text())
+        if bound:
+            proc.port = int(bound.group(1))
+            try:
+                if requests.get(f"http://127.0.0.1:{proc.port}/health", timeout=1).ok:
+                    return proc
+            except requests.RequestException:
+                pass
+        time.sleep(0.5)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    tail = "\n".join(log.read_text().splitlines()[-15:])
+    pytest.fail(f"mlflow server did not start (exit {proc.returncode}):\n{tail}")
 
 
 @pytest.fixture
 def mlflow_server(tmp_path):
-    port = free_port()
-    proc = start_mlflow_server(tmp_path, port)
-    yield port, proc
+    proc = start_mlflow_server(tmp_path)
+    yield proc.port, proc
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -636,8 +638,8 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
 
 
 def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
-    port = free_port()
-    server = start_mlflow_server(tmp_path, port, auth=True)
+    server = start_mlflow_server(tmp_path, auth=True)
+    port = server.port
     try:
         args = [*FAST, "tracking.enabled=true", f"tracking.uri=http://127.0.0.1:{port}",
                 "tracking.video=false"]  # fmt: skip
