@@ -56,9 +56,16 @@ STATUS_WINDOW = 5
 Report = Callable[[int, float], None]
 
 
-def window_rate(points: deque, now: float, step: int) -> float:
+def window_rate(points: deque, now: float, step: int, since: int = 0) -> float | None:
     """Steps per second from the oldest of ``points`` (``(time, step)`` pairs, a bounded
-    deque) to now, which then joins them."""
+    deque) to now, which then joins them. Points before step ``since`` (where learning starts:
+    random actions are many times faster than learning steps) drop out first; None while no
+    point is left to time from."""
+    while points and points[0][1] < since:
+        points.popleft()
+    if not points:
+        points.append((now, step))
+        return None
     t0, s0 = points[0]
     points.append((now, step))
     return (step - s0) / max(now - t0, 1e-9)
@@ -731,7 +738,8 @@ class Trainer:
         back (since the process started, before that), a time left at that rate, the training
         means and last evaluations of the members still running."""
         running = [m for m in self.members if not m.done]
-        rate = window_rate(self._status_points, time.perf_counter(), self.step)
+        starts = max((m.config.train.learning_starts for m in running), default=0)
+        rate = window_rate(self._status_points, time.perf_counter(), self.step, since=starts)
         left = 0.0
         for m in running:
             t = m.config.train
@@ -740,7 +748,7 @@ class Trainer:
                 recent = m.episode_lengths[-MEAN_WINDOW:]
                 steps = min(steps, (t.max_episodes - len(m.episode_returns)) * np.mean(recent))
             left = max(left, steps)
-        seconds = left / rate if rate > 0 else None
+        seconds = left / rate if rate else None
         if seconds is None:
             eta = "-"
         elif seconds < 5400:
@@ -751,7 +759,10 @@ class Trainer:
         line = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} step {self.step}/{total}"
         if not self.solo:
             line += f", {len(running)}/{len(self.members)} members running"
-        line += f", {rate * max(len(running), 1):.1f} member-steps/s, about {eta} left"
+        if rate is None:  # the random-action steps' rate would promise far too little
+            line += ", time left once learning steps are timed"
+        else:
+            line += f", {rate * max(len(running), 1):.1f} member-steps/s, about {eta} left"
 
         def spread(values: list[float]) -> str:
             if len(values) == 1:

@@ -332,7 +332,10 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
     status = [line for line in out.stdout.splitlines() if "checkpoint written" in line]
     assert [line.split()[2].rstrip(",") for line in status] == ["200/1000", "400/1000", "600/1000",
                                                     "800/1000"], out.stdout  # fmt: skip
-    assert all("3/3 members running" in line and " left; " in line for line in status)
+    assert all("3/3 members running" in line for line in status)
+    # The first line (step 200) has no learning step to time yet (learning starts at 100).
+    assert "time left once learning steps are timed" in status[0]
+    assert all(" member-steps/s, about " in line and " left; " in line for line in status[1:])
     assert "last eval median" in status[-1] and "100-ep training mean median" in status[-1]
     finals, cpus = [], []
     for member in members:

@@ -274,3 +274,7 @@ def test_status_rate_is_over_the_last_lines_not_since_the_start():
     rates = [window_rate(points, t, s) for t, s in ((10, 1000), (20, 1100), (30, 1200), (40, 1300))]
     assert rates[:3] == [100.0, 55.0, 40.0]  # since the start, until the window is full
     assert rates[3] == 10.0  # then over the last 3 intervals: the fast start has dropped out
+    # Better: the random-action steps before learning starts never count at all.
+    points = deque([(0.0, 0)], maxlen=3)
+    rates = [window_rate(points, t, s, since=1000) for t, s in ((10, 1000), (20, 1100), (30, 1200))]
+    assert rates == [None, 10.0, 10.0]  # untimed until a point at or past the start
