@@ -98,7 +98,9 @@ def machine() -> str:
 class OurContender:
     """Our training loop's step, instrumented: env, action, sample, update, logging."""
 
-    def __init__(self, name: str, cfg: AgentConfig, learning_starts: int, seed: int = 0):
+    def __init__(
+        self, name: str, cfg: AgentConfig, learning_starts: int, workdir: Path, seed: int = 0
+    ):
         self.name, self.cfg = name, cfg
         self.env = make_env(EnvConfig(id=ENV_ID))
         obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
@@ -106,7 +108,7 @@ class OurContender:
         self.buffer = ReplayBuffer(200_000, obs_dim, act_dim, seed)
         self.rng = np.random.default_rng(seed)
         self.obs, _ = self.env.reset(seed=seed)
-        self.logger = _bench_logger()
+        self.logger = _bench_logger(workdir / name)
         self.times = {k: 0.0 for k in ("env", "action", "sample", "critic", "actor", "logging")}
         self.n_critic_only = self.n_with_actor = 0
         self.t_critic_only = self.t_with_actor = 0.0
@@ -180,14 +182,16 @@ class OurContender:
         return n / (time.perf_counter() - start)
 
 
-def _bench_logger():
-    """A real MLflow logger into a throwaway sqlite store, so logging costs what it costs."""
+def _bench_logger(workdir: Path):
+    """A real MLflow logger into a throwaway sqlite store in ``workdir``, so logging costs
+    what it costs."""
     from tatd3.config import Config
     from tatd3.logger import make_logger
 
-    tmp = Path(tempfile.mkdtemp(prefix="tatd3-bench-"))
-    cfg = Config(tracking=TrackingConfig(uri=f"sqlite:///{tmp / 'mlflow.db'}", experiment="bench"))
-    return make_logger(cfg, tmp / "run")
+    workdir.mkdir(parents=True, exist_ok=True)
+    uri = f"sqlite:///{workdir / 'mlflow.db'}"
+    cfg = Config(tracking=TrackingConfig(uri=uri, experiment="bench"))
+    return make_logger(cfg, workdir / "run")
 
 
 class PeerContender:
@@ -238,13 +242,15 @@ def _peer(name: str, module: str, learning_starts: int):
 class PopulationContender:
     """``size`` TATD3 members in the real training loop (tatd3.train.Trainer), tracking off."""
 
-    def __init__(self, size: int, precision: str, learning_starts: int, threads: int) -> None:
+    def __init__(
+        self, size: int, precision: str, learning_starts: int, threads: int, workdir: Path
+    ) -> None:
         from tatd3.config import Config, TrainConfig
         from tatd3.logger import NullLogger
         from tatd3.train import Member, Trainer
 
         self.size = size
-        tmp = Path(tempfile.mkdtemp(prefix="tatd3-bench-pop-"))
+        tmp = workdir / f"pop{size}-{precision}"
         members = []
         for p in range(size):
             config = Config(
@@ -278,7 +284,8 @@ def _solo_process(kind: str, steps: int, learning_starts: int) -> float:
 
     limit_threads(1)
     if kind == "tatd3":
-        return PopulationContender(1, "fp32", learning_starts, 1).run(steps)
+        with tempfile.TemporaryDirectory(prefix="tatd3-bench-") as workdir:
+            return PopulationContender(1, "fp32", learning_starts, 1, Path(workdir)).run(steps)
     peer = PeerContender("sb3_td3", "stable_baselines3", learning_starts)
     return peer.run(steps)
 
@@ -297,7 +304,9 @@ def two_processes(kind: str, steps: int, learning_starts: int) -> float | None:
     return float(sum(rates))
 
 
-def population_rows(sizes: list[int], steps: int, learning_starts: int, threads: int) -> list:
+def population_rows(
+    sizes: list[int], steps: int, learning_starts: int, threads: int, workdir: Path
+) -> list:
     """Member env steps/s of the training loop for each population size, fp32 and bf16.
 
     Where this CPU emulates bf16 (no ``avx512_bf16``/``amx_bf16``: ~12x slower than fp32),
@@ -308,7 +317,7 @@ def population_rows(sizes: list[int], steps: int, learning_starts: int, threads:
     for precision in ("fp32", "bf16"):
         n = max(10, steps // 10) if precision == "bf16" and native_bf16() is False else steps
         for size in sizes:
-            contender = PopulationContender(size, precision, learning_starts, threads)
+            contender = PopulationContender(size, precision, learning_starts, threads, workdir)
             rate = contender.run(n)
             rows.append(
                 {"size": size, "precision": precision, "member_steps_per_s": rate, "steps": n}
@@ -357,10 +366,29 @@ def run_bench(
 
     ``precision`` applies to our two contenders only (the peers are always fp32).
     """
+    # The contenders' scratch (MLflow stores, population dirs) goes when the bench ends.
+    with tempfile.TemporaryDirectory(prefix="tatd3-bench-") as workdir:
+        return _run_bench(
+            steps, rounds, learning_starts, threads, precision, eval_episodes, population,
+            Path(workdir),
+        )  # fmt: skip
+
+
+def _run_bench(
+    steps: int,
+    rounds: int,
+    learning_starts: int,
+    threads: int,
+    precision: str,
+    eval_episodes: int,
+    population: list[int] | None,
+    workdir: Path,
+) -> dict:
     torch.set_num_threads(threads)
     ours = {"hidden_sizes": HIDDEN, "batch_size": BATCH, "precision": precision}
-    tatd3 = OurContender("tatd3", AgentConfig(**ours), learning_starts)
-    td3 = OurContender("td3_mode", AgentConfig(n_actors=1, actor_q="q1", **ours), learning_starts)
+    tatd3 = OurContender("tatd3", AgentConfig(**ours), learning_starts, workdir)
+    td3_cfg = AgentConfig(n_actors=1, actor_q="q1", **ours)
+    td3 = OurContender("td3_mode", td3_cfg, learning_starts, workdir)
     contenders = [tatd3, td3]
     for peer in (
         _peer("sb3_td3", "stable_baselines3", learning_starts),
@@ -431,8 +459,10 @@ def run_bench(
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
     }
+    for contender in (tatd3, td3):  # closed before their store is deleted
+        contender.logger.finish("FINISHED")
     if population:
-        result["population"] = population_rows(population, steps, learning_starts, threads)
+        result["population"] = population_rows(population, steps, learning_starts, threads, workdir)
         result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
         result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
         result["machine"] = machine()

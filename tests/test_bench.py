@@ -20,6 +20,8 @@ DESIGN_KEYS = {
 
 
 def test_bench_json_has_every_key(tmp_path):
+    scratch = tmp_path / "tmp"  # where the bench's MLflow stores and population dirs go
+    scratch.mkdir()
     out = run_cli(
         "bench",
         "--json",
@@ -31,8 +33,11 @@ def test_bench_json_has_every_key(tmp_path):
         "population=1",
         cwd=tmp_path,
         timeout=600,
+        env={"TMPDIR": str(scratch)},
     )
     assert out.returncode == 0, out.stderr
+    # ... and they are gone at the end (torch may keep its own inductor cache there).
+    assert [p.name for p in scratch.iterdir() if p.name.startswith("tatd3")] == []
     result = json.loads(out.stdout)  # the JSON alone on stdout
     assert DESIGN_KEYS <= result.keys()
     for key in ("tatd3_steps_per_s", "td3_mode_steps_per_s", "gemm_flops_per_s"):
