@@ -812,6 +812,10 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
         mlflow_db(d / "mlflow.db")
     out = run_cli("sweep", str(full / "s.yaml"), *PBT_ARGS, cwd=full)
     assert out.returncode == 0, out.stderr
+    # One status line per checkpoint (300 steps): what a log of a PBT of hours shows.
+    status = [ln for ln in out.stdout.splitlines() if ln.endswith("checkpoint written")]
+    assert [ln.split()[2].rstrip(",") for ln in status] == ["300/1200", "600/1200", "900/1200"]
+    assert all("4/4 members running" in ln for ln in status), out.stdout
     lineage = full / "runs/sweeps/p/pbt/lineage.csv"
     rows = lineage.read_text().strip().splitlines()
     assert len(rows) == 1 + 2  # header, then one copy per round (4 x 0.25) at 400 and 800

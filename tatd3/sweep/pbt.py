@@ -110,7 +110,7 @@ class PbtRun:
             members.append(member)
             self.trials.append(trial.number)
             self.history.append([{"step": 0, **params}])
-        self.trainer = Trainer(members, self.dir)
+        self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
 
     def _resume(self) -> None:
@@ -133,7 +133,7 @@ class PbtRun:
                 member.config, agent=from_dict(state["config"]).agent
             )
             members.append(member)
-        self.trainer = Trainer(members, self.dir)
+        self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
         self.trainer.load()
 
