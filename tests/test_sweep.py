@@ -403,23 +403,17 @@ def postgres(tmp_path):
         capture_output=True,
     )  # fmt: skip
     pwfile.unlink()
-    port = free_port()
-    subprocess.run(
-        [
-            *as_pg,
-            _pg_bin("pg_ctl"),
-            "-D",
-            str(data),
-            "-l",
-            str(data / "log"),
-            "-w",
-            "-o",
-            f"-h 127.0.0.1 -p {port} -k {data}",
-            "start",
-        ],
-        check=True,
-        capture_output=True,
-    )
+    for attempt in range(3):  # a free port can be taken by another test's server meanwhile
+        port = free_port()
+        started = subprocess.run(
+            [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(data / "log"), "-w", "-o",
+             f"-h 127.0.0.1 -p {port} -k {data}", "start"],
+            capture_output=True,
+        )  # fmt: skip
+        if started.returncode == 0:
+            break
+        if attempt == 2:
+            pytest.fail(f"postgres did not start:\n{(data / 'log').read_text()[-2000:]}")
     subprocess.run(
         [
             *as_pg,
