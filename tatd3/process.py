@@ -5,6 +5,7 @@ Thread limits and signal handling are each written once, here.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 
@@ -41,6 +42,33 @@ def native_bf16(cpuinfo: str | None = None) -> bool | None:
         if line.startswith("flags"):
             return any(flag in line.split(":", 1)[-1].split() for flag in BF16_FLAGS)
     return None
+
+
+@functools.lru_cache(maxsize=4)
+def machine_name(cpuinfo: str | None = None) -> str:
+    """The CPU a run trains on, as ``/proc/cpuinfo`` names it (the model name, which is only
+    ``AMD EPYC`` on some virtual machines, then its family and model, which tell Zen 3 from
+    Zen 4), the cores and the torch version: a run's speed depends on all of them."""
+    import platform
+
+    import torch
+
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+        if not line.strip():  # the first processor's block is enough
+            break
+    name = fields.get("model name") or platform.processor() or platform.machine() or "unknown"
+    if "cpu family" in fields and "model" in fields:
+        name += f" (family {fields['cpu family']} model {fields['model']})"
+    return f"{name}, {os.cpu_count()} cores, torch {torch.__version__}"
 
 
 def bf16_warning(precisions, native: bool | None) -> str | None:

@@ -150,6 +150,7 @@ def upgrade(state: dict) -> dict:
     state.setdefault("episode_end_env_steps", list(state["episode_end_steps"]))
     state.setdefault("episode_end_wall", [])
     state.setdefault("cpu_s", None)  # before CPU seconds were kept: unknown
+    state.setdefault("machines", [None])  # before machines were kept: one not recorded
     return state
 
 
@@ -198,6 +199,7 @@ def build_summary(
     wall_s: float,
     mlflow_run_id: str | None,
     cpu_s: float | None = None,
+    machines: list[str | None] | None = None,
     **extra,
 ) -> dict:
     """The ``summary.json`` dict: the contract keys, the frame counts and the eval history."""
@@ -214,6 +216,7 @@ def build_summary(
         "best_eval_mean": max((e["mean"] for e in evals), default=None),
         "wall_s": float(wall_s),
         "cpu_s": None if cpu_s is None else float(cpu_s),
+        "machines": list(machines or []),
         "steps_per_s": total_steps / wall,
         "env_steps_per_s": env_steps / wall,
         "mlflow_run_id": mlflow_run_id,
@@ -239,6 +242,7 @@ def summary_of_state(state: dict, **extra) -> dict:
         evals=state["evals"],
         wall_s=float(state["wall_s"]),
         cpu_s=state["cpu_s"],
+        machines=state["machines"],
         mlflow_run_id=state["mlflow_run_id"],
         **extra,
     )

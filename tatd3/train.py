@@ -144,6 +144,9 @@ class Member:
         # Process CPU seconds (all threads: core-seconds), across resumes; None where a
         # checkpoint from before they were kept was resumed (then unknown).
         self.cpu_before: float | None = 0.0
+        # The machines its processes ran on, in order, each once in a row (None: a part from
+        # before they were kept); a run's speed is a figure of its machine.
+        self.machines: list[str | None] = []
         self.next_checkpoint = t.checkpoint_every
         # The env RNG state just before the current episode's reset (None: the seeded first
         # reset) and the actions since: a Box2D world cannot be saved, but it can be replayed.
@@ -174,9 +177,18 @@ class Member:
 
     # ------------------------------------------------------------ env
     def start_clocks(self) -> None:
-        """This process's part of the run starts now (its wall and CPU seconds)."""
+        """This process's part of the run starts now (its wall and CPU seconds), on this
+        machine (added to ``machines`` where the last part ran elsewhere)."""
+        from tatd3.process import machine_name
+
         self.t_start = time.perf_counter()
         self.cpu_start = time.process_time()
+        if self.done:  # a finished member trains no more here
+            return
+        here = machine_name()
+        if not self.machines or self.machines[-1] != here:
+            self.machines.append(here)
+        self.logger.set_tags({"machines": "; ".join(m or "not recorded" for m in self.machines)})
 
     def wall(self) -> float:
         """Wall seconds of this run so far, across resumes (a stopped process's too)."""
@@ -272,6 +284,7 @@ class Member:
             "best_eval": self.best_eval,
             "wall_s": self.wall(),
             "cpu_s": self.cpu(),
+            "machines": list(self.machines),
             "next_checkpoint": self.next_checkpoint,
             "mlflow_run_id": self.logger.run_id,
         }
@@ -304,6 +317,7 @@ class Member:
         self.best_eval = float(state["best_eval"])
         self.wall_before = float(state["wall_s"])
         self.cpu_before = None if state["cpu_s"] is None else float(state["cpu_s"])
+        self.machines = list(state["machines"])
         self.next_checkpoint = int(state["next_checkpoint"])
         every = self.config.train.checkpoint_every
         if every != int(state["config"]["train"].get("checkpoint_every", every)):  # on resume
@@ -377,6 +391,7 @@ class Member:
             evals=self.evals,
             wall_s=self.wall(),
             cpu_s=self.cpu(),
+            machines=self.machines,
             mlflow_run_id=self.logger.run_id,
         )
         write_json(self.paths.summary, self.summary)

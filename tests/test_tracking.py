@@ -122,6 +122,11 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
     client, found = runs(uri)
     assert len(found) == 1 and found[0].info.run_id == run_id
     assert found[0].info.status == "FINISHED"
+    from tatd3.process import machine_name
+
+    # Two processes on one machine: it is named once, in the run and in its summary.
+    assert found[0].data.tags["machines"] == machine_name()
+    assert json.loads((run_dir / "summary.json").read_text())["machines"] == [machine_name()]
     episodes = list(range(200, 1601, 200))
     if replay == "exact":  # nothing sent twice, no marker
         assert steps_of(client, run_id, "train/episode_return") == episodes

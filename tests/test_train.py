@@ -102,6 +102,7 @@ def test_summary_and_run_directory(make_config, tmp_path):
         "best_eval_mean",
         "wall_s",
         "cpu_s",
+        "machines",
         "steps_per_s",
         "mlflow_run_id",
         "episodes_to_300",
@@ -135,10 +136,14 @@ def test_a_checkpoint_without_cpu_seconds_resumes_with_them_unknown(make_config,
         train(cfg, tmp_path, report=stop_at_400, logger=RecordingLogger())
     latest = tmp_path / "checkpoints/latest.pt"
     state = load_checkpoint(latest)
-    del state["cpu_s"]
+    del state["cpu_s"], state["machines"]
     save_checkpoint(latest, state)
     summary = train(cfg, tmp_path, resume=True)
     assert summary["total_steps"] == 600 and summary["cpu_s"] is None
+    from tatd3.process import machine_name
+
+    # The machines as well: the part before the resume ran on one not recorded.
+    assert summary["machines"] == [None, machine_name()]
     assert summary["wall_s"] > 0
 
 
@@ -278,3 +283,20 @@ def test_status_rate_is_over_the_last_lines_not_since_the_start():
     points = deque([(0.0, 0)], maxlen=3)
     rates = [window_rate(points, t, s, since=1000) for t, s in ((10, 1000), (20, 1100), (30, 1200))]
     assert rates == [None, 10.0, 10.0]  # untimed until a point at or past the start
+
+
+def test_machine_name_tells_the_cpu_generation_from_cpuinfo():
+    import os
+
+    import torch
+
+    from tatd3.process import machine_name
+
+    zen3 = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+    zen3 += "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 26\nmodel\t\t: 9\n"
+    tail = f", {os.cpu_count()} cores, torch {torch.__version__}"
+    # The first processor's block; "AMD EPYC" alone would not tell Zen 3 from Zen 4.
+    assert machine_name(zen3) == "AMD EPYC (family 25 model 1)" + tail
+    spr = "cpu family\t: 6\nmodel\t\t: 143\nmodel name\t: Intel(R) Xeon(R) Platinum 8481C CPU\n"
+    assert machine_name(spr) == "Intel(R) Xeon(R) Platinum 8481C CPU (family 6 model 143)" + tail
+    assert machine_name("flags\t: fpu\n").endswith(tail)  # no model: still one line

@@ -38,7 +38,7 @@ from tatd3.checkpoint import write_json
 from tatd3.config import DEFAULT_TRACKING_URI, EnvConfig
 from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
-from tatd3.process import interrupt_on_signals
+from tatd3.process import interrupt_on_signals, machine_name
 from tatd3.run import RunPaths, build_summary
 from tatd3.tracking import get_or_create_experiment
 from tatd3.train import EVAL_SEED_OFFSET
@@ -149,6 +149,7 @@ def main() -> None:
             "seed": str(args.seed),
             "run_dir": str(out),
             "env_settings": args.env_settings,
+            "machines": machine_name(),
         },
         run_name=f"sb3-td3-{args.env_settings}-{args.env}-s{args.seed}",
     )
@@ -213,6 +214,7 @@ def main() -> None:
             evals=tracker.evals,
             wall_s=wall,
             cpu_s=cpu,
+            machines=[machine_name()],
             mlflow_run_id=run_id,
         )
         # The eval protocol, so that a table can check that runs it compares share one.
