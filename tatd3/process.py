@@ -8,6 +8,8 @@ from __future__ import annotations
 import functools
 import os
 import signal
+import threading
+import time
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
@@ -42,6 +44,52 @@ def native_bf16(cpuinfo: str | None = None) -> bool | None:
         if line.startswith("flags"):
             return any(flag in line.split(":", 1)[-1].split() for flag in BF16_FLAGS)
     return None
+
+
+class _RunningClock:
+    """Wall seconds with the spans the process was stopped in (SIGSTOP, ``kill -STOP`` to lend
+    the cores to something else) left out. A daemon thread wakes every ``period`` seconds; a
+    wake-up later than ``slack`` past its time means the whole process was not running then.
+    Started on first use."""
+
+    def __init__(self, period: float = 0.5, slack: float = 2.0) -> None:
+        self.period, self.slack = period, slack
+        self.stopped = 0.0
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def after_fork(self) -> None:
+        self._lock = threading.Lock()
+        self._thread = None
+
+    def _watch(self) -> None:
+        last = time.perf_counter()
+        while True:
+            time.sleep(self.period)
+            now = time.perf_counter()
+            late = now - last - self.period
+            if late > self.slack:
+                with self._lock:
+                    self.stopped += late
+            last = now
+
+    def __call__(self) -> float:
+        if self._thread is None:
+            with self._lock:
+                if self._thread is None:
+                    self._thread = threading.Thread(
+                        target=self._watch, name="tatd3-running-clock", daemon=True
+                    )
+                    self._thread.start()
+        with self._lock:
+            return time.perf_counter() - self.stopped
+
+
+running_clock = _RunningClock()
+# A forked child has no watcher thread (and maybe a lock its parent's held): it starts its own.
+os.register_at_fork(after_in_child=running_clock.after_fork)
+"""Seconds on a clock that stands still while the process is stopped: ``wall_s``, the
+steps/s and the status line's time left use it, so a paused run's figures are its own."""
 
 
 @functools.lru_cache(maxsize=4)

@@ -34,7 +34,7 @@ from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import mask_uri
-from tatd3.process import StopAtCheckpoint, default_threads, stop_requested
+from tatd3.process import StopAtCheckpoint, default_threads, running_clock, stop_requested
 from tatd3.run import (
     MEAN_WINDOW,
     RunPaths,
@@ -181,7 +181,7 @@ class Member:
         machine (added to ``machines`` where the last part ran elsewhere)."""
         from tatd3.process import machine_name
 
-        self.t_start = time.perf_counter()
+        self.t_start = running_clock()
         self.cpu_start = time.process_time()
         if self.done:  # a finished member trains no more here
             return
@@ -191,8 +191,9 @@ class Member:
         self.logger.set_tags({"machines": "; ".join(m or "not recorded" for m in self.machines)})
 
     def wall(self) -> float:
-        """Wall seconds of this run so far, across resumes (a stopped process's too)."""
-        return self.wall_before + (time.perf_counter() - self.t_start)
+        """Wall seconds of this run so far, across resumes, without the spans its process was
+        stopped in (SIGSTOP: :data:`tatd3.process.running_clock`)."""
+        return self.wall_before + (running_clock() - self.t_start)
 
     def cpu(self) -> float | None:
         """CPU seconds of the processes that trained this run (every thread's, so core-seconds;
@@ -643,7 +644,7 @@ class Trainer:
     # ------------------------------------------------------------ loop
     def start(self) -> None:
         """Start the clocks and every member's first episode (or its replayed one)."""
-        now = time.perf_counter()
+        now = running_clock()
         for m in self.members:
             m.start_clocks()
             if m.obs is None and not m.done:
@@ -708,7 +709,7 @@ class Trainer:
         self.step += 1
         self._learn()
         if self.step % first.log_every == 0:
-            now = time.perf_counter()
+            now = running_clock()
             self._sps = window_rate(self._window, now, self.step)
             self._log_training(self._sps)
         due = [m for m in members if not m.done and m.step % m.config.train.eval_every == 0]
@@ -754,7 +755,7 @@ class Trainer:
         means and last evaluations of the members still running."""
         running = [m for m in self.members if not m.done]
         starts = max((m.config.train.learning_starts for m in running), default=0)
-        rate = window_rate(self._status_points, time.perf_counter(), self.step, since=starts)
+        rate = window_rate(self._status_points, running_clock(), self.step, since=starts)
         left = 0.0
         for m in running:
             t = m.config.train

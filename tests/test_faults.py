@@ -376,3 +376,28 @@ def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds, 
         left, right = load_state(a), load_state(b)
         assert left["episode_returns"] == right["episode_returns"]
         assert [e["mean"] for e in left["evals"]] == [e["mean"] for e in right["evals"]]
+
+
+def test_a_run_stopped_with_sigstop_does_not_count_the_pause_in_its_wall_time(tmp_path):
+    """`kill -STOP` / `-CONT` (lending the cores to something else): the pause is not the
+    run's time, in ``wall_s``, per-episode wall times or the steps/s."""
+    import signal
+
+    from conftest import wait_for_file
+
+    run_dir = tmp_path / "run"
+    args = [*FAST, "train.total_steps=2400", "train.checkpoint_every=400", "train.eval_every=1200",
+            "train.progress=false"]  # fmt: skip
+    proc = start_cli("train", *args, f"hydra.run.dir={run_dir}", cwd=tmp_path, output=True)
+    wait_for_file(run_dir / "checkpoints/latest.pt")  # training, past the imports
+    proc.send_signal(signal.SIGSTOP)
+    time.sleep(8)
+    proc.send_signal(signal.SIGCONT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    state = load_state(run_dir / "checkpoints/final.pt")
+    walls = [0.0, *state["episode_end_wall"]]
+    longest = max(b - a for a, b in zip(walls, walls[1:], strict=False))
+    assert longest < 4.0, walls  # an episode of 200 steps, not 8 s of pause
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert walls[-1] <= summary["wall_s"] < walls[-1] + 4
