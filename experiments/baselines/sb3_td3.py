@@ -38,7 +38,7 @@ from tatd3.checkpoint import write_json
 from tatd3.config import DEFAULT_TRACKING_URI, EnvConfig
 from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
-from tatd3.process import interrupt_on_signals, machine_name
+from tatd3.process import interrupt_on_signals, machine_name, running_clock
 from tatd3.run import RunPaths, build_summary
 from tatd3.tracking import get_or_create_experiment
 from tatd3.train import EVAL_SEED_OFFSET
@@ -72,7 +72,7 @@ class Tracker(BaseCallback):
         self.end_steps: list[int] = []
         self.end_wall: list[float] = []
         self.evals: list[dict] = []
-        self.t0 = time.perf_counter()
+        self.t0 = running_clock()
         self.cpu0 = time.process_time()
 
     def policy(self, obs):
@@ -87,7 +87,7 @@ class Tracker(BaseCallback):
         )
         self.client.log_metric(self.run_id, "eval/mean", result["mean"], step=step)
         self.client.log_metric(self.run_id, "eval/std", result["std"], step=step)
-        sps = step / (time.perf_counter() - self.t0)
+        sps = step / (running_clock() - self.t0)
         self.client.log_metric(self.run_id, "train/steps_per_s", sps, step=step)
 
     def _on_step(self) -> bool:
@@ -101,7 +101,7 @@ class Tracker(BaseCallback):
             self.recent.append(self.ret)
             self.returns.append(self.ret)
             self.end_steps.append(step)
-            self.end_wall.append(time.perf_counter() - self.t0)
+            self.end_wall.append(running_clock() - self.t0)
             for key, value in (
                 ("train/episode_return", self.ret),
                 ("train/episode_length", self.len),
@@ -186,7 +186,7 @@ def main() -> None:
     try:
         # learn() counts agent steps; the callback stops it at the frame budget.
         model.learn(args.steps, callback=tracker)
-        wall = time.perf_counter() - tracker.t0
+        wall = running_clock() - tracker.t0
         cpu = time.process_time() - tracker.cpu0
         frames = tracker.frames
         if not tracker.evals or tracker.evals[-1]["step"] != frames:
