@@ -453,6 +453,8 @@ class Trainer:
         self._batch = None
         # More state to commit with each population checkpoint (PBT's rounds).
         self.manifest_extra: Callable[[], dict] | None = None
+        # More to say in the status line (PBT's rounds and leader).
+        self.status_extra: Callable[[], str] | None = None
 
     @property
     def solo(self) -> bool:
@@ -810,6 +812,8 @@ class Trainer:
             line += "; last eval median by trial: " + ", ".join(
                 f"{t} {np.median(by_trial[t]):.1f}" for t in order
             )
+        if self.status_extra:
+            line += f"; {self.status_extra()}"
         return line + "; checkpoint written"
 
     def _next_checkpoint(self) -> int:

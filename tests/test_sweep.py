@@ -810,6 +810,9 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     status = [ln for ln in out.stdout.splitlines() if ln.endswith("checkpoint written")]
     assert [ln.split()[2].rstrip(",") for ln in status] == ["300/1200", "600/1200", "900/1200"]
     assert all("4/4 members running" in ln for ln in status), out.stdout
+    # ... with PBT's rounds so far (one at 400, one at 800 env frames) and its leader.
+    rounds = [ln.split("PBT round ")[1].split(",")[0] for ln in status]
+    assert rounds == ["0", "1", "2"] and all("; leader m" in ln for ln in status), status
     lineage = full / "runs/sweeps/p/pbt/lineage.csv"
     rows = lineage.read_text().strip().splitlines()
     assert len(rows) == 1 + 2  # header, then one copy per round (4 x 0.25) at 400 and 800

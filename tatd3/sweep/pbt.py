@@ -57,6 +57,11 @@ def _perturb(dist, value, factors: list[float], rng: np.random.Generator):
     return int(round(new)) if dist.type == "int" else new
 
 
+def _short(value) -> str:
+    """A value for a log line: floats to 3 significant digits."""
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
 def _agent_values(config) -> dict:
     agent = dataclasses.asdict(config.agent)
     return {f"agent.{k}": v for k, v in agent.items()}
@@ -112,6 +117,7 @@ class PbtRun:
             self.history.append([{"step": 0, **params}])
         self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
+        self.trainer.status_extra = self.status
 
     def _resume(self) -> None:
         from tatd3.config import from_dict
@@ -135,6 +141,7 @@ class PbtRun:
             members.append(member)
         self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
+        self.trainer.status_extra = self.status
         self.trainer.load()
 
     def state(self) -> dict:
@@ -146,6 +153,20 @@ class PbtRun:
             "rounds": self.rounds,
             "rng": self.rng.bit_generator.state,
         }
+
+    def status(self) -> str:
+        """The status line's PBT part: rounds so far, copies, and the member that leads."""
+        members = self.trainer.members
+        line = f"PBT round {self.rounds}, {len(self.lineage)} copies"
+        scored = [(m.evals[-1]["mean"], p) for p, m in enumerate(members) if m.evals]
+        if scored:
+            score, p = max(scored)
+            agent = _agent_values(members[p].config)
+            values = ", ".join(
+                f"{key.split('.', 1)[1]} {_short(agent[key])}" for key in self.spec.params
+            )
+            line += f"; leader m{p} (last eval {score:.1f}: {values})"
+        return line
 
     # ------------------------------------------------------------ rounds
     def interval_steps(self) -> int:
