@@ -86,10 +86,10 @@ class _RunningClock:
 
 
 running_clock = _RunningClock()
-# A forked child has no watcher thread (and maybe a lock its parent's held): it starts its own.
-os.register_at_fork(after_in_child=running_clock.after_fork)
 """Seconds on a clock that stands still while the process is stopped: ``wall_s``, the
 steps/s and the status line's time left use it, so a paused run's figures are its own."""
+# A forked child has no watcher thread (and maybe a lock its parent's held): it starts its own.
+os.register_at_fork(after_in_child=running_clock.after_fork)
 
 
 @functools.lru_cache(maxsize=4)

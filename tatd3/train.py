@@ -34,7 +34,13 @@ from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import mask_uri
-from tatd3.process import StopAtCheckpoint, default_threads, running_clock, stop_requested
+from tatd3.process import (
+    StopAtCheckpoint,
+    default_threads,
+    machine_name,
+    running_clock,
+    stop_requested,
+)
 from tatd3.run import (
     MEAN_WINDOW,
     RunPaths,
@@ -179,8 +185,6 @@ class Member:
     def start_clocks(self) -> None:
         """This process's part of the run starts now (its wall and CPU seconds), on this
         machine (added to ``machines`` where the last part ran elsewhere)."""
-        from tatd3.process import machine_name
-
         self.t_start = running_clock()
         self.cpu_start = time.process_time()
         if self.done:  # a finished member trains no more here
