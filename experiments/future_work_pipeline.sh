@@ -24,7 +24,9 @@
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
 #       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable); then
 #       the tuned TD3 mode runs if lane A has not started them; lane A takes PBT once its own
-#       runs are done (whichever lane gets there first: a lock), so both cores train;
+#       runs are done (whichever lane gets there first: a lock), so both cores train; when
+#       lane B finds PBT on one thread in lane A after Hardcore, PBT stops at a checkpoint and
+#       goes on in lane B on both threads;
 # 4. PBT against the validated winner at the same total frames
 #    (experiments/results/pbt_vs_static/).
 # Every finished run is published into experiments/results/ (normal_sb3_{same,raw}_s<seed>,
@@ -282,14 +284,33 @@ tuned() {
 # from its members' checkpoints), on one thread. Lane A takes it once its own runs are done,
 # lane B after Hardcore: a lock, held as long as the sweep runs, says which lane has it, so
 # both cores train while Hardcore does.
+# pbt <lane> [threads] [wait]: "wait" takes the lock once the other lane lets it go.
+# Returns 3 where the other lane has it.
 pbt() {
+  local threads=${2:-1}
   (
-    flock -n 9 || { say "$1: PBT: the other lane has it"; exit 0; }
-    say "$1: PBT over the future-work keys"
-    "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads=1 storage="$ST" \
+    if [ "${3:-}" = wait ]; then
+      flock -w 300 9 || { say "$1: PBT: the other lane did not let it go"; exit 3; }
+    else
+      flock -n 9 || { say "$1: PBT: the other lane has it"; exit 3; }
+    fi
+    say "$1: PBT over the future-work keys, $threads thread(s)"
+    "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads="$threads" storage="$ST" \
       out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
     say "$1: PBT rc $?"
   ) 9>"$RUNS/pbt.lock"
+}
+
+# pbt_on_two_threads <lane>: Hardcore is done and lane A trains PBT on one thread while this
+# core idles: PBT checkpoints and stops (SIGUSR1: lane A ends there), then goes on here on
+# both cores (PBT's fp32 GEMMs are what bound it: about 1.6x on 2 threads).
+pbt_on_two_threads() {
+  local pid
+  pid=$(pgrep -f "tatd3 sweep .*pbt_future_work.yaml threads=1 .*$RUNS") || return 0
+  say "$1: PBT on one thread in lane A: it checkpoints, stops and goes on here on two"
+  # shellcheck disable=SC2086  # one pid, or none
+  kill -USR1 $pid
+  pbt "$1" 2 wait
 }
 
 sb3_protocol() {  # the eval episodes a finished SB3 run used (10 before they were recorded)
@@ -352,7 +373,7 @@ lane_b() {
   population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
     'train.seeds=[0,1,2]' || return 1
   publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
-  pbt "lane B"
+  pbt "lane B" || { [ $? = 3 ] && pbt_on_two_threads "lane B"; }
   tuned "lane B" td3
   [ "$waiting" = 0 ] || sb3_runs
 }
