@@ -45,7 +45,7 @@ done < <(
 
 # Per run, the further of this snapshot and the last: a checkout that lost runs/ starts its
 # runs again, and their first checkpoints must not replace the last snapshot's further ones.
-cpu="$(lscpu | sed -n 's/^Model name: *//p' | head -1), family $(lscpu | sed -n 's/^CPU family: *//p') model $(lscpu | sed -n 's/^Model: *//p'), $(nproc --all) cores"
+cpu="$("$PY" -c 'from tatd3.process import machine_name; print(machine_name())')"  # as runs name it
 "$PY" "$REPO/experiments/publish.py" --results "$tmp" merge-progress "$OUT" --cpu "$cpu" \
   </dev/null | while read -r line; do say "$line"; done
 if ! ls "$tmp"/*/progress.json >/dev/null 2>&1; then

@@ -9,10 +9,7 @@ installed (the ``bench`` extra) are skipped with a note.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -75,23 +72,16 @@ def gemm_flops_per_s(n: int = 2048, repeats: int = 10) -> float:
 
 
 def machine() -> str:
-    """CPU model, cores and torch version."""
-    model = platform.processor() or platform.machine()
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
+    """The machine as runs name it (CPU model, family and model, cores, torch version), then
+    the threads, torch's CPU capability and whether bf16 is native."""
+    from tatd3.process import machine_name, native_bf16
+
     threads = torch.get_num_threads()
     capability = torch.backends.cpu.get_cpu_capability()  # e.g. AVX512, or AMX where present
-    from tatd3.process import native_bf16
-
     bf16 = {True: "yes", False: "no (emulated: slow)", None: "unknown"}[native_bf16()]
     return (
-        f"{model}, {os.cpu_count()} cores, {threads} threads, torch {torch.__version__}, "
-        f"cpu capability {capability}, bf16 instructions {bf16}"
+        f"{machine_name()}, {threads} threads, cpu capability {capability}, "
+        f"bf16 instructions {bf16}"
     )
 
 
