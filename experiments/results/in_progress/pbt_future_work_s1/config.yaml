@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.0024384255846226824
-  critic_lr: 8.909044664452643e-05
-  batch_size: 512
+  actor_lr: 0.0004583719060748346
+  critic_lr: 0.00020472449270849755
+  batch_size: 1024
   buffer_size: 1000000
-  exploration_noise: 0.06182206385673954
+  exploration_noise: 0.27781899485573763
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000

@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 7.772212421595558e-05
-  critic_lr: 0.0001209431126842549
-  batch_size: 64
+  actor_lr: 0.00016859694321628155
+  critic_lr: 0.00020472449270849755
+  batch_size: 512
   buffer_size: 1000000
-  exploration_noise: 0.08188462287432959
+  exploration_noise: 0.27781899485573763
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000
