@@ -267,6 +267,13 @@ tuned() {
   if [ "$2" = td3 ]; then
     dir=$RUNS/normal_tuned_td3 experiment=paper_normal_td3 label="tuned TD3 mode, 5 seeds"
   fi
+  # Published (all 5 seeds in experiments/results/, committed) is done, even where runs/ is
+  # gone (a new checkout, a new host): it is not trained again.
+  local s published=1
+  for s in 0 1 2 3 4; do
+    [ -f "$REPO/experiments/results/$(basename "$dir")_s$s/summary.json" ] || published=0
+  done
+  [ "$published" = 0 ] || { say "$lane: $label: done and published"; return 0; }
   w=$(winner)
   [ -n "$w" ] || { say "$lane: $label waits for the validation's winner"; return 0; }
   (
