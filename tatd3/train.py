@@ -43,6 +43,7 @@ from tatd3.process import (
 )
 from tatd3.run import (
     MEAN_WINDOW,
+    POPULATION,
     RunPaths,
     build_summary,
     episodes_to_threshold,  # noqa: F401 - part of this module's API since the start
@@ -513,25 +514,39 @@ class Trainer:
         for m in running:
             os.replace(m.paths.pending_latest, m.paths.latest)
 
+    def _load_member(self, m: Member, path: Path) -> None:
+        """``m`` from the checkpoint at ``path``; one whose content does not fit (a key
+        missing, a tensor of the wrong shape: damaged, or not this run's) is a one-line
+        :class:`UserError` that names it."""
+        state = load_state(path)
+        try:
+            m.load(state, self.agent)
+        except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise UserError(
+                f"checkpoint={str(path)!r} cannot be resumed: {type(exc).__name__} "
+                f"{reason[:120]} (damaged, or written for another run)"
+            ) from None
+
     def load(self) -> None:
         """Continue every member from its checkpoint (the population's consistent set)."""
         if self.solo:
             member = self.members[0]
-            member.load(load_state(latest_checkpoint(member.run_dir)), self.agent)
+            self._load_member(member, latest_checkpoint(member.run_dir))
             self.step = member.step
             return
         manifest = read_population(self.population_dir)
         self.step = int(manifest["step"])
         for m, entry in zip(self.members, manifest["members"], strict=True):
             if entry["state"] == "finished":
-                m.load(load_state(m.paths.final), self.agent)
+                self._load_member(m, m.paths.final)
                 m.done, m.summary = True, entry["summary"]
                 m.logger.leave()  # closed before the resume: it stays as it was
             elif entry["state"] == "stopped":
                 m.done, m.stopped = True, StopTraining("stopped before the resume")
                 m.logger.leave()
             else:
-                m.load(load_state(m.paths.checkpoint_at(self.step)), self.agent)
+                self._load_member(m, m.paths.checkpoint_at(self.step))
 
     # ------------------------------------------------------------ pieces
     def _actions(self) -> list[np.ndarray]:
@@ -965,6 +980,21 @@ def train_population(
         Member(i, c, d, r, lg)
         for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
     ]
+    # Members that had finished or stopped before this resume: whatever goes wrong now, their
+    # runs keep the status they had (a failed resume is not theirs to report).
+    closed = set()
+    if resume and (Path(population_dir) / POPULATION).is_file():
+        entries = read_population(Path(population_dir))["members"]
+        closed = {i for i, e in enumerate(entries) if e["state"] in ("finished", "stopped")}
+
+    def close(status: str, error: str) -> None:
+        for m in members:
+            if m.index in closed:
+                if not m.done:  # not loaded yet: load() would have left it
+                    m.logger.leave()
+            elif not m.done:
+                m.logger.finish(status, error=error)
+
     try:
         trainer = Trainer(members, Path(population_dir), status=status)
         if resume:
@@ -976,13 +1006,9 @@ def train_population(
         summaries = trainer.run()
         write_population(Path(population_dir), members, trainer.step)
     except KeyboardInterrupt:
-        for m in members:
-            if not m.done:
-                m.logger.finish("KILLED", error="interrupted")
+        close("KILLED", "interrupted")
         raise
     except BaseException as exc:
-        for m in members:
-            if not m.done:
-                m.logger.finish("FAILED", error=f"{type(exc).__name__}: {exc}")
+        close("FAILED", f"{type(exc).__name__}: {exc}")
         raise
     return summaries

@@ -133,10 +133,14 @@ def resume_population(population_dir: Path, overrides: list[str]) -> list[dict]:
         configs.append(resumed_config(state, member_dir, overrides))
         dirs.append(member_dir)
         run_ids.append(state.get("mlflow_run_id"))
-    loggers = [
-        make_logger(c, d, run_id=r, tags={"command": command.COMMAND_LINE[0]})
-        for c, d, r in zip(configs, dirs, run_ids, strict=True)
-    ]
+    loggers = []
+    try:
+        for c, d, r in zip(configs, dirs, run_ids, strict=True):
+            loggers.append(make_logger(c, d, run_id=r, tags={"command": command.COMMAND_LINE[0]}))
+    except BaseException:
+        for logger in loggers:  # opened again, but no step taken: each keeps the status it had
+            logger.leave()
+        raise
     summaries = train_population(
         configs, population_dir, dirs, loggers=loggers, resume=True, status=True
     )

@@ -411,3 +411,40 @@ def test_a_finished_member_s_mlflow_run_stays_finished_across_a_resume(tmp_path,
         run = client.get_run(runs[str((pop_dir / name).resolve())].info.run_id)
         assert run.info.status == "FINISHED", (name, run.info.status)
     assert client.get_run(done.info.run_id).info.end_time == done.info.end_time
+
+
+def test_a_failed_resume_leaves_a_member_that_had_finished_as_it_was(tmp_path, mlflow_db):
+    """A resume that fails before it gets to a finished member (member 0's checkpoint holds a
+    broken replay buffer; member 1 had finished) says so in one line that names the
+    checkpoint, closes member 0's run FAILED and leaves member 1's FINISHED, with its end time
+    (it was marked FAILED: not its failure)."""
+    from mlflow.tracking import MlflowClient
+
+    from tatd3.run import RunPaths
+
+    uri = mlflow_db(tmp_path / "mlflow.db")
+    args = [*POP, "train.total_steps=600",
+            "population=[{},{train.total_steps:200}]", "tracking.enabled=true",
+            f"tracking.uri={uri}"]  # fmt: skip
+    pop_dir, manifest, step = _full_and_killed(tmp_path, args, 400, 600, full=False)
+    members = json.loads(manifest.read_text())["members"]
+    assert [m["state"] for m in members] == ["running", "finished"], members
+    names = [m["dir"] for m in members]
+    path = RunPaths(pop_dir / names[0]).checkpoint_at(step)
+    state = torch.load(path, weights_only=False)
+    del state["buffer"]["obs"]
+    torch.save(state, path)
+    client = MlflowClient(tracking_uri=uri)
+    runs = {
+        r.data.tags["run_dir"]: r
+        for r in client.search_runs([e.experiment_id for e in client.search_experiments()])
+    }
+    broken, done = (runs[str((pop_dir / n).resolve())] for n in names)
+    assert done.info.status == "FINISHED"
+    out = run_cli("train", f"resume={pop_dir}", cwd=tmp_path)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert str(path) in lines[-1] and "cannot be resumed: KeyError 'obs'" in lines[-1], lines
+    assert client.get_run(broken.info.run_id).info.status == "FAILED"
+    after = client.get_run(done.info.run_id).info
+    assert (after.status, after.end_time) == ("FINISHED", done.info.end_time)
