@@ -107,21 +107,22 @@ all_done() {  # every member dir of the population dir $1 has its summary.json
   [ "$n" -gt 0 ]
 }
 
-# population <label> <dir> <train args...>: train a population into <dir>, or resume it from
-# its checkpoints, or skip it when every member has its summary.json.
+# population <label> <dir> <threads> <train args...>: train a population into <dir> on
+# <threads> torch threads, or resume it from its checkpoints (on <threads>: a resume may
+# change them), or skip it when every member has its summary.json.
 population() {
-  local label="$1" dir="$2"
-  shift 2
+  local label="$1" dir="$2" threads="$3"
+  shift 3
   if all_done "$dir"; then
     say "$label: done"
     return 0
   elif ls "$dir"/m*/checkpoints/latest.pt >/dev/null 2>&1; then
-    say "$label: resumes"
-    "$BIN/tatd3" train resume="$dir"
+    say "$label: resumes on $threads thread(s)"
+    "$BIN/tatd3" train resume="$dir" train.threads="$threads"
   else
-    say "$label: starts"
+    say "$label: starts on $threads thread(s)"
     rm -rf "$dir"  # killed before its first checkpoint: nothing to keep
-    "$BIN/tatd3" train "$@" train.progress=false hydra.run.dir="$dir" \
+    "$BIN/tatd3" train "$@" train.threads="$threads" train.progress=false hydra.run.dir="$dir" \
       tracking.uri="$MLFLOW_TRACKING_URI"
   fi
   local rc=$?
@@ -279,8 +280,8 @@ tuned() {
   (
     flock -n 9 || { say "$lane: $label: the other lane has it"; exit 0; }
     # shellcheck disable=SC2086  # $w is several overrides
-    population "$lane: $label" "$dir" +experiment=$experiment $w agent.precision=fp32 \
-      'train.seeds=[0,1,2,3,4]' train.eval_episodes=20 train.threads="${3:-1}"
+    population "$lane: $label" "$dir" "${3:-1}" +experiment=$experiment $w agent.precision=fp32 \
+      'train.seeds=[0,1,2,3,4]' train.eval_episodes=20
     rc=$?
     publish_members "$dir" "$(basename "$dir")"  # its finished members, even if it stopped
     exit "$rc"
@@ -377,14 +378,15 @@ lane_b() {
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
   # A Hardcore run stopped by hand (SIGUSR1/SIGTERM: it resumes) ends lane B here: PBT and
   # the tuned TD3 runs start only after Hardcore has finished.
-  population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" +experiment=paper_hardcore \
-    'train.seeds=[0,1,2]' || return 1
+  population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" "${THREADS_B:-1}" \
+    +experiment=paper_hardcore 'train.seeds=[0,1,2]' || return 1
   publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
-  pbt "lane B" || { [ $? = 3 ] && pbt_on_two_threads "lane B"; }
+  pbt "lane B" "${THREADS_B:-1}" || { [ $? = 3 ] && pbt_on_two_threads "lane B"; }
   tuned "lane B" td3
   [ "$waiting" = 0 ] || sb3_runs
 }
 
+# LANES=b THREADS_B=2 gives Hardcore both cores, then PBT (which waits for it).
 # LANES=a or LANES=b runs one lane (e.g. to restart one while the other runs on); THREADS_A=2
 # resumes the validation on 2 threads (when lane B is done: ~1.4-1.75x faster on the Zen 2;
 # trial 57's solo run, batch 512, on a Zen 3: 25.0 steps/s on 2 threads, 16.0 on one).
