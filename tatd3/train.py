@@ -522,10 +522,10 @@ class Trainer:
         try:
             m.load(state, self.agent)
         except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            reason = " ".join([type(exc).__name__, *str(exc).strip().splitlines()[:1]])
             raise UserError(
-                f"checkpoint={str(path)!r} cannot be resumed: {type(exc).__name__} "
-                f"{reason[:120]} (damaged, or written for another run)"
+                f"checkpoint={str(path)!r} cannot be resumed: {reason[:160]} "
+                "(damaged, or written for another run)"
             ) from None
 
     def load(self) -> None:
