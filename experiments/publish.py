@@ -11,7 +11,9 @@
     python experiments/publish.py figures normal_tatd3 normal_td3 normal_sb3_td3
 
 ``run`` writes ``experiments/results/<name>/`` (for a killed, unfinished run, only the
-CSVs, a ``progress.json`` from its last checkpoint and the figure):
+CSVs, a ``progress.json`` from its last checkpoint and the figure, and with ``--test-best``
+its ``best.pt`` so far and that policy's 100-episode test, ``eval_best.json``, which
+``tatd3 evaluate checkpoint=.../best.pt episodes=100`` repeats):
 
 - ``episodes.csv``: every training episode (episode, env_step at its end, original return,
   length in agent steps, 100-episode mean), from the run's checkpoint (``final.pt``, or
@@ -80,6 +82,7 @@ from tatd3.run import VALIDATION_TESTS as TESTS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STORE = "mlflow.db"  # the published runs' MLflow store, in the results folder
+EVAL_BEST = "eval_best.json"  # an unfinished run's best.pt over the test episodes (--test-best)
 VALIDATION_SEED = 100_000  # policy selection episodes, disjoint from the test seeds 0..99
 EPISODE_KEYS = {
     "train/episode_return": "return",
@@ -170,6 +173,7 @@ def publish_run(
     threads: int = 1,
     select_episodes: int = 50,
     top: int = 5,
+    test_best: bool = False,
 ) -> Path:
     """Publish ``run_dir`` as ``out_root/name`` (built aside, then swapped in) and its MLflow
     record into the published store."""
@@ -177,7 +181,7 @@ def publish_run(
     latest = None if paths.summary.is_file() else load_state(paths.latest)
     out_root.mkdir(parents=True, exist_ok=True)
     with building(out_root / name) as out:
-        _publish_into(out, name, paths, latest, episodes, threads, select_episodes, top)
+        _publish_into(out, name, paths, latest, episodes, threads, select_episodes, top, test_best)
     return out_root / name
 
 
@@ -208,9 +212,11 @@ def _publish_into(
     threads: int,
     select_episodes: int,
     top: int,
+    test_best: bool = False,
 ) -> None:
     """Everything :func:`publish_run` writes, into ``out``; ``latest`` is the checkpoint of an
-    unfinished run (None for a finished one)."""
+    unfinished run (None for a finished one), whose ``best.pt`` ``test_best`` copies and
+    tests."""
     from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
@@ -277,6 +283,19 @@ def _publish_into(
         (out / CONFIG).write_text(yaml.safe_dump(state["config"], sort_keys=False))
     if not finished:
         write_json(out / "progress.json", summary)
+        if test_best and paths.best.is_file():
+            # The best periodic-eval policy so far and its 100-episode test: a run that has
+            # not finished still answers "how good is its best policy", and keeps it.
+            shutil.copy2(paths.best, out / BEST)
+            result = evaluate_checkpoint(out / BEST, episodes, seed=0, threads=threads)
+            (out / "eval.json").unlink()  # what `tatd3 evaluate` writes beside the copy
+            result.pop("eval_json")
+            result.update(
+                checkpoint=BEST,
+                step=int(load_state(out / BEST)["step"]),
+                best_eval_mean=summary["best_eval_mean"],
+            )
+            write_json(out / EVAL_BEST, result)
         from tatd3.plots import checkpoint_curve_png
 
         checkpoint_curve_png(
@@ -577,9 +596,9 @@ def progress_table(out_root: Path) -> str:
     stands at its last checkpoint, and when and where that was (its ``snapshot.json``)."""
     lines = [
         "| run | env | agent steps done / budget | episodes | 100-ep training mean "
-        "| positive episodes of the last 100 | last eval (episodes) | best eval | wall time "
-        "| snapshot |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| positive episodes of the last 100 | last eval (episodes) | best eval "
+        "| best.pt, test (episodes) | wall time | snapshot |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(out_root.glob("*/progress.json")):
         p = json.loads(path.read_text())
@@ -598,10 +617,14 @@ def progress_table(out_root: Path) -> str:
             e = p["evals"][-1]
             last = f"{e['mean']:.1f} at {e['env_step']:,} frames ({train.get('eval_episodes')})"
         best = "—" if p["best_eval_mean"] is None else f"{p['best_eval_mean']:.1f}"  # no eval yet
+        tested = "—"
+        if (path.parent / EVAL_BEST).is_file():
+            t = json.loads((path.parent / EVAL_BEST).read_text())
+            tested = f"{t['mean']:.1f} ± {t['std']:.1f}, step {t['step']:,} ({t['episodes']})"
         lines.append(
             f"| {path.parent.name} | {p['env_id']} | {budget} | {p['episodes']} "
             f"| {p['return_mean100']:.1f} | {p['positive_episodes_last100']} | {last} "
-            f"| {best} | {p['wall_s'] / 3600:.1f} h | {taken} |"
+            f"| {best} | {tested} | {p['wall_s'] / 3600:.1f} h | {taken} |"
         )
     return "\n".join(lines)
 
@@ -701,6 +724,11 @@ def main() -> None:
     one.add_argument(
         "--top", type=int, default=5, help="kept eval policies (by training eval) to validate"
     )
+    one.add_argument(
+        "--test-best",
+        action="store_true",
+        help="an unfinished run: copy its best.pt and test it over --episodes (eval_best.json)",
+    )
     imp = sub.add_parser(
         "import", help="put results folders published before the store existed into it"
     )
@@ -749,6 +777,7 @@ def main() -> None:
             args.results,
             select_episodes=args.select_episodes,
             top=args.top,
+            test_best=args.test_best,
         )
         print(out)
     elif args.cmd == "import":

@@ -2,7 +2,8 @@
 # The pipeline's unfinished runs (experiments/future_work_pipeline.sh) as they stand at their
 # last checkpoints, into experiments/results/in_progress/: per run the CSVs, progress.json,
 # config and figure that `publish.py run` writes for a killed run (not its MLflow copy: the
-# published store stays the finished runs'), and table.md (`publish.py progress`). runs/ is not
+# published store stays the finished runs'), its best.pt so far with a 100-episode test
+# (eval_best.json), and table.md (`publish.py progress`). runs/ is not
 # in git and a new checkout has lost it before: this keeps the curves so far. Each snapshot
 # replaces the last run by run where it is further (see below); a run that finished is
 # published by the pipeline and left out here.
@@ -21,10 +22,16 @@ say() { echo "$(date -Is) snapshot: $*"; }
 tmp=$(mktemp -d "$(dirname "$OUT")/.in_progress.XXXXXX") || exit 1
 trap 'rm -rf "$tmp"' EXIT
 n=0
+# Each run's best.pt so far, and its test over TEST_EPISODES deterministic episodes (seeds 0..,
+# as `tatd3 evaluate` plays them; eval_best.json); TEST_EPISODES=0 leaves the policies out.
+TEST_EPISODES="${TEST_EPISODES:-100}"
+test=()
+[ "$TEST_EPISODES" -gt 0 ] && test=(--test-best --episodes "$TEST_EPISODES")
 
 snap() {  # snap <run dir> <name>: an unfinished run with a checkpoint
   [ -f "$1/checkpoints/latest.pt" ] && [ ! -f "$1/summary.json" ] || return 0
-  if "$PY" "$REPO/experiments/publish.py" --results "$tmp" run "$1" "$2" </dev/null >/dev/null; then
+  if "$PY" "$REPO/experiments/publish.py" --results "$tmp" run "$1" "$2" "${test[@]}" \
+    </dev/null >/dev/null; then
     n=$((n + 1))
   else
     say "$1 as $2 failed"

@@ -225,11 +225,34 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     assert copy.data.tags["tatd3.histories_from"] == "checkpoint"
     assert (pub_dir / "killed_s0/learning_curve.png").is_file()
     assert not (pub_dir / "killed_s0/policy.pt").exists()
-    # Where the unfinished run stands, one row (experiments/snapshot_progress.sh's table.md).
+    assert not (pub_dir / "killed_s0/best.pt").exists()
+    # --test-best (snapshot_progress.sh): the best policy so far, and its test over --episodes,
+    # which `tatd3 evaluate` repeats on the copy.
+    tested = subprocess.run(
+        [*script, "run", str(run_dir), "killed_best_s0", "--test-best", "--episodes", "3"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert tested.returncode == 0, tested.stderr
+    folder = pub_dir / "killed_best_s0"
+    result = json.loads((folder / "eval_best.json").read_text())
+    best_step = load_checkpoint(run_dir / "checkpoints/best.pt")["step"]
+    assert (result["checkpoint"], result["step"], result["episodes"]) == ("best.pt", best_step, 3)
+    assert result["best_eval_mean"] == progress["best_eval_mean"]
+    assert not (folder / "eval.json").exists()
+    again = run_cli("evaluate", f"checkpoint={folder / 'best.pt'}", "episodes=3", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert json.loads((folder / "eval.json").read_text())["returns"] == result["returns"]
+    # Where the unfinished runs stand, one row each (experiments/snapshot_progress.sh's table.md).
     rows = subprocess.run([*script, "progress"], capture_output=True, text=True, env=env)
     assert rows.returncode == 0, rows.stderr
+    (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| killed_best_s0 ")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[8] == (f"{result['mean']:.1f} ± {result['std']:.1f}, step {best_step:,} (3)")
     (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| killed_s0 ")]
     cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[8] == "—"
     assert cells[1] == "Pendulum-v1"
     assert cells[2] == f"{checkpoint['step']:,} / 100,000"
     assert cells[3] == str(len(checkpoint["episode_returns"]))
