@@ -33,17 +33,21 @@ train:
   eval_every: 10000
   eval_episodes: 10
   seed: 0
+  seeds: null
   checkpoint_every: 10000
-  threads: 1
-  progress: true
+  keep_eval_policies: false
+  threads: 2
+  progress: false
   log_every: 1000
+  schedule: []
 tracking:
   enabled: true
-  uri: sqlite:////root/paper/mlflow.db
-  experiment: paper
+  uri: sqlite:////work/main/runs/study/mlflow.db
+  experiment: tatd3
   video: true
   run_name: null
 device: auto
 resume: null
 tags:
   group: paper_hardcore
+population: []
