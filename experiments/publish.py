@@ -664,6 +664,26 @@ def validation_table(csv: Path) -> str:
     return "\n".join(lines)
 
 
+# Per env: the seed paper's claim on the training mean (episode, score, label), and the line
+# drawn on the eval axis (score, label).
+FIGURE_MILESTONES = {
+    "BipedalWalker-v3": (
+        300,
+        SOLVED_THRESHOLD,
+        "paper: ~300 by episode ~300",
+        SOLVED_THRESHOLD,
+        "solved: 300",
+    ),
+    "BipedalWalkerHardcore-v3": (
+        800,
+        0.0,
+        "paper: positive by episode ~800",
+        235.0,
+        "rl-zoo TQC: 235 after 2M steps",
+    ),
+}
+
+
 def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png") -> list[Path]:
     """Every published run of ``groups``: eval vs env frames, training mean vs episode, drawn
     into ``out_root/name``."""
@@ -674,8 +694,11 @@ def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png"
 
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     fig, (ax_eval, ax_train) = plt.subplots(1, 2, figsize=(13, 4.8))
+    env_id = "BipedalWalker-v3"  # a run folder with no config.yaml: the paper's normal walker
     for color, group in zip(colors, groups):
         dirs = sorted(d for d in out_root.glob(f"{group}_s*") if (d / "episodes.csv").is_file())
+        if dirs and (dirs[0] / CONFIG).is_file():
+            env_id = yaml.safe_load((dirs[0] / CONFIG).read_text())["env"]["id"]
         for i, run in enumerate(dirs):
             label = f"{group} ({len(dirs)} seeds)" if i == 0 else None
             evals = pd.read_csv(run / "evals.csv")
@@ -700,12 +723,16 @@ def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png"
             )
     ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10–20 episodes)")
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
-    ax_train.axvline(300, color="tab:red", ls=":", lw=1, label="paper: ~300 by episode ~300")
+    episode, score, claim, ref, ref_label = FIGURE_MILESTONES.get(
+        env_id, FIGURE_MILESTONES["BipedalWalker-v3"]
+    )
+    ax_train.axvline(episode, color="tab:red", ls=":", lw=1, label=claim)
+    ax_train.axhline(score, color="tab:red", ls=":", lw=1)
+    ax_eval.axhline(ref, color="tab:green", ls="--", lw=1, label=ref_label)
     for ax in (ax_eval, ax_train):
-        ax.axhline(SOLVED_THRESHOLD, color="tab:green", ls="--", lw=1)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle("BipedalWalker-v3 on a 2-core CPU: each line is one seed")
+    fig.suptitle(f"{env_id} on a 2-core CPU: each line is one seed")
     fig.tight_layout()
     path = out_root / name
     fig.savefig(path, dpi=100)

@@ -242,8 +242,11 @@ class MlflowLogger(RunLogger):
             if run_id is None:
                 return self._create_run(parent_run_id, extra_tags or {})
             self.run_id = run_id
-            self._status_before = self.client.get_run(run_id).info.status
+            before = self.client.get_run(run_id)
+            self._status_before = before.info.status
             self.client.update_run(run_id, status="RUNNING")
+            if "error" in before.data.tags:  # why the last process stopped: no longer the run's
+                self.client.delete_tag(run_id, "error")
             self._sent = self._live_history()
             # Until the checkpoint's step is known (resumed_from), nothing is sent at or
             # before a key's last step in the store: never a replay check from step 0.

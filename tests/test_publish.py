@@ -528,3 +528,10 @@ def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
     assert out.stdout.strip() == str(tmp_path / "tuned.png")
     assert (tmp_path / "tuned.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not (tmp_path / "learning_curves.png").exists()
+    # A Hardcore group (its config.yaml names the env): drawn against Hardcore's milestones.
+    src = REPO / "experiments/results/hardcore_tatd3_s1"
+    shutil.copytree(src, tmp_path / src.name, ignore=shutil.ignore_patterns("*.pt", "*.png"))
+    out = subprocess.run([*script, "figures", "hardcore_tatd3", "--name", "hard.png"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -177,7 +177,8 @@ def test_resume_whose_replay_differs_supersedes_the_killed_process_points(
     assert steps_of(client, run_id, EPISODE) == [100, 200, 300, 500]  # nothing sent twice yet
     resumed.log_metrics({EPISODE: -390, "train/steps_per_s": 62.0}, 400)  # differs
     resumed.log_metrics({EPISODE: -450, "train/steps_per_s": 63.0}, 450)
-    resumed.finish("KILLED")
+    resumed.finish("KILLED", error="interrupted")
+    assert client.get_run(run_id).data.tags["error"] == "interrupted"
     assert history() == {
         EPISODE: {100: -100, 200: -200, 300: -300, 400: -390, 450: -450},
         "train/steps_per_s": {100: 50, 200: 50, 300: 61, 400: 62, 450: 63},
@@ -194,6 +195,7 @@ def test_resume_whose_replay_differs_supersedes_the_killed_process_points(
     again.log_metrics({EPISODE: -450, "train/steps_per_s": 70.0}, 450)
     again.log_metrics({EPISODE: -600, "train/steps_per_s": 71.0}, 600)
     again.finish("FINISHED")
+    assert "error" not in client.get_run(run_id).data.tags  # the last stop's, not this end's
     assert steps_of(client, run_id, EPISODE).count(450) == 1
     assert history()[EPISODE] == {100: -100, 200: -200, 300: -300, 400: -390, 450: -450,
                                   600: -600}  # fmt: skip
