@@ -44,7 +44,7 @@ while IFS=$'\t' read -r d name; do
   snap "$d" "$name"
 done < <(
   member_runs "$RUNS/hardcore_pop3" hardcore_tatd3
-  for v in "$RUNS"/runs/sweeps/future_work/validate-*/; do validation_runs "${v%/}"; done
+  for v in "$RUNS"/runs/sweeps/future_work/validate-*/; do [ -d "$v" ] && validation_runs "${v%/}"; done
   pbt_runs "$RUNS/runs/sweeps/pbt_future_work/pbt"
   member_runs "$RUNS/normal_tuned" normal_tuned
   member_runs "$RUNS/normal_tuned_td3" normal_tuned_td3
