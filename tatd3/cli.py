@@ -55,7 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     command.COMMAND_LINE[0] = mask_text(" ".join(["tatd3", *argv]))
     # A process started in the background by a shell (or a test runner) may inherit an
     # ignored SIGINT; `kill -INT` must still stop a run cleanly.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    from tatd3.process import raise_interrupt
+
+    signal.signal(signal.SIGINT, raise_interrupt)  # held while a store call runs
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         return command.fail(f"unknown verb {verb!r}; allowed: {', '.join(VERBS)}")

@@ -5,6 +5,7 @@ Thread limits and signal handling are each written once, here.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import signal
@@ -144,9 +145,69 @@ def limit_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+# Store calls in progress on the main thread (see ``uninterrupted``) and the signals that
+# arrived meanwhile.
+_store_calls = [0]
+_held_signals: list[int] = []
+
+
 def raise_interrupt(signum, frame) -> None:
-    """A signal handler that turns the signal into ``KeyboardInterrupt``."""
+    """A signal handler that turns the signal into ``KeyboardInterrupt``, or holds it until
+    the store call in progress on the main thread returns (``uninterrupted``)."""
+    if _store_calls[0] and threading.current_thread() is threading.main_thread():
+        _held_signals.append(signum)
+        return
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def uninterrupted():
+    """Run one database call (MLflow's or Optuna's store) whole: a SIGINT or SIGTERM that
+    arrives meanwhile raises ``KeyboardInterrupt`` when it returns.
+
+    A ``KeyboardInterrupt`` raised in the middle of SQLAlchemy's commit or close can leave
+    the connection checked out with its transaction open: on sqlite that holds the file's
+    write lock, and every later write of the process (closing the trial's and the study's
+    runs as KILLED) waits out the busy timeout and fails. Wrap single calls, never a retry
+    loop: Ctrl-C waits for at most one call.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _store_calls[0] += 1
+    try:
+        yield
+    finally:
+        _store_calls[0] -= 1
+        if not _store_calls[0] and _held_signals:
+            signum = _held_signals[0]
+            _held_signals.clear()
+            raise KeyboardInterrupt(f"signal {signum}")
+
+
+def uninterrupted_calls(obj, cls_name: str):
+    """``obj`` with each public method call run whole (``uninterrupted``): a proxy."""
+    return _Uninterrupted(obj, cls_name)
+
+
+class _Uninterrupted:
+    def __init__(self, obj, cls_name: str) -> None:
+        self._obj, self._name = obj, cls_name
+
+    def __getattr__(self, name: str):
+        attr = getattr(self._obj, name)
+        if name.startswith("_") or not callable(attr):
+            return attr
+
+        @functools.wraps(attr)
+        def call(*args, **kwargs):
+            with uninterrupted():
+                return attr(*args, **kwargs)
+
+        return call
+
+    def __repr__(self) -> str:
+        return f"<uninterrupted {self._name}>"
 
 
 class StopAtCheckpoint(KeyboardInterrupt):
@@ -181,7 +242,7 @@ def interrupt_on_signals(once: bool = False) -> None:
     """
     signal.signal(signal.SIGUSR1, _request_stop)
     if not once:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, raise_interrupt)
         signal.signal(signal.SIGTERM, raise_interrupt)
         return
     seen = []
@@ -189,7 +250,7 @@ def interrupt_on_signals(once: bool = False) -> None:
     def first_only(signum, frame) -> None:
         if not seen:
             seen.append(signum)
-            raise KeyboardInterrupt(f"signal {signum}")
+            raise_interrupt(signum, frame)
 
     signal.signal(signal.SIGINT, first_only)
     signal.signal(signal.SIGTERM, first_only)

@@ -50,6 +50,20 @@ def _same(a: float, b: float) -> bool:
     return a == b or (a != a and b != b)  # NaN sent, NaN replayed
 
 
+def mlflow_client(uri: str):
+    """An ``MlflowClient`` for ``uri``; for a database store (sqlite, PostgreSQL), one whose
+    calls a Ctrl-C or SIGTERM does not cut in half (``tatd3.process.uninterrupted``): an
+    interrupted sqlite write keeps the file locked, and the runs could not be closed."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    if "://" not in uri or uri.startswith(("http://", "https://", "file:", "databricks")):
+        return client
+    from tatd3.process import uninterrupted_calls
+
+    return uninterrupted_calls(client, "MlflowClient")
+
+
 def _configure_mlflow_env(uri: str) -> None:
     # MLflow prints "View run at <uri>" with the password in it: never for such a URI.
     if has_password(uri):
@@ -212,7 +226,6 @@ class MlflowLogger(RunLogger):
         """``retry_s`` > 0 (sweep trials): a store that does not answer while the run is
         created (a server restart) is retried for that long, then :class:`TrackingUnavailable`;
         0: an unreachable server is refused at once (one line)."""
-        from mlflow.tracking import MlflowClient
 
         uri = config.tracking.uri
         _configure_mlflow_env(uri)
@@ -221,7 +234,7 @@ class MlflowLogger(RunLogger):
         self.config = config
         self._retry_s = float(retry_s)
         self.run_dir = Path(run_dir)
-        self.client = MlflowClient(tracking_uri=uri)
+        self.client = mlflow_client(uri)
         self._queue: list = []
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()  # one sender at a time: sync() waits for the thread
@@ -540,11 +553,10 @@ def start_study_run(
     command: str = "",
 ) -> str:
     """The study's parent run: created once, reopened when the sweep is resumed."""
-    from mlflow.tracking import MlflowClient
 
     _configure_mlflow_env(uri)
     check_reachable(uri)
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     exp_id = get_or_create_experiment(client, uri, experiment)
     found = client.search_runs(
         [exp_id], filter_string=f"tags.study = '{study}' and tags.role = 'sweep'", max_results=1
@@ -603,10 +615,9 @@ class StudyHistory:
     def _update(self, trials: list, maximize: bool) -> None:
         import optuna
         from mlflow.entities import Metric
-        from mlflow.tracking import MlflowClient
 
         if self.client is None:
-            self.client = MlflowClient(tracking_uri=self.uri)
+            self.client = mlflow_client(self.uri)
         client = self.client
         if self.logged is None:
             self.logged = {
@@ -642,9 +653,8 @@ def finish_study_run(
     uri: str, run_id: str, status: str, best: dict | None, counts: dict[str, int]
 ) -> None:
     """Close the parent run with the best value, the best params and the trial counts."""
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     step = counts.get("done", 0)
     for key, value in counts.items():
         client.log_metric(run_id, f"trials_{key}", value, step=step)
@@ -658,19 +668,17 @@ def finish_study_run(
 
 def close_run(uri: str, run_id: str, status: str) -> None:
     """Close a run, if the store is reachable (a best effort on the way out)."""
-    from mlflow.tracking import MlflowClient
 
     try:
-        MlflowClient(tracking_uri=uri).set_terminated(run_id, status=status)
+        mlflow_client(uri).set_terminated(run_id, status=status)
     except Exception as exc:
         print(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})", file=sys.stderr)
 
 
 def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
     """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     parent = client.get_run(parent_run_id)
     children = client.search_runs(
         [parent.info.experiment_id],
@@ -700,9 +708,8 @@ def _close_dead(client, run_id: str) -> None:
 def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
     """The runs of a dead worker's trials, found when a worker recovers them: KILLED, with
     why, at once (a best effort: the sweep's end closes what is left)."""
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     for run_id in sorted(run_ids):
         try:
             if client.get_run(run_id).info.status == "RUNNING":
@@ -731,9 +738,8 @@ def copy_runs(
     Every copy gets ``tatd3.exported_from=<source run id>``. Returns {source id: copy id}.
     """
     from mlflow.entities import Metric, Param
-    from mlflow.tracking import MlflowClient
 
-    src, dst = MlflowClient(tracking_uri=src_uri), MlflowClient(tracking_uri=dst_uri)
+    src, dst = mlflow_client(src_uri), mlflow_client(dst_uri)
     experiments: dict[str, str] = {}
     copies: dict[str, str] = {}
     for r in sorted(runs, key=lambda r: "mlflow.parentRunId" in r.data.tags):
@@ -778,9 +784,8 @@ def copy_runs(
 def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:
     """Close as KILLED the RUNNING runs that logged from ``run_dir`` (tag ``run_dir``): a run
     killed before its first checkpoint, whose run id no file kept. Returns how many."""
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     where = str(Path(run_dir).resolve()).replace("'", "\\'")
     ids = [e.experiment_id for e in client.search_experiments()]
     runs = client.search_runs(ids, f"tags.run_dir = '{where}' and attributes.status = 'RUNNING'")

@@ -401,3 +401,57 @@ def test_a_run_stopped_with_sigstop_does_not_count_the_pause_in_its_wall_time(tm
     assert longest < 4.0, walls  # an episode of 200 steps, not 8 s of pause
     summary = json.loads((run_dir / "summary.json").read_text())
     assert walls[-1] <= summary["wall_s"] < walls[-1] + 4
+
+
+def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(tmp_path, mlflow_db):
+    """A KeyboardInterrupt raised inside SQLAlchemy's commit can leave a connection holding
+    the sqlite file's write lock: the trial's and the study's runs could not then be closed
+    (CI saw a sweep's parent run left RUNNING). Store calls finish first, then Ctrl-C."""
+    import os
+    import random
+    import signal
+    import threading
+
+    import optuna
+    from mlflow.entities import Metric
+
+    from tatd3.process import interrupt_on_signals
+    from tatd3.sweep.study import make_storage
+    from tatd3.tracking import mlflow_client
+
+    uri = mlflow_db(tmp_path / "mlflow.db")
+    client = mlflow_client(uri)
+    run_id = client.create_run(client.create_experiment("x")).info.run_id
+    study = optuna.create_study(
+        study_name="s", storage=make_storage(f"sqlite:///{tmp_path / 'optuna.db'}", heartbeat=False)
+    )
+    rng = random.Random(0)
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
+    interrupt_on_signals()
+    interrupted = 0
+    try:
+        for i in range(30):
+            trial = study.ask()
+            timer = threading.Timer(rng.uniform(0.002, 0.05), os.kill, (os.getpid(), signal.SIGINT))
+            try:
+                timer.start()
+                for step in range(100_000):
+                    client.log_batch(run_id, metrics=[Metric("m", 1.0, 0, step * 50 + j)
+                                                      for j in range(50)])  # fmt: skip
+                    trial.report(1.0, step)
+                    trial.set_user_attr("step", step)
+            except KeyboardInterrupt:
+                interrupted += 1
+            timer.join()
+            # Both stores take the next write at once (a locked one waits its busy timeout
+            # out, 20 s for MLflow's, then fails).
+            started = time.monotonic()
+            client.set_tag(run_id, "after", str(i))
+            study.tell(trial, 1.0)
+            assert time.monotonic() - started < 5, f"a store stayed locked after interrupt {i}"
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    assert interrupted == 30
+    assert client.get_run(run_id).data.tags["after"] == "29"
+    assert [t.state for t in study.get_trials()] == [optuna.trial.TrialState.COMPLETE] * 30

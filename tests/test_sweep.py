@@ -351,7 +351,7 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
             pass
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=300)  # a loaded CI machine needs time to close everything
+    _, err = proc.communicate(timeout=300)  # a loaded CI machine needs time to close everything
     assert proc.returncode != 0
     states = [t.state.name for t in trials(storage)]
     assert "RUNNING" not in states and states[0] == "FAIL"
@@ -359,8 +359,8 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
     assert len(waiting) == 1
     assert waiting[0].system_attrs["fixed_params"] == trials(storage)[0].params
     parent, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert parent[0].info.status == "KILLED"
-    assert [r.info.status for r in kids] == ["KILLED"]
+    assert parent[0].info.status == "KILLED", err
+    assert [r.info.status for r in kids] == ["KILLED"], err
     out = run_cli("sweep", *args, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     final = trials(storage)

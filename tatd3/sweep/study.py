@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import warnings
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -22,6 +24,32 @@ FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
+def _run_whole(method):
+    from tatd3.process import uninterrupted
+
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        with uninterrupted():
+            return method(self, *args, **kwargs)
+
+    return call
+
+
+class UninterruptedRDBStorage(optuna.storages.RDBStorage):
+    """Optuna's RDB storage whose calls a Ctrl-C or SIGTERM does not cut in half
+    (``tatd3.process.uninterrupted``): an interrupted sqlite write keeps the file locked, and
+    the interrupted trial could not be failed and queued again."""
+
+
+for _name in {
+    name
+    for klass in optuna.storages.RDBStorage.__mro__
+    for name, value in vars(klass).items()
+    if not name.startswith("_") and inspect.isfunction(value)
+}:
+    setattr(UninterruptedRDBStorage, _name, _run_whole(getattr(optuna.storages.RDBStorage, _name)))
+
+
 def make_storage(
     url: str, spec: SweepSpec | None = None, heartbeat: bool = True
 ) -> optuna.storages.RDBStorage:
@@ -37,7 +65,7 @@ def make_storage(
     if url.startswith("postgresql"):
         engine_kwargs = {"pool_pre_ping": True}
     try:
-        return optuna.storages.RDBStorage(
+        return UninterruptedRDBStorage(
             url,
             engine_kwargs=engine_kwargs,
             heartbeat_interval=heartbeat,
