@@ -60,6 +60,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from tatd3.analysis import MILESTONES
 from tatd3.checkpoint import save_checkpoint, write_json
 from tatd3.evaluation import evaluate_checkpoint
 from tatd3.masking import mask_uri
@@ -666,22 +667,6 @@ def validation_table(csv: Path) -> str:
 
 # Per env: the seed paper's claim on the training mean (episode, score, label), and the line
 # drawn on the eval axis (score, label).
-FIGURE_MILESTONES = {
-    "BipedalWalker-v3": (
-        300,
-        SOLVED_THRESHOLD,
-        "paper: ~300 by episode ~300",
-        SOLVED_THRESHOLD,
-        "solved: 300",
-    ),
-    "BipedalWalkerHardcore-v3": (
-        800,
-        0.0,
-        "paper: positive by episode ~800",
-        235.0,
-        "rl-zoo TQC: 235 after 2M steps",
-    ),
-}
 
 
 def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png") -> list[Path]:
@@ -723,12 +708,10 @@ def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png"
             )
     ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10–20 episodes)")
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
-    episode, score, claim, ref, ref_label = FIGURE_MILESTONES.get(
-        env_id, FIGURE_MILESTONES["BipedalWalker-v3"]
-    )
-    ax_train.axvline(episode, color="tab:red", ls=":", lw=1, label=claim)
-    ax_train.axhline(score, color="tab:red", ls=":", lw=1)
-    ax_eval.axhline(ref, color="tab:green", ls="--", lw=1, label=ref_label)
+    m = MILESTONES.get(env_id, MILESTONES["BipedalWalker-v3"])
+    ax_train.axvline(m["episode"], color="tab:red", ls=":", lw=1, label=f"paper: {m['claim']}")
+    ax_train.axhline(m["score"], color="tab:red", ls=":", lw=1)
+    ax_eval.axhline(m["reference"], color="tab:green", ls="--", lw=1, label=m["reference_label"])
     for ax in (ax_eval, ax_train):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")

@@ -17,6 +17,26 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_uri, sqlite_file
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
+# The seed paper's claim per env (a 100-episode training mean of ``score`` by ``episode``) and
+# the reference a policy is held to there; the notebooks' goals and experiments/publish.py's
+# figures draw both.
+MILESTONES = {
+    "BipedalWalker-v3": {
+        "episode": 300,
+        "score": SOLVED_THRESHOLD,
+        "claim": "average ~300 by episode ~300",
+        "reference": SOLVED_THRESHOLD,
+        "reference_label": "solved: 300",
+    },
+    "BipedalWalkerHardcore-v3": {
+        "episode": 800,
+        "score": 0.0,
+        "claim": "positive by ~800 of 1200",
+        "reference": 235.0,
+        "reference_label": "rl-zoo TQC: 235 after 2M steps",
+    },
+}
+
 EVAL = "eval/mean"
 EPISODE = "train/episode_return"
 BATCH_RUNS = 100  # run ids per bulk history request (the MLflow server's limit)

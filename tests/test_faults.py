@@ -369,7 +369,9 @@ def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds, 
         assert len(runs) == 2 and {r.info.status for r in runs} == {"KILLED"}
     again = run_cli("train", f"resume={stopped}", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
-    assert run_cli("train", *args, f"hydra.run.dir={whole}", cwd=tmp_path).returncode == 0
+    # The uninterrupted run untracked: what it must match is its checkpoints (4 s of a core).
+    whole_args = [o for o in args if not o.startswith("tracking.")] + ["tracking.enabled=false"]
+    assert run_cli("train", *whole_args, f"hydra.run.dir={whole}", cwd=tmp_path).returncode == 0
     finals = [sorted(d.glob("**/checkpoints/final.pt")) for d in (stopped, whole)]
     assert len(finals[0]) == len(finals[1]) == (2 if seeds else 1)
     for a, b in zip(*finals, strict=True):
