@@ -153,10 +153,13 @@ _held_signals: list[int] = []
 
 def raise_interrupt(signum, frame) -> None:
     """A signal handler that turns the signal into ``KeyboardInterrupt``, or holds it until
-    the store call in progress on the main thread returns (``uninterrupted``)."""
+    the store call in progress on the main thread returns (``uninterrupted``); a second one
+    meanwhile (a store that hangs, and a user who presses Ctrl-C again) interrupts at once."""
     if _store_calls[0] and threading.current_thread() is threading.main_thread():
-        _held_signals.append(signum)
-        return
+        if not _held_signals:
+            _held_signals.append(signum)
+            return
+        _held_signals.clear()
     raise KeyboardInterrupt(f"signal {signum}")
 
 

@@ -457,3 +457,33 @@ def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(tmp_pa
     assert interrupted == 30
     assert client.get_run(run_id).data.tags["after"] == "29"
     assert [t.state for t in study.get_trials()] == [optuna.trial.TrialState.COMPLETE] * 30
+
+
+def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_once():
+    import os
+    import signal
+
+    from tatd3.process import interrupt_on_signals, uninterrupted
+
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
+    interrupt_on_signals()
+    reached = []
+    try:
+        with pytest.raises(KeyboardInterrupt, match="signal 15"):
+            with uninterrupted():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)
+                reached.append("the call ran whole")
+        with pytest.raises(KeyboardInterrupt, match="signal 2"):
+            with uninterrupted():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C again: a hung store is left
+                time.sleep(0.05)
+                reached.append("not reached")
+        with uninterrupted():  # nothing is left held
+            time.sleep(0.01)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    assert reached == ["the call ran whole"]
