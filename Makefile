@@ -22,8 +22,12 @@ install: $(STAMP)
 train: $(STAMP)
 	$(BIN)/tatd3 train +experiment=paper_normal $(ARGS)
 
+# compileall: bytecode for the package every test process imports (with
+# PYTHONDONTWRITEBYTECODE=1, as here, each of them would compile it anew: 0.12 s of a core,
+# a few hundred times a suite).
 test: $(STAMP)
 	$(BIN)/ruff check tatd3 tests experiments
+	$(BIN)/python -m compileall -q tatd3
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 lint: $(STAMP)

@@ -98,7 +98,7 @@ class OurContender:
         self.buffer = ReplayBuffer(200_000, obs_dim, act_dim, seed)
         self.rng = np.random.default_rng(seed)
         self.obs, _ = self.env.reset(seed=seed)
-        self.logger = _bench_logger(workdir / name)
+        self.logger = _bench_logger(workdir, name)
         self.times = {k: 0.0 for k in ("env", "action", "sample", "critic", "actor", "logging")}
         self.n_critic_only = self.n_with_actor = 0
         self.t_critic_only = self.t_with_actor = 0.0
@@ -172,16 +172,17 @@ class OurContender:
         return n / (time.perf_counter() - start)
 
 
-def _bench_logger(workdir: Path):
-    """A real MLflow logger into a throwaway sqlite store in ``workdir``, so logging costs
-    what it costs."""
+def _bench_logger(workdir: Path, name: str):
+    """A real MLflow logger (run ``name``) into a throwaway sqlite store in ``workdir``, so
+    logging costs what it costs; the contenders share the store (a new one's schema
+    migrations cost ~5 s of a core, which no contender's steps include)."""
     from tatd3.config import Config
     from tatd3.logger import make_logger
 
-    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / name).mkdir(parents=True, exist_ok=True)
     uri = f"sqlite:///{workdir / 'mlflow.db'}"
-    cfg = Config(tracking=TrackingConfig(uri=uri, experiment="bench"))
-    return make_logger(cfg, workdir / "run")
+    cfg = Config(tracking=TrackingConfig(uri=uri, experiment="bench", run_name=name))
+    return make_logger(cfg, workdir / name / "run")
 
 
 class PeerContender:

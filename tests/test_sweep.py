@@ -80,7 +80,8 @@ def test_four_trials_two_workers_tracked_in_mlflow(tmp_path, mlflow_db):
     assert "checkpoint written" not in out.stdout  # trials' status lines would break the bar
     # The study's history on the parent run, for MLflow's charts: each trial's value at its
     # number; the best as it improved. A rerun of the finished study logs nothing twice.
-    again = run_cli("sweep", str(spec), "n_trials=4", "workers=2", *TINY, cwd=tmp_path)
+    # (One worker: two would start only to find nothing left, ~8 s of a core.)
+    again = run_cli("sweep", str(spec), "n_trials=4", "workers=1", *TINY, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     run_id = parent[0].info.run_id
     values = client.get_metric_history(run_id, "trial/value")
