@@ -198,6 +198,8 @@ class _Uninterrupted:
         self._obj, self._name = obj, cls_name
 
     def __getattr__(self, name: str):
+        if name in ("_obj", "_name"):  # not set yet (a copy being made): never recurse
+            raise AttributeError(name)
         attr = getattr(self._obj, name)
         if name.startswith("_") or not callable(attr):
             return attr
