@@ -665,10 +665,6 @@ def validation_table(csv: Path) -> str:
     return "\n".join(lines)
 
 
-# Per env: the seed paper's claim on the training mean (episode, score, label), and the line
-# drawn on the eval axis (score, label).
-
-
 def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png") -> list[Path]:
     """Every published run of ``groups``: eval vs env frames, training mean vs episode, drawn
     into ``out_root/name``."""

@@ -188,31 +188,23 @@ def uninterrupted():
             raise KeyboardInterrupt(f"signal {signum}")
 
 
-def uninterrupted_calls(obj, cls_name: str):
-    """``obj`` with each public method call run whole (``uninterrupted``): a proxy."""
-    return _Uninterrupted(obj, cls_name)
+class UninterruptedCalls:
+    """A proxy of ``obj`` whose public method calls each run whole (``uninterrupted``, used
+    as a decorator: a new hold per call)."""
 
-
-class _Uninterrupted:
-    def __init__(self, obj, cls_name: str) -> None:
-        self._obj, self._name = obj, cls_name
+    def __init__(self, obj) -> None:
+        self._obj = obj
 
     def __getattr__(self, name: str):
-        if name in ("_obj", "_name"):  # not set yet (a copy being made): never recurse
+        if name == "_obj":  # not set yet (a copy being made): never recurse
             raise AttributeError(name)
         attr = getattr(self._obj, name)
         if name.startswith("_") or not callable(attr):
             return attr
-
-        @functools.wraps(attr)
-        def call(*args, **kwargs):
-            with uninterrupted():
-                return attr(*args, **kwargs)
-
-        return call
+        return uninterrupted()(attr)
 
     def __repr__(self) -> str:
-        return f"<uninterrupted {self._name}>"
+        return f"<uninterrupted {type(self._obj).__name__}>"
 
 
 class StopAtCheckpoint(KeyboardInterrupt):

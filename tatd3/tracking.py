@@ -59,9 +59,9 @@ def mlflow_client(uri: str):
     client = MlflowClient(tracking_uri=uri)
     if "://" not in uri or uri.startswith(("http://", "https://", "file:", "databricks")):
         return client
-    from tatd3.process import uninterrupted_calls
+    from tatd3.process import UninterruptedCalls
 
-    return uninterrupted_calls(client, "MlflowClient")
+    return UninterruptedCalls(client)
 
 
 def _configure_mlflow_env(uri: str) -> None:
@@ -553,7 +553,6 @@ def start_study_run(
     command: str = "",
 ) -> str:
     """The study's parent run: created once, reopened when the sweep is resumed."""
-
     _configure_mlflow_env(uri)
     check_reachable(uri)
     client = mlflow_client(uri)
@@ -653,7 +652,6 @@ def finish_study_run(
     uri: str, run_id: str, status: str, best: dict | None, counts: dict[str, int]
 ) -> None:
     """Close the parent run with the best value, the best params and the trial counts."""
-
     client = mlflow_client(uri)
     step = counts.get("done", 0)
     for key, value in counts.items():
@@ -668,7 +666,6 @@ def finish_study_run(
 
 def close_run(uri: str, run_id: str, status: str) -> None:
     """Close a run, if the store is reachable (a best effort on the way out)."""
-
     try:
         mlflow_client(uri).set_terminated(run_id, status=status)
     except Exception as exc:
@@ -677,7 +674,6 @@ def close_run(uri: str, run_id: str, status: str) -> None:
 
 def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
     """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
-
     client = mlflow_client(uri)
     parent = client.get_run(parent_run_id)
     children = client.search_runs(
@@ -708,7 +704,6 @@ def _close_dead(client, run_id: str) -> None:
 def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
     """The runs of a dead worker's trials, found when a worker recovers them: KILLED, with
     why, at once (a best effort: the sweep's end closes what is left)."""
-
     client = mlflow_client(uri)
     for run_id in sorted(run_ids):
         try:
@@ -784,7 +779,6 @@ def copy_runs(
 def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:
     """Close as KILLED the RUNNING runs that logged from ``run_dir`` (tag ``run_dir``): a run
     killed before its first checkpoint, whose run id no file kept. Returns how many."""
-
     client = mlflow_client(uri)
     where = str(Path(run_dir).resolve()).replace("'", "\\'")
     ids = [e.experiment_id for e in client.search_experiments()]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import inspect
 import warnings
 from datetime import datetime
@@ -12,6 +11,7 @@ import optuna
 
 from tatd3.errors import UserError
 from tatd3.masking import mask_text, mask_uri, sqlite_file
+from tatd3.process import uninterrupted
 from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
 
 if TYPE_CHECKING:
@@ -24,30 +24,20 @@ FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
-def _run_whole(method):
-    from tatd3.process import uninterrupted
-
-    @functools.wraps(method)
-    def call(self, *args, **kwargs):
-        with uninterrupted():
-            return method(self, *args, **kwargs)
-
-    return call
-
-
 class UninterruptedRDBStorage(optuna.storages.RDBStorage):
     """Optuna's RDB storage whose calls a Ctrl-C or SIGTERM does not cut in half
     (``tatd3.process.uninterrupted``): an interrupted sqlite write keeps the file locked, and
     the interrupted trial could not be failed and queued again."""
 
 
+_RDB = optuna.storages.RDBStorage
 for _name in {
     name
-    for klass in optuna.storages.RDBStorage.__mro__
+    for klass in _RDB.__mro__
     for name, value in vars(klass).items()
     if not name.startswith("_") and inspect.isfunction(value)
 }:
-    setattr(UninterruptedRDBStorage, _name, _run_whole(getattr(optuna.storages.RDBStorage, _name)))
+    setattr(UninterruptedRDBStorage, _name, uninterrupted()(getattr(_RDB, _name)))
 
 
 def make_storage(
