@@ -395,8 +395,13 @@ case "$LANES" in *a*) lane_a & ;; esac
 case "$LANES" in *b*) lane_b & ;; esac
 wait
 validation=$(ls -d "$RUNS"/runs/sweeps/future_work/validate-*/ 2>/dev/null | head -1)
-if [ -n "$validation" ] && [ -f "$validation/validation.csv" ] \
-   && [ -d "$RUNS/runs/sweeps/pbt_future_work/pbt" ]; then
+if [ -z "$validation" ] || [ ! -f "$validation/validation.csv" ]; then
+  # A checkout whose runs/ lacks the finished validation (another host ran it, or only lane B
+  # ran here): its published runs, which hold the same summaries.
+  validation=""
+  [ -f "$PUBLISHED/validation.csv" ] && validation="$REPO/experiments/results"
+fi
+if [ -n "$validation" ] && [ -d "$RUNS/runs/sweeps/pbt_future_work/pbt" ]; then
   say "stage 4: PBT against the validated winner"
   "$BIN/python" "$REPO/experiments/pbt_vs_static.py" --pbt "$RUNS/runs/sweeps/pbt_future_work/pbt" \
     --static "$validation" --out "$REPO/experiments/results/pbt_vs_static"

@@ -7,9 +7,20 @@
 
 ``--pbt`` is a PBT sweep's member dir (``m0``, ``m1``, ... with ``summary.json``; the
 ``lineage.csv`` beside them says who copied whom). ``--static`` is a validation dir
-(``tatd3 best validate=true``: its rank-1 trial's seeds, or ``--static-trial N``) or any dir
-whose sub-dirs are finished runs. Both sides are read from their ``summary.json`` files,
+(``tatd3 best validate=true``: its rank-1 trial's seeds, or ``--static-trial N``), the
+published results (``experiments/results``: ``future_work/validation.csv`` ranks the trials,
+whose runs are ``future_work_validate_t<trial>_s<seed>``; ``--study`` names another), or any
+dir whose sub-dirs are finished runs. Both sides are read from their ``summary.json`` files,
 so every number is the deterministic evaluation that training logged.
+
+``--unfinished`` compares a PBT that is still training, from the ``progress.json`` of a
+snapshot of its last checkpoint (``experiments/snapshot_progress.sh`` writes one per member
+into ``experiments/results/in_progress/``; ``--members 'pbt_future_work_s*'`` picks them):
+its members as far as they got, against the static runs cut at the same frames per run.
+
+    python experiments/pbt_vs_static.py --unfinished \
+        --pbt experiments/results/in_progress --members 'pbt_future_work_s*' \
+        --static experiments/results --out experiments/results/in_progress/pbt_vs_static
 
 The comparison is at the same *total* env frames: PBT's 8 members together against the
 static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
@@ -24,6 +35,7 @@ Writes into ``--out``:
   (median, IQM, min), best evaluation (median), runs whose evaluation reached 300 and the
   median env frames to the first such evaluation (over every run, one that never got there
   counting as never);
+- ``table.md``: the same as a markdown table;
 - ``curves.png``: evaluation return against env frames, each run thin, the median bold;
 - ``sources.json``: the dirs and runs that were read, and this command.
 """
@@ -46,15 +58,39 @@ from tatd3.analysis import cut_evals, eval_group_row  # noqa: E402
 from tatd3.checkpoint import atomic_write_text, write_json  # noqa: E402
 from tatd3.run import SOLVED_THRESHOLD  # noqa: E402
 
-
-def finished_runs(root: Path) -> list[Path]:
-    """Sub-dirs of ``root`` that hold a finished run (``summary.json``), sorted."""
-    return sorted(p for p in root.iterdir() if (p / "summary.json").is_file())
+SUMMARY, PROGRESS = "summary.json", "progress.json"
 
 
-def static_runs(root: Path, trial: int | None) -> tuple[list[Path], str]:
+def finished_runs(root: Path, members: str = "*", unfinished: bool = False) -> list[Path]:
+    """Sub-dirs of ``root`` named like ``members`` that hold a finished run (``summary.json``),
+    or with ``unfinished`` also a snapshot of an unfinished one (``progress.json``), sorted."""
+    names = (SUMMARY, PROGRESS) if unfinished else (SUMMARY,)
+    return sorted(
+        p for p in root.glob(members) if p.is_dir() and any((p / n).is_file() for n in names)
+    )
+
+
+def load_run(run: Path) -> dict:
+    """A run's ``summary.json``, else (an unfinished run's snapshot) its ``progress.json``."""
+    path = run / SUMMARY if (run / SUMMARY).is_file() else run / PROGRESS
+    return json.loads(path.read_text())
+
+
+def static_runs(root: Path, trial: int | None, study: str) -> tuple[list[Path], str]:
     """The runs of the static side: a validation's chosen trial, else every finished run."""
     table = root / "validation.csv"
+    published = root / study / "validation.csv"
+    if not table.is_file() and published.is_file():
+        # The published results: the table in <study>/, each run in <study>_validate_t<N>_s<seed>.
+        ranked = pd.read_csv(published)
+        if trial is None:
+            trial = int(ranked.sort_values("rank")["trial"].iloc[0])
+        elif trial not in set(ranked["trial"]):
+            raise SystemExit(
+                f"pbt_vs_static: --static-trial {trial} is not in {published}; "
+                f"allowed: {', '.join(map(str, ranked['trial']))}"
+            )
+        return finished_runs(root, f"{study}_validate_t{trial}_s*"), f"static: trial {trial}"
     if table.is_file():
         ranked = pd.read_csv(table)
         if trial is None:
@@ -86,10 +122,33 @@ def row(name: str, summaries: list[dict], frames: int | None = None) -> dict:
     return eval_group_row(name, runs, per_run)
 
 
+def markdown(rows: list[dict]) -> str:
+    """``table.csv``'s rows as a markdown table (for a README or a snapshot's table.md)."""
+    head = ("group", "runs", "env frames per run", "final eval: median", "IQM", "min",
+            "best eval: median", "runs reaching 300", "frames to eval 300: median")  # fmt: skip
+
+    def num(v) -> str:
+        return "not reached" if v is None or v != v else f"{v:,.0f}" if v >= 1000 else f"{v:.1f}"
+
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["group"], str(r["runs"]), f"{r['env_frames_per_run']:,}"]
+        cells += [f"{r[k]:.1f}" for k in ("final_eval_median", "final_eval_iqm", "final_eval_min",
+                                          "best_eval_median")]  # fmt: skip
+        cells += [str(r["runs_reaching_300"]), num(r["frames_to_eval_300_median"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def draw(groups: dict[str, list[dict]], path: Path, per_run: int) -> None:
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for (name, summaries), color in zip(groups.items(), ["tab:orange", "tab:blue"], strict=False):
-        grid = sorted({e["env_step"] for s in summaries for e in s["evals"]})
+        # The median where every run has evaluations on both sides (runs' evaluation frames
+        # differ a little): beyond a run's last one it would be the median of fewer runs.
+        lo = max(s["evals"][0]["env_step"] for s in summaries)
+        hi = min(s["evals"][-1]["env_step"] for s in summaries)
+        grid = sorted({e["env_step"] for s in summaries for e in s["evals"]} | {lo, hi})
+        grid = [g for g in grid if lo <= g <= hi]
         curves = []
         for s in summaries:
             x = [e["env_step"] for e in s["evals"]]
@@ -115,36 +174,51 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pbt", type=Path, required=True, help="the PBT sweep's pbt/ dir")
     parser.add_argument("--static", type=Path, required=True, help="a validation dir or runs")
     parser.add_argument("--static-trial", type=int, help="the validation's trial (rank 1)")
+    parser.add_argument("--study", default="future_work", help="the published validation's")
+    parser.add_argument("--members", default="*", help="the PBT dir's members (a glob)")
+    parser.add_argument(
+        "--unfinished", action="store_true", help="PBT members may be snapshots (progress.json)"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     for flag, root in (("--pbt", args.pbt), ("--static", args.static)):
         if not root.is_dir():
             print(f"pbt_vs_static: {flag} {root} is not a directory", file=sys.stderr)
             return 2
-    pbt = finished_runs(args.pbt)
-    static, static_name = static_runs(args.static, args.static_trial)
+    pbt = finished_runs(args.pbt, args.members, args.unfinished)
+    static, static_name = static_runs(args.static, args.static_trial, args.study)
     for flag, runs, root in (("--pbt", pbt, args.pbt), ("--static", static, args.static)):
         if not runs:
-            print(f"pbt_vs_static: {flag} {root} holds no finished run (summary.json)",
-                  file=sys.stderr)  # fmt: skip
+            what = "run (summary.json or progress.json)" if flag == "--pbt" and args.unfinished \
+                else "finished run (summary.json)"  # fmt: skip
+            print(f"pbt_vs_static: {flag} {root} holds no {what}", file=sys.stderr)
             return 2
-    load = [json.loads((p / "summary.json").read_text()) for p in pbt]
-    keep = [json.loads((p / "summary.json").read_text()) for p in static]
+    load = [load_run(p) for p in pbt]
+    keep = [load_run(p) for p in static]
     best = max(range(len(load)), key=lambda i: load[i]["final_eval_mean"])
-    totals = [sum(s["env_steps"] for s in side) for side in (load, keep)]
-    if abs(totals[0] - totals[1]) > 0.05 * totals[1]:
-        print(f"pbt_vs_static: PBT's runs have {totals[0]:,} env frames in all and the static "
-              f"ones {totals[1]:,}: not the same total", file=sys.stderr)  # fmt: skip
     per_run = int(np.median([s["env_steps"] for s in load]))
+    pbt_name = "pbt"
+    if any(s.get("finished") is False for s in load):
+        # Still training: its total cannot match yet; the static runs cut at its frames per
+        # run are the comparison that holds.
+        pbt_name = f"pbt, unfinished ({per_run:,} frames per run so far)"
+        print(f"pbt_vs_static: PBT is unfinished: {per_run:,} env frames per run so far; "
+              "compare it with the static runs cut there", file=sys.stderr)  # fmt: skip
+    else:
+        totals = [sum(s["env_steps"] for s in side) for side in (load, keep)]
+        if abs(totals[0] - totals[1]) > 0.05 * totals[1]:
+            print(f"pbt_vs_static: PBT's runs have {totals[0]:,} env frames in all and the "
+                  f"static ones {totals[1]:,}: not the same total", file=sys.stderr)  # fmt: skip
     rows = [
-        row("pbt", load),
+        row(pbt_name, load),
         row(f"pbt: best member ({pbt[best].name})", [load[best]]),
         row(static_name, keep),
         row(f"{static_name}, cut at pbt's frames per run", keep, per_run),
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))
-    draw({"pbt": load, static_name: keep}, args.out / "curves.png", per_run)
+    atomic_write_text(args.out / "table.md", markdown(rows))
+    draw({pbt_name: load, static_name: keep}, args.out / "curves.png", per_run)
     write_json(
         args.out / "sources.json",
         {

@@ -3,7 +3,9 @@
 # last checkpoints, into experiments/results/in_progress/: per run the CSVs, progress.json,
 # config and figure that `publish.py run` writes for a killed run (not its MLflow copy: the
 # published store stays the finished runs'), its best.pt so far with a 100-episode test
-# (eval_best.json), and table.md (`publish.py progress`). runs/ is not
+# (eval_best.json), and table.md (`publish.py progress`); while PBT trains, its members so far
+# against the validated winner cut at the same frames per run (pbt_vs_static/, `pbt_vs_static.py
+# --unfinished`), whose table table.md ends with. runs/ is not
 # in git and a new checkout has lost it before: this keeps the curves so far. Each snapshot
 # replaces the last run by run where it is further (see below); a run that finished is
 # published by the pipeline and left out here.
@@ -76,6 +78,27 @@ rm -rf "$OUT.old"
 [ -d "$OUT" ] && mv "$OUT" "$OUT.old"
 mv "$tmp" "$OUT" && rm -rf "$OUT.old"
 trap - EXIT
-say "$n unfinished runs read now; $(ls -d "$OUT"/*/ | wc -l) in $OUT"
+# PBT so far against the validated winner's published runs cut at the same frames per run.
+if ls "$OUT"/pbt_future_work_s*/progress.json >/dev/null 2>&1 \
+   && [ -f "$REPO/experiments/results/future_work/validation.csv" ]; then
+  if (cd "$REPO" && "$PY" experiments/pbt_vs_static.py --unfinished --pbt "${OUT#"$REPO"/}" \
+        --members 'pbt_future_work_s*' --static experiments/results \
+        --out "${OUT#"$REPO"/}/pbt_vs_static" </dev/null >/dev/null 2>&1); then
+    {
+      echo
+      echo "## PBT so far against the validated winner"
+      echo
+      echo "The PBT members above against the validated winner's 5 published runs, also cut"
+      echo "at PBT's frames per run so far (\`experiments/pbt_vs_static.py --unfinished\`; the"
+      echo "command is in [\`sources.json\`](pbt_vs_static/sources.json), the curves in"
+      echo "[\`curves.png\`](pbt_vs_static/curves.png)). Not the result: PBT trains on."
+      echo
+      cat "$OUT/pbt_vs_static/table.md"
+    } >> "$OUT/table.md"
+  else
+    say "pbt_vs_static.py failed"
+  fi
+fi
+say "$n unfinished runs read now; $(ls "$OUT"/*/progress.json | wc -l) in $OUT"
 exit
 }

@@ -479,6 +479,66 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
                           str(tmp_path / "bad")], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+    _check_pbt_so_far_against_the_published_winner(tmp_path, members, script)
+
+
+def _check_pbt_so_far_against_the_published_winner(tmp_path, members, script):
+    """--unfinished on a snapshot's progress.json files (snapshot_progress.sh's members, made
+    by publish.py's progress_summary from each member's checkpoint), against --static in the
+    published layout: <study>/validation.csv ranks the trials (the committed table's copy),
+    whose runs are <study>_validate_t<trial>_s<seed> (here the 2 static runs)."""
+    sys.path.insert(0, str(REPO / "experiments"))
+    import publish
+
+    snap = tmp_path / "in_progress"
+    for m in sorted(members.glob("m*")):
+        folder = snap / f"pbt_future_work_s{m.name[1:]}"
+        folder.mkdir(parents=True)
+        state = publish.load_state(m / "checkpoints" / "final.pt")
+        (folder / "progress.json").write_text(json.dumps(publish.progress_summary(state)))
+    (snap / "other_run_s0").mkdir()  # another unfinished run of the snapshot: not a member
+    shutil.copy2(snap / "pbt_future_work_s0/progress.json", snap / "other_run_s0")
+    results = tmp_path / "results"
+    (results / "future_work").mkdir(parents=True)
+    table = REPO / "experiments/results/future_work/validation.csv"
+    shutil.copy2(table, results / "future_work")
+    ranked = pd.read_csv(table).sort_values("rank")
+    first, second = (int(t) for t in ranked["trial"].iloc[:2])
+    statics = sorted((tmp_path / "static").glob("*/summary.json"))
+    for i, path in enumerate(statics):
+        (results / f"future_work_validate_t{first}_s{1000 + i}").mkdir()
+        shutil.copy2(path, results / f"future_work_validate_t{first}_s{1000 + i}")
+    shutil.copytree(results / f"future_work_validate_t{first}_s1000",
+                    results / f"future_work_validate_t{second}_s1000")  # fmt: skip
+    args = ["--unfinished", "--members", "pbt_future_work_s*", "--static", str(results),
+            "--out", str(tmp_path / "so_far")]  # fmt: skip
+    out = subprocess.run([*script[:-1], str(snap), *args], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "PBT is unfinished: 1,200 env frames per run so far" in out.stderr
+    assert "not the same total" not in out.stderr
+    table = pd.read_csv(tmp_path / "so_far/table.csv")
+    groups = list(table["group"])
+    assert groups[0] == "pbt, unfinished (1,200 frames per run so far)"
+    assert groups[1].startswith("pbt: best member (pbt_future_work_s")  # not other_run_s0
+    assert groups[2:] == [
+        f"static: trial {first}",
+        f"static: trial {first}, cut at pbt's frames per run",
+    ]
+    assert list(table["runs"]) == [4, 1, len(statics), len(statics)] and len(statics) == 2
+    finals = [json.loads(p.read_text())["final_eval_mean"] for p in statics]
+    assert table.iloc[2]["final_eval_median"] == pytest.approx(np.median(finals))
+    md = (tmp_path / "so_far/table.md").read_text().splitlines()
+    assert len(md) == 2 + 4 and md[2].startswith("| pbt, unfinished (1,200 frames per run")
+    assert (tmp_path / "so_far/curves.png").is_file()
+    # --static-trial picks another ranked trial; one the table lacks is one line.
+    other = [*script[:-1], str(snap), *args[:-1], str(tmp_path / "t2"), "--static-trial"]
+    other = subprocess.run([*other, str(second)], capture_output=True, text=True)
+    assert other.returncode == 0, other.stderr
+    assert list(pd.read_csv(tmp_path / "t2/table.csv")["runs"])[2] == 1
+    wrong = [*script[:-1], str(snap), *args[:-2], "--static-trial", "-1", "--out"]
+    wrong = subprocess.run([*wrong, str(tmp_path / "wrong")], capture_output=True, text=True)
+    assert wrong.returncode != 0 and "--static-trial -1 is not in" in wrong.stderr
+    assert len(wrong.stderr.strip().splitlines()) == 1 and not (tmp_path / "wrong").exists()
 
 
 def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
