@@ -77,32 +77,24 @@ def load_run(run: Path) -> dict:
 
 
 def static_runs(root: Path, trial: int | None, study: str) -> tuple[list[Path], str]:
-    """The runs of the static side: a validation's chosen trial, else every finished run."""
-    table = root / "validation.csv"
-    published = root / study / "validation.csv"
-    if not table.is_file() and published.is_file():
-        # The published results: the table in <study>/, each run in <study>_validate_t<N>_s<seed>.
-        ranked = pd.read_csv(published)
-        if trial is None:
-            trial = int(ranked.sort_values("rank")["trial"].iloc[0])
-        elif trial not in set(ranked["trial"]):
-            raise SystemExit(
-                f"pbt_vs_static: --static-trial {trial} is not in {published}; "
-                f"allowed: {', '.join(map(str, ranked['trial']))}"
-            )
-        return finished_runs(root, f"{study}_validate_t{trial}_s*"), f"static: trial {trial}"
-    if table.is_file():
-        ranked = pd.read_csv(table)
-        if trial is None:
-            trial = int(ranked.sort_values("rank")["trial"].iloc[0])
-        elif trial not in set(ranked["trial"]):
-            raise SystemExit(
-                f"pbt_vs_static: --static-trial {trial} is not in {table}; "
-                f"allowed: {', '.join(map(str, ranked['trial']))}"
-            )
-        runs = [p for p in finished_runs(root) if p.name.startswith(f"trial_{trial:04d}_")]
-        return runs, f"static: trial {trial}"
-    return finished_runs(root), "static"
+    """The runs of the static side: a validation's chosen trial (from a validation dir, or
+    the published results: the table in ``<study>/``, each run ``<study>_validate_t<N>_s<seed>``),
+    else every finished run."""
+    table, published = root / "validation.csv", not (root / "validation.csv").is_file()
+    if published:
+        table = root / study / "validation.csv"
+    if not table.is_file():
+        return finished_runs(root), "static"
+    ranked = pd.read_csv(table)
+    if trial is None:
+        trial = int(ranked.sort_values("rank")["trial"].iloc[0])
+    elif trial not in set(ranked["trial"]):
+        raise SystemExit(
+            f"pbt_vs_static: --static-trial {trial} is not in {table}; "
+            f"allowed: {', '.join(map(str, ranked['trial']))}"
+        )
+    glob = f"{study}_validate_t{trial}_s*" if published else f"trial_{trial:04d}_*"
+    return finished_runs(root, glob), f"static: trial {trial}"
 
 
 def evals_of(summary: dict) -> list[tuple[float, float]]:
@@ -128,7 +120,7 @@ def markdown(rows: list[dict]) -> str:
             "best eval: median", "runs reaching 300", "frames to eval 300: median")  # fmt: skip
 
     def num(v) -> str:
-        return "not reached" if v is None or v != v else f"{v:,.0f}" if v >= 1000 else f"{v:.1f}"
+        return "not reached" if pd.isna(v) else f"{v:,.0f}" if v >= 1000 else f"{v:.1f}"
 
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
