@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -123,22 +124,41 @@ def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None
     )
 
 
+@contextlib.contextmanager
+def kept_signal_handlers():
+    """Restores this process's SIGINT, SIGTERM and SIGUSR1 handlers after a block that sets
+    tatd3's (``tatd3.cli.main``, ``interrupt_on_signals``): pytest's own Ctrl-C stays."""
+    handled = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
+    previous = {s: signal.getsignal(s) for s in handled}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@pytest.fixture
+def signal_handlers():
+    """:func:`kept_signal_handlers` around a test."""
+    with kept_signal_handlers():
+        yield
+
+
 def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
     """``tatd3`` on input it must refuse before doing any work, run as ``tatd3.cli.main`` in
     this process (what the console script exits with): a new process costs 2.4 s of a core
     before it reads its arguments, and the suite checks a few dozen such inputs. Returns what
     :func:`run_cli` does. A few tests keep the whole process (test_cli's exit-code test)."""
-    import contextlib
     import io
 
     from tatd3.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     saved = dict(os.environ)
-    previous = signal.getsignal(signal.SIGINT)
     try:
         os.environ.update(env or {})
         with (
+            kept_signal_handlers(),
             contextlib.chdir(cwd),
             contextlib.redirect_stdout(out),
             contextlib.redirect_stderr(err),
@@ -147,7 +167,6 @@ def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Comple
     finally:
         os.environ.clear()
         os.environ.update(saved)
-        signal.signal(signal.SIGINT, previous)
     return subprocess.CompletedProcess(["tatd3", *args], rc, out.getvalue(), err.getvalue())
 
 

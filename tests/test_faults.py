@@ -405,7 +405,9 @@ def test_a_run_stopped_with_sigstop_does_not_count_the_pause_in_its_wall_time(tm
     assert walls[-1] <= summary["wall_s"] < walls[-1] + 4
 
 
-def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(tmp_path, mlflow_db):
+def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(
+    tmp_path, mlflow_db, signal_handlers
+):
     """A KeyboardInterrupt raised inside SQLAlchemy's commit can leave a connection holding
     the sqlite file's write lock: the trial's and the study's runs could not then be closed
     (CI saw a sweep's parent run left RUNNING). Store calls finish first, then Ctrl-C."""
@@ -428,62 +430,54 @@ def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(tmp_pa
         study_name="s", storage=make_storage(f"sqlite:///{tmp_path / 'optuna.db'}", heartbeat=False)
     )
     rng = random.Random(0)
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
     interrupt_on_signals()
     interrupted = 0
-    try:
-        for i in range(30):
-            trial = study.ask()
-            timer = threading.Timer(rng.uniform(0.002, 0.05), os.kill, (os.getpid(), signal.SIGINT))
-            try:
-                timer.start()
-                for step in range(100_000):
-                    client.log_batch(run_id, metrics=[Metric("m", 1.0, 0, step * 50 + j)
-                                                      for j in range(50)])  # fmt: skip
-                    trial.report(1.0, step)
-                    trial.set_user_attr("step", step)
-            except KeyboardInterrupt:
-                interrupted += 1
-            timer.join()
-            # Both stores take the next write at once (a locked one waits its busy timeout
-            # out, 20 s for MLflow's, then fails).
-            started = time.monotonic()
-            client.set_tag(run_id, "after", str(i))
-            study.tell(trial, 1.0)
-            assert time.monotonic() - started < 5, f"a store stayed locked after interrupt {i}"
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    for i in range(30):
+        trial = study.ask()
+        timer = threading.Timer(rng.uniform(0.002, 0.05), os.kill, (os.getpid(), signal.SIGINT))
+        try:
+            timer.start()
+            for step in range(100_000):
+                client.log_batch(run_id, metrics=[Metric("m", 1.0, 0, step * 50 + j)
+                                                  for j in range(50)])  # fmt: skip
+                trial.report(1.0, step)
+                trial.set_user_attr("step", step)
+        except KeyboardInterrupt:
+            interrupted += 1
+        timer.join()
+        # Both stores take the next write at once (a locked one waits its busy timeout
+        # out, 20 s for MLflow's, then fails).
+        started = time.monotonic()
+        client.set_tag(run_id, "after", str(i))
+        study.tell(trial, 1.0)
+        assert time.monotonic() - started < 5, f"a store stayed locked after interrupt {i}"
     assert interrupted == 30
     assert client.get_run(run_id).data.tags["after"] == "29"
     assert [t.state for t in study.get_trials()] == [optuna.trial.TrialState.COMPLETE] * 30
 
 
-def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_once():
+def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_once(
+    signal_handlers,
+):
     import os
     import signal
 
     from tatd3.process import interrupt_on_signals, uninterrupted
 
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
     interrupt_on_signals()
     reached = []
-    try:
-        with pytest.raises(KeyboardInterrupt, match="signal 15"):
-            with uninterrupted():
-                os.kill(os.getpid(), signal.SIGTERM)
-                time.sleep(0.05)
-                reached.append("the call ran whole")
-        with pytest.raises(KeyboardInterrupt, match="signal 2"):
-            with uninterrupted():
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(0.05)
-                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C again: a hung store is left
-                time.sleep(0.05)
-                reached.append("not reached")
-        with uninterrupted():  # nothing is left held
-            time.sleep(0.01)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    with pytest.raises(KeyboardInterrupt, match="signal 15"):
+        with uninterrupted():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            reached.append("the call ran whole")
+    with pytest.raises(KeyboardInterrupt, match="signal 2"):
+        with uninterrupted():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C again: a hung store is left
+            time.sleep(0.05)
+            reached.append("not reached")
+    with uninterrupted():  # nothing is left held
+        time.sleep(0.01)
     assert reached == ["the call ran whole"]
