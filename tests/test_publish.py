@@ -424,7 +424,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     assert not (out / "mlflow.db.partial").exists() and not (out / "optuna.db.partial").exists()
 
 
-def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
+def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     """sweeps/pbt_future_work.yaml (shrunk to Pendulum) against a 2-seed population of the
     same budget: the table's figures are the runs' own, and bad dirs are one line."""
     import yaml
@@ -479,15 +479,17 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path):
                           str(tmp_path / "bad")], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
-    _check_pbt_so_far_against_the_published_winner(tmp_path, members, script)
+    _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys)
 
 
-def _check_pbt_so_far_against_the_published_winner(tmp_path, members, script):
+def _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys):
     """--unfinished on a snapshot's progress.json files (snapshot_progress.sh's members, made
     by publish.py's progress_summary from each member's checkpoint), against --static in the
     published layout: <study>/validation.csv ranks the trials (the committed table's copy),
-    whose runs are <study>_validate_t<trial>_s<seed> (here the 2 static runs)."""
+    whose runs are <study>_validate_t<trial>_s<seed> (here the 2 static runs). In this
+    process: the script's command line is checked above."""
     sys.path.insert(0, str(REPO / "experiments"))
+    import pbt_vs_static
     import publish
 
     snap = tmp_path / "in_progress"
@@ -510,12 +512,13 @@ def _check_pbt_so_far_against_the_published_winner(tmp_path, members, script):
         shutil.copy2(path, results / f"future_work_validate_t{first}_s{1000 + i}")
     shutil.copytree(results / f"future_work_validate_t{first}_s1000",
                     results / f"future_work_validate_t{second}_s1000")  # fmt: skip
-    args = ["--unfinished", "--members", "pbt_future_work_s*", "--static", str(results),
-            "--out", str(tmp_path / "so_far")]  # fmt: skip
-    out = subprocess.run([*script[:-1], str(snap), *args], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    assert "PBT is unfinished: 1,200 env frames per run so far" in out.stderr
-    assert "not the same total" not in out.stderr
+    args = ["--pbt", str(snap), "--unfinished", "--members", "pbt_future_work_s*",
+            "--static", str(results)]  # fmt: skip
+    capsys.readouterr()
+    assert pbt_vs_static.main([*args, "--out", str(tmp_path / "so_far")]) == 0
+    err = capsys.readouterr().err
+    assert "PBT is unfinished: 1,200 env frames per run so far" in err
+    assert "not the same total" not in err
     table = pd.read_csv(tmp_path / "so_far/table.csv")
     groups = list(table["group"])
     assert groups[0] == "pbt, unfinished (1,200 frames per run so far)"
@@ -531,14 +534,14 @@ def _check_pbt_so_far_against_the_published_winner(tmp_path, members, script):
     assert len(md) == 2 + 4 and md[2].startswith("| pbt, unfinished (1,200 frames per run")
     assert (tmp_path / "so_far/curves.png").is_file()
     # --static-trial picks another ranked trial; one the table lacks is one line.
-    other = [*script[:-1], str(snap), *args[:-1], str(tmp_path / "t2"), "--static-trial"]
-    other = subprocess.run([*other, str(second)], capture_output=True, text=True)
-    assert other.returncode == 0, other.stderr
+    other = ["--static-trial", str(second), "--out", str(tmp_path / "t2")]
+    assert pbt_vs_static.main([*args, *other]) == 0
     assert list(pd.read_csv(tmp_path / "t2/table.csv")["runs"])[2] == 1
-    wrong = [*script[:-1], str(snap), *args[:-2], "--static-trial", "-1", "--out"]
-    wrong = subprocess.run([*wrong, str(tmp_path / "wrong")], capture_output=True, text=True)
-    assert wrong.returncode != 0 and "--static-trial -1 is not in" in wrong.stderr
-    assert len(wrong.stderr.strip().splitlines()) == 1 and not (tmp_path / "wrong").exists()
+    with pytest.raises(
+        SystemExit, match="^pbt_vs_static: --static-trial -1 is not in .*; allowed: "
+    ):
+        pbt_vs_static.main([*args, "--static-trial", "-1", "--out", str(tmp_path / "wrong")])
+    assert not (tmp_path / "wrong").exists()
 
 
 def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
