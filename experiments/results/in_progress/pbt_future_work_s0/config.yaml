@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.0002288113668475521
-  critic_lr: 0.0005910317077425306
-  batch_size: 512
+  actor_lr: 0.00021074617902035195
+  critic_lr: 0.0002559056158856219
+  batch_size: 1024
   buffer_size: 1000000
-  exploration_noise: 0.4480510403753983
+  exploration_noise: 0.5
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000
@@ -36,7 +36,7 @@ train:
   seeds: null
   checkpoint_every: 20000
   keep_eval_policies: false
-  threads: 1
+  threads: 2
   progress: false
   log_every: 1000
   schedule: []

@@ -36,7 +36,7 @@ train:
   seeds: null
   checkpoint_every: 20000
   keep_eval_policies: false
-  threads: 1
+  threads: 2
   progress: false
   log_every: 1000
   schedule: []

@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 1.1222339994168165e-05
-  critic_lr: 0.0011547828262799351
-  batch_size: 256
+  actor_lr: 0.00016859694321628155
+  critic_lr: 0.0003198820198570274
+  batch_size: 512
   buffer_size: 1000000
-  exploration_noise: 0.3946540046174986
+  exploration_noise: 0.31912982944930035
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000
@@ -36,7 +36,7 @@ train:
   seeds: null
   checkpoint_every: 20000
   keep_eval_policies: false
-  threads: 1
+  threads: 2
   progress: false
   log_every: 1000
   schedule: []

@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.00016859694321628155
-  critic_lr: 1.0988564387140061e-05
-  batch_size: 1024
+  actor_lr: 0.0011549429063523583
+  critic_lr: 0.00020472449270849755
+  batch_size: 512
   buffer_size: 1000000
-  exploration_noise: 0.43409217946209006
+  exploration_noise: 0.18133618906191695
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000
@@ -36,7 +36,7 @@ train:
   seeds: null
   checkpoint_every: 20000
   keep_eval_policies: false
-  threads: 1
+  threads: 2
   progress: false
   log_every: 1000
   schedule: []
