@@ -80,9 +80,8 @@ def static_runs(root: Path, trial: int | None, study: str) -> tuple[list[Path], 
     """The runs of the static side: a validation's chosen trial (from a validation dir, or
     the published results: the table in ``<study>/``, each run ``<study>_validate_t<N>_s<seed>``),
     else every finished run."""
-    table, published = root / "validation.csv", not (root / "validation.csv").is_file()
-    if published:
-        table = root / study / "validation.csv"
+    published = not (root / "validation.csv").is_file()
+    table = root / study / "validation.csv" if published else root / "validation.csv"
     if not table.is_file():
         return finished_runs(root), "static"
     ranked = pd.read_csv(table)
