@@ -424,10 +424,13 @@ def seed_table(
 
 
 def plot_curves(table: pd.DataFrame, ax=None, title: str = "", ylabel: str = "return"):
-    """Mean with shaded 95% interval per group (and the 300 'solved' line)."""
-    import matplotlib.pyplot as plt
+    """Mean with shaded 95% interval per group (and the 300 'solved' line).
 
+    Without ``ax`` it draws on a new pyplot figure, for a notebook to show inline.
+    """
     if ax is None:
+        import matplotlib.pyplot as plt
+
         _, ax = plt.subplots(figsize=(8, 4.5))
     for label, g in table.groupby("group"):
         line = ax.plot(g["step"], g["mean"], label=f"{label} (n={int(g['runs'].iloc[0])})")[0]

@@ -9,6 +9,20 @@ import numpy as np
 from tatd3.run import SOLVED_THRESHOLD, upgrade
 
 
+def agg_figure(figsize: tuple[float, float], nrows: int = 1, ncols: int = 1, **kwargs):
+    """A figure on its own Agg canvas and its axes (``Figure.subplots``), without pyplot.
+
+    No backend is switched under a caller (a notebook keeps its inline one), no figure is left
+    in pyplot's registry to close, and matplotlib.pyplot is never imported.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=100)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
 def learning_curve_png(
     episode_returns: list[float],
     episode_end_steps: list[int],
@@ -20,14 +34,8 @@ def learning_curve_png(
 
     The x axis is environment frames: pass the episode ends in frames.
     """
-    # The object API with the Agg canvas, not pyplot: no backend switched under a caller (a
-    # notebook keeps its own), and every run's end imports 0.35 s less of matplotlib.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(8, 4.5), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
+    # agg_figure, not pyplot: every run's end also imports 0.35 s less of matplotlib.
+    fig, ax = agg_figure((8, 4.5))
     steps = np.asarray(episode_end_steps, dtype=float)
     returns = np.asarray(episode_returns, dtype=float)
     if len(returns):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from tatd3 import analysis
 from tatd3.errors import UserError
+from tatd3.plots import agg_figure
 
 REPORT_KEYS = {
     "out": "reports",
@@ -22,16 +23,15 @@ REPORT_KEYS = {
 def _savefig(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    import matplotlib.pyplot as plt
+    if fig.canvas.manager is not None:  # a pyplot figure (Optuna's): out of pyplot's registry
+        import matplotlib.pyplot as plt
 
-    plt.close(fig)
+        plt.close(fig)
     return path
 
 
 def run_figures(out: Path, experiment: str, group_by: str, env: str) -> list[str]:
     """Learning curves by group, and the summary table, for the tracked training runs."""
-    import matplotlib.pyplot as plt
-
     params = {"env.id": env} if env else None
     runs = analysis.load_runs(experiment=experiment or None, params=params)
     history = analysis.load_histories(runs["run_id"])
@@ -43,7 +43,7 @@ def run_figures(out: Path, experiment: str, group_by: str, env: str) -> list[str
         if not (history["key"] == key).any():
             continue
         table = analysis.curves(runs, history, key, group_by)
-        fig, ax = plt.subplots(figsize=(8, 4.5))
+        fig, ax = agg_figure((8, 4.5))
         analysis.plot_curves(table, ax, title=f"{label}: mean and 95% bootstrap CI", ylabel=label)
         _savefig(fig, out / name)
         lines += [f"![{label}]({name})", ""]
@@ -54,10 +54,10 @@ def run_figures(out: Path, experiment: str, group_by: str, env: str) -> list[str
 
 
 def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
-    """Optuna's figures for one study: history, importances, parallel coordinates, slices."""
-    import matplotlib
+    """Optuna's figures for one study: history, importances, parallel coordinates, slices.
 
-    matplotlib.use("Agg")
+    Optuna draws them with pyplot, on the backend in use (``tatd3 report`` sets Agg).
+    """
     import optuna
     from optuna.visualization import matplotlib as ovm
 
@@ -109,10 +109,8 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
 
 def slots_figure(trials, path: Path) -> Path:
     """A population sweep over time: one row per slot, a bar per trial, by its state."""
-    import matplotlib.pyplot as plt
-
     colors = {"COMPLETE": "tab:green", "PRUNED": "tab:orange", "FAIL": "tab:red"}
-    fig, ax = plt.subplots(figsize=(9, 3.5))
+    fig, ax = agg_figure((9, 3.5))
     starts = [t.datetime_start for t in trials if t.datetime_start]
     t0 = min(starts) if starts else None
     for t in trials:
@@ -137,12 +135,10 @@ def slots_figure(trials, path: Path) -> Path:
 
 def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
     """PBT: each hyperparameter's schedule per member, the lineage and the members' evals."""
-    import matplotlib.pyplot as plt
-
     members = sorted((t for t in trials if "schedule" in t.user_attrs),
                      key=lambda t: t.user_attrs.get("pbt_member", t.number))  # fmt: skip
     keys = [k for k in members[0].user_attrs["schedule"][0] if k != "step"]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.5), squeeze=False)
+    fig, axes = agg_figure((4.5 * len(keys), 3.5), 1, len(keys), squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
         for t in members:
             schedule = t.user_attrs["schedule"]
@@ -161,7 +157,7 @@ def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
         "",
     ]
     lineage = study.user_attrs.get("pbt_lineage", [])
-    fig, (ax_eval, ax_tree) = plt.subplots(1, 2, figsize=(12, 4))
+    fig, (ax_eval, ax_tree) = agg_figure((12, 4), 1, 2)
     run_ids = [t.user_attrs.get("mlflow_run_id") for t in members]
     if all(run_ids):
         history = analysis.load_histories(run_ids, keys=(analysis.EVAL,))
@@ -195,6 +191,9 @@ def cmd_report(args: list[str]) -> int:
         print(cmd_report.__doc__)
         return 0
     opts = parse_kv(args, REPORT_KEYS, "report")
+    import matplotlib
+
+    matplotlib.use("Agg")  # the command, headless: Optuna's pyplot figures never open a window
     final = Path(opts["out"])
     uri = analysis.tracking_uri()
     # Built in a temporary folder beside ``out`` and moved into place whole: a report that

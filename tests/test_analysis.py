@@ -165,3 +165,31 @@ def test_report_on_missing_or_bad_store(tmp_path, in_store):
     assert leftovers == []  # a failed report leaves no half-written folder
     out = refused("report", "experiment=nope", cwd=in_store)
     assert out.returncode == 2 and "experiment='nope'" in out.stderr
+
+
+def test_figures_of_reports_and_pbt_leave_pyplot_alone(tmp_path):
+    """Our figures sit on their own Agg canvas: in a notebook (its own backend) calling
+    report's or PBT's figure code neither switches the backend nor leaves figures open."""
+    from types import SimpleNamespace
+
+    import matplotlib
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from tatd3.report import slots_figure
+    from tatd3.sweep.pbt import lineage_figure
+
+    before = matplotlib.get_backend()
+    plt.switch_backend("pdf")  # stands for a notebook's own backend
+    figures = plt.get_fignums()
+    try:
+        evals = [{"env_step": 300 * i, "mean": 10.0 * i} for i in range(1, 4)]
+        members = [SimpleNamespace(index=i, evals=evals, env_steps=900) for i in range(2)]
+        lineage = pd.DataFrame([{"env_step": 600, "member": 1, "parent": 0}])
+        pngs = [lineage_figure(lineage, members, tmp_path / "lineage.png")]
+        pngs.append(slots_figure([], tmp_path / "slots.png"))
+        assert all(p.read_bytes()[:4] == b"\x89PNG" and p.stat().st_size > 1000 for p in pngs)
+        assert matplotlib.get_backend() == "pdf"
+        assert plt.get_fignums() == figures
+    finally:
+        plt.switch_backend(before)

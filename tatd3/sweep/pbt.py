@@ -271,12 +271,9 @@ def _running_trial(study: optuna.Study, number: int) -> optuna.Trial:
 
 def lineage_figure(lineage, members, path: Path) -> Path:
     """Each member's eval curve, and an arrow for every copy (parent -> member)."""
-    import matplotlib
+    from tatd3.plots import agg_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_eval, ax_tree) = plt.subplots(1, 2, figsize=(13, 4.5))
+    fig, (ax_eval, ax_tree) = agg_figure((13, 4.5), 1, 2)
     for m in members:
         evals = m.evals
         ax_eval.plot(
@@ -296,5 +293,4 @@ def lineage_figure(lineage, members, path: Path) -> Path:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
     return path
