@@ -25,7 +25,7 @@ import torch
 
 from tatd3.config import AgentConfig
 from tatd3.networks import EnsembleMLP
-from tatd3.optim import MemberAdam
+from tatd3.optim import MemberAdam, SoloAdam
 
 N_CRITICS = 2
 # What fixes the stacked tensors' shapes (or the update's form): one value per population.
@@ -112,19 +112,15 @@ class TATD3Agent:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         if not optimizers:
-            # A policy to act with (evaluation): the first optimizer a process builds imports
-            # torch._dynamo, 1-3 s of a core that `tatd3 evaluate` does not need.
+            # A policy to act with (evaluation): no Adam moments to allocate.
             self.actor_optimizer = self.critic_optimizer = None
         elif solo:
             # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1
-            # thread here, nothing measurable on 2).
-            fused = device.type in ("cpu", "cuda")
-            self.actor_optimizer = torch.optim.Adam(
-                self.actor.parameters(), lr=self.cfg.actor_lr, fused=fused
-            )
-            self.critic_optimizer = torch.optim.Adam(
-                self.critic.parameters(), lr=self.cfg.critic_lr, fused=fused
-            )
+            # thread here, nothing measurable on 2); SoloAdam is torch's fused Adam without
+            # the import of torch._dynamo that torch.optim's first optimizer costs.
+            adam = SoloAdam if device.type in ("cpu", "cuda") else torch.optim.Adam
+            self.actor_optimizer = adam(self.actor.parameters(), lr=self.cfg.actor_lr)
+            self.critic_optimizer = adam(self.critic.parameters(), lr=self.cfg.critic_lr)
         else:
             self.actor_optimizer = MemberAdam(
                 self.actor.parameters(), [c.actor_lr for c in cfgs], k

@@ -1,4 +1,5 @@
-"""Adam for stacked population parameters: one learning rate (and step count) per member.
+"""Adam for a solo agent (:class:`SoloAdam`) and for stacked population parameters, with one
+learning rate (and step count) per member (:class:`MemberAdam`).
 
 A population stacks P members' ensembles into one parameter per layer, ``(P * n, ...)``
 with ``n`` rows (actors or critics) per member. ``torch.optim.Adam`` takes one scalar lr per
@@ -15,6 +16,98 @@ The math is Adam's (Kingma and Ba 2015), as ``torch.optim.Adam`` computes it:
 from __future__ import annotations
 
 import torch
+
+# What torch.optim.Adam(fused=True) saves in each param group besides "params" and "lr".
+_SOLO_GROUP = {
+    "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0, "amsgrad": False,
+    "maximize": False, "foreach": None, "capturable": False, "differentiable": False,
+    "fused": True, "decoupled_weight_decay": False,
+}  # fmt: skip
+
+
+class SoloAdam:
+    """``torch.optim.Adam(params, lr, fused=True)`` for one agent, without its base class.
+
+    The same kernel (``torch._fused_adam_``, one call per device and dtype, the step counts
+    raised first), the same lazily made state and the same ``state_dict()``: a checkpoint
+    saved by either loads into the other, and the weights match bit for bit (a test checks
+    both). What it leaves out is ``torch.optim.Optimizer``'s ``torch._disable_dynamo``
+    wrappers: the first of them imports ``torch._dynamo``, 1 to 2 s of a core in every
+    training process, which here never compiles anything. Only what the agent uses: one
+    param group, no weight decay, amsgrad, maximize, hooks or grad scaling.
+    """
+
+    def __init__(self, params, lr: float) -> None:
+        self.params = list(params)
+        for p in self.params:
+            if not (p.is_floating_point() and p.device.type in ("cpu", "cuda")):
+                raise ValueError(
+                    f"SoloAdam needs float cpu or cuda params, not {p.dtype} {p.device}"
+                )
+        self.param_groups = [{"params": self.params, "lr": lr, **_SOLO_GROUP}]
+        self.state: dict[int, dict[str, torch.Tensor]] = {}
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            if p.grad is None:
+                continue
+            if set_to_none:
+                p.grad = None
+            else:
+                p.grad.detach_().zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        group = self.param_groups[0]
+        beta1, beta2 = group["betas"]
+        lists: dict[tuple, tuple[list, ...]] = {}  # (device, dtype) -> params, grads, m, v, t
+        for i, p in enumerate(self.params):
+            if p.grad is None:
+                continue
+            state = self.state.get(i)
+            if state is None:
+                state = self.state[i] = {
+                    "step": torch.zeros((), dtype=torch.float32, device=p.device),
+                    "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                    "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+                }
+            row = lists.setdefault((p.device, p.dtype), ([], [], [], [], []))
+            for into, x in zip(row, (p, p.grad, state["exp_avg"], state["exp_avg_sq"],
+                                     state["step"]), strict=True):  # fmt: skip
+                into.append(x)
+        for params, grads, exp_avgs, exp_avg_sqs, steps in lists.values():
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(
+                params, grads, exp_avgs, exp_avg_sqs, [], steps,
+                lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+                eps=group["eps"], amsgrad=False, maximize=False, grad_scale=None, found_inf=None,
+            )  # fmt: skip
+
+    def state_dict(self) -> dict:
+        """As ``torch.optim.Adam.state_dict()``: the state by param index, the live tensors."""
+        group = {k: v for k, v in self.param_groups[0].items() if k != "params"}
+        group["params"] = list(range(len(self.params)))
+        return {"state": {i: dict(s) for i, s in self.state.items()}, "param_groups": [group]}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """A ``state_dict()`` of this class or of ``torch.optim.Adam`` over the same params."""
+        groups = state_dict["param_groups"]
+        if len(groups) != 1 or len(groups[0]["params"]) != len(self.params):
+            raise ValueError("loaded state dict does not match this optimizer's one param group")
+        index = {saved: i for i, saved in enumerate(groups[0]["params"])}
+        state = {}
+        for saved, values in state_dict["state"].items():
+            p = self.params[index[saved]]
+            state[index[saved]] = {
+                key: value.to(
+                    dtype=torch.float32 if key == "step" else p.dtype, device=p.device, copy=True
+                )  # fmt: skip
+                for key, value in values.items()
+            }
+        self.state = state
+        self.param_groups[0].update(
+            {k: v for k, v in groups[0].items() if k != "params" and k in self.param_groups[0]}
+        )
 
 
 class MemberAdam:

@@ -205,3 +205,55 @@ def test_state_dict_round_trip_continues_identically():
     a.update(batch), b.update(batch)
     for (k, va), vb in zip(a.actor.state_dict().items(), b.actor.state_dict().values()):
         assert torch.equal(va, vb), k
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_solo_adam_is_torch_fused_adam_bit_for_bit_and_shares_its_checkpoints(dtype):
+    from tatd3.optim import SoloAdam
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 2)).to(dtype)
+    nets = [copy.deepcopy(net) for _ in range(4)]
+    ours, theirs = (
+        SoloAdam(nets[0].parameters(), lr=3e-3),
+        torch.optim.Adam(nets[1].parameters(), lr=3e-3, fused=True),
+    )
+
+    def steps(pairs, n, lr=None):
+        for _ in range(n):
+            x = torch.randn(8, 5).to(dtype)
+            for model, opt in pairs:
+                if lr is not None:
+                    opt.param_groups[0]["lr"] = lr
+                opt.zero_grad(set_to_none=True)
+                model(x).square().mean().backward()
+                opt.step()
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+
+    steps([(nets[0], ours), (nets[1], theirs)], 30)
+    steps([(nets[0], ours), (nets[1], theirs)], 5, lr=1e-4)  # a schedule's change of lr
+    assert same(nets[0], nets[1]) and not same(nets[0], net)
+    mine, torchs = ours.state_dict(), theirs.state_dict()
+    assert mine["param_groups"] == torchs["param_groups"]
+    assert mine["state"].keys() == torchs["state"].keys()
+    for i, values in torchs["state"].items():
+        assert {k: (v.dtype, v.device) for k, v in values.items()} == {
+            k: (v.dtype, v.device) for k, v in mine["state"][i].items()
+        }
+        assert all(torch.equal(v, mine["state"][i][k]) for k, v in values.items())
+    # Each one's checkpoint into the other kind, on fresh copies, then on in step.
+    nets[2].load_state_dict(nets[1].state_dict())
+    nets[3].load_state_dict(nets[0].state_dict())
+    ours2, theirs2 = (
+        SoloAdam(nets[2].parameters(), lr=1.0),
+        torch.optim.Adam(nets[3].parameters(), lr=1.0, fused=True),
+    )
+    ours2.load_state_dict(copy.deepcopy(torchs))
+    theirs2.load_state_dict(copy.deepcopy(mine))
+    assert ours2.param_groups[0]["lr"] == 1e-4
+    steps([(nets[0], ours), (nets[1], theirs), (nets[2], ours2), (nets[3], theirs2)], 10)
+    assert all(same(nets[0], other) for other in nets[1:])
+    with pytest.raises(ValueError, match="one param group"):
+        ours2.load_state_dict({"state": {}, "param_groups": []})
