@@ -23,6 +23,32 @@ def agg_figure(figsize: tuple[float, float], nrows: int = 1, ncols: int = 1, **k
     return fig, fig.subplots(nrows, ncols, **kwargs)
 
 
+def lineage_png(curves: dict, lineage: list[dict], n_members: int, path: Path) -> Path:
+    """PBT: each member's eval curve (``{label: (env frames, returns)}``) beside its lineage,
+    an arrow at each copy's env frame from the parent to the member that took its weights."""
+    fig, (ax_eval, ax_tree) = agg_figure((13, 4.5), 1, 2)
+    for label, (frames, returns) in curves.items():
+        ax_eval.plot(frames, returns, "-", label=label)
+    ax_eval.set(xlabel="env frames", ylabel="deterministic eval return", title="PBT members")
+    if curves:
+        ax_eval.legend(fontsize=7)
+    for row in lineage:
+        ax_tree.annotate(
+            "", xy=(row["env_step"], row["member"]), xytext=(row["env_step"], row["parent"]),
+            arrowprops={"arrowstyle": "->", "color": "tab:blue", "alpha": 0.6},
+        )  # fmt: skip
+    ax_tree.set(xlabel="env frames", ylabel="member", title="lineage: parent -> member copies")
+    ax_tree.set_ylim(-0.5, n_members - 0.5)
+    ends = [max(f) for f, _ in curves.values() if len(f)] + [r["env_step"] for r in lineage]
+    ax_tree.set_xlim(0, max(ends, default=1) * 1.05)
+    for ax in (ax_eval, ax_tree):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
 def learning_curve_png(
     episode_returns: list[float],
     episode_end_steps: list[int],

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tatd3 import analysis
 from tatd3.errors import UserError
-from tatd3.plots import agg_figure
+from tatd3.plots import agg_figure, lineage_png
 
 REPORT_KEYS = {
     "out": "reports",
@@ -156,29 +156,16 @@ def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
         f"![pbt schedules]({_savefig(fig, out / f'study_{study_name}_pbt_schedules.png').name})",
         "",
     ]
-    lineage = study.user_attrs.get("pbt_lineage", [])
-    fig, (ax_eval, ax_tree) = agg_figure((12, 4), 1, 2)
+    curves = {}
     run_ids = [t.user_attrs.get("mlflow_run_id") for t in members]
     if all(run_ids):
         history = analysis.load_histories(run_ids, keys=(analysis.EVAL,))
         for t, run_id in zip(members, run_ids, strict=True):
             h = history[history["run_id"] == run_id].sort_values("step")
-            ax_eval.plot(h["step"], h["value"], label=f"m{t.user_attrs.get('pbt_member')}")
-    ax_eval.set(xlabel="env frames", ylabel="eval return", title="population eval curves")
-    ax_eval.legend(fontsize=7)
-    for row in lineage:
-        x = row["env_step"]
-        arrow = {"arrowstyle": "->", "color": "tab:blue"}
-        ax_tree.annotate("", xy=(x, row["member"]), xytext=(x, row["parent"]), arrowprops=arrow)
-    ax_tree.set(xlabel="env frames", ylabel="member", title="lineage: parent -> member")
-    ax_tree.set_ylim(-0.5, len(members) - 0.5)
-    ax_tree.set_xlim(0, max([r["env_step"] for r in lineage] + [1]) * 1.05)
-    for ax in (ax_eval, ax_tree):
-        ax.grid(alpha=0.3)
-    lines += [
-        f"![pbt lineage]({_savefig(fig, out / f'study_{study_name}_pbt_lineage.png').name})",
-        "",
-    ]
+            curves[f"m{t.user_attrs.get('pbt_member')}"] = (h["step"].tolist(), h["value"].tolist())
+    lineage = study.user_attrs.get("pbt_lineage", [])
+    path = lineage_png(curves, lineage, len(members), out / f"study_{study_name}_pbt_lineage.png")
+    lines += [f"![pbt lineage]({path.name})", ""]
     return lines
 
 

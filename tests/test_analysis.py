@@ -174,7 +174,6 @@ def test_figures_of_reports_and_pbt_leave_pyplot_alone(tmp_path):
 
     import matplotlib
     import matplotlib.pyplot as plt
-    import pandas as pd
 
     from tatd3.report import slots_figure
     from tatd3.sweep.pbt import lineage_figure
@@ -185,7 +184,7 @@ def test_figures_of_reports_and_pbt_leave_pyplot_alone(tmp_path):
     try:
         evals = [{"env_step": 300 * i, "mean": 10.0 * i} for i in range(1, 4)]
         members = [SimpleNamespace(index=i, evals=evals, env_steps=900) for i in range(2)]
-        lineage = pd.DataFrame([{"env_step": 600, "member": 1, "parent": 0}])
+        lineage = [{"env_step": 600, "member": 1, "parent": 0}]
         pngs = [lineage_figure(lineage, members, tmp_path / "lineage.png")]
         pngs.append(slots_figure([], tmp_path / "slots.png"))
         assert all(p.read_bytes()[:4] == b"\x89PNG" and p.stat().st_size > 1000 for p in pngs)

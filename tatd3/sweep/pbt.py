@@ -241,7 +241,7 @@ class PbtRun:
         lineage = pd.DataFrame(self.lineage)
         csv = self.dir / LINEAGE_CSV
         lineage.to_csv(csv, index=False)
-        png = lineage_figure(lineage, self.trainer.members, self.dir / LINEAGE_PNG)
+        png = lineage_figure(self.lineage, self.trainer.members, self.dir / LINEAGE_PNG)
         self.study.set_user_attr("pbt_lineage", self.lineage)
         for p, m in enumerate(self.trainer.members):
             trial = _running_trial(self.study, self.trials[p])
@@ -269,28 +269,12 @@ def _running_trial(study: optuna.Study, number: int) -> optuna.Trial:
     return optuna.trial.Trial(study, frozen._trial_id)
 
 
-def lineage_figure(lineage, members, path: Path) -> Path:
+def lineage_figure(lineage: list[dict], members, path: Path) -> Path:
     """Each member's eval curve, and an arrow for every copy (parent -> member)."""
-    from tatd3.plots import agg_figure
+    from tatd3.plots import lineage_png
 
-    fig, (ax_eval, ax_tree) = agg_figure((13, 4.5), 1, 2)
-    for m in members:
-        evals = m.evals
-        ax_eval.plot(
-            [e["env_step"] for e in evals], [e["mean"] for e in evals], "-", label=f"m{m.index}"
-        )
-    ax_eval.set(xlabel="env frames", ylabel="deterministic eval return", title="PBT members")
-    ax_eval.legend(fontsize=7)
-    for _, row in lineage.iterrows() if len(lineage) else []:
-        ax_tree.annotate(
-            "", xy=(row["env_step"], row["member"]), xytext=(row["env_step"], row["parent"]),
-            arrowprops={"arrowstyle": "->", "color": "tab:blue", "alpha": 0.6},
-        )  # fmt: skip
-    ax_tree.set(xlabel="env frames", ylabel="member", title="lineage: parent -> member copies")
-    ax_tree.set_ylim(-0.5, len(members) - 0.5)
-    ax_tree.set_xlim(0, max([m.env_steps for m in members] + [1]))
-    for ax in (ax_eval, ax_tree):
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    return path
+    curves = {
+        f"m{m.index}": ([e["env_step"] for e in m.evals], [e["mean"] for e in m.evals])
+        for m in members
+    }
+    return lineage_png(curves, lineage, len(members), path)
