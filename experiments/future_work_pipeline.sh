@@ -303,8 +303,13 @@ pbt() {
       flock -n 9 || { say "$1: PBT: the other lane has it"; exit 3; }
     fi
     say "$1: PBT over the future-work keys, $threads thread(s)"
+    # Checkpoints every 5,000 steps (~30 min here), not every 20,000 (train's default, ~2 h):
+    # a host lost without stop_pipeline.sh loses that much of all 8 members. It changes how
+    # the run goes on, not what it learns (a run-only key: a resumed PBT takes another value
+    # and ends with the same lineage and evals; checked on a 4-member PBT, 300 -> 200).
     "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads="$threads" storage="$ST" \
-      out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false
+      out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
+      train.checkpoint_every=5000
     say "$1: PBT rc $?"
   ) 9>"$RUNS/pbt.lock"
 }
