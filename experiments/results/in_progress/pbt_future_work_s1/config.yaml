@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.0004583719060748346
-  critic_lr: 0.00020472449270849755
-  batch_size: 1024
+  actor_lr: 0.00021074617902035195
+  critic_lr: 0.0002559056158856219
+  batch_size: 64
   buffer_size: 1000000
-  exploration_noise: 0.27781899485573763
+  exploration_noise: 0.34727374356967206
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000

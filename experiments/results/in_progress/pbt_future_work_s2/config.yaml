@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.00016859694321628155
-  critic_lr: 0.0003198820198570274
-  batch_size: 512
+  actor_lr: 0.00021074617902035195
+  critic_lr: 0.00016377959416679806
+  batch_size: 1024
   buffer_size: 1000000
-  exploration_noise: 0.31912982944930035
+  exploration_noise: 0.2222551958845901
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000

@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 1.9632702887198374e-05
-  critic_lr: 0.00038473523622807365
-  batch_size: 128
+  actor_lr: 0.00027387581827005743
+  critic_lr: 0.0002559056158856219
+  batch_size: 512
   buffer_size: 1000000
-  exploration_noise: 0.391632170928424
+  exploration_noise: 0.34727374356967206
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000

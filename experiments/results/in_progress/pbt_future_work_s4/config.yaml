@@ -5,11 +5,11 @@ env:
   action_repeat: 3
 agent:
   n_actors: 2
-  actor_lr: 0.00013487755457302524
-  critic_lr: 0.0002559056158856219
-  batch_size: 1024
+  actor_lr: 0.0003617238742363057
+  critic_lr: 0.00016377959416679806
+  batch_size: 512
   buffer_size: 1000000
-  exploration_noise: 0.34727374356967206
+  exploration_noise: 0.2222551958845901
   exploration_noise_final: 0.1
   noise_schedule: constant
   noise_decay_steps: 500000
