@@ -307,9 +307,18 @@ pbt() {
     # a host lost without stop_pipeline.sh loses that much of all 8 members. It changes how
     # the run goes on, not what it learns (a run-only key: a resumed PBT takes another value
     # and ends with the same lineage and evals; checked on a 4-member PBT, 300 -> 200).
+    # bf16 where the CPU has bf16 matmuls (avx512_bf16, amx_bf16): 2.3x fp32's member steps/s
+    # for PBT's 8 members on 2 threads of a Zen 5 (79.6 against 34.9), which brings PBT (~6 h
+    # of both cores in fp32) within one session; a new host loses runs/, so a PBT that needs
+    # two sessions may never finish. fp32 where bf16 would be emulated (~12x slower). A resume
+    # must pass what the start passed (the study refuses a changed override); the same host
+    # gives the same.
+    local precision=fp32
+    "$BIN/python" -c 'import sys; from tatd3.process import native_bf16; sys.exit(0 if native_bf16() else 1)' \
+      && precision=bf16
     "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads="$threads" storage="$ST" \
       out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
-      train.checkpoint_every=5000
+      train.checkpoint_every=5000 agent.precision="$precision"
     say "$1: PBT rc $?"
   ) 9>"$RUNS/pbt.lock"
 }
@@ -383,9 +392,17 @@ lane_b() {
   # Hardcore (item 6): 3 seeds to 1200 episodes as one population, resumable.
   # A Hardcore run stopped by hand (SIGUSR1/SIGTERM: it resumes) ends lane B here: PBT and
   # the tuned TD3 runs start only after Hardcore has finished.
-  population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" "${THREADS_B:-1}" \
-    +experiment=paper_hardcore 'train.seeds=[0,1,2]' || return 1
-  publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
+  # Published (all 3 seeds in experiments/results/, committed) is done, even where runs/ is
+  # gone (a new host): it is not trained again (~18 h of a core).
+  if [ -f "$REPO/experiments/results/hardcore_tatd3_s0/summary.json" ] \
+     && [ -f "$REPO/experiments/results/hardcore_tatd3_s1/summary.json" ] \
+     && [ -f "$REPO/experiments/results/hardcore_tatd3_s2/summary.json" ]; then
+    say "lane B: Hardcore, 3 seeds: done and published"
+  else
+    population "lane B: Hardcore, 3 seeds" "$RUNS/hardcore_pop3" "${THREADS_B:-1}" \
+      +experiment=paper_hardcore 'train.seeds=[0,1,2]' || return 1
+    publish_members "$RUNS/hardcore_pop3" hardcore_tatd3
+  fi
   pbt "lane B" "${THREADS_B:-1}" || { [ $? = 3 ] && pbt_on_two_threads "lane B"; }
   tuned "lane B" td3
   [ "$waiting" = 0 ] || sb3_runs

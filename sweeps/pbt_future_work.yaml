@@ -2,8 +2,10 @@
 # critic lr, batch size, exploration noise, the same ranges), against the study's validated
 # static winner at the same total frames: its 5 seeds x 150k agent steps (2.25M frames) are
 # 8 members x 93,750 agent steps (281,250 frames each) here, with the validation's protocol
-# (paper_normal's env settings, fp32, 20-episode evaluations).
-#   tatd3 sweep sweeps/pbt_future_work.yaml threads=1
+# (paper_normal's env settings, fp32, 20-episode evaluations). On a CPU with bf16 matmuls
+# (avx512_bf16, amx_bf16) experiments/future_work_pipeline.sh adds agent.precision=bf16:
+# 2.3x the member steps/s of fp32 on a Zen 5's 2 threads, so that it ends within one session.
+#   tatd3 sweep sweeps/pbt_future_work.yaml threads=2 agent.precision=bf16
 #   python experiments/pbt_vs_static.py --pbt runs/sweeps/pbt_future_work/pbt \
 #     --static runs/sweeps/future_work/validate-<id> --out experiments/results/pbt_vs_static
 study: pbt_future_work
