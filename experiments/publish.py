@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import json
 import os
 import re
@@ -356,7 +357,11 @@ def group_of(name: str) -> str:
 def editing(store: Path):
     """The URI of a copy of the published store; renamed over it when the block succeeds, so
     a crash leaves the old store. Each edit gets its own file name: MLflow keeps one engine
-    per URI, which would still point at the file of an earlier edit."""
+    per URI, which would still point at the file of an earlier edit. One edit at a time (a
+    lock beside the store): two publishes side by side would each copy the store and the
+    later rename would drop the other's run."""
+    lock = open(store.with_name(f".{store.name}.lock"), "w")  # noqa: SIM115  (held below)
+    fcntl.flock(lock, fcntl.LOCK_EX)
     fd, name = tempfile.mkstemp(dir=store.parent, prefix=f"{store.name}.", suffix=".partial")
     os.close(fd)
     partial = Path(name)
@@ -369,6 +374,7 @@ def editing(store: Path):
         os.replace(partial, store)
     finally:
         partial.unlink(missing_ok=True)
+        lock.close()  # lets the lock go
 
 
 def _unpublish(client, name: str) -> None:

@@ -598,3 +598,40 @@ def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
+    """Each edit copies the store and renames its copy over it: two at once must take turns,
+    or the later rename drops the other's run."""
+    import sqlite3
+    import threading
+
+    sys.path.insert(0, str(REPO / "experiments"))
+    import publish
+
+    store = tmp_path / "mlflow.db"
+    with sqlite3.connect(store) as db:
+        db.execute("create table runs (name text)")
+    db.close()
+    inside = threading.Event()
+
+    def edit(name: str, hold: float) -> None:
+        with publish.editing(store) as uri:
+            inside.set()
+            time.sleep(hold)  # the other edit starts meanwhile
+            con = sqlite3.connect(uri.removeprefix("sqlite:///"))
+            with con:
+                con.execute("insert into runs values (?)", (name,))
+            con.close()
+
+    first = threading.Thread(target=edit, args=("a", 0.5))
+    first.start()
+    inside.wait(10)
+    second = threading.Thread(target=edit, args=("b", 0.0))
+    second.start()
+    first.join(20)
+    second.join(20)
+    con = sqlite3.connect(store)
+    assert sorted(r[0] for r in con.execute("select name from runs")) == ["a", "b"]
+    con.close()
+    assert not list(tmp_path.glob("*.partial"))
