@@ -307,10 +307,12 @@ pbt() {
     # a host lost without stop_pipeline.sh loses that much of all 8 members. It changes how
     # the run goes on, not what it learns (a run-only key: a resumed PBT takes another value
     # and ends with the same lineage and evals; checked on a 4-member PBT, 300 -> 200).
-    # bf16 where the CPU has bf16 matmuls (avx512_bf16, amx_bf16): 2.3x fp32's member steps/s
-    # for PBT's 8 members on 2 threads of a Zen 5 (79.6 against 34.9), which brings PBT (~6 h
-    # of both cores in fp32) within one session; a new host loses runs/, so a PBT that needs
-    # two sessions may never finish. fp32 where bf16 would be emulated (~12x slower). A resume
+    # bf16 where the CPU has bf16 matmuls (avx512_bf16, amx_bf16): 2.2x fp32's member steps/s
+    # for PBT's 8 members on 2 threads of a Zen 5 (75.1 against 33.7,
+    # experiments/results/population_precision.json); the whole PBT, ~6 h of both cores in
+    # fp32, is ~2.6 h in bf16 there (2026-12-20: 72 member steps/s at first, 55 to 64 once the
+    # leaders' batch of 1024 spread), within one session only where it starts early; a new
+    # host loses runs/, so a PBT that needs two sessions may never finish. fp32 where bf16 would be emulated (~12x slower). A resume
     # must pass what the start passed (the study refuses a changed override); the same host
     # gives the same.
     local precision=fp32
