@@ -312,9 +312,9 @@ pbt() {
     # experiments/results/population_precision.json); the whole PBT, ~6 h of both cores in
     # fp32, is ~2.6 h in bf16 there (2026-12-20: 72 member steps/s at first, 55 to 64 once the
     # leaders' batch of 1024 spread), within one session only where it starts early; a new
-    # host loses runs/, so a PBT that needs two sessions may never finish. fp32 where bf16 would be emulated (~12x slower). A resume
-    # must pass what the start passed (the study refuses a changed override); the same host
-    # gives the same.
+    # host loses runs/, so a PBT that needs two sessions may never finish. fp32 where bf16
+    # would be emulated (~12x slower). A resume must pass what the start passed (the study
+    # refuses a changed override); the same host gives the same.
     local precision=fp32
     "$BIN/python" -c 'import sys; from tatd3.process import native_bf16; sys.exit(0 if native_bf16() else 1)' \
       && precision=bf16

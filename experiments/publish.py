@@ -360,21 +360,20 @@ def editing(store: Path):
     per URI, which would still point at the file of an earlier edit. One edit at a time (a
     lock beside the store): two publishes side by side would each copy the store and the
     later rename would drop the other's run."""
-    lock = open(store.with_name(f".{store.name}.lock"), "w")  # noqa: SIM115  (held below)
-    fcntl.flock(lock, fcntl.LOCK_EX)
-    fd, name = tempfile.mkstemp(dir=store.parent, prefix=f"{store.name}.", suffix=".partial")
-    os.close(fd)
-    partial = Path(name)
-    try:
-        if store.is_file():
-            shutil.copy2(store, partial)
-        else:
-            partial.unlink()
-        yield f"sqlite:///{partial}"
-        os.replace(partial, store)
-    finally:
-        partial.unlink(missing_ok=True)
-        lock.close()  # lets the lock go
+    with open(store.with_name(f".{store.name}.lock"), "w") as lock:  # closing lets it go
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        fd, name = tempfile.mkstemp(dir=store.parent, prefix=f"{store.name}.", suffix=".partial")
+        os.close(fd)
+        partial = Path(name)
+        try:
+            if store.is_file():
+                shutil.copy2(store, partial)
+            else:
+                partial.unlink()
+            yield f"sqlite:///{partial}"
+            os.replace(partial, store)
+        finally:
+            partial.unlink(missing_ok=True)
 
 
 def _unpublish(client, name: str) -> None:
