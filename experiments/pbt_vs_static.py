@@ -26,15 +26,16 @@ The comparison is at the same *total* env frames: PBT's 8 members together again
 static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
 a static run's frames). A line on stderr says so when the totals differ by more than 5%.
 The static runs are also cut at PBT's frames per run (each run's evaluations up to then,
-its last one as "final"), for the same frames per run.
+its last one as "final"), for the same frames per run; and at PBT's total shared by the
+static runs (8 members' frames over 5 seeds), for the same total where the budgets differ.
 
 Writes into ``--out``:
 
 - ``table.csv``: per group (PBT, PBT's best member by its final evaluation, static, static
-  cut at PBT's frames per run): runs, env frames per run and in all, final evaluation
-  (median, IQM, min), best evaluation (median), runs whose evaluation reached 300 and the
-  median env frames to the first such evaluation (over every run, one that never got there
-  counting as never);
+  cut at PBT's frames per run, static cut at PBT's total frames over its runs): runs,
+  env frames per run and in all, final evaluation (median, IQM, min), best evaluation
+  (median), runs whose evaluation reached 300 and the median env frames to the first such
+  evaluation (over every run, one that never got there counting as never);
 - ``table.md``: the same as a markdown table;
 - ``curves.png``: evaluation return against env frames, each run thin, the median bold;
 - ``sources.json``: the dirs and runs that were read, and this command.
@@ -206,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         row(static_name, keep),
         row(f"{static_name}, cut at pbt's frames per run", keep, per_run),
     ]
+    # And at PBT's total: the static runs, together, as many frames as the members (the
+    # static row itself where the totals match; less where PBT is unfinished or cut short).
+    level = sum(s["env_steps"] for s in load) // len(keep)
+    rows.append(row(f"{static_name}, cut at pbt's total frames", keep, level))
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))
     atomic_write_text(args.out / "table.md", markdown(rows))

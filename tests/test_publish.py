@@ -449,7 +449,7 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     # 4 x 1200 frames against 2 x 2000: not the same total, and the line says so.
     assert "4,800 env frames in all and the static ones 4,000: not the same total" in out.stderr
     table = pd.read_csv(tmp_path / "cmp/table.csv")
-    assert list(table["runs"]) == [4, 1, 2, 2]
+    assert list(table["runs"]) == [4, 1, 2, 2, 2]
     sides = {
         "pbt": sorted(members.glob("m*/summary.json")),
         "static": sorted((tmp_path / "static").glob("*/summary.json")),
@@ -462,6 +462,9 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
         frames = 1200 if group == "pbt" else 2000
         assert row["env_frames_per_run"] == frames
         assert row["env_frames_total"] == frames * len(paths)
+    # At PBT's total (4,800 frames, 2,400 per static run, past their 2,000): whole.
+    assert table.iloc[4]["env_frames_total"] == 4000
+    assert table.iloc[4]["final_eval_median"] == table.iloc[2]["final_eval_median"]
     # The static runs cut at PBT's 1200 frames per run: their evaluations up to then.
     cut = table.iloc[3]
     assert cut["env_frames_per_run"] == 1200 and cut["env_frames_total"] == 2400
@@ -526,12 +529,25 @@ def _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys):
     assert groups[2:] == [
         f"static: trial {first}",
         f"static: trial {first}, cut at pbt's frames per run",
+        f"static: trial {first}, cut at pbt's total frames",
     ]
-    assert list(table["runs"]) == [4, 1, len(statics), len(statics)] and len(statics) == 2
+    assert list(table["runs"]) == [4, 1, 2, 2, 2] and len(statics) == 2
+    # PBT's 4 x 1,200 frames over the 2 static runs: 2,400 each, past their 2,000, so whole.
+    assert list(table["env_frames_total"])[3:] == [2400, 4000]
+    assert table.iloc[4]["final_eval_median"] == table.iloc[2]["final_eval_median"]
+    # 3 members' 3,600 frames are 1,800 per static run: their evaluations up to then.
+    three = ["--pbt", str(snap), "--unfinished", "--members", "pbt_future_work_s[0-2]",
+             "--static", str(results), "--out", str(tmp_path / "three")]  # fmt: skip
+    assert pbt_vs_static.main(three) == 0
+    level = pd.read_csv(tmp_path / "three/table.csv").iloc[4]
+    assert level["env_frames_per_run"] == 1800 and level["env_frames_total"] == 3600
+    at_1800 = [[e["mean"] for e in json.loads(p.read_text())["evals"] if e["env_step"] <= 1800]
+               for p in statics]  # fmt: skip
+    assert level["final_eval_median"] == pytest.approx(np.median([v[-1] for v in at_1800]))
     finals = [json.loads(p.read_text())["final_eval_mean"] for p in statics]
     assert table.iloc[2]["final_eval_median"] == pytest.approx(np.median(finals))
     md = (tmp_path / "so_far/table.md").read_text().splitlines()
-    assert len(md) == 2 + 4 and md[2].startswith("| pbt, unfinished (1,200 frames per run")
+    assert len(md) == 2 + 5 and md[2].startswith("| pbt, unfinished (1,200 frames per run")
     assert (tmp_path / "so_far/curves.png").is_file()
     # --static-trial picks another ranked trial; one the table lacks is one line.
     other = ["--static-trial", str(second), "--out", str(tmp_path / "t2")]

@@ -872,13 +872,27 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    again = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, cwd=cut)
+    # The rerun may cut the members' budget (as `tatd3 train resume=` may), not below the
+    # steps done: that is one line, and the PBT dir is as the kill left it.
+    done = yaml.safe_load(manifest.read_text())["step"]
+    below = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, "train.total_steps=300", cwd=cut)
+    assert below.returncode != 0 and yaml.safe_load(manifest.read_text())["step"] == done
+    assert below.stderr.strip().splitlines() == [
+        f"tatd3: error: train.total_steps=300 is below the {done} steps this PBT has done "
+        f"({Path('runs/sweeps/p/pbt')}); allowed: {done} or more"
+    ], below.stderr
+    again = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, "train.total_steps=1000", cwd=cut)
     assert again.returncode == 0, again.stderr
+    # Cut at 1000 steps: what a PBT with that budget does (its rounds at 400 and 800 frames
+    # and its evaluations to 1000 are the uncut run's), and the study closes.
     assert (cut / "runs/sweeps/p/pbt/lineage.csv").read_text() == lineage.read_text()
     for m in range(4):
         a = yaml.safe_load((full / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
         b = yaml.safe_load((cut / f"runs/sweeps/p/pbt/m{m}/summary.json").read_text())
-        assert a["evals"] == b["evals"], m
+        assert b["total_steps"] == 1000, m
+        assert b["evals"] == [e for e in a["evals"] if e["env_step"] <= 1000], m
+    ended = trials(f"sqlite:///{cut / 'optuna.db'}", "p")
+    assert [t.state.name for t in ended] == ["COMPLETE"] * 4
 
 
 def _group_alive(pgid: int) -> bool:

@@ -70,6 +70,8 @@ def cmd_sweep(args: list[str]) -> int:
     # optuna.db behind) and before any worker or trial starts.
     probe = command.load_config([*spec.base_overrides, *overrides])
     _refuse_changed_spec(storage, study_name, spec, overrides)
+    if spec.mode == "pbt":
+        _refuse_budget_below_done(Path(opts["out"] or "runs/sweeps") / study_name / "pbt", probe)
     threads = opts["threads"] or default_threads(opts["workers"])
     # Torch comes in here, after the last check of the command line.
     from tqdm import tqdm
@@ -182,8 +184,23 @@ def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[st
         raise UserError(
             f"sweep spec {spec.path} or its overrides differ from what study {study_name!r} "
             f"started with ({'; '.join(changes)}); allowed: the same spec and overrides "
-            "(tracking, threads, device, progress and checkpoint keys may change), or a new "
-            "study=<name>"
+            "(tracking, threads, device, progress and checkpoint keys may change, and a "
+            "PBT's train.total_steps), or a new study=<name>"
+        )
+
+
+def _refuse_budget_below_done(pbt_dir: Path, probe) -> None:
+    """A rerun may extend or cut a PBT's budget (``train.total_steps``), as ``tatd3 train
+    resume=`` may, but not below the steps its members have done: one line, before the
+    sweep opens its MLflow run."""
+    manifest = pbt_dir / "population.json"  # tatd3.run.POPULATION (without torch's import)
+    if not manifest.is_file():
+        return
+    done = int(json.loads(manifest.read_text())["step"])
+    if probe.train.total_steps < done:
+        raise UserError(
+            f"train.total_steps={probe.train.total_steps} is below the {done} steps this PBT "
+            f"has done ({pbt_dir}); allowed: {done} or more"
         )
 
 

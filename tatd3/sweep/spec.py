@@ -369,16 +369,27 @@ FIXED_SPEC_KEYS = (
 )  # fmt: skip
 
 
+def _without_budget(overrides: list[str]) -> list[str]:
+    return [o for o in overrides if o.partition("=")[0].lstrip("+~") != "train.total_steps"]
+
+
 def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = None) -> list[str]:
     """``key: before -> now`` for each fixed part of the spec (and of the command line's
     ``overrides``) that differs from what the study stored when it started (parts an
-    older study did not store are not compared)."""
+    older study did not store are not compared). A PBT's command-line
+    ``train.total_steps`` may change: its members share one budget, which a rerun may
+    extend or cut, as ``tatd3 train resume=`` may (not below the steps done: the PBT's
+    resume refuses that)."""
     now = spec_summary(spec, overrides)
     changes = []
     for key in FIXED_SPEC_KEYS:
         if key not in stored or key not in now or stored[key] == now[key]:
             continue
         before, after = stored[key], now[key]
+        if key == "overrides" and spec.mode == "pbt":
+            before, after = _without_budget(before), _without_budget(after)
+            if before == after:
+                continue
         if isinstance(before, dict) and isinstance(after, dict):
             for name in sorted(set(before) | set(after)):
                 if before.get(name) != after.get(name):
