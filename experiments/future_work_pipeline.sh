@@ -22,7 +22,8 @@
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
-#       8 members x 93,750 agent steps, the validation's 5 x 150k in all, resumable); then
+#       8 members x PBT_STEPS=60000 agent steps, resumable; the spec's 93,750, the
+#       validation's 5 x 150k in all, take more than a session); then
 #       the tuned TD3 mode runs if lane A has not started them; lane A takes PBT once its own
 #       runs are done (whichever lane gets there first: a lock), so both cores train; when
 #       lane B finds PBT on one thread in lane A after Hardcore, PBT stops at a checkpoint and
@@ -309,18 +310,21 @@ pbt() {
     # and ends with the same lineage and evals; checked on a 4-member PBT, 300 -> 200).
     # bf16 where the CPU has bf16 matmuls (avx512_bf16, amx_bf16): 2.2x fp32's member steps/s
     # for PBT's 8 members on 2 threads of a Zen 5 (75.1 against 33.7,
-    # experiments/results/population_precision.json); the whole PBT, ~6 h of both cores in
-    # fp32, is ~2.6 h in bf16 there (2026-12-20: 72 member steps/s at first, 55 to 64 once the
-    # leaders' batch of 1024 spread), within one session only where it starts early; a new
-    # host loses runs/, so a PBT that needs two sessions may never finish. fp32 where bf16
-    # would be emulated (~12x slower). A resume must pass what the start passed (the study
-    # refuses a changed override); the same host gives the same.
+    # experiments/results/population_precision.json); fp32 where bf16 would be emulated
+    # (~12x slower). The spec's 93,750 steps per member (the validation's 2.25M frames in all)
+    # take ~3.1 h of both cores in bf16 there (65 member steps/s at first, 55 to 64 once the
+    # leaders' batch of 1024 spread), more than a session, and a new host loses runs/: four
+    # starts were lost so. The published PBT has PBT_STEPS=60000 (180k frames per member,
+    # 1.44M in all: ~2 h), against the static runs cut at that total (pbt_vs_static.py's
+    # last row). A resume must pass what the start passed (the study refuses a changed
+    # override), but for train.total_steps, which may extend or cut the budget.
     local precision=fp32
     "$BIN/python" -c 'import sys; from tatd3.process import native_bf16; sys.exit(0 if native_bf16() else 1)' \
       && precision=bf16
     "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads="$threads" storage="$ST" \
       out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
-      train.checkpoint_every=5000 agent.precision="$precision"
+      train.checkpoint_every=5000 agent.precision="$precision" \
+      train.total_steps="${PBT_STEPS:-60000}"
     say "$1: PBT rc $?"
   ) 9>"$RUNS/pbt.lock"
 }
