@@ -130,6 +130,7 @@ def test_notebook_runs_headless(in_store, name, monkeypatch):
     if name == "paper_reproduction":  # the PBT section's table, from the same histories
         text = "".join(o.get("text", "") for o in nb.cells[-1].outputs)
         assert "| 1, cut at 600 frames | 2 |" in text
+        assert "| 1, cut at PBT's total (" in text  # the 2 runs of group 2 over group 1's 2
         assert any("image/png" in o.get("data", {}) for o in nb.cells[-1].outputs)
         runs = analysis.load_runs(params={"env.id": "Pendulum-v1"})
         history = analysis.load_histories(runs["run_id"])
