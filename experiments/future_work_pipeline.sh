@@ -22,7 +22,7 @@
 #    B: the SB3 TD3 baselines, rl-zoo settings, 300k frames, 20-episode evals: 3 seeds on our
 #       env settings ("same") and 3 on the raw env; Hardcore, 3 seeds to 1200 episodes in one
 #       population (resumable); then PBT over the study's keys (sweeps/pbt_future_work.yaml,
-#       8 members x PBT_STEPS=50000 agent steps, resumable; the spec's 93,750, the
+#       8 members x PBT_STEPS=40000 agent steps, resumable; the spec's 93,750, the
 #       validation's 5 x 150k in all, take more than a session); then
 #       the tuned TD3 mode runs if lane A has not started them; lane A takes PBT once its own
 #       runs are done (whichever lane gets there first: a lock), so both cores train; when
@@ -313,10 +313,11 @@ pbt() {
     # experiments/results/population_precision.json); fp32 where bf16 would be emulated
     # (~12x slower). The spec's 93,750 steps per member (the validation's 2.25M frames in all)
     # take ~3.1 h of both cores in bf16 there (65 member steps/s at first, 55 to 64 once the
-    # leaders' batch of 1024 spread; 47 to 56 on a host with ~30% steal), more than a
+    # leaders' batch of 1024 spread; 31 to 56 on a host with 10% to 80% steal), more than a
     # session, and a new host loses runs/: four starts were lost so. The published PBT has
-    # PBT_STEPS=50000 (150k frames per member, 1.2M in all: ~1.8 h), against the static runs
-    # cut at that total (pbt_vs_static.py's last row). A resume must pass what the start passed (the study refuses a changed
+    # PBT_STEPS=40000 (120k frames per member, a study trial's budget, 960k in all: ~1.1 h
+    # at 65 member steps/s), against the static runs cut at that total (pbt_vs_static.py's
+    # last row). A resume must pass what the start passed (the study refuses a changed
     # override), but for train.total_steps, which may extend or cut the budget.
     local precision=fp32
     "$BIN/python" -c 'import sys; from tatd3.process import native_bf16; sys.exit(0 if native_bf16() else 1)' \
@@ -324,7 +325,7 @@ pbt() {
     "$BIN/tatd3" sweep "$REPO/sweeps/pbt_future_work.yaml" threads="$threads" storage="$ST" \
       out="$RUNS/runs/sweeps" tracking.uri="$MLFLOW_TRACKING_URI" train.progress=false \
       train.checkpoint_every=5000 agent.precision="$precision" \
-      train.total_steps="${PBT_STEPS:-50000}"
+      train.total_steps="${PBT_STEPS:-40000}"
     say "$1: PBT rc $?"
   ) 9>"$RUNS/pbt.lock"
 }

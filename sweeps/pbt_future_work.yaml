@@ -5,10 +5,11 @@
 # (paper_normal's env settings, fp32, 20-episode evaluations). On a CPU with bf16 matmuls
 # (avx512_bf16, amx_bf16) experiments/future_work_pipeline.sh adds agent.precision=bf16:
 # 2.2x the member steps/s of fp32 on a Zen 5's 2 threads (~3.1 h in all there, ~6 h in fp32),
-# more than a session, whose host loses runs/. The published PBT is cut to 50,000 steps
-# (150k frames per member; a rerun may extend or cut train.total_steps), against the static
-# runs cut at the same total (pbt_vs_static.py's last row):
-#   tatd3 sweep sweeps/pbt_future_work.yaml threads=2 agent.precision=bf16 train.total_steps=50000
+# more than a session, whose host loses runs/. The published PBT is cut to 40,000 steps
+# (120k frames per member, a study trial's budget; a rerun may extend or cut
+# train.total_steps), against the static runs cut at the same total (pbt_vs_static.py's
+# last row):
+#   tatd3 sweep sweeps/pbt_future_work.yaml threads=2 agent.precision=bf16 train.total_steps=40000
 #   python experiments/pbt_vs_static.py --pbt runs/sweeps/pbt_future_work/pbt \
 #     --static runs/sweeps/future_work/validate-<id> --out experiments/results/pbt_vs_static
 study: pbt_future_work
