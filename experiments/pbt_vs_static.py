@@ -132,7 +132,7 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def draw(groups: dict[str, list[dict]], path: Path, per_run: int) -> None:
+def draw(groups: dict[str, list[dict]], path: Path, per_run: int, level: int) -> None:
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for (name, summaries), color in zip(groups.items(), ["tab:orange", "tab:blue"], strict=False):
         # The median where every run has evaluations on both sides (runs' evaluation frames
@@ -152,6 +152,9 @@ def draw(groups: dict[str, list[dict]], path: Path, per_run: int) -> None:
     ax.axhline(SOLVED_THRESHOLD, color="grey", linestyle=":", linewidth=1)
     ax.axvline(per_run, color="grey", linestyle="--", linewidth=1,
                label=f"PBT's frames per run ({per_run:,})")  # fmt: skip
+    if level > per_run:
+        ax.axvline(level, color="grey", linestyle="-.", linewidth=1,
+                   label=f"PBT's total over the static runs ({level:,} each)")  # fmt: skip
     ax.set_xlabel("env frames")
     ax.set_ylabel("deterministic evaluation return")
     ax.legend(loc="lower right")
@@ -214,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "table.csv", pd.DataFrame(rows).to_csv(index=False))
     atomic_write_text(args.out / "table.md", markdown(rows))
-    draw({pbt_name: load, static_name: keep}, args.out / "curves.png", per_run)
+    draw({pbt_name: load, static_name: keep}, args.out / "curves.png", per_run, level)
     write_json(
         args.out / "sources.json",
         {
