@@ -140,6 +140,34 @@ def test_notebook_runs_headless(in_store, name, monkeypatch):
         assert line.split("|")[5].strip() == f"{final_median:.1f}"
 
 
+def test_paper_notebook_groups_published_sweep_members_too(store, tmp_path, monkeypatch):
+    """A published store holds PBT's members, which are sweep trials (a ``study`` tag): the
+    paper notebook's loader keeps every published run, trials too, and only those; a store
+    of unpublished runs keeps leaving the trials out."""
+    shutil.copyfile(store / "mlflow.db", tmp_path / "mlflow.db")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("TATD3_ENVS", "Pendulum-v1")
+    nb = nbformat.read(REPO / "analysis" / "paper_reproduction.ipynb", as_version=4)
+    loader = "\n".join(c.source for c in nb.cells[1:3])  # the imports, then DATA
+
+    def groups() -> dict:
+        scope: dict = {}
+        exec(compile(loader, "paper_reproduction.ipynb", "exec"), scope)  # noqa: S102
+        runs, _, by = scope["DATA"]["Pendulum-v1"]
+        return analysis.group_labels(runs, by).value_counts().to_dict()
+
+    assert groups() == {"1": 2, "2": 2}  # unpublished: by n_actors, no trials
+    client = MlflowClient(tracking_uri=uri)
+    trials = analysis.load_runs(study="future_work", uri=uri)["run_id"]
+    for run_id in trials:
+        client.set_tag(run_id, "published_group", "pbt_x")
+    ones = analysis.load_runs(params={"agent.n_actors": 1}, uri=uri)["run_id"]
+    for run_id in ones:
+        client.set_tag(run_id, "published_group", "static_y")
+    assert groups() == {"pbt_x": 3, "static_y": 2}  # the n_actors=2 runs are not published
+
+
 def test_report_writes_figures(in_store):
     out = run_cli("report", "out=reports/demo", "study=future_work", cwd=in_store)
     assert out.returncode == 0, out.stderr
