@@ -315,7 +315,7 @@ pbt() {
     # take ~3.1 h of both cores in bf16 there (65 member steps/s at first, 55 to 64 once the
     # leaders' batch of 1024 spread; 31 to 56 on a host with 10% to 80% steal), more than a
     # session, and a new host loses runs/: four starts were lost so. The published PBT has
-    # PBT_STEPS=40000 (120k frames per member, a study trial's budget, 960k in all: ~1.1 h
+    # PBT_STEPS=40000 (120k frames per member, a study trial's budget, 960k in all: ~1.4 h
     # at 65 member steps/s), against the static runs cut at that total (pbt_vs_static.py's
     # last row). A resume must pass what the start passed (the study refuses a changed
     # override), but for train.total_steps, which may extend or cut the budget.
