@@ -329,11 +329,16 @@ RUN_ONLY_KEYS = (
 )  # fmt: skip
 
 
+def _override_key(override: str) -> str:
+    """``train.total_steps`` of ``train.total_steps=9`` (``+``/``~`` prefixes dropped)."""
+    return override.partition("=")[0].lstrip("+~")
+
+
 def trial_overrides(overrides: list[str]) -> list[str]:
     """The command-line overrides that shape what every trial learns (not RUN_ONLY_KEYS)."""
     kept = []
     for override in overrides:
-        key = override.partition("=")[0].lstrip("+~")
+        key = _override_key(override)
         if not any(key == k or key.startswith(k + ".") for k in RUN_ONLY_KEYS):
             kept.append(override)
     return kept
@@ -370,7 +375,7 @@ FIXED_SPEC_KEYS = (
 
 
 def _without_budget(overrides: list[str]) -> list[str]:
-    return [o for o in overrides if o.partition("=")[0].lstrip("+~") != "train.total_steps"]
+    return [o for o in overrides if _override_key(o) != "train.total_steps"]
 
 
 def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = None) -> list[str]:
@@ -378,8 +383,8 @@ def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = No
     ``overrides``) that differs from what the study stored when it started (parts an
     older study did not store are not compared). A PBT's command-line
     ``train.total_steps`` may change: its members share one budget, which a rerun may
-    extend or cut, as ``tatd3 train resume=`` may (not below the steps done: the PBT's
-    resume refuses that)."""
+    extend or cut, as ``tatd3 train resume=`` may (not below the steps done: ``tatd3
+    sweep`` refuses that before it resumes)."""
     now = spec_summary(spec, overrides)
     changes = []
     for key in FIXED_SPEC_KEYS:
