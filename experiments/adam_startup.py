@@ -9,6 +9,10 @@ for importing ``torch._dynamo`` there (its ``add_param_group`` is wrapped in
 ``torch._disable_dynamo``); :class:`tatd3.optim.SoloAdam` does not. The kinds alternate, so
 both see the same machine load. Prints JSON and writes it to
 experiments/results/adam_startup.json.
+
+Result: experiments/results/adam_startup.json (7 pairs, a Zen 3): 1.329 s with torch's
+fused Adam against 0.005 s with SoloAdam (medians), the 1.3 s of a core every training
+process saves (docs/testing.md).
 """
 
 from __future__ import annotations

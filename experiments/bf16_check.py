@@ -7,6 +7,10 @@
 Each ``--pair`` is two ``group`` tags (fp32 first). Runs are matched by seed; one panel per
 pair shows every run's deterministic evaluation curve (x: env frames), and the table printed
 gives each run's evaluations at the frames both runs of a seed reached.
+
+Result: experiments/results/bf16_learning.png: bf16 learns about as well as fp32 on
+Pendulum (2 seeds) and on one walker seed (paper_normal_long: mean of its 30 evaluations
+243.8 against 233.7; docs/benchmarks.md, "bf16 learning").
 """
 
 from __future__ import annotations

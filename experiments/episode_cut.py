@@ -10,6 +10,9 @@ config, the medians with a seed that never got there counting as never.
 
     python experiments/episode_cut.py experiments/results --episodes 300 \\
         --out experiments/results/future_work/validation_300ep_cut.csv
+
+Result: experiments/results/future_work/validation_300ep_cut.csv: at 300 episodes trial 57
+is ahead of trial 81, the 450k-frame winner (docs/results.md, the future-work study).
 """
 
 from __future__ import annotations

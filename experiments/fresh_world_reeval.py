@@ -7,6 +7,9 @@ episode and an episode's return depended on the episodes before it on that env).
 
 One torch thread, as ``tatd3 evaluate``. Writes one row per published folder: the old and
 new mean, median, min and the number of episodes below 290.
+
+Result: experiments/results/fresh_world_reeval.csv: in new worlds the 12 published policies'
+medians moved by at most 0.5 and their means by -5.0 to +30.1 (docs/usage.md, "Evaluate").
 """
 
 from __future__ import annotations

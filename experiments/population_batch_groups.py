@@ -7,6 +7,10 @@ which costs what the old padding cost), side by side in one process.
 
 Batch sizes default to the first population of the future-work study (64-1024). Run it
 with nothing else on the machine, or say what else ran.
+
+Result: experiments/results/population_batch_groups.json and _2threads.json (bf16, Zen 4):
+the grouped update is 2.09x the padded one on 1 thread and 1.73x on 2 (docs/usage.md,
+"Population sweeps").
 """
 
 from __future__ import annotations
@@ -19,8 +23,9 @@ from pathlib import Path
 
 import torch
 
-from tatd3.agent import Batch, MemberGroup, TATD3Agent
+from tatd3.agent import TATD3Agent
 from tatd3.bench import machine
+from tatd3.buffer import Batch, MemberGroup
 from tatd3.config import AgentConfig
 
 OBS, ACT = 24, 4  # BipedalWalker-v3

@@ -9,6 +9,9 @@ For each member: the 100-episode training mean at episode 300, and its final pol
 100-episode deterministic evaluation (seeds 0..99, what ``tatd3 evaluate`` runs). The solo
 rows are the published ``experiments/results/<solo>_s*`` runs (their ``eval_final.json``
 and ``episodes.csv``). Writes ``check.json`` and ``curves.png`` into ``--out``.
+
+Result: experiments/results/population_bf16_check/ (check.json, curves.png): the members of a
+bf16 population of 4 against the published solo fp32 runs (docs/benchmarks.md).
 """
 
 from __future__ import annotations

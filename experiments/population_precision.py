@@ -10,6 +10,9 @@ bound these populations). Each precision builds its own population, fills the bu
 ``learning_starts``, warms up, then times ``--steps`` lockstep steps. Run it with nothing else
 on the machine, or say what else ran. bf16 is emulated (~12x slower) on a CPU without
 avx512_bf16 or amx_bf16 (``tatd3.process.native_bf16``).
+
+Result: experiments/results/population_precision.json (Zen 5, 2 threads): fp32 33.7 against
+bf16 75.1 member steps/s, 2.23x: why PBT runs in bf16 on a CPU with bf16 instructions.
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ import torch
 from tatd3.bench import machine
 from tatd3.config import AgentConfig, Config, EnvConfig, TrackingConfig, TrainConfig
 from tatd3.logger import NullLogger
+from tatd3.member import Member
 from tatd3.process import native_bf16
-from tatd3.train import Member, Trainer
+from tatd3.train import Trainer
 
 LEARNING_STARTS = 1100
 

@@ -7,6 +7,10 @@ Both runs use ``sweeps/future_work.yaml`` on BipedalWalker-v3 with paper_normal'
 settings (actions repeated 3 frames, a fall scoring -10), the same sampler seed, the same
 per-trial budget and no pruning, into fresh stores. It writes the two wall times and their
 ratio, with the machine, to ``--out`` (JSON). Run it with nothing else on the machine.
+
+Result: experiments/results/population_sweep_throughput_small.json and _small_b256.json
+(2026-12-15, fp32): the population sweep took 2.1x the two workers' time with the batch size
+searched (before grouped batches) and 1.15x at a fixed batch of 256 (ratios 0.47 and 0.87).
 """
 
 from __future__ import annotations

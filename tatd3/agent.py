@@ -9,62 +9,35 @@ for all of them). Batches are then ``(P, B, ...)``: member p's rows come from me
 buffer. Members whose batch sizes differ come as :class:`MemberGroup` s, one per batch size:
 each group's forward uses its members' rows of the stacked weights (a gather), and one
 backward over the sum of the groups' losses gives every member the gradient of its own
-batch, with no padding rows computed. A solo agent (P = 1) takes ``(B, ...)`` batches and
-runs exactly the ops it ran before populations existed, so solo runs are unchanged to the
-last bit.
+batch, with no padding rows computed. A solo agent (P = 1) takes ``(B, ...)`` batches with
+no member axis, so its update is op for op the TD3 author's (and a population's member p
+starts from exactly the weights a solo agent with its seed would have).
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from tatd3.buffer import Batch, MemberGroup
 from tatd3.config import AgentConfig
-from tatd3.networks import EnsembleMLP
+from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
+from tatd3.networks import (
+    EnsembleMLP,
+    copy_member,
+    load_member,
+    member_ensemble,
+    member_state,
+    stack_ensembles,
+)
 from tatd3.optim import MemberAdam, SoloAdam
 
-N_CRITICS = 2
+NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 # What fixes the stacked tensors' shapes (or the update's form): one value per population.
 SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection")
-
-
-@dataclass
-class Batch:
-    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit."""
-
-    obs: torch.Tensor
-    action: torch.Tensor
-    reward: torch.Tensor
-    next_obs: torch.Tensor
-    terminated: torch.Tensor
-
-
-@dataclass
-class MemberGroup:
-    """Some members of a population (indices, increasing) and their minibatch, shaped
-    ``(len(members), b, ...)``: member ``members[i]``'s rows are row ``i``."""
-
-    members: list[int]
-    batch: Batch
-
-
-@dataclass
-class _Rows:
-    """Which rows of the stacked networks a group of members owns (``None``: all of them,
-    in order, so no gather is needed), and its members' update hyperparameters."""
-
-    index: torch.Tensor | None
-    actor: torch.Tensor | None
-    critic: torch.Tensor | None
-    q1: torch.Tensor | slice
-    gamma: float | torch.Tensor
-    policy_noise: float | torch.Tensor
-    noise_clip: float | torch.Tensor
-    members: list[int]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -79,7 +52,8 @@ class TATD3Agent:
 
     ``cfg`` and ``seed`` are one member's (a solo agent) or lists of P members' (a
     population). Member p is initialised exactly as a solo agent with ``seed[p]``.
-    ``optimizers=False`` builds one to act with only (it cannot update).
+    ``optimizers=False`` builds one to act with only (it cannot update); ``networks``
+    (actor, critic) gives it those weights instead of fresh ones (``seed`` is then unused).
     """
 
     def __init__(
@@ -90,6 +64,7 @@ class TATD3Agent:
         device: torch.device,
         seed: int | list[int],
         optimizers: bool = True,
+        networks: tuple[EnsembleMLP, EnsembleMLP] | None = None,
     ) -> None:
         cfgs = list(cfg) if isinstance(cfg, list | tuple) else [cfg]
         seeds = list(seed) if isinstance(seed, list | tuple) else [seed]
@@ -100,34 +75,24 @@ class TATD3Agent:
         self.n_members = len(cfgs)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = device
-        k, hidden = self.cfg.n_actors, list(self.cfg.hidden_sizes)
         solo = self.n_members == 1
-        actors, critics = [], []
-        for member_seed in seeds:
-            torch.manual_seed(member_seed)
-            actors.append(EnsembleMLP(k, obs_dim, hidden, act_dim, "tanh"))
-            critics.append(EnsembleMLP(N_CRITICS, obs_dim + act_dim, hidden, 1))
-        self.actor = (actors[0] if solo else _stack(actors, "tanh")).to(device)
-        self.critic = (critics[0] if solo else _stack(critics, None)).to(device)
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        if not optimizers:
-            # A policy to act with (evaluation): no Adam moments to allocate.
-            self.actor_optimizer = self.critic_optimizer = None
-        elif solo:
-            # Fused Adam: one kernel per parameter for the whole step (+4% updates/s on 1
-            # thread here, nothing measurable on 2); SoloAdam is torch's fused Adam without
-            # the import of torch._dynamo that torch.optim's first optimizer costs.
-            adam = SoloAdam if device.type in ("cpu", "cuda") else torch.optim.Adam
-            self.actor_optimizer = adam(self.actor.parameters(), lr=self.cfg.actor_lr)
-            self.critic_optimizer = adam(self.critic.parameters(), lr=self.cfg.critic_lr)
+        # bf16 copies of weights (see _low) and the rows of member groups (see _rows).
+        self._casts: dict[str, list] = {}
+        self._row_cache: dict[tuple[int, ...], Rows] = {}
+        self._templates: tuple[dict, dict] | None = None
+        if networks is not None:
+            assert not optimizers, "given networks are for acting only"
+            self.actor, self.critic = networks
         else:
-            self.actor_optimizer = MemberAdam(
-                self.actor.parameters(), [c.actor_lr for c in cfgs], k
-            )
-            self.critic_optimizer = MemberAdam(
-                self.critic.parameters(), [c.critic_lr for c in cfgs], N_CRITICS
-            )
+            actors, critics = zip(*(self._fresh_networks(s) for s in seeds), strict=True)
+            self.actor = (actors[0] if solo else stack_ensembles(list(actors))).to(device)
+            self.critic = (critics[0] if solo else stack_ensembles(list(critics))).to(device)
+        if optimizers:
+            self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+            self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+            self.actor_optimizer, self.critic_optimizer = self._optimizers()
+        else:  # a policy to act with (evaluation): no targets, no Adam moments
+            self.actor_optimizer = self.critic_optimizer = None
         self.noise_generators = [torch.Generator(device=device).manual_seed(s) for s in seeds]
         self.member_updates = [0] * self.n_members
         self._set_hyper()
@@ -136,7 +101,31 @@ class TATD3Agent:
         self.last_actor_loss = torch.zeros_like(self.last_critic_loss)
         self.last_q_mean = torch.zeros_like(self.last_critic_loss)
 
-    # Solo agents keep the names they always had.
+    def _fresh_networks(self, seed: int) -> tuple[EnsembleMLP, EnsembleMLP]:
+        """An actor and a critic ensemble initialised from ``seed``, as a solo agent's."""
+        torch.manual_seed(seed)
+        hidden = list(self.cfg.hidden_sizes)
+        actor = EnsembleMLP(self.cfg.n_actors, self.obs_dim, hidden, self.act_dim, "tanh")
+        critic = EnsembleMLP(N_CRITICS, self.obs_dim + self.act_dim, hidden, 1)
+        return actor, critic
+
+    def _optimizers(self) -> tuple:
+        """The actors' and the critics' Adam."""
+        if self.n_members == 1:
+            # The one solo-only piece of the agent: fused Adam, one kernel per parameter for
+            # the whole step (+4% updates/s on 1 thread here); SoloAdam is torch's fused
+            # Adam without the import of torch._dynamo that torch.optim's first one costs.
+            adam = SoloAdam if self.device.type in ("cpu", "cuda") else torch.optim.Adam
+            return (
+                adam(self.actor.parameters(), lr=self.cfg.actor_lr),
+                adam(self.critic.parameters(), lr=self.cfg.critic_lr),
+            )
+        return (
+            MemberAdam(self.actor.parameters(), [c.actor_lr for c in self.cfgs], self.cfg.n_actors),
+            MemberAdam(self.critic.parameters(), [c.critic_lr for c in self.cfgs], N_CRITICS),
+        )
+
+    # A solo agent's target-noise generator and update count.
     @property
     def noise_generator(self) -> torch.Generator:
         return self.noise_generators[0]
@@ -164,18 +153,16 @@ class TATD3Agent:
         """
         if self.cfg.precision != "bf16":
             return None
-        casts = self.__dict__.setdefault("_casts", {})
-        if name not in casts:
+        if name not in self._casts:
             # Normal tensors even when first made while acting: the actor step reuses them.
             with torch.inference_mode(False):
-                casts[name] = getattr(self, name).cast_weights(torch.bfloat16)
-        return casts[name]
+                self._casts[name] = getattr(self, name).cast_weights(torch.bfloat16)
+        return self._casts[name]
 
     def _stale(self, *names: str) -> None:
         """Weights of ``names`` changed: their low-precision copies must be made again."""
-        casts = self.__dict__.get("_casts", {})
         for name in names:
-            casts.pop(name, None)
+            self._casts.pop(name, None)
 
     @torch.inference_mode()
     def policy(self, obs: np.ndarray) -> np.ndarray:
@@ -210,13 +197,12 @@ class TATD3Agent:
         return solo.policy
 
     def member_agent(self, p: int) -> TATD3Agent:
-        """A solo agent holding member ``p``'s actor and critic weights (for acting only)."""
-        solo = TATD3Agent.__new__(TATD3Agent)
-        solo.cfgs, solo.cfg, solo.n_members = [self.cfgs[p]], self.cfgs[p], 1
-        solo.obs_dim, solo.act_dim, solo.device = self.obs_dim, self.act_dim, self.device
-        solo.actor = _member_view(self.actor, p, self.cfg.n_actors)
-        solo.critic = _member_view(self.critic, p, N_CRITICS)
-        return solo
+        """A solo agent holding a copy of member ``p``'s actor and critic (for acting only)."""
+        networks = (
+            member_ensemble(self.actor, p, self.cfg.n_actors),
+            member_ensemble(self.critic, p, N_CRITICS),
+        )
+        return TATD3Agent(self.obs_dim, self.act_dim, self.cfgs[p], self.device, 0, False, networks)
 
     def explore(self, obs: np.ndarray, noise_std: float, rng: np.random.Generator) -> np.ndarray:
         """Behaviour action for one observation: policy + N(0, noise_std), clipped to [-1, 1]."""
@@ -246,35 +232,22 @@ class TATD3Agent:
 
     def _set_hyper(self) -> None:
         """Members' hyperparameters changed (or were set): the update's values follow."""
-        self._hyper = _MemberValues(self.cfgs, self.device)
-        self.__dict__.pop("_row_cache", None)
+        self._hyper = MemberValues(self.cfgs, self.device)
+        self._row_cache.clear()
 
-    def _rows(self, members: list[int] | None = None) -> _Rows:
+    def _rows(self, members: list[int] | None = None) -> Rows:
         """The rows and hyperparameters of ``members`` (default: every member)."""
-        h, p = self._hyper, self.n_members
-        if members is None or list(members) == list(range(p)):
-            q1 = slice(0, 1) if p == 1 else slice(0, None, N_CRITICS)
-            everyone = list(range(p))
-            return _Rows(None, None, None, q1, h.gamma, h.policy_noise, h.noise_clip, everyone)
-        cache = self.__dict__.setdefault("_row_cache", {})
+        everyone = list(range(self.n_members))
+        if members is None or list(members) == everyone:
+            return group_rows(None, self.n_members, self.cfg.n_actors, self._hyper, self.device)
         key = tuple(members)
-        if key not in cache:
-            index = torch.as_tensor(members, dtype=torch.long, device=self.device)
-            k = self.cfg.n_actors
+        if key not in self._row_cache:
+            self._row_cache[key] = group_rows(
+                list(members), self.n_members, self.cfg.n_actors, self._hyper, self.device
+            )
+        return self._row_cache[key]
 
-            def rows(n: int) -> torch.Tensor:
-                return (index[:, None] * n + torch.arange(n, device=self.device)).flatten()
-
-            def pick(value):
-                return value if isinstance(value, float) else value[index]
-
-            cache[key] = _Rows(
-                index, rows(k), rows(N_CRITICS), index * N_CRITICS,
-                pick(h.gamma), pick(h.policy_noise), pick(h.noise_clip), list(members),
-            )  # fmt: skip
-        return cache[key]
-
-    def _target_noise(self, shape: torch.Size, rows: _Rows) -> torch.Tensor:
+    def _target_noise(self, shape: torch.Size, rows: Rows) -> torch.Tensor:
         """Each member's target-smoothing noise from its own generator, clipped."""
         if self.n_members == 1:
             noise = torch.randn(shape, generator=self.noise_generator, device=self.device)
@@ -288,7 +261,7 @@ class TATD3Agent:
             return noise.clamp(-rows.noise_clip, rows.noise_clip)
         return torch.maximum(torch.minimum(noise, rows.noise_clip), -rows.noise_clip)
 
-    def critic_target_value(self, batch: Batch, rows: _Rows | None = None) -> torch.Tensor:
+    def critic_target_value(self, batch: Batch, rows: Rows | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy.
 
         ``rows``: the group of members ``batch`` belongs to (default: all of them).
@@ -309,25 +282,26 @@ class TATD3Agent:
             return batch.reward + rows.gamma * (1.0 - batch.terminated) * min_next_q
 
     def critic_loss(
-        self, batch: Batch, target: torch.Tensor, rows: _Rows | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sum over both critics (and members) of the mean squared TD error; also Q(s, a).
-
-        A population's per-member losses (of ``rows``' members) go to ``_member_critic_loss``.
-        """
+        self, batch: Batch, target: torch.Tensor, rows: Rows | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sum over both critics (and members) of the mean squared TD error; also each
+        member's loss (detached; ``rows``' members, ``()`` for a solo agent) and Q(s, a)."""
         rows = rows or self._rows()
         with self._autocast():
             x = torch.cat([batch.obs, batch.action], dim=-1)
             q = self.critic(x, members=rows.critic).float().squeeze(-1)
         q = self._split(q, N_CRITICS)  # ([G,] 2, B)
         if self.n_members == 1:
-            return ((q - target) ** 2).mean(dim=1).sum(), q
-        per_member = ((q - target.unsqueeze(-2)) ** 2).mean(-1)
-        self._member_critic_loss = per_member.detach().sum(-1)
-        return per_member.sum(), q
+            loss = ((q - target) ** 2).mean(dim=1).sum()
+            return loss, loss.detach(), q
+        per_critic = ((q - target.unsqueeze(-2)) ** 2).mean(-1)  # (G, 2)
+        return per_critic.sum(), per_critic.detach().sum(-1), q
 
-    def actor_loss(self, obs: torch.Tensor, rows: _Rows | None = None) -> torch.Tensor:
-        """Sum over actors k of -mean Q(s, mu_k(s)), Q = min_j Q_j (``min``) or Q_1 (``q1``)."""
+    def actor_loss(
+        self, obs: torch.Tensor, rows: Rows | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sum over actors k of -mean Q(s, mu_k(s)), Q = min_j Q_j (``min``) or Q_1 (``q1``);
+        also each member's loss (detached; ``()`` for a solo agent)."""
         rows = rows or self._rows()
         with self._autocast():
             k = self.cfg.n_actors
@@ -344,10 +318,10 @@ class TATD3Agent:
                 q = self.critic(x, members=rows.critic, weights=frozen).float()
                 q = q.view(*prefix, N_CRITICS, k, b).amin(-3)
         if not prefix:
-            return -q.mean(dim=1).sum()
-        per_member = q.mean(-1)
-        self._member_actor_loss = -per_member.detach().sum(-1)
-        return -per_member.sum()
+            loss = -q.mean(dim=1).sum()
+            return loss, loss.detach()
+        per_actor = q.mean(-1)  # (G, K)
+        return -per_actor.sum(), -per_actor.detach().sum(-1)
 
     def update(self, batch: Batch | list[MemberGroup], active: np.ndarray | None = None) -> bool:
         """One critic step and, every ``policy_delay`` calls, one actor step and Polyak update.
@@ -366,25 +340,23 @@ class TATD3Agent:
             )
             return self._update_population(groups, active)
         target = self.critic_target_value(batch)
-        critic_loss, q = self.critic_loss(batch, target)
+        critic_loss, self.last_critic_loss, q = self.critic_loss(batch, target)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
         self._stale("critic")
-        self.last_critic_loss = critic_loss.detach()
         self.last_q_mean = q.detach().mean()
         self.member_updates[0] += 1
         if self.member_updates[0] % self.cfg.policy_delay != 0:
             return False
         # Freeze the critics so the actor step computes no critic weight gradients.
         self.critic.requires_grad_(False)
-        actor_loss = self.actor_loss(batch.obs)
+        actor_loss, self.last_actor_loss = self.actor_loss(batch.obs)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
         self._stale("actor")
         self.critic.requires_grad_(True)
-        self.last_actor_loss = actor_loss.detach()
         self.polyak_update()
         return True
 
@@ -402,10 +374,10 @@ class TATD3Agent:
         member_loss, q_mean = self.last_critic_loss.clone(), self.last_q_mean.clone()
         for group, r in zip(groups, rows, strict=True):
             target = self.critic_target_value(group.batch, r)
-            loss, q = self.critic_loss(group.batch, target, r)
+            loss, per_member, q = self.critic_loss(group.batch, target, r)
             critic_loss = critic_loss + loss
-            _put(member_loss, r.index, self._member_critic_loss)
-            _put(q_mean, r.index, q.detach().mean(dim=(-2, -1)))
+            put_rows(member_loss, r.index, per_member)
+            put_rows(q_mean, r.index, q.detach().mean(dim=(-2, -1)))
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         self.critic_optimizer.step(mask)
@@ -423,8 +395,9 @@ class TATD3Agent:
         member_loss = self.last_actor_loss.clone()
         for group, r in zip(groups, rows, strict=True):
             if ticks[group.members].any():
-                actor_loss = actor_loss + self.actor_loss(group.batch.obs, r)
-                _put(member_loss, r.index, self._member_actor_loss)
+                loss, per_member = self.actor_loss(group.batch.obs, r)
+                actor_loss = actor_loss + loss
+                put_rows(member_loss, r.index, per_member)
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step(tick_mask)
@@ -480,7 +453,7 @@ class TATD3Agent:
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` saved."""
         assert self.n_members == 1, "a population loads load_member_state_dict(p, state)"
-        self._stale("actor", "critic", "actor_target", "critic_target")
+        self._stale(*NETWORKS)
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
@@ -494,13 +467,7 @@ class TATD3Agent:
         """Member ``p``'s state in the solo format: its file resumes as a solo run."""
         if self.n_members == 1:
             return self.state_dict()
-        k = self.cfg.n_actors
-        nets = {
-            "actor": _member_state(self.actor, p, k),
-            "critic": _member_state(self.critic, p, N_CRITICS),
-            "actor_target": _member_state(self.actor_target, p, k),
-            "critic_target": _member_state(self.critic_target, p, N_CRITICS),
-        }
+        nets = {name: member_state(getattr(self, name), p, rows) for name, rows in self._nets()}
         templates = self._adam_templates()
         return {
             **nets,
@@ -514,18 +481,9 @@ class TATD3Agent:
         """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
         if self.n_members == 1:
             return self.load_state_dict(state)
-        self._stale("actor", "critic", "actor_target", "critic_target")
-        k = self.cfg.n_actors
-        with torch.no_grad():
-            for name, rows in (
-                ("actor", k),
-                ("critic", N_CRITICS),
-                ("actor_target", k),
-                ("critic_target", N_CRITICS),
-            ):
-                net = getattr(self, name)
-                for key, value in net.state_dict().items():
-                    value[p * rows : (p + 1) * rows] = state[name][key]
+        self._stale(*NETWORKS)
+        for name, rows in self._nets():
+            load_member(getattr(self, name), p, rows, state[name])
         self.actor_optimizer.load_member_state(p, state["actor_optimizer"])
         self.critic_optimizer.load_member_state(p, state["critic_optimizer"])
         self.noise_generators[p].set_state(state["noise_generator"])
@@ -537,51 +495,37 @@ class TATD3Agent:
         assert self.n_members > 1, "only a population's slots are refilled"
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
-        torch.manual_seed(seed)
-        k, hidden = self.cfg.n_actors, list(self.cfg.hidden_sizes)
-        fresh = {
-            "actor": EnsembleMLP(k, self.obs_dim, hidden, self.act_dim, "tanh"),
-            "critic": EnsembleMLP(N_CRITICS, self.obs_dim + self.act_dim, hidden, 1),
-        }
-        with torch.no_grad():
-            for name, rows in (("actor", k), ("critic", N_CRITICS)):
-                for target in (name, f"{name}_target"):
-                    net = getattr(self, target)
-                    for key, value in net.state_dict().items():
-                        value[p * rows : (p + 1) * rows] = fresh[name].state_dict()[key]
-        for optimizer, rows, lr in (
-            (self.actor_optimizer, k, cfg.actor_lr),
-            (self.critic_optimizer, N_CRITICS, cfg.critic_lr),
-        ):
-            with torch.no_grad():
-                for m, v in zip(optimizer.exp_avg, optimizer.exp_avg_sq, strict=True):
-                    m[p * rows : (p + 1) * rows] = 0
-                    v[p * rows : (p + 1) * rows] = 0
-                optimizer.steps[p] = 0
-                optimizer.lr[p] = lr
+        actor, critic = self._fresh_networks(seed)
+        fresh = {"actor": actor.state_dict(), "critic": critic.state_dict()}
+        for name, rows in self._nets():
+            load_member(getattr(self, name), p, rows, fresh[name.removesuffix("_target")])
+        self.actor_optimizer.reset(p, cfg.actor_lr)
+        self.critic_optimizer.reset(p, cfg.critic_lr)
         self.noise_generators[p] = torch.Generator(device=self.device).manual_seed(seed)
         self.member_updates[p] = 0
         self.cfgs[p] = cfg
         self._set_hyper()
-        self._stale("actor", "critic", "actor_target", "critic_target")
+        self._stale(*NETWORKS)
 
     def copy_member(self, src: int, dst: int) -> None:
         """PBT's exploit: slot ``dst`` takes ``src``'s weights, targets, Adam moments, step
         counts and update counter (it keeps its own hyperparameters and generator)."""
-        k = self.cfg.n_actors
-        with torch.no_grad():
-            nets = (("actor", k), ("critic", N_CRITICS))
-            nets += (("actor_target", k), ("critic_target", N_CRITICS))
-            for name, rows in nets:
-                for value in getattr(self, name).state_dict().values():
-                    value[dst * rows : (dst + 1) * rows] = value[src * rows : (src + 1) * rows]
-            for optimizer, rows in ((self.actor_optimizer, k), (self.critic_optimizer, N_CRITICS)):
-                for m, v in zip(optimizer.exp_avg, optimizer.exp_avg_sq, strict=True):
-                    m[dst * rows : (dst + 1) * rows] = m[src * rows : (src + 1) * rows]
-                    v[dst * rows : (dst + 1) * rows] = v[src * rows : (src + 1) * rows]
-                optimizer.steps[dst] = optimizer.steps[src]
+        for name, rows in self._nets():
+            copy_member(getattr(self, name), src, dst, rows)
+        self.actor_optimizer.copy(src, dst)
+        self.critic_optimizer.copy(src, dst)
         self.member_updates[dst] = self.member_updates[src]
-        self._stale("actor", "critic", "actor_target", "critic_target")
+        self._stale(*NETWORKS)
+
+    def _nets(self) -> list[tuple[str, int]]:
+        """Each stacked network's name and how many rows a member owns in it."""
+        k = self.cfg.n_actors
+        return [
+            ("actor", k),
+            ("critic", N_CRITICS),
+            ("actor_target", k),
+            ("critic_target", N_CRITICS),
+        ]
 
     def set_member_config(self, p: int, cfg: AgentConfig) -> None:
         """Member ``p``'s hyperparameters change from now on (PBT's explore, a
@@ -604,64 +548,10 @@ class TATD3Agent:
 
     def _adam_templates(self) -> tuple[dict, dict]:
         # The param groups a solo agent's fused Adam saves, so that member files load there.
-        if not hasattr(self, "_templates"):
+        if self._templates is None:
             solo = TATD3Agent(self.obs_dim, self.act_dim, self.cfg, torch.device("cpu"), 0)
             self._templates = (
                 solo.actor_optimizer.state_dict(),
                 solo.critic_optimizer.state_dict(),
             )
         return self._templates
-
-
-class _MemberValues:
-    """Per-member hyperparameters of the update: Python floats when all members share one
-    (a solo agent always), else tensors shaped to broadcast against ``(P, B, ...)``."""
-
-    def __init__(self, cfgs: list[AgentConfig], device: torch.device) -> None:
-        def value(key: str, shape: tuple[int, ...]):
-            values = [float(getattr(c, key)) for c in cfgs]
-            if len(set(values)) == 1:
-                return values[0]
-            return torch.tensor(values, dtype=torch.float32, device=device).view(shape)
-
-        p = len(cfgs)
-        self.gamma = value("gamma", (p, 1))
-        self.policy_noise = value("policy_noise", (p, 1, 1))
-        self.noise_clip = value("noise_clip", (p, 1, 1))
-        self.tau = value("tau", (p,))
-        self.tau_vector = torch.tensor([float(c.tau) for c in cfgs], device=device)
-
-
-def _put(values: torch.Tensor, index: torch.Tensor | None, new: torch.Tensor) -> None:
-    """``values[index] = new`` (``index`` None: all of ``values``)."""
-    if index is None:
-        values.copy_(new)
-    else:
-        values[index] = new.to(values.dtype)
-
-
-def _stack(members: list[EnsembleMLP], output_activation: str | None) -> EnsembleMLP:
-    """One ensemble whose rows are the members' rows, member by member."""
-    first = members[0]
-    sizes = [first.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in first.layers]
-    stacked = EnsembleMLP(
-        first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], output_activation
-    )
-    with torch.no_grad():
-        for i, layer in enumerate(stacked.layers):
-            layer.weight.copy_(torch.cat([m.layers[i].weight for m in members]))
-            layer.bias.copy_(torch.cat([m.layers[i].bias for m in members]))
-    return stacked
-
-
-def _member_state(net: EnsembleMLP, p: int, rows: int) -> dict:
-    """Member ``p``'s rows of a stacked ensemble, as a solo ensemble's state_dict."""
-    return {k: v[p * rows : (p + 1) * rows].detach().clone() for k, v in net.state_dict().items()}
-
-
-def _member_view(net: EnsembleMLP, p: int, rows: int) -> EnsembleMLP:
-    """A solo ensemble holding a copy of member ``p``'s current weights."""
-    sizes = [net.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in net.layers]
-    solo = EnsembleMLP(rows, sizes[0], sizes[1:-1], sizes[-1], net.output_activation)
-    solo.load_state_dict(_member_state(net, p, rows))
-    return solo.to(net.layers[0].weight.device)

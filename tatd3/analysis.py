@@ -52,9 +52,9 @@ def tracking_uri(uri: str | None = None) -> str:
             "MLFLOW_TRACKING_URI)"
         )
     elif uri.startswith(("http://", "https://")):
-        from tatd3.tracking import _configure_mlflow_env, check_reachable
+        from tatd3.tracking import check_reachable, configure_mlflow_env
 
-        _configure_mlflow_env(uri)
+        configure_mlflow_env(uri)
         check_reachable(uri)  # a server that is down or refuses us: one line, masked
     return uri
 

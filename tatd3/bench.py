@@ -177,7 +177,7 @@ def _bench_logger(workdir: Path, name: str):
     logging costs what it costs; the contenders share the store (a new one's schema
     migrations cost ~5 s of a core, which no contender's steps include)."""
     from tatd3.config import Config
-    from tatd3.logger import make_logger
+    from tatd3.tracking import make_logger
 
     (workdir / name).mkdir(parents=True, exist_ok=True)
     uri = f"sqlite:///{workdir / 'mlflow.db'}"
@@ -238,7 +238,8 @@ class PopulationContender:
     ) -> None:
         from tatd3.config import Config, TrainConfig
         from tatd3.logger import NullLogger
-        from tatd3.train import Member, Trainer
+        from tatd3.member import Member
+        from tatd3.train import Trainer
 
         self.size = size
         tmp = workdir / f"pop{size}-{precision}"
@@ -397,6 +398,32 @@ def _run_bench(
             + " env steps/s",
             flush=True,
         )
+    result = {
+        **_rates_and_roofline(tatd3, td3, rates, steps),
+        "precision": precision,
+        "eval_vs_raw_env": eval_overhead(tatd3.agent, eval_episodes),
+        "ms_per_step": {"tatd3": tatd3.breakdown(), "td3_mode": td3.breakdown()},
+        "rounds": rates,
+        "steps_per_round": steps,
+        "threads": threads,
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    for contender in (tatd3, td3):  # closed before their store is deleted
+        contender.logger.finish("FINISHED")
+    if population:
+        result["population"] = population_rows(population, steps, learning_starts, threads, workdir)
+        result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
+        result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
+        result["machine"] = machine()
+    return result
+
+
+def _rates_and_roofline(
+    tatd3: OurContender, td3: OurContender, rates: dict[str, list[float]], steps: int
+) -> dict:
+    """Median env steps/s of each contender, their ratios, and each of ours against the
+    roofline: the update's FLOPs at the measured GEMM rate."""
     med = {k: statistics.median(v) for k, v in rates.items()}
     obs_dim, act_dim = tatd3.agent.obs_dim, tatd3.agent.act_dim
     flops = update_flops(obs_dim, act_dim, tatd3.cfg)
@@ -405,7 +432,6 @@ def _run_bench(
     n_updates = min(200, steps)
     upd = tatd3.update_only(n_updates)
     upd_td3 = td3.update_only(n_updates)
-    evaluation = eval_overhead(tatd3.agent, eval_episodes)
     sb3, sbx = med.get("sb3_td3"), med.get("sbx_td3")
 
     def ratio(a, b):
@@ -419,7 +445,7 @@ def _run_bench(
         return 1.0 / (update_flops / gemm + rest / 1e3)
 
     roof, roof_td3 = ceiling(tatd3, flops), ceiling(td3, flops_td3)
-    result = {
+    return {
         "tatd3_steps_per_s": med["tatd3"],
         "td3_mode_steps_per_s": med["td3_mode"],
         "sb3_td3_steps_per_s": sb3,
@@ -441,23 +467,7 @@ def _run_bench(
         "ratio_at_roofline": ratio(roof, sb3),
         "ratio_td3_mode_at_roofline": ratio(roof_td3, sb3),
         "ratio_td3_mode_sbx_at_roofline": ratio(roof_td3, sbx),
-        "precision": precision,
-        "eval_vs_raw_env": evaluation,
-        "ms_per_step": {"tatd3": tatd3.breakdown(), "td3_mode": td3.breakdown()},
-        "rounds": rates,
-        "steps_per_round": steps,
-        "threads": threads,
-        "machine": machine(),
-        "date": time.strftime("%Y-%m-%d"),
     }
-    for contender in (tatd3, td3):  # closed before their store is deleted
-        contender.logger.finish("FINISHED")
-    if population:
-        result["population"] = population_rows(population, steps, learning_starts, threads, workdir)
-        result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
-        result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
-        result["machine"] = machine()
-    return result
 
 
 def print_human(result: dict) -> None:
@@ -523,7 +533,7 @@ def _sizes(raw: str) -> list[int] | None:
     return sizes
 
 
-def cmd_bench(args: list[str]) -> int:
+def cmd_bench(args: list[str], command_line: str = "tatd3 bench") -> int:
     """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
     eval_episodes=20 population=1,4,8,16]``."""
     from tatd3.command import parse_kv

@@ -1,14 +1,35 @@
-"""A preallocated FIFO replay buffer with uniform sampling from a seeded generator."""
+"""A preallocated FIFO replay buffer with uniform sampling from a seeded generator, the
+minibatch it samples, and a population's minibatches grouped by batch size."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from tatd3.agent import Batch
-
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 CPU = torch.device("cpu")
+
+
+@dataclass
+class Batch:
+    """A sampled minibatch; ``terminated`` is 1 only for a real termination, not a time limit."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor
+
+
+@dataclass
+class MemberGroup:
+    """Some members of a population (indices, increasing) and their minibatch, shaped
+    ``(len(members), b, ...)``: member ``members[i]``'s rows are row ``i``."""
+
+    members: list[int]
+    batch: Batch
 
 
 class ReplayBuffer:
@@ -106,3 +127,54 @@ class ReplayBuffer:
             getattr(self, name)[: len(keep)] = state[name].numpy()[keep]
         self.size = len(keep)
         self.pos = self.size % self.capacity
+
+
+class PopulationBatch:
+    """Preallocated minibatch arrays that members sample into, one set per batch size.
+
+    Members sharing a batch size form one group, ``(G, b, ...)``; the agent runs each
+    group's forward on its members' rows of the stacked ensemble and one backward for all,
+    so member p's gradient is its own batch's, and no rows are computed for padding. Only
+    members that learn this step are sampled and computed (not those still collecting
+    random experience, nor finished ones). Each member draws its indices from its own
+    buffer's generator, exactly as a solo run of it would.
+    """
+
+    def __init__(
+        self, buffers: list[ReplayBuffer], batch_sizes: list[int], device: torch.device
+    ) -> None:
+        self.buffers, self.device = buffers, device
+        first = buffers[0]
+        self.by_size: dict[int, list[int]] = {}
+        for p, b in enumerate(batch_sizes):
+            self.by_size.setdefault(b, []).append(p)
+        self.arrays = {
+            b: {
+                name: np.zeros((len(ps), b, *getattr(first, name).shape[1:]), np.float32)
+                for name in FIELDS
+            }
+            for b, ps in self.by_size.items()
+        }
+        self.tensors = {
+            b: {name: torch.from_numpy(a) for name, a in arrays.items()}
+            for b, arrays in self.arrays.items()
+        }
+
+    def sample(self, sampling: list[bool]) -> Batch | list[MemberGroup]:
+        """The sampling members' minibatches: one ``(P, B, ...)`` batch when that is every
+        member at one batch size, else one group per batch size."""
+        groups = []
+        for b, ps in self.by_size.items():
+            chosen = [p for p in ps if sampling[p]]
+            for row, p in enumerate(chosen):
+                self.buffers[p].sample_into(b, self.arrays[b], row)
+            if chosen:
+                n = len(chosen)
+                tensors = {k: v[:n] for k, v in self.tensors[b].items()}
+                if self.device.type != "cpu":
+                    tensors = {k: v.to(self.device, non_blocking=True) for k, v in tensors.items()}
+                groups.append(MemberGroup(chosen, Batch(**tensors)))
+        groups.sort(key=lambda g: g.members[0])
+        if len(groups) == 1 and len(groups[0].members) == len(self.buffers):
+            return groups[0].batch
+        return groups

@@ -12,6 +12,7 @@ import tempfile
 from pathlib import Path
 
 from tatd3.errors import UserError
+from tatd3.masking import mask_text, mask_value
 
 FORMAT = 1
 
@@ -41,17 +42,21 @@ def save_checkpoint(path: Path, state: dict) -> None:
         stale.unlink(missing_ok=True)
     import torch  # imported here: a command refused for bad input need not load torch
 
+    if "config" in state:  # the run's settings, with any password in a URI masked
+        state = {**state, "config": mask_value(state["config"])}
     _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **state}, f))
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file, fsync it, then rename it over ``path``."""
-    _atomic_write(Path(path), lambda f: f.write(text.encode()))
+    """Write ``text`` (any password in it masked) to a temporary file, fsync it, then rename
+    it over ``path``."""
+    _atomic_write(Path(path), lambda f: f.write(mask_text(text).encode()))
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Atomically write ``data`` as indented JSON."""
-    _atomic_write(Path(path), lambda f: f.write(json.dumps(data, indent=2).encode() + b"\n"))
+    """Atomically write ``data`` (any password in its strings masked) as indented JSON."""
+    text = json.dumps(mask_value(data), indent=2)
+    _atomic_write(Path(path), lambda f: f.write(text.encode() + b"\n"))
 
 
 def require_file(path: Path) -> Path:

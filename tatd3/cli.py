@@ -1,7 +1,8 @@
 """``tatd3 <verb> [key=value ...]``: the dispatcher of the console script.
 
 Each verb lives in its own module and is imported only when it runs (``tatd3 train`` need
-not load pandas or optuna). The verbs share :mod:`tatd3.command`, never this module.
+not load pandas or optuna), and is called as ``verb(args, command_line)``. The verbs share
+:mod:`tatd3.command`, never this module.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ verbs:
   best       best trials, export config  tatd3 best study=<name> [top=5 out=... validate=true]
   report     figures and tables          tatd3 report [out=reports/]
   bench      throughput vs SB3/SBX TD3   tatd3 bench [--json]
+  publish    runs into experiments/results   tatd3 publish run <run dir> <name> | table | ...
+  publish-study   a study into experiments/  tatd3 publish-study <study> --storage=<url>
+  restore-study   a study from trials.csv    tatd3 restore-study <trials.csv> <spec> --storage=<url>
 
 `tatd3 <verb> --help` lists that verb's keys; `tatd3 train --help` prints the config tree.
 """
@@ -35,6 +39,9 @@ VERBS = {
     "best": "tatd3.sweep.cli:cmd_best",
     "report": "tatd3.report:cmd_report",
     "bench": "tatd3.bench:cmd_bench",
+    "publish": "tatd3.publish.cli:cmd_publish",
+    "publish-study": "tatd3.publish.study:cmd_publish_study",
+    "restore-study": "tatd3.publish.restore:cmd_restore_study",
 }
 
 
@@ -44,15 +51,23 @@ def _load_verb(verb: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``tatd3`` console script."""
-    from tatd3 import command
-    from tatd3.masking import mask_text
+    """Entry point of the ``tatd3`` console script; all it prints is masked (the console sink:
+    a password in a message, a traceback or a library's output)."""
+    from tatd3.masking import masked_console
 
-    argv = sys.argv[1:] if argv is None else argv
+    with masked_console():
+        return _main(sys.argv[1:] if argv is None else argv)
+
+
+def _main(argv: list[str]) -> int:
+    from tatd3 import command
+
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
-    command.COMMAND_LINE[0] = mask_text(" ".join(["tatd3", *argv]))
+    # What the user typed, for the runs' tags and notes: the verbs pass it on (the sinks
+    # that record it mask it).
+    command_line = " ".join(["tatd3", *argv])
     # A process started in the background by a shell (or a test runner) may inherit an
     # ignored SIGINT; `kill -INT` must still stop a run cleanly.
     from tatd3.process import raise_interrupt
@@ -62,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if verb not in VERBS:
         return command.fail(f"unknown verb {verb!r}; allowed: {', '.join(VERBS)}")
     try:
-        return _load_verb(verb)(rest) or 0
+        return _load_verb(verb)(rest, command_line) or 0
     except UserError as exc:
         return command.fail(str(exc))
     except KeyboardInterrupt as exc:
@@ -71,10 +86,10 @@ def main(argv: list[str] | None = None) -> int:
         why = f"{exc}; it resumes from there" if isinstance(exc, StopAtCheckpoint) else ""
         print(f"tatd3: {why or 'interrupted'}", file=sys.stderr)
         return 130
-    except Exception:  # a bug or a broken service: the traceback, but never a password
+    except Exception:  # a bug or a broken service: the traceback (masked)
         import traceback
 
-        sys.stderr.write(mask_text(traceback.format_exc()))
+        sys.stderr.write(traceback.format_exc())
         return 1
 
 

@@ -23,9 +23,6 @@ BEST_DIR = EXPERIMENT_DIR / "best"  # where ``tatd3 best`` exports winners
 SWEEPS_DIR = PACKAGE_ROOT / "sweeps"
 CONFIG_GROUPS = ("env", "agent", "train", "tracking")
 
-# What the user typed (password masked), for tags and notes; set by tatd3.cli.main.
-COMMAND_LINE = ["tatd3"]
-
 
 def fail(message: str) -> int:
     """Print one error line and return the exit code for user mistakes."""

@@ -1,12 +1,9 @@
-"""The seam between the training loop and a run tracker, and the one factory of trackers."""
+"""The seam between the training loop and a run tracker (:func:`tatd3.tracking.make_logger`
+makes one)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from tatd3.config import Config
 
 
 class RunLogger:
@@ -47,32 +44,3 @@ class RunLogger:
 
 class NullLogger(RunLogger):
     """Tracking turned off."""
-
-
-def make_logger(
-    config: Config,
-    run_dir: Path,
-    *,
-    run_id: str | None = None,
-    parent_run_id: str | None = None,
-    tags: dict[str, str] | None = None,
-    retry_s: float = 0.0,
-) -> RunLogger:
-    """The tracker of a run: an MLflow run when ``tracking.enabled``, else :class:`NullLogger`.
-
-    ``run_id`` continues an existing MLflow run (resume); ``parent_run_id`` nests the run
-    under a sweep's parent run; ``retry_s`` > 0 rides out a tracking server's restart while
-    the run is created (sweep trials), else an unreachable server is refused at once.
-    """
-    if not config.tracking.enabled:
-        return NullLogger()
-    from tatd3.tracking import MlflowLogger
-
-    return MlflowLogger(
-        config,
-        run_dir,
-        run_id=run_id,
-        parent_run_id=parent_run_id,
-        extra_tags=tags or {},
-        retry_s=retry_s,
-    )

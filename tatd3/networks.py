@@ -88,3 +88,57 @@ class EnsembleMLP(nn.Module):
         """Detached copies of every layer's weight in ``dtype``, for forwards that need no
         weight gradient (targets, acting, the frozen critic of the actor step)."""
         return [layer.weight.detach().to(dtype) for layer in self.layers]
+
+
+# ----------------------------------------------------------------------------- members
+# A population stacks P members' ensembles of ``rows`` each (K actors or 2 critics) into one
+# ensemble of P x rows; member p owns the rows ``member_rows(p, rows)`` of every tensor.
+def member_rows(p: int, rows: int) -> slice:
+    """The rows of member ``p`` in a stack of members with ``rows`` rows each."""
+    return slice(p * rows, (p + 1) * rows)
+
+
+def stack_ensembles(members: list[EnsembleMLP]) -> EnsembleMLP:
+    """One ensemble whose rows are the members' rows, member by member."""
+    first = members[0]
+    sizes = layer_sizes(first)
+    stacked = EnsembleMLP(
+        first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], first.output_activation
+    )
+    with torch.no_grad():
+        for i, layer in enumerate(stacked.layers):
+            layer.weight.copy_(torch.cat([m.layers[i].weight for m in members]))
+            layer.bias.copy_(torch.cat([m.layers[i].bias for m in members]))
+    return stacked
+
+
+def layer_sizes(net: EnsembleMLP) -> list[int]:
+    """``[in, hidden..., out]`` of an ensemble."""
+    return [net.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in net.layers]
+
+
+def member_state(net: EnsembleMLP, p: int, rows: int) -> dict:
+    """Member ``p``'s rows of a stacked ensemble, as a solo ensemble's state_dict."""
+    return {k: v[member_rows(p, rows)].detach().clone() for k, v in net.state_dict().items()}
+
+
+def member_ensemble(net: EnsembleMLP, p: int, rows: int) -> EnsembleMLP:
+    """A solo ensemble holding a copy of member ``p``'s current weights."""
+    sizes = layer_sizes(net)
+    solo = EnsembleMLP(rows, sizes[0], sizes[1:-1], sizes[-1], net.output_activation)
+    solo.load_state_dict(member_state(net, p, rows))
+    return solo.to(net.layers[0].weight.device)
+
+
+@torch.no_grad()
+def load_member(net: EnsembleMLP, p: int, rows: int, state: dict) -> None:
+    """Member ``p``'s rows of ``net`` take a solo ensemble's ``state`` (a state_dict)."""
+    for key, value in net.state_dict().items():
+        value[member_rows(p, rows)] = state[key]
+
+
+@torch.no_grad()
+def copy_member(net: EnsembleMLP, src: int, dst: int, rows: int) -> None:
+    """Member ``dst``'s rows of ``net`` take member ``src``'s."""
+    for value in net.state_dict().values():
+        value[member_rows(dst, rows)] = value[member_rows(src, rows)]

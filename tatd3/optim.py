@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import torch
 
+from tatd3.networks import member_rows
+
 # What torch.optim.Adam(fused=True) saves in each param group besides "params" and "lr".
 _SOLO_GROUP = {
     "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0, "amsgrad": False,
@@ -176,7 +178,7 @@ class MemberAdam:
         ``template`` is a solo Adam's ``state_dict()`` (its param groups); the result loads
         into the solo agent's optimizer, so a member's checkpoint resumes on its own.
         """
-        rows = slice(p * self.rows, (p + 1) * self.rows)
+        rows = member_rows(p, self.rows)
         state = {
             i: {
                 "step": self.steps[p].detach().clone().cpu(),
@@ -191,7 +193,7 @@ class MemberAdam:
 
     def load_member_state(self, p: int, state: dict) -> None:
         """Restore member ``p`` from a solo Adam ``state_dict()`` (see :meth:`member_state`)."""
-        rows = slice(p * self.rows, (p + 1) * self.rows)
+        rows = member_rows(p, self.rows)
         saved = state["state"]
         with torch.no_grad():
             for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
@@ -200,3 +202,22 @@ class MemberAdam:
                     v[rows] = saved[i]["exp_avg_sq"]
                     self.steps[p] = float(saved[i]["step"])
             self.lr[p] = float(state["param_groups"][0]["lr"])
+
+    @torch.no_grad()
+    def reset(self, p: int, lr: float) -> None:
+        """Member ``p`` starts afresh: zero moments, no steps, learning rate ``lr``."""
+        rows = member_rows(p, self.rows)
+        for m, v in zip(self.exp_avg, self.exp_avg_sq, strict=True):
+            m[rows] = 0
+            v[rows] = 0
+        self.steps[p] = 0
+        self.lr[p] = lr
+
+    @torch.no_grad()
+    def copy(self, src: int, dst: int) -> None:
+        """Member ``dst`` takes ``src``'s moments and step count (it keeps its own lr)."""
+        to, frm = member_rows(dst, self.rows), member_rows(src, self.rows)
+        for m, v in zip(self.exp_avg, self.exp_avg_sq, strict=True):
+            m[to] = m[frm]
+            v[to] = v[frm]
+        self.steps[dst] = self.steps[src]

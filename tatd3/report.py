@@ -169,7 +169,7 @@ def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
     return lines
 
 
-def cmd_report(args: list[str]) -> int:
+def cmd_report(args: list[str], command_line: str = "tatd3 report") -> int:
     """tatd3 report [out=reports experiment= study= group_by=agent.n_actors storage= env=]"""
     from tatd3.command import parse_kv
     from tatd3.sweep.study import DEFAULT_STORAGE
@@ -191,10 +191,10 @@ def cmd_report(args: list[str]) -> int:
         sections = run_figures_or_error(out, opts)
         if opts["study"]:
             sections += study_figures(out, opts["study"], opts["storage"] or DEFAULT_STORAGE)
-        from tatd3.masking import mask_uri
+        from tatd3.checkpoint import atomic_write_text
 
-        text = "\n".join(["# tatd3 report", "", f"Store: `{mask_uri(uri)}`", "", *sections])
-        (out / "report.md").write_text(text + "\n")
+        text = "\n".join(["# tatd3 report", "", f"Store: `{uri}`", "", *sections])
+        atomic_write_text(out / "report.md", text + "\n")
         if final.exists():
             shutil.rmtree(final)
         out.rename(final)

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from tatd3.config import Config, flatten, to_dict
 from tatd3.errors import UserError
-from tatd3.logger import RunLogger
-from tatd3.masking import has_password, mask_text, mask_uri, sqlite_file
+from tatd3.logger import NullLogger, RunLogger
+from tatd3.masking import MaskedClient, has_password, mask_uri, sqlite_file
 from tatd3.run import CHECKPOINTS, RunPaths
 
 FLUSH_SECONDS = 2.0
@@ -51,20 +51,21 @@ def _same(a: float, b: float) -> bool:
 
 
 def mlflow_client(uri: str):
-    """An ``MlflowClient`` for ``uri``; for a database store (sqlite, PostgreSQL), one whose
+    """An ``MlflowClient`` for ``uri`` whose tags, params and notes are masked (the MLflow sink,
+    :class:`tatd3.masking.MaskedClient`); for a database store (sqlite, PostgreSQL), one whose
     calls a Ctrl-C or SIGTERM does not cut in half (``tatd3.process.uninterrupted``): an
     interrupted sqlite write keeps the file locked, and the runs could not be closed."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
     if "://" not in uri or uri.startswith(("http://", "https://", "file:", "databricks")):
-        return client
+        return MaskedClient(client)
     from tatd3.process import UninterruptedCalls
 
-    return UninterruptedCalls(client)
+    return MaskedClient(UninterruptedCalls(client))
 
 
-def _configure_mlflow_env(uri: str) -> None:
+def configure_mlflow_env(uri: str) -> None:
     # MLflow prints "View run at <uri>" with the password in it: never for such a URI.
     if has_password(uri):
         os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
@@ -187,7 +188,6 @@ def git_tags() -> dict[str, str]:
 def run_params(config: Config) -> dict[str, str]:
     """The flattened resolved config, dotted keys, URIs masked."""
     params = flatten(to_dict(config))
-    params["tracking.uri"] = mask_uri(params.get("tracking.uri"))
     params.pop("resume", None)
     params.pop("tags", None)
     return {k: str(v) for k, v in params.items() if not k.startswith("tags.")}
@@ -228,7 +228,7 @@ class MlflowLogger(RunLogger):
         0: an unreachable server is refused at once (one line)."""
 
         uri = config.tracking.uri
-        _configure_mlflow_env(uri)
+        configure_mlflow_env(uri)
         if retry_s <= 0:
             check_reachable(uri)
         self.config = config
@@ -284,7 +284,7 @@ class MlflowLogger(RunLogger):
             "run_dir": str(self.run_dir.resolve()),
             **git_tags(),
             **{k: str(v) for k, v in cfg.tags.items()},
-            **{k: mask_text(str(v)) for k, v in extra_tags.items()},
+            **{k: str(v) for k, v in extra_tags.items()},
         }
         if parent_run_id:
             tags["mlflow.parentRunId"] = parent_run_id
@@ -485,7 +485,7 @@ class MlflowLogger(RunLogger):
         for _ in _tries(self._retry_s):
             try:
                 self.client.log_batch(
-                    self.run_id, tags=[RunTag(k, mask_text(str(v))) for k, v in tags.items()]
+                    self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()]
                 )
                 return
             except Exception as exc:
@@ -523,7 +523,7 @@ class MlflowLogger(RunLogger):
             sent = self.flush()
             try:
                 if error:
-                    self.client.set_tag(self.run_id, "error", mask_text(error)[:5000])
+                    self.client.set_tag(self.run_id, "error", error[:5000])
                 self.client.set_terminated(self.run_id, status=status)
                 closed = True
             except Exception as exc:
@@ -542,247 +542,28 @@ class MlflowLogger(RunLogger):
             print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)
 
 
-# --------------------------------------------------------------------------- sweeps
-def start_study_run(
-    uri: str,
-    experiment: str,
-    study: str,
-    spec_path: Path,
-    storage: str,
-    n_trials: int,
-    command: str = "",
-) -> str:
-    """The study's parent run: created once, reopened when the sweep is resumed."""
-    _configure_mlflow_env(uri)
-    check_reachable(uri)
-    client = mlflow_client(uri)
-    exp_id = get_or_create_experiment(client, uri, experiment)
-    found = client.search_runs(
-        [exp_id], filter_string=f"tags.study = '{study}' and tags.role = 'sweep'", max_results=1
-    )
-    if found:
-        run_id = found[0].info.run_id
-        client.update_run(run_id, status="RUNNING")
-    else:
-        tags = {
-            "study": study,
-            "role": "sweep",
-            "command": mask_text(command),
-            "mlflow.note.content": run_note(mask_text(command), {}),
-            "mlflow.source.name": "tatd3 sweep",
-            "mlflow.source.type": "LOCAL",
-            **git_tags(),
-        }
-        run_id = client.create_run(exp_id, tags=tags, run_name=f"sweep-{study}").info.run_id
-        client.log_param(run_id, "storage", mask_uri(storage))
-        client.log_param(run_id, "spec", str(spec_path))
-    client.set_tag(run_id, "n_trials", str(n_trials))
-    client.log_artifact(run_id, str(spec_path))
-    return run_id
+def make_logger(
+    config: Config,
+    run_dir: Path,
+    *,
+    run_id: str | None = None,
+    parent_run_id: str | None = None,
+    tags: dict[str, str] | None = None,
+    retry_s: float = 0.0,
+) -> RunLogger:
+    """The tracker of a run: an MLflow run when ``tracking.enabled``, else :class:`NullLogger`.
 
-
-class StudyHistory:
-    """The study's history on its parent run, for MLflow's charts: one point per finished
-    trial at step = its trial number, ``trial/value`` for a complete trial and
-    ``trial/pruned_value`` (its last reported value) for a pruned one, and ``best_value``
-    whenever the best changes, at step = finished trials so far. Idempotent: a resumed sweep
-    (or a rerun of a finished one) logs only the trials the run does not hold yet."""
-
-    KEYS = ("trial/value", "trial/pruned_value")
-
-    def __init__(self, uri: str, run_id: str) -> None:
-        self.uri, self.run_id = uri, run_id
-        self.logged: set[int] | None = None  # read from the run on the first update
-        self.best: float | None = None
-        self.warned = False
-        self.client = None
-
-    def update(self, trials: list, maximize: bool) -> None:
-        """Log what finished since the last call; a store that is down is retried next time
-        (one warning), never fatal to the sweep."""
-        try:
-            self._update(trials, maximize)
-        except Exception as exc:
-            if not self.warned:
-                self.warned = True
-                print(
-                    f"tatd3 sweep: could not log the study's history to MLflow "
-                    f"({type(exc).__name__}); retrying at the next poll",
-                    file=sys.stderr,
-                )
-
-    def _update(self, trials: list, maximize: bool) -> None:
-        import optuna
-        from mlflow.entities import Metric
-
-        if self.client is None:
-            self.client = mlflow_client(self.uri)
-        client = self.client
-        if self.logged is None:
-            self.logged = {
-                m.step for key in self.KEYS for m in client.get_metric_history(self.run_id, key)
-            }
-            best = client.get_metric_history(self.run_id, "best_value")
-            self.best = best[-1].value if best else None
-        states = optuna.trial.TrialState
-        finished = [t for t in trials if t.state in (states.COMPLETE, states.PRUNED)]
-        now = int(time.time() * 1000)
-        metrics, numbers = [], []
-        for t in sorted(finished, key=lambda t: t.number):
-            if t.number in self.logged:
-                continue
-            if t.state == states.COMPLETE and t.value is not None:
-                metrics.append(Metric("trial/value", float(t.value), now, t.number))
-            elif t.intermediate_values:
-                last = t.intermediate_values[max(t.intermediate_values)]
-                metrics.append(Metric("trial/pruned_value", float(last), now, t.number))
-            numbers.append(t.number)
-        values = [t.value for t in finished if t.state == states.COMPLETE and t.value is not None]
-        best = (max(values) if maximize else min(values)) if values else None
-        if best is not None and best != self.best:
-            metrics.append(Metric("best_value", float(best), now, len(finished)))
-        for i in range(0, len(metrics), 1000):  # MLflow takes at most 1000 per batch
-            client.log_batch(self.run_id, metrics=metrics[i : i + 1000])
-        self.logged.update(numbers)  # only once sent: a failed batch is sent again next time
-        if best is not None:
-            self.best = best
-
-
-def finish_study_run(
-    uri: str, run_id: str, status: str, best: dict | None, counts: dict[str, int]
-) -> None:
-    """Close the parent run with the best value, the best params and the trial counts."""
-    client = mlflow_client(uri)
-    step = counts.get("done", 0)
-    for key, value in counts.items():
-        client.log_metric(run_id, f"trials_{key}", value, step=step)
-    if best is not None:
-        client.log_metric(run_id, "best_value", best["value"], step=step)
-        client.set_tag(run_id, "best_trial", str(best["trial"]))
-        for key, value in best["params"].items():
-            client.set_tag(run_id, f"best.{key}", str(value))
-    client.set_terminated(run_id, status=status)
-
-
-def close_run(uri: str, run_id: str, status: str) -> None:
-    """Close a run, if the store is reachable (a best effort on the way out)."""
-    try:
-        mlflow_client(uri).set_terminated(run_id, status=status)
-    except Exception as exc:
-        print(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})", file=sys.stderr)
-
-
-def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
-    """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
-    client = mlflow_client(uri)
-    parent = client.get_run(parent_run_id)
-    children = client.search_runs(
-        [parent.info.experiment_id],
-        filter_string=(
-            f"tags.mlflow.parentRunId = '{parent_run_id}' and attributes.status = 'RUNNING'"
-        ),
-    )
-    closed = 0
-    for run in children:
-        if int(run.data.tags.get("trial", -1)) in live_trials:
-            continue
-        _close_dead(client, run.info.run_id)
-        closed += 1
-    return closed
-
-
-def _kill(client, run_id: str, why: str) -> None:
-    client.set_tag(run_id, "error", why)
-    client.set_terminated(run_id, status="KILLED")
-
-
-def _close_dead(client, run_id: str) -> None:
-    client.set_tag(run_id, "trial_state", "FAIL")
-    _kill(client, run_id, "worker died (trial failed and re-queued)")
-
-
-def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
-    """The runs of a dead worker's trials, found when a worker recovers them: KILLED, with
-    why, at once (a best effort: the sweep's end closes what is left)."""
-    client = mlflow_client(uri)
-    for run_id in sorted(run_ids):
-        try:
-            if client.get_run(run_id).info.status == "RUNNING":
-                _close_dead(client, run_id)
-        except Exception as exc:
-            print(
-                f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})",
-                file=sys.stderr,
-            )
-
-
-def copy_runs(
-    src_uri: str,
-    dst_uri: str,
-    runs: list,
-    tags: dict[str, dict] | None = None,
-    replace: dict[str, dict[str, list]] | None = None,
-) -> dict:
-    """Copy MLflow runs (``Run`` objects of ``src_uri``) with their params, tags, status and
-    every metric point (no artifacts) into ``dst_uri``, under experiments of the same names.
-    ``replace[run_id][key]``: (step, value) points that the copy gets for ``key`` instead of
-    the source's history of it.
-
-    A run whose parent is copied too points at the parent's copy (parents are copied first);
-    one whose parent is not loses the link. ``tags[run_id]`` adds tags to that run's copy.
-    Every copy gets ``tatd3.exported_from=<source run id>``. Returns {source id: copy id}.
+    ``run_id`` continues an existing MLflow run (resume); ``parent_run_id`` nests the run
+    under a sweep's parent run; ``retry_s`` > 0 rides out a tracking server's restart while
+    the run is created (sweep trials), else an unreachable server is refused at once.
     """
-    from mlflow.entities import Metric, Param
-
-    src, dst = mlflow_client(src_uri), mlflow_client(dst_uri)
-    experiments: dict[str, str] = {}
-    copies: dict[str, str] = {}
-    for r in sorted(runs, key=lambda r: "mlflow.parentRunId" in r.data.tags):
-        exp_id = r.info.experiment_id
-        if exp_id not in experiments:
-            exp = src.get_experiment(exp_id)
-            found = dst.get_experiment_by_name(exp.name)
-            experiments[exp_id] = (
-                found.experiment_id if found else dst.create_experiment(exp.name, tags=exp.tags)
-            )
-        run_tags = dict(r.data.tags)
-        parent = run_tags.pop("mlflow.parentRunId", None)
-        if parent in copies:
-            run_tags["mlflow.parentRunId"] = copies[parent]
-        run_tags.update((tags or {}).get(r.info.run_id, {}))
-        run_tags["tatd3.exported_from"] = r.info.run_id
-        new = dst.create_run(experiments[exp_id], start_time=r.info.start_time, tags=run_tags,
-                             run_name=r.info.run_name)  # fmt: skip
-        copies[r.info.run_id] = new.info.run_id
-        params = [Param(k, v) for k, v in r.data.params.items()]
-        for i in range(0, len(params), 100):
-            dst.log_batch(new.info.run_id, params=params[i : i + 100])
-        given = (replace or {}).get(r.info.run_id, {})
-        now = int(time.time() * 1000)
-        metrics = [
-            Metric(m.key, m.value, m.timestamp, m.step)
-            for key in r.data.metrics
-            if key not in given
-            for m in src.get_metric_history(r.info.run_id, key)
-        ]
-        metrics += [
-            Metric(key, float(value), now, int(step))
-            for key, points in given.items()
-            for step, value in points
-        ]
-        for i in range(0, len(metrics), 1000):
-            dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
-        dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
-    return copies
-
-
-def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:
-    """Close as KILLED the RUNNING runs that logged from ``run_dir`` (tag ``run_dir``): a run
-    killed before its first checkpoint, whose run id no file kept. Returns how many."""
-    client = mlflow_client(uri)
-    where = str(Path(run_dir).resolve()).replace("'", "\\'")
-    ids = [e.experiment_id for e in client.search_experiments()]
-    runs = client.search_runs(ids, f"tags.run_dir = '{where}' and attributes.status = 'RUNNING'")
-    for run in runs:
-        _kill(client, run.info.run_id, why)
-    return len(runs)
+    if not config.tracking.enabled:
+        return NullLogger()
+    return MlflowLogger(
+        config,
+        run_dir,
+        run_id=run_id,
+        parent_run_id=parent_run_id,
+        extra_tags=tags or {},
+        retry_s=retry_s,
+    )

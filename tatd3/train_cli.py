@@ -10,16 +10,13 @@ password masked.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
-import os
 import sys
 from pathlib import Path
 
 from tatd3 import command
-from tatd3.config import Config
 from tatd3.errors import UserError
-from tatd3.masking import mask_text
+from tatd3.masking import MaskingFormatter
 from tatd3.run import RunPaths
 
 JOB_LOG = "train.log"
@@ -43,7 +40,7 @@ def write_hydra_files(run_dir: Path, cfg, overrides: list[str]) -> None:
         "overrides.yaml": OmegaConf.to_yaml(OmegaConf.create(list(overrides))),
     }
     for name, text in files.items():
-        atomic_write_text(RunPaths(run_dir).hydra / name, mask_text(text))
+        atomic_write_text(RunPaths(run_dir).hydra / name, text)
 
 
 @contextlib.contextmanager
@@ -51,7 +48,7 @@ def job_log(run_dir: Path):
     """Log records of the run (MLflow's among them) to ``<run dir>/train.log``."""
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(Path(run_dir) / JOB_LOG)
-    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    handler.setFormatter(MaskingFormatter(LOG_FORMAT))  # a log file is a sink too
     root = logging.getLogger()
     root.addHandler(handler)
     if root.level > logging.INFO or root.level == logging.NOTSET:
@@ -63,89 +60,12 @@ def job_log(run_dir: Path):
         handler.close()
 
 
-def run_training(
-    config: Config, run_dir: Path, resume: bool = False, run_id: str | None = None
-) -> dict:
-    """Train with tracking as configured (shared by ``train``, ``-m`` jobs and ``resume``)."""
-    from tatd3.logger import make_logger
-    from tatd3.train import NonFiniteError, train
-
-    logger = make_logger(config, run_dir, run_id=run_id, tags={"command": command.COMMAND_LINE[0]})
-    try:
-        summary = train(config, run_dir, logger=logger, resume=resume, status=True)
-    except NonFiniteError as exc:
-        print(f"tatd3: training diverged: {exc} (run {run_dir})", file=sys.stderr)
-        raise SystemExit(1) from None
+def _print_run(run_dir: Path, summary: dict) -> None:
     print(
         f"run {run_dir}: {summary['total_steps']} steps, {summary['episodes']} episodes, "
         f"final eval {summary['final_eval_mean']:.1f}, best {summary['best_eval_mean']:.1f}, "
         f"{summary['steps_per_s']:.0f} steps/s"
     )
-    return summary
-
-
-def run_population(config: Config, population_dir: Path) -> list[dict]:
-    """Train the members that ``config`` stands for in one process, one run dir each."""
-    from tatd3.logger import make_logger
-    from tatd3.population import member_configs, member_dir_name, new_population_id
-    from tatd3.train import NonFiniteError, train_population
-
-    members = member_configs(config)
-    pop_id = new_population_id()
-    dirs = [population_dir / member_dir_name(i, c) for i, c in enumerate(members)]
-    loggers = [
-        make_logger(
-            c,
-            d,
-            tags={
-                "command": command.COMMAND_LINE[0],
-                "population": pop_id,
-                "member": str(i),
-                "run_name": f"pop-{pop_id}/m{i}",
-            },
-        )
-        for i, (c, d) in enumerate(zip(members, dirs, strict=True))
-    ]
-    try:
-        summaries = train_population(members, population_dir, dirs, loggers=loggers, status=True)
-    except NonFiniteError as exc:
-        print(f"tatd3: training diverged: {exc} (population {population_dir})", file=sys.stderr)
-        raise SystemExit(1) from None
-    _print_population(population_dir, dirs, summaries)
-    return summaries
-
-
-def resume_population(population_dir: Path, overrides: list[str]) -> list[dict]:
-    """Continue a killed population from its last consistent checkpoint."""
-    from tatd3.logger import make_logger
-    from tatd3.run import RunPaths, load_state, read_population
-    from tatd3.train import train_population
-
-    manifest = read_population(population_dir)
-    configs, dirs, run_ids = [], [], []
-    for entry in manifest["members"]:
-        member_dir = population_dir / entry["dir"]
-        paths = RunPaths(member_dir)
-        path = (
-            paths.final if entry["state"] == "finished" else paths.checkpoint_at(manifest["step"])
-        )
-        state = load_state(path)
-        configs.append(resumed_config(state, member_dir, overrides))
-        dirs.append(member_dir)
-        run_ids.append(state.get("mlflow_run_id"))
-    loggers = []
-    try:
-        for c, d, r in zip(configs, dirs, run_ids, strict=True):
-            loggers.append(make_logger(c, d, run_id=r, tags={"command": command.COMMAND_LINE[0]}))
-    except BaseException:
-        for logger in loggers:  # opened again, but no step taken: each keeps the status it had
-            logger.leave()
-        raise
-    summaries = train_population(
-        configs, population_dir, dirs, loggers=loggers, resume=True, status=True
-    )
-    _print_population(population_dir, dirs, summaries)
-    return summaries
 
 
 def _print_population(population_dir: Path, dirs: list[Path], summaries: list[dict]) -> None:
@@ -160,11 +80,21 @@ def _print_population(population_dir: Path, dirs: list[Path], summaries: list[di
         )
 
 
-# --------------------------------------------------------------------------- train
-def cmd_train(args: list[str]) -> int:
-    """``tatd3 train [-m] [key=value ...]`` or ``tatd3 train resume=<run dir>``."""
-    from omegaconf import OmegaConf
+@contextlib.contextmanager
+def diverged_exit():
+    """Training that diverges ends the command with one line and exit code 1."""
+    from tatd3.errors import NonFiniteError
 
+    try:
+        yield
+    except NonFiniteError as exc:
+        print(f"tatd3: training diverged: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+# --------------------------------------------------------------------------- train
+def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
+    """``tatd3 train [-m] [key=value ...]`` or ``tatd3 train resume=<run dir>``."""
     from tatd3.process import interrupt_on_signals
     from tatd3.tracking import check_reachable
 
@@ -172,7 +102,8 @@ def cmd_train(args: list[str]) -> int:
         return train_help()
     resume = [a for a in args if a.startswith("resume=")]
     if resume:
-        return cmd_resume(resume[0].partition("=")[2], [a for a in args if a not in resume])
+        others = [a for a in args if a not in resume]
+        return cmd_resume(resume[0].partition("=")[2], others, command_line)
     multirun = any(a in ("-m", "--multirun") for a in args)
     overrides = [a for a in args if a not in ("-m", "--multirun")]
     jobs = command.expand_multirun(overrides) if multirun else [overrides]
@@ -183,24 +114,47 @@ def cmd_train(args: list[str]) -> int:
     for uri in sorted({c.tracking.uri for c in configs if c.tracking.enabled}):
         check_reachable(uri)
     interrupt_on_signals()
-    if multirun:
-        # One sweep dir for all jobs: its ${now:} is resolved once, from the first job.
-        sweep_dir = Path(composed[0].hydra.sweep.dir)
-        from tatd3.checkpoint import atomic_write_text
-
-        atomic_write_text(
-            sweep_dir / "multirun.yaml", mask_text(OmegaConf.to_yaml(composed[0], resolve=False))
-        )
-        dirs = [sweep_dir / str(cfg.hydra.sweep.subdir) for cfg in composed]
-    else:
-        dirs = [Path(composed[0].hydra.run.dir)]
+    dirs = _job_dirs(composed, multirun)
     from tatd3.population import is_population, member_configs
 
     for config in configs:
         if is_population(config):
             member_configs(config)  # a key members may not differ in fails before any run
-    from tatd3.run import RunLock, holds_run
+    dirs = _claim_dirs(dirs, overrides, multirun)
+    from tatd3.launch import run_population, run_training
+    from tatd3.run import RunLock
 
+    for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
+        with RunLock(run_dir), job_log(run_dir), diverged_exit():
+            write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
+            if is_population(config):
+                _print_population(run_dir, *run_population(config, run_dir, command_line))
+            else:
+                _print_run(run_dir, run_training(config, run_dir, command_line))
+    return 0
+
+
+def _job_dirs(composed: list, multirun: bool) -> list[Path]:
+    """Each job's run dir (``hydra.run.dir``; ``hydra.sweep.dir/<subdir>`` with ``-m``,
+    whose ``multirun.yaml`` is written here)."""
+    from omegaconf import OmegaConf
+
+    if not multirun:
+        return [Path(composed[0].hydra.run.dir)]
+    # One sweep dir for all jobs: its ${now:} is resolved once, from the first job.
+    sweep_dir = Path(composed[0].hydra.sweep.dir)
+    from tatd3.checkpoint import atomic_write_text
+
+    atomic_write_text(sweep_dir / "multirun.yaml", OmegaConf.to_yaml(composed[0], resolve=False))
+    return [sweep_dir / str(cfg.hydra.sweep.subdir) for cfg in composed]
+
+
+def _claim_dirs(dirs: list[Path], overrides: list[str], multirun: bool) -> list[Path]:
+    """The run dirs, none of which holds a run: a default dir taken in the same second gets
+    a new name; a dir the user named that holds one is refused."""
+    from tatd3.run import holds_run
+
+    dirs = list(dirs)
     if not multirun:
         if not any(o.startswith("hydra.run.dir=") for o in overrides):
             dirs[0] = _unique(dirs[0])  # two runs started in the same second: two names
@@ -214,14 +168,7 @@ def cmd_train(args: list[str]) -> int:
             raise UserError(
                 f"hydra.sweep.dir job {str(d)!r} already holds a run; allowed: a new dir"
             )
-    for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
-        with RunLock(run_dir), job_log(run_dir):
-            write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
-            if is_population(config):
-                run_population(config, run_dir)
-            else:
-                run_training(config, run_dir)
-    return 0
+    return dirs
 
 
 def _unique(run_dir: Path) -> Path:
@@ -240,78 +187,30 @@ def _unique(run_dir: Path) -> Path:
             n += 1
 
 
-def cmd_resume(run_dir: str, overrides: list[str]) -> int:
+def cmd_resume(run_dir: str, overrides: list[str], command_line: str) -> int:
     """``tatd3 train resume=<run dir or population dir> [train.total_steps=N ...]``."""
+    from tatd3.launch import resume_population, resumed_config, run_training
+    from tatd3.member import latest_checkpoint
     from tatd3.process import interrupt_on_signals
-    from tatd3.run import is_population, load_state
-    from tatd3.train import latest_checkpoint
+    from tatd3.run import RunLock, is_population, load_state
 
     path = Path(run_dir)
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
-    from tatd3.run import RunLock
-
     if is_population(path):
         interrupt_on_signals()
-        with RunLock(path), job_log(path):
-            resume_population(path, overrides)
+        with RunLock(path), job_log(path), diverged_exit():
+            dirs, summaries = resume_population(path, overrides, command_line)
+        _print_population(path, dirs, summaries)
         return 0
     state = load_state(latest_checkpoint(path))
     config = resumed_config(state, path, overrides)
     interrupt_on_signals()
-    with RunLock(path), job_log(path):
-        run_training(config, path, resume=True, run_id=state.get("mlflow_run_id"))
+    with RunLock(path), job_log(path), diverged_exit():
+        run_id = state.get("mlflow_run_id")
+        summary = run_training(config, path, command_line, resume=True, run_id=run_id)
+    _print_run(path, summary)
     return 0
-
-
-def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
-    """A checkpoint's config with the changes a resume may make (budget, tracking URI)."""
-    from tatd3.config import from_dict, to_dict
-
-    raw = to_dict(from_dict(state["config"]))
-    # Only the budget (and where tracking goes) may change: anything else breaks exact replay.
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if sep and key == "tracking.uri":
-            raw["tracking"]["uri"] = value
-        elif sep and key == "train.checkpoint_every":
-            # How often state is saved: it does not change what is trained.
-            raw["train"]["checkpoint_every"] = command.parse_int(key, value)
-        elif sep and key == "train.threads":
-            # How many cores: the same numbers where the GEMM library splits its work the same
-            # way (it did here, 1 and 2 threads, bit for bit); where not, the last bits differ
-            # and the resumed logger marks the killed process's points as superseded.
-            threads = command.parse_int(key, value)
-            if threads < 0:
-                raise UserError(f"train.threads={threads} is invalid; allowed: an integer >= 0")
-            raw["train"]["threads"] = threads
-        elif sep and key in ("train.total_steps", "train.max_episodes"):
-            number = None if value == "null" else command.parse_int(key, value)
-            done = (
-                int(state["step"]) if key == "train.total_steps" else len(state["episode_returns"])
-            )
-            if key == "train.total_steps" and number is None:
-                raise UserError("train.total_steps=null is invalid; allowed: an integer")
-            if number is not None and number < done:
-                unit = "steps" if key == "train.total_steps" else "episodes"
-                raise UserError(
-                    f"{key}={number} is below the {done} {unit} this run has done; "
-                    f"allowed: {done} or more"
-                )
-            raw["train"][key.split(".")[1]] = number
-        else:
-            raise UserError(
-                f"{item!r} cannot change on resume; allowed: train.total_steps=, "
-                "train.max_episodes=, train.checkpoint_every=, train.threads=, tracking.uri="
-            )
-    if ":***@" in raw["tracking"]["uri"]:
-        if not os.environ.get("MLFLOW_TRACKING_URI"):
-            raise UserError(
-                "this run's tracking.uri carries a password that was not saved; pass "
-                "tracking.uri=<uri> again (or set MLFLOW_TRACKING_URI)"
-            )
-        raw["tracking"]["uri"] = os.environ["MLFLOW_TRACKING_URI"]
-    return dataclasses.replace(from_dict(raw), resume=str(path))
 
 
 def train_help() -> int:
@@ -342,7 +241,7 @@ EVALUATE_KEYS = {
 }
 
 
-def cmd_evaluate(args: list[str]) -> int:
+def cmd_evaluate(args: list[str], command_line: str = "tatd3 evaluate") -> int:
     """``tatd3 evaluate run=<dir> | checkpoint=<file> [episodes=100 seed=0 threads=1 ...]``.
 
     Also ``video=true``: a GIF of one episode beside the checkpoint.

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -102,9 +105,12 @@ def mlflow_db(_empty_mlflow_store):
 
 
 def wait_for_file(path: Path, timeout: float = 120) -> None:
-    """Poll until ``path`` exists (a run reaching its first evaluation, say)."""
+    """Poll until ``path`` exists (a run reaching its first evaluation, say); fail the test
+    if it has not within ``timeout`` seconds."""
     deadline = time.time() + timeout
-    while not path.exists() and time.time() < deadline:
+    while not path.exists():
+        if time.time() >= deadline:
+            pytest.fail(f"{path} did not appear within {timeout:.0f} s")
         time.sleep(0.2)
 
 
@@ -179,3 +185,233 @@ def start_cli(
         [*TATD3, *args], cwd=cwd, stdout=stream, stderr=stream, text=True,
         env=_one_thread_env(env),
     )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- services
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def trials(storage: str, study: str = "t"):
+    """The trials of ``study`` in ``storage``."""
+    import optuna
+
+    return optuna.load_study(study_name=study, storage=storage).get_trials()
+
+
+def _pg_bin(name: str) -> str:
+    found = shutil.which(name)
+    if found:
+        return found
+    for cand in sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}")):
+        return str(cand)
+    pytest.fail(f"{name} not found: .ci/run installs Debian's postgresql")
+
+
+PG_PASSWORD = "pgsecret"
+
+
+@pytest.fixture
+def postgres(tmp_path):
+    # pytest's tmp dirs are private to root; PostgreSQL runs as the postgres user.
+    base = Path(tempfile.mkdtemp(prefix="tatd3-pg-"))
+    os.chmod(base, 0o755)
+    data = base / "data"
+    data.mkdir()
+    as_pg = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+    if as_pg:
+        shutil.chown(data, "postgres")
+    # A real password, checked (scram-sha-256): a wrong one fails.
+    pwfile = base / "pw"
+    pwfile.write_text(PG_PASSWORD + "\n")
+    if as_pg:
+        shutil.chown(pwfile, "postgres")
+    subprocess.run(
+        [*as_pg, _pg_bin("initdb"), "-D", str(data), "-A", "scram-sha-256", "-U", "postgres",
+         f"--pwfile={pwfile}"],
+        check=True,
+        capture_output=True,
+    )  # fmt: skip
+    pwfile.unlink()
+    for attempt in range(3):  # a free port can be taken by another test's server meanwhile
+        port = free_port()
+        started = subprocess.run(
+            [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(data / "log"), "-w", "-o",
+             f"-h 127.0.0.1 -p {port} -k {data}", "start"],
+            capture_output=True,
+        )  # fmt: skip
+        if started.returncode == 0:
+            break
+        if attempt == 2:
+            pytest.fail(f"postgres did not start:\n{(data / 'log').read_text()[-2000:]}")
+    subprocess.run(
+        [
+            *as_pg,
+            _pg_bin("createdb"),
+            "-h",
+            "127.0.0.1",
+            "-p",
+            str(port),
+            "-U",
+            "postgres",
+            "optuna",
+        ],
+        check=True,
+        capture_output=True,
+        env={**os.environ, "PGPASSWORD": PG_PASSWORD},
+    )
+    yield f"postgresql://postgres:{PG_PASSWORD}@127.0.0.1:{port}/optuna"
+    subprocess.run(
+        [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True
+    )
+    shutil.rmtree(base, ignore_errors=True)
+
+
+class Workers:
+    """``tatd3 sweep`` worker processes against one storage, and waits that fail loudly."""
+
+    def __init__(self, tmp_path: Path, args: list[str], storage: str) -> None:
+        self.tmp_path, self.args, self.storage = tmp_path, args, storage
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [*TATD3, "sweep", *self.args],
+            cwd=self.tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        """Kill what is still running (a failed test must not leave workers behind)."""
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+    def running(self) -> list:
+        try:
+            return [t for t in trials(self.storage) if t.state.name == "RUNNING"]
+        except Exception:  # the study does not exist yet
+            return []
+
+    def wait_for(self, condition, what: str) -> None:
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            for w in self.procs:
+                if w.poll() is not None:
+                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
+            if condition():
+                return
+            time.sleep(0.3)
+        pytest.fail(f"timed out waiting for {what}")
+
+    def kill_one_mid_trial(self) -> tuple[subprocess.Popen, str, str]:
+        """Start a worker, a second once the first runs a trial, SIGKILL the first once both
+        are mid-trial; return the victim and the survivor's stdout and stderr at its end."""
+        victim = self.start()
+        self.wait_for(self.running, "the first trial")
+        survivor = self.start()
+        self.wait_for(lambda: self.stopped_mid_trial(victim), "both workers mid-trial")
+        os.killpg(victim.pid, signal.SIGKILL)
+        victim.wait()
+        out, err = survivor.communicate(timeout=400)
+        assert survivor.returncode == 0, err
+        return victim, out, err
+
+    def stopped_mid_trial(self, victim: subprocess.Popen) -> bool:
+        """Freeze ``victim`` and say whether both workers are mid-trial; if not, thaw it.
+        Frozen, its trial cannot end between this look and the kill (it did, under load,
+        and the test saw no killed trial)."""
+        os.killpg(victim.pid, signal.SIGSTOP)
+        if self.both_mid_trial(victim):
+            return True
+        os.killpg(victim.pid, signal.SIGCONT)
+        return False
+
+    def both_mid_trial(self, victim: subprocess.Popen) -> bool:
+        running = self.running()
+        return len({t.user_attrs.get("worker_pid") for t in running}) == 2 and any(
+            t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values for t in running
+        )
+
+
+@pytest.fixture
+def pools():
+    """Make :class:`Workers`; whatever a test leaves running is killed at its end."""
+    made: list[Workers] = []
+
+    def make(*args) -> Workers:
+        made.append(Workers(*args))
+        return made[-1]
+
+    yield make
+    for pool in made:
+        pool.close()
+
+
+ADMIN_PASSWORD = "adm1n-Secret-42"
+
+
+def start_mlflow_server(tmp_path, port: int = 0, auth: bool = False) -> subprocess.Popen:
+    """A real ``mlflow server`` on 127.0.0.1 with its store in tmp_path, once healthy; its
+    port is ``proc.port`` (``port=0``: one the OS picks, so no other test can take it first).
+    ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``.
+
+    Healthy means that *this* process logged that it listens: a health check alone can be
+    answered by another test's server that took the same free port (the server binds it seconds
+    after ``free_port`` let it go), whose end would then cut this test off mid-way."""
+    # MLflow 3's job runner starts 8 huey consumers that take ~0.6 of a core while idle (and
+    # ~11 CPU-seconds to start), stolen from the other test worker; no test runs a job.
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    if auth:
+        env["MLFLOW_AUTH_ADMIN_PASSWORD"] = ADMIN_PASSWORD
+        env["MLFLOW_FLASK_SERVER_SECRET_KEY"] = "tatd3-tests"
+    log = tmp_path / f"mlflow-server-{time.monotonic_ns()}.out"  # not a file the run writes
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1",
+             "--port", str(port), "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1",
+             *(["--app-name", "basic-auth"] if auth else [])],
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+            cwd=tmp_path,  # basic-auth keeps its users in ./basic_auth.db
+        )  # fmt: skip
+
+    import requests
+
+    deadline = time.time() + 90
+    while time.time() < deadline and proc.poll() is None:
+        bound = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", log.read_text())
+        if bound:
+            proc.port = int(bound.group(1))
+            try:
+                if requests.get(f"http://127.0.0.1:{proc.port}/health", timeout=1).ok:
+                    return proc
+            except requests.RequestException:
+                pass
+        time.sleep(0.5)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    tail = "\n".join(log.read_text().splitlines()[-15:])
+    pytest.fail(f"mlflow server did not start (exit {proc.returncode}):\n{tail}")
+
+
+@pytest.fixture
+def mlflow_server(tmp_path):
+    proc = start_mlflow_server(tmp_path)
+    yield proc.port, proc
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()

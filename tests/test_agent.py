@@ -9,7 +9,8 @@ import pytest
 import torch
 from torch import nn
 
-from tatd3.agent import Batch, TATD3Agent
+from tatd3.agent import TATD3Agent
+from tatd3.buffer import Batch
 from tatd3.config import AgentConfig
 
 OBS, ACT, B = 5, 2, 16
@@ -173,7 +174,7 @@ def test_single_actor_q1_is_exactly_td3(terminated):
 def test_actor_q_min_trains_each_actor_through_min_q():
     agent = make_agent(n_actors=2, actor_q="min")
     obs = make_batch().obs
-    loss = agent.actor_loss(obs)
+    loss, _ = agent.actor_loss(obs)
     with torch.no_grad():
         expected = 0.0
         for k in range(2):

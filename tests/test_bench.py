@@ -44,9 +44,10 @@ def test_bench_json_has_every_key(tmp_path):
         assert result[key] > 0
     # TATD3 (2 actors through min(Q1, Q2)) does more work per update than TD3 mode.
     assert result["update_flops"] > result["update_flops_td3_mode"] > 0
-    assert 0 < result["roofline_fraction"] < 1.5
-    # At the roofline a step cannot be slower than it was measured.
-    assert result["roofline_steps_per_s"] >= 0.5 * result["tatd3_steps_per_s"]
+    # A whole step's update FLOPs cannot outrun the measured GEMM rate...
+    assert 0 < result["roofline_fraction"] < 1.0
+    # ... and with its update at that rate a step cannot be slower than it was measured.
+    assert result["roofline_steps_per_s"] >= result["tatd3_steps_per_s"]
     for peer, ratio in (("sb3_td3", "ratio"), ("sbx_td3", "ratio_sbx")):
         if result[f"{peer}_steps_per_s"] is None:
             assert f"{peer} skipped" in out.stderr and result[ratio] is None

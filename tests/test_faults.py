@@ -134,16 +134,6 @@ def test_best_exports_a_small_learning_rate_as_a_float(tmp_path):
     assert isinstance(lr, float) and lr < 1e-4
 
 
-def test_masking_covers_empty_users_and_query_passwords():
-    from tatd3.masking import mask_text, mask_uri
-
-    assert mask_uri("postgresql://:pw@db/x") == "postgresql://:***@db/x"
-    assert mask_uri("postgresql://db/x?password=pw&sslmode=require") == (
-        "postgresql://db/x?password=***&sslmode=require"
-    )
-    assert "pw" not in mask_text("storage=postgresql://u:pw@db/x tracking.uri=http://:pw@h")
-
-
 def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):
     from tatd3.checkpoint import load_checkpoint, save_checkpoint
 

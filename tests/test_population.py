@@ -12,11 +12,12 @@ import pytest
 import torch
 from conftest import FAST, refused, run_cli, start_cli
 
-from tatd3.agent import Batch, MemberGroup, TATD3Agent
+from tatd3.agent import TATD3Agent
+from tatd3.buffer import Batch, MemberGroup
 from tatd3.config import AgentConfig
 from tatd3.evaluation import agent_from_checkpoint, evaluate_policy
+from tatd3.member import EVAL_SEED_OFFSET
 from tatd3.run import load_state
-from tatd3.train import EVAL_SEED_OFFSET
 
 OBS, ACT, B = 5, 2, 24
 BASE = AgentConfig(hidden_sizes=[16, 16], batch_size=B)
@@ -172,7 +173,8 @@ def test_per_member_tau_and_gamma_take_effect():
 
 
 def test_per_member_exploration_noise_takes_effect(make_config, tmp_path):
-    from tatd3.train import Member, Trainer
+    from tatd3.member import Member
+    from tatd3.train import Trainer
 
     quiet = make_config("agent.exploration_noise=0.0", "train.learning_starts=0")
     loud = make_config("agent.exploration_noise=0.5", "train.learning_starts=0", "train.seed=1")
@@ -191,7 +193,7 @@ def test_a_replay_that_ends_early_starts_a_new_episode(make_config, tmp_path, ca
     """A checkpoint's episode whose replay ends before its last action (it drifted: a
     checkpoint from before Box2D worlds were fresh per episode) is dropped with one line,
     not stepped on at -100 a frame."""
-    from tatd3.train import Member
+    from tatd3.member import Member
 
     config = make_config("env=bipedal_walker", "env.action_repeat=3")
     member = Member(0, config, tmp_path / "m0", None, _null())
@@ -219,7 +221,7 @@ def test_a_finished_member_resumes_without_replaying_its_last_episode(
     """A member that reached its episode budget keeps its last episode's actions in its
     final state; a resume of the population must not replay them as an episode in
     progress (it used to, and warned that the replay did not match)."""
-    from tatd3.train import Member
+    from tatd3.member import Member
 
     config = make_config("env=bipedal_walker", "env.action_repeat=3", "train.max_episodes=1")
     member = Member(0, config, tmp_path / "m0", None, _null())

@@ -1,4 +1,5 @@
-"""experiments/publish.py: a tracked run becomes CSVs, evaluations and a policy anyone evaluates."""
+"""tatd3.publish (experiments/publish.py): a tracked run becomes CSVs, evaluations and a policy
+anyone evaluates."""
 
 from __future__ import annotations
 
@@ -109,8 +110,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     assert row[0].split("|")[6].strip() == str(config["train"]["eval_episodes"])  # its protocol
     # The published store holds the run's copy, whole, with the test evaluations; publishing
     # the name again replaces the copy rather than adding one.
-    sys.path.insert(0, str(REPO / "experiments"))
-    import publish
+    from tatd3.publish import runs as publish
 
     store = f"sqlite:///{results / 'mlflow.db'}"
     source, dst = MlflowClient(tracking_uri=uri), MlflowClient(tracking_uri=store)
@@ -493,7 +493,8 @@ def _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys):
     process: the script's command line is checked above."""
     sys.path.insert(0, str(REPO / "experiments"))
     import pbt_vs_static
-    import publish
+
+    from tatd3.publish import runs as publish
 
     snap = tmp_path / "in_progress"
     for m in sorted(members.glob("m*")):
@@ -622,8 +623,7 @@ def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
     import sqlite3
     import threading
 
-    sys.path.insert(0, str(REPO / "experiments"))
-    import publish
+    from tatd3.publish import runs as publish
 
     store = tmp_path / "mlflow.db"
     with sqlite3.connect(store) as db:

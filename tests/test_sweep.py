@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import optuna
 import pytest
 import yaml
-from conftest import REPO, TATD3, TINY, refused, run_cli, start_cli
+from conftest import PG_PASSWORD, REPO, TATD3, TINY, refused, run_cli, start_cli, trials
 from mlflow.tracking import MlflowClient
-from tests_support import free_port
 
 from tatd3.checkpoint import load_checkpoint
 
@@ -41,10 +38,6 @@ def write_spec(path: Path, **overrides) -> Path:
     spec.update(overrides)
     path.write_text(yaml.safe_dump(spec))
     return path
-
-
-def trials(storage: str, study: str = "t"):
-    return optuna.load_study(study_name=study, storage=storage).get_trials()
 
 
 def children(uri: str, study: str = "t"):
@@ -370,161 +363,6 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
 
 
 # --------------------------------------------------------------------------- PostgreSQL
-def _pg_bin(name: str) -> str:
-    found = shutil.which(name)
-    if found:
-        return found
-    for cand in sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}")):
-        return str(cand)
-    pytest.fail(f"{name} not found: .ci/run installs Debian's postgresql")
-
-
-PG_PASSWORD = "pgsecret"
-
-
-@pytest.fixture
-def postgres(tmp_path):
-    # pytest's tmp dirs are private to root; PostgreSQL runs as the postgres user.
-    base = Path(tempfile.mkdtemp(prefix="tatd3-pg-"))
-    os.chmod(base, 0o755)
-    data = base / "data"
-    data.mkdir()
-    as_pg = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
-    if as_pg:
-        shutil.chown(data, "postgres")
-    # A real password, checked (scram-sha-256): a wrong one fails.
-    pwfile = base / "pw"
-    pwfile.write_text(PG_PASSWORD + "\n")
-    if as_pg:
-        shutil.chown(pwfile, "postgres")
-    subprocess.run(
-        [*as_pg, _pg_bin("initdb"), "-D", str(data), "-A", "scram-sha-256", "-U", "postgres",
-         f"--pwfile={pwfile}"],
-        check=True,
-        capture_output=True,
-    )  # fmt: skip
-    pwfile.unlink()
-    for attempt in range(3):  # a free port can be taken by another test's server meanwhile
-        port = free_port()
-        started = subprocess.run(
-            [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(data / "log"), "-w", "-o",
-             f"-h 127.0.0.1 -p {port} -k {data}", "start"],
-            capture_output=True,
-        )  # fmt: skip
-        if started.returncode == 0:
-            break
-        if attempt == 2:
-            pytest.fail(f"postgres did not start:\n{(data / 'log').read_text()[-2000:]}")
-    subprocess.run(
-        [
-            *as_pg,
-            _pg_bin("createdb"),
-            "-h",
-            "127.0.0.1",
-            "-p",
-            str(port),
-            "-U",
-            "postgres",
-            "optuna",
-        ],
-        check=True,
-        capture_output=True,
-        env={**os.environ, "PGPASSWORD": PG_PASSWORD},
-    )
-    yield f"postgresql://postgres:{PG_PASSWORD}@127.0.0.1:{port}/optuna"
-    subprocess.run(
-        [*as_pg, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True
-    )
-    shutil.rmtree(base, ignore_errors=True)
-
-
-class Workers:
-    """``tatd3 sweep`` worker processes against one storage, and waits that fail loudly."""
-
-    def __init__(self, tmp_path: Path, args: list[str], storage: str) -> None:
-        self.tmp_path, self.args, self.storage = tmp_path, args, storage
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self) -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [*TATD3, "sweep", *self.args],
-            cwd=self.tmp_path,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        """Kill what is still running (a failed test must not leave workers behind)."""
-        for proc in self.procs:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-
-    def running(self) -> list:
-        try:
-            return [t for t in trials(self.storage) if t.state.name == "RUNNING"]
-        except Exception:  # the study does not exist yet
-            return []
-
-    def wait_for(self, condition, what: str) -> None:
-        deadline = time.time() + 180
-        while time.time() < deadline:
-            for w in self.procs:
-                if w.poll() is not None:
-                    pytest.fail(f"a worker exited early: {w.communicate()[1][-2000:]}")
-            if condition():
-                return
-            time.sleep(0.3)
-        pytest.fail(f"timed out waiting for {what}")
-
-    def kill_one_mid_trial(self) -> tuple[subprocess.Popen, str, str]:
-        """Start a worker, a second once the first runs a trial, SIGKILL the first once both
-        are mid-trial; return the victim and the survivor's stdout and stderr at its end."""
-        victim = self.start()
-        self.wait_for(self.running, "the first trial")
-        survivor = self.start()
-        self.wait_for(lambda: self.stopped_mid_trial(victim), "both workers mid-trial")
-        os.killpg(victim.pid, signal.SIGKILL)
-        victim.wait()
-        out, err = survivor.communicate(timeout=400)
-        assert survivor.returncode == 0, err
-        return victim, out, err
-
-    def stopped_mid_trial(self, victim: subprocess.Popen) -> bool:
-        """Freeze ``victim`` and say whether both workers are mid-trial; if not, thaw it.
-        Frozen, its trial cannot end between this look and the kill (it did, under load,
-        and the test saw no killed trial)."""
-        os.killpg(victim.pid, signal.SIGSTOP)
-        if self.both_mid_trial(victim):
-            return True
-        os.killpg(victim.pid, signal.SIGCONT)
-        return False
-
-    def both_mid_trial(self, victim: subprocess.Popen) -> bool:
-        running = self.running()
-        return len({t.user_attrs.get("worker_pid") for t in running}) == 2 and any(
-            t.user_attrs.get("worker_pid") == victim.pid and t.intermediate_values for t in running
-        )
-
-
-@pytest.fixture
-def pools():
-    """Make :class:`Workers`; whatever a test leaves running is killed at its end."""
-    made: list[Workers] = []
-
-    def make(*args) -> Workers:
-        made.append(Workers(*args))
-        return made[-1]
-
-    yield make
-    for pool in made:
-        pool.close()
-
-
 def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
@@ -747,9 +585,15 @@ def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_
     assert out.returncode == 0, out.stderr
     final = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
     assert len(final) == 5 and all(t.state.name in ("COMPLETE", "PRUNED") for t in final)
+    # Every evaluation was reported: a complete trial's three, a pruned trial's up to its rung.
+    complete = [t for t in final if t.state.name == "COMPLETE"]
+    assert complete, "halving completes the trials that lead their rungs"
     for t in final:
+        steps = sorted(t.intermediate_values)
         if t.state.name == "COMPLETE":
-            assert sorted(t.intermediate_values) == [200, 400, 600]
+            assert steps == [200, 400, 600]
+        else:
+            assert steps and steps == [200, 400, 600][: len(steps)]
     env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
     report = run_cli("report", "out=rep", "study=t", cwd=tmp_path, env=env)
     assert report.returncode == 0, report.stderr

@@ -10,13 +10,20 @@ import sys
 import time
 
 import pytest
-from conftest import FAST, run_cli, start_cli, wait_for_file
+from conftest import (
+    ADMIN_PASSWORD,
+    FAST,
+    free_port,
+    run_cli,
+    start_cli,
+    start_mlflow_server,
+    wait_for_file,
+)
 from mlflow.tracking import MlflowClient
-from tests_support import free_port
 
-from tatd3.masking import mask_text, mask_uri, sqlite_file
+from tatd3.errors import StopTraining
 from tatd3.tracking import MlflowLogger
-from tatd3.train import StopTraining, train
+from tatd3.train import train
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -300,95 +307,7 @@ def test_sigterm_ends_run_killed(tmp_path, mlflow_db):
     assert [r.info.status for r in found] == ["KILLED"]
 
 
-def test_mask_uri_and_text():
-    assert (
-        mask_uri("postgresql://bob:s3cret@db:5432/optuna") == "postgresql://bob:***@db:5432/optuna"
-    )
-    assert mask_uri("http://alice:pw@host:5000") == "http://alice:***@host:5000"
-    assert mask_uri("sqlite:///mlflow.db") == "sqlite:///mlflow.db"
-    text = "storage=postgresql://u:hunter2@h/d and tracking.uri=http://a:b@c:1"
-    assert "hunter2" not in mask_text(text) and ":b@" not in mask_text(text)
-
-
-@pytest.mark.parametrize("uri", ["sqlite:///rel.db", "sqlite:///sub/q.db?timeout=5", "abs"])
-def test_sqlite_file_is_the_file_sqlalchemy_opens(tmp_path, monkeypatch, uri):
-    import sqlalchemy
-
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "sub").mkdir()
-    uri = f"sqlite:///{tmp_path / 'abs.db'}" if uri == "abs" else uri
-    engine = sqlalchemy.create_engine(uri)
-    with engine.connect() as conn:  # SQLAlchemy creates the file on first connect
-        conn.execute(sqlalchemy.text("create table t (x int)"))
-    engine.dispose()
-    made = sorted(tmp_path.rglob("*.db"))
-    assert [sqlite_file(uri).resolve()] == made
-    assert sqlite_file("sqlite:///:memory:") is None and sqlite_file("sqlite://") is None
-    assert sqlite_file("postgresql://u:p@h/db") is None
-
-
 # --------------------------------------------------------------------------- real server
-ADMIN_PASSWORD = "adm1n-Secret-42"
-
-
-def start_mlflow_server(tmp_path, port: int = 0, auth: bool = False) -> subprocess.Popen:
-    """A real ``mlflow server`` on 127.0.0.1 with its store in tmp_path, once healthy; its
-    port is ``proc.port`` (``port=0``: one the OS picks, so no other test can take it first).
-    ``auth``: MLflow's basic-auth app, user ``admin`` with ``ADMIN_PASSWORD``.
-
-    Healthy means that *this* process logged that it listens: a health check alone can be
-    answered by another test's server that took the same free port (the server binds it seconds
-    after ``free_port`` let it go), whose end would then cut this test off mid-way."""
-    # MLflow 3's job runner starts 8 huey consumers that take ~0.6 of a core while idle (and
-    # ~11 CPU-seconds to start), stolen from the other test worker; no test runs a job.
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    if auth:
-        env["MLFLOW_AUTH_ADMIN_PASSWORD"] = ADMIN_PASSWORD
-        env["MLFLOW_FLASK_SERVER_SECRET_KEY"] = "tatd3-tests"
-    log = tmp_path / f"mlflow-server-{time.monotonic_ns()}.out"  # not a file the run writes
-    with open(log, "wb") as sink:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1",
-             "--port", str(port), "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
-             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1",
-             *(["--app-name", "basic-auth"] if auth else [])],
-            stdout=sink,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-            env=env,
-            cwd=tmp_path,  # basic-auth keeps its users in ./basic_auth.db
-        )  # fmt: skip
-    import re
-
-    import requests
-
-    deadline = time.time() + 90
-    while time.time() < deadline and proc.poll() is None:
-        bound = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", log.read_text())
-        if bound:
-            proc.port = int(bound.group(1))
-            try:
-                if requests.get(f"http://127.0.0.1:{proc.port}/health", timeout=1).ok:
-                    return proc
-            except requests.RequestException:
-                pass
-        time.sleep(0.5)
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    tail = "\n".join(log.read_text().splitlines()[-15:])
-    pytest.fail(f"mlflow server did not start (exit {proc.returncode}):\n{tail}")
-
-
-@pytest.fixture
-def mlflow_server(tmp_path):
-    proc = start_mlflow_server(tmp_path)
-    yield proc.port, proc
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
 def test_run_through_http_server_masks_password(tmp_path, mlflow_server):
     port, _ = mlflow_server
     uri = f"http://tatd3user:hunter2secret@127.0.0.1:{port}"

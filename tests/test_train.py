@@ -7,10 +7,12 @@ import json
 import pytest
 
 from tatd3.checkpoint import load_checkpoint, save_checkpoint
-from tatd3.errors import UserError
+from tatd3.errors import StopTraining, UserError
 from tatd3.logger import RunLogger
 from tatd3.process import bf16_warning, native_bf16
-from tatd3.train import StopTraining, episodes_to_threshold, stuck_note, train, window_rate
+from tatd3.run import episodes_to_threshold
+from tatd3.status import stuck_note, window_rate
+from tatd3.train import train
 
 
 class RecordingLogger(RunLogger):

@@ -38,10 +38,10 @@ from tatd3.checkpoint import write_json
 from tatd3.config import DEFAULT_TRACKING_URI, EnvConfig
 from tatd3.envs import make_env
 from tatd3.evaluation import evaluate_policy
+from tatd3.member import EVAL_SEED_OFFSET
 from tatd3.process import interrupt_on_signals, machine_name, running_clock
 from tatd3.run import RunPaths, build_summary
 from tatd3.tracking import get_or_create_experiment
-from tatd3.train import EVAL_SEED_OFFSET
 
 ZOO = {
     "gamma": 0.98,

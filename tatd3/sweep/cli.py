@@ -7,7 +7,6 @@ from pathlib import Path
 
 from tatd3 import command
 from tatd3.errors import UserError
-from tatd3.masking import mask_uri
 from tatd3.process import default_threads
 from tatd3.sweep.study import DEFAULT_STORAGE
 
@@ -39,110 +38,23 @@ def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
     return command.parse_kv(mine, known, verb), rest
 
 
-def cmd_sweep(args: list[str]) -> int:
+def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
     """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=]
     [overrides]"""
-    from tatd3.sweep.spec import check_population_spec, load_spec
-
     if not args or args[0] in ("-h", "--help") or "=" in args[0]:
         print(cmd_sweep.__doc__)
         specs = sorted(command.SWEEPS_DIR.glob("*.yaml"))
         print("specs:", ", ".join(f"sweeps/{p.name}" for p in specs))
         return 0 if args and args[0] in ("-h", "--help") else 2
-    spec = load_spec(args[0])
-    opts, overrides = _split(args[1:], SWEEP_KEYS, "sweep")
-    for key in ("n_trials", "workers", "population"):
-        if opts[key] < 1:
-            raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
-    check_population_spec(spec, opts["population"])
-    if spec.mode == "pbt":
-        if opts["workers"] != 1:
-            raise UserError(f"workers={opts['workers']} is invalid for mode: pbt; allowed: 1")
-        opts["population"] = spec.pbt.population
-        opts["n_trials"] = spec.pbt.population  # one trial per member
-    storage = opts["storage"] or DEFAULT_STORAGE
-    study_name = opts["study"] or spec.study
-    import re
-
-    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
-        raise UserError(f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'")
-    # A bad override fails here, before the storage is opened (a refused sweep leaves no
-    # optuna.db behind) and before any worker or trial starts.
-    probe = command.load_config([*spec.base_overrides, *overrides])
-    _refuse_changed_spec(storage, study_name, spec, overrides)
-    if spec.mode == "pbt":
-        _refuse_budget_below_done(Path(opts["out"] or "runs/sweeps") / study_name / "pbt", probe)
-    threads = opts["threads"] or default_threads(opts["workers"])
+    spec, opts, overrides, probe = _checked_sweep(args)
     # Torch comes in here, after the last check of the command line.
-    from tqdm import tqdm
+    from tatd3.sweep import workers
+    from tatd3.sweep.study import create_study
 
-    from tatd3.sweep import objective, workers
-    from tatd3.sweep import study as studies
-    from tatd3.sweep.spec import spec_summary
-
-    parent = None
-    if probe.tracking.enabled:
-        from tatd3.tracking import start_study_run
-
-        parent = start_study_run(
-            probe.tracking.uri,
-            probe.tracking.experiment,
-            study_name,
-            spec.path,
-            storage,
-            opts["n_trials"],
-            command.COMMAND_LINE[0],
-        )
-    ctx = objective.SweepContext(
-        spec=spec,
-        storage_url=storage,
-        study_name=study_name,
-        cli_overrides=overrides,
-        make_config=command.load_config,
-        out_dir=Path(opts["out"] or "runs/sweeps"),
-        threads=threads,
-        parent_run_id=parent,
-        tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
-        population=opts["population"],
-        command=command.COMMAND_LINE[0],
-    )
-    study = studies.create_study(ctx)
-    # (A study started before it remembered its command line learns it here.)
-    study.set_user_attr("spec", spec_summary(spec, overrides))
-    study.set_metric_names([objective.metric_name(spec)])
-    print(
-        f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x {threads} thread(s)"
-    )
-    bar = tqdm(total=opts["n_trials"], desc=f"sweep {study_name}", unit="trial")
-
-    last = {}
-    history = None
-    if parent:
-        from tatd3.tracking import StudyHistory
-
-        history = StudyHistory(probe.tracking.uri, parent)
-    import optuna
-
-    maximize = study.direction == optuna.study.StudyDirection.MAXIMIZE
-
-    def poll() -> None:
-        trials = study.get_trials(deepcopy=False)
-        if history is not None:
-            history.update(trials, maximize)
-        counts = studies.count_trials(trials)
-        best = studies.best_table(study, 1)
-        shown = {
-            "pruned": counts["pruned"],
-            "failed": counts["failed"],
-            "running": counts["running"],
-            "best": f"{best[0]['value']:.1f}" if best and best[0]["value"] is not None else "-",
-        }
-        if shown == last and bar.n == counts["done"]:
-            return
-        last.update(shown)
-        bar.n = min(counts["done"], opts["n_trials"])
-        bar.set_postfix(shown)
-
+    ctx = _sweep_context(spec, opts, overrides, probe, command_line)
+    study = create_study(ctx)
+    _describe_study(study, ctx, opts)
+    bar, poll = _progress(study, ctx, opts["n_trials"])
     from tatd3.process import interrupt_on_signals
 
     interrupt_on_signals()  # SIGTERM ends a sweep as Ctrl-C does, with workers=1 too
@@ -164,6 +76,123 @@ def cmd_sweep(args: list[str]) -> int:
         bar.close()
         _close_sweep(ctx, study, status)
     return 0
+
+
+def _checked_sweep(args: list[str]) -> tuple:
+    """The spec, the sweep's options, its train overrides and the config they compose, all
+    checked: a bad value fails here, before the storage is opened (a refused sweep leaves no
+    optuna.db behind) and before any worker or trial starts."""
+    import re
+
+    from tatd3.sweep.spec import check_population_spec, load_spec
+
+    spec = load_spec(args[0])
+    opts, overrides = _split(args[1:], SWEEP_KEYS, "sweep")
+    for key in ("n_trials", "workers", "population"):
+        if opts[key] < 1:
+            raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
+    check_population_spec(spec, opts["population"])
+    if spec.mode == "pbt":
+        if opts["workers"] != 1:
+            raise UserError(f"workers={opts['workers']} is invalid for mode: pbt; allowed: 1")
+        opts["population"] = spec.pbt.population
+        opts["n_trials"] = spec.pbt.population  # one trial per member
+    opts["storage"] = opts["storage"] or DEFAULT_STORAGE
+    opts["study"] = opts["study"] or spec.study
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", opts["study"]):
+        raise UserError(
+            f"study={opts['study']!r} is invalid; allowed: letters, digits, '_', '-', '.'"
+        )
+    probe = command.load_config([*spec.base_overrides, *overrides])
+    _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
+    if spec.mode == "pbt":
+        pbt_dir = Path(opts["out"] or "runs/sweeps") / opts["study"] / "pbt"
+        _refuse_budget_below_done(pbt_dir, probe)
+    return spec, opts, overrides, probe
+
+
+def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: str):
+    """What every worker needs to know of the sweep; opens (or reopens) its MLflow parent."""
+    from tatd3.sweep.objective import SweepContext
+
+    parent = None
+    if probe.tracking.enabled:
+        from tatd3.study_tracking import start_study_run
+
+        parent = start_study_run(
+            probe.tracking.uri,
+            probe.tracking.experiment,
+            opts["study"],
+            spec.path,
+            opts["storage"],
+            opts["n_trials"],
+            command_line,
+        )
+    return SweepContext(
+        spec=spec,
+        storage_url=opts["storage"],
+        study_name=opts["study"],
+        cli_overrides=overrides,
+        make_config=command.load_config,
+        out_dir=Path(opts["out"] or "runs/sweeps"),
+        threads=opts["threads"] or default_threads(opts["workers"]),
+        parent_run_id=parent,
+        tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
+        population=opts["population"],
+        command=command_line,
+    )
+
+
+def _describe_study(study, ctx, opts: dict) -> None:
+    """The study's spec and metric name in its storage, and one line on stdout."""
+    from tatd3.sweep import objective
+    from tatd3.sweep.spec import spec_summary
+
+    # (A study started before it remembered its command line learns it here.)
+    study.set_user_attr("spec", spec_summary(ctx.spec, ctx.cli_overrides))
+    study.set_metric_names([objective.metric_name(ctx.spec)])
+    print(
+        f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x "
+        f"{ctx.threads} thread(s)"
+    )
+
+
+def _progress(study, ctx, n_trials: int):
+    """The sweep's progress bar and ``poll()``, which brings it (and the MLflow parent's
+    history of the study) up to date."""
+    import optuna
+    from tqdm import tqdm
+
+    from tatd3.sweep import study as studies
+
+    bar = tqdm(total=n_trials, desc=f"sweep {ctx.study_name}", unit="trial")
+    last = {}
+    history = None
+    if ctx.parent_run_id:
+        from tatd3.study_tracking import StudyHistory
+
+        history = StudyHistory(ctx.tracking_uri, ctx.parent_run_id)
+    maximize = study.direction == optuna.study.StudyDirection.MAXIMIZE
+
+    def poll() -> None:
+        trials = study.get_trials(deepcopy=False)
+        if history is not None:
+            history.update(trials, maximize)
+        counts = studies.count_trials(trials)
+        best = studies.best_table(study, 1)
+        shown = {
+            "pruned": counts["pruned"],
+            "failed": counts["failed"],
+            "running": counts["running"],
+            "best": f"{best[0]['value']:.1f}" if best and best[0]["value"] is not None else "-",
+        }
+        if shown == last and bar.n == counts["done"]:
+            return
+        last.update(shown)
+        bar.n = min(counts["done"], n_trials)
+        bar.set_postfix(shown)
+
+    return bar, poll
 
 
 def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[str]) -> None:
@@ -213,7 +242,7 @@ def _close_sweep(ctx, study, status: str) -> None:
     if ctx.parent_run_id:
         import optuna
 
-        from tatd3.tracking import close_orphan_trial_runs, finish_study_run
+        from tatd3.study_tracking import close_orphan_trial_runs, finish_study_run
 
         live = {t.number for t in trials if t.state == optuna.trial.TrialState.RUNNING}
         if status != "FINISHED":
@@ -227,7 +256,7 @@ def _close_sweep(ctx, study, status: str) -> None:
     print(line)
 
 
-def cmd_best(args: list[str]) -> int:
+def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 test_episodes=0
     chunk=0 + overrides] [validate=true resume=<validation dir> chunk=0]
 
@@ -238,10 +267,63 @@ def cmd_best(args: list[str]) -> int:
     if any(a in ("-h", "--help") for a in args):
         print(cmd_best.__doc__)
         return 0
+    opts, overrides = _checked_best(args)
+    storage = opts["storage"] or DEFAULT_STORAGE
+    study = load_study(storage, opts["study"])
+    rows = best_table(study, opts["top"])
+    if not rows:
+        raise UserError(f"study={opts['study']!r} has no finished trial yet")
+    # Torch comes in here (export and validation train), after the last refusal.
+    from tatd3.sweep.export import export_best, validate_top
+
+    _print_best(study, storage, opts["study"], rows)
+    # By default into the package's own config tree, wherever the command runs.
+    out = Path(opts["out"]) if opts["out"] else command.BEST_DIR / f"{opts['study']}.yaml"
+    if opts["resume"]:
+        # The validation's start exported it; a resume leaves the config tree alone.
+        print(f"validation resumes {opts['resume']} (the best config is not exported again)")
+    else:
+        best = export_best(study, out, storage)
+        print(
+            f"best trial {best['trial']} exported to {out}  "
+            f"(tatd3 train +experiment=best/{out.stem})"
+        )
+    if not opts["validate"]:
+        return 0
+    from tatd3.process import interrupt_on_signals
+
+    interrupt_on_signals()  # SIGTERM stops a validation as Ctrl-C does: runs KILLED
+    results, where, left = validate_top(
+        study,
+        opts["top"],
+        opts["seeds"],
+        command.load_config,
+        Path("runs/sweeps"),
+        extra_overrides=overrides,
+        test_episodes=opts["test_episodes"],
+        resume=Path(opts["resume"]) if opts["resume"] else None,
+        chunk=opts["chunk"],
+        command_line=command_line,
+    )
+    if results is None:
+        again = f" chunk={opts['chunk']}" if opts["chunk"] else ""
+        runs = f"{left} run{'s' * (left != 1)}"
+        print(
+            f"\nvalidation: {runs} left in {where}; go on with: tatd3 best "
+            f"study={opts['study']} validate=true resume={where}{again}"
+        )
+        return 0
+    _print_validation(results, where, opts["seeds"])
+    return 0
+
+
+def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
+    """``best``'s options and the validation's train overrides, checked before anything is
+    exported or trained."""
     opts, overrides = _split(args, BEST_KEYS, "best")
     if not opts["study"]:
         raise UserError("best needs study=<name>")
-    if opts["seeds"] < 1:  # before anything is exported or trained
+    if opts["seeds"] < 1:
         raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
     for key in ("test_episodes", "chunk"):
         if opts[key] < 0:
@@ -268,84 +350,47 @@ def cmd_best(args: list[str]) -> int:
         raise UserError(
             f"unknown argument {overrides[0]!r}; allowed: " + ", ".join(f"{k}=" for k in BEST_KEYS)
         )
-    storage = opts["storage"] or DEFAULT_STORAGE
-    study = load_study(storage, opts["study"])
-    rows = best_table(study, opts["top"])
-    if not rows:
-        raise UserError(f"study={opts['study']!r} has no finished trial yet")
-    # Torch comes in here (export and validation train), after the last refusal.
-    from tatd3.sweep.export import export_best, validate_top
+    return opts, overrides
+
+
+def _print_best(study, storage: str, name: str, rows: list[dict]) -> None:
     from tatd3.sweep.objective import format_value
 
-    print(
-        f"study {opts['study']!r} ({mask_uri(storage)}), direction {study.direction.name.lower()}"
-    )
+    print(f"study {name!r} ({storage}), direction {study.direction.name.lower()}")
     print(f"{'trial':>5}  {'value':>10}  {'state':<8}  {'duration':>9}  params")
     for r in rows:
         value = f"{r['value']:.2f}" if r["value"] is not None else "-"
         duration = f"{r['duration_s']:.0f}s" if r["duration_s"] is not None else "-"
         params = " ".join(f"{k}={format_value(v)}" for k, v in r["params"].items())
         print(f"{r['trial']:>5}  {value:>10}  {r['state']:<8}  {duration:>9}  {params}")
-    # By default into the package's own config tree, wherever the command runs.
-    out = Path(opts["out"]) if opts["out"] else command.BEST_DIR / f"{opts['study']}.yaml"
-    if opts["resume"]:
-        # The validation's start exported it; a resume leaves the config tree alone.
-        print(f"validation resumes {opts['resume']} (the best config is not exported again)")
-    else:
-        best = export_best(study, out, storage)
-        print(
-            f"best trial {best['trial']} exported to {out}  "
-            f"(tatd3 train +experiment=best/{out.stem})"
-        )
-    if opts["validate"]:
-        from tatd3.process import interrupt_on_signals
 
-        interrupt_on_signals()  # SIGTERM stops a validation as Ctrl-C does: runs KILLED
-        results, where, left = validate_top(
-            study,
-            opts["top"],
-            opts["seeds"],
-            command.load_config,
-            Path("runs/sweeps"),
-            extra_overrides=overrides,
-            test_episodes=opts["test_episodes"],
-            resume=Path(opts["resume"]) if opts["resume"] else None,
-            chunk=opts["chunk"],
-        )
-        if results is None:
-            again = f" chunk={opts['chunk']}" if opts["chunk"] else ""
-            runs = f"{left} run{'s' * (left != 1)}"
-            print(
-                f"\nvalidation: {runs} left in {where}; go on with: tatd3 best "
-                f"study={opts['study']} validate=true resume={where}{again}"
-            )
-            return 0
-        per = len(results[0]["seeds"]) if results else opts["seeds"]
-        print(
-            f"\nvalidation: top {len(results)} trials x {per} fresh seeds, ranked by mean"
-            f" (runs and validation.csv in {where})"
-        )
-        print(
-            f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
-            f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'final test':>10}"
-            f"  {'ep->300':>7}  "
-            f"{'frames->eval 300':>16}"
-        )
 
-        def show(v, fmt="{:.1f}"):
-            return fmt.format(v) if v is not None else "-"
+def _print_validation(results: list[dict], where: Path, seeds: int) -> None:
+    per = len(results[0]["seeds"]) if results else seeds
+    print(
+        f"\nvalidation: top {len(results)} trials x {per} fresh seeds, ranked by mean"
+        f" (runs and validation.csv in {where})"
+    )
+    print(
+        f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
+        f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'final test':>10}"
+        f"  {'ep->300':>7}  "
+        f"{'frames->eval 300':>16}"
+    )
 
-        for i, r in enumerate(results, 1):
-            n = len(r["seeds"])
-            reached = r.get("reached_eval_300_seeds", "?")
-            solved = f"training mean 300: {r['solved_seeds']}/{n}, eval 300: {reached}/{n}"
-            interval = f"[{show(r['ci_low'], '{:.2f}')}, {show(r['ci_high'], '{:.2f}')}]"
-            to_300 = show(r["episodes_to_300_median"], "{:.0f}")
-            frames = show(r["frames_to_eval_300_median"], "{:.0f}")
-            print(
-                f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
-                f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
-                f"{show(r['test_iqm']):>8}  {show(r['test_final_iqm']):>10}  {to_300:>7}  "
-                f"{frames:>16}  ({solved})"
-            )
-    return 0
+    def show(v, fmt="{:.1f}"):
+        return fmt.format(v) if v is not None else "-"
+
+    for i, r in enumerate(results, 1):
+        n = len(r["seeds"])
+        reached = r.get("reached_eval_300_seeds", "?")
+        solved = f"training mean 300: {r['solved_seeds']}/{n}, eval 300: {reached}/{n}"
+        interval = f"[{show(r['ci_low'], '{:.2f}')}, {show(r['ci_high'], '{:.2f}')}]"
+        to_300 = show(r["episodes_to_300_median"], "{:.0f}")
+        frames = show(r["frames_to_eval_300_median"], "{:.0f}")
+        print(
+            f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
+            f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
+            f"{show(r['test_iqm']):>8}  {show(r['test_final_iqm']):>10}  {to_300:>7}  "
+            f"{frames:>16}  ({solved})"
+        )

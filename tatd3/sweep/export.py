@@ -11,13 +11,12 @@ import yaml
 from tatd3.checkpoint import atomic_write_text
 from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
-from tatd3.logger import make_logger
-from tatd3.masking import mask_uri
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.run import VALIDATION_TESTS as TESTS
 from tatd3.sweep.objective import MakeConfig, aggregate, format_value
 from tatd3.sweep.spec import trial_overrides
 from tatd3.sweep.study import best_table
+from tatd3.tracking import make_logger
 from tatd3.train import train
 
 
@@ -120,7 +119,7 @@ def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
     header = (
         "# @package _global_\n"
         f"# Best trial {best['trial']} of study '{study.study_name}' "
-        f"({mask_uri(storage_url)}): value {best['value']:.4g}.\n"
+        f"({storage_url}): value {best['value']:.4g}.\n"
         f"{how}"
         f"# Reproduce: tatd3 train +experiment=best/{out.stem}\n"
     )
@@ -158,6 +157,7 @@ def validate_top(
     test_episodes: int = 0,
     resume: Path | None = None,
     chunk: int = 0,
+    command_line: str = "tatd3 best",
 ) -> tuple[list[dict] | None, Path, int]:
     """Retrain the top trials with fresh seeds, all of them as one population when their
     configs can share one (else one after another); rank by the mean objective with a 95%
@@ -172,59 +172,14 @@ def validate_top(
     a population in progress is always resumed first, whatever its size. Returns the ranked
     rows (None while runs are left), the validation dir (``validation.csv`` in it once every
     run has finished) and how many runs are left."""
-    from tatd3.checkpoint import write_json
-    from tatd3.population import check_shared, new_population_id
-
     if resume is not None:
         where = Path(resume)
         plan = _read_plan(where, study.study_name)
         run_overrides = [[*ov, *(extra_overrides or [])] for ov in plan["overrides"]]
     else:
-        rows = [r for r in best_table(study, top) if r["value"] is not None]
-        vid = new_population_id()
-        where = out_dir / study.study_name / f"validate-{vid}"
-        configs, names, run_overrides, dir_names, owners = [], [], [], [], []
-        for i, row in enumerate(rows):
-            for seed in range(first_seed, first_seed + seeds):
-                run_overrides.append(
-                    [
-                        # Stored overrides are masked: tracking comes from this command.
-                        *replay_overrides(row),
-                        *(extra_overrides or []),
-                        f"train.seed={seed}",
-                        "train.progress=false",
-                        f"+tags.validate_of={study.study_name}",
-                        f"+tags.validate_trial={row['trial']}",
-                    ]
-                )
-                configs.append(make_config(run_overrides[-1]))
-                dir_names.append(f"trial_{row['trial']:04d}_s{seed}")
-                owners.append(i)
-                names.append(f"{study.study_name}/validate-t{row['trial']}-s{seed}")
-        try:
-            check_shared(configs)
-            together = len(configs) > 1
-        except UserError:
-            together = False  # e.g. a population=1 sweep over hidden sizes
-        plan = {
-            "study": study.study_name,
-            "id": vid,
-            "rows": rows,
-            "dirs": dir_names,
-            "names": names,
-            "owners": owners,
-            # What makes each run again (the runs of later chunks, a sequential validation's
-            # runs not started yet); the tracking URI is not kept: it comes from the command.
-            "overrides": [
-                [o for o in ov if not o.lstrip("+").startswith("tracking.")] for ov in run_overrides
-            ],
-            # Per run, batch size x agent steps: what its updates cost, for chunk=.
-            "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
-            "together": together,
-            "test_episodes": test_episodes,
-        }
-        where.mkdir(parents=True, exist_ok=True)
-        write_json(where / PLAN, plan)
+        where, plan, run_overrides = _new_plan(
+            study, top, seeds, make_config, out_dir, first_seed, extra_overrides, test_episodes
+        )
     dirs = [where / d for d in plan["dirs"]]
     try:
         summaries = _train_validation(
@@ -236,6 +191,7 @@ def validate_top(
             extra_overrides or [],
             chunk,
             resume is not None,
+            command_line,
         )
     except KeyboardInterrupt:
         print(_resume_hint(study.study_name, where))
@@ -246,6 +202,66 @@ def validate_top(
     rows, owners = plan["rows"], plan["owners"]
     ranked = _rank_validation(study, rows, dirs, owners, summaries, plan["test_episodes"], where)
     return ranked, where, 0
+
+
+def _new_plan(
+    study: optuna.Study,
+    top: int,
+    seeds: int,
+    make_config: MakeConfig,
+    out_dir: Path,
+    first_seed: int,
+    extra_overrides: list[str] | None,
+    test_episodes: int,
+) -> tuple[Path, dict, list[list[str]]]:
+    """A new validation of the top trials: its dir, its ``validation_plan.json`` (written)
+    and each run's overrides."""
+    from tatd3.checkpoint import write_json
+    from tatd3.population import check_shared, new_population_id
+
+    rows = [r for r in best_table(study, top) if r["value"] is not None]
+    vid = new_population_id()
+    where = out_dir / study.study_name / f"validate-{vid}"
+    seed_range = range(first_seed, first_seed + seeds)
+    runs = [(i, row, seed) for i, row in enumerate(rows) for seed in seed_range]
+    run_overrides = [
+        [
+            # Stored overrides are masked: tracking comes from this command.
+            *replay_overrides(row),
+            *(extra_overrides or []),
+            f"train.seed={seed}",
+            "train.progress=false",
+            f"+tags.validate_of={study.study_name}",
+            f"+tags.validate_trial={row['trial']}",
+        ]
+        for _, row, seed in runs
+    ]
+    configs = [make_config(ov) for ov in run_overrides]
+    try:
+        check_shared(configs)
+        together = len(configs) > 1
+    except UserError:
+        together = False  # e.g. a population=1 sweep over hidden sizes
+    plan = {
+        "study": study.study_name,
+        "id": vid,
+        "rows": rows,
+        "dirs": [f"trial_{row['trial']:04d}_s{seed}" for _, row, seed in runs],
+        "names": [f"{study.study_name}/validate-t{row['trial']}-s{seed}" for _, row, seed in runs],
+        "owners": [i for i, _, _ in runs],
+        # What makes each run again (the runs of later chunks, a sequential validation's
+        # runs not started yet); the tracking URI is not kept: it comes from the command.
+        "overrides": [
+            [o for o in ov if not o.lstrip("+").startswith("tracking.")] for ov in run_overrides
+        ],
+        # Per run, batch size x agent steps: what its updates cost, for chunk=.
+        "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
+        "together": together,
+        "test_episodes": test_episodes,
+    }
+    where.mkdir(parents=True, exist_ok=True)
+    write_json(where / PLAN, plan)
+    return where, plan, run_overrides
 
 
 def _validation_logger(config, run_dir: Path, name: str, vid: str):
@@ -292,7 +308,7 @@ def _fresh(config, run_dir: Path, resumed: bool) -> None:
     import shutil
 
     if resumed and config.tracking.enabled:
-        from tatd3.tracking import close_runs_of_dir
+        from tatd3.study_tracking import close_runs_of_dir
 
         why = "killed before its first checkpoint; the validation's resume started anew"
         close_runs_of_dir(config.tracking.uri, run_dir, why)
@@ -308,6 +324,7 @@ def _train_validation(
     overrides: list[str],
     chunk: int,
     resumed: bool,
+    command_line: str,
 ) -> list[dict | None]:
     """Train what is left of the plan now: a population in progress first (from its last
     consistent checkpoint), else the next ``chunk`` unfinished runs (0: all), cheapest first;
@@ -316,13 +333,13 @@ def _train_validation(
     where they were published). Then every finished run gets its test episodes. Returns every
     run's summary, None for the runs left. ``run_overrides[i]``: what makes run ``i``;
     ``overrides``: what a resume may change (``train.checkpoint_every=``, ``train.threads=``);
-    ``resumed``: this command resumes the validation."""
-    from tatd3.run import POPULATION, RunPaths, load_state, read_population
+    ``resumed``: this command resumes the validation; ``command_line``: the resumed runs'
+    ``command`` tag."""
+    from tatd3.launch import resume_population
+    from tatd3.run import POPULATION, read_population
     from tatd3.train import train_population
-    from tatd3.train_cli import resume_population, resumed_config, run_training
 
     vid = plan.get("id") or where.name.removeprefix("validate-")
-    summaries = [_finished(d) for d in dirs]
     in_progress = False
     if plan["together"] and (where / POPULATION).is_file():
         manifest = read_population(where)
@@ -330,43 +347,61 @@ def _train_validation(
             m["state"] != "finished" for m in manifest["members"]
         )
     if in_progress:
-        resume_population(where, overrides)
+        resume_population(where, overrides, command_line)
+        todo, started = [], []
     else:
-        todo = [i for i, s in enumerate(summaries) if s is None]
-        # A run stopped while it trained alone (a part of one run) goes on from its checkpoint
-        # first, alone: a new part must not start it again.
-        started = [i for i in todo if RunPaths(dirs[i]).latest.is_file()]
-        if started and chunk:
-            todo = started
-        elif chunk:
-            costs = plan.get("costs") or [0] * len(dirs)
-            todo = sorted(todo, key=lambda i: costs[i])[:chunk]  # stable among equal costs
-        if plan["together"] and len(todo) > 1 and not started:
-            configs = [make_config(run_overrides[i]) for i in todo]
-            for i, c in zip(todo, configs, strict=True):
-                _fresh(c, dirs[i], resumed)
-            loggers = [
-                _validation_logger(c, dirs[i], plan["names"][i], vid)
-                for i, c in zip(todo, configs, strict=True)
-            ]
-            train_population(configs, where, [dirs[i] for i in todo], loggers=loggers, status=True)
-        else:
-            for i in todo:
-                paths = RunPaths(dirs[i])
-                if paths.latest.is_file():
-                    state = load_state(paths.latest)
-                    config = resumed_config(state, dirs[i], overrides)
-                    run_training(config, dirs[i], resume=True, run_id=state.get("mlflow_run_id"))
-                else:
-                    config = make_config(run_overrides[i])
-                    _fresh(config, dirs[i], resumed)
-                    logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
-                    train(config, dirs[i], logger=logger, status=True)
+        todo, started = _next_runs(plan, dirs, chunk)
+    if plan["together"] and len(todo) > 1 and not started:
+        configs = [make_config(run_overrides[i]) for i in todo]
+        for i, c in zip(todo, configs, strict=True):
+            _fresh(c, dirs[i], resumed)
+        loggers = [
+            _validation_logger(c, dirs[i], plan["names"][i], vid)
+            for i, c in zip(todo, configs, strict=True)
+        ]
+        train_population(configs, where, [dirs[i] for i in todo], loggers=loggers, status=True)
+    else:
+        for i in todo:
+            if i in started:
+                _resume_alone(dirs[i], overrides, command_line)
+                continue
+            config = make_config(run_overrides[i])
+            _fresh(config, dirs[i], resumed)
+            logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
+            train(config, dirs[i], logger=logger, status=True)
     summaries = [_finished(d) for d in dirs]
     for d, s in zip(dirs, summaries, strict=True):
         if s is not None:
             _test_run(d, plan["test_episodes"])
     return summaries
+
+
+def _next_runs(plan: dict, dirs: list[Path], chunk: int) -> tuple[list[int], list[int]]:
+    """The runs to train now (the next ``chunk`` unfinished, cheapest first; 0: all) and
+    those of them that have a checkpoint."""
+    from tatd3.run import RunPaths
+
+    todo = [i for i, d in enumerate(dirs) if _finished(d) is None]
+    # A run stopped while it trained alone (a part of one run) goes on from its checkpoint
+    # first, alone: a new part must not start it again.
+    started = [i for i in todo if RunPaths(dirs[i]).latest.is_file()]
+    if started and chunk:
+        todo = started
+    elif chunk:
+        costs = plan.get("costs") or [0] * len(dirs)
+        todo = sorted(todo, key=lambda i: costs[i])[:chunk]  # stable among equal costs
+    return todo, started
+
+
+def _resume_alone(run_dir: Path, overrides: list[str], command_line: str) -> None:
+    """One run of the validation by itself, from its checkpoint."""
+    from tatd3.launch import resumed_config, run_training
+    from tatd3.run import RunPaths, load_state
+
+    state = load_state(RunPaths(run_dir).latest)
+    config = resumed_config(state, run_dir, overrides)
+    run_id = state.get("mlflow_run_id")
+    run_training(config, run_dir, command_line, resume=True, run_id=run_id)
 
 
 def _test_run(run_dir: Path, episodes: int) -> dict:

@@ -18,10 +18,11 @@ import numpy as np
 import optuna
 
 from tatd3.config import Config
-from tatd3.logger import RunLogger, make_logger
-from tatd3.masking import mask_text, mask_uri
+from tatd3.errors import NonFiniteError, StopTraining
+from tatd3.logger import RunLogger
 from tatd3.sweep.spec import SweepSpec
-from tatd3.train import NonFiniteError, StopTraining, train
+from tatd3.tracking import make_logger
+from tatd3.train import train
 
 MakeConfig = Callable[[list[str]], Config]
 
@@ -104,7 +105,7 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
     spec = ctx.spec
     params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
     overrides = trial_overrides(ctx, params)
-    trial.set_user_attr("overrides", [mask_text(o) for o in overrides])
+    trial.set_user_attr("overrides", list(overrides))
     trial.set_user_attr("worker_pid", os.getpid())
     base = ctx.make_config(overrides)
     values = []
@@ -162,7 +163,7 @@ def _tag_child(logger: RunLogger, state: str) -> None:
 def describe(ctx: SweepContext) -> str:
     """One line for the start of a sweep."""
     return (
-        f"study {ctx.study_name!r} in {mask_uri(ctx.storage_url)}: "
+        f"study {ctx.study_name!r} in {ctx.storage_url}: "
         f"{len(ctx.spec.params)} params, sampler {ctx.spec.sampler['name']}, "
         f"pruner {ctx.spec.pruner['name']}, {ctx.spec.seeds_per_trial} seed(s)/trial, "
         f"population {ctx.population}"

@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import optuna
 
-from tatd3.logger import make_logger
-from tatd3.masking import mask_text
+from tatd3.member import Member
 from tatd3.run import is_population, read_population
 from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
 from tatd3.sweep.study import create_study
-from tatd3.train import Member, Trainer
+from tatd3.tracking import make_logger
+from tatd3.train import Trainer
 
 LINEAGE_CSV = "lineage.csv"
 LINEAGE_PNG = "lineage.png"
@@ -107,7 +107,7 @@ class PbtRun:
             trial = self.study.ask()
             params = {key: dist.suggest(trial) for key, dist in self.spec.params.items()}
             overrides = trial_overrides(self.ctx, params)
-            trial.set_user_attr("overrides", [mask_text(o) for o in overrides])
+            trial.set_user_attr("overrides", list(overrides))
             trial.set_user_attr("pbt_member", p)
             member = self._member(p, trial.number, overrides)
             if member.logger.run_id is not None:

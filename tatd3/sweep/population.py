@@ -22,8 +22,8 @@ import time
 import numpy as np
 import optuna
 
-from tatd3.logger import make_logger
-from tatd3.masking import mask_text
+from tatd3.errors import StopTraining
+from tatd3.member import Member
 from tatd3.run import RunPaths
 from tatd3.sweep.objective import (
     TRACKING_RETRY_S,
@@ -38,8 +38,8 @@ from tatd3.sweep.study import (
     fail_unclaimed_trials,
     requeue_trial,
 )
-from tatd3.tracking import TrackingUnavailable
-from tatd3.train import Member, StopTraining, Trainer
+from tatd3.tracking import TrackingUnavailable, make_logger
+from tatd3.train import Trainer
 
 STALE_SECONDS = 300  # a trial of another host whose worker was not seen for this long is dead
 SEEN_EVERY = 30.0
@@ -58,7 +58,7 @@ class TrialSlots:
         self.params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
         self.overrides = trial_overrides(ctx, self.params)
         for key, value in (
-            ("overrides", [mask_text(o) for o in self.overrides]),
+            ("overrides", list(self.overrides)),
             ("worker_pid", os.getpid()),
             ("worker_host", socket.gethostname()),
             ("last_seen", time.time()),
@@ -260,7 +260,7 @@ def recover_dead_trials(
         requeue_trial(study, t.number, t.params)
         recovered.append(t.number)
         if tracking_uri:
-            from tatd3.tracking import close_dead_trial_runs
+            from tatd3.study_tracking import close_dead_trial_runs
 
             runs = {v for k, v in t.user_attrs.items() if k.startswith("mlflow_run_id") and v}
             close_dead_trial_runs(tracking_uri, runs)
@@ -274,88 +274,119 @@ def population_worker_loop(
 ) -> None:
     """Fill ``population`` slots with asked trials and train them in lockstep, refilling
     each trial's slots as it ends, until the study has ``n_trials`` finished trials."""
-    study = create_study(ctx, worker)
-    recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
-    per_trial = ctx.spec.seeds_per_trial
-    n_groups = max(1, population // per_trial)
-    groups: list[TrialSlots | None] = [None] * n_groups
-    trainer: Trainer | None = None
-    seen = time.time()
+    PopulationWorker(ctx, n_trials, population, worker).run()
 
-    def ask() -> TrialSlots | None:
-        counts = count_trials(study.get_trials(deepcopy=False))
-        if counts["done"] + counts["running"] >= n_trials and counts["waiting"] == 0:
+
+class PopulationWorker:
+    """One sweep worker's population: groups of ``seeds_per_trial`` slots, a trial each."""
+
+    def __init__(self, ctx: SweepContext, n_trials: int, population: int, worker: int) -> None:
+        self.ctx, self.n_trials = ctx, n_trials
+        self.study = create_study(ctx, worker)
+        recover_dead_trials(self.study, ctx.tracking_uri, ctx.spec.grace_period)
+        self.per_trial = ctx.spec.seeds_per_trial
+        self.groups: list[TrialSlots | None] = [None] * max(1, population // self.per_trial)
+        self.trainer: Trainer | None = None
+        self.seen = time.time()
+
+    def run(self) -> None:
+        """Train until the study has its trials; a worker's fault queues its trials again."""
+        try:
+            while True:
+                self._fill()
+                if not any(s is not None and not s.finished() for s in self.groups):
+                    if self._study_done():
+                        return
+                    continue
+                self.trainer.iteration()
+                for slots in self.groups:
+                    if slots is not None and slots.pruned:
+                        slots.stop_rest()
+                self._heartbeat()
+        except KeyboardInterrupt:
+            self._requeue_running("interrupted")
+            raise
+        except Exception as exc:
+            # Not the trials' fault: they wait in the queue for a worker that works.
+            reason = f"worker error: {type(exc).__name__}: {exc}"
+            print(f"tatd3 sweep: {reason}; its running trials are queued again", file=sys.stderr)
+            self._requeue_running(reason)
+            raise
+
+    def _ask(self) -> TrialSlots | None:
+        counts = count_trials(self.study.get_trials(deepcopy=False))
+        if counts["done"] + counts["running"] >= self.n_trials and counts["waiting"] == 0:
             return None
-        return TrialSlots(ctx, study, study.ask())
+        return TrialSlots(self.ctx, self.study, self.study.ask())
 
-    try:
-        while True:
-            first: list[Member] = []
-            for g in range(n_groups):
-                slots = groups[g]
-                if slots is not None and not slots.finished():
-                    continue
-                if slots is not None and slots.state is None:
-                    slots.tell()
-                if trainer is not None and g * per_trial >= len(trainer.members):
-                    continue  # this worker's population is smaller than asked
-                if trainer is None and g > 0 and groups[g - 1] is None:
-                    continue  # the first members must fill slots 0, 1, ... in order
-                groups[g] = fresh = ask()
-                if fresh is None:
-                    continue
-                try:
-                    members = fresh.make_members(list(range(g * per_trial, (g + 1) * per_trial)))
-                except TrackingUnavailable as exc:
-                    # The store is down for longer than a restart: this trial waits in the
-                    # queue, the others go on.
-                    print(f"tatd3 sweep: trial {fresh.trial.number}: {exc}; queued again",
-                          file=sys.stderr)  # fmt: skip
-                    fresh.fail(str(exc), requeue=True)
-                    if trainer is None:  # the first members must fill slots 0, 1, ... in order
-                        groups[g] = None
-                        break
-                    continue
-                if trainer is None:
-                    first += members
-                else:
-                    for member in members:
-                        trainer.replace_member(member.index, member)
-                    fresh.warm_start(trainer)
-            if trainer is None and first:
-                trainer = Trainer(first, member_checkpoints=True)
-                for slots in groups:
-                    if slots is not None:
-                        slots.warm_start(trainer)
-                trainer.start()
-            if not any(slots is not None and not slots.finished() for slots in groups):
-                counts = count_trials(study.get_trials(deepcopy=False))
-                if counts["done"] >= n_trials:
-                    return
-                # Other workers run the last trials: wait for them, or find them dead.
-                time.sleep(2.0)
-                recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
+    def _fill(self) -> None:
+        """Tell the trials that ended, and give their slots to new ones (the first time, in
+        order from slot 0, and then start the trainer)."""
+        first: list[Member] = []
+        trainer = self.trainer
+        for g, slots in enumerate(self.groups):
+            if slots is not None and not slots.finished():
                 continue
-            trainer.iteration()
-            for slots in groups:
-                if slots is not None and slots.pruned:
-                    slots.stop_rest()
-            if time.time() - seen > min(SEEN_EVERY, ctx.spec.heartbeat_interval):
-                seen = time.time()
-                for slots in groups:
-                    if slots is not None and slots.state is None:
-                        slots.trial.set_user_attr("last_seen", seen)
-                recover_dead_trials(study, ctx.tracking_uri, ctx.spec.grace_period)
-    except KeyboardInterrupt:
-        for slots in groups:
             if slots is not None and slots.state is None:
-                slots.fail("interrupted", requeue=True)
-        raise
-    except Exception as exc:
-        # Not the trials' fault: they wait in the queue for a worker that works.
-        reason = mask_text(f"worker error: {type(exc).__name__}: {exc}")
-        print(f"tatd3 sweep: {reason}; its running trials are queued again", file=sys.stderr)
-        for slots in groups:
+                slots.tell()
+            if trainer is not None and g * self.per_trial >= len(trainer.members):
+                continue  # this worker's population is smaller than asked
+            if trainer is None and g > 0 and self.groups[g - 1] is None:
+                continue  # the first members must fill slots 0, 1, ... in order
+            self.groups[g] = fresh = self._ask()
+            if fresh is None:
+                continue
+            members = self._members(fresh, g)
+            if members is None:
+                if trainer is None:  # the first members must fill slots 0, 1, ... in order
+                    self.groups[g] = None
+                    break
+                continue
+            if trainer is None:
+                first += members
+            else:
+                for member in members:
+                    trainer.replace_member(member.index, member)
+                fresh.warm_start(trainer)
+        if trainer is None and first:
+            self.trainer = Trainer(first, member_checkpoints=True)
+            for slots in self.groups:
+                if slots is not None:
+                    slots.warm_start(self.trainer)
+            self.trainer.start()
+
+    def _members(self, fresh: TrialSlots, g: int) -> list[Member] | None:
+        """The members of group ``g``'s new trial; None when its store is down for longer
+        than a restart: the trial waits in the queue, the others go on."""
+        try:
+            return fresh.make_members(list(range(g * self.per_trial, (g + 1) * self.per_trial)))
+        except TrackingUnavailable as exc:
+            print(f"tatd3 sweep: trial {fresh.trial.number}: {exc}; queued again",
+                  file=sys.stderr)  # fmt: skip
+            fresh.fail(str(exc), requeue=True)
+            return None
+
+    def _study_done(self) -> bool:
+        """No slot trains: True when the study is done, else wait for the other workers'
+        last trials (or find them dead)."""
+        counts = count_trials(self.study.get_trials(deepcopy=False))
+        if counts["done"] >= self.n_trials:
+            return True
+        time.sleep(2.0)
+        recover_dead_trials(self.study, self.ctx.tracking_uri, self.ctx.spec.grace_period)
+        return False
+
+    def _heartbeat(self) -> None:
+        """Now and then: the running trials are seen alive, and dead workers' trials found."""
+        spec = self.ctx.spec
+        if time.time() - self.seen > min(SEEN_EVERY, spec.heartbeat_interval):
+            self.seen = time.time()
+            for slots in self.groups:
+                if slots is not None and slots.state is None:
+                    slots.trial.set_user_attr("last_seen", self.seen)
+            recover_dead_trials(self.study, self.ctx.tracking_uri, spec.grace_period)
+
+    def _requeue_running(self, reason: str) -> None:
+        for slots in self.groups:
             if slots is not None and slots.state is None:
                 slots.fail(reason, requeue=True)
-        raise

@@ -183,57 +183,29 @@ def _distribution(path: Path, key: str, raw: Any) -> Distribution:
     return dist
 
 
+SPEC_FIELDS = (
+    "base_overrides",
+    "heartbeat",
+    "max_retry",
+    "mode",
+    "objective",
+    "params",
+    "pbt",
+    "pruner",
+    "sampler",
+    "seeds_per_trial",
+    "study",
+)
+
+
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a search-space YAML file; any mistake is one :class:`UserError` line."""
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"sweep spec {str(path)!r} does not exist")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise _spec_error(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
-    allowed = {
-        "study",
-        "objective",
-        "sampler",
-        "pruner",
-        "seeds_per_trial",
-        "base_overrides",
-        "params",
-        "heartbeat",
-        "max_retry",
-        "mode",
-        "pbt",
-    }
-    extra = sorted(set(raw) - allowed)
-    if extra:
-        raise _spec_error(
-            path, f"unknown field {extra[0]!r}; allowed: {', '.join(sorted(allowed))}"
-        )
-    params_raw = raw.get("params") or {}
-    if not isinstance(params_raw, dict) or not params_raw:
-        raise _spec_error(path, "'params' must map config keys to distributions")
-    valid = searchable_keys()
-    params = {}
-    for key, dist in params_raw.items():
-        if key not in valid:
-            raise _spec_error(path, f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
-        params[key] = _distribution(path, key, dist)
-    for name, kind in (("objective", dict), ("sampler", dict), ("pruner", dict),
-                       ("heartbeat", dict), ("base_overrides", list)):  # fmt: skip
-        if raw.get(name) is not None and not isinstance(raw[name], kind):
-            what = "a mapping" if kind is dict else "a list"
-            raise _spec_error(path, f"{name}={raw[name]!r} is invalid; allowed: {what}")
+    raw = _read_spec(path)
+    params = _spec_params(path, raw)
+    _check_types(path, raw)
     objective = raw.get("objective") or {}
-    for name, value in (
-        ("objective.k", objective.get("k", 3)),
-        ("seeds_per_trial", raw.get("seeds_per_trial", 1)),
-        ("max_retry", raw.get("max_retry", 3)),
-        ("heartbeat.interval", (raw.get("heartbeat") or {}).get("interval", 10)),
-        ("heartbeat.grace", (raw.get("heartbeat") or {}).get("grace", 30)),
-    ):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _spec_error(path, f"{name}={value!r} is invalid; allowed: an integer")
+    heartbeat = raw.get("heartbeat") or {}
     study_name = str(raw.get("study") or path.stem)
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", study_name):
         raise _spec_error(
@@ -251,8 +223,8 @@ def load_spec(path: str | Path) -> SweepSpec:
         pruner=dict(raw.get("pruner") or {"name": "median"}),
         seeds_per_trial=int(raw.get("seeds_per_trial", 1)),
         base_overrides=[str(o) for o in raw.get("base_overrides") or []],
-        heartbeat_interval=int((raw.get("heartbeat") or {}).get("interval", 10)),
-        grace_period=int((raw.get("heartbeat") or {}).get("grace", 30)),
+        heartbeat_interval=int(heartbeat.get("interval", 10)),
+        grace_period=int(heartbeat.get("grace", 30)),
         max_retry=int(raw.get("max_retry", 3)),
     )
     spec.mode = str(raw.get("mode", "search"))
@@ -262,6 +234,59 @@ def load_spec(path: str | Path) -> SweepSpec:
         spec.pbt = _pbt_spec(path, raw.get("pbt") or {}, params)
     elif "pbt" in raw:
         raise _spec_error(path, "pbt: needs mode: pbt")
+    _check_choices(spec)
+    return spec
+
+
+def _read_spec(path: Path) -> dict:
+    """The spec file's mapping, with no field the platform does not know."""
+    if not path.is_file():
+        raise UserError(f"sweep spec {str(path)!r} does not exist")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise _spec_error(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    extra = sorted(set(raw) - set(SPEC_FIELDS))
+    if extra:
+        raise _spec_error(path, f"unknown field {extra[0]!r}; allowed: {', '.join(SPEC_FIELDS)}")
+    return raw
+
+
+def _check_types(path: Path, raw: dict) -> None:
+    """The spec's fields have the types they must have."""
+    for name, kind in (("objective", dict), ("sampler", dict), ("pruner", dict),
+                       ("heartbeat", dict), ("base_overrides", list)):  # fmt: skip
+        if raw.get(name) is not None and not isinstance(raw[name], kind):
+            what = "a mapping" if kind is dict else "a list"
+            raise _spec_error(path, f"{name}={raw[name]!r} is invalid; allowed: {what}")
+    objective, heartbeat = raw.get("objective") or {}, raw.get("heartbeat") or {}
+    for name, value in (
+        ("objective.k", objective.get("k", 3)),
+        ("seeds_per_trial", raw.get("seeds_per_trial", 1)),
+        ("max_retry", raw.get("max_retry", 3)),
+        ("heartbeat.interval", heartbeat.get("interval", 10)),
+        ("heartbeat.grace", heartbeat.get("grace", 30)),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _spec_error(path, f"{name}={value!r} is invalid; allowed: an integer")
+
+
+def _spec_params(path: Path, raw: dict) -> dict:
+    """The search space: each config key and its distribution, checked."""
+    params_raw = raw.get("params") or {}
+    if not isinstance(params_raw, dict) or not params_raw:
+        raise _spec_error(path, "'params' must map config keys to distributions")
+    valid = searchable_keys()
+    params = {}
+    for key, dist in params_raw.items():
+        if key not in valid:
+            raise _spec_error(path, f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
+        params[key] = _distribution(path, key, dist)
+    return params
+
+
+def _check_choices(spec: SweepSpec) -> None:
+    """The objective, sampler and pruner are among what the platform knows."""
     checks = [
         ("objective.metric", spec.metric, METRICS),
         ("objective.aggregate", spec.aggregate, AGGREGATES),
@@ -271,10 +296,11 @@ def load_spec(path: str | Path) -> SweepSpec:
     ]
     for name, value, choices in checks:
         if value not in choices:
-            raise _spec_error(path, f"{name}={value!r} is invalid; allowed: {', '.join(choices)}")
+            raise _spec_error(
+                spec.path, f"{name}={value!r} is invalid; allowed: {', '.join(choices)}"
+            )
     if spec.seeds_per_trial < 1 or spec.k < 1:
-        raise _spec_error(path, "seeds_per_trial and objective.k must be >= 1")
-    return spec
+        raise _spec_error(spec.path, "seeds_per_trial and objective.k must be >= 1")
 
 
 def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import optuna
 
 from tatd3.errors import UserError
-from tatd3.masking import mask_text, mask_uri, sqlite_file
+from tatd3.masking import mask_text, mask_uri, mask_value, sqlite_file
 from tatd3.process import uninterrupted
 from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
 
@@ -27,7 +27,8 @@ warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning
 class UninterruptedRDBStorage(optuna.storages.RDBStorage):
     """Optuna's RDB storage whose calls a Ctrl-C or SIGTERM does not cut in half
     (``tatd3.process.uninterrupted``): an interrupted sqlite write keeps the file locked, and
-    the interrupted trial could not be failed and queued again."""
+    the interrupted trial could not be failed and queued again. It is also the Optuna sink
+    of masking: every user and system attr it writes has its passwords masked."""
 
 
 _RDB = optuna.storages.RDBStorage
@@ -38,6 +39,22 @@ for _name in {
     if not name.startswith("_") and inspect.isfunction(value)
 }:
     setattr(UninterruptedRDBStorage, _name, uninterrupted()(getattr(_RDB, _name)))
+
+
+def _masking(method):
+    def set_attr(self, owner_id: int, key: str, value) -> None:
+        method(self, owner_id, key, mask_value(value))
+
+    return set_attr
+
+
+for _name in (
+    "set_study_user_attr",
+    "set_study_system_attr",
+    "set_trial_user_attr",
+    "set_trial_system_attr",
+):
+    setattr(UninterruptedRDBStorage, _name, _masking(getattr(UninterruptedRDBStorage, _name)))
 
 
 def make_storage(

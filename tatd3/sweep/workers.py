@@ -17,7 +17,7 @@ from collections.abc import Callable
 import optuna
 
 from tatd3.errors import UserError
-from tatd3.masking import mask_text
+from tatd3.masking import masked_console
 from tatd3.process import interrupt_on_signals, limit_threads
 from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
 from tatd3.sweep.study import count_trials, create_study, fail_unclaimed_trials, requeue_trial
@@ -59,7 +59,7 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
             # A tracking server's restart, a full disk: Optuna has failed the trial; it is
             # queued again (once) and the worker goes on, unless it keeps happening.
             errors += 1
-            reason = mask_text(f"{type(exc).__name__}: {exc}")
+            reason = f"{type(exc).__name__}: {exc}"
             mine = [
                 t
                 for t in study.get_trials(deepcopy=False)
@@ -110,17 +110,22 @@ def _worker_main(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> 
     interrupt_on_signals(once=True)
     _watch_parent(parent)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    with masked_console():
+        _worker_body(ctx, n_trials, worker, parent)
+
+
+def _worker_body(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> None:
     try:
         worker_loop(ctx, n_trials, worker)
-    except Exception:  # what failed, for the log; never a password
+    except Exception:  # what failed, for the log (masked, as all this process prints)
         import traceback
 
-        sys.stderr.write(mask_text(traceback.format_exc()))
+        sys.stderr.write(traceback.format_exc())
         sys.exit(1)
     except KeyboardInterrupt:
         if os.getppid() != parent and ctx.parent_run_id and ctx.tracking_uri:
             # The parent was killed outright: nobody else will close the study's run.
-            from tatd3.tracking import close_run
+            from tatd3.study_tracking import close_run
 
             close_run(ctx.tracking_uri, ctx.parent_run_id, "KILLED")
         sys.exit(130)
@@ -131,22 +136,7 @@ def run_workers(
 ) -> None:
     """Run ``workers`` asynchronous worker processes (or this process for 1) to completion."""
     if workers == 1:
-        import threading
-
-        stop = threading.Event()
-
-        def poll() -> None:
-            while not stop.wait(2.0):
-                on_poll()
-
-        thread = threading.Thread(target=poll, daemon=True)
-        thread.start()
-        try:
-            limit_threads(ctx.threads)
-            worker_loop(ctx, n_trials, 0)
-        finally:
-            stop.set()
-            thread.join()
+        _run_here(ctx, n_trials, on_poll)
         return
     spawn = mp.get_context("spawn")
     limit_threads(ctx.threads)  # inherited by the spawned workers through the environment
@@ -187,6 +177,31 @@ def run_workers(
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGUSR1, previous_usr1)
     on_poll()
+    _raise_for_exits(procs, forwarded)
+
+
+def _run_here(ctx: SweepContext, n_trials: int, on_poll: Callable[[], None]) -> None:
+    """The one worker in this process, ``on_poll`` every 2 s from a thread beside it."""
+    import threading
+
+    stop = threading.Event()
+
+    def poll() -> None:
+        while not stop.wait(2.0):
+            on_poll()
+
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    try:
+        limit_threads(ctx.threads)
+        worker_loop(ctx, n_trials, 0)
+    finally:
+        stop.set()
+        thread.join()
+
+
+def _raise_for_exits(procs, forwarded: list) -> None:
+    """Workers that failed, or stopped on a signal this process ``forwarded``: raise."""
     bad = [p.exitcode for p in procs if p.exitcode not in (0, None)]
     if bad:
         if any(code == 130 for code in bad):

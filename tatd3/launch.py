@@ -1,0 +1,163 @@
+"""Run or resume a training or a population with tracking as configured.
+
+The library side of ``tatd3 train`` and of ``tatd3 best``'s validation: these functions
+return summaries or raise (:class:`tatd3.errors.UserError` for a user's mistake,
+:class:`tatd3.errors.NonFiniteError` when training diverges); they never print or exit.
+``command_line`` is what the user typed (password masked), for the runs' ``command`` tag.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from tatd3.command import parse_int
+from tatd3.config import Config, from_dict, to_dict
+from tatd3.errors import NonFiniteError, UserError
+from tatd3.run import RunPaths, load_state, read_population
+from tatd3.tracking import make_logger
+
+# What a resume may change: the budget, how often state is saved, cores, where tracking goes.
+RESUMABLE_KEYS = (
+    "train.total_steps",
+    "train.max_episodes",
+    "train.checkpoint_every",
+    "train.threads",
+    "tracking.uri",
+)
+
+
+def run_training(
+    config: Config,
+    run_dir: Path,
+    command_line: str,
+    resume: bool = False,
+    run_id: str | None = None,
+) -> dict:
+    """Train one run in ``run_dir`` (or continue it, ``resume``); its summary."""
+    from tatd3.train import train
+
+    logger = make_logger(config, run_dir, run_id=run_id, tags={"command": command_line})
+    try:
+        return train(config, run_dir, logger=logger, resume=resume, status=True)
+    except NonFiniteError as exc:
+        raise NonFiniteError(f"{exc} (run {run_dir})") from None
+
+
+def run_population(
+    config: Config, population_dir: Path, command_line: str
+) -> tuple[list[Path], list[dict]]:
+    """Train the members that ``config`` stands for in one process, one run dir each; their
+    dirs and summaries (None for a member stopped early)."""
+    from tatd3.population import member_configs, member_dir_name, new_population_id
+    from tatd3.train import train_population
+
+    members = member_configs(config)
+    pop_id = new_population_id()
+    dirs = [population_dir / member_dir_name(i, c) for i, c in enumerate(members)]
+    loggers = [
+        make_logger(
+            c,
+            d,
+            tags={
+                "command": command_line,
+                "population": pop_id,
+                "member": str(i),
+                "run_name": f"pop-{pop_id}/m{i}",
+            },
+        )
+        for i, (c, d) in enumerate(zip(members, dirs, strict=True))
+    ]
+    try:
+        return dirs, train_population(members, population_dir, dirs, loggers=loggers, status=True)
+    except NonFiniteError as exc:
+        raise NonFiniteError(f"{exc} (population {population_dir})") from None
+
+
+def resume_population(
+    population_dir: Path, overrides: list[str], command_line: str
+) -> tuple[list[Path], list[dict]]:
+    """Continue a killed population from its last consistent checkpoint; its member dirs
+    and their summaries."""
+    from tatd3.train import train_population
+
+    manifest = read_population(population_dir)
+    configs, dirs, run_ids = [], [], []
+    for entry in manifest["members"]:
+        member_dir = population_dir / entry["dir"]
+        paths = RunPaths(member_dir)
+        path = (
+            paths.final if entry["state"] == "finished" else paths.checkpoint_at(manifest["step"])
+        )
+        state = load_state(path)
+        configs.append(resumed_config(state, member_dir, overrides))
+        dirs.append(member_dir)
+        run_ids.append(state.get("mlflow_run_id"))
+    loggers = []
+    try:
+        for c, d, r in zip(configs, dirs, run_ids, strict=True):
+            loggers.append(make_logger(c, d, run_id=r, tags={"command": command_line}))
+    except BaseException:
+        for logger in loggers:  # opened again, but no step taken: each keeps the status it had
+            logger.leave()
+        raise
+    summaries = train_population(
+        configs, population_dir, dirs, loggers=loggers, resume=True, status=True
+    )
+    return dirs, summaries
+
+
+def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
+    """A checkpoint's config with the changes a resume may make (:data:`RESUMABLE_KEYS`)."""
+    raw = to_dict(from_dict(state["config"]))
+    # Anything but these keys would break the exact replay.
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or key not in RESUMABLE_KEYS:
+            raise UserError(
+                f"{item!r} cannot change on resume; allowed: "
+                + ", ".join(f"{k}=" for k in RESUMABLE_KEYS)
+            )
+        if key == "tracking.uri":
+            raw["tracking"]["uri"] = value
+        elif key == "train.checkpoint_every":
+            # How often state is saved: it does not change what is trained.
+            raw["train"]["checkpoint_every"] = parse_int(key, value)
+        elif key == "train.threads":
+            raw["train"]["threads"] = _resumed_threads(value)
+        else:
+            raw["train"][key.split(".")[1]] = _resumed_budget(key, value, state)
+    if ":***@" in raw["tracking"]["uri"]:
+        if not os.environ.get("MLFLOW_TRACKING_URI"):
+            raise UserError(
+                "this run's tracking.uri carries a password that was not saved; pass "
+                "tracking.uri=<uri> again (or set MLFLOW_TRACKING_URI)"
+            )
+        raw["tracking"]["uri"] = os.environ["MLFLOW_TRACKING_URI"]
+    return dataclasses.replace(from_dict(raw), resume=str(path))
+
+
+def _resumed_threads(value: str) -> int:
+    """How many cores: the same numbers where the GEMM library splits its work the same way
+    (it did here, 1 and 2 threads, bit for bit); where not, the last bits differ and the
+    resumed logger marks the killed process's points as superseded."""
+    threads = parse_int("train.threads", value)
+    if threads < 0:
+        raise UserError(f"train.threads={threads} is invalid; allowed: an integer >= 0")
+    return threads
+
+
+def _resumed_budget(key: str, value: str, state: dict) -> int | None:
+    """A new ``train.total_steps`` or ``train.max_episodes``: not below what was done."""
+    number = None if value == "null" else parse_int(key, value)
+    steps = key == "train.total_steps"
+    done = int(state["step"]) if steps else len(state["episode_returns"])
+    if steps and number is None:
+        raise UserError("train.total_steps=null is invalid; allowed: an integer")
+    if number is not None and number < done:
+        unit = "steps" if steps else "episodes"
+        raise UserError(
+            f"{key}={number} is below the {done} {unit} this run has done; allowed: {done} or more"
+        )
+    return number
