@@ -62,14 +62,7 @@ class Trainer:
         self.device = resolve_device(first.device)
         cfgs = [m.config.agent for m in members]
         seeds = [m.config.train.seed for m in members]
-        solo = len(members) == 1
-        self.agent = TATD3Agent(
-            members[0].obs_dim,
-            members[0].act_dim,
-            cfgs[0] if solo else cfgs,
-            self.device,
-            seeds[0] if solo else seeds,
-        )
+        self.agent = TATD3Agent(members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds)
         self.step = 0  # lockstep agent steps of this process (members may have more)
         self._batch = None
         # More state to commit with each population checkpoint (PBT's rounds).
@@ -166,6 +159,9 @@ class Trainer:
 
     # ------------------------------------------------------------ pieces
     def _actions(self) -> list[np.ndarray]:
+        """Each member's behaviour action (None for a member that is done): random before
+        ``learning_starts``, else the policy plus its exploration noise. A solo agent acts on
+        one observation without a member axis (``explore``), op for op as TD3 does."""
         members = self.members
         if self.solo:
             m = members[0]
@@ -193,7 +189,8 @@ class Trainer:
         return actions
 
     def _sample(self) -> Batch | list[MemberGroup]:
-        """Each learning member's minibatch from its own buffer (grouped by batch size)."""
+        """Each learning member's minibatch from its own buffer (grouped by batch size); a solo
+        run's ``(B, ...)`` batch has no member axis."""
         members = self.members
         if self.solo:
             m = members[0]
@@ -215,12 +212,9 @@ class Trainer:
                 lr_factor(m.config.agent.lr_schedule, m.step, m.config.train.total_steps)
                 for m in members
             ]
-            self.agent.set_lr_factor(factors[0] if self.solo else factors)
+            self.agent.set_lr_factor(factors)
         for _ in range(members[0].config.train.utd):
-            if self.solo:
-                self.agent.update(self._sample())
-            else:
-                self.agent.update(self._sample(), active)
+            self.agent.update(self._sample(), active)
 
     def _evaluate(self, due: list[Member]) -> None:
         """Evaluate ``due``; in a population, a member stopped or failed by its evaluation

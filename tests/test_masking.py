@@ -135,3 +135,26 @@ def test_the_mlflow_sink_masks_tags_params_and_notes(tmp_path):
     values = [*data.params.values(), *data.tags.values()]
     assert not any("p/w" in v for v in values)
     assert data.params["storage"] == data.params["tracking.uri"] == "postgresql://u:***@db/x"
+
+
+def test_a_password_with_a_slash_is_in_no_file_a_run_or_multirun_writes(tmp_path):
+    """``.hydra/`` (config, hydra and overrides), config.yaml, multirun.yaml, checkpoints and
+    the log: a password with "/" and ":" in ``tracking.uri`` is masked in every one."""
+    from conftest import FAST, run_cli
+
+    secret = "s3/cr:et"
+    uri = f"postgresql://u:{secret}@127.0.0.1:1/mlflow"
+    args = [*FAST, "train.total_steps=200", "train.eval_every=200", f"tracking.uri={uri}"]
+    one = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'one'}", cwd=tmp_path)
+    assert one.returncode == 0, one.stderr
+    multi = run_cli("train", "-m", *args, "train.seed=1,2", f"hydra.sweep.dir={tmp_path / 'm'}",
+                    cwd=tmp_path)  # fmt: skip
+    assert multi.returncode == 0, multi.stderr
+    written = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert (tmp_path / "m" / "multirun.yaml") in written
+    assert (tmp_path / "one" / ".hydra" / "overrides.yaml") in written
+    for path in written:
+        assert secret.encode() not in path.read_bytes(), path
+    assert secret not in one.stdout + one.stderr + multi.stdout + multi.stderr
+    overrides = (tmp_path / "one" / ".hydra" / "overrides.yaml").read_text()
+    assert "postgresql://u:***@127.0.0.1:1/mlflow" in overrides

@@ -830,3 +830,36 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
                 "seed_*/checkpoints/latest.pt"
             )
             assert load_checkpoint(latest)["step"] >= last_step > 0
+
+
+def _open_storage_at_the_barrier(url, barrier, results):
+    from tatd3.sweep.study import make_storage
+
+    barrier.wait()
+    try:
+        make_storage(url, heartbeat=False)
+        results.put("ok")
+    except Exception as exc:
+        results.put(f"{type(exc).__name__}: {exc}")
+
+
+def test_workers_started_at_the_same_moment_on_a_new_sqlite_storage_all_open_it(tmp_path):
+    """Four processes open one new sqlite storage at once, three times: each one opens it
+    (two at once both created its tables, and one failed with ``UNIQUE constraint failed:
+    alembic_version`` or ``table ... already exists``)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    for attempt in range(3):
+        url = f"sqlite:///{tmp_path / f'optuna{attempt}.db'}"
+        barrier, results = ctx.Barrier(4), ctx.Queue()
+        procs = [
+            ctx.Process(target=_open_storage_at_the_barrier, args=(url, barrier, results))
+            for _ in range(4)
+        ]
+        for proc in procs:
+            proc.start()
+        got = [results.get(timeout=120) for _ in procs]
+        for proc in procs:
+            proc.join(timeout=60)
+        assert got == ["ok"] * 4, got

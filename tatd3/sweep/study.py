@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import inspect
+import os
+import time
 import warnings
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -71,23 +75,57 @@ def make_storage(
     engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
     if url.startswith("postgresql"):
         engine_kwargs = {"pool_pre_ping": True}
+    for attempt in range(3):
+        try:
+            with _creating(url):
+                return UninterruptedRDBStorage(
+                    url,
+                    engine_kwargs=engine_kwargs,
+                    heartbeat_interval=heartbeat,
+                    grace_period=spec.grace_period if spec else None,
+                    heartbeat_stale_trial_callback=(
+                        optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=spec.max_retry)
+                        if spec
+                        else None
+                    ),
+                )
+        except Exception as exc:
+            if attempt < 2 and _lost_creation_race(exc):
+                time.sleep(0.5)  # another worker made the tables meanwhile: open them
+                continue
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise UserError(
+                f"storage={mask_uri(url)!r} cannot be opened ({mask_text(first)[:160]})"
+            ) from None
+
+
+@contextlib.contextmanager
+def _creating(url: str):
+    """Workers started together on a new sqlite file make its tables one at a time (an
+    exclusive lock on its folder while the storage opens): two at once both create them,
+    and the second fails (``UNIQUE constraint failed: alembic_version``)."""
+    path = sqlite_file(url)
+    folder = path.resolve().parent if path is not None else None
+    if folder is None or not folder.is_dir():
+        yield
+        return
     try:
-        return UninterruptedRDBStorage(
-            url,
-            engine_kwargs=engine_kwargs,
-            heartbeat_interval=heartbeat,
-            grace_period=spec.grace_period if spec else None,
-            heartbeat_stale_trial_callback=(
-                optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=spec.max_retry)
-                if spec
-                else None
-            ),
-        )
-    except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(
-            f"storage={mask_uri(url)!r} cannot be opened ({mask_text(first)[:160]})"
-        ) from None
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # a folder this user cannot open: sqlite will say what is wrong
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing lets the lock go
+
+
+def _lost_creation_race(exc: Exception) -> bool:
+    """The error of a storage whose tables another process created at the same moment (a
+    new PostgreSQL database)."""
+    text = str(exc).lower()
+    return "alembic_version" in text or "already exists" in text or "duplicate key" in text
 
 
 def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
