@@ -509,11 +509,13 @@ class TATD3Agent:
 
     def copy_member(self, src: int, dst: int) -> None:
         """PBT's exploit: slot ``dst`` takes ``src``'s weights, targets, Adam moments, step
-        counts and update counter (it keeps its own hyperparameters and generator)."""
+        counts, update counter and last losses (it keeps its own hyperparameters and generator)."""
         for name, rows in self._nets():
             copy_member(getattr(self, name), src, dst, rows)
         self.actor_optimizer.copy(src, dst)
         self.critic_optimizer.copy(src, dst)
+        for last in (self.last_critic_loss, self.last_actor_loss, self.last_q_mean):
+            last[dst] = last[src]  # until dst's own next update: none is NaN once copied
         self.member_updates[dst] = self.member_updates[src]
         self._stale(*NETWORKS)
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from tatd3.command import parse_int
 from tatd3.config import Config, from_dict, to_dict
 from tatd3.errors import NonFiniteError, UserError
+from tatd3.logger import NullLogger
 from tatd3.run import RunPaths, load_state, read_population
 from tatd3.tracking import make_logger
 
@@ -87,16 +88,22 @@ def resume_population(
     for entry in manifest["members"]:
         member_dir = population_dir / entry["dir"]
         paths = RunPaths(member_dir)
-        path = (
-            paths.final if entry["state"] == "finished" else paths.checkpoint_at(manifest["step"])
-        )
-        state = load_state(path)
+        if entry["state"] in ("stopped", "failed"):
+            # It trains no more, and may have no checkpoint (it failed before its first):
+            # its config.yaml, with the same changes as the others (they share its rhythm).
+            state = {"config": _config_file(paths.config), "step": 0, "episode_returns": []}
+        else:
+            finished = entry["state"] == "finished"
+            state = load_state(paths.final if finished else paths.checkpoint_at(manifest["step"]))
         configs.append(resumed_config(state, member_dir, overrides))
         dirs.append(member_dir)
         run_ids.append(state.get("mlflow_run_id"))
     loggers = []
     try:
-        for c, d, r in zip(configs, dirs, run_ids, strict=True):
+        for entry, c, d, r in zip(manifest["members"], configs, dirs, run_ids, strict=True):
+            if entry["state"] in ("stopped", "failed"):
+                loggers.append(NullLogger())  # its MLflow run keeps the status it closed with
+                continue
             loggers.append(make_logger(c, d, run_id=r, tags={"command": command_line}))
     except BaseException:
         for logger in loggers:  # opened again, but no step taken: each keeps the status it had
@@ -106,6 +113,18 @@ def resume_population(
         configs, population_dir, dirs, loggers=loggers, resume=True, status=True
     )
     return dirs, summaries
+
+
+def _config_file(path: Path) -> dict:
+    """A run dir's ``config.yaml``, or a one-line error."""
+    import yaml
+
+    if not path.is_file():
+        raise UserError(f"{str(path)!r} does not exist; the population cannot be resumed")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError:
+        raise UserError(f"{str(path)!r} is not a run's config.yaml (damaged)") from None
 
 
 def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:

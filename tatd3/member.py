@@ -98,6 +98,7 @@ class Member:
         self.done = False  # reached its budget (or was stopped): no more steps
         self.stopped: StopTraining | None = None  # why a population stopped it early
         self.failed: str | None = None  # why a population member failed (NaN loss, say)
+        self.diverged: str | None = None  # why a PBT member waits to be revived
         self.terminal = False  # the last step ended an episode
         self.summary: dict | None = None
         self.schedule_steps = {e["step"] for e in t.schedule}
@@ -151,8 +152,11 @@ class Member:
         self.episode_actions = []
         self.ep_return, self.ep_len = 0.0, 0
 
-    def replay_episode(self, env_rng: dict | None, actions: np.ndarray) -> None:
-        """Rebuild the env mid-episode from a checkpoint: the same reset, the same actions."""
+    def replay_episode(
+        self, env_rng: dict | None, actions: np.ndarray, ended: bool = False
+    ) -> None:
+        """Rebuild the env mid-episode from a checkpoint: the same reset, the same actions;
+        ``ended``: that episode ended at its last action (then the next one starts)."""
         self.env.reset(seed=self.config.train.seed)
         if env_rng is None:
             self.episode_rng = None
@@ -169,6 +173,9 @@ class Member:
             self.ep_return += info["raw_reward"]
             self.ep_len += 1
             if terminated or truncated:
+                if ended and i + 1 == len(actions):
+                    self.reset_env()
+                    return
                 # The checkpoint was taken mid-episode, so the replay drifted from it (an env
                 # whose episodes depend on more than their reset and actions; a checkpoint
                 # made before Box2D worlds were fresh per episode). Stepping on would log an
@@ -269,7 +276,15 @@ class Member:
             # final state keeps) are not an episode in progress.
             self.episode_actions = []
             return
-        self.replay_episode(state["env_rng"], state["episode_actions"].numpy())
+        # A finished member whose budget grew may have ended its last episode at its last
+        # step: replayed, that episode ends where it did, and the next one starts.
+        ended = bool(self.episode_end_steps) and self.episode_end_steps[-1] == self.step
+        actions = state["episode_actions"].numpy()
+        if self.diverged:
+            # Its episode is abandoned (a revived member starts a new one): only its reset is
+            # replayed, so the env's generator stands where it stood when it diverged.
+            actions = actions[:0]
+        self.replay_episode(state["env_rng"], actions, ended)
 
     def end_episode(self) -> None:
         self.episode_returns.append(self.ep_return)

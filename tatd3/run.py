@@ -249,6 +249,15 @@ def summary_of_state(state: dict, **extra) -> dict:
 
 
 # --------------------------------------------------------------------------- populations
+# A population member's states in ``population.json``: running (its checkpoint is at the
+# manifest's step); diverged (PBT: its losses became NaN, its checkpoint is at the step and
+# the next round copies a good member over it); or closed: finished (``final.pt``), stopped
+# early (a pruned trial) or failed (training diverged; no final checkpoint). A resume
+# continues the running and diverged members, and the finished ones when it extends their
+# budget; the others stay as they were.
+CLOSED_STATES = ("finished", "stopped", "failed")
+
+
 def write_population(population_dir: Path, members, step: int, extra: dict | None = None) -> None:
     """``population.json``: the members' run dirs, their states and the consistent step.
 
@@ -262,14 +271,23 @@ def write_population(population_dir: Path, members, step: int, extra: dict | Non
     entries = []
     for m in members:
         state = "running"
-        if m.done:
+        reason = getattr(m, "failed", None) or getattr(m, "diverged", None)
+        if m.done and getattr(m, "diverged", None) is not None:
+            state = "diverged"
+        elif m.done and getattr(m, "failed", None) is not None:
+            state = "failed"
+        elif m.done:
             state = "stopped" if getattr(m, "stopped", None) is not None else "finished"
         entries.append(
             {
                 "dir": os.path.relpath(Path(m.run_dir).resolve(), population_dir.resolve()),
                 "seed": m.config.train.seed,
                 "state": state,
+                "steps": m.step,  # its own (a member that waited or joined has fewer)
                 "summary": m.summary if state == "finished" else None,
+                # Why a member failed or diverged (a loss that became NaN): it has no final
+                # checkpoint; a diverged one (PBT) has its checkpoint, and waits for a round.
+                "reason": reason if state in ("failed", "diverged") else None,
             }
         )
     manifest = {"step": step, "members": entries}

@@ -33,7 +33,14 @@ from tatd3.errors import NonFiniteError, StopTraining, UserError
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.member import Member, Report, latest_checkpoint, write_resolved_config
 from tatd3.process import StopAtCheckpoint, default_threads, running_clock, stop_requested
-from tatd3.run import POPULATION, RunPaths, load_state, read_population, write_population
+from tatd3.run import (
+    CLOSED_STATES,
+    POPULATION,
+    RunPaths,
+    load_state,
+    read_population,
+    write_population,
+)
 from tatd3.schedules import lr_factor
 from tatd3.status import STATUS_WINDOW, status_line, window_rate
 
@@ -69,6 +76,8 @@ class Trainer:
         self.manifest_extra: Callable[[], dict] | None = None
         # More to say in the status line (PBT's rounds and leader).
         self.status_extra: Callable[[], str] | None = None
+        # A member whose losses become NaN waits to be revived (PBT) instead of failing.
+        self.revivable = False
 
     @property
     def solo(self) -> bool:
@@ -115,7 +124,7 @@ class Trainer:
             return
         # Stage every member's file, commit the step in the manifest, then rename: a kill
         # at any point leaves one consistent set (see tatd3.run.read_population).
-        running = [m for m in self.members if not m.done]
+        running = [m for m in self.members if not m.done or m.diverged]
         for m in running:
             save_checkpoint(m.paths.pending_latest, m.full_state(self.agent))
         extra = self.manifest_extra() if self.manifest_extra else None
@@ -149,11 +158,21 @@ class Trainer:
         for m, entry in zip(self.members, manifest["members"], strict=True):
             if entry["state"] == "finished":
                 self._load_member(m, m.paths.final)
-                m.done, m.summary = True, entry["summary"]
-                m.logger.leave()  # closed before the resume: it stays as it was
+                if m.budget_reached():
+                    m.done, m.summary = True, entry["summary"]
+                    m.logger.leave()  # closed before the resume: it stays as it was
+                else:  # a resume that extends the budget: it trains on from its final state
+                    self.put_on_grid(m)
             elif entry["state"] == "stopped":
                 m.done, m.stopped = True, StopTraining("stopped before the resume")
                 m.logger.leave()
+            elif entry["state"] == "failed":
+                m.done, m.failed = True, entry.get("reason") or "failed before the resume"
+                m.logger.leave()
+            elif entry["state"] == "diverged":  # waits for a PBT round to revive it
+                m.diverged = entry["reason"]
+                self._load_member(m, m.paths.checkpoint_at(self.step))
+                m.done = True
             else:
                 self._load_member(m, m.paths.checkpoint_at(self.step))
 
@@ -232,8 +251,13 @@ class Trainer:
                 self._fail_member(m, str(exc))
 
     def _fail_member(self, m: Member, reason: str) -> None:
-        # One member's NaN does not end a population: it fails, the others go on.
+        # One member's NaN does not end a population: it fails, the others go on. Where
+        # members can be revived (PBT copies a good member over a diverged one) it waits,
+        # its run open and its checkpoint kept, for the next round.
         m.done = True
+        if self.revivable:
+            m.diverged = reason
+            return
         m.failed = reason
         m.logger.finish("FAILED", error=reason)
 
@@ -486,12 +510,9 @@ def train_population(
         Member(i, c, d, r, lg)
         for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
     ]
-    # Members that had finished or stopped before this resume: whatever goes wrong now, their
-    # runs keep the status they had (a failed resume is not theirs to report).
-    closed = set()
-    if resume and (Path(population_dir) / POPULATION).is_file():
-        entries = read_population(Path(population_dir))["members"]
-        closed = {i for i, e in enumerate(entries) if e["state"] in ("finished", "stopped")}
+    # Members that had finished, stopped or failed before this resume: whatever goes wrong
+    # now, their runs keep the status they had (a failed resume is not theirs to report).
+    closed = _closed_members(Path(population_dir)) if resume else set()
 
     def close(status: str, error: str) -> None:
         for m in members:
@@ -505,6 +526,7 @@ def train_population(
         trainer = Trainer(members, Path(population_dir), status=status)
         if resume:
             trainer.load()
+            closed &= {m.index for m in members if m.done}  # an extended one trains again
         else:
             for m in members:
                 write_resolved_config(m.config, m.paths.config)
@@ -518,3 +540,11 @@ def train_population(
         close("FAILED", f"{type(exc).__name__}: {exc}")
         raise
     return summaries
+
+
+def _closed_members(population_dir: Path) -> set[int]:
+    """The members a population's manifest records as finished, stopped or failed."""
+    if not (population_dir / POPULATION).is_file():
+        return set()
+    entries = read_population(population_dir)["members"]
+    return {i for i, e in enumerate(entries) if e["state"] in CLOSED_STATES}

@@ -69,8 +69,14 @@ def _print_run(run_dir: Path, summary: dict) -> None:
 
 
 def _print_population(population_dir: Path, dirs: list[Path], summaries: list[dict]) -> None:
+    from tatd3.run import read_population
+
     print(f"population {population_dir}: {len(dirs)} members")
-    for d, s in zip(dirs, summaries, strict=True):
+    entries = read_population(population_dir)["members"]
+    for d, s, entry in zip(dirs, summaries, entries, strict=True):
+        if s is None and entry["state"] == "failed":
+            print(f"  {d.name}: failed, {entry['reason']}; the others went on")
+            continue
         if s is None:
             print(f"  {d.name}: stopped early")
             continue

@@ -450,3 +450,35 @@ def test_a_failed_resume_leaves_a_member_that_had_finished_as_it_was(tmp_path, m
     assert client.get_run(broken.info.run_id).info.status == "FAILED"
     after = client.get_run(done.info.run_id).info
     assert (after.status, after.end_time) == ("FINISHED", done.info.end_time)
+
+
+def test_a_diverged_member_fails_alone_and_its_population_resumes_and_grows(tmp_path):
+    """One member's critic lr makes it diverge: it fails alone, saying why, and is recorded
+    as failed (it was "finished", with no final.pt, so no resume could load it). A resume that
+    grows the budget trains the healthy member on, to what an uninterrupted run with that
+    budget ends with (it used to leave every finished member where it was)."""
+    base = [a for a in FAST if not a.startswith("train.total_steps=")]
+    pop = "population=[{agent.critic_lr:1.0e30},{}]"
+    first = run_cli("train", *base, pop, "train.total_steps=600",
+                    f"hydra.run.dir={tmp_path / 'p'}", cwd=tmp_path)  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    failed = [line for line in first.stdout.splitlines() if "m0-s0: failed, " in line]
+    assert len(failed) == 1 and "nan" in failed[0].lower(), first.stdout
+    manifest = json.loads((tmp_path / "p" / "population.json").read_text())
+    assert [e["state"] for e in manifest["members"]] == ["failed", "finished"]
+    assert (
+        manifest["members"][0]["reason"]
+        and not (tmp_path / "p/m0-s0/checkpoints/final.pt").exists()
+    )
+    grown = run_cli("train", f"resume={tmp_path / 'p'}", "train.total_steps=1200", cwd=tmp_path)
+    assert grown.returncode == 0, grown.stderr
+    assert "did not replay" not in grown.stderr and "m0-s0: failed, " in grown.stdout
+    whole = run_cli("train", *base, pop, "train.total_steps=1200",
+                    f"hydra.run.dir={tmp_path / 'w'}", cwd=tmp_path)  # fmt: skip
+    assert whole.returncode == 0, whole.stderr
+    got, want = (json.loads((tmp_path / d / "m1-s0/summary.json").read_text()) for d in "pw")
+    assert got["total_steps"] == want["total_steps"] == 1200
+    keys = ("evals", "episodes", "env_steps", "final_eval_mean", "best_eval_mean")
+    assert {k: got[k] for k in keys} == {k: want[k] for k in keys}
+    manifest = json.loads((tmp_path / "p" / "population.json").read_text())
+    assert [e["state"] for e in manifest["members"]] == ["failed", "finished"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -863,3 +864,83 @@ def test_workers_started_at_the_same_moment_on_a_new_sqlite_storage_all_open_it(
         for proc in procs:
             proc.join(timeout=60)
         assert got == ["ok"] * 4, got
+
+
+def diverging_pbt_spec(path: Path) -> Path:
+    """4 PBT members whose critic lr is drawn from 1e-4 to 1e30: with this sampler seed, m1
+    and m2 draw lrs that make them diverge by their first evaluation, m0 and m3 do not."""
+    spec = {
+        "study": "d",
+        "mode": "pbt",
+        "objective": {"metric": "eval/mean", "aggregate": "last_k_mean", "k": 1},
+        "sampler": {"name": "random", "seed": 21},
+        "pruner": {"name": "none"},
+        "pbt": {"population": 4, "interval": 400, "quantile": 0.5, "resample": 0.0,
+                "copy_buffer": False, "seed": 0, "perturb": {"agent.critic_lr": [0.8, 1.25]}},
+        "base_overrides": ["tracking.video=false"],
+        "params": {"agent.critic_lr": {"type": "float", "low": 1e-4, "high": 1e30, "log": True}},
+    }  # fmt: skip
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+DIVERGING = [
+    *TINY,
+    "train.total_steps=1200",
+    "train.checkpoint_every=300",
+    "tracking.enabled=false",
+]
+
+
+def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
+    """Diverged PBT members rank below every other and are replaced at the next round (PBT
+    ran no round once any member was done, so every status line read "round 0, 0 copies");
+    a PBT SIGKILLed while two members wait to be revived reruns to the same lineage (the
+    rerun exited 2: a diverged member had no latest.pt) and leaves no trial RUNNING; a finished
+    PBT with a larger budget is refused in one line."""
+    import pandas as pd
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    for d in (whole, killed):
+        d.mkdir()
+        diverging_pbt_spec(d / "d.yaml")
+    out = run_cli("sweep", "d.yaml", *DIVERGING, cwd=whole)
+    assert out.returncode == 0, out.stderr
+    pbt = whole / "runs/sweeps/d/pbt"
+    lineage = pd.read_csv(pbt / "lineage.csv")
+    revived = lineage[lineage["member_score"] == float("-inf")]
+    assert sorted(revived["member"]) == [1, 2] and set(revived["round"]) == {1}
+    assert not set(revived["parent"]) & {1, 2}  # a diverged member is no one's parent
+    states = [t.state.name for t in trials(f"sqlite:///{whole / 'optuna.db'}", "d")]
+    assert states == ["COMPLETE"] * 4
+    # Killed after the checkpoint at step 300 (m1 and m2 diverged at 200, revived at 400).
+    proc = start_cli("sweep", "d.yaml", *DIVERGING, cwd=killed)
+    manifest = killed / "runs/sweeps/d/pbt/population.json"
+    deadline = time.time() + 120
+    while not (manifest.is_file() and '"step": 300' in manifest.read_text()):
+        assert time.time() < deadline and proc.poll() is None, "no checkpoint at step 300"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    saved = json.loads(manifest.read_text())
+    if saved["step"] == 300:  # (the kill may land after the next checkpoint, at 600)
+        assert [e["state"] for e in saved["members"]] == [
+            "running",
+            "diverged",
+            "diverged",
+            "running",
+        ]
+    again = run_cli("sweep", "d.yaml", *DIVERGING, cwd=killed)
+    assert again.returncode == 0, again.stderr
+    assert pd.read_csv(killed / "runs/sweeps/d/pbt/lineage.csv").equals(lineage)
+    states = [t.state.name for t in trials(f"sqlite:///{killed / 'optuna.db'}", "d")]
+    assert states == ["COMPLETE"] * 4
+    before = (pbt / "population.json").read_text()
+    grown = refused("sweep", "d.yaml", *DIVERGING, "train.total_steps=2400", cwd=whole)
+    assert grown.returncode == 2 and len(grown.stderr.strip().splitlines()) == 1
+    assert "this PBT finished at 1200 steps per member" in grown.stderr, grown.stderr
+    assert (pbt / "population.json").read_text() == before
+    # The same command again: nothing to train, and its trials keep what they were told.
+    same = run_cli("sweep", "d.yaml", *DIVERGING, cwd=whole)
+    assert same.returncode == 0, same.stderr
+    assert [t.state.name for t in trials(f"sqlite:///{whole / 'optuna.db'}", "d")] == states

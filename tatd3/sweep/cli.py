@@ -219,17 +219,30 @@ def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[st
 
 
 def _refuse_budget_below_done(pbt_dir: Path, probe) -> None:
-    """A rerun may extend or cut a PBT's budget (``train.total_steps``), as ``tatd3 train
-    resume=`` may, but not below the steps its members have done: one line, before the
-    sweep opens its MLflow run."""
+    """A rerun may extend or cut an unfinished PBT's budget (``train.total_steps``), as
+    ``tatd3 train resume=`` may, but not below the steps its members have done, and a finished
+    PBT's not at all: one line, before the sweep opens its MLflow run."""
     manifest = pbt_dir / "population.json"  # tatd3.run.POPULATION (without torch's import)
     if not manifest.is_file():
         return
-    done = int(json.loads(manifest.read_text())["step"])
+    saved = json.loads(manifest.read_text())
+    # The most agent steps a member has done (the population's lockstep count where the
+    # manifest does not say: a member that waited to be revived has fewer).
+    done = max(int(e.get("steps", saved["step"])) for e in saved["members"])
     if probe.train.total_steps < done:
         raise UserError(
             f"train.total_steps={probe.train.total_steps} is below the {done} steps this PBT "
             f"has done ({pbt_dir}); allowed: {done} or more"
+        )
+    if not all(entry["state"] == "finished" for entry in saved["members"]):
+        return
+    budget = max(entry["summary"]["total_steps"] for entry in saved["members"])
+    if probe.train.total_steps > budget:
+        # Its trials are told and its lineage written: a finished PBT is a result, not a run.
+        raise UserError(
+            f"train.total_steps={probe.train.total_steps}: this PBT finished at {budget} steps "
+            f"per member ({pbt_dir}) and is not extended; allowed: {budget}, or a new "
+            "study=<name>"
         )
 
 

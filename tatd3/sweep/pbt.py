@@ -25,7 +25,7 @@ import numpy as np
 import optuna
 
 from tatd3.member import Member
-from tatd3.run import is_population, read_population
+from tatd3.run import is_population, read_population, write_population
 from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
 from tatd3.sweep.study import create_study
 from tatd3.tracking import make_logger
@@ -118,6 +118,7 @@ class PbtRun:
         self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
         self.trainer.status_extra = self.status
+        self.trainer.revivable = True  # a diverged member waits for the next round
 
     def _resume(self) -> None:
         from tatd3.config import from_dict
@@ -131,7 +132,9 @@ class PbtRun:
         by_number = {t.number: t for t in self.study.get_trials(deepcopy=False)}
         members = []
         for p, entry in enumerate(manifest["members"]):
-            state = load_state(RunPaths(self.dir / entry["dir"]).checkpoint_at(manifest["step"]))
+            paths = RunPaths(self.dir / entry["dir"])
+            finished = entry["state"] == "finished"
+            state = load_state(paths.final if finished else paths.checkpoint_at(manifest["step"]))
             overrides = trial_overrides(self.ctx, by_number[self.trials[p]].params)
             member = self._member(p, self.trials[p], overrides, state["mlflow_run_id"])
             # The values PBT gave the member are in its checkpoint, not in its overrides.
@@ -142,6 +145,7 @@ class PbtRun:
         self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
         self.trainer.manifest_extra = self.state
         self.trainer.status_extra = self.status
+        self.trainer.revivable = True  # a diverged member waits for the next round
         self.trainer.load()
 
     def state(self) -> dict:
@@ -174,14 +178,24 @@ class PbtRun:
         return max(1, self.pbt.interval // repeat)
 
     def exploit_explore(self) -> None:
+        """One round among the members still in the game: those training, and the diverged
+        ones, which rank below every other (so truncation selection replaces them first).
+        A member whose budget has ended (or that was stopped) neither copies nor is copied.
+        No round until every training member has an evaluation."""
         members = self.trainer.members
-        scores = [m.evals[-1]["mean"] if m.evals else None for m in members]
-        if any(s is None for s in scores):
+        live = [p for p, m in enumerate(members) if not m.done or m.diverged]
+        if len(live) < 2 or any(not members[p].diverged and not members[p].evals for p in live):
+            return
+        scores = [
+            -math.inf if m.diverged else m.evals[-1]["mean"] if m.evals else None for m in members
+        ]
+        order = [live[i] for i in np.argsort([scores[p] for p in live])]
+        n = max(1, int(len(live) * self.pbt.quantile))
+        bottom = order[:n]
+        top = [p for p in order[-n:] if not members[p].diverged]
+        if not top:
             return
         self.rounds += 1
-        order = np.argsort(scores)
-        n = max(1, int(len(members) * self.pbt.quantile))
-        bottom, top = order[:n], order[-n:]
         for dst in bottom:
             src = int(self.rng.choice(top))
             self._copy(src, int(dst), scores)
@@ -193,7 +207,13 @@ class PbtRun:
         members, agent = self.trainer.members, self.trainer.agent
         source, target = members[src], members[dst]
         agent.copy_member(src, dst)
-        if self.pbt.copy_buffer:
+        revived = target.diverged is not None
+        if revived:
+            # It trains again, from a new episode (its env may hold NaN states) and with its
+            # parent's replay buffer (its own holds what its diverged policy did).
+            target.diverged, target.done = None, False
+            target.reset_env()
+        if self.pbt.copy_buffer or revived:
             target.buffer.load_state_dict(source.buffer.state_dict())
         old = _agent_values(source.config)
         new = {}
@@ -230,20 +250,30 @@ class PbtRun:
         every = self.interval_steps()
         while any(not m.done for m in trainer.members):
             trainer.iteration()
-            if trainer.step % every == 0 and not any(m.done for m in trainer.members):
+            if trainer.step % every == 0:
                 self.exploit_explore()
+        # The manifest records the end (each member finished, with its summary), so that a
+        # rerun finds a finished PBT and does not train or tell its trials again.
+        write_population(self.dir, trainer.members, trainer.step, self.state())
         self._finish()
 
     def _finish(self) -> None:
         import pandas as pd
 
         spec = self.spec
+        self.dir.mkdir(parents=True, exist_ok=True)  # every member may end before a checkpoint
         lineage = pd.DataFrame(self.lineage)
         csv = self.dir / LINEAGE_CSV
         lineage.to_csv(csv, index=False)
         png = lineage_figure(self.lineage, self.trainer.members, self.dir / LINEAGE_PNG)
         self.study.set_user_attr("pbt_lineage", self.lineage)
+        for m in self.trainer.members:
+            if m.diverged:  # no round revived it before the others' budgets ended
+                m.logger.finish("FAILED", error=m.diverged)
+        told = {t.number for t in self.study.get_trials(deepcopy=False) if t.state.is_finished()}
         for p, m in enumerate(self.trainer.members):
+            if self.trials[p] in told:  # a rerun of a finished PBT
+                continue
             trial = _running_trial(self.study, self.trials[p])
             trial.set_user_attr(
                 "final_params", {key: _agent_values(m.config)[key] for key in spec.params}
