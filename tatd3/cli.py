@@ -7,6 +7,7 @@ not load pandas or optuna), and is called as ``verb(args, command_line)``. The v
 
 from __future__ import annotations
 
+import errno
 import importlib
 import signal
 import sys
@@ -43,6 +44,10 @@ VERBS = {
     "publish-study": "tatd3.publish.study:cmd_publish_study",
     "restore-study": "tatd3.publish.restore:cmd_restore_study",
 }
+
+
+# A disk that fills (or a file-size limit) while a checkpoint, figure or summary is written.
+FULL_DISK = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 def _load_verb(verb: str):
@@ -86,7 +91,13 @@ def _main(argv: list[str]) -> int:
         why = f"{exc}; it resumes from there" if isinstance(exc, StopAtCheckpoint) else ""
         print(f"tatd3: {why or 'interrupted'}", file=sys.stderr)
         return 130
-    except Exception:  # a bug or a broken service: the traceback (masked)
+    except Exception as exc:  # a bug or a broken service: the traceback (masked)
+        if isinstance(exc, OSError) and exc.errno in FULL_DISK:
+            return command.fail(
+                f"could not write {exc.filename or 'a file'!s}: {exc.strerror}; free space (or "
+                "raise the file-size limit), then resume the run from its last whole checkpoint "
+                "or start it again"
+            )
         import traceback
 
         sys.stderr.write(traceback.format_exc())

@@ -285,9 +285,38 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     _check(value in choices, name, value, " or ".join(choices))
 
 
+# gymnasium seeds must be >= 0, and torch's generators take a signed 64-bit seed; a run draws
+# its streams from seed, seed + 1, seed + 2 and its evaluation episodes from seed + 1,000,000
+# + k, so the top of the range is kept clear for them.
+MAX_SEED = 2**62
+SEED_RANGE = f"an integer from 0 to {MAX_SEED}"
+
+
+def _is_seed(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= MAX_SEED
+
+
 def validate(config: Config) -> None:
     """Raise :class:`UserError` naming the first bad value and what is allowed."""
-    a, t, e = config.agent, config.train, config.env
+    _validate_agent(config.agent)
+    _validate_train(config.train)
+    e = config.env
+    if e.fall_penalty is not None:
+        _number("env.fall_penalty", e.fall_penalty)
+    _positive("env.reward_scale", e.reward_scale)
+    _positive_int("env.action_repeat", e.action_repeat)
+    _choice("device", config.device, ("auto", "cpu", "cuda"))
+    if config.device == "cuda":
+        import torch  # only here: a CPU run's refusals need not load it
+
+        if not torch.cuda.is_available():
+            raise UserError(
+                "device='cuda' is invalid here: torch sees no CUDA device; allowed: auto or cpu"
+            )
+    _check_schedule(config)
+
+
+def _validate_agent(a: AgentConfig) -> None:
     _positive_int("agent.n_actors", a.n_actors)
     _positive("agent.actor_lr", a.actor_lr)
     _positive("agent.critic_lr", a.critic_lr)
@@ -312,6 +341,9 @@ def validate(config: Config) -> None:
     _choice("agent.action_selection", a.action_selection, ACTION_SELECTION)
     _choice("agent.lr_schedule", a.lr_schedule, LR_SCHEDULES)
     _choice("agent.precision", a.precision, PRECISIONS)
+
+
+def _validate_train(t: TrainConfig) -> None:
     _positive_int("train.total_steps", t.total_steps)
     if t.max_episodes is not None:
         _positive_int("train.max_episodes", t.max_episodes)
@@ -331,17 +363,12 @@ def validate(config: Config) -> None:
     _check(
         isinstance(t.threads, int) and t.threads >= 0, "train.threads", t.threads, "integer >= 0"
     )
+    _check(_is_seed(t.seed), "train.seed", t.seed, SEED_RANGE)
     if t.seeds is not None:
         _check(
-            len(t.seeds) >= 1 and all(isinstance(x, int) for x in t.seeds),
+            len(t.seeds) >= 1 and all(_is_seed(x) for x in t.seeds),
             "train.seeds",
             t.seeds,
-            "a non-empty list of integers, or null",
+            f"a non-empty list of integers, each {SEED_RANGE}, or null",
         )
         _check(len(set(t.seeds)) == len(t.seeds), "train.seeds", t.seeds, "distinct seeds")
-    if e.fall_penalty is not None:
-        _number("env.fall_penalty", e.fall_penalty)
-    _positive("env.reward_scale", e.reward_scale)
-    _positive_int("env.action_repeat", e.action_repeat)
-    _choice("device", config.device, ("auto", "cpu", "cuda"))
-    _check_schedule(config)

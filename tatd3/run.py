@@ -305,7 +305,19 @@ def read_population(population_dir: Path) -> dict:
     path = Path(population_dir) / POPULATION
     if not path.is_file():
         raise UserError(f"resume={str(population_dir)!r} holds no population (looked for {path})")
-    return json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+        entries = manifest["members"]
+        fields_ok = isinstance(manifest["step"], int) and all(
+            isinstance(e, dict) and {"dir", "state"} <= e.keys() for e in entries
+        )
+    except (ValueError, KeyError, TypeError):
+        fields_ok = False
+    if not fields_ok:
+        raise UserError(
+            f"{str(path)!r} is not a population manifest (damaged); it cannot be resumed"
+        )
+    return manifest
 
 
 LOCK = ".lock"

@@ -18,7 +18,7 @@ from pathlib import Path
 from tatd3.config import Config, flatten, to_dict
 from tatd3.errors import UserError
 from tatd3.logger import NullLogger, RunLogger
-from tatd3.masking import MaskedClient, has_password, mask_uri, sqlite_file
+from tatd3.masking import MaskedClient, has_password, mask_text, mask_uri, sqlite_file
 from tatd3.run import CHECKPOINTS, RunPaths
 
 FLUSH_SECONDS = 2.0
@@ -75,15 +75,60 @@ def configure_mlflow_env(uri: str) -> None:
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 
 
+# What MLflow's client stores runs in: a folder (file:), a server, or a SQLAlchemy database.
+TRACKING_SCHEMES = ("file", "http", "https", "databricks", "sqlite", "postgresql", "mysql", "mssql")
+
+
 def check_reachable(uri: str) -> None:
-    """Refuse to start when an HTTP tracking server does not answer ``/health``."""
-    if not uri.startswith(("http://", "https://")):
+    """Refuse to start, in one line, when runs could not be stored at ``uri``: a scheme MLflow
+    does not know, a database whose driver is missing or that does not answer, an sqlite file
+    in a folder that does not exist, or an HTTP server that does not answer ``/health``."""
+    scheme = uri.split("://", 1)[0].split("+", 1)[0] if "://" in uri else "file"
+    if scheme not in TRACKING_SCHEMES:
+        raise UserError(
+            f"tracking.uri={mask_uri(uri)!r} has an unknown scheme {scheme!r}; allowed: "
+            + ", ".join(f"{s}://" for s in TRACKING_SCHEMES)
+        )
+    if scheme in ("http", "https"):
+        _check_server(uri)
+    elif scheme == "sqlite":
         db = sqlite_file(uri)
-        if db is not None:
-            parent = db.resolve().parent
-            if not parent.is_dir():
-                raise UserError(f"tracking.uri={uri!r}: folder {parent} does not exist")
-        return
+        if db is not None and not db.resolve().parent.is_dir():
+            raise UserError(f"tracking.uri={uri!r}: folder {db.resolve().parent} does not exist")
+    elif scheme in ("postgresql", "mysql", "mssql"):
+        _check_database(uri)
+
+
+def _check_database(uri: str) -> None:
+    """The database's driver is installed and it answers within seconds."""
+    import sqlalchemy
+
+    try:
+        engine = sqlalchemy.create_engine(uri, connect_args=_connect_timeout(uri))
+    except Exception as exc:  # no such dialect, or its driver is not installed
+        raise UserError(
+            f"tracking.uri={mask_uri(uri)!r} cannot be used ({type(exc).__name__}: "
+            f"{mask_text(str(exc).splitlines()[0])[:120]}); install its driver (for "
+            "PostgreSQL: pip install -e '.[postgres]')"
+        ) from None
+    try:
+        with engine.connect():
+            pass
+    except Exception as exc:
+        reason = mask_text(str(getattr(exc, "orig", exc)).strip().splitlines()[0])[:120]
+        raise UserError(
+            f"tracking.uri={mask_uri(uri)!r} is unreachable ({reason}); start the database "
+            "or set tracking.enabled=false"
+        ) from None
+    finally:
+        engine.dispose()
+
+
+def _connect_timeout(uri: str) -> dict:
+    return {"connect_timeout": 5} if uri.startswith(("postgresql", "mysql")) else {}
+
+
+def _check_server(uri: str) -> None:
     import requests
 
     base = uri.rstrip("/")
@@ -167,8 +212,11 @@ def git_tags() -> dict[str, str]:
     """Commit and dirty flag of the source tree, when it is a git checkout."""
 
     def git(*args: str) -> str:
+        # GIT_OPTIONAL_LOCKS=0: `git status` must not take the index lock (a run beside the
+        # user's own git commands, or one killed mid-write, would leave .git/index.lock).
+        env = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}
         return subprocess.run(
-            ["git", *args], cwd=SOURCE_ROOT, capture_output=True, text=True, timeout=10
+            ["git", *args], cwd=SOURCE_ROOT, capture_output=True, text=True, timeout=10, env=env
         ).stdout.strip()
 
     try:

@@ -204,6 +204,9 @@ def cmd_resume(run_dir: str, overrides: list[str], command_line: str) -> int:
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
     if is_population(path):
+        from tatd3.run import read_population
+
+        read_population(path)  # a damaged manifest is one line, before the lock and the log
         interrupt_on_signals()
         with RunLock(path), job_log(path), diverged_exit():
             dirs, summaries = resume_population(path, overrides, command_line)

@@ -471,3 +471,154 @@ def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_on
     with uninterrupted():  # nothing is left held
         time.sleep(0.01)
     assert reached == ["the call ran whole"]
+
+
+# --------------------------------------------------------------------------- bad input
+def _spec(path, **changes) -> str:
+    import yaml
+
+    spec = {
+        "study": "bad",
+        "sampler": {"name": "random", "seed": 0},
+        "pruner": {"name": "none"},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
+        **changes,
+    }
+    path.write_text(yaml.safe_dump(spec))
+    return path.name
+
+
+def _cuda_here() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def _damaged_population(tmp_path) -> list[str]:
+    (tmp_path / "pop").mkdir()
+    (tmp_path / "pop" / "population.json").write_text('{"step": 3, "members": [')
+    return ["train", f"resume={tmp_path / 'pop'}"]
+
+
+# Each: what the user types (a function of the test's folder), and what the one line names.
+# Found by walking the config's keys, the spec's fields and the files a resume reads back:
+# each of these ended in a traceback (or a started run, study or run dir) before.
+BAD_INPUT = {
+    "negative seed": (lambda d: ["train", *FAST, "train.seed=-1"], "train.seed=-1 is invalid"),
+    "seed past torch's": (
+        lambda d: ["train", *FAST, "train.seed=99999999999999999999"],
+        "train.seed=99999999999999999999 is invalid",
+    ),
+    "negative seed in a population": (
+        lambda d: ["train", *FAST, "train.seeds=[0,-2]"],
+        "train.seeds=[0, -2] is invalid",
+    ),
+    "cuda without CUDA": (lambda d: ["train", *FAST, "device=cuda"], "device='cuda' is invalid"),
+    "tracking scheme MLflow does not know": (
+        lambda d: ["train", *FAST, "tracking.enabled=true", "tracking.uri=foo://bar"],
+        "unknown scheme 'foo'",
+    ),
+    "tracking database without its driver": (
+        lambda d: ["train", *FAST, "tracking.enabled=true", "tracking.uri=mssql://u@127.0.0.1:1/x"],
+        "cannot be used",
+    ),
+    "tracking database that does not answer": (
+        lambda d: [
+            "train",
+            *FAST,
+            "tracking.enabled=true",
+            f"tracking.uri=postgresql://u:pw@127.0.0.1:{__import__('conftest').free_port()}/x",
+        ],
+        "is unreachable",
+    ),  # fmt: skip
+    "spec whose int range reaches a batch size of 0": (
+        lambda d: [
+            "sweep",
+            _spec(d / "s.yaml", params={"agent.batch_size": {"type": "int", "low": 0, "high": 64}}),
+            *FAST,
+        ],
+        "agent.batch_size can be 0, which a run refuses",
+    ),  # fmt: skip
+    "spec whose choices hold a negative noise": (
+        lambda d: [
+            "sweep",
+            _spec(
+                d / "s.yaml",
+                params={"agent.exploration_noise": {"type": "categorical", "choices": [0.1, -0.2]}},
+            ),
+            *FAST,
+        ],
+        "agent.exploration_noise can be -0.2",
+    ),  # fmt: skip
+    "pruner option Optuna rejects": (
+        lambda d: [
+            "sweep",
+            _spec(d / "s.yaml", pruner={"name": "halving", "reduction_factor": 1}),
+            *FAST,
+        ],
+        "pruner halving: The value of `reduction_factor` is 1",
+    ),  # fmt: skip
+    "pruner option out of Optuna's range": (
+        lambda d: [
+            "sweep",
+            _spec(d / "s.yaml", pruner={"name": "percentile", "percentile": 150}),
+            *FAST,
+        ],
+        "pruner percentile: Percentile must be between 0 and 100",
+    ),  # fmt: skip
+    "sampler option Optuna rejects": (
+        lambda d: ["sweep", _spec(d / "s.yaml", sampler={"name": "qmc", "qmc_type": "foo"}), *FAST],
+        "sampler qmc: The `qmc_type='foo'` is invalid",
+    ),  # fmt: skip
+    "damaged population.json": (_damaged_population, "is not a population manifest (damaged)"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUT))
+def test_bad_input_is_one_line_exit_2_and_creates_nothing(tmp_path, case):
+    if case == "cuda without CUDA" and _cuda_here():
+        pytest.skip("this machine has CUDA")
+    make_args, needle = BAD_INPUT[case]
+    args = make_args(tmp_path)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    started = time.time()
+    out = refused(*args, cwd=tmp_path)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tatd3: error: "), out.stderr
+    assert needle in lines[0], lines[0]
+    assert "pw@" not in out.stderr  # a password in a refused URI is masked too
+    assert time.time() - started < 30
+    assert (
+        sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    )  # no study, run dir, store
+
+
+def test_a_full_disk_after_the_work_is_one_line_naming_the_file(tmp_path, mlflow_server):
+    """A file-size limit (as a full disk) met while the first checkpoint is written: one line
+    that names the file, exit 2, and the run's MLflow run FAILED (not RUNNING). The store is
+    a server's, whose process has no such limit."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    port, _ = mlflow_server
+    uri = f"http://127.0.0.1:{port}"
+    args = [
+        *FAST,
+        "tracking.enabled=true",
+        f"tracking.uri={uri}",
+        f"hydra.run.dir={tmp_path / 'r'}",
+    ]
+    out = subprocess.run([*TATD3, "train", *args], cwd=tmp_path, capture_output=True, text=True,
+                         env=_one_thread_env(), preexec_fn=limit, timeout=300)  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert lines[-1].startswith("tatd3: error: could not write ") and "File too large" in lines[-1]
+    assert "Traceback" not in out.stderr
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    exps = [e.experiment_id for e in client.search_experiments()]
+    assert [r.info.status for r in client.search_runs(exps)] == ["FAILED"]

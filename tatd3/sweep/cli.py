@@ -8,6 +8,7 @@ from pathlib import Path
 from tatd3 import command
 from tatd3.errors import UserError
 from tatd3.process import default_threads
+from tatd3.sweep.spec import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
 
 SWEEP_KEYS = {
@@ -104,6 +105,12 @@ def _checked_sweep(args: list[str]) -> tuple:
             f"study={opts['study']!r} is invalid; allowed: letters, digits, '_', '-', '.'"
         )
     probe = command.load_config([*spec.base_overrides, *overrides])
+    check_space(spec, overrides, command.load_config)
+    check_sampler_and_pruner(spec)
+    if probe.tracking.enabled:
+        from tatd3.tracking import check_reachable
+
+        check_reachable(probe.tracking.uri)
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
     if spec.mode == "pbt":
         pbt_dir = Path(opts["out"] or "runs/sweeps") / opts["study"] / "pbt"
@@ -200,9 +207,13 @@ def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[st
     started with, or not at all."""
     import optuna
 
+    from tatd3.masking import sqlite_file
     from tatd3.sweep.spec import spec_changes
     from tatd3.sweep.study import make_storage
 
+    db = sqlite_file(storage)
+    if db is not None and not db.is_file():
+        return  # a new storage holds no study yet (and is not made before the last check)
     rdb = make_storage(storage, heartbeat=False)
     names = {s.study_name for s in optuna.get_all_study_summaries(rdb)}
     if study_name not in names:

@@ -20,20 +20,11 @@ import optuna
 from tatd3.config import Config
 from tatd3.errors import NonFiniteError, StopTraining
 from tatd3.logger import RunLogger
-from tatd3.sweep.spec import SweepSpec
+from tatd3.sweep.spec import SweepSpec, format_value
 from tatd3.tracking import make_logger
 from tatd3.train import train
 
 MakeConfig = Callable[[list[str]], Config]
-
-
-def format_value(value: Any) -> str:
-    """A sampled value as a Hydra override value."""
-    if value is None:
-        return "null"
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
 
 
 def aggregate(evals: list[dict], how: str, k: int) -> float:

@@ -303,6 +303,54 @@ def _check_choices(spec: SweepSpec) -> None:
         raise _spec_error(spec.path, "seeds_per_trial and objective.k must be >= 1")
 
 
+def format_value(value: Any) -> str:
+    """A sampled value as a Hydra override value."""
+    if value is None:
+        return "null"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def boundary_values(dist: Distribution) -> list:
+    """The values at the edges of what ``dist`` can give: each choice, or ``low`` and
+    ``high``."""
+    if dist.type == "categorical":
+        return list(dist.choices)
+    if dist.type == "int":
+        return [int(dist.low), int(dist.high)]
+    return [float(dist.low), float(dist.high)]
+
+
+def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
+    """Every value the spec's distributions can give at their edges makes a config the run
+    accepts (``make_config`` validates it), before the study exists: one line naming the
+    key, the value and why, so that a corrected spec can still use the study's name."""
+    base = [*spec.base_overrides, *overrides]
+    for key, dist in spec.params.items():
+        for value in boundary_values(dist):
+            try:
+                make_config([*base, f"{key}={format_value(value)}"])
+            except UserError as exc:
+                raise _spec_error(
+                    spec.path, f"{key} can be {format_value(value)}, which a run refuses: {exc}"
+                ) from None
+
+
+def check_sampler_and_pruner(spec: SweepSpec) -> None:
+    """The spec's sampler and pruner options are ones Optuna accepts: one line if not."""
+    for kind, make, cfg in (
+        ("sampler", make_sampler, spec.sampler),
+        ("pruner", make_pruner, spec.pruner),
+    ):
+        try:
+            make(cfg)
+        except UserError:
+            raise
+        except (ValueError, TypeError) as exc:
+            raise _spec_error(spec.path, f"{kind} {cfg['name']}: {exc}") from None
+
+
 def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:
     """The spec's sampler; each worker gets its own seed so workers don't repeat each other."""
     kwargs = {k: v for k, v in cfg.items() if k != "name"}
