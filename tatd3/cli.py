@@ -25,6 +25,7 @@ verbs:
   sweep      Optuna search               tatd3 sweep sweeps/future_work.yaml n_trials=20 workers=2
   best       best trials, export config  tatd3 best study=<name> [top=5 out=... validate=true]
   report     figures and tables          tatd3 report [out=reports/]
+  ui         MLflow and optuna-dashboard tatd3 ui [tracking.uri= storage=]
   bench      throughput vs SB3/SBX TD3   tatd3 bench [--json]
   publish    runs into experiments/results   tatd3 publish run <run dir> <name> | table | ...
   publish-study   a study into experiments/  tatd3 publish-study <study> --storage=<url>
@@ -43,6 +44,7 @@ VERBS = {
     "publish": "tatd3.publish.cli:cmd_publish",
     "publish-study": "tatd3.publish.study:cmd_publish_study",
     "restore-study": "tatd3.publish.restore:cmd_restore_study",
+    "ui": "tatd3.ui:cmd_ui",
 }
 
 

@@ -137,7 +137,16 @@ def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
                 _print_population(run_dir, *run_population(config, run_dir, command_line))
             else:
                 _print_run(run_dir, run_training(config, run_dir, command_line))
+    _print_look(configs[-1])
     return 0
+
+
+def _print_look(config) -> None:
+    """How to look at what the command made (its MLflow runs)."""
+    from tatd3.ui import look_hint
+
+    if config.tracking.enabled:
+        print(look_hint(config.tracking.uri))
 
 
 def _job_dirs(composed: list, multirun: bool) -> list[Path]:

@@ -278,6 +278,9 @@ def _close_sweep(ctx, study, status: str) -> None:
     if best:
         line += f"; best trial {best['trial']}: {best['value']:.2f} {json.dumps(best['params'])}"
     print(line)
+    from tatd3.ui import look_hint
+
+    print(look_hint(ctx.tracking_uri, ctx.storage_url))
 
 
 def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:

@@ -1,0 +1,93 @@
+"""``tatd3 ui``: MLflow's UI and optuna-dashboard on real stores, their links, and nothing left
+running after SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import time
+
+import requests
+from conftest import TATD3, _one_thread_env, refused
+
+
+def _stores(tmp_path):
+    """A real MLflow sqlite store with one run in experiment ``tatd3``, and a real Optuna
+    sqlite storage with one study."""
+    import optuna
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("tatd3")
+    client.set_terminated(client.create_run(exp, run_name="r").info.run_id)
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="s", storage=storage)
+    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
+    return uri, storage, exp
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+
+
+def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
+    uri, storage, exp = _stores(tmp_path)
+    proc = subprocess.Popen(
+        [*TATD3, "ui", f"tracking.uri={uri}", f"storage={storage}"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=_one_thread_env(), start_new_session=True,
+    )  # fmt: skip
+    links = {}
+    deadline = time.time() + 180
+    while len(links) < 2 and time.time() < deadline:
+        line = proc.stdout.readline()
+        assert line or proc.poll() is None, proc.stderr.read()
+        found = re.match(r"(MLflow|optuna-dashboard):\s+(\S+)", line)
+        if found:
+            links[found.group(1)] = found.group(2)
+    assert set(links) == {"MLflow", "optuna-dashboard"}, links
+    mlflow = links["MLflow"]
+    assert mlflow.endswith(f"/#/experiments/{exp}/runs?workflowType=machine_learning"), mlflow
+    base = mlflow.split("/#/")[0]
+    assert base.startswith("http://127.0.0.1:")
+    assert requests.get(base + "/health", timeout=10).ok
+    found = requests.post(base + "/api/2.0/mlflow/runs/search", json={"experiment_ids": [exp]},
+                          timeout=10).json()  # fmt: skip
+    assert [r["info"]["run_name"] for r in found["runs"]] == ["r"]
+    dashboard = links["optuna-dashboard"]
+    assert dashboard.startswith("http://127.0.0.1:") and requests.get(dashboard, timeout=10).ok
+    studies = requests.get(dashboard + "api/studies", timeout=10).json()
+    assert [s["study_name"] for s in studies["study_summaries"]] == ["s"]
+    os.kill(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=60) == 0
+    ports = [int(link.split(":")[2].split("/")[0]) for link in (base, dashboard)]
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_listening(p) for p in ports):
+        time.sleep(0.5)
+    assert not any(_listening(p) for p in ports), "a server still answers after SIGTERM"
+    assert not _group_alive(proc.pid)
+    leftover = subprocess.run(["pgrep", "-f", f"127.0.0.1 --port ({ports[0]}|{ports[1]})"],
+                              capture_output=True, text=True).stdout  # fmt: skip
+    assert leftover == "", leftover
+
+
+def _listening(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_ui_without_a_store_is_one_line(tmp_path):
+    out = refused("ui", f"tracking.uri=sqlite:///{tmp_path / 'none.db'}", cwd=tmp_path)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+    assert "no MLflow store at" in out.stderr and list(tmp_path.iterdir()) == []
+    out = refused("ui", "port=1", cwd=tmp_path)
+    assert out.returncode == 2 and "unknown argument 'port=1'" in out.stderr
