@@ -547,6 +547,16 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
             ).read_text()
         )
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 5
+    # optuna-dashboard shows each FAIL trial's note: where it stopped, which trial went on.
+    from optuna_dashboard._note import get_note_from_system_attrs
+
+    study = optuna.load_study(study_name="t", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    system = study._storage.get_study_system_attrs(study._study_id)
+    for dead in final[:2]:
+        retry = next(t for t in final if t.user_attrs.get("retry_of") == dead.number)
+        step = retry.user_attrs["continued_from"]["step"]
+        note = get_note_from_system_attrs(system, dead._trial_id)["body"]
+        assert note.startswith(f"Stopped at step {step}, continued as trial {retry.number} "), note
 
 
 def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp_path, postgres):

@@ -38,7 +38,7 @@ import optuna
 import pandas as pd
 
 from tatd3.publish.runs import RESULTS
-from tatd3.sweep.study import load_study
+from tatd3.sweep.study import load_study, note_all_continued
 
 FAIL, COMPLETE = optuna.trial.TrialState.FAIL, optuna.trial.TrialState.COMPLETE
 
@@ -117,6 +117,8 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
     fresh.unlink(missing_ok=True)
     optuna.copy_study(from_study_name=name, from_storage=storage,
                       to_storage=f"sqlite:///{fresh.resolve()}")  # fmt: skip
+    copy = optuna.load_study(study_name=name, storage=f"sqlite:///{fresh.resolve()}")
+    note_all_continued(copy)  # optuna-dashboard says which FAIL trials went on, and where
     os.replace(fresh, out / "optuna.db")
     if tracking:
         # Into a fresh store, then renamed over the old one: a second publish of the same

@@ -36,6 +36,7 @@ from tatd3.sweep.study import (
     count_trials,
     create_study,
     fail_unclaimed_trials,
+    note_continued,
     requeue_trial,
 )
 from tatd3.tracking import TrackingUnavailable, make_logger
@@ -75,6 +76,9 @@ class TrialSlots:
         trial.set_user_attr("seed_trial", root)
         self.seeds = [base.train.seed + root * 1000 + s for s in range(spec.seeds_per_trial)]
         self.warm: tuple[int, list[dict]] | None = self._checkpoints_to_continue()
+        retried = trial.user_attrs.get("retry_of")
+        if self.warm is None and retried is not None:  # stopped before its first checkpoint
+            note_continued(study, int(retried), None, trial.number)
 
     def _run_dir(self, number: int, seed: int):
         ctx = self.ctx
@@ -120,6 +124,7 @@ class TrialSlots:
             m.logger.set_tags({"continued_from": f"trial {number} at step {m.step}"})
         step = int(states[0]["step"])
         self.trial.set_user_attr("continued_from", {"trial": number, "step": step})
+        note_continued(self.study, number, step, self.trial.number)
         by_step: dict[int, list[float]] = {}
         for m in self.members:
             for e in m.evals:

@@ -246,3 +246,49 @@ def fail_unclaimed_trials(study: optuna.Study, grace: float) -> list[int]:
         requeue_trial(study, t.number, t.params)
         failed.append(t.number)
     return failed
+
+
+def note_continued(study: optuna.Study, dead: int, step: int | None, new: int) -> bool:
+    """optuna-dashboard's note on trial ``dead`` (FAIL: its worker stopped), which trial
+    ``new`` continued from its checkpoint at ``step`` (None: ran again from the start, the
+    stop came before its first checkpoint): a reader of the dashboard sees what became of it.
+    Without optuna-dashboard installed, nothing (``new``'s ``retry_of`` and ``continued_from``
+    user attrs say the same). True when a note was written (not one already there)."""
+    try:
+        from optuna_dashboard import save_note
+        from optuna_dashboard._note import get_note_from_system_attrs
+    except ImportError:
+        return False
+    frozen = next((t for t in study.get_trials(deepcopy=False) if t.number == dead), None)
+    if frozen is None:
+        return False
+    if step is None:
+        body = (
+            f"Stopped before its first checkpoint; trial {new} ran its params again from the "
+            "start. FAIL here means only that its worker stopped."
+        )
+    else:
+        body = (
+            f"Stopped at step {step}, continued as trial {new} from its checkpoint: no work "
+            "was lost. FAIL here means only that its worker stopped."
+        )
+    system = study._storage.get_study_system_attrs(study._study_id)
+    if get_note_from_system_attrs(system, frozen._trial_id)["body"] == body:
+        return False
+    save_note(optuna.trial.Trial(study, frozen._trial_id), body)
+    return True
+
+
+def note_all_continued(study: optuna.Study) -> int:
+    """:func:`note_continued` for every trial that retried another (a study run before the
+    notes existed, the published one); how many notes it wrote."""
+    written = 0
+    for t in study.get_trials(deepcopy=False):
+        cont = t.user_attrs.get("continued_from")
+        if cont:
+            written += note_continued(study, int(cont["trial"]), int(cont["step"]), t.number)
+        elif (
+            t.user_attrs.get("retry_of") is not None and t.state != optuna.trial.TrialState.RUNNING
+        ):
+            written += note_continued(study, int(t.user_attrs["retry_of"]), None, t.number)
+    return written
