@@ -53,6 +53,16 @@ def run_figures(out: Path, experiment: str, group_by: str, env: str) -> list[str
     return lines
 
 
+# What the importances figure computes, said beside it: they differ from a table computed over
+# another set of trials (a rung's, with pruned ones) or with another evaluator's seed.
+IMPORTANCES_NOTE = (
+    "*Importances: Optuna's default evaluator, PED-ANOVA (how much each param matters for "
+    "reaching the best trials' values, not how much of the objective's variance it "
+    "explains), over the {n} completed trials only, as optuna-dashboard computes them; "
+    "pruned trials' reports do not count. With few trials they are noise.*"
+)
+
+
 def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
     """Optuna's figures for one study: history, importances, parallel coordinates, slices.
 
@@ -84,6 +94,8 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
         fig = (ax.flat[0] if hasattr(ax, "flat") else ax).figure
         path = _savefig(fig, out / f"study_{study_name}_{name}.png")
         lines += [f"![{name}]({path.name})", ""]
+        if name == "importances":
+            lines += [IMPORTANCES_NOTE.format(n=len(complete)), ""]
     trials = study.get_trials(deepcopy=False)
     if any("population_slot" in t.user_attrs for t in trials):
         lines += [

@@ -41,6 +41,14 @@ from tatd3.publish.runs import RESULTS
 from tatd3.sweep.study import load_study, note_all_continued
 
 FAIL, COMPLETE = optuna.trial.TrialState.FAIL, optuna.trial.TrialState.COMPLETE
+# What importances.csv computes, in its own columns. optuna-dashboard's figure computes
+# another quantity: PED-ANOVA (what matters for reaching the best trials' values), over the
+# completed trials only; so the two differ.
+EVALUATOR = "fANOVA (optuna FanovaImportanceEvaluator, seed 0)"
+TARGET_TRIALS = {
+    "final": "completed trials (their objective)",
+    "rung": "every trial that reported at this step, pruned ones included",
+}
 
 
 def trials_frame(trials) -> pd.DataFrame:
@@ -140,8 +148,10 @@ def _importances(name: str, targets: dict, out: Path) -> None:
     for target, derived in targets.items():
         evaluator = FanovaImportanceEvaluator(seed=0)
         for param, value in get_param_importances(derived, evaluator=evaluator).items():
+            trials_used = TARGET_TRIALS["final" if target == "final" else "rung"]
             rows.append({"target": target, "n_trials": len(derived.trials), "param": param,
-                         "importance": value})  # fmt: skip
+                         "importance": value, "evaluator": EVALUATOR,
+                         "trials": trials_used})  # fmt: skip
     importances = pd.DataFrame(rows)
     importances.to_csv(out / "importances.csv", index=False)
     if importances.empty:
