@@ -19,7 +19,6 @@ from tatd3.errors import UserError
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 CONF_DIR = Path(os.environ.get("TATD3_CONF_DIR", PACKAGE_ROOT / "conf")).resolve()
 EXPERIMENT_DIR = CONF_DIR / "experiment"
-BEST_DIR = EXPERIMENT_DIR / "best"  # where ``tatd3 best`` exports winners
 SWEEPS_DIR = PACKAGE_ROOT / "sweeps"
 CONFIG_GROUPS = ("env", "agent", "train", "tracking")
 
@@ -64,14 +63,30 @@ def parse_int(key: str, value: str) -> int:
 
 
 # --------------------------------------------------------------------------- config tree
+def local_conf() -> Path | None:
+    """The working directory's own ``conf/`` (where ``tatd3 best`` exports, wherever tatd3 is
+    installed), when there is one and it is not the package's."""
+    local = (Path.cwd() / "conf").resolve()
+    return local if local.is_dir() and local != CONF_DIR else None
+
+
+def best_dir() -> Path:
+    """Where ``tatd3 best`` exports a study's winner: the working directory's
+    ``conf/experiment/best/`` (in a clone, the clone's own), found by every verb through
+    Hydra's search path (:func:`compose_config`), never the installed package's tree."""
+    return Path.cwd() / "conf" / "experiment" / "best"
+
+
 def config_groups() -> dict[str, list[str]]:
-    """The choices of each config group, read from the tree (``conf/<group>/*.yaml``)."""
+    """The choices of each config group, read from the trees (``conf/<group>/*.yaml``: the
+    package's, and the working directory's)."""
     groups = {}
+    roots = [CONF_DIR, *filter(None, [local_conf()])]
     for group in (*CONFIG_GROUPS, "experiment"):
-        folder = CONF_DIR / group
-        groups[group] = sorted(
-            str(p.relative_to(folder).with_suffix("")) for p in folder.rglob("*.yaml")
-        )
+        found = set()
+        for folder in (root / group for root in roots):
+            found |= {str(p.relative_to(folder).with_suffix("")) for p in folder.rglob("*.yaml")}
+        groups[group] = sorted(found)
     return groups
 
 
@@ -115,6 +130,9 @@ def compose_config(overrides: list[str], with_hydra: bool = False):
     from hydra import compose, initialize_config_dir
 
     register_configs()
+    local = local_conf()
+    if local is not None:  # the working directory's conf/ (its exports) is searched too
+        overrides = [f"hydra.searchpath=[file://{local}]", *overrides]
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return compose(

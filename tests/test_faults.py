@@ -284,7 +284,7 @@ def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path, m
     assert "killed before its first checkpoint" in rows[0][1]
 
 
-def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
+def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config(tmp_path, monkeypatch):
     """A study whose base overrides hold ``+experiment=paper_normal`` (sweeps/future_work.yaml)
     exports a file that includes that experiment: composing it gives the trial's own config
     (it used to write ``experiment: paper_normal`` as a key, which does not compose)."""
@@ -292,7 +292,7 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
 
     import yaml
 
-    from tatd3.command import BEST_DIR, load_config
+    from tatd3.command import best_dir, load_config
     from tatd3.config import register_configs, to_dict
     from tatd3.sweep.export import overrides_to_yaml_tree
 
@@ -307,7 +307,9 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config():
         "agent.actor_lr=0.000134",
     ]
     name = f"test_{uuid.uuid4().hex[:8]}"
-    path = BEST_DIR / f"{name}.yaml"
+    monkeypatch.chdir(tmp_path)  # exports go under the working directory's conf/
+    best_dir().mkdir(parents=True)
+    path = best_dir() / f"{name}.yaml"
     tree = overrides_to_yaml_tree(trial)
     assert tree["defaults"] == ["/experiment/paper_normal", "_self_"] and "experiment" not in tree
     path.write_text("# @package _global_\n" + yaml.safe_dump(tree, sort_keys=False))
@@ -474,7 +476,7 @@ def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_on
 
 
 # --------------------------------------------------------------------------- bad input
-def _spec(path, **changes) -> str:
+def _bad_spec(path, **changes) -> str:
     import yaml
 
     spec = {
@@ -534,7 +536,9 @@ BAD_INPUT = {
     "spec whose int range reaches a batch size of 0": (
         lambda d: [
             "sweep",
-            _spec(d / "s.yaml", params={"agent.batch_size": {"type": "int", "low": 0, "high": 64}}),
+            _bad_spec(
+                d / "s.yaml", params={"agent.batch_size": {"type": "int", "low": 0, "high": 64}}
+            ),
             *FAST,
         ],
         "agent.batch_size can be 0, which a run refuses",
@@ -542,7 +546,7 @@ BAD_INPUT = {
     "spec whose choices hold a negative noise": (
         lambda d: [
             "sweep",
-            _spec(
+            _bad_spec(
                 d / "s.yaml",
                 params={"agent.exploration_noise": {"type": "categorical", "choices": [0.1, -0.2]}},
             ),
@@ -553,7 +557,7 @@ BAD_INPUT = {
     "pruner option Optuna rejects": (
         lambda d: [
             "sweep",
-            _spec(d / "s.yaml", pruner={"name": "halving", "reduction_factor": 1}),
+            _bad_spec(d / "s.yaml", pruner={"name": "halving", "reduction_factor": 1}),
             *FAST,
         ],
         "pruner halving: The value of `reduction_factor` is 1",
@@ -561,13 +565,17 @@ BAD_INPUT = {
     "pruner option out of Optuna's range": (
         lambda d: [
             "sweep",
-            _spec(d / "s.yaml", pruner={"name": "percentile", "percentile": 150}),
+            _bad_spec(d / "s.yaml", pruner={"name": "percentile", "percentile": 150}),
             *FAST,
         ],
         "pruner percentile: Percentile must be between 0 and 100",
     ),  # fmt: skip
     "sampler option Optuna rejects": (
-        lambda d: ["sweep", _spec(d / "s.yaml", sampler={"name": "qmc", "qmc_type": "foo"}), *FAST],
+        lambda d: [
+            "sweep",
+            _bad_spec(d / "s.yaml", sampler={"name": "qmc", "qmc_type": "foo"}),
+            *FAST,
+        ],
         "sampler qmc: The `qmc_type='foo'` is invalid",
     ),  # fmt: skip
     "damaged population.json": (_damaged_population, "is not a population manifest (damaged)"),

@@ -173,7 +173,10 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export")
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    exported = REPO / "conf" / "experiment" / "best" / "pytest_best_export.yaml"
+    # Exported under the working directory, which every verb searches; the clone's conf/ is
+    # left alone (it used to be written, wherever the command ran).
+    exported = tmp_path / "conf" / "experiment" / "best" / "pytest_best_export.yaml"
+    clone_copy = REPO / "conf" / "experiment" / "best" / "pytest_best_export.yaml"
     try:
         best = run_cli("best", "study=pytest_best_export", "top=2", cwd=tmp_path)
         assert best.returncode == 0, best.stderr
@@ -202,6 +205,7 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
         saved = yaml.safe_load((run_dir / "config.yaml").read_text())
         assert saved["agent"]["actor_lr"] == top.params["agent.actor_lr"]
         assert saved["env"]["id"] == "Pendulum-v1" and saved["train"]["total_steps"] == 600
+        assert not clone_copy.exists()
     finally:
         exported.unlink(missing_ok=True)
     missing = refused("best", "study=nope", cwd=tmp_path)
@@ -686,7 +690,7 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     for name in ("pbt_schedules", "pbt_lineage"):
         assert (full / "rep" / f"study_p_{name}.png").is_file()
     # tatd3 best: the best member's lineage as start values + train.schedule, replayable.
-    exported = REPO / "conf" / "experiment" / "best" / "p.yaml"
+    exported = full / "conf" / "experiment" / "best" / "p.yaml"  # under the working dir
     try:
         best = run_cli("best", "study=p", cwd=full)
         assert best.returncode == 0, best.stderr

@@ -304,8 +304,8 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     from tatd3.sweep.export import export_best, validate_top
 
     _print_best(study, storage, opts["study"], rows)
-    # By default into the package's own config tree, wherever the command runs.
-    out = Path(opts["out"]) if opts["out"] else command.BEST_DIR / f"{opts['study']}.yaml"
+    # By default under the working directory (conf/experiment/best/), which every verb searches.
+    out = Path(opts["out"]) if opts["out"] else command.best_dir() / f"{opts['study']}.yaml"
     if opts["resume"]:
         # The validation's start exported it; a resume leaves the config tree alone.
         print(f"validation resumes {opts['resume']} (the best config is not exported again)")
