@@ -23,13 +23,13 @@ import torch
 from tatd3.agent import TATD3Agent
 from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
-from tatd3.config import Config, from_dict, scheduled_agent, to_dict
+from tatd3.config import Config, scheduled_agent, to_dict
 from tatd3.envs import make_env
 from tatd3.errors import NonFiniteError, StopTraining, UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import RunLogger
 from tatd3.process import machine_name, running_clock
-from tatd3.run import MEAN_WINDOW, RunPaths, build_summary, load_state, policy_state
+from tatd3.run import MEAN_WINDOW, RunPaths, build_summary, policy_state
 from tatd3.schedules import exploration_noise
 
 # Evaluation episodes are seeded seed + EVAL_SEED_OFFSET + k, far from the training seeds.
@@ -44,11 +44,6 @@ def latest_checkpoint(run_dir: Path) -> Path:
     if not path.is_file():
         raise UserError(f"resume={str(run_dir)!r} holds no checkpoint (looked for {path})")
     return path
-
-
-def resume_config(run_dir: Path) -> Config:
-    """The config a run directory was started with (from its latest checkpoint)."""
-    return from_dict(load_state(latest_checkpoint(run_dir))["config"])
 
 
 class Member:
