@@ -19,7 +19,7 @@ ACTOR_Q = ("min", "q1")
 ACTION_SELECTION = ("mean", "best_q")
 NOISE_SCHEDULES = ("constant", "linear", "exponential")
 LR_SCHEDULES = ("constant", "linear", "cosine")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
 
 
 @dataclass

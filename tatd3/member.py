@@ -351,6 +351,7 @@ class Member:
             cpu_s=self.cpu(),
             machines=self.machines,
             mlflow_run_id=self.logger.run_id,
+            precision=self.config.agent.precision,  # what ran (agent.precision=auto resolved)
         )
         write_json(self.paths.summary, self.summary)
         self._write_outputs(agent)

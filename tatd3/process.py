@@ -47,6 +47,18 @@ def native_bf16(cpuinfo: str | None = None) -> bool | None:
     return None
 
 
+def resolve_precision(precision: str, device: str, native: bool | None) -> str:
+    """What ``agent.precision=auto`` trains in on ``device`` (``native``: :func:`native_bf16`):
+    bf16 on a CPU with bf16 instructions, fp32 elsewhere (where torch emulates bf16, 12x
+    slower; and on CUDA, not measured). Measured in the real loop (docs/benchmarks.md): on a
+    Zen 4 bf16 was 1.5x to 2.2x fp32 for populations of 1 to 8 and 1.3x for a solo ``tatd3
+    train``, on a Zen 5 2.2x for a PBT population of 8: no population size was measured where
+    native bf16 lost, so the size does not enter the rule. ``fp32`` and ``bf16`` stand."""
+    if precision != "auto":
+        return precision
+    return "bf16" if device == "cpu" and native else "fp32"
+
+
 class _RunningClock:
     """Wall seconds with the spans the process was stopped in (SIGSTOP, ``kill -STOP`` to lend
     the cores to something else) left out. A daemon thread wakes every ``period`` seconds; a

@@ -14,6 +14,7 @@ batches without a member axis), the method says so.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -32,7 +33,14 @@ from tatd3.config import Config
 from tatd3.errors import NonFiniteError, StopTraining, UserError
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.member import Member, Report, latest_checkpoint, write_resolved_config
-from tatd3.process import StopAtCheckpoint, default_threads, running_clock, stop_requested
+from tatd3.process import (
+    StopAtCheckpoint,
+    default_threads,
+    native_bf16,
+    resolve_precision,
+    running_clock,
+    stop_requested,
+)
 from tatd3.run import (
     CLOSED_STATES,
     POPULATION,
@@ -67,6 +75,11 @@ class Trainer:
         first = members[0].config
         torch.set_num_threads(first.train.threads or default_threads())
         self.device = resolve_device(first.device)
+        # agent.precision=auto: one precision for the whole population, recorded in each
+        # member's config (config.yaml, checkpoints, summary.json) as what ran.
+        self.precision = resolve_precision(first.agent.precision, self.device.type, native_bf16())
+        for m in members:
+            self._set_precision(m)
         cfgs = [m.config.agent for m in members]
         seeds = [m.config.train.seed for m in members]
         self.agent = TATD3Agent(members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds)
@@ -83,9 +96,15 @@ class Trainer:
     def solo(self) -> bool:
         return len(self.members) == 1
 
+    def _set_precision(self, member: Member) -> None:
+        if member.config.agent.precision == "auto":
+            agent = dataclasses.replace(member.config.agent, precision=self.precision)
+            member.config = dataclasses.replace(member.config, agent=agent)
+
     def replace_member(self, p: int, member: Member) -> None:
         """Put a fresh member in slot ``p`` (a sweep refilling a finished or pruned slot)."""
         assert not self.solo and member.index == p
+        self._set_precision(member)
         self.agent.reset_member(p, member.config.agent, member.config.train.seed)
         self.members[p] = member
         self._batch = None  # batch sizes may have changed
@@ -310,7 +329,7 @@ class Trainer:
         """Train every member to its budget; return their summaries."""
         members = self.members
         first = members[0].config.train
-        from tatd3.process import bf16_warning, native_bf16
+        from tatd3.process import bf16_warning
 
         warning = bf16_warning((m.config.agent.precision for m in members), native_bf16())
         if warning:
@@ -467,7 +486,7 @@ def train(
         if resume:
             trainer.load()
         else:
-            write_resolved_config(config, RunPaths(run_dir).config)
+            write_resolved_config(member.config, RunPaths(run_dir).config)  # auto resolved
         summary = trainer.run()[0]
     except StopTraining as stop:
         logger.finish(stop.status, error=str(stop) or None)

@@ -302,3 +302,37 @@ def test_machine_name_tells_the_cpu_generation_from_cpuinfo():
     spr = "cpu family\t: 6\nmodel\t\t: 143\nmodel name\t: Intel(R) Xeon(R) Platinum 8481C CPU\n"
     assert machine_name(spr) == "Intel(R) Xeon(R) Platinum 8481C CPU (family 6 model 143)" + tail
     assert machine_name("flags\t: fpu\n").endswith(tail)  # no model: still one line
+
+
+def test_precision_auto_follows_the_rule_and_records_what_ran(make_config, tmp_path):
+    """``agent.precision=auto``: bf16 on a CPU with bf16 instructions, fp32 where torch would
+    emulate it, and on CUDA; a run and a population record what they trained in."""
+    import yaml
+
+    from tatd3.population import member_configs
+    from tatd3.process import resolve_precision
+    from tatd3.train import train_population
+
+    assert resolve_precision("auto", "cpu", True) == "bf16"
+    assert (
+        resolve_precision("auto", "cpu", False) == resolve_precision("auto", "cpu", None) == "fp32"
+    )
+    assert resolve_precision("auto", "cuda", True) == "fp32"
+    assert resolve_precision("fp32", "cpu", True) == "fp32"
+    assert resolve_precision("bf16", "cpu", False) == "bf16"
+    ran = resolve_precision("auto", "cpu", native_bf16())
+    config = make_config("agent.precision=auto", "train.total_steps=300", "train.eval_every=300")
+    summary = train(config, tmp_path / "solo")
+    assert summary["precision"] == ran
+    saved = yaml.safe_load((tmp_path / "solo" / "config.yaml").read_text())
+    assert saved["agent"]["precision"] == ran
+    assert (
+        load_checkpoint(tmp_path / "solo/checkpoints/final.pt")["config"]["agent"]["precision"]
+        == ran
+    )
+    pop = make_config("agent.precision=auto", "train.total_steps=300", "train.eval_every=300",
+                      "train.seeds=[0,1]")  # fmt: skip
+    members = member_configs(pop)
+    dirs = [tmp_path / "pop" / f"m{i}" for i in range(2)]
+    summaries = train_population(members, tmp_path / "pop", dirs)
+    assert [s["precision"] for s in summaries] == [ran, ran]
