@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 from tatd3.tracking import (
-    check_reachable,
     configure_mlflow_env,
     get_or_create_experiment,
     git_tags,
@@ -26,9 +25,9 @@ def start_study_run(
     n_trials: int,
     command: str = "",
 ) -> str:
-    """The study's parent run: created once, reopened when the sweep is resumed."""
+    """The study's parent run: created once, reopened when the sweep is resumed. ``tatd3
+    sweep`` has checked that ``uri`` answers (``check_reachable``) before the storage opened."""
     configure_mlflow_env(uri)
-    check_reachable(uri)
     client = mlflow_client(uri)
     exp_id = get_or_create_experiment(client, uri, experiment)
     found = client.search_runs(

@@ -73,6 +73,7 @@ def _dashboard_command(storage: str) -> list[str] | None:
 
 
 def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket() as s:
         s.bind((HOST, 0))
         return s.getsockname()[1]

@@ -7,7 +7,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,6 +18,7 @@ import torch
 
 from tatd3.command import load_config
 from tatd3.config import register_configs
+from tatd3.ui import free_port  # noqa: F401 - the tests' free port, as tatd3 ui picks one
 
 # Tests run two at a time (pytest-xdist) on 2 cores: one torch thread each.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -188,13 +188,6 @@ def start_cli(
 
 
 # --------------------------------------------------------------------------- services
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def trials(storage: str, study: str = "t"):
     """The trials of ``study`` in ``storage``."""
     import optuna
