@@ -27,10 +27,12 @@ from tatd3.config import AgentConfig
 from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
 from tatd3.networks import (
     EnsembleMLP,
+    append_member,
     copy_member,
     load_member,
     member_ensemble,
     member_state,
+    select_members,
     stack_ensembles,
 )
 from tatd3.optim import MemberAdam, SoloAdam
@@ -65,17 +67,21 @@ class TATD3Agent:
         seed: int | list[int],
         optimizers: bool = True,
         networks: tuple[EnsembleMLP, EnsembleMLP] | None = None,
+        stacked: bool | None = None,
     ) -> None:
         cfgs = list(cfg) if isinstance(cfg, list | tuple) else [cfg]
         seeds = list(seed) if isinstance(seed, list | tuple) else [seed]
         assert len(cfgs) == len(seeds) >= 1, "one seed per member"
+        # A population's agent keeps its member axis when members leave it (down to one):
+        # ``solo`` is the TD3 author's form, chosen once, not a population of one.
+        self.solo = len(cfgs) == 1 if stacked is None else not stacked
         for key in SHARED_AGENT_KEYS:
             assert len({str(getattr(c, key)) for c in cfgs}) == 1, f"agent.{key} differs"
         self.cfgs, self.cfg = cfgs, cfgs[0]
         self.n_members = len(cfgs)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = device
-        solo = self.n_members == 1
+        solo = self.solo
         # bf16 copies of weights (see _low) and the rows of member groups (see _rows).
         self._casts: dict[str, list] = {}
         self._row_cache: dict[tuple[int, ...], Rows] = {}
@@ -111,7 +117,7 @@ class TATD3Agent:
 
     def _optimizers(self) -> tuple:
         """The actors' and the critics' Adam."""
-        if self.n_members == 1:
+        if self.solo:
             # The one solo-only piece of the agent: fused Adam, one kernel per parameter for
             # the whole step (+4% updates/s on 1 thread here); SoloAdam is torch's fused
             # Adam without the import of torch._dynamo that torch.optim's first one costs.
@@ -137,7 +143,7 @@ class TATD3Agent:
     def _split(self, x: torch.Tensor, n: int) -> torch.Tensor:
         """``(G * n, ...)`` -> ``(G, n, ...)`` for (G members of) a population; a solo agent's
         is unchanged."""
-        return x if self.n_members == 1 else x.view(-1, n, *x.shape[1:])
+        return x if self.solo else x.view(-1, n, *x.shape[1:])
 
     # ----------------------------------------------------------------- acting
     def _autocast(self):
@@ -191,7 +197,7 @@ class TATD3Agent:
     def member_policy(self, p: int):
         """Member ``p``'s deterministic policy on ``(N, obs_dim)``, computed as a solo agent
         with its weights computes it (so its evaluations equal a solo evaluation)."""
-        if self.n_members == 1:
+        if self.solo:
             return self.policy
         solo = self.member_agent(p)
         return solo.policy
@@ -214,7 +220,7 @@ class TATD3Agent:
     # ----------------------------------------------------------------- learning
     def set_lr_factor(self, factor: float | list[float]) -> None:
         """Scale both optimisers' learning rates (for lr schedules); a list: per member."""
-        if self.n_members == 1:
+        if self.solo:
             factor = factor[0] if isinstance(factor, list | tuple) else factor
             for group in self.actor_optimizer.param_groups:
                 group["lr"] = self.cfg.actor_lr * factor
@@ -249,7 +255,7 @@ class TATD3Agent:
 
     def _target_noise(self, shape: torch.Size, rows: Rows) -> torch.Tensor:
         """Each member's target-smoothing noise from its own generator, clipped."""
-        if self.n_members == 1:
+        if self.solo:
             noise = torch.randn(shape, generator=self.noise_generator, device=self.device)
         else:
             gens = [self.noise_generators[p] for p in rows.members]
@@ -291,7 +297,7 @@ class TATD3Agent:
             x = torch.cat([batch.obs, batch.action], dim=-1)
             q = self.critic(x, members=rows.critic).float().squeeze(-1)
         q = self._split(q, N_CRITICS)  # ([G,] 2, B)
-        if self.n_members == 1:
+        if self.solo:
             loss = ((q - target) ** 2).mean(dim=1).sum()
             return loss, loss.detach(), q
         per_critic = ((q - target.unsqueeze(-2)) ** 2).mean(-1)  # (G, 2)
@@ -332,7 +338,7 @@ class TATD3Agent:
         exactly (with groups, every active member must be in one). Returns whether any
         actor (and its targets) was updated.
         """
-        if self.n_members > 1:
+        if not self.solo:
             groups = (
                 [MemberGroup(list(range(self.n_members)), batch)]
                 if isinstance(batch, Batch)
@@ -417,7 +423,7 @@ class TATD3Agent:
         """target <- (1 - tau) target + tau online, for actors and critics (per member)."""
         self._stale("actor_target", "critic_target")
         tau = self._hyper.tau
-        if self.n_members == 1 or (isinstance(tau, float) and mask is None):
+        if self.solo or (isinstance(tau, float) and mask is None):
             for online, target in (
                 (self.actor, self.actor_target),
                 (self.critic, self.critic_target),
@@ -429,16 +435,19 @@ class TATD3Agent:
             (self.actor, self.actor_target, self.cfg.n_actors),
             (self.critic, self.critic_target, N_CRITICS),
         ):
+            # lerp with a weight per row gives a row exactly what lerp with its scalar tau
+            # gives, and a masked row (weight 0) exactly its old value: a member's targets
+            # do not depend on which others share the stack.
             weights = tau_vec.repeat_interleave(rows)
             targets, onlines = list(target.parameters()), list(online.parameters())
-            delta = torch._foreach_sub(onlines, targets)
-            torch._foreach_mul_(delta, [weights.view(-1, *([1] * (t.dim() - 1))) for t in targets])
-            torch._foreach_add_(targets, delta)
+            torch._foreach_lerp_(
+                targets, onlines, [weights.view(-1, *([1] * (t.dim() - 1))) for t in targets]
+            )
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:
         """Everything needed to continue learning exactly: weights, optimisers, RNG, counters."""
-        assert self.n_members == 1, "a population saves member_state_dict(p) per member"
+        assert self.solo, "a population saves member_state_dict(p) per member"
         return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
@@ -452,7 +461,7 @@ class TATD3Agent:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` saved."""
-        assert self.n_members == 1, "a population loads load_member_state_dict(p, state)"
+        assert self.solo, "a population loads load_member_state_dict(p, state)"
         self._stale(*NETWORKS)
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
@@ -465,7 +474,7 @@ class TATD3Agent:
 
     def member_state_dict(self, p: int) -> dict:
         """Member ``p``'s state in the solo format: its file resumes as a solo run."""
-        if self.n_members == 1:
+        if self.solo:
             return self.state_dict()
         nets = {name: member_state(getattr(self, name), p, rows) for name, rows in self._nets()}
         templates = self._adam_templates()
@@ -479,7 +488,7 @@ class TATD3Agent:
 
     def load_member_state_dict(self, p: int, state: dict) -> None:
         """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
-        if self.n_members == 1:
+        if self.solo:
             return self.load_state_dict(state)
         self._stale(*NETWORKS)
         for name, rows in self._nets():
@@ -492,7 +501,7 @@ class TATD3Agent:
     def reset_member(self, p: int, cfg: AgentConfig, seed: int) -> None:
         """Give population slot ``p`` a fresh member: new weights (initialised as a solo
         agent with ``seed``), zero Adam moments, its own hyperparameters and generator."""
-        assert self.n_members > 1, "only a population's slots are refilled"
+        assert not self.solo, "only a population's slots are refilled"
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
         actor, critic = self._fresh_networks(seed)
@@ -506,6 +515,51 @@ class TATD3Agent:
         self.cfgs[p] = cfg
         self._set_hyper()
         self._stale(*NETWORKS)
+
+    @torch.no_grad()
+    def keep_members(self, keep: list[int]) -> None:
+        """Only the members ``keep`` (in that order) stay in the stack: the others' rows of
+        every network, Adam moment and per-member value leave it, so the update, the Adam
+        step and the Polyak average no longer compute them. Member ``keep[i]`` is member
+        ``i`` afterwards, its state unchanged (a population's finished members leave)."""
+        assert not self.solo and keep, "a population keeps at least one member"
+        index = torch.as_tensor(keep, dtype=torch.long, device=self.device)
+        for name, rows in self._nets():
+            select_members(getattr(self, name), index, rows)
+        self.actor_optimizer.keep(index)
+        self.critic_optimizer.keep(index)
+        self.noise_generators = [self.noise_generators[p] for p in keep]
+        self.member_updates = [self.member_updates[p] for p in keep]
+        self.cfgs = [self.cfgs[p] for p in keep]
+        self.n_members = len(keep)
+        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
+            setattr(self, name, getattr(self, name)[index].clone())
+        self._set_hyper()
+        self._stale(*NETWORKS)
+
+    @torch.no_grad()
+    def add_member(self, cfg: AgentConfig, seed: int) -> int:
+        """A fresh member joins the stack as its last member (initialised as a solo agent
+        with ``seed``, as :meth:`reset_member` gives a slot); returns its index."""
+        assert not self.solo, "only a population grows"
+        for key in SHARED_AGENT_KEYS:
+            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
+        actor, critic = self._fresh_networks(seed)
+        fresh = {"actor": actor.state_dict(), "critic": critic.state_dict()}
+        for name, _ in self._nets():
+            append_member(getattr(self, name), fresh[name.removesuffix("_target")])
+        self.actor_optimizer.add(cfg.actor_lr)
+        self.critic_optimizer.add(cfg.critic_lr)
+        self.noise_generators.append(torch.Generator(device=self.device).manual_seed(seed))
+        self.member_updates.append(0)
+        self.cfgs.append(cfg)
+        self.n_members += 1
+        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
+            last = getattr(self, name)
+            setattr(self, name, torch.cat([last, last.new_zeros(1)]))
+        self._set_hyper()
+        self._stale(*NETWORKS)
+        return self.n_members - 1
 
     def copy_member(self, src: int, dst: int) -> None:
         """PBT's exploit: slot ``dst`` takes ``src``'s weights, targets, Adam moments, step
@@ -535,7 +589,7 @@ class TATD3Agent:
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
         self.cfgs[p] = cfg
-        if self.n_members == 1:
+        if self.solo:
             self.cfg = cfg
             for optimizer, lr in (
                 (self.actor_optimizer, cfg.actor_lr),

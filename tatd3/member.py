@@ -53,6 +53,9 @@ class Member:
         self, index: int, config: Config, run_dir: Path, report: Report | None, logger: RunLogger
     ) -> None:
         self.index = index
+        # Its member index in the stacked agent: the slot while every member trains; a
+        # finished member leaves the stack (None) and those after it move up.
+        self.row: int | None = index
         self.config = config
         self.run_dir = Path(run_dir)
         self.paths = RunPaths(run_dir)
@@ -108,7 +111,7 @@ class Member:
             return False
         self.config = dataclasses.replace(self.config, agent=new)
         if agent is not None:
-            agent.set_member_config(self.index, new)
+            agent.set_member_config(self.row, new)
         return True
 
     # ------------------------------------------------------------ env
@@ -207,7 +210,7 @@ class Member:
             "config": to_dict(self.config),
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
-            "agent": agent.member_state_dict(self.index),
+            "agent": agent.member_state_dict(self.row),
             "buffer": self.buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
             "env_rng": self.episode_rng,
@@ -231,7 +234,7 @@ class Member:
         }
 
     def policy_file(self, agent: TATD3Agent) -> dict:
-        solo = agent.member_agent(self.index) if agent.n_members > 1 else agent
+        solo = agent.member_agent(self.row) if not agent.solo else agent
         best_q = self.config.agent.action_selection == "best_q"
         return policy_state(
             to_dict(self.config),
@@ -244,7 +247,7 @@ class Member:
 
     def load(self, state: dict, agent: TATD3Agent) -> None:
         """Continue from a full checkpoint written by :meth:`full_state`."""
-        agent.load_member_state_dict(self.index, state["agent"])
+        agent.load_member_state_dict(self.row, state["agent"])
         self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = state["rng"]
         self.step = int(state["step"])
@@ -301,7 +304,7 @@ class Member:
         """Evaluate this member's policy now and record it (:meth:`record_eval`)."""
         t = self.config.train
         result = evaluate_policy(
-            agent.member_policy(self.index), self.config.env, t.eval_episodes,
+            agent.member_policy(self.row), self.config.env, t.eval_episodes,
             t.seed + EVAL_SEED_OFFSET,
         )  # fmt: skip
         self.record_eval(result, agent)
@@ -372,7 +375,7 @@ class Member:
         if cfg.tracking.video:
             from tatd3.evaluation import record_video
 
-            record_video(agent.member_policy(self.index), cfg.env, self.paths.video, seed=0)
+            record_video(agent.member_policy(self.row), cfg.env, self.paths.video, seed=0)
 
 
 def write_resolved_config(config: Config, path: Path) -> None:

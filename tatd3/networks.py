@@ -142,3 +142,23 @@ def copy_member(net: EnsembleMLP, src: int, dst: int, rows: int) -> None:
     """Member ``dst``'s rows of ``net`` take member ``src``'s."""
     for value in net.state_dict().values():
         value[member_rows(dst, rows)] = value[member_rows(src, rows)]
+
+
+@torch.no_grad()
+def select_members(net: EnsembleMLP, index: torch.Tensor, rows: int) -> None:
+    """Only members ``index`` (in that order) stay in ``net``: each parameter's data is
+    replaced, the parameters themselves stay (an optimizer holding them goes on)."""
+    row_index = (index[:, None] * rows + torch.arange(rows, device=index.device)).flatten()
+    for param in net.parameters():
+        param.grad = None
+        param.data = param.data.index_select(0, row_index)
+    net.n = len(row_index)
+
+
+@torch.no_grad()
+def append_member(net: EnsembleMLP, state: dict) -> None:
+    """A member with a solo ensemble's ``state`` joins ``net`` as its last member."""
+    for key, param in net.named_parameters():
+        param.grad = None
+        param.data = torch.cat([param.data, state[key].to(param.device, param.dtype)])
+    net.n = net.layers[0].weight.shape[0]

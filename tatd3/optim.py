@@ -221,3 +221,24 @@ class MemberAdam:
             m[to] = m[frm]
             v[to] = v[frm]
         self.steps[dst] = self.steps[src]
+
+    @torch.no_grad()
+    def keep(self, index: torch.Tensor) -> None:
+        """Only members ``index`` (in that order) stay: their moments, steps and lrs (the
+        parameters were cut the same way: :func:`tatd3.networks.select_members`)."""
+        rows = (index[:, None] * self.rows + torch.arange(self.rows, device=index.device)).flatten()
+        self.exp_avg = [m.index_select(0, rows) for m in self.exp_avg]
+        self.exp_avg_sq = [v.index_select(0, rows) for v in self.exp_avg_sq]
+        self.steps, self.lr = self.steps[index].clone(), self.lr[index].clone()
+        self.n_members = len(index)
+
+    @torch.no_grad()
+    def add(self, lr: float) -> None:
+        """A fresh member joins last: zero moments, no steps, learning rate ``lr``."""
+        self.exp_avg = [torch.cat([m, m.new_zeros(self.rows, *m.shape[1:])]) for m in self.exp_avg]
+        self.exp_avg_sq = [
+            torch.cat([v, v.new_zeros(self.rows, *v.shape[1:])]) for v in self.exp_avg_sq
+        ]
+        self.steps = torch.cat([self.steps, self.steps.new_zeros(1)])
+        self.lr = torch.cat([self.lr, self.lr.new_tensor([lr])])
+        self.n_members += 1

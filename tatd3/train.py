@@ -82,7 +82,15 @@ class Trainer:
             self._set_precision(m)
         cfgs = [m.config.agent for m in members]
         seeds = [m.config.train.seed for m in members]
-        self.agent = TATD3Agent(members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds)
+        self.agent = TATD3Agent(
+            members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds,
+            stacked=len(members) > 1,
+        )  # fmt: skip
+        # The members in the stacked agent, in its order (``m.row``): a member that will not
+        # train again leaves it (see _compact), so that it costs no compute.
+        self.live = list(members)
+        self.compact = True
+        self.stacked_history = [(0, len(members))]  # (step, members in the stack) at changes
         self.step = 0  # lockstep agent steps of this process (members may have more)
         self._batch = None
         # More state to commit with each population checkpoint (PBT's rounds).
@@ -105,12 +113,42 @@ class Trainer:
         """Put a fresh member in slot ``p`` (a sweep refilling a finished or pruned slot)."""
         assert not self.solo and member.index == p
         self._set_precision(member)
-        self.agent.reset_member(p, member.config.agent, member.config.train.seed)
+        cfg, seed, old = member.config.agent, member.config.train.seed, self.members[p]
+        if old.row is not None:  # its slot's row is still in the stack: a fresh start there
+            member.row = old.row
+            self.agent.reset_member(member.row, cfg, seed)
+            self.live[member.row] = member
+        else:
+            member.row = self.agent.add_member(cfg, seed)
+            self.live.append(member)
+            self._stacked_changed()
+        old.row = None
         self.members[p] = member
         self._batch = None  # batch sizes may have changed
         self.put_on_grid(member)
         member.start_clocks()
         member.reset_env()
+
+    def _compact(self) -> None:
+        """Members that will not train again leave the stacked agent (their weights, Adam
+        moments, masks), while at least one member trains on; a refilled slot joins it
+        again (:meth:`replace_member`). Not where a member may be revived (PBT)."""
+        if self.solo or not self.compact or self.revivable:
+            return
+        keep = [m for m in self.live if not m.done]
+        if not keep or len(keep) == len(self.live):
+            return
+        self.agent.keep_members([m.row for m in keep])
+        for m in self.live:
+            m.row = None
+        for row, m in enumerate(keep):
+            m.row = row
+        self.live = keep
+        self._batch = None
+        self._stacked_changed()
+
+    def _stacked_changed(self) -> None:
+        self.stacked_history.append((self.step, len(self.live)))
 
     def put_on_grid(self, member: Member) -> None:
         """``member`` checkpoints next when the population does: ``next_checkpoint`` counts
@@ -210,17 +248,17 @@ class Trainer:
         if any(not m.done and not m.random_phase() for m in members):
             # A member that is done takes no action (its row is dropped): zeros stand in for
             # its observation, which a member resumed as finished or stopped does not have.
-            obs = [np.zeros(m.obs_dim, np.float32) if m.done else m.obs for m in members]
+            obs = [np.zeros(m.obs_dim, np.float32) if m.done else m.obs for m in self.live]
             greedy = self.agent.policy(np.stack(obs)[:, None])[:, 0]
         actions = []
-        for p, m in enumerate(members):
+        for m in members:
             if m.done:
                 actions.append(None)
             elif m.random_phase():
                 actions.append(m.rng.uniform(-1.0, 1.0, m.act_dim).astype(np.float32))
             else:
                 sigma = m.noise_std()
-                action = greedy[p]
+                action = greedy[m.row]
                 if sigma > 0:
                     action = action + m.rng.normal(0.0, sigma, size=action.shape)
                 actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
@@ -229,17 +267,17 @@ class Trainer:
     def _sample(self) -> Batch | list[MemberGroup]:
         """Each learning member's minibatch from its own buffer (grouped by batch size); a solo
         run's ``(B, ...)`` batch has no member axis."""
-        members = self.members
         if self.solo:
-            m = members[0]
+            m = self.members[0]
             return m.buffer.sample(m.config.agent.batch_size, self.device)
+        live = self.live  # the stacked agent's members, in its order
         if self._batch is None:
-            sizes = [m.config.agent.batch_size for m in members]
-            self._batch = PopulationBatch([m.buffer for m in members], sizes, self.device)
-        return self._batch.sample([not m.done and not m.random_phase() for m in members])
+            sizes = [m.config.agent.batch_size for m in live]
+            self._batch = PopulationBatch([m.buffer for m in live], sizes, self.device)
+        return self._batch.sample([not m.done and not m.random_phase() for m in live])
 
     def _learn(self) -> None:
-        members = self.members
+        members = self.members if self.solo else self.live
         active = np.array(
             [not m.done and m.step >= m.config.train.learning_starts for m in members]
         )
@@ -292,13 +330,13 @@ class Trainer:
             np.atleast_1d(t.cpu().numpy())
             for t in (agent.last_critic_loss, agent.last_actor_loss, agent.last_q_mean)
         )
-        for p, m in enumerate(self.members):
+        for m in self.members:
             if m.done:
                 continue
             losses = {
-                "train/critic_loss": float(critic[p]),
-                "train/actor_loss": float(actor[p]),
-                "train/q_mean": float(q[p]),
+                "train/critic_loss": float(critic[m.row]),
+                "train/actor_loss": float(actor[m.row]),
+                "train/q_mean": float(q[m.row]),
             }
             bad = [name for name, value in losses.items() if not math.isfinite(value)]
             if bad:
@@ -358,6 +396,7 @@ class Trainer:
 
     def iteration(self, bar=None) -> None:
         """One agent step of every running member: the loop's steps, in order."""
+        self._compact()
         self._apply_schedules()
         self._act_and_store()
         self.step += 1

@@ -482,3 +482,42 @@ def test_a_diverged_member_fails_alone_and_its_population_resumes_and_grows(tmp_
     assert {k: got[k] for k in keys} == {k: want[k] for k in keys}
     manifest = json.loads((tmp_path / "p" / "population.json").read_text())
     assert [e["state"] for e in manifest["members"]] == ["failed", "finished"]
+
+
+def _train_members(make_config, root, budgets, compact: bool, batch_sizes=None):
+    from tatd3.member import Member
+    from tatd3.train import Trainer
+
+    configs = [
+        make_config(
+            f"train.max_episodes={n}", "train.total_steps=2000", f"train.seed={i}",
+            "train.eval_every=200", "train.checkpoint_every=100000",
+            f"agent.batch_size={(batch_sizes or [32] * len(budgets))[i]}",
+        )  # fmt: skip
+        for i, n in enumerate(budgets)
+    ]
+    members = [Member(i, c, root / f"m{i}", None, _null()) for i, c in enumerate(configs)]
+    trainer = Trainer(members, root)
+    trainer.compact = compact
+    trainer.run()
+    return trainer, [m.summary for m in members]
+
+
+def test_finished_members_leave_the_stacked_update_with_results_unchanged(make_config, tmp_path):
+    """Episode budgets end members at different steps: each leaves the stacked agent when it
+    finishes (members, moments and masks shrink), and every member's evaluations and final
+    weights equal those of the path that keeps every member in the stack to the end."""
+    budgets, sizes = [2, 4, 3], [32, 16, 32]  # Pendulum: 200-step episodes
+    full, kept = _train_members(make_config, tmp_path / "full", budgets, False, sizes)
+    cut, compacted = _train_members(make_config, tmp_path / "cut", budgets, True, sizes)
+    assert full.stacked_history == [(0, 3)]
+    assert cut.stacked_history == [(0, 3), (400, 2), (600, 1)]
+    assert cut.agent.n_members == 1 and full.agent.n_members == 3
+    for a, b in zip(kept, compacted, strict=True):
+        assert a["evals"] == b["evals"] and a["total_steps"] == b["total_steps"]
+    for i in range(3):
+        x = load_state(tmp_path / "full" / f"m{i}" / "checkpoints" / "final.pt")["agent"]
+        y = load_state(tmp_path / "cut" / f"m{i}" / "checkpoints" / "final.pt")["agent"]
+        for net in ("actor", "critic", "actor_target", "critic_target"):
+            for key in x[net]:
+                assert torch.equal(x[net][key], y[net][key]), (i, net, key)

@@ -206,7 +206,7 @@ class PbtRun:
     def _copy(self, src: int, dst: int, scores: list[float]) -> None:
         members, agent = self.trainer.members, self.trainer.agent
         source, target = members[src], members[dst]
-        agent.copy_member(src, dst)
+        agent.copy_member(source.row, target.row)  # PBT keeps every member in the stack
         revived = target.diverged is not None
         if revived:
             # It trains again, from a new episode (its env may hold NaN states) and with its
@@ -226,7 +226,7 @@ class PbtRun:
         values = {key.split(".", 1)[1]: value for key, value in new.items()}
         agent_cfg = dataclasses.replace(source.config.agent, **values)
         target.config = dataclasses.replace(target.config, agent=agent_cfg)
-        agent.set_member_config(dst, agent_cfg)
+        agent.set_member_config(target.row, agent_cfg)
         self.trainer._batch = None  # batch sizes may have changed
         step = target.step
         self.history[dst] = [*self.history[src], {"step": step, **new}]
