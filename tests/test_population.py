@@ -490,8 +490,11 @@ def _train_members(make_config, root, budgets, compact: bool, batch_sizes=None):
 
     configs = [
         make_config(
-            f"train.max_episodes={n}", "train.total_steps=2000", f"train.seed={i}",
-            "train.eval_every=200", "train.checkpoint_every=100000",
+            f"train.max_episodes={n}",
+            "train.total_steps=2000",
+            f"train.seed={i}",
+            "train.eval_every=200",
+            "train.checkpoint_every=100000",
             f"agent.batch_size={(batch_sizes or [32] * len(budgets))[i]}",
         )  # fmt: skip
         for i, n in enumerate(budgets)
