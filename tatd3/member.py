@@ -15,6 +15,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,33 @@ from tatd3.schedules import exploration_noise
 # Evaluation episodes are seeded seed + EVAL_SEED_OFFSET + k, far from the training seeds.
 EVAL_SEED_OFFSET = 1_000_000
 
-Report = Callable[[int, float], None]
+
+@dataclass(frozen=True)
+class Progress:
+    """Where a run stands at an evaluation (or at its end), for a sweep's objective: its
+    agent steps and env frames, every evaluation so far and every episode's return."""
+
+    step: int
+    env_steps: int
+    evals: list[dict]
+    episode_returns: list[float]
+
+    @classmethod
+    def of_summary(cls, summary: dict) -> Progress:
+        """A finished run's, from its ``summary.json``."""
+        if "episode_returns" not in summary:
+            raise UserError(
+                "this run's summary.json has no episode_returns (written before they were "
+                "kept): measure it from its MLflow history instead"
+            )
+        return cls(
+            int(summary["total_steps"]), int(summary["env_steps"]),
+            list(summary["evals"]), list(summary["episode_returns"]),
+        )  # fmt: skip
+
+
+# Called after every evaluation; may raise StopTraining to end the run (a pruned trial).
+Report = Callable[[Progress], None]
 
 
 def latest_checkpoint(run_dir: Path) -> Path:
@@ -335,7 +362,7 @@ class Member:
             self.best_eval = result["mean"]
             save_checkpoint(self.paths.best, self.policy_file(agent))
         if self.report is not None:
-            self.report(self.step, result["mean"])
+            self.report(Progress(self.step, self.env_steps, self.evals, self.episode_returns))
 
     def finish(self, agent: TATD3Agent) -> dict:
         """Final checkpoint, ``summary.json``, figure and video."""

@@ -222,6 +222,8 @@ def build_summary(
         "mlflow_run_id": mlflow_run_id,
         **solved_at(episode_returns, episode_end_env_steps, episode_end_wall),
         **extra,
+        # Every episode's return (what a sweep's training-mean objective measures).
+        "episode_returns": [float(r) for r in episode_returns],
         "evals": evals,
     }
 

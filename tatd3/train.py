@@ -1,7 +1,7 @@
 """The training loop: ``train(config, run_dir, report=...) -> summary``, and populations.
 
 ``tatd3 train`` and every sweep trial call :func:`train`. It collects experience, updates
-the agent, evaluates every ``train.eval_every`` steps (calling ``report(step, mean)`` so a
+the agent, evaluates every ``train.eval_every`` steps (calling ``report(progress)`` so a
 sweep can prune), checkpoints and writes ``summary.json``.
 
 :func:`train_population` runs the same loop for P members in lockstep: each member
@@ -513,7 +513,8 @@ def train(
 ) -> dict:
     """Run one training run in ``run_dir`` and return its ``summary.json`` contents.
 
-    ``report(step, eval_mean)`` is called after every evaluation; it may raise
+    ``report(progress)`` (a :class:`tatd3.member.Progress`) is called after every
+    evaluation; it may raise
     :class:`StopTraining` to end the run early. With ``resume=True`` the run continues
     from ``run_dir/checkpoints/latest.pt`` and ends exactly where an uninterrupted run
     would have.

@@ -14,12 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import optuna
 
 from tatd3.config import Config
 from tatd3.errors import NonFiniteError, StopTraining
 from tatd3.logger import RunLogger
+from tatd3.member import Progress
+from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.spec import SweepSpec, format_value
 from tatd3.tracking import make_logger
 from tatd3.train import train
@@ -28,13 +29,20 @@ MakeConfig = Callable[[list[str]], Config]
 
 
 def aggregate(evals: list[dict], how: str, k: int) -> float:
-    """Reduce a run's evaluation history to one objective value."""
-    means = [e["mean"] for e in evals]
-    if how == "best":
-        return max(means)
-    if how == "final":
-        return means[-1]
-    return float(np.mean(means[-k:]))
+    """Reduce a run's evaluation history to one value (an eval measure of :mod:`measures`)."""
+    return Measure(aggregate=how, k=k).value(Progress(0, 0, evals, []), 0)
+
+
+def trial_value(spec: SweepSpec, summaries: list[dict], configs: list[Config]) -> float:
+    """A trial's objective from its seeds' finished runs."""
+    measure = Measure.of(spec)
+    values = [
+        measure.value(Progress.of_summary(s), frame_budget(c))
+        for s, c in zip(summaries, configs, strict=True)
+    ]
+    if any(v is None for v in values):
+        return math.nan  # a run with nothing to measure: the trial fails (NonFiniteError)
+    return measure.across(values)
 
 
 class TrialPrunedStop(StopTraining):
@@ -87,8 +95,7 @@ def trial_tags(ctx: SweepContext, number: int, seed: int, params: dict[str, Any]
 
 def metric_name(spec: SweepSpec) -> str:
     """What the objective is, for Optuna's dashboard: ``eval/mean (last 3)``."""
-    how = {"last_k_mean": f"last {spec.k}", "best": "best", "final": "final"}[spec.aggregate]
-    return f"{spec.metric} ({how})"
+    return Measure.of(spec).name()
 
 
 def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
@@ -99,7 +106,8 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
     trial.set_user_attr("overrides", list(overrides))
     trial.set_user_attr("worker_pid", os.getpid())
     base = ctx.make_config(overrides)
-    values = []
+    measure = Measure.of(spec)
+    summaries, configs = [], []
     for s in range(spec.seeds_per_trial):
         seed = base.train.seed + s
         config = ctx.make_config(
@@ -111,12 +119,16 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
             ]
         )
         run_dir = ctx.out_dir / ctx.study_name / f"trial_{trial.number:04d}" / f"seed_{seed}"
-        offset = s * config.train.total_steps
+        offset, budget = s * config.train.total_steps, frame_budget(config)
 
-        def report(step: int, value: float, offset: int = offset) -> None:
-            trial.report(value, offset + step)
+        def report(progress: Progress, offset: int = offset, budget: int = budget) -> None:
+            # The objective's own quantity so far; seeds one after another: steps offset.
+            value = measure.value(progress, budget)
+            if value is None:
+                return
+            trial.report(value, offset + progress.step)
             if trial.should_prune():
-                raise TrialPrunedStop(f"pruned at step {offset + step}")
+                raise TrialPrunedStop(f"pruned at step {offset + progress.step}")
 
         tags = trial_tags(ctx, trial.number, seed, params)
         logger = make_logger(
@@ -138,9 +150,10 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
         except BaseException:
             _tag_child(logger, "FAIL")
             raise
-        values.append(aggregate(summary["evals"], spec.aggregate, spec.k))
+        summaries.append(summary)
+        configs.append(config)
         _tag_child(logger, "COMPLETE")
-    value = float(np.mean(values))
+    value = trial_value(spec, summaries, configs)
     if not math.isfinite(value):
         trial.set_user_attr("fail_reason", f"objective is {value}")
         raise NonFiniteError(f"objective is {value}")

@@ -26,7 +26,7 @@ import optuna
 
 from tatd3.member import Member
 from tatd3.run import is_population, read_population, write_population
-from tatd3.sweep.objective import SweepContext, aggregate, format_value, trial_overrides
+from tatd3.sweep.objective import SweepContext, format_value, trial_overrides, trial_value
 from tatd3.sweep.study import create_study
 from tatd3.tracking import make_logger
 from tatd3.train import Trainer
@@ -279,7 +279,7 @@ class PbtRun:
                 "final_params", {key: _agent_values(m.config)[key] for key in spec.params}
             )
             trial.set_user_attr("schedule", self.history[p])
-            value = aggregate(m.summary["evals"], spec.aggregate, spec.k) if m.summary else None
+            value = trial_value(spec, [m.summary], [m.config]) if m.summary else None
             state = (
                 optuna.trial.TrialState.COMPLETE
                 if value is not None

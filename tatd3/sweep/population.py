@@ -19,18 +19,18 @@ import socket
 import sys
 import time
 
-import numpy as np
 import optuna
 
 from tatd3.errors import StopTraining
-from tatd3.member import Member
+from tatd3.member import Member, Progress, write_resolved_config
 from tatd3.run import RunPaths
+from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.objective import (
     TRACKING_RETRY_S,
     SweepContext,
-    aggregate,
     trial_overrides,
     trial_tags,
+    trial_value,
 )
 from tatd3.sweep.study import (
     count_trials,
@@ -67,7 +67,11 @@ class TrialSlots:
             trial.set_user_attr(key, value)
         base = ctx.make_config(self.overrides)
         self.members: list[Member] = []
-        self.pending: dict[int, list[float]] = {}
+        self.measure = Measure.of(spec)
+        # Per step, each seed's value so far; a seed's latest value stands for it once it
+        # has finished (an episode budget ends seeds at different steps).
+        self.pending: dict[int, dict[int, float]] = {}
+        self.latest: dict[int, float] = {}
         self.state: str | None = None  # COMPLETE, PRUNED or FAIL once told
         self.pruned = False
         # A re-queued trial keeps the seeds of the trial it retries, and continues from its
@@ -127,10 +131,10 @@ class TrialSlots:
         note_continued(self.study, number, step, self.trial.number)
         by_step: dict[int, list[float]] = {}
         for m in self.members:
-            for e in m.evals:
-                by_step.setdefault(int(e["step"]), []).append(float(e["mean"]))
+            for s, value in _values_so_far(self.measure, m):
+                by_step.setdefault(s, []).append(value)
         for s, values in sorted(by_step.items()):
-            self.trial.report(float(np.mean(values)), s)
+            self.trial.report(self.measure.across(values), s)
         if by_step and self.trial.should_prune():
             self.pruned = True
             for m in self.members:
@@ -165,17 +169,26 @@ class TrialSlots:
                 self.trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
                 if seed == self.seeds[0]:
                     self.trial.set_user_attr("mlflow_run_id", logger.run_id)
-            self.members.append(Member(slot, config, run_dir, self.report, logger))
+            report = _seed_report(self, len(self.members), frame_budget(config))
+            self.members.append(Member(slot, config, run_dir, report, logger))
         return self.members
 
-    def report(self, step: int, value: float) -> None:
-        """A member evaluated: once all S seeds have at ``step``, report their mean."""
-        values = self.pending.setdefault(step, [])
-        values.append(value)
-        if len(values) < len(self.members):
+    def report(self, seed: int, progress: Progress, budget: int) -> None:
+        """Seed ``seed`` evaluated: once every seed still training has at this step, report
+        the objective so far across the seeds (their mean, or the spec's quantile)."""
+        value = self.measure.value(progress, budget)
+        if value is None:
+            return
+        step = progress.step
+        values = self.pending.setdefault(step, {})
+        values[seed] = self.latest[seed] = value
+        ready = all(i in values or (m.done and i in self.latest)
+                    for i, m in enumerate(self.members))  # fmt: skip
+        if not ready:
             return
         del self.pending[step]
-        self.trial.report(float(np.mean(values)), step)
+        across = [values.get(i, self.latest.get(i)) for i in range(len(self.members))]
+        self.trial.report(self.measure.across(across), step)
         if self.trial.should_prune():
             self.pruned = True
             raise PrunedTrial(f"pruned at step {step}")
@@ -201,8 +214,9 @@ class TrialSlots:
             self.state = "PRUNED"
             self.study.tell(self.trial, state=optuna.trial.TrialState.PRUNED)
         else:
-            values = [aggregate(m.summary["evals"], spec.aggregate, spec.k) for m in self.members]
-            value = float(np.mean(values))
+            value = trial_value(
+                spec, [m.summary for m in self.members], [m.config for m in self.members]
+            )
             if not math.isfinite(value):
                 self.fail(f"objective is {value}")
                 return
@@ -224,6 +238,28 @@ class TrialSlots:
             m.logger.set_tags({"trial_state": "FAIL"})
         if requeue:
             requeue_trial(self.study, self.trial.number, self.trial.params)
+
+
+def _seed_report(slots: TrialSlots, seed: int, budget: int):
+    def report(progress: Progress) -> None:
+        slots.report(seed, progress, budget)
+
+    return report
+
+
+def _values_so_far(measure: Measure, m: Member) -> list[tuple[int, float]]:
+    """A member's objective at each of its evaluations, as it was reported then."""
+    out = []
+    for i, e in enumerate(m.evals):
+        step = int(e["step"])
+        episodes = sum(1 for s in m.episode_end_steps if s <= step)
+        progress = Progress(
+            step, int(e["env_step"]), m.evals[: i + 1], m.episode_returns[:episodes]
+        )
+        value = measure.value(progress, frame_budget(m.config))
+        if value is not None:
+            out.append((step, value))
+    return out
 
 
 def _alive(pid: int) -> bool:
@@ -352,9 +388,12 @@ class PopulationWorker:
             else:
                 for member in members:
                     trainer.replace_member(member.index, member)
+                    write_resolved_config(member.config, member.paths.config)
                 fresh.warm_start(trainer)
         if trainer is None and first:
             self.trainer = Trainer(first, member_checkpoints=True)
+            for member in first:  # its config.yaml: what it trains with, precision resolved
+                write_resolved_config(member.config, member.paths.config)
             for slots in self.groups:
                 if slots is not None:
                     slots.warm_start(self.trainer)

@@ -16,8 +16,15 @@ from tatd3.errors import UserError
 
 SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
 PRUNERS = ("median", "percentile", "halving", "hyperband", "none")
-AGGREGATES = ("last_k_mean", "best", "final")
-METRICS = ("eval/mean",)
+# The objective's measures (tatd3.sweep.measures), and the metric each one reads.
+AGGREGATES = (
+    "last_k_mean", "best", "final", "eval_auc", "frames_to_threshold", "train_mean_at_episode",
+)  # fmt: skip
+METRICS = ("eval/mean", "train/episode_return")
+OBJECTIVE_FIELDS = (
+    "metric", "aggregate", "k", "episode", "window", "threshold", "direction", "across_seeds",
+    "quantile",
+)  # fmt: skip
 
 
 @dataclass
@@ -66,6 +73,15 @@ class SweepSpec:
     aggregate: str = "last_k_mean"
     k: int = 3
     direction: str = "maximize"
+    episode: int | None = None
+    """train_mean_at_episode: the episode it is measured at."""
+    window: int = 100
+    """train_mean_at_episode: how many episodes the training mean is over."""
+    threshold: float | None = None
+    """frames_to_threshold: the evaluation return to reach."""
+    across_seeds: str = "mean"
+    """How a trial's seeds combine: mean, or their pessimistic quantile."""
+    quantile: float = 0.25
     sampler: dict = field(default_factory=lambda: {"name": "tpe"})
     pruner: dict = field(default_factory=lambda: {"name": "median"})
     seeds_per_trial: int = 1
@@ -211,14 +227,23 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise _spec_error(
             path, f"study={study_name!r} is invalid; allowed: letters, digits, '_', '-', '.'"
         )
+    aggregate = objective.get("aggregate", "last_k_mean")
+    train_mean = aggregate == "train_mean_at_episode"
     spec = SweepSpec(
         path=path,
         study=study_name,
         params=params,
-        metric=objective.get("metric", "eval/mean"),
-        aggregate=objective.get("aggregate", "last_k_mean"),
+        metric=objective.get("metric", "train/episode_return" if train_mean else "eval/mean"),
+        aggregate=aggregate,
         k=int(objective.get("k", 3)),
-        direction=objective.get("direction", "maximize"),
+        direction=objective.get(
+            "direction", "minimize" if aggregate == "frames_to_threshold" else "maximize"
+        ),
+        episode=objective.get("episode"),
+        window=objective.get("window", 100),
+        threshold=objective.get("threshold"),
+        across_seeds=objective.get("across_seeds", "mean"),
+        quantile=objective.get("quantile", 0.25),
         sampler=dict(raw.get("sampler") or {"name": "tpe"}),
         pruner=dict(raw.get("pruner") or {"name": "median"}),
         seeds_per_trial=int(raw.get("seeds_per_trial", 1)),
@@ -260,8 +285,17 @@ def _check_types(path: Path, raw: dict) -> None:
             what = "a mapping" if kind is dict else "a list"
             raise _spec_error(path, f"{name}={raw[name]!r} is invalid; allowed: {what}")
     objective, heartbeat = raw.get("objective") or {}, raw.get("heartbeat") or {}
+    extra = sorted(set(objective) - set(OBJECTIVE_FIELDS))
+    if extra:
+        raise _spec_error(
+            path, f"objective: unknown field {extra[0]!r}; allowed: {', '.join(OBJECTIVE_FIELDS)}"
+        )
+    quantile = objective.get("quantile", 0.25)
+    if isinstance(quantile, bool) or not isinstance(quantile, int | float):
+        raise _spec_error(path, f"objective.quantile={quantile!r} is invalid; allowed: a number")
     for name, value in (
         ("objective.k", objective.get("k", 3)),
+        ("objective.window", objective.get("window", 100)),
         ("seeds_per_trial", raw.get("seeds_per_trial", 1)),
         ("max_retry", raw.get("max_retry", 3)),
         ("heartbeat.interval", heartbeat.get("interval", 10)),
@@ -301,6 +335,16 @@ def _check_choices(spec: SweepSpec) -> None:
             )
     if spec.seeds_per_trial < 1 or spec.k < 1:
         raise _spec_error(spec.path, "seeds_per_trial and objective.k must be >= 1")
+    wanted = "train/episode_return" if spec.aggregate == "train_mean_at_episode" else "eval/mean"
+    if spec.metric != wanted:
+        raise _spec_error(
+            spec.path,
+            f"objective.metric={spec.metric!r} does not go with aggregate {spec.aggregate}; "
+            f"allowed: {wanted}",
+        )
+    from tatd3.sweep.measures import Measure
+
+    Measure.of(spec).check(f"sweep spec {spec.path}")
 
 
 def format_value(value: Any) -> str:
@@ -326,15 +370,20 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
     """Every value the spec's distributions can give at their edges makes a config the run
     accepts (``make_config`` validates it), before the study exists: one line naming the
     key, the value and why, so that a corrected spec can still use the study's name."""
+    from tatd3.sweep.measures import Measure
+
+    measure, where = Measure.of(spec), f"sweep spec {spec.path}"
     base = [*spec.base_overrides, *overrides]
+    measure.check_reachable(make_config(base), where)
     for key, dist in spec.params.items():
         for value in boundary_values(dist):
             try:
-                make_config([*base, f"{key}={format_value(value)}"])
+                config = make_config([*base, f"{key}={format_value(value)}"])
             except UserError as exc:
                 raise _spec_error(
                     spec.path, f"{key} can be {format_value(value)}, which a run refuses: {exc}"
                 ) from None
+            measure.check_reachable(config, f"{where} ({key}={format_value(value)})")
 
 
 def check_sampler_and_pruner(spec: SweepSpec) -> None:
@@ -427,6 +476,11 @@ def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
         "aggregate": spec.aggregate,
         "k": spec.k,
         "direction": spec.direction,
+        "episode": spec.episode,
+        "window": spec.window,
+        "threshold": spec.threshold,
+        "across_seeds": spec.across_seeds,
+        "quantile": spec.quantile,
         "seeds_per_trial": spec.seeds_per_trial,
         "params": sorted(spec.params),
         "space": {
@@ -443,7 +497,8 @@ def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
 
 # What may not change while a study runs: its trials would no longer be comparable.
 FIXED_SPEC_KEYS = (
-    "metric", "aggregate", "k", "direction", "seeds_per_trial", "params", "space",
+    "metric", "aggregate", "k", "direction", "episode", "window", "threshold", "across_seeds",
+    "quantile", "seeds_per_trial", "params", "space",
     "base_overrides", "mode", "overrides",
 )  # fmt: skip
 
@@ -482,8 +537,12 @@ def spec_changes(stored: dict, spec: SweepSpec, overrides: list[str] | None = No
     return changes
 
 
-# Searched keys that change the stacked tensors' shapes cannot share one population.
-SHAPE_KEYS = ("env.id", "agent.hidden_sizes", "agent.n_actors", "agent.precision")
+# Searched keys that change the stacked tensors' shapes, or what a step is (frames per
+# action, updates per step), cannot share one population: they go in a population=1 study.
+SHAPE_KEYS = (
+    "env.id", "agent.hidden_sizes", "agent.n_actors", "agent.precision", "agent.actor_q",
+    "agent.action_selection", "env.action_repeat", "train.utd",
+)  # fmt: skip
 
 
 def check_population_spec(spec, population: int) -> None:
@@ -496,7 +555,7 @@ def check_population_spec(spec, population: int) -> None:
     shaped = [k for k in spec.params if k in SHAPE_KEYS]
     if shaped and population > 1:
         raise UserError(
-            f"sweep spec {spec.path}: {shaped[0]} changes the ensemble's shape, so its trials "
-            "cannot share a population; use population=1 or take it out of params "
-            f"(shape keys: {', '.join(SHAPE_KEYS)})"
+            f"sweep spec {spec.path}: {shaped[0]} changes the ensemble's shape or what a step "
+            "is, so its trials cannot share a population; use population=1 or take it out of "
+            f"params (such keys: {', '.join(SHAPE_KEYS)})"
         )

@@ -1,0 +1,241 @@
+"""Sweep objectives that are a protocol's measure: each on a hand-made history, their
+reports to the pruner, seeds inside a trial, and episode-budgeted population sweeps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import FAST, TINY, refused, run_cli, trials
+from mlflow.tracking import MlflowClient
+from test_sweep import write_spec
+
+from tatd3.member import Progress
+from tatd3.sweep.measures import Measure
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+# Four evaluations (agent steps, env frames, mean) and ten episodes' returns.
+EVALS = [
+    {"step": 100, "env_step": 300, "mean": -50.0, "std": 1.0},
+    {"step": 200, "env_step": 600, "mean": 120.0, "std": 1.0},
+    {"step": 300, "env_step": 900, "mean": 310.0, "std": 1.0},
+    {"step": 400, "env_step": 1200, "mean": 290.0, "std": 1.0},
+]
+RETURNS = [float(r) for r in range(1, 11)]
+
+
+def progress(n_evals: int, n_episodes: int) -> Progress:
+    return Progress(EVALS[n_evals - 1]["step"] if n_evals else 0, 0, EVALS[:n_evals],
+                    RETURNS[:n_episodes])  # fmt: skip
+
+
+def test_training_mean_at_an_episode_and_so_far():
+    m = Measure(aggregate="train_mean_at_episode", episode=8, window=4)
+    assert m.value(progress(4, 10), 0) == np.mean([5, 6, 7, 8])  # at episode 8, not 10
+    assert m.value(progress(1, 3), 0) == np.mean([1, 2, 3])  # so far: fewer than the window
+    assert m.value(progress(1, 0), 0) is None  # no episode ended yet: nothing to report
+
+
+def test_frames_to_threshold_is_censored_at_the_budget():
+    m = Measure(aggregate="frames_to_threshold", threshold=300.0, direction="minimize")
+    assert m.value(progress(4, 0), 6000) == 900.0  # the first eval at or above 300
+    assert m.value(progress(3, 0), 6000) == 900.0  # so far: the same once reached
+    # Not reached: the budget plus the shortfall of the best eval (300 - 120).
+    assert m.value(progress(2, 0), 6000) == 6000.0 + 180.0
+    never_close = Measure(aggregate="frames_to_threshold", threshold=300.0, direction="minimize")
+    worse = never_close.value(progress(1, 0), 6000)  # best -50: shortfall 350
+    # Smaller is better: any run that got there beats any that did not, and of those that
+    # did not, the one with the better best eval ranks first.
+    assert 900.0 < 6000.0 < 6180.0 < worse == 6350.0
+
+
+def test_eval_measures_so_far():
+    assert Measure(aggregate="eval_auc").value(progress(4, 0), 0) == np.mean([-50, 120, 310, 290])
+    assert Measure(aggregate="eval_auc").value(progress(2, 0), 0) == 35.0
+    assert Measure(aggregate="last_k_mean", k=3).value(progress(2, 0), 0) == 35.0
+    assert Measure(aggregate="best").value(progress(4, 0), 0) == 310.0
+    assert Measure(aggregate="final").value(progress(4, 0), 0) == 290.0
+    assert Measure(aggregate="eval_auc").value(progress(0, 5), 0) is None
+
+
+def test_seeds_combine_by_mean_or_pessimistic_quantile():
+    values = [10.0, 20.0, 30.0, 40.0, 50.0]
+    assert Measure().across(values) == 30.0
+    low = Measure(across_seeds="quantile", quantile=0.25)
+    assert low.across(values) == 20.0  # larger is better: the lower quartile
+    frames = Measure(aggregate="frames_to_threshold", threshold=1.0, direction="minimize",
+                     across_seeds="quantile", quantile=0.25)  # fmt: skip
+    assert frames.across(values) == 40.0  # smaller is better: the upper quartile
+
+
+def test_a_trial_reports_its_objective_so_far(tmp_path):
+    """A one-at-a-time trial (population=1) reports the area under its eval curve so far at
+    each evaluation, and its value is that area at the end."""
+    objective = {"aggregate": "eval_auc"}
+    spec = write_spec(tmp_path / "s.yaml", objective=objective)
+    out = run_cli("sweep", str(spec), "n_trials=2", "study=auc", *TINY, "tracking=off",
+                  "out=sw", cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}", "auc"):
+        run = next((tmp_path / "sw" / "auc" / f"trial_{t.number:04d}").glob("seed_*"))
+        means = [e["mean"] for e in json.loads((run / "summary.json").read_text())["evals"]]
+        assert sorted(t.intermediate_values) == [200, 400, 600]
+        for i, step in enumerate((200, 400, 600)):
+            assert t.intermediate_values[step] == pytest.approx(np.mean(means[: i + 1]), abs=1e-9)
+        assert t.value == pytest.approx(np.mean(means), abs=1e-9)
+
+
+def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path, mlflow_db):
+    """seeds_per_trial: 2 in a population sweep: both seeds train in one process, the trial
+    reports and is worth their mean 100-episode (here 2-episode) training mean at episode 3,
+    and MLflow holds one run per seed tagged with its trial."""
+    mlflow_db(tmp_path / "mlflow.db")
+    objective = {"aggregate": "train_mean_at_episode", "episode": 3, "window": 2}
+    spec = write_spec(tmp_path / "s.yaml", objective=objective, seeds_per_trial=2)
+    out = run_cli("sweep", str(spec), "n_trials=2", "population=4", "study=paper", *TINY,
+                  "train.max_episodes=3", "train.total_steps=2000", "out=sw",
+                  cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    done = trials(f"sqlite:///{tmp_path / 'optuna.db'}", "paper")
+    assert [t.state.name for t in done] == ["COMPLETE", "COMPLETE"]
+    assert len({t.user_attrs["worker_pid"] for t in done}) == 1  # one process, both trials
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    for t in done:
+        runs = sorted((tmp_path / "sw" / "paper" / f"trial_{t.number:04d}").glob("seed_*"))
+        summaries = [json.loads((r / "summary.json").read_text()) for r in runs]
+        assert len(summaries) == 2 and all(s["episodes"] == 3 for s in summaries)
+        per_seed = [np.mean(s["episode_returns"][1:3]) for s in summaries]
+        assert t.value == pytest.approx(np.mean(per_seed), abs=1e-9)
+        # Pendulum's episodes are 200 steps, and a step evaluates before its episode ends:
+        # at 200 no episode has ended (no report), at 400 one has, at 600 two.
+        after = [[np.mean(s["episode_returns"][:n][-2:]) for s in summaries] for n in (1, 2)]
+        expected = dict(zip((400, 600), (np.mean(v) for v in after), strict=True))
+        assert t.intermediate_values == pytest.approx(expected, abs=1e-9)
+        ids = [t.user_attrs[f"mlflow_run_id_seed{s['seed']}"] for s in summaries]
+        tags = [client.get_run(i).data.tags for i in ids]
+        assert [tg["trial"] for tg in tags] == [str(t.number)] * 2
+        assert len({tg["trial_seed"] for tg in tags}) == 2
+
+
+@pytest.mark.parametrize(
+    "objective, args, needle",
+    [
+        ({"aggregate": "train_mean_at_episode", "episode": 300}, [], "train.max_episodes >= 300"),
+        ({"aggregate": "train_mean_at_episode", "episode": 5}, ["train.max_episodes=4"],
+         "train.max_episodes >= 5"),
+        ({"aggregate": "frames_to_threshold", "threshold": 300, "direction": "maximize"}, [],
+         "allowed: minimize"),
+        ({"aggregate": "frames_to_threshold"}, [], "objective.threshold=None"),
+        ({"aggregate": "last_k_mean", "k": 5}, [], "objective.k=5 needs 5 evaluations"),
+        ({"aggregate": "eval_auc", "episode": 3}, [], "objective.episode needs"),
+        ({"aggregate": "best", "across_seeds": "median"}, [], "objective.across_seeds"),
+        ({"aggregate": "best", "quantile": 2}, [], "objective.quantile=2"),
+        ({"aggregate": "best", "typo": 1}, [], "unknown field 'typo'"),
+    ],
+)  # fmt: skip
+def test_an_objective_the_budget_cannot_reach_is_refused(tmp_path, objective, args, needle):
+    spec = write_spec(tmp_path / "s.yaml", objective=objective)
+    out = refused("sweep", str(spec), "n_trials=1", *TINY, *args, cwd=tmp_path)
+    assert out.returncode == 2 and needle in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "optuna.db").exists()
+
+
+def _episode_sweep(tmp_path: Path, name: str, compact: bool):
+    """An episode-budgeted population sweep in this process (so that its trainer can be
+    looked at): 4 trials in a population of 4, each trial's episode budget searched."""
+    from tatd3 import command
+    from tatd3.sweep.objective import SweepContext
+    from tatd3.sweep.population import PopulationWorker
+    from tatd3.sweep.spec import load_spec
+    from tatd3.train import Trainer
+
+    params = {
+        "train.max_episodes": {"type": "int", "low": 1, "high": 4},
+        "agent.batch_size": {"type": "categorical", "choices": [16, 32]},
+    }
+    objective = {"aggregate": "train_mean_at_episode", "episode": 1}
+    spec = load_spec(write_spec(tmp_path / f"{name}.yaml", params=params, objective=objective))
+    overrides = [*FAST, "train.total_steps=2000", "train.eval_every=200", "tracking=off"]
+    ctx = SweepContext(
+        spec=spec, storage_url=f"sqlite:///{tmp_path / name}.db", study_name=name,
+        cli_overrides=overrides, make_config=command.load_config, out_dir=tmp_path / name,
+        threads=1, parent_run_id=None, tracking_uri=None, population=4,
+    )  # fmt: skip
+    worker = PopulationWorker(ctx, 4, 4, 0)
+    original = Trainer.__init__
+
+    def init(self, *a, **k):
+        original(self, *a, **k)
+        self.compact = compact
+
+    Trainer.__init__ = init
+    try:
+        worker.run()
+    finally:
+        Trainer.__init__ = original
+    return worker.trainer, trials(ctx.storage_url, name)
+
+
+def test_episode_budgeted_population_sweep_drops_finished_members(tmp_path):
+    """Trials end at their episode budgets; with no trial left to refill their slots, their
+    members leave the stacked update, and every trial's evaluations, reports and value
+    equal those of the path that computes them to the end."""
+    full, kept = _episode_sweep(tmp_path, "full", compact=False)
+    cut, compacted = _episode_sweep(tmp_path, "cut", compact=True)
+    budgets = [t.params["train.max_episodes"] for t in kept]
+    assert len(set(budgets)) > 1, budgets  # the sampler's seed gives different budgets
+    counts = [n for _, n in cut.stacked_history]
+    assert full.stacked_history == [(0, 4)]
+    assert counts[0] == 4 and counts == sorted(counts, reverse=True) and counts[-1] < 4
+    assert len(counts) == len(set(budgets))  # one drop per budget that ends before the last
+    for a, b in zip(kept, compacted, strict=True):
+        assert a.params == b.params and a.state.name == b.state.name == "COMPLETE"
+        assert a.value == b.value and a.intermediate_values == b.intermediate_values
+    for a, b in zip(full.members, cut.members, strict=True):
+        assert a.evals == b.evals and a.episode_returns == b.episode_returns
+
+
+EXPLORATION = {
+    "agent.noise_schedule": {
+        "type": "categorical",
+        "choices": ["constant", "linear", "exponential"],
+    },
+    "agent.exploration_noise": {"type": "float", "low": 0.1, "high": 0.5},
+    "agent.exploration_noise_final": {"type": "float", "low": 0.01, "high": 0.1},
+    "agent.noise_decay_steps": {"type": "int", "low": 200, "high": 600},
+    "train.learning_starts": {"type": "int", "low": 50, "high": 150},
+    "env.fall_penalty": {"type": "float", "low": -100.0, "high": -10.0},
+}
+
+
+def test_population_sweep_searches_exploration_keys(tmp_path):
+    """The seed paper's future work asks for better exploration: the noise schedule, its
+    values, the random-action phase and the fall penalty are searched per member of one
+    population, and each trial's run trains with its own values."""
+    import yaml
+
+    spec = write_spec(tmp_path / "s.yaml", params=EXPLORATION)
+    out = run_cli("sweep", str(spec), "n_trials=3", "population=3", *TINY, "tracking=off",
+                  "out=sw", cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    done = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert [t.state.name for t in done] == ["COMPLETE"] * 3
+    assert len({t.user_attrs["worker_pid"] for t in done}) == 1
+    for t in done:
+        run = next((tmp_path / "sw" / "t" / f"trial_{t.number:04d}").glob("seed_*"))
+        config = yaml.safe_load((run / "config.yaml").read_text())
+        for key, value in t.params.items():
+            group, name = key.split(".")
+            assert config[group][name] == value, key
+
+
+@pytest.mark.parametrize("key", ["env.action_repeat", "train.utd"])
+def test_keys_that_change_what_a_step_is_stay_out_of_a_population(tmp_path, key):
+    spec = write_spec(tmp_path / "s.yaml", params={key: {"type": "int", "low": 1, "high": 3}})
+    out = refused("sweep", str(spec), "population=2", *TINY, cwd=tmp_path)
+    assert out.returncode == 2 and key in out.stderr and "population=1" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
