@@ -217,6 +217,29 @@ def bootstrap_mean_ci(values, level: float = 0.95, n: int = 2000, seed: int = 0)
     return float(arr.mean()), float(lo), float(hi)
 
 
+PAIRED_TEST = "paired t-test (scipy.stats.ttest_rel), two-sided; 95% t interval"
+
+
+def paired_difference(a, b, level: float = 0.95) -> dict:
+    """``a - b`` over paired runs (the same seeds): the mean difference, its t interval at
+    ``level`` and the two-sided paired t-test's p-value (``scipy.stats.ttest_rel``); ``n``
+    pairs. Fewer than 2 pairs: no interval and no p-value (NaN)."""
+    from scipy import stats
+
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    n = len(d)
+    mean = float(d.mean()) if n else np.nan
+    out = {"mean": mean, "low": np.nan, "high": np.nan, "p": np.nan, "n": n}
+    if n < 2:
+        return out
+    se = float(d.std(ddof=1)) / np.sqrt(n)
+    if se == 0.0:  # every pair differs by the same amount: no spread to test against
+        return {**out, "low": mean, "high": mean, "p": 1.0 if mean == 0 else 0.0}
+    half = float(stats.t.ppf((1 + level) / 2, n - 1)) * se
+    p = float(stats.ttest_rel(np.asarray(a, float), np.asarray(b, float)).pvalue)
+    return {**out, "low": mean - half, "high": mean + half, "p": p}
+
+
 def first_reached(points, threshold: float = SOLVED_THRESHOLD):
     """The step (frames) of the first ``(step, value)`` point at or above ``threshold``, in
     the order given; None if none is."""

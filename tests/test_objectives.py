@@ -239,3 +239,47 @@ def test_keys_that_change_what_a_step_is_stay_out_of_a_population(tmp_path, key)
     out = refused("sweep", str(spec), "population=2", *TINY, cwd=tmp_path)
     assert out.returncode == 2 and key in out.stderr and "population=1" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_validation_against_a_control_gives_paired_differences(tmp_path):
+    """``validate=true control=...`` trains the top trials and the control on the same fresh
+    seeds, in one population, and each config's row holds its paired difference from the
+    control with a 95% t interval and a paired t-test's p-value, as computed by hand."""
+    import pandas as pd
+    from scipy import stats
+
+    spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"})
+    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking=off", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    bad = refused("best", "study=t", "validate=true", "control=no_such_experiment", cwd=tmp_path)
+    assert bad.returncode == 2 and "paper_normal_untuned" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+    control = "agent.actor_lr=0.001 agent.batch_size=64 agent.exploration_noise=0.1"
+    out = run_cli("best", "study=t", "top=2", "validate=true", "seeds=3", f"control={control}",
+                  f"out={tmp_path / 'b.yaml'}", "tracking=off", cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
+    assert len(json.loads((where / "population.json").read_text())["members"]) == 9  # together
+    table = pd.read_csv(where / "validation.csv")
+    assert set(table["trial"][:2]) == {"0", "1"} and table["trial"][2] == "control"
+    ctrl = table[table["trial"] == "control"].iloc[0]
+    assert ctrl["control"] == control and pd.isna(ctrl["rank"])
+    theirs = [float(v) for v in ctrl["validate_values"].split()]
+    row = table.iloc[0]
+    mine = [float(v) for v in row["validate_values"].split()]
+    assert row["seeds"] == ctrl["seeds"]  # the same fresh seeds
+    d = np.array(mine) - np.array(theirs)
+    se = d.std(ddof=1) / np.sqrt(3)
+    half = stats.t.ppf(0.975, 2) * se
+    p = 2 * stats.t.sf(abs(d.mean() / se), 2)
+    assert row["diff_mean"] == pytest.approx(d.mean(), abs=1e-9)
+    assert row["diff_ci_low"] == pytest.approx(d.mean() - half, abs=1e-9)
+    assert row["diff_ci_high"] == pytest.approx(d.mean() + half, abs=1e-9)
+    assert row["p_value"] == pytest.approx(p, rel=1e-9)
+    assert bool(row["beats_control"]) == (d.mean() - half > 0)
+    # The verdicts, in sentences, printed and beside the table.
+    text = (where / "validation.md").read_text()
+    assert f"Trial {row['trial']} " in text and "the control (" in text
+    assert ("No config beat the control" in text) == (not table["beats_control"][:2].any())
+    assert "be told apart" in text and "paired t-test" in text
+    assert text.splitlines()[0] in out.stdout

@@ -270,7 +270,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
                 first_where / d / "validation_test.json"
             ).read_text()
             assert not (where / d / "checkpoints").exists()
-    ranking = out.stdout.split("95% interval")[1].strip().splitlines()[1:]
+    ranking = out.stdout.split("95% interval")[1].strip().split("\n\n")[0].splitlines()[1:]
     assert [ln.split()[0] for ln in ranking] == ["1", "2"]
     means = [float(ln.split()[3]) for ln in ranking]
     assert means == sorted(means, reverse=True)

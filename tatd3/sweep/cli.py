@@ -30,6 +30,7 @@ BEST_KEYS = {
     "test_episodes": 0,
     "resume": "",
     "chunk": 0,
+    "control": "",
 }
 
 
@@ -285,7 +286,12 @@ def _close_sweep(ctx, study, status: str) -> None:
 
 def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 test_episodes=0
-    chunk=0 + overrides] [validate=true resume=<validation dir> chunk=0]
+    chunk=0 control=<experiment or "key=value ..."> + overrides] [validate=true
+    resume=<validation dir> chunk=0]
+
+    control= trains a control on the same fresh seeds (an experiment such as
+    paper_normal_untuned, or overrides of the study's protocol) and gives each config's paired
+    difference from it on the study's objective: 95% t interval, paired t-test p-value.
 
     chunk=N trains at most N of the validation's runs now (the cheapest first) and says how
     to go on; each later resume= trains the next N, and the last writes validation.csv."""
@@ -331,6 +337,7 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
         resume=Path(opts["resume"]) if opts["resume"] else None,
         chunk=opts["chunk"],
         command_line=command_line,
+        control=opts["control"] or None,
     )
     if results is None:
         again = f" chunk={opts['chunk']}" if opts["chunk"] else ""
@@ -357,6 +364,24 @@ def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
             raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 0")
     if opts["chunk"] and not opts["validate"]:
         raise UserError(f"chunk={opts['chunk']} needs validate=true")
+    if opts["control"] and not opts["validate"]:
+        raise UserError(f"control={opts['control']!r} needs validate=true")
+    if opts["control"] and opts["resume"]:
+        raise UserError(
+            f"control={opts['control']!r} cannot be given with resume=; the validation goes "
+            "on with the control it started with"
+        )
+    if opts["control"] and "=" not in opts["control"]:
+        known = sorted(p.stem for p in (command.CONF_DIR / "experiment").glob("*.yaml"))
+        local = command.local_conf()
+        if local is not None:
+            known += sorted(p.stem for p in (local / "experiment").glob("*.yaml"))
+        if opts["control"] not in known:
+            raise UserError(
+                f"control={opts['control']!r} is not an experiment; allowed: one of "
+                f'{", ".join(known)}, or overrides such as "agent.actor_lr=0.001 '
+                'agent.batch_size=256"'
+            )
     if opts["resume"]:
         if not opts["validate"]:
             raise UserError(f"resume={opts['resume']!r} needs validate=true")
@@ -394,19 +419,21 @@ def _print_best(study, storage: str, name: str, rows: list[dict]) -> None:
 
 def _print_validation(results: list[dict], where: Path, seeds: int) -> None:
     per = len(results[0]["seeds"]) if results else seeds
+    control = any(r["trial"] == "control" for r in results)
     print(
-        f"\nvalidation: top {len(results)} trials x {per} fresh seeds, ranked by mean"
-        f" (runs and validation.csv in {where})"
+        f"\nvalidation: top {len(results) - control} trials"
+        f"{' and the control' if control else ''} x {per} fresh seeds, ranked by mean"
+        f" (runs, validation.csv and validation.md in {where})"
     )
     print(
-        f"{'rank':>4}  {'trial':>5}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
+        f"{'rank':>4}  {'trial':>7}  {'sweep':>9}  {'mean':>9}  {'95% interval':<20}"
         f"  {'final med':>9}  {'final IQM':>9}  {'test IQM':>8}  {'final test':>10}"
-        f"  {'ep->300':>7}  "
-        f"{'frames->eval 300':>16}"
+        f"  {'ep->300':>7}  {'frames->eval 300':>16}"
+        + (f"  {'- control':>9}  {'95% interval':<20}  {'p':>6}" if control else "")
     )
 
     def show(v, fmt="{:.1f}"):
-        return fmt.format(v) if v is not None else "-"
+        return fmt.format(v) if v is not None and v == v else "-"
 
     for i, r in enumerate(results, 1):
         n = len(r["seeds"])
@@ -415,9 +442,22 @@ def _print_validation(results: list[dict], where: Path, seeds: int) -> None:
         interval = f"[{show(r['ci_low'], '{:.2f}')}, {show(r['ci_high'], '{:.2f}')}]"
         to_300 = show(r["episodes_to_300_median"], "{:.0f}")
         frames = show(r["frames_to_eval_300_median"], "{:.0f}")
+        rank = "-" if r["trial"] == "control" else str(i)
+        paired = ""
+        if control and r["trial"] != "control":
+            diff = f"[{show(r['diff_ci_low'], '{:.2f}')}, {show(r['diff_ci_high'], '{:.2f}')}]"
+            p_value = show(r["p_value"], "{:.3f}")
+            paired = f"  {show(r['diff_mean'], '{:+.2f}'):>9}  {diff:<20}  {p_value:>6}"
+        elif control:
+            paired = f"  {'':>9}  {'':<20}  {'':>6}"
         print(
-            f"{i:>4}  {r['trial']:>5}  {r['value']:>9.2f}  {r['validate_mean']:>9.2f}  "
-            f"{interval:<20}  {show(r['final_median']):>9}  {show(r['final_iqm']):>9}  "
-            f"{show(r['test_iqm']):>8}  {show(r['test_final_iqm']):>10}  {to_300:>7}  "
-            f"{frames:>16}  ({solved})"
+            f"{rank:>4}  {r['trial']!s:>7}  {show(r['value'], '{:.2f}'):>9}  "
+            f"{r['validate_mean']:>9.2f}  {interval:<20}  {show(r['final_median']):>9}  "
+            f"{show(r['final_iqm']):>9}  {show(r['test_iqm']):>8}  "
+            f"{show(r['test_final_iqm']):>10}  {to_300:>7}  {frames:>16}{paired}  ({solved})"
         )
+    sentences = results[0].get("sentences", []) if results else []
+    if sentences:
+        print()
+        for sentence in sentences:
+            print(sentence)

@@ -11,9 +11,11 @@ import yaml
 from tatd3.checkpoint import atomic_write_text
 from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
+from tatd3.member import Progress
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.run import VALIDATION_TESTS as TESTS
-from tatd3.sweep.objective import MakeConfig, aggregate, format_value
+from tatd3.sweep.measures import Measure, frame_budget
+from tatd3.sweep.objective import MakeConfig, format_value
 from tatd3.sweep.spec import trial_overrides
 from tatd3.sweep.study import best_table
 from tatd3.tracking import make_logger
@@ -146,6 +148,30 @@ def _set(tree: dict, key: str, value) -> None:
     node[parts[-1]] = value
 
 
+def control_row(best: dict, control: str) -> dict:
+    """The control of a validation, as a row like a trial's: the study's protocol (the best
+    trial's overrides without its sampled values) with ``control``'s hyperparameters.
+    ``control`` is an experiment (``paper_normal_untuned``: it takes the place of the
+    study's ``+experiment=``) or overrides separated by spaces (``agent.actor_lr=1e-3 ...``)."""
+    sampled = set(best["params"])
+    overrides = [o for o in best["overrides"] if o.partition("=")[0].lstrip("+~") not in sampled]
+    if "=" in control:
+        overrides += control.split()
+    else:
+        experiment = [i for i, o in enumerate(overrides) if o.lstrip("+").startswith("experiment=")]
+        if experiment:
+            overrides[experiment[0]] = f"+experiment={control}"
+        else:
+            overrides.insert(0, f"+experiment={control}")
+    return {
+        "trial": CONTROL, "value": None, "state": "CONTROL", "duration_s": None, "params": {},
+        "overrides": overrides, "schedule": None, "final_params": None, "control": control,
+    }  # fmt: skip
+
+
+CONTROL = "control"
+
+
 def validate_top(
     study: optuna.Study,
     top: int,
@@ -158,6 +184,7 @@ def validate_top(
     resume: Path | None = None,
     chunk: int = 0,
     command_line: str = "tatd3 best",
+    control: str | None = None,
 ) -> tuple[list[dict] | None, Path, int]:
     """Retrain the top trials with fresh seeds, all of them as one population when their
     configs can share one (else one after another); rank by the mean objective with a 95%
@@ -171,15 +198,20 @@ def validate_top(
     steps), so that a validation too long for one sitting goes on in parts that each finish;
     a population in progress is always resumed first, whatever its size. Returns the ranked
     rows (None while runs are left), the validation dir (``validation.csv`` in it once every
-    run has finished) and how many runs are left."""
+    run has finished) and how many runs are left.
+
+    ``control`` (:func:`control_row`) trains on the same seeds beside them: each config's
+    row then holds its paired per-seed difference from the control on the study's
+    objective, with a 95% t interval and a paired t-test's p-value."""
     if resume is not None:
         where = Path(resume)
         plan = _read_plan(where, study.study_name)
         run_overrides = [[*ov, *(extra_overrides or [])] for ov in plan["overrides"]]
     else:
         where, plan, run_overrides = _new_plan(
-            study, top, seeds, make_config, out_dir, first_seed, extra_overrides, test_episodes
-        )
+            study, top, seeds, make_config, out_dir, first_seed, extra_overrides, test_episodes,
+            control,
+        )  # fmt: skip
     dirs = [where / d for d in plan["dirs"]]
     try:
         summaries = _train_validation(
@@ -200,7 +232,10 @@ def validate_top(
     if left:
         return None, where, left
     rows, owners = plan["rows"], plan["owners"]
-    ranked = _rank_validation(study, rows, dirs, owners, summaries, plan["test_episodes"], where)
+    budgets = plan.get("frame_budgets") or [0] * len(dirs)
+    ranked = _rank_validation(
+        study, rows, dirs, owners, summaries, plan["test_episodes"], where, budgets
+    )
     return ranked, where, 0
 
 
@@ -213,6 +248,7 @@ def _new_plan(
     first_seed: int,
     extra_overrides: list[str] | None,
     test_episodes: int,
+    control: str | None = None,
 ) -> tuple[Path, dict, list[list[str]]]:
     """A new validation of the top trials: its dir, its ``validation_plan.json`` (written)
     and each run's overrides."""
@@ -220,6 +256,8 @@ def _new_plan(
     from tatd3.population import check_shared, new_population_id
 
     rows = [r for r in best_table(study, top) if r["value"] is not None]
+    if control:
+        rows.append(control_row(rows[0], control))
     vid = new_population_id()
     where = out_dir / study.study_name / f"validate-{vid}"
     seed_range = range(first_seed, first_seed + seeds)
@@ -236,7 +274,14 @@ def _new_plan(
         ]
         for _, row, seed in runs
     ]
-    configs = [make_config(ov) for ov in run_overrides]
+    configs = []
+    for ov, (_, row, _) in zip(run_overrides, runs, strict=True):
+        try:
+            configs.append(make_config(ov))
+        except UserError as exc:
+            if row["trial"] != CONTROL:
+                raise
+            raise UserError(f"control={row['control']!r} does not make a run: {exc}") from None
     try:
         check_shared(configs)
         together = len(configs) > 1
@@ -246,7 +291,7 @@ def _new_plan(
         "study": study.study_name,
         "id": vid,
         "rows": rows,
-        "dirs": [f"trial_{row['trial']:04d}_s{seed}" for _, row, seed in runs],
+        "dirs": [_run_dir_name(row, seed) for _, row, seed in runs],
         "names": [f"{study.study_name}/validate-t{row['trial']}-s{seed}" for _, row, seed in runs],
         "owners": [i for i, _, _ in runs],
         # What makes each run again (the runs of later chunks, a sequential validation's
@@ -256,12 +301,21 @@ def _new_plan(
         ],
         # Per run, batch size x agent steps: what its updates cost, for chunk=.
         "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
+        # Per run, where frames_to_threshold censors (tatd3.sweep.measures.frame_budget).
+        "frame_budgets": [frame_budget(c) for c in configs],
+        "control": control,
         "together": together,
         "test_episodes": test_episodes,
     }
     where.mkdir(parents=True, exist_ok=True)
     write_json(where / PLAN, plan)
     return where, plan, run_overrides
+
+
+def _run_dir_name(row: dict, seed: int) -> str:
+    if row["trial"] == CONTROL:
+        return f"control_s{seed}"
+    return f"trial_{row['trial']:04d}_s{seed}"
 
 
 def _validation_logger(config, run_dir: Path, name: str, vid: str):
@@ -434,55 +488,133 @@ def _rank_validation(
     summaries: list[dict],
     test_episodes: int,
     where: Path,
+    budgets: list[int],
 ) -> list[dict]:
-    """The ranked rows; ``owners[j]`` is the index in ``rows`` of run ``dirs[j]``."""
-    from tatd3.analysis import bootstrap_mean_ci, first_reached, iqm, median_reached
-
-    spec_attrs = study.user_attrs.get("spec", {})
-    how, k = spec_attrs.get("aggregate", "last_k_mean"), int(spec_attrs.get("k", 3))
-    results = []
-    for i, row in enumerate(rows):
-        mine = [(s, d) for s, d, o in zip(summaries, dirs, owners, strict=True) if o == i]
-        values = [aggregate(s["evals"], how, k) for s, _ in mine]
-        finals = [s["final_eval_mean"] for s, _ in mine]
-        _, lo, hi = bootstrap_mean_ci(values, n=10_000)
-        tests, final_tests = [], []
-        if test_episodes:
-            for _, d in mine:
-                done = _test_run(d, test_episodes)
-                final_tests.append(done["final"])
-                tests.append(done["best"])
-        episodes = [s["episodes_to_300"] for s, _ in mine]
-        first = [first_reached((e["env_step"], e["mean"]) for e in s["evals"]) for s, _ in mine]
-        results.append(
-            {
-                **row,
-                "validate_mean": float(np.mean(values)),
-                "ci_low": lo,
-                "ci_high": hi,
-                "validate_values": values,
-                "final_median": float(np.median(finals)),
-                "final_iqm": iqm(finals),
-                "test_median": float(np.median(tests)) if tests else None,
-                "test_iqm": iqm(tests) if tests else None,
-                "test_values": tests,
-                "test_final_median": float(np.median(final_tests)) if final_tests else None,
-                "test_final_iqm": iqm(final_tests) if final_tests else None,
-                "test_final_values": final_tests,
-                "solved_seeds": sum(e is not None for e in episodes),
-                "reached_eval_300_seeds": sum(f is not None for f in first),
-                # Over all the seeds, one that never got there counting as never.
-                "episodes_to_300_median": median_reached(episodes),
-                "frames_to_eval_300_median": median_reached(first),
-                "episodes_to_300": episodes,
-                "frames_to_eval_300": first,
-                "seeds": [s["seed"] for s, _ in mine],
-            }
-        )
+    """The ranked rows (the control, if any, last); ``owners[j]`` is the index in ``rows``
+    of run ``dirs[j]``; ``budgets[j]`` its frame budget."""
+    measure = Measure.of(study.user_attrs.get("spec", {}))
+    runs = list(zip(summaries, dirs, owners, budgets, strict=True))
+    results = [
+        _validation_row(row, [(s, d, b) for s, d, o, b in runs if o == i], measure, test_episodes)
+        for i, row in enumerate(rows)
+    ]
+    control = [r for r in results if r["trial"] == CONTROL]
+    results = [r for r in results if r["trial"] != CONTROL]
     reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
     results.sort(key=lambda r: r["validate_mean"], reverse=reverse)
+    if control:
+        for r in results:
+            r.update(_paired(r, control[0], reverse))
+    results += control
     _write_validation(results, where / "validation.csv")
+    sentences = validation_sentences(results, measure)
+    atomic_write_text(where / "validation.md", "\n\n".join(sentences) + "\n")
+    for r in results:
+        r["sentences"] = sentences
     return results
+
+
+def _validation_row(row: dict, mine: list[tuple], measure: Measure, test_episodes: int) -> dict:
+    """One config's measures over its seeds (``mine``: summary, run dir, frame budget)."""
+    from tatd3.analysis import bootstrap_mean_ci, first_reached, iqm, median_reached
+
+    values = [measure.value(Progress.of_summary(s), b) for s, _, b in mine]
+    values = [np.nan if v is None else v for v in values]
+    finals = [s["final_eval_mean"] for s, _, _ in mine]
+    _, lo, hi = bootstrap_mean_ci(values, n=10_000)
+    tests, final_tests = [], []
+    if test_episodes:
+        for _, d, _ in mine:
+            done = _test_run(d, test_episodes)
+            final_tests.append(done["final"])
+            tests.append(done["best"])
+    episodes = [s["episodes_to_300"] for s, _, _ in mine]
+    first = [first_reached((e["env_step"], e["mean"]) for e in s["evals"]) for s, _, _ in mine]
+
+    def middle(xs, how):
+        return how(xs) if xs else None
+
+    return {
+        **row,
+        "validate_mean": float(np.mean(values)),
+        "ci_low": lo,
+        "ci_high": hi,
+        "validate_values": values,
+        "final_median": float(np.median(finals)),
+        "final_iqm": iqm(finals),
+        "test_median": middle(tests, lambda x: float(np.median(x))),
+        "test_iqm": middle(tests, iqm),
+        "test_values": tests,
+        "test_final_median": middle(final_tests, lambda x: float(np.median(x))),
+        "test_final_iqm": middle(final_tests, iqm),
+        "test_final_values": final_tests,
+        "solved_seeds": sum(e is not None for e in episodes),
+        "reached_eval_300_seeds": sum(f is not None for f in first),
+        # Over all the seeds, one that never got there counting as never.
+        "episodes_to_300_median": median_reached(episodes),
+        "frames_to_eval_300_median": median_reached(first),
+        "episodes_to_300": episodes,
+        "frames_to_eval_300": first,
+        "seeds": [s["seed"] for s, _, _ in mine],
+    }
+
+
+def _paired(row: dict, control: dict, larger_is_better: bool) -> dict:
+    """``row`` against the control on the same seeds: the difference (row - control) of the
+    objective, its 95% t interval and the paired t-test's p-value; ``beats_control`` when
+    the whole interval lies on the better side of 0."""
+    from tatd3.analysis import paired_difference
+
+    theirs = dict(zip(control["seeds"], control["validate_values"], strict=True))
+    seeds = [s for s in row["seeds"] if s in theirs]
+    mine = dict(zip(row["seeds"], row["validate_values"], strict=True))
+    d = paired_difference([mine[s] for s in seeds], [theirs[s] for s in seeds])
+    beats = d["low"] > 0 if larger_is_better else d["high"] < 0
+    better = sum((mine[s] > theirs[s]) == larger_is_better and mine[s] != theirs[s] for s in seeds)
+    return {
+        "diff_mean": d["mean"], "diff_ci_low": d["low"], "diff_ci_high": d["high"],
+        "p_value": d["p"], "paired_seeds": d["n"], "seeds_better": better,
+        "beats_control": bool(beats),
+    }  # fmt: skip
+
+
+def validation_sentences(results: list[dict], measure: Measure) -> list[str]:
+    """What the validation table says, in plain sentences: each config against the control,
+    whether any beat it, and whether the top two can be told apart."""
+    from tatd3.analysis import PAIRED_TEST, paired_difference
+
+    what = measure.name()
+    configs = [r for r in results if r["trial"] != CONTROL]
+    control = next((r for r in results if r["trial"] == CONTROL), None)
+    out = []
+    if control is not None:
+        for r in configs:
+            verdict = "beats" if r["beats_control"] else "does not beat"
+            out.append(
+                f"Trial {r['trial']} {verdict} the control ({control['control']}) on {what}: "
+                f"paired difference {r['diff_mean']:+.2f} over {r['paired_seeds']} seeds, 95% "
+                f"interval [{r['diff_ci_low']:.2f}, {r['diff_ci_high']:.2f}], p = "
+                f"{r['p_value']:.3g}; better on {r['seeds_better']} of {r['paired_seeds']} seeds."
+            )
+        if not any(r["beats_control"] for r in configs):
+            out.append(
+                f"No config beat the control ({control['control']}) on {what}: none has a "
+                "paired 95% interval on the better side of 0."
+            )
+    if len(configs) >= 2:
+        a, b = configs[0], configs[1]
+        theirs = dict(zip(b["seeds"], b["validate_values"], strict=True))
+        seeds = [s for s in a["seeds"] if s in theirs]
+        mine = dict(zip(a["seeds"], a["validate_values"], strict=True))
+        d = paired_difference([mine[s] for s in seeds], [theirs[s] for s in seeds])
+        apart = d["low"] > 0 or d["high"] < 0
+        out.append(
+            f"Trials {a['trial']} and {b['trial']} (ranks 1 and 2) "
+            f"{'can' if apart else 'cannot'} be told apart on {what}: difference "
+            f"{d['mean']:+.2f}, 95% interval [{d['low']:.2f}, {d['high']:.2f}], p = {d['p']:.3g}."
+        )
+    out.append(f"Test: {PAIRED_TEST}, over the fresh seeds each pair of configs shares.")
+    return out
 
 
 def _write_validation(results: list[dict], path: Path) -> None:
@@ -493,12 +625,12 @@ def _write_validation(results: list[dict], path: Path) -> None:
     table = pd.DataFrame(
         [
             {
-                "rank": i,
+                "rank": None if r["trial"] == CONTROL else i,
                 "trial": r["trial"],
                 "sweep_value": r["value"],
                 **{k: format_value(v) for k, v in r["params"].items()},
                 **{
-                    key: r[key]
+                    key: r.get(key)
                     for key in (
                         "validate_mean",
                         "ci_low",
@@ -513,9 +645,18 @@ def _write_validation(results: list[dict], path: Path) -> None:
                         "reached_eval_300_seeds",
                         "episodes_to_300_median",
                         "frames_to_eval_300_median",
+                        # Against the control (where there is one), on the same seeds.
+                        "diff_mean",
+                        "diff_ci_low",
+                        "diff_ci_high",
+                        "p_value",
+                        "seeds_better",
+                        "beats_control",
                     )
                 },  # fmt: skip
+                "control": r.get("control"),
                 "seeds": " ".join(map(str, r["seeds"])),
+                "validate_values": " ".join(repr(float(v)) for v in r["validate_values"]),
                 "episodes_to_300": " ".join(map(str, r["episodes_to_300"])),
                 "frames_to_eval_300": " ".join(map(str, r["frames_to_eval_300"])),
                 "test_values": " ".join(f"{v:.1f}" for v in r["test_values"]),
