@@ -6,10 +6,10 @@
 study: solve_fast
 
 objective:
-  metric: eval/mean        # deterministic evaluation return, 10 episodes
-  aggregate: last_k_mean   # mean of the last 3 evaluations: rewards a policy that stays up
-  k: 3
-  direction: maximize
+  aggregate: frames_to_threshold  # env frames to the first eval >= 300 (fewer is better)
+  threshold: 300
+  frame_budget: 160000     # censored at the largest budget: 40k agent steps x action repeat 4
+  direction: minimize
 
 sampler:
   name: tpe

@@ -134,6 +134,8 @@ def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path,
         ({"aggregate": "best", "across_seeds": "median"}, [], "objective.across_seeds"),
         ({"aggregate": "best", "quantile": 2}, [], "objective.quantile=2"),
         ({"aggregate": "best", "typo": 1}, [], "unknown field 'typo'"),
+        ({"aggregate": "frames_to_threshold", "threshold": 1, "frame_budget": 100}, [],
+         "objective.frame_budget=100 is below a trial's 600 frames"),
     ],
 )  # fmt: skip
 def test_an_objective_the_budget_cannot_reach_is_refused(tmp_path, objective, args, needle):
@@ -283,3 +285,17 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     assert ("No config beat the control" in text) == (not table["beats_control"][:2].any())
     assert "be told apart" in text and "paired t-test" in text
     assert text.splitlines()[0] in out.stdout
+
+
+def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):
+    """Searching the action repeat gives trials different frame budgets: censoring each at its
+    own would rank a short budget's miss above a long budget's hit, so it is refused until
+    the spec names one budget for all."""
+    params = {"env.action_repeat": {"type": "int", "low": 1, "high": 2}}
+    objective = {"aggregate": "frames_to_threshold", "threshold": 1}
+    spec = write_spec(tmp_path / "s.yaml", params=params, objective=objective)
+    out = refused("sweep", str(spec), "n_trials=1", *TINY, cwd=tmp_path)
+    assert out.returncode == 2 and "set objective.frame_budget" in out.stderr, out.stderr
+    m = Measure(aggregate="frames_to_threshold", threshold=300.0, direction="minimize",
+                frame_budget=10_000)  # fmt: skip
+    assert m.value(progress(2, 0), 600) == 10_000 + 180.0

@@ -41,6 +41,9 @@ class Measure:
     direction: str = "maximize"
     across_seeds: str = "mean"
     quantile: float = 0.25
+    frame_budget: int | None = None
+    """frames_to_threshold: where every trial is censored (default: each run's own budget,
+    which must then be the same across the space)."""
 
     @classmethod
     def of(cls, spec) -> Measure:
@@ -56,6 +59,7 @@ class Measure:
             direction=get("direction", "maximize"),
             across_seeds=get("across_seeds", "mean"),
             quantile=float(get("quantile", 0.25)),
+            frame_budget=get("frame_budget", None),
         )
 
     # ------------------------------------------------------------------ values
@@ -79,7 +83,8 @@ class Measure:
             hit = next((e for e in progress.evals if e["mean"] >= self.threshold), None)
             if hit is not None:
                 return float(hit["env_step"])
-            return float(frame_budget) + (self.threshold - max(means))
+            budget = self.frame_budget if self.frame_budget is not None else frame_budget
+            return float(budget) + (self.threshold - max(means))
         return float(np.mean(means[-self.k :]))
 
     def across(self, values: list[float]) -> float:
@@ -128,8 +133,12 @@ class Measure:
                     f"objective.direction={self.direction!r} is invalid for frames_to_threshold; "
                     "allowed: minimize (fewer frames is better)"
                 )
-        elif self.threshold is not None:
-            refuse("objective.threshold needs aggregate: frames_to_threshold")
+            budget = self.frame_budget
+            if budget is not None and (not isinstance(budget, int) or budget < 1):
+                refuse(f"objective.frame_budget={budget!r} is invalid; allowed: an integer >= 1")
+        elif self.threshold is not None or self.frame_budget is not None:
+            which = "threshold" if self.threshold is not None else "frame_budget"
+            refuse(f"objective.{which} needs aggregate: frames_to_threshold")
         if self.across_seeds not in ACROSS_SEEDS:
             refuse(
                 f"objective.across_seeds={self.across_seeds!r} is invalid; "
@@ -152,6 +161,13 @@ class Measure:
                 raise UserError(
                     f"{where}: objective.episode={self.episode} cannot be reached in "
                     f"train.total_steps={t.total_steps} (an episode takes at least one step)"
+                )
+        elif self.aggregate == "frames_to_threshold" and self.frame_budget is not None:
+            if frame_budget(config) > self.frame_budget:
+                raise UserError(
+                    f"{where}: objective.frame_budget={self.frame_budget} is below a trial's "
+                    f"{frame_budget(config)} frames (train.total_steps x env.action_repeat); "
+                    f"allowed: {frame_budget(config)} or more"
                 )
         elif self.aggregate == "last_k_mean" and t.max_episodes is None:
             evals = -(-t.total_steps // t.eval_every)  # one at every eval_every, one at the end

@@ -23,7 +23,7 @@ AGGREGATES = (
 METRICS = ("eval/mean", "train/episode_return")
 OBJECTIVE_FIELDS = (
     "metric", "aggregate", "k", "episode", "window", "threshold", "direction", "across_seeds",
-    "quantile",
+    "quantile", "frame_budget",
 )  # fmt: skip
 
 
@@ -82,6 +82,8 @@ class SweepSpec:
     across_seeds: str = "mean"
     """How a trial's seeds combine: mean, or their pessimistic quantile."""
     quantile: float = 0.25
+    frame_budget: int | None = None
+    """frames_to_threshold: where every trial is censored (see tatd3.sweep.measures)."""
     sampler: dict = field(default_factory=lambda: {"name": "tpe"})
     pruner: dict = field(default_factory=lambda: {"name": "median"})
     seeds_per_trial: int = 1
@@ -244,6 +246,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         threshold=objective.get("threshold"),
         across_seeds=objective.get("across_seeds", "mean"),
         quantile=objective.get("quantile", 0.25),
+        frame_budget=objective.get("frame_budget"),
         sampler=dict(raw.get("sampler") or {"name": "tpe"}),
         pruner=dict(raw.get("pruner") or {"name": "median"}),
         seeds_per_trial=int(raw.get("seeds_per_trial", 1)),
@@ -370,11 +373,12 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
     """Every value the spec's distributions can give at their edges makes a config the run
     accepts (``make_config`` validates it), before the study exists: one line naming the
     key, the value and why, so that a corrected spec can still use the study's name."""
-    from tatd3.sweep.measures import Measure
+    from tatd3.sweep.measures import Measure, frame_budget
 
     measure, where = Measure.of(spec), f"sweep spec {spec.path}"
     base = [*spec.base_overrides, *overrides]
-    measure.check_reachable(make_config(base), where)
+    first = make_config(base)
+    measure.check_reachable(first, where)
     for key, dist in spec.params.items():
         for value in boundary_values(dist):
             try:
@@ -384,6 +388,16 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
                     spec.path, f"{key} can be {format_value(value)}, which a run refuses: {exc}"
                 ) from None
             measure.check_reachable(config, f"{where} ({key}={format_value(value)})")
+            censored = measure.aggregate == "frames_to_threshold" and not measure.frame_budget
+            if censored and frame_budget(config) != frame_budget(first):
+                raise _spec_error(
+                    spec.path,
+                    f"{key}={format_value(value)} gives trials a budget of "
+                    f"{frame_budget(config)} frames, not {frame_budget(first)}: "
+                    "frames_to_threshold censors every trial at one budget; set "
+                    "objective.frame_budget (at least "
+                    "the largest trial's train.total_steps x env.action_repeat)",
+                )
 
 
 def check_sampler_and_pruner(spec: SweepSpec) -> None:
@@ -481,6 +495,7 @@ def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
         "threshold": spec.threshold,
         "across_seeds": spec.across_seeds,
         "quantile": spec.quantile,
+        "frame_budget": spec.frame_budget,
         "seeds_per_trial": spec.seeds_per_trial,
         "params": sorted(spec.params),
         "space": {
@@ -498,7 +513,7 @@ def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
 # What may not change while a study runs: its trials would no longer be comparable.
 FIXED_SPEC_KEYS = (
     "metric", "aggregate", "k", "direction", "episode", "window", "threshold", "across_seeds",
-    "quantile", "seeds_per_trial", "params", "space",
+    "quantile", "frame_budget", "seeds_per_trial", "params", "space",
     "base_overrides", "mode", "overrides",
 )  # fmt: skip
 
