@@ -1,16 +1,26 @@
-"""The same study twice: as population sweeps (one process) and as today's two workers.
+"""One study's trials three ways: a population sweep, and two plain workers in fp32 and bf16.
 
-    python experiments/population_sweep_throughput.py                    # 16 trials x 10k steps
-    python experiments/population_sweep_throughput.py --trials 8 --steps 2000 --population 4
+    python experiments/population_sweep_throughput.py            # 16 trials x 10k agent steps
+    python experiments/population_sweep_throughput.py --trials 8 --steps 3000 --runs population
 
-Both runs use ``sweeps/future_work.yaml`` on BipedalWalker-v3 with paper_normal's env
-settings (actions repeated 3 frames, a fall scoring -10), the same sampler seed, the same
-per-trial budget and no pruning, into fresh stores. It writes the two wall times and their
-ratio, with the machine, to ``--out`` (JSON). Run it with nothing else on the machine.
+Every run trains the same trials: the published future-work study's own trials
+(``experiments/results/future_work/trials.csv``, first tries only), 16 of them picked in
+proportion to the study's batch-size mix (64: 12, 128: 9, 256: 3, 512: 11, 1024: 13 of 48),
+enqueued in that order into a fresh store, on BipedalWalker-v3 with paper_normal's env
+settings (actions repeated 3 frames, a fall scoring -10), with the study's evaluations
+(every 5k agent steps, 5 episodes), no pruning. The runs:
 
-Result: experiments/results/population_sweep_throughput_small.json and _small_b256.json
-(2026-12-15, fp32): the population sweep took 2.1x the two workers' time with the batch size
-searched (before grouped batches) and 1.15x at a fixed batch of 256 (ratios 0.47 and 0.87).
+- ``population``: ``population=8 workers=1 threads=2`` at ``--precision`` (auto: bf16 where
+  the CPU has bf16 instructions);
+- ``two_fp32`` and ``two_bf16``: ``population=1 workers=2 threads=1``, today's way.
+
+Each worker writes where its wall time went (``TATD3_PHASES_DIR``, :mod:`tatd3.phases`: env
+stepping, action selection, update, evaluation, logging, checkpoints, the study's
+bookkeeping). The JSON at ``--out`` holds every run's wall time, worker-seconds by phase, the
+ratios against the population run, and the machine. Run it with nothing else on the machine.
+
+Result: experiments/results/population_sweep_throughput_zen4.json (2026-12-21); earlier ones
+(fp32, before grouped batches): population_sweep_throughput_small.json and _small_b256.json.
 """
 
 from __future__ import annotations
@@ -25,76 +35,126 @@ import time
 from pathlib import Path
 
 import optuna
+import pandas as pd
 import yaml
 
 from tatd3.bench import machine
 
 REPO = Path(__file__).resolve().parent.parent
+PUBLISHED = REPO / "experiments/results/future_work/trials.csv"
+PARAMS = ("agent.actor_lr", "agent.critic_lr", "agent.batch_size", "agent.exploration_noise")
+RUNS = {
+    "population": {"population": 8, "workers": 1, "threads": 2},
+    "two_fp32": {"population": 1, "workers": 2, "threads": 1, "precision": "fp32"},
+    "two_bf16": {"population": 1, "workers": 2, "threads": 1, "precision": "bf16"},
+}
 
 
-def spec_file(folder: Path, steps: int, fixed_batch: int | None = None) -> Path:
+def published_trials(n: int) -> list[dict]:
+    """``n`` of the study's first tries, each batch size in proportion to the study's mix."""
+    table = pd.read_csv(PUBLISHED)
+    first = table[table["retry_of"].isna()].sort_values("trial")
+    mix = first["param.agent.batch_size"].value_counts()
+    counts = (mix * n / len(first)).round().astype(int)
+    while counts.sum() > n:
+        counts[counts.idxmax()] -= 1
+    while counts.sum() < n:
+        counts[counts.idxmin()] += 1
+    picked = pd.concat(
+        [first[first["param.agent.batch_size"] == b].head(c) for b, c in counts.items()]
+    )
+    picked = picked.sort_values("trial")
+    return [
+        {key: (int(r[f"param.{key}"]) if key == "agent.batch_size" else float(r[f"param.{key}"]))
+         for key in PARAMS}
+        for _, r in picked.iterrows()
+    ]  # fmt: skip
+
+
+def spec_file(folder: Path, steps: int, eval_every: int, eval_episodes: int, precision: str):
     spec = yaml.safe_load((REPO / "sweeps" / "future_work.yaml").read_text())
-    spec["pruner"] = {"name": "none"}  # the same work in both runs
-    if fixed_batch:  # without the batch-size search: no member pads to a larger batch
-        spec["params"].pop("agent.batch_size")
+    spec["pruner"] = {"name": "none"}  # the same work in every run
+    spec["objective"]["k"] = max(1, min(3, steps // eval_every))  # the evaluations there are
     spec["base_overrides"] = [
         "env.action_repeat=3",
         "env.fall_penalty=-10.0",
         f"train.total_steps={steps}",
         f"train.learning_starts={min(5000, steps // 4)}",
-        f"train.eval_every={steps}",
-        "train.eval_episodes=2",
+        f"train.eval_every={eval_every}",
+        f"train.eval_episodes={eval_episodes}",
+        f"agent.precision={precision}",
         "tracking.enabled=false",
-        *([f"agent.batch_size={fixed_batch}"] if fixed_batch else []),
     ]
     path = folder / "spec.yaml"
     path.write_text(yaml.safe_dump(spec))
     return path
 
 
-def run(
-    label: str, trials: int, steps: int, population: int, workers: int, fixed_batch=None
-) -> dict:
+def run(label: str, how: dict, trials: list[dict], args) -> dict:
     folder = Path(tempfile.mkdtemp(prefix=f"tatd3-throughput-{label}-"))
-    spec = spec_file(folder, steps, fixed_batch)
-    cmd = [sys.executable, "-m", "tatd3.cli", "sweep", str(spec), f"n_trials={trials}",
-           f"population={population}", f"workers={workers}"]  # fmt: skip
+    precision = how.get("precision", args.precision)
+    spec = spec_file(folder, args.steps, args.eval_every, args.eval_episodes, precision)
+    storage = f"sqlite:///{folder / 'optuna.db'}"
+    study = optuna.create_study(study_name="future_work", storage=storage, direction="maximize")
+    for params in trials:
+        study.enqueue_trial(params)
+    cmd = [sys.executable, "-m", "tatd3.cli", "sweep", str(spec), f"n_trials={len(trials)}",
+           f"population={how['population']}", f"workers={how['workers']}",
+           f"threads={how['threads']}"]  # fmt: skip
+    env = {**os.environ, "TATD3_PHASES_DIR": str(folder / "phases")}
     start = time.perf_counter()
-    out = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
+    out = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
     if out.returncode != 0:
         raise SystemExit(f"{label} failed:\n{out.stderr[-3000:]}")
-    study = optuna.load_study(study_name="future_work", storage=f"sqlite:///{folder / 'optuna.db'}")
+    study = optuna.load_study(study_name="future_work", storage=storage)
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    runs = (folder / "runs" / "sweeps" / "future_work").glob("trial_*/seed_*/summary.json")
+    ran = {json.loads(p.read_text()).get("precision") for p in runs}
+    workers = [json.loads(p.read_text()) for p in sorted((folder / "phases").glob("*.json"))]
+    seconds: dict[str, float] = {}
+    for w in workers:
+        for name, value in w["phases"].items():
+            seconds[name] = seconds.get(name, 0.0) + value
+    worker_s = sum(w["wall_s"] for w in workers)
+    seconds["other"] = worker_s - sum(seconds.values())  # imports, Optuna between trials
     print(f"{label}: {len(done)} trials in {wall:.0f} s", flush=True)
-    return {"population": population, "workers": workers, "wall_s": wall, "complete": len(done),
-            "best_value": study.best_value}  # fmt: skip
+    return {
+        **how, "precision": precision, "precision_ran": sorted(map(str, ran)),
+        "wall_s": wall, "complete": len(done), "best_value": study.best_value,
+        "worker_s": worker_s, "phase_s": seconds,
+        "phase_share": {k: v / worker_s for k, v in seconds.items()},
+        "member_steps_per_s": len(done) * args.steps / wall,
+    }  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=16)
     parser.add_argument("--steps", type=int, default=10_000, help="agent steps per trial")
-    parser.add_argument("--population", type=int, default=8)
-    parser.add_argument(
-        "--fixed-batch", type=int, default=None,
-        help="search only the lrs and noise, with this batch size for every trial",
-    )  # fmt: skip
+    parser.add_argument("--eval-every", type=int, default=5000)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--precision", default="auto", help="the population run's")
+    parser.add_argument("--runs", default=",".join(RUNS), help=f"some of {', '.join(RUNS)}")
     parser.add_argument(
         "--out", type=Path, default=REPO / "experiments/results/population_sweep_throughput.json"
     )
     args = parser.parse_args()
     os.environ.setdefault("PYTHONWARNINGS", "ignore")
-    pop = run("population", args.trials, args.steps, args.population, 1, args.fixed_batch)
-    today = run("today", args.trials, args.steps, 1, 2, args.fixed_batch)
+    trials = published_trials(args.trials)
+    results = {label: run(label, RUNS[label], trials, args) for label in args.runs.split(",")}
+    base = results.get("population")
     result = {
         "trials": args.trials,
         "steps_per_trial": args.steps,
         "env": "BipedalWalker-v3, action_repeat 3, fall_penalty -10",
-        "batch_size": args.fixed_batch or "searched: 64, 128, 256, 512, 1024",
-        "population_sweep": pop,
-        "two_workers": today,
-        "ratio": today["wall_s"] / pop["wall_s"],
+        "evaluations": f"every {args.eval_every} agent steps, {args.eval_episodes} episodes",
+        "batch_sizes": [t["agent.batch_size"] for t in trials],
+        "runs": results,
+        # Above 1: the population sweep is faster (the other run's wall / the population's).
+        "speedup_of_population": {
+            label: r["wall_s"] / base["wall_s"] for label, r in results.items() if base
+        },
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
         "command": " ".join(["python experiments/population_sweep_throughput.py", *sys.argv[1:]]),

@@ -18,6 +18,7 @@ import dataclasses
 import math
 import os
 import sys
+import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from tatd3 import phases
 from tatd3.agent import TATD3Agent, resolve_device
 from tatd3.buffer import Batch, MemberGroup, PopulationBatch
 from tatd3.checkpoint import save_checkpoint
@@ -395,22 +397,38 @@ class Trainer:
         return [m.summary for m in members]
 
     def iteration(self, bar=None) -> None:
-        """One agent step of every running member: the loop's steps, in order."""
+        """One agent step of every running member: the loop's steps, in order (each one's
+        seconds go to :mod:`tatd3.phases`)."""
+        clock, add = time.perf_counter, phases.add
+        t0 = clock()
         self._compact()
         self._apply_schedules()
-        self._act_and_store()
+        actions = self._actions()
+        t1 = clock()
+        self._store(actions)
         self.step += 1
+        t2 = clock()
         self._learn()
+        t3 = clock()
         self._log()
+        t4 = clock()
         self._evaluate(
             [m for m in self.members if not m.done and m.step % m.config.train.eval_every == 0]
         )
+        t5 = clock()
         stop = stop_requested()  # SIGUSR1: checkpoint now (a solo run: at its episode end)
         stopped = self._end_episodes(stop, bar)
+        t6 = clock()
         for m in self.members:
             if not m.done and m.budget_reached():
                 self._finish(m)
+        t7 = clock()
         stopped = self._population_checkpoint(stop) or stopped
+        t8 = clock()
+        for name, start, end in (("act", t0, t1), ("env", t1, t2), ("update", t2, t3),
+                                 ("log", t3, t4), ("evaluate", t4, t5), ("episodes", t5, t6),
+                                 ("finish", t6, t7), ("checkpoint", t7, t8)):  # fmt: skip
+            add(name, end - start)
         if stopped and any(not m.done for m in self.members):
             raise StopAtCheckpoint(f"stopped at a checkpoint on SIGUSR1 (step {self.step})")
 
@@ -420,9 +438,9 @@ class Trainer:
             if m.step in m.schedule_steps and not m.done and m.apply_schedule(self.agent):
                 self._batch = None  # its batch size may have changed
 
-    def _act_and_store(self) -> None:
-        """Each running member acts in its env and stores the transition."""
-        for m, action in zip(self.members, self._actions(), strict=True):
+    def _store(self, actions: list[np.ndarray | None]) -> None:
+        """Each running member takes its action in its env and stores the transition."""
+        for m, action in zip(self.members, actions, strict=True):
             if action is None:
                 continue
             next_obs, reward, terminated, truncated, info = m.env.step(action)

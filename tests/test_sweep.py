@@ -481,12 +481,13 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
 def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]:
     """The retry continued from the killed trial's last checkpoint, with its seed: the
     reports up to there are the killed trial's, and so is the retry run's eval curve."""
-    step = load_checkpoint(next(dead_dir.glob("seed_*/checkpoints/latest.pt")))["step"]
+    state = load_checkpoint(next(dead_dir.glob("seed_*/checkpoints/latest.pt")))
+    step = state["step"]
     assert retry.user_attrs["continued_from"] == {"trial": dead.number, "step": step}
     before = {s: v for s, v in dead.intermediate_values.items() if s <= step}
     assert {s: retry.intermediate_values[s] for s in before} == before
     curve = client.get_metric_history(by_trial[retry.number].info.run_id, "eval/mean")
-    assert set(before.values()) <= {m.value for m in curve}
+    assert {e["mean"] for e in state["evals"]} <= {m.value for m in curve}
     return before
 
 

@@ -106,6 +106,9 @@ def _checked_sweep(args: list[str]) -> tuple:
             f"study={opts['study']!r} is invalid; allowed: letters, digits, '_', '-', '.'"
         )
     probe = command.load_config([*spec.base_overrides, *overrides])
+    if spec.mode == "pbt":  # first: a budget below what the PBT has done is the news
+        pbt_dir = Path(opts["out"] or "runs/sweeps") / opts["study"] / "pbt"
+        _refuse_budget_below_done(pbt_dir, probe)
     check_space(spec, overrides, command.load_config)
     check_sampler_and_pruner(spec)
     if probe.tracking.enabled:
@@ -113,9 +116,6 @@ def _checked_sweep(args: list[str]) -> tuple:
 
         check_reachable(probe.tracking.uri)
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
-    if spec.mode == "pbt":
-        pbt_dir = Path(opts["out"] or "runs/sweeps") / opts["study"] / "pbt"
-        _refuse_budget_below_done(pbt_dir, probe)
     return spec, opts, overrides, probe
 
 

@@ -21,6 +21,7 @@ import time
 
 import optuna
 
+from tatd3 import phases
 from tatd3.errors import StopTraining
 from tatd3.member import Member, Progress, write_resolved_config
 from tatd3.run import RunPaths
@@ -332,18 +333,23 @@ class PopulationWorker:
 
     def run(self) -> None:
         """Train until the study has its trials; a worker's fault queues its trials again."""
+        clock = time.perf_counter
         try:
             while True:
+                start = clock()
                 self._fill()
+                phases.add("study", clock() - start)
                 if not any(s is not None and not s.finished() for s in self.groups):
                     if self._study_done():
                         return
                     continue
                 self.trainer.iteration()
+                start = clock()
                 for slots in self.groups:
                     if slots is not None and slots.pruned:
                         slots.stop_rest()
                 self._heartbeat()
+                phases.add("study", clock() - start)
         except KeyboardInterrupt:
             self._requeue_running("interrupted")
             raise

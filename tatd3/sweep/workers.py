@@ -24,7 +24,17 @@ from tatd3.sweep.study import count_trials, create_study, fail_unclaimed_trials,
 
 
 def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
-    """Run trials until the study has ``n_trials`` finished ones (earlier runs count)."""
+    """Run trials until the study has ``n_trials`` finished ones (earlier runs count); then,
+    with ``TATD3_PHASES_DIR`` set, write where this process's time went (tatd3.phases)."""
+    from tatd3 import phases
+
+    try:
+        _worker_loop(ctx, n_trials, worker)
+    finally:
+        phases.dump()
+
+
+def _worker_loop(ctx: SweepContext, n_trials: int, worker: int) -> None:
     if ctx.population > 1:
         from tatd3.sweep.population import population_worker_loop
 
