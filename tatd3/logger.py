@@ -20,6 +20,10 @@ class RunLogger:
     def set_tags(self, tags: dict[str, str]) -> None:
         """Set (or overwrite) tags of the run."""
 
+    def set_result(self, metrics: dict[str, float], tags: dict[str, str]) -> None:
+        """A sweep's verdict on the run, also once it has finished: the trial's objective
+        (metrics at step 0, what MLflow's runs table sorts by) and its state (tags)."""
+
     def resumed_from(self, step: int) -> None:
         """The run continues from its checkpoint at env step ``step`` (a resume)."""
 

@@ -45,19 +45,16 @@ class Progress:
     step: int
     env_steps: int
     evals: list[dict]
-    episode_returns: list[float]
+    episode_returns: list[float] | None
+    """None: not known (a ``summary.json`` written before they were kept)."""
 
     @classmethod
     def of_summary(cls, summary: dict) -> Progress:
         """A finished run's, from its ``summary.json``."""
-        if "episode_returns" not in summary:
-            raise UserError(
-                "this run's summary.json has no episode_returns (written before they were "
-                "kept): measure it from its MLflow history instead"
-            )
+        returns = summary.get("episode_returns")
         return cls(
-            int(summary["total_steps"]), int(summary["env_steps"]),
-            list(summary["evals"]), list(summary["episode_returns"]),
+            int(summary["total_steps"]), int(summary["env_steps"]), list(summary["evals"]),
+            None if returns is None else list(returns),
         )  # fmt: skip
 
 

@@ -25,8 +25,10 @@ def start_study_run(
     n_trials: int,
     command: str = "",
 ) -> str:
-    """The study's parent run: created once, reopened when the sweep is resumed. ``tatd3
-    sweep`` has checked that ``uri`` answers (``check_reachable``) before the storage opened."""
+    """The study's summary run (tag ``role=sweep``) in ``experiment``, the study's own (its
+    trials are top-level runs beside it): created once, reopened when the sweep is resumed.
+    ``tatd3 sweep`` has checked that ``uri`` answers (``check_reachable``) before the
+    storage opened."""
     configure_mlflow_env(uri)
     client = mlflow_client(uri)
     exp_id = get_or_create_experiment(client, uri, experiment)
@@ -146,17 +148,20 @@ def close_run(uri: str, run_id: str, status: str) -> None:
 
 
 def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
-    """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED."""
+    """Runs of trials whose worker died stay RUNNING in MLflow: close them as KILLED. They
+    are the study's runs (tag ``study``) in its experiment, beside its summary run (or
+    nested under it, in a store from before studies had experiments of their own)."""
     client = mlflow_client(uri)
     parent = client.get_run(parent_run_id)
+    study = parent.data.tags.get("study", "").replace("'", "\\'")
     children = client.search_runs(
         [parent.info.experiment_id],
-        filter_string=(
-            f"tags.mlflow.parentRunId = '{parent_run_id}' and attributes.status = 'RUNNING'"
-        ),
+        filter_string=f"tags.study = '{study}' and attributes.status = 'RUNNING'",
     )
     closed = 0
     for run in children:
+        if run.info.run_id == parent_run_id:
+            continue
         if int(run.data.tags.get("trial", -1)) in live_trials:
             continue
         _close_dead(client, run.info.run_id)

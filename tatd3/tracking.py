@@ -270,6 +270,7 @@ class MlflowLogger(RunLogger):
         parent_run_id: str | None = None,
         extra_tags: dict[str, str] | None = None,
         retry_s: float = 0.0,
+        experiment: str | None = None,
     ) -> None:
         """``retry_s`` > 0 (sweep trials): a store that does not answer while the run is
         created (a server restart) is retried for that long, then :class:`TrackingUnavailable`;
@@ -280,6 +281,7 @@ class MlflowLogger(RunLogger):
         if retry_s <= 0:
             check_reachable(uri)
         self.config = config
+        self.experiment = experiment or config.tracking.experiment
         self._retry_s = float(retry_s)
         self.run_dir = Path(run_dir)
         self.client = mlflow_client(uri)
@@ -324,7 +326,7 @@ class MlflowLogger(RunLogger):
         from mlflow.entities import Param
 
         cfg = self.config
-        exp_id = get_or_create_experiment(self.client, cfg.tracking.uri, cfg.tracking.experiment)
+        exp_id = get_or_create_experiment(self.client, cfg.tracking.uri, self.experiment)
         tags = {
             "env_id": cfg.env.id,
             "n_actors": str(cfg.agent.n_actors),
@@ -528,13 +530,20 @@ class MlflowLogger(RunLogger):
 
     def set_tags(self, tags: dict[str, str]) -> None:
         """Set tags (masked); a store that is gone costs the tags, not the run."""
-        from mlflow.entities import RunTag
+        self.set_result({}, tags)
 
+    def set_result(self, metrics: dict[str, float], tags: dict[str, str]) -> None:
+        """Metrics at step 0 and tags, in one batch (a finished run's too)."""
+        from mlflow.entities import Metric, RunTag
+
+        now = int(time.time() * 1000)
+        batch = {
+            "metrics": [Metric(k, float(v), now, 0) for k, v in metrics.items()],
+            "tags": [RunTag(k, str(v)) for k, v in tags.items()],
+        }
         for _ in _tries(self._retry_s):
             try:
-                self.client.log_batch(
-                    self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()]
-                )
+                self.client.log_batch(self.run_id, **batch)
                 return
             except Exception as exc:
                 self._lost(exc)
@@ -598,12 +607,15 @@ def make_logger(
     parent_run_id: str | None = None,
     tags: dict[str, str] | None = None,
     retry_s: float = 0.0,
+    experiment: str | None = None,
 ) -> RunLogger:
     """The tracker of a run: an MLflow run when ``tracking.enabled``, else :class:`NullLogger`.
 
     ``run_id`` continues an existing MLflow run (resume); ``parent_run_id`` nests the run
-    under a sweep's parent run; ``retry_s`` > 0 rides out a tracking server's restart while
-    the run is created (sweep trials), else an unreachable server is refused at once.
+    under another; ``experiment`` puts a new run there instead of ``tracking.experiment`` (a
+    study's trials: the study's experiment); ``retry_s`` > 0 rides out a tracking server's
+    restart while the run is created (sweep trials), else an unreachable server is refused
+    at once.
     """
     if not config.tracking.enabled:
         return NullLogger()
@@ -614,4 +626,5 @@ def make_logger(
         parent_run_id=parent_run_id,
         extra_tags=tags or {},
         retry_s=retry_s,
+        experiment=experiment,
     )

@@ -181,8 +181,11 @@ def _runs_link(base: str, uri: str, experiment: str) -> str:
     return f"{base}/#/{where}?workflowType=machine_learning"
 
 
-def look_hint(tracking_uri: str | None, storage: str | None = None) -> str:
-    """The line that ends ``tatd3 train`` and ``tatd3 sweep``: how to look at what they made."""
+def look_hint(
+    tracking_uri: str | None, storage: str | None = None, experiment: str | None = None
+) -> str:
+    """The line that ends ``tatd3 train`` and ``tatd3 sweep``: how to look at what they made
+    (a study: its own MLflow experiment)."""
     from tatd3.config import DEFAULT_TRACKING_URI
 
     args = []
@@ -194,4 +197,6 @@ def look_hint(tracking_uri: str | None, storage: str | None = None) -> str:
 
         if storage != DEFAULT_STORAGE:
             args.append(f"storage={storage}")
+    if experiment:
+        args.append(f"experiment={experiment}")
     return "look at it: " + " ".join(["tatd3 ui", *args])

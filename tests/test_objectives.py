@@ -71,21 +71,36 @@ def test_seeds_combine_by_mean_or_pessimistic_quantile():
     assert frames.across(values) == 40.0  # smaller is better: the upper quartile
 
 
-def test_a_trial_reports_its_objective_so_far(tmp_path):
-    """A one-at-a-time trial (population=1) reports the area under its eval curve so far at
-    each evaluation, and its value is that area at the end."""
-    objective = {"aggregate": "eval_auc"}
+def _auc(evals: list[dict], budget: int) -> float:
+    return float(np.mean([e["mean"] for e in evals]))
+
+
+def _frames(evals: list[dict], budget: int, threshold: float = -1400.0) -> float:
+    hit = [e["env_step"] for e in evals if e["mean"] >= threshold]
+    return float(hit[0]) if hit else budget + threshold - max(e["mean"] for e in evals)
+
+
+@pytest.mark.parametrize(
+    "objective, by_hand",
+    [({"aggregate": "eval_auc"}, _auc),
+     ({"aggregate": "frames_to_threshold", "threshold": -1400.0}, _frames)],
+)  # fmt: skip
+def test_a_trial_reports_its_objective_so_far(tmp_path, objective, by_hand):
+    """A one-at-a-time trial (population=1) reports its objective so far at each
+    evaluation (the area under its eval curve so far; frames to -1400 or the censored value
+    so far), and its value is the objective at the end."""
     spec = write_spec(tmp_path / "s.yaml", objective=objective)
-    out = run_cli("sweep", str(spec), "n_trials=2", "study=auc", *TINY, "tracking=off",
+    out = run_cli("sweep", str(spec), "n_trials=2", "study=so_far", *TINY, "tracking=off",
                   "out=sw", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
-    for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}", "auc"):
-        run = next((tmp_path / "sw" / "auc" / f"trial_{t.number:04d}").glob("seed_*"))
-        means = [e["mean"] for e in json.loads((run / "summary.json").read_text())["evals"]]
+    budget = 600  # TINY: 600 agent steps of Pendulum, one frame each
+    for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}", "so_far"):
+        run = next((tmp_path / "sw" / "so_far" / f"trial_{t.number:04d}").glob("seed_*"))
+        evals = json.loads((run / "summary.json").read_text())["evals"]
         assert sorted(t.intermediate_values) == [200, 400, 600]
         for i, step in enumerate((200, 400, 600)):
-            assert t.intermediate_values[step] == pytest.approx(np.mean(means[: i + 1]), abs=1e-9)
-        assert t.value == pytest.approx(np.mean(means), abs=1e-9)
+            assert t.intermediate_values[step] == pytest.approx(by_hand(evals[: i + 1], budget))
+        assert t.value == pytest.approx(by_hand(evals, budget))
 
 
 def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path, mlflow_db):

@@ -651,3 +651,37 @@ def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
     assert sorted(r[0] for r in con.execute("select name from runs")) == ["a", "b"]
     con.close()
     assert not list(tmp_path.glob("*.partial"))
+
+
+def test_a_nested_study_store_converts_to_one_experiment_per_study(tmp_path):
+    """A store from before studies had experiments of their own (trials nested under the
+    study's run in ``tatd3``) converts in place: the same run ids, top level in an
+    experiment named after the study, each COMPLETE trial with its objective."""
+    from mlflow.tracking import MlflowClient
+
+    from tatd3.publish.layout import convert_study
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("tatd3")
+    parent = client.create_run(exp, run_name="sweep-s", tags={"role": "sweep", "study": "s"})
+    kids = [
+        client.create_run(
+            exp, tags={"study": "s", "trial": str(i), "mlflow.parentRunId": parent.info.run_id}
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    other = client.create_run(exp, tags={"group": "plain"})  # a plain run stays where it is
+    done = convert_study(uri, "s", {0: 1.5})
+    assert done["moved"] == 3 and done["unnested"] == 2 and done["objectives"] == 1
+    study_exp = client.get_experiment_by_name("s")
+    runs = client.search_runs([study_exp.experiment_id])
+    assert {r.info.run_id for r in runs} == {parent.info.run_id, *(k.info.run_id for k in kids)}
+    for r in runs:
+        assert "mlflow.parentRunId" not in r.data.tags
+        if r.info.run_id != parent.info.run_id:
+            assert r.data.tags["study_run_id"] == parent.info.run_id
+    assert client.get_run(kids[0].info.run_id).data.metrics["objective"] == 1.5
+    assert "objective" not in client.get_run(kids[1].info.run_id).data.metrics
+    assert client.get_run(other.info.run_id).info.experiment_id == exp
+    assert convert_study(uri, "s", {0: 1.5})["moved"] == 0  # again: nothing to do

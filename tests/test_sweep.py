@@ -64,11 +64,20 @@ def test_four_trials_two_workers_tracked_in_mlflow(tmp_path, mlflow_db):
     assert parent[0].data.metrics["best_value"] == pytest.approx(best.value)
     assert parent[0].data.tags["best_trial"] == str(best.number)
     assert sorted(int(r.data.tags["trial"]) for r in kids) == [0, 1, 2, 3]
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    # One experiment per study, named after it: the trials are top-level runs beside the
+    # summary run, each with the trial's value as its `objective` metric.
+    study_exp = client.get_experiment_by_name("t")
+    assert parent[0].info.experiment_id == study_exp.experiment_id
+    by_number = {t.number: t for t in done}
     for run in kids:
         assert run.info.status == "FINISHED" and run.data.tags["trial_state"] == "COMPLETE"
-        assert run.data.tags["mlflow.parentRunId"] == parent[0].info.run_id
+        assert run.info.experiment_id == study_exp.experiment_id
+        assert "mlflow.parentRunId" not in run.data.tags
+        assert run.data.tags["study_run_id"] == parent[0].info.run_id
         assert "param.agent.batch_size" in run.data.tags
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+        trial = by_number[int(run.data.tags["trial"])]
+        assert run.data.metrics["objective"] == pytest.approx(trial.value)
     assert [a.path for a in client.list_artifacts(parent[0].info.run_id)] == ["s.yaml"]
     assert "done 4" in out.stdout
     assert "checkpoint written" not in out.stdout  # trials' status lines would break the bar

@@ -129,7 +129,7 @@ def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: 
 
         parent = start_study_run(
             probe.tracking.uri,
-            probe.tracking.experiment,
+            opts["study"],  # one MLflow experiment per study, named after it
             opts["study"],
             spec.path,
             opts["storage"],
@@ -148,6 +148,7 @@ def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: 
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,
         population=opts["population"],
         command=command_line,
+        experiment=opts["study"],
     )
 
 
@@ -281,7 +282,8 @@ def _close_sweep(ctx, study, status: str) -> None:
     print(line)
     from tatd3.ui import look_hint
 
-    print(look_hint(ctx.tracking_uri, ctx.storage_url))
+    experiment = ctx.experiment if ctx.tracking_uri else None  # the study's own
+    print(look_hint(ctx.tracking_uri, ctx.storage_url, experiment))
 
 
 def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:

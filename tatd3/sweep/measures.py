@@ -68,6 +68,11 @@ class Measure:
         evaluation, or no episode ended). ``frame_budget``: where ``frames_to_threshold``
         censors (:func:`frame_budget`)."""
         if self.aggregate == "train_mean_at_episode":
+            if progress.episode_returns is None:
+                raise UserError(
+                    "a run's summary.json has no episode_returns (written before they were "
+                    "kept): its training mean cannot be measured from it"
+                )
             returns = progress.episode_returns[: self.episode]
             return float(np.mean(returns[-self.window :])) if returns else None
         means = [float(e["mean"]) for e in progress.evals]

@@ -68,6 +68,8 @@ class SweepContext:
     """Trial members a worker trains in lockstep (1: one trial at a time, as ever)."""
     command: str = ""
     """The command line that started the sweep (password masked), for run notes."""
+    experiment: str | None = None
+    """The study's MLflow experiment: its trials' runs go there, beside its summary run."""
 
 
 # How long a trial waits for a tracking server that does not answer (a restart) before it
@@ -89,6 +91,7 @@ def trial_tags(ctx: SweepContext, number: int, seed: int, params: dict[str, Any]
         "trial_seed": str(seed),
         "run_name": f"{ctx.study_name}/t{number}-s{seed}",
         "command": ctx.command,
+        **({"study_run_id": ctx.parent_run_id} if ctx.parent_run_id else {}),
         **{f"param.{k}": format_value(v) for k, v in params.items()},
     }
 
@@ -107,7 +110,7 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
     trial.set_user_attr("worker_pid", os.getpid())
     base = ctx.make_config(overrides)
     measure = Measure.of(spec)
-    summaries, configs = [], []
+    summaries, configs, loggers = [], [], []
     for s in range(spec.seeds_per_trial):
         seed = base.train.seed + s
         config = ctx.make_config(
@@ -132,7 +135,7 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
 
         tags = trial_tags(ctx, trial.number, seed, params)
         logger = make_logger(
-            config, run_dir, parent_run_id=ctx.parent_run_id, tags=tags, retry_s=TRACKING_RETRY_S
+            config, run_dir, tags=tags, retry_s=TRACKING_RETRY_S, experiment=ctx.experiment
         )
         if logger.run_id is not None:
             trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
@@ -152,11 +155,15 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
             raise
         summaries.append(summary)
         configs.append(config)
-        _tag_child(logger, "COMPLETE")
+        loggers.append(logger)
     value = trial_value(spec, summaries, configs)
     if not math.isfinite(value):
         trial.set_user_attr("fail_reason", f"objective is {value}")
+        for logger in loggers:
+            _tag_child(logger, "FAIL")
         raise NonFiniteError(f"objective is {value}")
+    for logger in loggers:  # each seed's run holds the trial's value: the table sorts by it
+        logger.set_result({"objective": value}, {"trial_state": "COMPLETE"})
     return value
 
 

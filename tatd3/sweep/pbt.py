@@ -95,10 +95,9 @@ class PbtRun:
             "pbt_member": str(p),
             "run_name": f"pbt-m{p}",
             "command": ctx.command,
+            **({"study_run_id": ctx.parent_run_id} if ctx.parent_run_id else {}),
         }
-        logger = make_logger(
-            config, run_dir, run_id=run_id, parent_run_id=ctx.parent_run_id, tags=tags
-        )
+        logger = make_logger(config, run_dir, run_id=run_id, tags=tags, experiment=ctx.experiment)
         return Member(p, config, run_dir, None, logger)
 
     def _start(self) -> None:
@@ -286,7 +285,8 @@ class PbtRun:
                 else optuna.trial.TrialState.FAIL
             )
             self.study.tell(self.trials[p], value, state=state)
-            m.logger.set_tags({"trial_state": state.name})
+            result = {"objective": value} if value is not None else {}
+            m.logger.set_result(result, {"trial_state": state.name})
             if p == 0:
                 m.logger.log_artifact(csv)
                 m.logger.log_artifact(png)

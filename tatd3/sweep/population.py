@@ -160,11 +160,7 @@ class TrialSlots:
                 "population_slot": str(slot),
             }
             logger = make_logger(
-                config,
-                run_dir,
-                parent_run_id=ctx.parent_run_id,
-                tags=tags,
-                retry_s=TRACKING_RETRY_S,
+                config, run_dir, tags=tags, retry_s=TRACKING_RETRY_S, experiment=ctx.experiment
             )
             if logger.run_id is not None:
                 self.trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
@@ -223,8 +219,10 @@ class TrialSlots:
                 return
             self.state = "COMPLETE"
             self.study.tell(self.trial, value)
+        # Each seed's run holds the trial's value (what the runs table sorts by) and state.
+        result = {"objective": value} if self.state == "COMPLETE" else {}
         for m in self.members:
-            m.logger.set_tags({"trial_state": self.state})
+            m.logger.set_result(result, {"trial_state": self.state})
 
     def fail(self, reason: str, requeue: bool = False) -> None:
         """FAIL (the reason in ``fail_reason``), or FAIL and queue the same params again."""
