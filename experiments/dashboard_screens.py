@@ -14,6 +14,11 @@ each page in headless Chromium (Debian's ``chromium`` package) and writes:
 - ``optuna_history.png``: the study's page (optimization history, trials);
 - ``optuna_importances.png``: the study's analytics (hyperparameter importances).
 
+The browser reaches the servers (which listen on 127.0.0.1 only) under the name ``HOST``,
+mapped to 127.0.0.1: MLflow's UI opens its Assistant side panel on a first visit only where
+the page's host name is ``localhost`` or ``127.0.0.1``, and the panel would cover a third of
+every picture. The runs table is sorted by the trials' ``objective``, best first.
+
 Without Chromium it stops with one line; the test suite does not need it.
 """
 
@@ -61,12 +66,16 @@ def chromium() -> str:
     )
 
 
+HOST = "tatd3-screens"  # the servers' name for the browser (see the module's docstring)
+
+
 def shoot(browser: str, url: str, path: Path, size: str = "1600,1000", wait_ms: int = 60000):
     """One headless screenshot of ``url`` after ``wait_ms`` of page time."""
     with tempfile.TemporaryDirectory() as profile:
         subprocess.run(
             [
                 browser, "--headless=new", "--no-sandbox", "--disable-gpu",
+                f"--host-resolver-rules=MAP {HOST} 127.0.0.1",
                 "--hide-scrollbars", f"--user-data-dir={profile}", f"--window-size={size}",
                 f"--virtual-time-budget={wait_ms}", f"--screenshot={path}", url,
             ],
@@ -80,7 +89,8 @@ def main() -> int:
     ap.add_argument("--mlflow", default="sqlite:///mlflow.db", help="MLflow backend store URI")
     ap.add_argument("--storage", default="sqlite:///optuna.db", help="Optuna storage URL")
     ap.add_argument("--study", required=True)
-    ap.add_argument("--experiment", default="tatd3")
+    ap.add_argument("--experiment", default="tatd3", help="a study's: its name")
+    ap.add_argument("--order-by", default="metrics.`objective`", help="the runs table's sort")
     ap.add_argument("--out", type=Path, default=Path("screens"))
     ap.add_argument(
         "--filter",
@@ -109,7 +119,8 @@ def main() -> int:
     servers = [
         subprocess.Popen(
             [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", args.mlflow,
-             "--host", "127.0.0.1", "--port", str(m_port), "--workers", "1"],
+             "--host", "127.0.0.1", "--port", str(m_port), "--workers", "1",
+             "--allowed-hosts", f"{HOST}:{m_port},127.0.0.1:{m_port},localhost:{m_port}"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         ),
         subprocess.Popen(
@@ -118,18 +129,19 @@ def main() -> int:
         ),
     ]  # fmt: skip
     try:
-        mlflow_url, optuna_url = f"http://127.0.0.1:{m_port}", f"http://127.0.0.1:{o_port}"
-        wait_http(mlflow_url + "/health")
-        wait_http(optuna_url + "/api/studies")
+        wait_http(f"http://127.0.0.1:{m_port}/health")
+        wait_http(f"http://127.0.0.1:{o_port}/api/studies")
+        mlflow_url, optuna_url = f"http://{HOST}:{m_port}", f"http://{HOST}:{o_port}"
         # MLflow 3.18's UI starts in its GenAI view (a browser setting, whatever the
         # experiment's kind tag says); workflowType=machine_learning is the "Model training"
         # toggle, as a link.
+        from urllib.parse import quote
+
         experiment = (
             f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
+            f"&orderByKey={quote(args.order_by, safe='')}&orderByAsc=false"
         )
         if args.filter:
-            from urllib.parse import quote
-
             experiment += "&searchFilter=" + quote(args.filter, safe="")
         shoot(browser, experiment, args.out / "mlflow_runs.png")
         shoot(browser, experiment + "&compareRunsMode=CHART", args.out / "mlflow_charts.png")

@@ -15,7 +15,6 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,32 +29,12 @@ from tatd3.errors import NonFiniteError, StopTraining, UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import RunLogger
 from tatd3.process import machine_name, running_clock
+from tatd3.progress import Progress
 from tatd3.run import MEAN_WINDOW, RunPaths, build_summary, policy_state
 from tatd3.schedules import exploration_noise
 
 # Evaluation episodes are seeded seed + EVAL_SEED_OFFSET + k, far from the training seeds.
 EVAL_SEED_OFFSET = 1_000_000
-
-
-@dataclass(frozen=True)
-class Progress:
-    """Where a run stands at an evaluation (or at its end), for a sweep's objective: its
-    agent steps and env frames, every evaluation so far and every episode's return."""
-
-    step: int
-    env_steps: int
-    evals: list[dict]
-    episode_returns: list[float] | None
-    """None: not known (a ``summary.json`` written before they were kept)."""
-
-    @classmethod
-    def of_summary(cls, summary: dict) -> Progress:
-        """A finished run's, from its ``summary.json``."""
-        returns = summary.get("episode_returns")
-        return cls(
-            int(summary["total_steps"]), int(summary["env_steps"]), list(summary["evals"]),
-            None if returns is None else list(returns),
-        )  # fmt: skip
 
 
 # Called after every evaluation; may raise StopTraining to end the run (a pruned trial).

@@ -12,7 +12,7 @@ from conftest import FAST, TINY, refused, run_cli, trials
 from mlflow.tracking import MlflowClient
 from test_sweep import write_spec
 
-from tatd3.member import Progress
+from tatd3.progress import Progress
 from tatd3.sweep.measures import Measure
 
 pytestmark = pytest.mark.filterwarnings("ignore")
@@ -144,7 +144,6 @@ def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path,
         ({"aggregate": "frames_to_threshold", "threshold": 300, "direction": "maximize"}, [],
          "allowed: minimize"),
         ({"aggregate": "frames_to_threshold"}, [], "objective.threshold=None"),
-        ({"aggregate": "last_k_mean", "k": 5}, [], "objective.k=5 needs 5 evaluations"),
         ({"aggregate": "eval_auc", "episode": 3}, [], "objective.episode needs"),
         ({"aggregate": "best", "across_seeds": "median"}, [], "objective.across_seeds"),
         ({"aggregate": "best", "quantile": 2}, [], "objective.quantile=2"),

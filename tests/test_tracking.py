@@ -225,7 +225,7 @@ def test_failed_run_is_failed_with_error_tag(make_config, tmp_path, mlflow_db):
         "tracking.enabled=true", f"tracking.uri={store(tmp_path)}", "tracking.video=false"
     )
 
-    def explode(step, value):
+    def explode(progress):
         raise RuntimeError("boom at evaluation")
 
     logger = MlflowLogger(cfg, tmp_path / "run")
@@ -272,13 +272,13 @@ def test_stopped_run_is_killed(make_config, tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     cfg = make_config("tracking.enabled=true", f"tracking.uri={store(tmp_path)}")
 
-    def interrupt(step, value):
+    def interrupt(progress):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "a", report=interrupt, logger=MlflowLogger(cfg, tmp_path / "a"))
 
-    def prune(step, value):
+    def prune(progress):
         raise StopTraining("pruned")
 
     with pytest.raises(StopTraining):
@@ -399,16 +399,21 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
                     f"tracking.uri={uri}", cwd=tmp_path)  # fmt: skip
     assert sweep.returncode == 0, sweep.stderr
     api = f"{uri}/api/2.0/mlflow"
-    exp = requests.get(f"{api}/experiments/get-by-name", params={"experiment_name": "tatd3"})
-    exp = exp.json()["experiment"]
-    assert {"key": "mlflow.experimentKind", "value": "custom_model_development"} in exp["tags"]
-    found = requests.post(f"{api}/runs/search", json={"experiment_ids": [exp["experiment_id"]]})
-    runs = {}
-    for run in found.json()["runs"]:
-        tags = {t["key"]: t["value"] for t in run["data"]["tags"]}
-        runs[run["info"]["run_name"]] = tags
+    runs, where = {}, {}
+    # Plain runs in tracking.experiment; the study in an experiment of its own, named after it.
+    for name in ("tatd3", "names"):
+        exp = requests.get(f"{api}/experiments/get-by-name", params={"experiment_name": name})
+        exp = exp.json()["experiment"]
+        assert {"key": "mlflow.experimentKind", "value": "custom_model_development"} in exp["tags"]
+        found = requests.post(f"{api}/runs/search", json={"experiment_ids": [exp["experiment_id"]]})
+        for run in found.json()["runs"]:
+            tags = {t["key"]: t["value"] for t in run["data"]["tags"]}
+            runs[run["info"]["run_name"]] = tags
+            where[run["info"]["run_name"]] = name
     names = set(runs)
     assert "tatd3-Pendulum-v1-s0" in names and "sweep-names" in names and "names/t0-s0" in names
+    assert where["tatd3-Pendulum-v1-s0"] == "tatd3"
+    assert where["sweep-names"] == where["names/t0-s0"] == "names"
     pop_names = sorted(n for n in names if n.startswith("pop-"))
     assert len(pop_names) == 2 and pop_names[0].endswith("/m0") and pop_names[1].endswith("/m1")
     for name, tags in runs.items():

@@ -59,8 +59,8 @@ def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
     )
     full = train(cfg, tmp_path / "full")
 
-    def stop_at_600(step, value):
-        if step == 600:
+    def stop_at_600(progress):
+        if progress.step == 600:
             raise StopTraining("simulated kill")
 
     logger = RecordingLogger()
@@ -130,8 +130,8 @@ def test_a_checkpoint_without_cpu_seconds_resumes_with_them_unknown(make_config,
     (null), not this process's alone."""
     cfg = make_config("train.total_steps=600", "train.checkpoint_every=200", "train.eval_every=200")
 
-    def stop_at_400(step, value):
-        if step == 400:
+    def stop_at_400(progress):
+        if progress.step == 400:
             raise StopTraining("simulated kill")
 
     with pytest.raises(StopTraining):
@@ -250,8 +250,8 @@ def test_schedule_changes_values_at_its_step_and_resumes_exactly(make_config, tm
     asked = (tmp_path / "full/config.yaml").read_text()
     assert "actor_lr: 0.001" in asked and "step: 500" in asked
 
-    def stop_at_900(step, value):  # the checkpoint at 800 is past the change
-        if step >= 900:
+    def stop_at_900(progress):  # the checkpoint at 800 is past the change
+        if progress.step >= 900:
             raise StopTraining("simulated kill")
 
     cfg_cut = make_config(*base, schedule, "train.eval_every=100")

@@ -11,7 +11,7 @@ import yaml
 from tatd3.checkpoint import atomic_write_text
 from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
-from tatd3.member import Progress
+from tatd3.progress import Progress
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.run import VALIDATION_TESTS as TESTS
 from tatd3.sweep.measures import Measure, frame_budget

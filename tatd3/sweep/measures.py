@@ -5,7 +5,7 @@ progress (what a trial reports to the pruner at each evaluation) and on a finish
 trial's value), so rungs compare like with like. ``sweeps/README.md`` documents them.
 
 - ``last_k_mean``, ``best``, ``final``: the deterministic evaluations (mean of the last
-  ``k``, the best, the last one) so far;
+  ``k``, or of all where there are fewer; the best; the last one) so far;
 - ``eval_auc``: the area under the evaluation curve, as the mean of every evaluation so far;
 - ``train_mean_at_episode``: the ``window``-episode mean of the training returns at episode
   ``episode`` (the seed paper's measure), so far: at the latest episode up to it;
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tatd3.errors import UserError
-from tatd3.member import Progress
+from tatd3.progress import Progress
 
 EVAL_MEASURES = ("last_k_mean", "best", "final", "eval_auc", "frames_to_threshold")
 MEASURES = (*EVAL_MEASURES, "train_mean_at_episode")
@@ -173,14 +173,6 @@ class Measure:
                     f"{where}: objective.frame_budget={self.frame_budget} is below a trial's "
                     f"{frame_budget(config)} frames (train.total_steps x env.action_repeat); "
                     f"allowed: {frame_budget(config)} or more"
-                )
-        elif self.aggregate == "last_k_mean" and t.max_episodes is None:
-            evals = -(-t.total_steps // t.eval_every)  # one at every eval_every, one at the end
-            if evals < self.k:
-                raise UserError(
-                    f"{where}: objective.k={self.k} needs {self.k} evaluations, but "
-                    f"train.total_steps={t.total_steps} with train.eval_every={t.eval_every} "
-                    f"gives {evals}"
                 )
 
 

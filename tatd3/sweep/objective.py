@@ -19,7 +19,7 @@ import optuna
 from tatd3.config import Config
 from tatd3.errors import NonFiniteError, StopTraining
 from tatd3.logger import RunLogger
-from tatd3.member import Progress
+from tatd3.progress import Progress
 from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.spec import SweepSpec, format_value
 from tatd3.tracking import make_logger

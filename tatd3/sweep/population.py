@@ -23,7 +23,8 @@ import optuna
 
 from tatd3 import phases
 from tatd3.errors import StopTraining
-from tatd3.member import Member, Progress, write_resolved_config
+from tatd3.member import Member, write_resolved_config
+from tatd3.progress import Progress
 from tatd3.run import RunPaths
 from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.objective import (
