@@ -17,6 +17,8 @@ from conftest import PG_PASSWORD, REPO, TATD3, TINY, refused, run_cli, start_cli
 from mlflow.tracking import MlflowClient
 
 from tatd3.checkpoint import load_checkpoint
+from tatd3.progress import Progress
+from tatd3.sweep.measures import Measure
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -846,7 +848,13 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
         logged = {m.step: m.value for m in history}  # env step = agent step (no repeat)
         assert len(logged) == len(history)  # nothing sent twice
         last_step = max(t.intermediate_values)
-        assert {s: logged.get(s) for s in t.intermediate_values} == t.intermediate_values
+        # Each report is the objective so far (write_spec's: the mean of the last 2 evals).
+        evals = [{"step": s, "env_step": s, "mean": v} for s, v in sorted(logged.items())]
+        so_far = {
+            s: Measure(k=2).value(Progress(s, s, [e for e in evals if e["step"] <= s], []), 0)
+            for s in t.intermediate_values
+        }
+        assert so_far == pytest.approx(t.intermediate_values)
         # The signal can land between the eval's MLflow point and its Optuna report.
         assert len([s for s in logged if s > last_step]) <= 1
         if how == "sigusr1_2_workers":  # each worker wrote a checkpoint on the signal (no

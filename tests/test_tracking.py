@@ -557,7 +557,7 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
         if t.state.name == "FAIL":
             assert any(r.user_attrs.get("retry_of") == t.number for r in trials)
     client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
-    exp = client.get_experiment_by_name("tatd3")
+    exp = client.get_experiment_by_name("hiccup")  # the study's own experiment
     kids = client.search_runs([exp.experiment_id], "tags.study = 'hiccup'")
     kids = [r for r in kids if "trial" in r.data.tags]
     assert sorted(int(r.data.tags["trial"]) for r in kids) == [t.number for t in trials]
