@@ -8,11 +8,19 @@
 Starts ``mlflow ui`` and ``optuna-dashboard`` on the stores (127.0.0.1, free ports), opens
 each page in headless Chromium (Debian's ``chromium`` package) and writes:
 
-- ``mlflow_runs.png``: the experiment's runs table (it opens there: the experiment is
-  tagged as model training);
-- ``mlflow_charts.png``: the chart view (eval/mean and the losses against env frames);
+- ``mlflow_runs.png``: the study's runs table, best objective first (it opens there: the
+  experiment is tagged as model training);
+- ``mlflow_charts.png``: the chart view of the top 10 runs' ``eval/mean`` against env frames;
+- ``mlflow_charts_by_batch.png``: the same, the runs grouped by ``agent.batch_size`` (MLflow's
+  "Group by": each group's mean and range);
 - ``optuna_history.png``: the study's page (optimization history, trials);
-- ``optuna_importances.png``: the study's analytics (hyperparameter importances).
+- ``optuna_importances.png``: the study's analytics (hyperparameter importances);
+- ``optuna_continued.png``: the trial list open at a FAIL trial that was stopped and
+  continued, its note saying where it went on (``--continued``: its number).
+
+The two chart views are MLflow "shared views" the script saves as experiment tags
+(``mlflow.sharedViewState.tatd3-top`` and ``tatd3-by-batch``), so anyone can open them:
+``#/experiments/<id>/runs?viewStateShareKey=tatd3-by-batch``.
 
 The browser reaches the servers (which listen on 127.0.0.1 only) under the name ``HOST``,
 mapped to 127.0.0.1: MLflow's UI opens its Assistant side panel on a first visit only where
@@ -84,6 +92,38 @@ def shoot(browser: str, url: str, path: Path, size: str = "1600,1000", wait_ms: 
     print(f"{path}  <- {url}")
 
 
+def save_views(client, experiment_id: str, order_by: str) -> dict[str, str]:
+    """Two shared views of the runs page, as MLflow saves them (an experiment tag per view):
+    the top 10 runs by ``order_by``, charts of ``eval/mean`` only; the same grouped by batch
+    size. Returns {share key: picture file}."""
+    import json
+
+    top = {
+        "orderByKey": order_by, "orderByAsc": False, "searchFilter": "",
+        "runsHiddenMode": "FIRST_10_RUNS", "chartsSearchFilter": "eval/mean",
+        "hideEmptyCharts": True,
+    }  # fmt: skip
+    by_batch = {
+        **top,
+        "runsHiddenMode": "SHOW_ALL",
+        "groupBy": {"aggregateFunction": "average",
+                    "groupByKeys": [{"mode": "param", "groupByData": "agent.batch_size"}]},
+        "useGroupedValuesInCharts": True,
+    }  # fmt: skip
+    views = {"tatd3-top": ("mlflow_charts.png", top),
+             "tatd3-by-batch": ("mlflow_charts_by_batch.png", by_batch)}  # fmt: skip
+    for key, (_, state) in views.items():
+        client.set_experiment_tag(experiment_id, f"mlflow.sharedViewState.{key}", json.dumps(state))
+    return {key: name for key, (name, _) in views.items()}
+
+
+def first_continued(study) -> int | None:
+    """The first FAIL trial that a later trial continued (``retry_of``)."""
+    retried = {t.user_attrs.get("retry_of") for t in study.trials}
+    return next((t.number for t in study.trials
+                 if t.state.name == "FAIL" and t.number in retried), None)  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mlflow", default="sqlite:///mlflow.db", help="MLflow backend store URI")
@@ -91,6 +131,12 @@ def main() -> int:
     ap.add_argument("--study", required=True)
     ap.add_argument("--experiment", default="tatd3", help="a study's: its name")
     ap.add_argument("--order-by", default="metrics.`objective`", help="the runs table's sort")
+    ap.add_argument(
+        "--continued",
+        type=int,
+        default=None,
+        help="the continued trial to open (default: the first with a note)",
+    )
     ap.add_argument("--out", type=Path, default=Path("screens"))
     ap.add_argument(
         "--filter",
@@ -120,7 +166,8 @@ def main() -> int:
         subprocess.Popen(
             [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", args.mlflow,
              "--host", "127.0.0.1", "--port", str(m_port), "--workers", "1",
-             "--allowed-hosts", f"{HOST}:{m_port},127.0.0.1:{m_port},localhost:{m_port}"],
+             "--allowed-hosts", f"{HOST}:{m_port},127.0.0.1:{m_port},localhost:{m_port}",
+             "--cors-allowed-origins", f"http://{HOST}:{m_port}"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         ),
         subprocess.Popen(
@@ -144,10 +191,20 @@ def main() -> int:
         if args.filter:
             experiment += "&searchFilter=" + quote(args.filter, safe="")
         shoot(browser, experiment, args.out / "mlflow_runs.png")
-        shoot(browser, experiment + "&compareRunsMode=CHART", args.out / "mlflow_charts.png")
+        views = save_views(MlflowClient(tracking_uri=args.mlflow), exp.experiment_id, args.order_by)
+        page = f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
+        for key, name in views.items():
+            shoot(browser, f"{page}&viewStateShareKey={key}&compareRunsMode=CHART",
+                  args.out / name)  # fmt: skip
         study = f"{optuna_url}/dashboard/studies/{ids[args.study]}"
         shoot(browser, study, args.out / "optuna_history.png", size="1600,1300")
         shoot(browser, study + "/analytics", args.out / "optuna_importances.png", size="1600,1300")
+        number = args.continued
+        if number is None:
+            number = first_continued(optuna.load_study(study_name=args.study, storage=args.storage))
+        if number is not None:
+            shoot(browser, f"{study}/trials?numbers={number}", args.out / "optuna_continued.png",
+                  size="1600,1300")  # fmt: skip
     finally:
         for proc in servers:
             try:

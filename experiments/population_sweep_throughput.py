@@ -17,7 +17,11 @@ settings (actions repeated 3 frames, a fall scoring -10), with the study's evalu
 Each worker writes where its wall time went (``TATD3_PHASES_DIR``, :mod:`tatd3.phases`: env
 stepping, action selection, update, evaluation, logging, checkpoints, the study's
 bookkeeping). The JSON at ``--out`` holds every run's wall time, worker-seconds by phase, the
-ratios against the population run, and the machine. Run it with nothing else on the machine.
+ratios against the population run, and the machine. Each row's ``roofline_fraction``: the
+update phase's FLOPs per second (every trial's learning steps x
+``tatd3.bench.update_flops`` at its batch size) over the GEMM rate this machine measures at
+the row's threads and precision (``--add-roofline <json>`` adds it to a result written
+without it). Run it with nothing else on the machine.
 
 Result: experiments/results/population_sweep_throughput_zen4.json (2026-12-21); earlier ones
 (fp32, before grouped batches): population_sweep_throughput_small.json and _small_b256.json.
@@ -84,6 +88,7 @@ def spec_file(folder: Path, steps: int, eval_every: int, eval_episodes: int, pre
         f"train.eval_episodes={eval_episodes}",
         f"agent.precision={precision}",
         "tracking.enabled=false",
+        "tracking.video=false",  # as the study ran (the 2026-12-21 result recorded videos)
     ]
     path = folder / "spec.yaml"
     path.write_text(yaml.safe_dump(spec))
@@ -128,6 +133,39 @@ def run(label: str, how: dict, trials: list[dict], args) -> dict:
     }  # fmt: skip
 
 
+def roofline(result: dict) -> dict:
+    """Each run's update FLOPs/s as a fraction of the measured GEMM rate, in its threads and
+    precision (measured here and now: run it with nothing else on the machine)."""
+    import torch
+
+    from tatd3 import command
+    from tatd3.bench import gemm_flops_per_s, update_flops
+    from tatd3.config import register_configs
+
+    register_configs()
+    steps = result["steps_per_trial"]
+    learning = steps - min(5000, steps // 4)  # spec_file's learning_starts
+    flops = sum(
+        update_flops(24, 4, command.load_config([f"agent.batch_size={b}"]).agent) * learning
+        for b in result["batch_sizes"]
+    )
+    rates = {}
+    for run in result["runs"].values():
+        precision = (run.get("precision_ran") or [run["precision"]])[0]
+        key = (run["threads"], precision)
+        if key not in rates:
+            torch.set_num_threads(run["threads"])
+            dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+            rates[key] = max(gemm_flops_per_s(dtype=dtype) for _ in range(3))
+        # Worker-seconds in the update, each at the row's threads: two 1-thread workers side by
+        # side each get the 1-thread rate.
+        seconds = run["phase_s"]["update"]
+        run["gemm_flops_per_s"] = rates[key]
+        run["update_flops"] = flops
+        run["roofline_fraction"] = flops / seconds / rates[key]
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=16)
@@ -139,7 +177,13 @@ def main() -> None:
     parser.add_argument(
         "--out", type=Path, default=REPO / "experiments/results/population_sweep_throughput.json"
     )
+    parser.add_argument("--add-roofline", type=Path, help="a result to add the roofline to")
     args = parser.parse_args()
+    if args.add_roofline:
+        result = roofline(json.loads(args.add_roofline.read_text()))
+        args.add_roofline.write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps({k: r["roofline_fraction"] for k, r in result["runs"].items()}))
+        return
     os.environ.setdefault("PYTHONWARNINGS", "ignore")
     trials = published_trials(args.trials)
     results = {label: run(label, RUNS[label], trials, args) for label in args.runs.split(",")}
@@ -159,6 +203,7 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
         "command": " ".join(["python experiments/population_sweep_throughput.py", *sys.argv[1:]]),
     }
+    result = roofline(result)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))

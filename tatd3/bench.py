@@ -60,9 +60,9 @@ def update_flops(obs_dim: int, act_dim: int, cfg: AgentConfig) -> float:
     return 2.0 * (target + critic_step + actor_step / cfg.policy_delay)
 
 
-def gemm_flops_per_s(n: int = 2048, repeats: int = 10) -> float:
-    """Measured fp32 matmul throughput on this process's threads."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def gemm_flops_per_s(n: int = 2048, repeats: int = 10, dtype=torch.float32) -> float:
+    """Measured matmul throughput on this process's threads (fp32, or ``dtype``)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     for _ in range(2):
         a @ b
     start = time.perf_counter()

@@ -603,3 +603,45 @@ def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
     finally:
         os.killpg(server.pid, signal.SIGKILL)
         server.wait()
+
+
+def test_a_study_is_one_experiment_of_top_level_runs_on_a_real_server(tmp_path, mlflow_server):
+    """A Pendulum sweep of 4 trials x 2 seeds: MLflow's REST API lists, in an experiment named
+    after the study, 8 top-level trial runs (each with its trial tag, params and, once
+    COMPLETE, the trial's value as `objective`) and the study's summary run."""
+    import requests
+    import yaml
+
+    port, _ = mlflow_server
+    uri = f"http://127.0.0.1:{port}"
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({
+        "study": "flat", "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
+        "seeds_per_trial": 2, "objective": {"aggregate": "last_k_mean", "k": 2},
+        "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
+    }))  # fmt: skip
+    out = run_cli("sweep", str(spec), "n_trials=4", "population=4", *FAST,
+                  "train.total_steps=400", "train.eval_every=200", "tracking.enabled=true",
+                  f"tracking.uri={uri}", cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    api = f"{uri}/api/2.0/mlflow"
+    exp = requests.get(f"{api}/experiments/get-by-name", params={"experiment_name": "flat"})
+    exp_id = exp.json()["experiment"]["experiment_id"]
+    found = requests.post(f"{api}/runs/search", json={"experiment_ids": [exp_id]}).json()["runs"]
+    tags = [{t["key"]: t["value"] for t in r["data"]["tags"]} for r in found]
+    summary = [t for t in tags if t.get("role") == "sweep"]
+    trials_ = [(r, t) for r, t in zip(found, tags, strict=True) if t.get("role") != "sweep"]
+    assert len(summary) == 1 and len(trials_) == 8
+    assert all("mlflow.parentRunId" not in t for t in tags)  # top level, side by side
+    import optuna
+
+    study = optuna.load_study(study_name="flat", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    values = {t.number: t.value for t in study.trials}
+    per_trial: dict[str, int] = {}
+    for run, t in trials_:
+        per_trial[t["trial"]] = per_trial.get(t["trial"], 0) + 1
+        params = {p["key"]: p["value"] for p in run["data"]["params"]}
+        assert "agent.actor_lr" in params and t["param.agent.actor_lr"]
+        metrics = {m["key"]: m["value"] for m in run["data"]["metrics"]}
+        assert metrics["objective"] == pytest.approx(values[int(t["trial"])])
+    assert per_trial == {"0": 2, "1": 2, "2": 2, "3": 2}  # a trial's seeds share its tag

@@ -1,0 +1,54 @@
+# The seed paper's own protocol as the objective: which hyperparameters give the best
+# 100-episode training mean at episode 300 on BipedalWalker-v3 (paper_normal_untuned's env
+# settings: actions repeated 3 frames, a fall scoring -10 for learning, true returns
+# logged), 2 seeds per trial as members of one population, then validated against TD3's
+# defaults on fresh seeds:
+#   tatd3 sweep sweeps/paper_protocol.yaml population=8 n_trials=32
+#   tatd3 best study=paper_protocol validate=true top=3 seeds=5 test_episodes=100 \
+#     control=paper_normal_untuned train.eval_episodes=20
+# Cost: a member's 300 episodes are about 60-70k agent steps once it walks (188k-214k frames
+# at episode 300 in the published validation), fewer while it falls. The first rung is at
+# 30k agent steps (90k frames): in the published future-work study the 10k-step rung was
+# noise (every trial still falling; its order against 30k: Spearman -0.44 over the 14 trials
+# that got there), while 15k and 20k against 30k gave +0.38 and +0.39, and 20k against 40k
+# +0.77 (6 trials): experiments/results/future_work/trials.csv, FAIL rows left out.
+study: paper_protocol
+
+objective:
+  aggregate: train_mean_at_episode   # the seed paper's measure
+  episode: 300
+  window: 100
+  across_seeds: mean
+
+sampler:
+  name: tpe
+  seed: 0
+  n_startup_trials: 8      # the first population's 4 trials x 2 seeds are random
+
+pruner:
+  name: halving            # compares trials at the same rung, finished or not: fits lockstep
+  min_resource: 30000      # agent steps (90k frames): the first rung where order means something
+  reduction_factor: 3
+
+seeds_per_trial: 2
+
+base_overrides:
+  - +experiment=paper_normal_untuned   # action repeat 3, fall -10, 300 episodes
+  - train.max_episodes=300
+  - train.total_steps=150000           # a cap the episode budget binds before
+  - train.eval_every=5000              # 15k frames, the pruner's reports
+  - train.eval_episodes=5
+  - train.checkpoint_every=2500        # a killed worker's trials go on from here
+  - agent.precision=auto               # bf16 where the CPU has bf16 instructions
+  - tracking.video=false
+
+params:
+  agent.actor_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
+  agent.critic_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
+  agent.batch_size: {type: categorical, choices: [64, 128, 256, 512, 1024]}
+  agent.noise_schedule: {type: categorical, choices: [constant, linear, exponential]}
+  agent.exploration_noise: {type: float, low: 0.05, high: 0.5}
+  agent.exploration_noise_final: {type: float, low: 0.02, high: 0.2}
+  agent.noise_decay_steps: {type: int, low: 20000, high: 60000}
+  train.learning_starts: {type: categorical, choices: [1000, 5000, 10000]}
+  env.fall_penalty: {type: categorical, choices: [-10.0, -30.0, -100.0]}
