@@ -299,22 +299,33 @@ def two_processes(kind: str, steps: int, learning_starts: int) -> float | None:
 def population_rows(
     sizes: list[int], steps: int, learning_starts: int, threads: int, workdir: Path
 ) -> list:
-    """Member env steps/s of the training loop for each population size, fp32 and bf16.
+    """Member env steps/s of the training loop for each population size, fp32 and bf16, and
+    each row's ``roofline_fraction``: its member updates/s (one per member step) times an
+    update's FLOPs over a 1024-square GEMM's rate in the row's precision and threads.
 
     Where this CPU emulates bf16 (no ``avx512_bf16``/``amx_bf16``: ~12x slower than fp32),
     its rows measure a tenth of ``steps`` (at least 10), about the same time as fp32's."""
     from tatd3.process import native_bf16
 
     rows = []
+    env = make_env(EnvConfig(id=ENV_ID))
+    dims = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    flops = update_flops(*dims, AgentConfig(hidden_sizes=HIDDEN, batch_size=BATCH))
     for precision in ("fp32", "bf16"):
+        torch.set_num_threads(threads)
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        gemm = gemm_flops_per_s(n=1024, repeats=5, dtype=dtype)
         n = max(10, steps // 10) if precision == "bf16" and native_bf16() is False else steps
         for size in sizes:
             contender = PopulationContender(size, precision, learning_starts, threads, workdir)
             rate = contender.run(n)
-            rows.append(
-                {"size": size, "precision": precision, "member_steps_per_s": rate, "steps": n}
-            )
-            print(f"bench population {size} {precision}: {rate:.1f} member steps/s", flush=True)
+            rows.append({
+                "size": size, "precision": precision, "member_steps_per_s": rate, "steps": n,
+                "roofline_fraction": rate * flops / gemm,
+            })  # fmt: skip
+            print(f"bench population {size} {precision}: {rate:.1f} member steps/s, "
+                  f"{rate * flops / gemm:.2f} of the roofline", flush=True)  # fmt: skip
             torch.set_num_threads(threads)
     return rows
 

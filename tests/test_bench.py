@@ -65,6 +65,9 @@ def test_bench_json_has_every_key(tmp_path):
     rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
     assert set(rows) == {(1, "fp32"), (1, "bf16")}
     assert all(rate > 0 for rate in rows.values())
+    # Beside every rate, its fraction of what the measured GEMM rate allows (below 1: the
+    # whole step, env and all, cannot beat its update's FLOPs at the GEMM rate).
+    assert all(0 < r["roofline_fraction"] < 1 for r in result["population"])
     from tatd3.process import native_bf16
 
     measured = {r["precision"]: r["steps"] for r in result["population"]}
