@@ -498,14 +498,19 @@ class TATD3Agent:
         self.noise_generators[p].set_state(state["noise_generator"])
         self.member_updates[p] = int(state["updates"])
 
+    def _fresh_member(self, cfg: AgentConfig, seed: int) -> dict:
+        """A new member's actor and critic state (a solo agent's with ``seed``), after
+        checking that ``cfg`` shares what the stack's shapes need."""
+        for key in SHARED_AGENT_KEYS:
+            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
+        actor, critic = self._fresh_networks(seed)
+        return {"actor": actor.state_dict(), "critic": critic.state_dict()}
+
     def reset_member(self, p: int, cfg: AgentConfig, seed: int) -> None:
         """Give population slot ``p`` a fresh member: new weights (initialised as a solo
         agent with ``seed``), zero Adam moments, its own hyperparameters and generator."""
         assert not self.solo, "only a population's slots are refilled"
-        for key in SHARED_AGENT_KEYS:
-            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
-        actor, critic = self._fresh_networks(seed)
-        fresh = {"actor": actor.state_dict(), "critic": critic.state_dict()}
+        fresh = self._fresh_member(cfg, seed)
         for name, rows in self._nets():
             load_member(getattr(self, name), p, rows, fresh[name.removesuffix("_target")])
         self.actor_optimizer.reset(p, cfg.actor_lr)
@@ -542,10 +547,7 @@ class TATD3Agent:
         """A fresh member joins the stack as its last member (initialised as a solo agent
         with ``seed``, as :meth:`reset_member` gives a slot); returns its index."""
         assert not self.solo, "only a population grows"
-        for key in SHARED_AGENT_KEYS:
-            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
-        actor, critic = self._fresh_networks(seed)
-        fresh = {"actor": actor.state_dict(), "critic": critic.state_dict()}
+        fresh = self._fresh_member(cfg, seed)
         for name, _ in self._nets():
             append_member(getattr(self, name), fresh[name.removesuffix("_target")])
         self.actor_optimizer.add(cfg.actor_lr)
