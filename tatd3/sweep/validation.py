@@ -140,16 +140,23 @@ def _validation_row(row: dict, mine: list[tuple], measure: Measure, test_episode
     }
 
 
+def _by_seed(a: dict, b: dict) -> tuple[dict, dict, dict, list]:
+    """``a - b`` on the seeds both rows ran (:func:`tatd3.analysis.paired_difference`), and
+    each row's value by seed and those seeds."""
+    from tatd3.analysis import paired_difference
+
+    mine = dict(zip(a["seeds"], a["validate_values"], strict=True))
+    theirs = dict(zip(b["seeds"], b["validate_values"], strict=True))
+    seeds = [s for s in a["seeds"] if s in theirs]
+    d = paired_difference([mine[s] for s in seeds], [theirs[s] for s in seeds])
+    return d, mine, theirs, seeds
+
+
 def _paired(row: dict, control: dict, larger_is_better: bool) -> dict:
     """``row`` against the control on the same seeds: the difference (row - control) of the
     objective, its 95% t interval and the paired t-test's p-value; ``beats_control`` when
     the whole interval lies on the better side of 0."""
-    from tatd3.analysis import paired_difference
-
-    theirs = dict(zip(control["seeds"], control["validate_values"], strict=True))
-    seeds = [s for s in row["seeds"] if s in theirs]
-    mine = dict(zip(row["seeds"], row["validate_values"], strict=True))
-    d = paired_difference([mine[s] for s in seeds], [theirs[s] for s in seeds])
+    d, mine, theirs, seeds = _by_seed(row, control)
     beats = d["low"] > 0 if larger_is_better else d["high"] < 0
     better = sum((mine[s] > theirs[s]) == larger_is_better and mine[s] != theirs[s] for s in seeds)
     return {
@@ -162,7 +169,7 @@ def _paired(row: dict, control: dict, larger_is_better: bool) -> dict:
 def validation_sentences(results: list[dict], measure: Measure) -> list[str]:
     """What the validation table says, in plain sentences: each config against the control,
     whether any beat it, and whether the top two can be told apart."""
-    from tatd3.analysis import PAIRED_TEST, paired_difference
+    from tatd3.analysis import PAIRED_TEST
 
     what = measure.name()
     configs = [r for r in results if r["trial"] != CONTROL]
@@ -184,10 +191,7 @@ def validation_sentences(results: list[dict], measure: Measure) -> list[str]:
             )
     if len(configs) >= 2:
         a, b = configs[0], configs[1]
-        theirs = dict(zip(b["seeds"], b["validate_values"], strict=True))
-        seeds = [s for s in a["seeds"] if s in theirs]
-        mine = dict(zip(a["seeds"], a["validate_values"], strict=True))
-        d = paired_difference([mine[s] for s in seeds], [theirs[s] for s in seeds])
+        d = _by_seed(a, b)[0]
         apart = d["low"] > 0 or d["high"] < 0
         out.append(
             f"Trials {a['trial']} and {b['trial']} (ranks 1 and 2) "
