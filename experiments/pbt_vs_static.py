@@ -16,7 +16,7 @@ so every number is the deterministic evaluation that training logged.
 ``--unfinished`` compares a PBT that is still training, from the ``progress.json`` of a
 snapshot of its last checkpoint (``experiments/snapshot_progress.sh`` writes one per member
 into ``experiments/results/in_progress/``; ``--members 'pbt_future_work_s*'`` picks them):
-its members as far as they got, against the static runs cut at the same frames per run.
+its members as far as they got, against the static runs cut at the same agent steps per run.
 
     python experiments/pbt_vs_static.py --unfinished \
         --pbt experiments/results/in_progress --members 'pbt_future_work_s*' \
@@ -25,14 +25,14 @@ its members as far as they got, against the static runs cut at the same frames p
 The comparison is at the same *total* env frames: PBT's 8 members together against the
 static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
 a static run's frames). A line on stderr says so when the totals differ by more than 5%.
-The static runs are also cut at PBT's frames per run (each run's evaluations up to then,
-its last one as "final"), for the same frames per run; and at PBT's total shared by the
+The static runs are also cut at PBT's agent steps per run (each run's evaluations up to
+then, its last one as "final"), for the same updates and about the same frames per run; and at PBT's total shared by the
 static runs (8 members' frames over 5 seeds), for the same total where the budgets differ.
 
 Writes into ``--out``:
 
 - ``table.csv``: per group (PBT, PBT's best member by its final evaluation, static, static
-  cut at PBT's frames per run, static cut at PBT's total frames over its runs): runs,
+  cut at PBT's agent steps per run, static cut at PBT's total frames over its runs): runs,
   env frames per run and in all, final evaluation (median, IQM, min), best evaluation
   (median), runs whose evaluation reached 300 and the median env frames to the first such
   evaluation (over every run, one that never got there counting as never);
@@ -101,12 +101,20 @@ def evals_of(summary: dict) -> list[tuple[float, float]]:
     return [(e["env_step"], e["mean"]) for e in summary["evals"]]
 
 
-def row(name: str, summaries: list[dict], frames: int | None = None) -> dict:
-    """One group's row; ``frames``: as if its runs had stopped there (their evaluations up
-    to then, the last of them as the final one)."""
+def row(
+    name: str, summaries: list[dict], frames: int | None = None, steps: int | None = None
+) -> dict:
+    """One group's row; ``frames`` or ``steps`` (agent steps: as many updates): as if its
+    runs had stopped there (their evaluations up to then, the last of them as the final one)."""
     runs = [evals_of(s) for s in summaries]
     per_run = [s["env_steps"] for s in summaries]
-    if frames is not None:
+    if steps is not None:
+        kept = [[e for e in s["evals"] if e["step"] <= steps] for s in summaries]
+        if not all(kept):
+            raise SystemExit(f"pbt_vs_static: a static run has no evaluation by step {steps}")
+        runs = [[(e["env_step"], e["mean"]) for e in k] for k in kept]
+        per_run = [k[-1]["env_step"] for k in kept]
+    elif frames is not None:
         runs = [cut_evals(r, frames) for r in runs]
         if not all(runs):
             raise SystemExit(f"pbt_vs_static: a static run has no evaluation by {frames} frames")
@@ -192,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     keep = [load_run(p) for p in static]
     best = max(range(len(load)), key=lambda i: load[i]["final_eval_mean"])
     per_run = int(np.median([s["env_steps"] for s in load]))
+    steps = int(np.median([s["evals"][-1]["step"] for s in load]))
     pbt_name = "pbt"
     if any(s.get("finished") is False for s in load):
         # Still training: its total cannot match yet; the static runs cut at its frames per
@@ -208,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
         row(pbt_name, load),
         row(f"pbt: best member ({pbt[best].name})", [load[best]]),
         row(static_name, keep),
-        row(f"{static_name}, cut at pbt's frames per run", keep, per_run),
+        # At the members' agent steps (as many updates per run; frames differ by a few, so a
+        # cut at PBT's median frames could drop an evaluation at the same step).
+        row(f"{static_name}, cut at pbt's agent steps per run", keep, steps=steps),
     ]
     # And at PBT's total: the static runs, together, as many frames as the members (the
     # static row itself where the totals match; less where PBT is unfinished or cut short).

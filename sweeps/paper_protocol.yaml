@@ -23,7 +23,7 @@ objective:
 sampler:
   name: tpe
   seed: 0
-  n_startup_trials: 8      # the first population's 4 trials x 2 seeds are random
+  n_startup_trials: 8      # a first population of 8 trials x 2 seeds is random
 
 pruner:
   name: halving            # compares trials at the same rung, finished or not: fits lockstep
@@ -45,10 +45,24 @@ base_overrides:
 params:
   agent.actor_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
   agent.critic_lr: {type: float, low: 1.0e-5, high: 3.0e-3, log: true}
-  agent.batch_size: {type: categorical, choices: [64, 128, 256, 512, 1024]}
+  agent.batch_size: {type: categorical, choices: [64, 128, 256, 512]}  # 1024: 4x 256's update
   agent.noise_schedule: {type: categorical, choices: [constant, linear, exponential]}
   agent.exploration_noise: {type: float, low: 0.05, high: 0.5}
   agent.exploration_noise_final: {type: float, low: 0.02, high: 0.2}
   agent.noise_decay_steps: {type: int, low: 20000, high: 60000}
   train.learning_starts: {type: categorical, choices: [1000, 5000, 10000]}
   env.fall_penalty: {type: categorical, choices: [-10.0, -30.0, -100.0]}
+
+# Trial 0 is the control: TD3's defaults (paper_normal_untuned), so that the study itself
+# says whether anything it drew beat them on its own seeds (the final and noise-decay keys
+# are unused with a constant schedule; learning_starts is the default at this budget).
+enqueue:
+  - agent.actor_lr: 1.0e-3
+    agent.critic_lr: 1.0e-3
+    agent.batch_size: 256
+    agent.noise_schedule: constant
+    agent.exploration_noise: 0.1
+    agent.exploration_noise_final: 0.1
+    agent.noise_decay_steps: 20000
+    train.learning_starts: 10000
+    env.fall_penalty: -10.0

@@ -264,9 +264,12 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     import pandas as pd
     from scipy import stats
 
-    spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"})
+    point = {"agent.actor_lr": 1e-3, "agent.batch_size": 64, "agent.exploration_noise": 0.1}
+    spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"}, enqueue=[point])
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking=off", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
+    first = trials(f"sqlite:///{tmp_path / 'optuna.db'}")[0]
+    assert first.params == point and first.user_attrs["enqueued"]  # the spec's point first
     bad = refused("best", "study=t", "validate=true", "control=no_such_experiment", cwd=tmp_path)
     assert bad.returncode == 2 and "paper_normal_untuned" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
@@ -313,3 +316,22 @@ def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):
     m = Measure(aggregate="frames_to_threshold", threshold=300.0, direction="minimize",
                 frame_budget=10_000)  # fmt: skip
     assert m.value(progress(2, 0), 600) == 10_000 + 180.0
+
+
+@pytest.mark.parametrize(
+    "point,needle",
+    [
+        ({"agent.actor_lr": 1e-3, "agent.batch_size": 64}, "misses agent.exploration_noise"),
+        ({"agent.actor_lr": 1e-3, "agent.batch_size": 48, "agent.exploration_noise": 0.1},
+         "agent.batch_size=48 is outside"),
+        ({"agent.actor_lr": 1e-3, "agent.batch_size": 64, "agent.exploration_noise": 0.1,
+          "agent.tau": 0.01}, "has agent.tau, not in params"),
+    ],
+)  # fmt: skip
+def test_an_enqueued_point_outside_the_space_is_refused(tmp_path, point, needle):
+    """``enqueue:`` (the defaults as a control, run first) must be a point of the space."""
+    from tatd3.errors import UserError
+    from tatd3.sweep.spec import load_spec
+
+    with pytest.raises(UserError, match=needle):
+        load_spec(write_spec(tmp_path / "s.yaml", enqueue=[point]))

@@ -94,6 +94,9 @@ class SweepSpec:
     mode: str = "search"
     """search (trials from the sampler) or pbt (population-based training)."""
     pbt: PbtSpec | None = None
+    enqueue: list[dict] = field(default_factory=list)
+    """Trials the study runs before the sampler's, each a full point of the space (Optuna's
+    ``enqueue_trial``): the defaults as a control, a config to start the search from."""
 
 
 # Keys PBT may change during training: per-member values of the stacked update.
@@ -203,6 +206,7 @@ def _distribution(path: Path, key: str, raw: Any) -> Distribution:
 
 SPEC_FIELDS = (
     "base_overrides",
+    "enqueue",
     "heartbeat",
     "max_retry",
     "mode",
@@ -262,8 +266,36 @@ def load_spec(path: str | Path) -> SweepSpec:
         spec.pbt = _pbt_spec(path, raw.get("pbt") or {}, params)
     elif "pbt" in raw:
         raise _spec_error(path, "pbt: needs mode: pbt")
+    spec.enqueue = _enqueued(path, raw.get("enqueue"), params)
     _check_choices(spec)
     return spec
+
+
+def _enqueued(path: Path, raw, params: dict[str, Distribution]) -> list[dict]:
+    """``enqueue:``: a list of points, each giving every searched key a value its
+    distribution holds (a point the sampler could not draw would be a trial of another
+    space)."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
+        raise _spec_error(path, f"enqueue={raw!r} is invalid; allowed: a list of mappings")
+    for n, point in enumerate(raw):
+        missing = [k for k in params if k not in point]
+        extra = [k for k in point if k not in params]
+        if missing or extra:
+            what = f"misses {missing[0]}" if missing else f"has {extra[0]}, not in params"
+            raise _spec_error(path, f"enqueue[{n}] {what}; allowed: every key of params")
+        for key, value in point.items():
+            dist = params[key].optuna()
+            try:
+                held = dist._contains(dist.to_internal_repr(value))
+            except (TypeError, ValueError):
+                held = False
+            if not held:
+                raise _spec_error(
+                    path, f"enqueue[{n}]: {key}={value!r} is outside its distribution"
+                )
+    return [dict(p) for p in raw]
 
 
 def _read_spec(path: Path) -> dict:
@@ -398,6 +430,11 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
                     "objective.frame_budget (at least "
                     "the largest trial's train.total_steps x env.action_repeat)",
                 )
+    for n, point in enumerate(spec.enqueue):
+        try:
+            make_config([*base, *(f"{k}={format_value(v)}" for k, v in point.items())])
+        except UserError as exc:
+            raise _spec_error(spec.path, f"enqueue[{n}] makes a config a run refuses: {exc}") from None
 
 
 def check_sampler_and_pruner(spec: SweepSpec) -> None:
