@@ -1,4 +1,4 @@
-# make train: TATD3 on BipedalWalker-v3 with the tuned settings (+experiment=paper_normal).  make test: the test suite.
+# make train: TATD3 on BipedalWalker-v3, the paper's protocol with TD3's defaults (+experiment=paper_normal).  make test: the test suite.
 # Both create .venv if it is missing and install everything, torch's CPU build first.
 PY ?= python3.11
 VENV := .venv

@@ -53,9 +53,11 @@ params:
   train.learning_starts: {type: categorical, choices: [1000, 5000, 10000]}
   env.fall_penalty: {type: categorical, choices: [-10.0, -30.0, -100.0]}
 
-# Trial 0 is the control: TD3's defaults (paper_normal_untuned), so that the study itself
-# says whether anything it drew beat them on its own seeds (the final and noise-decay keys
-# are unused with a constant schedule; learning_starts is the default at this budget).
+# Trial 0 is a control: TD3's defaults, so that the study itself says whether anything it
+# drew beat them on its own seeds (the final and noise-decay keys are unused with a constant
+# schedule). Its learning_starts is 10000, not paper_normal_untuned's 5000: a slip made when
+# the published study started (2026-12-21), kept so that this file is the study as it ran.
+# The validation's control is paper_normal_untuned itself.
 enqueue:
   - agent.actor_lr: 1.0e-3
     agent.critic_lr: 1.0e-3

@@ -185,10 +185,11 @@ def test_every_experiment_file_composes(name):
     assert config.env.id.startswith("BipedalWalker")
 
 
-def test_paper_normal_is_the_validated_winner_and_untuned_keeps_td3_defaults():
-    """Issue 15 item 2: +experiment=paper_normal (make train) holds the rank-1 config of the
-    published validation; paper_normal_untuned, which the README's untuned rows ran, keeps
-    TD3's defaults, and both share the env settings and the 300-episode protocol."""
+def test_paper_normal_keeps_td3_defaults_and_the_450k_winner_has_its_own_file():
+    """+experiment=paper_normal (make train) is TD3's defaults on the paper's protocol, as
+    paper_normal_untuned is: no tuned config has beaten them at 300 episodes (issue 49
+    item 3). The future-work validation's rank 1 keeps a file named for the budget it won
+    at, paper_normal_450k, on the same env settings and protocol."""
     import pandas as pd
 
     from tatd3.command import load_config
@@ -197,13 +198,16 @@ def test_paper_normal_is_the_validated_winner_and_untuned_keeps_td3_defaults():
     register_configs()
     table = pd.read_csv(REPO / "experiments/results/future_work/validation.csv")
     winner = table[table["rank"] == 1].iloc[0]
-    tuned, untuned = (
-        load_config([f"+experiment={n}"]) for n in ("paper_normal", "paper_normal_untuned")
+    default, untuned, won_450k = (
+        load_config([f"+experiment={n}"])
+        for n in ("paper_normal", "paper_normal_untuned", "paper_normal_450k")
     )
     for key in ("actor_lr", "critic_lr", "batch_size", "exploration_noise"):
-        assert getattr(tuned.agent, key) == pytest.approx(float(winner[f"agent.{key}"]), rel=1e-12)
+        assert getattr(default.agent, key) == getattr(AgentConfig(), key)
         assert getattr(untuned.agent, key) == getattr(AgentConfig(), key)
-    assert tuned.env == untuned.env and tuned.train == untuned.train
+        assert getattr(won_450k.agent, key) == pytest.approx(float(winner[f"agent.{key}"]), rel=1e-12)
+    assert default.env == untuned.env == won_450k.env
+    assert default.train == untuned.train == won_450k.train
     recipe = (REPO / "Makefile").read_text().split("\ntrain: $(STAMP)\n")[1].splitlines()[0]
     assert "tatd3 train +experiment=paper_normal " in recipe  # make train runs it
 
