@@ -264,7 +264,7 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     import pandas as pd
     from scipy import stats
 
-    point = {"agent.actor_lr": 1e-3, "agent.batch_size": 64, "agent.exploration_noise": 0.1}
+    point = {"agent.actor_lr": 1e-3, "agent.batch_size": 32, "agent.exploration_noise": 0.2}
     spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"}, enqueue=[point])
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking=off", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
