@@ -361,6 +361,10 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     # Failed trials are in no figure; a pruned trial's value is not an objective.
     counts = importances.groupby("target")["n_trials"].first().to_dict()
     assert counts == {"final": 6, "eval@10000": 10, "eval@30000": 6}
+    # The objective's importances by both methods: fANOVA, and optuna-dashboard's PED-ANOVA.
+    methods = importances.groupby("target")["evaluator"].agg(lambda e: sorted(set(e))).to_dict()
+    assert [m.split()[0] for m in methods["final"]] == ["PED-ANOVA", "fANOVA"]
+    assert [m.split()[0] for m in methods["eval@10000"]] == ["fANOVA"]
     top = importances[importances["target"] == "eval@10000"].nlargest(1, "importance")
     assert top["param"].item() == "agent.batch_size"  # what the values were made of
     for name in ("importances.png", "history.png", "parallel_final.png",

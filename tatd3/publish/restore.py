@@ -49,7 +49,9 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
     if spec.study in names:
         raise UserError(f"study={spec.study!r} already exists in {storage}")
     distributions = {k: spec.params[k].optuna() for k in params}
-    evals = sorted((c for c in frame.columns if c.startswith("eval@")), key=lambda c: int(c[5:]))
+    # The reports' columns, whatever measure their prefix names (eval@, train_mean@, ...).
+    evals = sorted((c for c in frame.columns if "@" in c and c.split("@")[1].isdigit()),
+                   key=lambda c: int(c.split("@")[1]))  # fmt: skip
     now = dt.datetime.now()
     trials = []
     for row in frame.to_dict("records"):
@@ -77,7 +79,7 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
                 user_attrs=user_attrs,
                 system_attrs={},
                 intermediate_values={
-                    int(c[5:]): float(row[c]) for c in evals if _number(row[c]) is not None
+                    int(c.split("@")[1]): float(row[c]) for c in evals if _number(row[c]) is not None
                 },
                 trial_id=0,
             )

@@ -6,12 +6,16 @@
 Writes:
 
 - ``trials.csv``: every trial (number, state, objective, params, the steps it reached, each
-  reported evaluation as ``eval@<step>``, what it was retried from, its MLflow run id);
+  report as ``<measure>@<step>``: ``eval@`` where the objective is an evaluation measure,
+  ``train_mean@`` for ``train_mean_at_episode`` (the training mean so far),
+  ``<aggregate>@`` for the others; what it was retried from, its MLflow run id);
 - ``importances.csv`` / ``importances.png``: fANOVA importances (Optuna's
   ``FanovaImportanceEvaluator``, seed 0) of each target with 3 trials or more: the
-  objective of the completed trials (``final``), and the evaluation at each rung
+  objective of the completed trials (``final``), and the report at each rung
   (``--rungs``) over every trial that reached it (pruned ones included: a halving study
-  completes few trials, and the rungs are where most of its evidence is);
+  completes few trials, and the rungs are where most of its evidence is); beside them, for
+  the completed trials, PED-ANOVA (``PedAnovaImportanceEvaluator``), what optuna-dashboard
+  draws, so that where the two disagree the file shows it;
 - ``parallel_<target>.png``: parallel coordinates of each target;
 - ``slice_<param>.png``: one slice plot per param, every target on it;
 - ``by_batch_size.csv``: per batch size, the number of trials and median of each target;
@@ -45,13 +49,33 @@ FAIL, COMPLETE = optuna.trial.TrialState.FAIL, optuna.trial.TrialState.COMPLETE
 # another quantity: PED-ANOVA (what matters for reaching the best trials' values), over the
 # completed trials only; so the two differ.
 EVALUATOR = "fANOVA (optuna FanovaImportanceEvaluator, seed 0)"
+DASHBOARD_EVALUATOR = "PED-ANOVA (optuna PedAnovaImportanceEvaluator, as optuna-dashboard)"
+EVAL_AGGREGATES = ("last_k_mean", "best", "final")
 TARGET_TRIALS = {
     "final": "completed trials (their objective)",
     "rung": "every trial that reported at this step, pruned ones included",
 }
 
 
-def trials_frame(trials) -> pd.DataFrame:
+def report_prefix(study) -> str:
+    """What a trial's reports are, as trials.csv's column prefix: ``eval@`` for an evaluation
+    measure (and a study that does not say), ``train_mean@`` for the training mean."""
+    spec = study.user_attrs.get("spec") or {}
+    aggregate = spec.get("aggregate", "last_k_mean")
+    if aggregate in EVAL_AGGREGATES:
+        return "eval@"
+    return "train_mean@" if aggregate == "train_mean_at_episode" else f"{aggregate}@"
+
+
+def objective_label(study) -> str:
+    """The objective in words, for a figure's axis."""
+    spec = study.user_attrs.get("spec") or {}
+    if spec.get("aggregate") == "train_mean_at_episode":
+        return f"{spec.get('window', 100)}-episode training mean (so far; at episode {spec['episode']})"
+    return "evaluation return" if report_prefix(study) == "eval@" else str(spec["aggregate"])
+
+
+def trials_frame(trials, prefix: str = "eval@") -> pd.DataFrame:
     rows = []
     for t in trials:
         iv = t.intermediate_values
@@ -67,19 +91,20 @@ def trials_frame(trials) -> pd.DataFrame:
             "mlflow_run_id": t.user_attrs.get("mlflow_run_id"),
             "duration_s": t.duration.total_seconds() if t.duration else None,
         }
-        row.update({f"eval@{s}": v for s, v in sorted(iv.items())})
+        row.update({f"{prefix}{s}": v for s, v in sorted(iv.items())})
         rows.append(row)
     return pd.DataFrame(rows)
 
 
 def target_study(study, trials, target: str):
     """An in-memory study with one trial per (non-failed) trial that has ``target``: the
-    objective (``final``) or the evaluation reported at a rung (``eval@<step>``)."""
+    objective (``final``) or the value reported at a rung (``<prefix>@<step>``)."""
     derived = optuna.create_study(direction=study.direction)
     for t in trials:
         if t.state == FAIL or (target == "final" and t.state != COMPLETE):
             continue  # a pruned trial's value is its last report, not the objective
-        value = t.value if target == "final" else t.intermediate_values.get(int(target[5:]))
+        step = None if target == "final" else int(target.split("@")[1])
+        value = t.value if step is None else t.intermediate_values.get(step)
         if value is None or not math.isfinite(value):
             continue
         derived.add_trial(
@@ -102,16 +127,17 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
     out.mkdir(parents=True, exist_ok=True)
     study = load_study(storage, name)
     trials = study.get_trials(deepcopy=False)
-    frame = trials_frame(trials)
+    prefix = report_prefix(study)
+    frame = trials_frame(trials, prefix)
     frame.to_csv(out / "trials.csv", index=False)
     params = sorted({k for t in trials for k in t.params})
     targets = {"final": target_study(study, trials, "final")}
     for r in rungs:
-        targets[f"eval@{r}"] = target_study(study, trials, f"eval@{r}")
+        targets[f"{prefix}{r}"] = target_study(study, trials, f"{prefix}{r}")
     targets = {k: s for k, s in targets.items() if len(s.trials) >= 3}
     _importances(name, targets, out)
-    _figures(name, study, trials, targets, params, out)
-    if "agent.batch_size" in params:
+    _figures(name, study, trials, targets, params, out, objective_label(study))
+    if "agent.batch_size" in params and targets:
         rows = []
         for target, derived in targets.items():
             for t in derived.trials:
@@ -144,18 +170,24 @@ def _importances(name: str, targets: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
     from optuna.importance import FanovaImportanceEvaluator, get_param_importances
 
+    from optuna.importance import PedAnovaImportanceEvaluator
+
     rows = []
     for target, derived in targets.items():
-        evaluator = FanovaImportanceEvaluator(seed=0)
-        for param, value in get_param_importances(derived, evaluator=evaluator).items():
-            trials_used = TARGET_TRIALS["final" if target == "final" else "rung"]
-            rows.append({"target": target, "n_trials": len(derived.trials), "param": param,
-                         "importance": value, "evaluator": EVALUATOR,
-                         "trials": trials_used})  # fmt: skip
+        evaluators = [(EVALUATOR, FanovaImportanceEvaluator(seed=0))]
+        if target == "final":
+            evaluators.append((DASHBOARD_EVALUATOR, PedAnovaImportanceEvaluator()))
+        for label, evaluator in evaluators:
+            for param, value in get_param_importances(derived, evaluator=evaluator).items():
+                trials_used = TARGET_TRIALS["final" if target == "final" else "rung"]
+                rows.append({"target": target, "n_trials": len(derived.trials), "param": param,
+                             "importance": value, "evaluator": label,
+                             "trials": trials_used})  # fmt: skip
     importances = pd.DataFrame(rows)
     importances.to_csv(out / "importances.csv", index=False)
     if importances.empty:
         return
+    importances = importances[importances["evaluator"] == EVALUATOR]
     table = importances.pivot(index="param", columns="target", values="importance")
     table = table[[t for t in targets if t in table.columns]]
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -167,7 +199,9 @@ def _importances(name: str, targets: dict, out: Path) -> None:
     _save(fig, out / "importances.png")
 
 
-def _figures(name: str, study, trials, targets: dict, params: list[str], out: Path) -> None:
+def _figures(
+    name: str, study, trials, targets: dict, params: list[str], out: Path, ylabel: str
+) -> None:
     """Parallel coordinates per target, a slice plot per param, the history."""
     import matplotlib.pyplot as plt
     from optuna.visualization import matplotlib as ovm
@@ -186,7 +220,7 @@ def _figures(name: str, study, trials, targets: dict, params: list[str], out: Pa
         dist = next(t.distributions[param] for t in trials if param in t.distributions)
         if getattr(dist, "log", False) or param == "agent.batch_size":
             ax.set_xscale("log", base=2 if param == "agent.batch_size" else 10)
-        ax.set(xlabel=param, ylabel="evaluation return", title=f"{name}: {param}")
+        ax.set(xlabel=param, ylabel=ylabel, title=f"{name}: {param}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         _save(fig, out / f"slice_{param.split('.')[-1]}.png")
