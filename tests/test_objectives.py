@@ -335,3 +335,37 @@ def test_an_enqueued_point_outside_the_space_is_refused(tmp_path, point, needle)
 
     with pytest.raises(UserError, match=needle):
         load_spec(write_spec(tmp_path / "s.yaml", enqueue=[point]))
+
+
+@pytest.mark.parametrize("order", ["best first", "worst first", "slot order"])
+def test_halving_keeps_the_top_third_of_trials_that_reach_a_rung_together(order):
+    """A lockstep population's trials report at a rung in one iteration and then ask the
+    pruner one after the other. Optuna's SuccessiveHalvingPruner compares each with those
+    that asked before it (the first asks alone and is always promoted); the platform's
+    `halving` compares every trial that has reported at the rung, in whatever order they
+    ask: of 8 at a rung with reduction factor 3, the best 2 go on."""
+    import optuna
+
+    from tatd3.sweep.spec import make_pruner
+
+    pruner = make_pruner({"name": "halving", "min_resource": 30, "reduction_factor": 3})
+    study = optuna.create_study(direction="maximize", pruner=pruner)
+    values = [5.0, 80.0, 20.0, 95.0, 10.0, 60.0, 30.0, 40.0]  # slot order
+    trials = [study.ask() for _ in values]
+    for t, v in zip(trials, values, strict=True):
+        t.report(v - 50.0, 15)  # below the rung: no decision
+        t.report(v, 30)
+    asking = {"best first": sorted(range(8), key=lambda i: -values[i]),
+              "worst first": sorted(range(8), key=lambda i: values[i]),
+              "slot order": list(range(8))}[order]  # fmt: skip
+    kept = {values[i] for i in asking if not trials[i].should_prune()}
+    assert kept == {95.0, 80.0}
+    # Optuna's own, slot order: the first to ask is kept whatever its value.
+    study = optuna.create_study(
+        direction="maximize",
+        pruner=optuna.pruners.SuccessiveHalvingPruner(min_resource=30, reduction_factor=3),
+    )
+    trials = [study.ask() for _ in values]
+    for t, v in zip(trials, values, strict=True):
+        t.report(v, 30)
+    assert not trials[0].should_prune()  # 5.0, the worst, promoted

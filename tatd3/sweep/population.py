@@ -76,6 +76,8 @@ class TrialSlots:
         self.latest: dict[int, float] = {}
         self.state: str | None = None  # COMPLETE, PRUNED or FAIL once told
         self.pruned = False
+        self.ask_pruner: int | None = None  # the step of a report the pruner has not seen
+        self.pruned_at: int | None = None
         # A re-queued trial keeps the seeds of the trial it retries, and continues from its
         # last checkpoint when there is one (see warm_start).
         root = int(trial.user_attrs.get("seed_trial", trial.number))
@@ -187,16 +189,24 @@ class TrialSlots:
         del self.pending[step]
         across = [values.get(i, self.latest.get(i)) for i in range(len(self.members))]
         self.trial.report(self.measure.across(across), step)
-        if self.trial.should_prune():
+        self.ask_pruner = step  # once every trial has reported this iteration: check_pruner
+
+    def check_pruner(self) -> None:
+        """Ask the pruner about the last report, after every trial of the population has
+        reported the iteration's evaluations: trials that reach a rung together compete
+        together (tatd3.sweep.pruning)."""
+        step, self.ask_pruner = self.ask_pruner, None
+        if step is not None and not self.pruned and self.trial.should_prune():
             self.pruned = True
-            raise PrunedTrial(f"pruned at step {step}")
+            self.pruned_at = step
 
     def stop_rest(self) -> None:
-        """A pruned trial's other seeds stop too."""
+        """A pruned trial's seeds stop."""
+        reason = f"pruned at step {self.pruned_at}" if self.pruned_at is not None else "pruned"
         for m in self.members:
             if not m.done:
-                m.done, m.stopped = True, PrunedTrial("pruned")
-                m.logger.finish("KILLED", error="pruned")
+                m.done, m.stopped = True, PrunedTrial(reason)
+                m.logger.finish("KILLED", error=reason)
 
     def finished(self) -> bool:
         return all(m.done for m in self.members)
@@ -344,6 +354,9 @@ class PopulationWorker:
                     continue
                 self.trainer.iteration()
                 start = clock()
+                for slots in self.groups:
+                    if slots is not None:
+                        slots.check_pruner()
                 for slots in self.groups:
                     if slots is not None and slots.pruned:
                         slots.stop_rest()

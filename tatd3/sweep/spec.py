@@ -13,6 +13,7 @@ import yaml
 
 from tatd3.config import SCHEDULE_KEYS, Config, flatten, to_dict
 from tatd3.errors import UserError
+from tatd3.sweep.pruning import LockstepHalvingPruner
 
 SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
 PRUNERS = ("median", "percentile", "halving", "hyperband", "none")
@@ -481,7 +482,7 @@ SAMPLER_CLASSES = {
 PRUNER_CLASSES = {
     "median": optuna.pruners.MedianPruner,
     "percentile": optuna.pruners.PercentilePruner,
-    "halving": optuna.pruners.SuccessiveHalvingPruner,
+    "halving": LockstepHalvingPruner,  # a rung compares every trial that has reached it
     "hyperband": optuna.pruners.HyperbandPruner,
     "none": optuna.pruners.NopPruner,
 }

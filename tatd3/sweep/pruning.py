@@ -1,0 +1,87 @@
+"""Successive halving whose rungs compare trials that reach them together.
+
+Optuna's ``SuccessiveHalvingPruner`` compares a trial at a rung with the trials that have
+already *asked* at that rung (its ``completed_rung_<k>`` system attrs). Trials of a lockstep
+population reach a rung in the same iteration and ask one after the other, so the first to
+ask competes with itself alone and is always promoted, the second with two, and so on: which
+trials survive depends on the order of the population's slots. Here a rung's competitors are
+every other trial that has *reported* a value at or past the rung's step (running, pruned or
+complete; not failed), whether or not it has asked yet; a population asks only once every
+trial's evaluations of the iteration are reported (``tatd3.sweep.population``). Where trials
+reach a rung one at a time (``population=1``), the competitors are the same as Optuna's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import optuna
+from optuna.study import StudyDirection
+from optuna.trial import FrozenTrial, TrialState
+
+
+def rung_key(rung: int) -> str:
+    """The system attr a trial's value at rung ``rung`` is kept in (Optuna's own name, so a
+    study started with Optuna's pruner goes on with the same rungs)."""
+    return f"completed_rung_{rung}"
+
+
+def value_at(trial: FrozenTrial, rung: int, step: int) -> float | None:
+    """``trial``'s value at the rung: the one it recorded there, else its first report at
+    or past ``step``; None if it has not got there."""
+    if rung_key(rung) in trial.system_attrs:
+        return trial.system_attrs[rung_key(rung)]
+    at = [s for s in trial.intermediate_values if s >= step]
+    return trial.intermediate_values[min(at)] if at else None
+
+
+def promotable(value: float, competing: list[float], factor: int, direction) -> bool:
+    """In the top 1/``factor`` of ``competing`` (which holds ``value``); with fewer than
+    ``factor`` competitors, only the best is."""
+    ranked = sorted(competing, reverse=direction == StudyDirection.MAXIMIZE)
+    keep = max(1, len(ranked) // factor)
+    better = ranked[keep - 1]
+    return value >= better if direction == StudyDirection.MAXIMIZE else value <= better
+
+
+class LockstepHalvingPruner(optuna.pruners.SuccessiveHalvingPruner):
+    """``SuccessiveHalvingPruner``'s options and rungs; the competitors are every trial that
+    has reported at the rung (module docstring). ``min_resource="auto"`` is Optuna's."""
+
+    def __init__(self, min_resource="auto", reduction_factor: int = 4,
+                 min_early_stopping_rate: int = 0, bootstrap_count: int = 0) -> None:  # fmt: skip
+        super().__init__(min_resource, reduction_factor, min_early_stopping_rate, bootstrap_count)
+        self._rate, self._factor = min_early_stopping_rate, reduction_factor
+        self._bootstrap = bootstrap_count
+
+    def prune(self, study: optuna.Study, trial: FrozenTrial) -> bool:
+        if self._min_resource is None:  # "auto": estimated from finished trials
+            return super().prune(study, trial)
+        step = trial.last_step
+        if step is None:
+            return False
+        value = trial.intermediate_values[step]
+        rung = sum(1 for k in trial.system_attrs if k.startswith("completed_rung_"))
+        others = None
+        while True:
+            at = self._min_resource * self._factor ** (self._rate + rung)
+            if step < at:
+                return False
+            if math.isnan(value):
+                return True
+            if others is None:
+                others = [
+                    t for t in study.get_trials(deepcopy=False)
+                    if t.number != trial.number and t.state != TrialState.FAIL
+                ]  # fmt: skip
+            study._storage.set_trial_system_attr(trial._trial_id, rung_key(rung), value)
+            competing = [value]
+            for t in others:
+                v = value_at(t, rung, at)
+                if v is not None and not math.isnan(v):
+                    competing.append(v)
+            if len(competing) <= self._bootstrap:
+                return True
+            if not promotable(value, competing, self._factor, study.direction):
+                return True
+            rung += 1
