@@ -26,7 +26,8 @@ The comparison is at the same *total* env frames: PBT's 8 members together again
 static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
 a static run's frames). A line on stderr says so when the totals differ by more than 5%.
 The static runs are also cut at PBT's agent steps per run (each run's evaluations up to
-then, its last one as "final"), for the same updates and about the same frames per run; and at PBT's total shared by the
+then, its last one as "final"), for the same updates and about the same frames per run; and
+at PBT's total shared by the
 static runs (8 members' frames over 5 seeds), for the same total where the budgets differ.
 
 Writes into ``--out``:

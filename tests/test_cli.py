@@ -205,7 +205,9 @@ def test_paper_normal_keeps_td3_defaults_and_the_450k_winner_has_its_own_file():
     for key in ("actor_lr", "critic_lr", "batch_size", "exploration_noise"):
         assert getattr(default.agent, key) == getattr(AgentConfig(), key)
         assert getattr(untuned.agent, key) == getattr(AgentConfig(), key)
-        assert getattr(won_450k.agent, key) == pytest.approx(float(winner[f"agent.{key}"]), rel=1e-12)
+        assert getattr(won_450k.agent, key) == pytest.approx(
+            float(winner[f"agent.{key}"]), rel=1e-12
+        )
     assert default.env == untuned.env == won_450k.env
     assert default.train == untuned.train == won_450k.train
     recipe = (REPO / "Makefile").read_text().split("\ntrain: $(STAMP)\n")[1].splitlines()[0]

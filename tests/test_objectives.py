@@ -275,7 +275,8 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     assert len(bad.stderr.strip().splitlines()) == 1
     control = "agent.actor_lr=0.001 agent.batch_size=64 agent.exploration_noise=0.1"
     out = run_cli("best", "study=t", "top=2", "validate=true", "seeds=3", f"control={control}",
-                  f"out={tmp_path / 'b.yaml'}", "tracking=off", cwd=tmp_path)  # fmt: skip
+                  f"out={tmp_path / 'b.yaml'}", "tracking=off", "train.total_steps=400",
+                  cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
     assert len(json.loads((where / "population.json").read_text())["members"]) == 9  # together

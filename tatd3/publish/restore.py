@@ -79,7 +79,9 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
                 user_attrs=user_attrs,
                 system_attrs={},
                 intermediate_values={
-                    int(c.split("@")[1]): float(row[c]) for c in evals if _number(row[c]) is not None
+                    int(c.split("@")[1]): float(row[c])
+                    for c in evals
+                    if _number(row[c]) is not None
                 },
                 trial_id=0,
             )

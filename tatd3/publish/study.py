@@ -71,7 +71,8 @@ def objective_label(study) -> str:
     """The objective in words, for a figure's axis."""
     spec = study.user_attrs.get("spec") or {}
     if spec.get("aggregate") == "train_mean_at_episode":
-        return f"{spec.get('window', 100)}-episode training mean (so far; at episode {spec['episode']})"
+        window, episode = spec.get("window", 100), spec["episode"]
+        return f"{window}-episode training mean (so far; at episode {episode})"
     return "evaluation return" if report_prefix(study) == "eval@" else str(spec["aggregate"])
 
 
@@ -168,9 +169,11 @@ def publish_study(name: str, storage: str, out: Path, rungs: list[int], tracking
 def _importances(name: str, targets: dict, out: Path) -> None:
     """``importances.csv`` and ``importances.png``: fANOVA (seed 0) per target."""
     import matplotlib.pyplot as plt
-    from optuna.importance import FanovaImportanceEvaluator, get_param_importances
-
-    from optuna.importance import PedAnovaImportanceEvaluator
+    from optuna.importance import (
+        FanovaImportanceEvaluator,
+        PedAnovaImportanceEvaluator,
+        get_param_importances,
+    )
 
     rows = []
     for target, derived in targets.items():

@@ -435,7 +435,9 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
         try:
             make_config([*base, *(f"{k}={format_value(v)}" for k, v in point.items())])
         except UserError as exc:
-            raise _spec_error(spec.path, f"enqueue[{n}] makes a config a run refuses: {exc}") from None
+            raise _spec_error(
+                spec.path, f"enqueue[{n}] makes a config a run refuses: {exc}"
+            ) from None
 
 
 def check_sampler_and_pruner(spec: SweepSpec) -> None:
