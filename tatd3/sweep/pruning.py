@@ -1,4 +1,5 @@
-"""Successive halving whose rungs compare trials that reach them together.
+"""The pruners a spec names, and successive halving whose rungs compare trials that reach them
+together.
 
 Optuna's ``SuccessiveHalvingPruner`` compares a trial at a rung with the trials that have
 already *asked* at that rung (its ``completed_rung_<k>`` system attrs). Trials of a lockstep
@@ -18,6 +19,8 @@ import math
 import optuna
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
+
+from tatd3.errors import UserError
 
 
 def rung_key(rung: int) -> str:
@@ -85,3 +88,27 @@ class LockstepHalvingPruner(optuna.pruners.SuccessiveHalvingPruner):
             if not promotable(value, competing, self._factor, study.direction):
                 return True
             rung += 1
+
+
+# The pruners a spec names (`pruner.name`).
+PRUNER_CLASSES = {
+    "median": optuna.pruners.MedianPruner,
+    "percentile": optuna.pruners.PercentilePruner,
+    "halving": LockstepHalvingPruner,  # a rung compares every trial that has reached it
+    "hyperband": optuna.pruners.HyperbandPruner,
+    "none": optuna.pruners.NopPruner,
+}
+
+
+def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
+    """The spec's pruner (``none`` never prunes)."""
+    kwargs = {k: v for k, v in cfg.items() if k != "name"}
+    return build("pruner", PRUNER_CLASSES, cfg["name"], kwargs)
+
+
+def build(kind: str, classes: dict, name: str, kwargs: dict):
+    # A misspelt option of the spec's sampler/pruner is the user's mistake: one line.
+    try:
+        return classes[name](**kwargs)
+    except TypeError as exc:
+        raise UserError(f"{kind} {name}: {exc}") from None

@@ -13,7 +13,7 @@ import yaml
 
 from tatd3.config import SCHEDULE_KEYS, Config, flatten, to_dict
 from tatd3.errors import UserError
-from tatd3.sweep.pruning import LockstepHalvingPruner
+from tatd3.sweep.pruning import build, make_pruner
 
 SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
 PRUNERS = ("median", "percentile", "halving", "hyperband", "none")
@@ -463,13 +463,7 @@ def make_sampler(cfg: dict, worker: int = 0) -> optuna.samplers.BaseSampler:
         # Concurrent asks (a population's slots, several workers) must not all get the same
         # suggestion: running trials count as bad until they finish.
         kwargs.setdefault("constant_liar", True)
-    return _build("sampler", SAMPLER_CLASSES, cfg["name"], kwargs)
-
-
-def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
-    """The spec's pruner (``none`` never prunes)."""
-    kwargs = {k: v for k, v in cfg.items() if k != "name"}
-    return _build("pruner", PRUNER_CLASSES, cfg["name"], kwargs)
+    return build("sampler", SAMPLER_CLASSES, cfg["name"], kwargs)
 
 
 SAMPLER_CLASSES = {
@@ -479,23 +473,6 @@ SAMPLER_CLASSES = {
     "qmc": optuna.samplers.QMCSampler,
     "gp": optuna.samplers.GPSampler,
 }
-
-
-PRUNER_CLASSES = {
-    "median": optuna.pruners.MedianPruner,
-    "percentile": optuna.pruners.PercentilePruner,
-    "halving": LockstepHalvingPruner,  # a rung compares every trial that has reached it
-    "hyperband": optuna.pruners.HyperbandPruner,
-    "none": optuna.pruners.NopPruner,
-}
-
-
-def _build(kind: str, classes: dict, name: str, kwargs: dict):
-    # A misspelt option of the spec's sampler/pruner is the user's mistake: one line.
-    try:
-        return classes[name](**kwargs)
-    except TypeError as exc:
-        raise UserError(f"{kind} {name}: {exc}") from None
 
 
 # Command-line overrides that change how trials run here, not what they learn: a study may
