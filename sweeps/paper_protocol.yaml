@@ -3,9 +3,13 @@
 # settings: actions repeated 3 frames, a fall scoring -10 for learning, true returns
 # logged), 2 seeds per trial as members of one population, then validated against TD3's
 # defaults on fresh seeds:
-#   tatd3 sweep sweeps/paper_protocol.yaml population=8 n_trials=32
+#   tatd3 sweep sweeps/paper_protocol.yaml population=8 n_trials=32   # the study as planned
+#   tatd3 sweep sweeps/paper_protocol.yaml population=16 n_trials=8   # what ran, 2026-12-21
 #   tatd3 best study=paper_protocol validate=true top=3 seeds=5 test_episodes=100 \
 #     control=paper_normal_untuned train.eval_episodes=20
+# Run on 2026-12-21 (docs/results.md, experiments/results/paper_protocol/): the control was
+# the best trial; at the 30k rung most seeds were still falling (the 100-episode training
+# mean lags the policy), so a next study on this objective needs a later first rung.
 # Cost: a member's 300 episodes are about 60-70k agent steps once it walks (188k-214k frames
 # at episode 300 in the published validation), fewer while it falls. The first rung is at
 # 30k agent steps (90k frames): in the published future-work study the 10k-step rung was
