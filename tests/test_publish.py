@@ -533,7 +533,7 @@ def _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys):
     assert groups[1].startswith("pbt: best member (pbt_future_work_s")  # not other_run_s0
     assert groups[2:] == [
         f"static: trial {first}",
-        f"static: trial {first}, cut at pbt's frames per run",
+        f"static: trial {first}, cut at pbt's agent steps per run",
         f"static: trial {first}, cut at pbt's total frames",
     ]
     assert list(table["runs"]) == [4, 1, 2, 2, 2] and len(statics) == 2
