@@ -51,12 +51,6 @@ class LockstepHalvingPruner(optuna.pruners.SuccessiveHalvingPruner):
     """``SuccessiveHalvingPruner``'s options and rungs; the competitors are every trial that
     has reported at the rung (module docstring). ``min_resource="auto"`` is Optuna's."""
 
-    def __init__(self, min_resource="auto", reduction_factor: int = 4,
-                 min_early_stopping_rate: int = 0, bootstrap_count: int = 0) -> None:  # fmt: skip
-        super().__init__(min_resource, reduction_factor, min_early_stopping_rate, bootstrap_count)
-        self._rate, self._factor = min_early_stopping_rate, reduction_factor
-        self._bootstrap = bootstrap_count
-
     def prune(self, study: optuna.Study, trial: FrozenTrial) -> bool:
         if self._min_resource is None:  # "auto": estimated from finished trials
             return super().prune(study, trial)
@@ -67,7 +61,9 @@ class LockstepHalvingPruner(optuna.pruners.SuccessiveHalvingPruner):
         rung = sum(1 for k in trial.system_attrs if k.startswith("completed_rung_"))
         others = None
         while True:
-            at = self._min_resource * self._factor ** (self._rate + rung)
+            at = self._min_resource * self._reduction_factor ** (
+                self._min_early_stopping_rate + rung
+            )
             if step < at:
                 return False
             if math.isnan(value):
@@ -83,9 +79,9 @@ class LockstepHalvingPruner(optuna.pruners.SuccessiveHalvingPruner):
                 v = value_at(t, rung, at)
                 if v is not None and not math.isnan(v):
                     competing.append(v)
-            if len(competing) <= self._bootstrap:
+            if len(competing) <= self._bootstrap_count:
                 return True
-            if not promotable(value, competing, self._factor, study.direction):
+            if not promotable(value, competing, self._reduction_factor, study.direction):
                 return True
             rung += 1
 
