@@ -26,9 +26,9 @@ The comparison is at the same *total* env frames: PBT's 8 members together again
 static config's 5 seeds together (``sweeps/pbt_future_work.yaml`` gives each member 5/8 of
 a static run's frames). A line on stderr says so when the totals differ by more than 5%.
 The static runs are also cut at PBT's agent steps per run (each run's evaluations up to
-then, its last one as "final"), for the same updates and about the same frames per run; and
-at PBT's total shared by the
-static runs (8 members' frames over 5 seeds), for the same total where the budgets differ.
+then, its last one as "final"), for the same updates and about the same frames per run;
+and at PBT's total shared by the static runs (8 members' frames over 5 seeds), for the
+same total where the budgets differ.
 
 Writes into ``--out``:
 
@@ -113,7 +113,7 @@ def row(
         kept = [[e for e in s["evals"] if e["step"] <= steps] for s in summaries]
         if not all(kept):
             raise SystemExit(f"pbt_vs_static: a static run has no evaluation by step {steps}")
-        runs = [[(e["env_step"], e["mean"]) for e in k] for k in kept]
+        runs = [evals_of({"evals": k}) for k in kept]
         per_run = [k[-1]["env_step"] for k in kept]
     elif frames is not None:
         runs = [cut_evals(r, frames) for r in runs]
@@ -204,8 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     steps = int(np.median([s["evals"][-1]["step"] for s in load]))
     pbt_name = "pbt"
     if any(s.get("finished") is False for s in load):
-        # Still training: its total cannot match yet; the static runs cut at its frames per
-        # run are the comparison that holds.
+        # Still training: its total cannot match yet; the static runs cut at its agent steps
+        # per run are the comparison that holds.
         pbt_name = f"pbt, unfinished ({per_run:,} frames per run so far)"
         print(f"pbt_vs_static: PBT is unfinished: {per_run:,} env frames per run so far; "
               "compare it with the static runs cut there", file=sys.stderr)  # fmt: skip

@@ -13,10 +13,10 @@ import yaml
 
 from tatd3.config import SCHEDULE_KEYS, Config, flatten, to_dict
 from tatd3.errors import UserError
-from tatd3.sweep.pruning import build, make_pruner
+from tatd3.sweep.pruning import PRUNER_CLASSES, build, make_pruner
 
 SAMPLERS = ("tpe", "random", "cmaes", "qmc", "gp")
-PRUNERS = ("median", "percentile", "halving", "hyperband", "none")
+PRUNERS = tuple(PRUNER_CLASSES)  # the names make_pruner knows
 # The objective's measures (tatd3.sweep.measures), and the metric each one reads.
 AGGREGATES = (
     "last_k_mean", "best", "final", "eval_auc", "frames_to_threshold", "train_mean_at_episode",
