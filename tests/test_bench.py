@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from conftest import refused, run_cli
 
 DESIGN_KEYS = {
@@ -46,8 +48,15 @@ def test_bench_json_has_every_key(tmp_path):
     assert result["update_flops"] > result["update_flops_td3_mode"] > 0
     # A whole step's update FLOPs cannot outrun the measured GEMM rate...
     assert 0 < result["roofline_fraction"] < 1.0
-    # ... and with its update at that rate a step cannot be slower than it was measured.
-    assert result["roofline_steps_per_s"] >= result["tatd3_steps_per_s"]
+    # The ceiling is a step whose update runs at the GEMM rate and whose other phases cost
+    # what they cost here. Whether it is above the measured rate compares two timings taken
+    # at different moments (the bench reports it); the test checks the ceiling is that sum.
+    for mode, suffix in (("tatd3", ""), ("td3_mode", "_td3_mode")):
+        parts = result["ms_per_step"][mode]
+        rest_s = sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update")) / 1e3
+        update_s = result[f"update_flops{suffix}"] / result["gemm_flops_per_s"]
+        assert result[f"roofline_steps_per_s{suffix}"] == pytest.approx(1 / (update_s + rest_s))
+        assert 0 < rest_s and result[f"roofline_steps_per_s{suffix}"] < 1 / update_s
     for peer, ratio in (("sb3_td3", "ratio"), ("sbx_td3", "ratio_sbx")):
         if result[f"{peer}_steps_per_s"] is None:
             assert f"{peer} skipped" in out.stderr and result[ratio] is None
