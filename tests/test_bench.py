@@ -3,7 +3,6 @@
 import json
 
 import pytest
-
 from conftest import refused, run_cli
 
 DESIGN_KEYS = {
@@ -53,7 +52,9 @@ def test_bench_json_has_every_key(tmp_path):
     # at different moments (the bench reports it); the test checks the ceiling is that sum.
     for mode, suffix in (("tatd3", ""), ("td3_mode", "_td3_mode")):
         parts = result["ms_per_step"][mode]
-        rest_s = sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update")) / 1e3
+        rest_s = (
+            sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update")) / 1e3
+        )
         update_s = result[f"update_flops{suffix}"] / result["gemm_flops_per_s"]
         assert result[f"roofline_steps_per_s{suffix}"] == pytest.approx(1 / (update_s + rest_s))
         assert 0 < rest_s and result[f"roofline_steps_per_s{suffix}"] < 1 / update_s
