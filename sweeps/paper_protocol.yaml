@@ -9,7 +9,8 @@
 #     control=paper_normal_untuned train.eval_episodes=20
 # Run on 2026-12-21 (docs/results.md, experiments/results/paper_protocol/): the control was
 # the best trial; at the 30k rung most seeds were still falling (the 100-episode training
-# mean lags the policy), so a next study on this objective needs a later first rung.
+# mean lags the policy), but over the published full-length runs the order at 30k is
+# mostly the final one's (experiments/results/rung_choice.csv: Spearman 0.76).
 # Cost: a member's 300 episodes are about 60-70k agent steps once it walks (188k-214k frames
 # at episode 300 in the published validation), fewer while it falls. The first rung is at
 # 30k agent steps (90k frames): in the published future-work study the 10k-step rung was
