@@ -4,12 +4,12 @@ mean at an agent step predicts its 100-episode training mean at episode 300.
     python experiments/rung_choice.py --out experiments/results/rung_choice.csv
 
 Result file: ``experiments/results/rung_choice.csv``. Claim it carries (docs/results.md,
-the second paper-protocol study; ``sweeps/paper_protocol_late.yaml``'s rung): over the
-published full-length runs with ``paper_normal_untuned``'s env settings (action repeat 3,
-fall -10; TD3's defaults, the future-work study's validated trials 57, 81 and 83 at 5 seeds each), at
-which agent step the training mean so far (over the last 100 episodes, or the last 20)
-ranks the runs as their value at episode 300 does (Spearman), and how many of the final top
-third are in the rung's top third.
+the paper-protocol study; ``sweeps/paper_protocol_local.yaml``'s rung): over the published
+full-length runs with ``paper_normal_untuned``'s env settings (action repeat 3, fall -10:
+TD3's defaults, the future-work study's validated trials 57, 81 and 83 at 5 seeds each),
+at which agent step the training mean so far (over the last 100 episodes, or the last 20)
+ranks the runs as their value at episode 300 does (Spearman), and how many of the final
+top third are in the rung's top third.
 
 Each run is one ``episodes.csv`` (episode, env_step in frames, return); a row per (agent
 step, window): runs, median episode reached, Spearman rho and its p, top-third overlap.

@@ -52,7 +52,7 @@ def tracking_uri(uri: str | None = None) -> str:
             "MLFLOW_TRACKING_URI)"
         )
     elif uri.startswith(("http://", "https://")):
-        from tatd3.tracking import check_reachable, configure_mlflow_env
+        from tatd3.tracking_uri import check_reachable, configure_mlflow_env
 
         configure_mlflow_env(uri)
         check_reachable(uri)  # a server that is down or refuses us: one line, masked

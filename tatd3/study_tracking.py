@@ -7,13 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from tatd3.tracking import (
-    configure_mlflow_env,
-    get_or_create_experiment,
-    git_tags,
-    mlflow_client,
-    run_note,
-)
+from tatd3.tracking import get_or_create_experiment, git_tags, mlflow_client, run_note
+from tatd3.tracking_uri import configure_mlflow_env
 
 
 def start_study_run(

@@ -102,7 +102,7 @@ def diverged_exit():
 def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
     """``tatd3 train [-m] [key=value ...]`` or ``tatd3 train resume=<run dir>``."""
     from tatd3.process import interrupt_on_signals
-    from tatd3.tracking import check_reachable
+    from tatd3.tracking_uri import check_reachable
 
     if any(a in ("-h", "--help") for a in args):
         return train_help()

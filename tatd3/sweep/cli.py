@@ -115,7 +115,7 @@ def _checked_sweep(args: list[str]) -> tuple:
     check_space(spec, overrides, command.load_config)
     check_sampler_and_pruner(spec)
     if probe.tracking.enabled:
-        from tatd3.tracking import check_reachable
+        from tatd3.tracking_uri import check_reachable
 
         check_reachable(probe.tracking.uri)
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
