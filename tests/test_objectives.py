@@ -265,11 +265,11 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     from scipy import stats
 
     point = {"agent.actor_lr": 1e-3, "agent.batch_size": 32, "agent.exploration_noise": 0.2}
-    spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"}, enqueue=[point])
+    spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"}, control=point)
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking=off", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     first = trials(f"sqlite:///{tmp_path / 'optuna.db'}")[0]
-    assert first.params == point and first.user_attrs["enqueued"]  # the spec's point first
+    assert first.params == point and first.user_attrs["control"]  # the spec's control first
     bad = refused("best", "study=t", "validate=true", "control=no_such_experiment", cwd=tmp_path)
     assert bad.returncode == 2 and "paper_normal_untuned" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
@@ -330,12 +330,38 @@ def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):
     ],
 )  # fmt: skip
 def test_an_enqueued_point_outside_the_space_is_refused(tmp_path, point, needle):
-    """``enqueue:`` (the defaults as a control, run first) must be a point of the space."""
+    """``enqueue:`` and ``control:`` (points run first) must be points of the space."""
     from tatd3.errors import UserError
     from tatd3.sweep.spec import load_spec
 
-    with pytest.raises(UserError, match=needle):
+    with pytest.raises(UserError, match=r"enqueue\[0\]:? " + needle):
         load_spec(write_spec(tmp_path / "s.yaml", enqueue=[point]))
+    with pytest.raises(UserError, match="control:? " + needle):
+        load_spec(write_spec(tmp_path / "s.yaml", control=point))
+    with pytest.raises(UserError, match="control=.* is invalid; allowed: a mapping"):
+        load_spec(write_spec(tmp_path / "s.yaml", control=[point]))
+
+
+def test_the_control_is_never_pruned_and_still_competes():
+    """The spec's control runs to the end whatever it reports (every trial is compared with
+    it), and its reports still count at a rung: with the control worst of 8, the best 2 of
+    the other 7 go on, as they would beside any trial."""
+    import optuna
+
+    from tatd3.sweep.spec import make_pruner
+
+    for name in ("halving", "median"):
+        pruner = make_pruner({"name": name, **({"min_resource": 30} if name == "halving" else {})})
+        study = optuna.create_study(direction="maximize", pruner=pruner)
+        values = [5.0, 80.0, 20.0, 95.0, 10.0, 60.0, 30.0, 40.0]
+        trials = [study.ask() for _ in values]
+        trials[0].set_user_attr("control", True)
+        for t, v in zip(trials, values, strict=True):
+            t.report(v, 30)
+        pruned = [t.should_prune() for t in trials]
+        assert not pruned[0]
+        if name == "halving":
+            assert {v for v, p in zip(values, pruned, strict=True) if not p} == {5.0, 95.0, 80.0}
 
 
 @pytest.mark.parametrize("order", ["best first", "worst first", "slot order"])

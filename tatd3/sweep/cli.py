@@ -55,7 +55,9 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
 
     ctx = _sweep_context(spec, opts, overrides, probe, command_line)
     study = create_study(ctx)
-    if spec.enqueue and not study.trials:  # a rerun resumes: its points are in the study
+    if not study.trials:  # a rerun resumes: its points are in the study
+        if spec.control:
+            study.enqueue_trial(spec.control, user_attrs={"enqueued": True, "control": True})
         for point in spec.enqueue:
             study.enqueue_trial(point, user_attrs={"enqueued": True})
     _describe_study(study, ctx, opts)

@@ -96,10 +96,22 @@ PRUNER_CLASSES = {
 }
 
 
+class SparingControl(optuna.pruners.BasePruner):
+    """``pruner`` for every trial but the spec's ``control`` (user attr ``control``): the
+    point every trial is compared with runs to the end, whatever it reports. Its reports
+    still count among a rung's competitors."""
+
+    def __init__(self, pruner: optuna.pruners.BasePruner) -> None:
+        self.pruner = pruner
+
+    def prune(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
+        return not trial.user_attrs.get("control") and self.pruner.prune(study, trial)
+
+
 def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
-    """The spec's pruner (``none`` never prunes)."""
+    """The spec's pruner (``none`` never prunes), which never prunes the control."""
     kwargs = {k: v for k, v in cfg.items() if k != "name"}
-    return build("pruner", PRUNER_CLASSES, cfg["name"], kwargs)
+    return SparingControl(build("pruner", PRUNER_CLASSES, cfg["name"], kwargs))
 
 
 def build(kind: str, classes: dict, name: str, kwargs: dict):

@@ -97,7 +97,9 @@ class SweepSpec:
     pbt: PbtSpec | None = None
     enqueue: list[dict] = field(default_factory=list)
     """Trials the study runs before the sampler's, each a full point of the space (Optuna's
-    ``enqueue_trial``): the defaults as a control, a config to start the search from."""
+    ``enqueue_trial``): configs to start the search from."""
+    control: dict | None = None
+    """A point run first, as trial 0, and never pruned: what every trial is compared with."""
 
 
 # Keys PBT may change during training: per-member values of the stacked update.
@@ -207,6 +209,7 @@ def _distribution(path: Path, key: str, raw: Any) -> Distribution:
 
 SPEC_FIELDS = (
     "base_overrides",
+    "control",
     "enqueue",
     "heartbeat",
     "max_retry",
@@ -268,24 +271,29 @@ def load_spec(path: str | Path) -> SweepSpec:
     elif "pbt" in raw:
         raise _spec_error(path, "pbt: needs mode: pbt")
     spec.enqueue = _enqueued(path, raw.get("enqueue"), params)
+    if raw.get("control") is not None:
+        spec.control = _enqueued(path, [raw["control"]], params, "control")[0]
     _check_choices(spec)
     return spec
 
 
-def _enqueued(path: Path, raw, params: dict[str, Distribution]) -> list[dict]:
-    """``enqueue:``: a list of points, each giving every searched key a value its
-    distribution holds (a point the sampler could not draw would be a trial of another
-    space)."""
+def _enqueued(path: Path, raw, params: dict[str, Distribution], name="enqueue") -> list[dict]:
+    """``enqueue:`` (or ``control:``, one point): points each giving every searched key a
+    value its distribution holds (a point the sampler could not draw would be a trial of
+    another space)."""
     if raw is None:
         return []
     if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
-        raise _spec_error(path, f"enqueue={raw!r} is invalid; allowed: a list of mappings")
+        shown = raw if name == "enqueue" else raw[0]
+        allowed = "a list of mappings" if name == "enqueue" else "a mapping of every key of params"
+        raise _spec_error(path, f"{name}={shown!r} is invalid; allowed: {allowed}")
     for n, point in enumerate(raw):
+        where = f"{name}[{n}]" if name == "enqueue" else name
         missing = [k for k in params if k not in point]
         extra = [k for k in point if k not in params]
         if missing or extra:
             what = f"misses {missing[0]}" if missing else f"has {extra[0]}, not in params"
-            raise _spec_error(path, f"enqueue[{n}] {what}; allowed: every key of params")
+            raise _spec_error(path, f"{where} {what}; allowed: every key of params")
         for key, value in point.items():
             dist = params[key].optuna()
             try:
@@ -293,9 +301,7 @@ def _enqueued(path: Path, raw, params: dict[str, Distribution]) -> list[dict]:
             except (TypeError, ValueError):
                 held = False
             if not held:
-                raise _spec_error(
-                    path, f"enqueue[{n}]: {key}={value!r} is outside its distribution"
-                )
+                raise _spec_error(path, f"{where}: {key}={value!r} is outside its distribution")
     return [dict(p) for p in raw]
 
 
@@ -431,13 +437,12 @@ def check_space(spec: SweepSpec, overrides: list[str], make_config) -> None:
                     "objective.frame_budget (at least "
                     "the largest trial's train.total_steps x env.action_repeat)",
                 )
-    for n, point in enumerate(spec.enqueue):
+    named = [("control", spec.control)] if spec.control else []
+    for where, point in named + [(f"enqueue[{n}]", p) for n, p in enumerate(spec.enqueue)]:
         try:
             make_config([*base, *(f"{k}={format_value(v)}" for k, v in point.items())])
         except UserError as exc:
-            raise _spec_error(
-                spec.path, f"enqueue[{n}] makes a config a run refuses: {exc}"
-            ) from None
+            raise _spec_error(spec.path, f"{where} makes a config a run refuses: {exc}") from None
 
 
 def check_sampler_and_pruner(spec: SweepSpec) -> None:
