@@ -56,7 +56,9 @@ params:
   train.learning_starts: {type: categorical, choices: [1000, 5000, 10000]}
 
 # Trial 0 is the control: paper_normal_untuned as it is (the final and noise-decay keys are
-# unused with a constant schedule).
+# unused with a constant schedule). Enqueued as the study ran on 2026-12-21, so the pruner
+# stopped it at 30k steps with the others; `control:` in its place (same keys, one mapping)
+# runs it to the end, and is what a rerun should use.
 enqueue:
   - agent.actor_lr: 1.0e-3
     agent.critic_lr: 1.0e-3
