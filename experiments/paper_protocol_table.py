@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     frame = pd.DataFrame(rows)
     frame.drop(columns="returns").to_csv(args.out / "seeds.csv", index=False)
 
-    control = 0  # the spec's enqueued point
+    control = 0  # the spec's control (or its first enqueued point)
     by_trial = frame.groupby("trial")
     table = []
     for number, seeds in by_trial:
@@ -107,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
                       "seeds": " / ".join("—" if pd.isna(v) else f"{v:.1f}" for v in means),
                       "params": short_params(t.params)})  # fmt: skip
     table.sort(key=lambda r: (r["value"] is None, -(r["value"] or 0)))
-    ctrl = trials[control].value
+    # A pruned trial's value is its training mean so far at the rung, not the objective:
+    # only complete trials are set against a complete control.
+    complete = trials[control].state == optuna.trial.TrialState.COMPLETE
+    ctrl = trials[control].value if complete else None
     head = (f"| trial | state | {WINDOW}-ep training mean at episode {EPISODE}, per seed "
             f"| trial's value | against trial {control} | params |")  # fmt: skip
     lines = [head, "|---|---|---|---|---|---|"]
@@ -115,13 +118,17 @@ def main(argv: list[str] | None = None) -> int:
         value = "—" if r["value"] is None else f"{r['value']:.1f}"
         if r["trial"] == control:
             versus = "(the control: TD3's defaults)"
-        elif r["value"] is None or ctrl is None:
+        elif r["state"] != "COMPLETE" or ctrl is None:
             versus = "—"
         else:
             versus = f"{r['value'] - ctrl:+.1f}"
         lines.append(
             f"| {r['trial']} | {r['state']} | {r['seeds']} | {value} | {versus} | {r['params']} |"
         )
+    if not complete:
+        state = trials[control].state.name.lower()
+        lines += ["", f"Trial {control}, the control, was {state} (its value is its training "
+                  "mean so far): no trial is set against it."]  # fmt: skip
     (args.out / "table.md").write_text("\n".join(lines) + "\n")
 
     fig, ax = plt.subplots(figsize=(9, 5))
