@@ -271,8 +271,12 @@ def load_spec(path: str | Path) -> SweepSpec:
     elif "pbt" in raw:
         raise _spec_error(path, "pbt: needs mode: pbt")
     spec.enqueue = _enqueued(path, raw.get("enqueue"), params)
-    if raw.get("control") is not None:
-        spec.control = _enqueued(path, [raw["control"]], params, "control")[0]
+    control = raw.get("control")
+    if control is not None:
+        if not isinstance(control, dict):
+            allowed = "a mapping of every key of params"
+            raise _spec_error(path, f"control={control!r} is invalid; allowed: {allowed}")
+        spec.control = _enqueued(path, [control], params, "control")[0]
     _check_choices(spec)
     return spec
 
@@ -284,9 +288,7 @@ def _enqueued(path: Path, raw, params: dict[str, Distribution], name="enqueue") 
     if raw is None:
         return []
     if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
-        shown = raw if name == "enqueue" else raw[0]
-        allowed = "a list of mappings" if name == "enqueue" else "a mapping of every key of params"
-        raise _spec_error(path, f"{name}={shown!r} is invalid; allowed: {allowed}")
+        raise _spec_error(path, f"enqueue={raw!r} is invalid; allowed: a list of mappings")
     for n, point in enumerate(raw):
         where = f"{name}[{n}]" if name == "enqueue" else name
         missing = [k for k in params if k not in point]
