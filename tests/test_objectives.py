@@ -350,8 +350,9 @@ def test_the_control_is_never_pruned_and_still_competes():
 
     from tatd3.sweep.spec import make_pruner
 
-    for name in ("halving", "median"):
-        pruner = make_pruner({"name": name, **({"min_resource": 30} if name == "halving" else {})})
+    for name in ("halving", "median", "hyperband"):
+        rung = {"min_resource": 30} if name != "median" else {}
+        pruner = make_pruner({"name": name, **rung})
         study = optuna.create_study(direction="maximize", pruner=pruner)
         values = [5.0, 80.0, 20.0, 95.0, 10.0, 60.0, 30.0, 40.0]
         trials = [study.ask() for _ in values]

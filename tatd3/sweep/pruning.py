@@ -97,15 +97,17 @@ PRUNER_CLASSES = {
 
 
 class SparingControl(optuna.pruners.BasePruner):
-    """``pruner`` for every trial but the spec's ``control`` (user attr ``control``): the
-    point every trial is compared with runs to the end, whatever it reports. Its reports
-    still count among a rung's competitors."""
+    """``pruner``, whose answer the spec's ``control`` (user attr ``control``) ignores: the
+    point every trial is compared with runs to the end, whatever it reports. The control
+    still asks, so that each pruner records its value at a rung where it keeps its
+    competitors (Optuna's halving and hyperband: ``completed_rung_<k>``)."""
 
     def __init__(self, pruner: optuna.pruners.BasePruner) -> None:
         self.pruner = pruner
 
     def prune(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
-        return not trial.user_attrs.get("control") and self.pruner.prune(study, trial)
+        pruned = self.pruner.prune(study, trial)
+        return pruned and not trial.user_attrs.get("control")
 
 
 def make_pruner(cfg: dict) -> optuna.pruners.BasePruner:
