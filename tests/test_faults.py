@@ -132,6 +132,12 @@ def test_best_exports_a_small_learning_rate_as_a_float(tmp_path):
     assert best.returncode == 0, best.stderr
     lr = yaml.safe_load(out.read_text())["agent"]["actor_lr"]
     assert isinstance(lr, float) and lr < 1e-4
+    assert "copy it into conf/experiment/best/" in best.stdout, best.stdout
+    # A folder gets <study>.yaml; under conf/experiment/ the hint is the +experiment= name.
+    folder = run_cli("best", "study=tiny_lr", "out=conf/experiment/mine", cwd=tmp_path)
+    assert folder.returncode == 0, folder.stderr
+    assert (tmp_path / "conf/experiment/mine/tiny_lr.yaml").is_file()
+    assert "tatd3 train +experiment=mine/tiny_lr" in folder.stdout, folder.stdout
 
 
 def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):

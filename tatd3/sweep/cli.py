@@ -296,6 +296,9 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     chunk=0 control=<experiment or "key=value ..."> + overrides] [validate=true
     resume=<validation dir> chunk=0]
 
+    out= is the exported file (a .yaml path) or the folder for <study>.yaml; by default
+    conf/experiment/best/ here, where +experiment=best/<study> finds it.
+
     control= trains a control on the same fresh seeds (an experiment such as
     paper_normal_untuned, or overrides of the study's protocol) and gives each config's paired
     difference from it on the study's objective: 95% t interval, paired t-test p-value.
@@ -318,16 +321,13 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
 
     _print_best(study, storage, opts["study"], rows)
     # By default under the working directory (conf/experiment/best/), which every verb searches.
-    out = Path(opts["out"]) if opts["out"] else command.best_dir() / f"{opts['study']}.yaml"
+    out = _export_path(opts["out"], opts["study"])
     if opts["resume"]:
         # The validation's start exported it; a resume leaves the config tree alone.
         print(f"validation resumes {opts['resume']} (the best config is not exported again)")
     else:
         best = export_best(study, out, storage)
-        print(
-            f"best trial {best['trial']} exported to {out}  "
-            f"(tatd3 train +experiment=best/{out.stem})"
-        )
+        print(f"best trial {best['trial']} exported to {out}  ({_train_hint(out)})")
     if not opts["validate"]:
         return 0
     from tatd3.process import interrupt_on_signals
@@ -356,6 +356,29 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
         return 0
     _print_validation(results, where, opts["seeds"])
     return 0
+
+
+def _export_path(out: str, study: str) -> Path:
+    """Where ``best`` writes the winner: ``out=`` when it names a ``.yaml`` file, else
+    ``<study>.yaml`` in the folder it names (by default ``conf/experiment/best/`` here)."""
+    if not out:
+        return command.best_dir() / f"{study}.yaml"
+    path = Path(out)
+    return path if path.suffix in (".yaml", ".yml") else path / f"{study}.yaml"
+
+
+def _train_hint(path: Path) -> str:
+    """The command that trains an exported file: ``+experiment=`` finds it only under the
+    working directory's ``conf/experiment/``."""
+    experiments = Path.cwd() / "conf" / "experiment"
+    try:
+        name = path.resolve().with_suffix("").relative_to(experiments.resolve()).as_posix()
+    except ValueError:
+        return (
+            "copy it into conf/experiment/best/ to train it: "
+            f"tatd3 train +experiment=best/{path.stem}"
+        )
+    return f"tatd3 train +experiment={name}"
 
 
 def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
