@@ -22,24 +22,12 @@ import copy
 import numpy as np
 import torch
 
+from tatd3.agent_members import SHARED_AGENT_KEYS, MemberStack
 from tatd3.buffer import Batch, MemberGroup
 from tatd3.config import AgentConfig
 from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
-from tatd3.networks import (
-    EnsembleMLP,
-    append_member,
-    copy_member,
-    load_member,
-    member_ensemble,
-    member_state,
-    select_members,
-    stack_ensembles,
-)
+from tatd3.networks import EnsembleMLP, member_ensemble, stack_ensembles
 from tatd3.optim import MemberAdam, SoloAdam
-
-NETWORKS = ("actor", "critic", "actor_target", "critic_target")
-# What fixes the stacked tensors' shapes (or the update's form): one value per population.
-SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -49,7 +37,7 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-class TATD3Agent:
+class TATD3Agent(MemberStack):
     """Actors, critics, their target copies and optimisers, and the update rule.
 
     ``cfg`` and ``seed`` are one member's (a solo agent) or lists of P members' (a
@@ -443,173 +431,3 @@ class TATD3Agent:
             torch._foreach_lerp_(
                 targets, onlines, [weights.view(-1, *([1] * (t.dim() - 1))) for t in targets]
             )
-
-    # ----------------------------------------------------------------- state
-    def state_dict(self) -> dict:
-        """Everything needed to continue learning exactly: weights, optimisers, RNG, counters."""
-        assert self.solo, "a population saves member_state_dict(p) per member"
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "noise_generator": self.noise_generator.get_state(),
-            "updates": self.updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` saved."""
-        assert self.solo, "a population loads load_member_state_dict(p, state)"
-        self._stale(*NETWORKS)
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.noise_generator.set_state(state["noise_generator"])
-        self.member_updates[0] = int(state["updates"])
-
-    def member_state_dict(self, p: int) -> dict:
-        """Member ``p``'s state in the solo format: its file resumes as a solo run."""
-        if self.solo:
-            return self.state_dict()
-        nets = {name: member_state(getattr(self, name), p, rows) for name, rows in self._nets()}
-        templates = self._adam_templates()
-        return {
-            **nets,
-            "actor_optimizer": self.actor_optimizer.member_state(p, templates[0]),
-            "critic_optimizer": self.critic_optimizer.member_state(p, templates[1]),
-            "noise_generator": self.noise_generators[p].get_state(),
-            "updates": self.member_updates[p],
-        }
-
-    def load_member_state_dict(self, p: int, state: dict) -> None:
-        """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
-        if self.solo:
-            return self.load_state_dict(state)
-        self._stale(*NETWORKS)
-        for name, rows in self._nets():
-            load_member(getattr(self, name), p, rows, state[name])
-        self.actor_optimizer.load_member_state(p, state["actor_optimizer"])
-        self.critic_optimizer.load_member_state(p, state["critic_optimizer"])
-        self.noise_generators[p].set_state(state["noise_generator"])
-        self.member_updates[p] = int(state["updates"])
-
-    def _fresh_member(self, cfg: AgentConfig, seed: int) -> dict:
-        """A new member's actor and critic state (a solo agent's with ``seed``), after
-        checking that ``cfg`` shares what the stack's shapes need."""
-        for key in SHARED_AGENT_KEYS:
-            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
-        actor, critic = self._fresh_networks(seed)
-        return {"actor": actor.state_dict(), "critic": critic.state_dict()}
-
-    def reset_member(self, p: int, cfg: AgentConfig, seed: int) -> None:
-        """Give population slot ``p`` a fresh member: new weights (initialised as a solo
-        agent with ``seed``), zero Adam moments, its own hyperparameters and generator."""
-        assert not self.solo, "only a population's slots are refilled"
-        fresh = self._fresh_member(cfg, seed)
-        for name, rows in self._nets():
-            load_member(getattr(self, name), p, rows, fresh[name.removesuffix("_target")])
-        self.actor_optimizer.reset(p, cfg.actor_lr)
-        self.critic_optimizer.reset(p, cfg.critic_lr)
-        self.noise_generators[p] = torch.Generator(device=self.device).manual_seed(seed)
-        self.member_updates[p] = 0
-        self.cfgs[p] = cfg
-        self._set_hyper()
-        self._stale(*NETWORKS)
-
-    @torch.no_grad()
-    def keep_members(self, keep: list[int]) -> None:
-        """Only the members ``keep`` (in that order) stay in the stack: the others' rows of
-        every network, Adam moment and per-member value leave it, so the update, the Adam
-        step and the Polyak average no longer compute them. Member ``keep[i]`` is member
-        ``i`` afterwards, its state unchanged (a population's finished members leave)."""
-        assert not self.solo and keep, "a population keeps at least one member"
-        index = torch.as_tensor(keep, dtype=torch.long, device=self.device)
-        for name, rows in self._nets():
-            select_members(getattr(self, name), index, rows)
-        self.actor_optimizer.keep(index)
-        self.critic_optimizer.keep(index)
-        self.noise_generators = [self.noise_generators[p] for p in keep]
-        self.member_updates = [self.member_updates[p] for p in keep]
-        self.cfgs = [self.cfgs[p] for p in keep]
-        self.n_members = len(keep)
-        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
-            setattr(self, name, getattr(self, name)[index].clone())
-        self._set_hyper()
-        self._stale(*NETWORKS)
-
-    @torch.no_grad()
-    def add_member(self, cfg: AgentConfig, seed: int) -> int:
-        """A fresh member joins the stack as its last member (initialised as a solo agent
-        with ``seed``, as :meth:`reset_member` gives a slot); returns its index."""
-        assert not self.solo, "only a population grows"
-        fresh = self._fresh_member(cfg, seed)
-        for name, _ in self._nets():
-            append_member(getattr(self, name), fresh[name.removesuffix("_target")])
-        self.actor_optimizer.add(cfg.actor_lr)
-        self.critic_optimizer.add(cfg.critic_lr)
-        self.noise_generators.append(torch.Generator(device=self.device).manual_seed(seed))
-        self.member_updates.append(0)
-        self.cfgs.append(cfg)
-        self.n_members += 1
-        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
-            last = getattr(self, name)
-            setattr(self, name, torch.cat([last, last.new_zeros(1)]))
-        self._set_hyper()
-        self._stale(*NETWORKS)
-        return self.n_members - 1
-
-    def copy_member(self, src: int, dst: int) -> None:
-        """PBT's exploit: slot ``dst`` takes ``src``'s weights, targets, Adam moments, step
-        counts, update counter and last losses (it keeps its own hyperparameters and generator)."""
-        for name, rows in self._nets():
-            copy_member(getattr(self, name), src, dst, rows)
-        self.actor_optimizer.copy(src, dst)
-        self.critic_optimizer.copy(src, dst)
-        for last in (self.last_critic_loss, self.last_actor_loss, self.last_q_mean):
-            last[dst] = last[src]  # until dst's own next update: none is NaN once copied
-        self.member_updates[dst] = self.member_updates[src]
-        self._stale(*NETWORKS)
-
-    def _nets(self) -> list[tuple[str, int]]:
-        """Each stacked network's name and how many rows a member owns in it."""
-        k = self.cfg.n_actors
-        return [
-            ("actor", k),
-            ("critic", N_CRITICS),
-            ("actor_target", k),
-            ("critic_target", N_CRITICS),
-        ]
-
-    def set_member_config(self, p: int, cfg: AgentConfig) -> None:
-        """Member ``p``'s hyperparameters change from now on (PBT's explore, a
-        ``train.schedule`` entry); an lr schedule's factor applies on top at the next step."""
-        for key in SHARED_AGENT_KEYS:
-            assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
-        self.cfgs[p] = cfg
-        if self.solo:
-            self.cfg = cfg
-            for optimizer, lr in (
-                (self.actor_optimizer, cfg.actor_lr),
-                (self.critic_optimizer, cfg.critic_lr),
-            ):
-                for group in optimizer.param_groups:
-                    group["lr"] = lr
-        else:
-            self.actor_optimizer.lr[p] = cfg.actor_lr
-            self.critic_optimizer.lr[p] = cfg.critic_lr
-        self._set_hyper()
-
-    def _adam_templates(self) -> tuple[dict, dict]:
-        # The param groups a solo agent's fused Adam saves, so that member files load there.
-        if self._templates is None:
-            solo = TATD3Agent(self.obs_dim, self.act_dim, self.cfg, torch.device("cpu"), 0)
-            self._templates = (
-                solo.actor_optimizer.state_dict(),
-                solo.critic_optimizer.state_dict(),
-            )
-        return self._templates
