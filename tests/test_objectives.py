@@ -303,6 +303,13 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     assert ("No config beat the control" in text) == (not table["beats_control"][:2].any())
     assert "be told apart" in text and "paired t-test" in text
     assert text.splitlines()[0] in out.stdout
+    # The published form of the table: the control's row, each config's paired difference.
+    from tatd3.publish.tables import validation_table
+
+    header, _, *rows = validation_table(where / "validation.csv").splitlines()
+    assert "against the control" in header and len(rows) == 3 and "nan" not in "".join(rows)
+    assert rows[2].startswith(f"| control | control: {control} |")
+    assert f"{row['diff_mean']:+.1f} (" in rows[0] and "of 3 |" in rows[0]
 
 
 def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):

@@ -182,36 +182,64 @@ def progress_table(out_root: Path) -> str:
 
 def validation_table(csv: Path) -> str:
     """Markdown rows of a ``tatd3 best validate=true`` table (``validation.csv``), one per
-    config: its values, the validation score, both policies' 100-episode test medians and IQMs,
-    and per seed the episode of a 100-episode training mean of 300 and the frames to the first
-    periodic eval of 300 ("—": never)."""
+    config: its values, the validation score and its value per seed, against a control (where
+    the validation had one) the paired difference, both policies' 100-episode test medians and
+    IQMs, and per seed the episode of a 100-episode training mean of 300 and the frames to the
+    first periodic eval of 300 ("—": never)."""
     frame = pd.read_csv(csv, dtype=str)
-    keys = [c for c in frame.columns if c.startswith("agent.")]
+    keys = [c for c in frame.columns if c.startswith(("agent.", "train.", "env."))]
+    paired = bool("diff_mean" in frame.columns and frame["diff_mean"].notna().any())
+
+    def missing(value) -> bool:
+        return value is None or pd.isna(value) or value in ("None", "nan", "")
 
     def num(value: str | None, digits: int = 1) -> str:
-        if value is None or pd.isna(value) or value in ("None", "nan", ""):
+        return "—" if missing(value) else f"{float(value):,.{digits}f}"
+
+    def param(value: str | None) -> str:
+        if missing(value):
+            return "—"  # the control's row: its values are its experiment's
+        try:
+            number = float(value)
+        except ValueError:
+            return value  # a categorical choice
+        return str(int(number)) if number.is_integer() else f"{number:.3g}"
+
+    def per_seed(cell: str | None, digits: int = 0) -> str:
+        cells = [] if missing(cell) else str(cell).split()
+        return " / ".join(num(v, digits) for v in cells) or "—"
+
+    def against(r) -> str:
+        if missing(r["diff_mean"]):
             return "—"
-        return f"{float(value):,.{digits}f}"
-
-    def per_seed(cell: str, digits: int = 0) -> str:
-        return " / ".join(num(v, digits) for v in str(cell).split())
-
-    lines = [
-        "| rank | trial | " + " | ".join(f"`{k}`" for k in keys) + " | validation score (95% CI) "
-        "| `best.pt` test, median / IQM | final policy test, median / IQM | seeds "
-        "| episodes to a training mean of 300 | frames to the first eval ≥ 300 (median) |",
-        "|---" * (len(keys) + 8) + "|",
-    ]
-    for _, r in frame.iterrows():
-        values = " | ".join(f"{float(r[k]):.3g}" for k in keys)
-        lines.append(
-            f"| {r['rank']} | {r['trial']} | {values} "
-            f"| {num(r['validate_mean'])} ({num(r['ci_low'])} to {num(r['ci_high'])}) "
-            f"| {num(r['test_median'])} / {num(r['test_iqm'])} "
-            f"| {num(r.get('test_final_median'))} / {num(r.get('test_final_iqm'))} "
-            f"| {r['seeds'].replace(' ', ' / ')} | {per_seed(r['episodes_to_300'])} "
-            f"| {per_seed(r['frames_to_eval_300'])} ({num(r['frames_to_eval_300_median'], 0)}) |"
+        return (
+            f"{float(r['diff_mean']):+.1f} ({num(r['diff_ci_low'])} to {num(r['diff_ci_high'])}),"
+            f" p = {float(r['p_value']):.2g}, {int(float(r['seeds_better']))} of "
+            f"{len(str(r['seeds']).split())}"
         )
+
+    columns = [
+        "rank", "trial", *(f"`{k}`" for k in keys), "validation score (95% CI)", "per seed",
+        *(["against the control: paired difference (95% CI), p, seeds better"] * paired),
+        "`best.pt` test, median / IQM", "final policy test, median / IQM", "seeds",
+        "episodes to a training mean of 300", "frames to the first eval ≥ 300 (median)",
+    ]  # fmt: skip
+    lines = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+    for _, r in frame.iterrows():
+        cells = [
+            "control" if missing(r["rank"]) else str(int(float(r["rank"]))),
+            r["trial"] if missing(r.get("control")) else f"{r['trial']}: {r['control']}",
+            *(param(r[k]) for k in keys),
+            f"{num(r['validate_mean'])} ({num(r['ci_low'])} to {num(r['ci_high'])})",
+            per_seed(r.get("validate_values"), 1),
+            *([against(r)] if paired else []),
+            f"{num(r['test_median'])} / {num(r['test_iqm'])}",
+            f"{num(r.get('test_final_median'))} / {num(r.get('test_final_iqm'))}",
+            r["seeds"].replace(" ", " / "),
+            per_seed(r["episodes_to_300"]),
+            f"{per_seed(r['frames_to_eval_300'])} ({num(r['frames_to_eval_300_median'], 0)})",
+        ]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines)
 
 
