@@ -138,6 +138,11 @@ def test_best_exports_a_small_learning_rate_as_a_float(tmp_path):
     assert folder.returncode == 0, folder.stderr
     assert (tmp_path / "conf/experiment/mine/tiny_lr.yaml").is_file()
     assert "tatd3 train +experiment=mine/tiny_lr" in folder.stdout, folder.stdout
+    (tmp_path / "notes.txt").write_text("mine")
+    bad = refused("best", "study=tiny_lr", "out=notes.txt", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.strip() == (
+        "tatd3: error: out='notes.txt' is a file; allowed: a .yaml path or a folder"
+    ), bad.stderr
 
 
 def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):

@@ -364,7 +364,11 @@ def _export_path(out: str, study: str) -> Path:
     if not out:
         return command.best_dir() / f"{study}.yaml"
     path = Path(out)
-    return path if path.suffix in (".yaml", ".yml") else path / f"{study}.yaml"
+    if path.suffix == ".yaml":
+        return path
+    if path.exists() and not path.is_dir():
+        raise UserError(f"out={out!r} is a file; allowed: a .yaml path or a folder")
+    return path / f"{study}.yaml"
 
 
 def _train_hint(path: Path) -> str:
