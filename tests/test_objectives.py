@@ -404,3 +404,26 @@ def test_halving_keeps_the_top_third_of_trials_that_reach_a_rung_together(order)
     for t, v in zip(trials, values, strict=True):
         t.report(v, 30)
     assert not trials[0].should_prune()  # 5.0, the worst, promoted
+
+
+def test_validation_seeds_are_none_a_trial_trained_on():
+    """A population sweep gives trial n the seeds n * 1000 + s, so a validation from seed 1000
+    would retrain trial 1 on its own seeds, the runs that selected it. Validation seeds skip
+    every block a trial used: recorded (``seeds``) or, for older trials, inferred."""
+    import optuna
+
+    from tatd3.sweep.study import fresh_seeds, trial_seeds
+
+    study = optuna.create_study(direction="maximize")
+    study.set_user_attr("spec", {"seeds_per_trial": 2})
+    dist = {"x": optuna.distributions.FloatDistribution(0, 1)}
+    study.add_trial(
+        optuna.trial.create_trial(
+            params={"x": 0.1}, distributions=dist, value=1.0, user_attrs={"seeds": [1000, 1001]}
+        )
+    )
+    study.add_trial(optuna.trial.create_trial(params={"x": 0.2}, distributions=dist, value=2.0,
+                                              user_attrs={"seed_trial": 2}))  # fmt: skip
+    assert trial_seeds(study) == {1000, 1001, 0, 1, 2000, 2001}
+    assert fresh_seeds(study, 5) == [3000, 3001, 3002, 3003, 3004]
+    assert fresh_seeds(study, 3, first=1002) == [1002, 1003, 1004]

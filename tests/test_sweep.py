@@ -626,6 +626,10 @@ def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_
     assert report.returncode == 0, report.stderr
     assert (tmp_path / "rep" / "study_t_slots.png").is_file()
     assert len({t.params["agent.actor_lr"] for t in final}) == 5  # constant liar: no repeats
+    # Each trial records the seeds it trained on (its run dirs), which validation skips.
+    for t in final:
+        dirs = (tmp_path / f"runs/sweeps/t/trial_{t.number:04d}").glob("seed_*")
+        assert sorted(int(d.name.removeprefix("seed_")) for d in dirs) == t.user_attrs["seeds"]
     parents, kids = children(f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert sorted(int(r.data.tags["trial"]) for r in kids) == list(range(5))
 

@@ -14,7 +14,7 @@ from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.sweep.measures import frame_budget
 from tatd3.sweep.objective import MakeConfig, format_value
 from tatd3.sweep.spec import trial_overrides
-from tatd3.sweep.study import best_table
+from tatd3.sweep.study import best_table, fresh_seeds
 from tatd3.sweep.validation import CONTROL, control_row, rank_validation, test_run
 from tatd3.tracking import make_logger
 from tatd3.train import train
@@ -160,7 +160,9 @@ def validate_top(
     command_line: str = "tatd3 best",
     control: str | None = None,
 ) -> tuple[list[dict] | None, Path, int]:
-    """Retrain the top trials with fresh seeds, all of them as one population when their
+    """Retrain the top trials with fresh seeds (``first_seed`` on, or the next block of 1000
+    that no trial trained on: :func:`tatd3.sweep.study.fresh_seeds`), all of them as one
+    population when their
     configs can share one (else one after another); rank by the mean objective with a 95%
     CI. Also per config: median and IQM of the final evaluation, of the best policy's
     ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300
@@ -234,7 +236,7 @@ def _new_plan(
         rows.append(control_row(rows[0], control))
     vid = new_population_id()
     where = out_dir / study.study_name / f"validate-{vid}"
-    seed_range = range(first_seed, first_seed + seeds)
+    seed_range = fresh_seeds(study, seeds, first_seed)
     runs = [(i, row, seed) for i, row in enumerate(rows) for seed in seed_range]
     run_overrides = [
         [
@@ -270,6 +272,7 @@ def _new_plan(
         "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
         # Per run, where frames_to_threshold censors (tatd3.sweep.measures.frame_budget).
         "frame_budgets": [frame_budget(c) for c in configs],
+        "seeds": seed_range,  # none of them a seed a trial of the study trained on
         "control": control,
         "together": together,
         "test_episodes": test_episodes,

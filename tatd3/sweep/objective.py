@@ -110,6 +110,7 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
     trial.set_user_attr("worker_pid", os.getpid())
     base = ctx.make_config(overrides)
     measure = Measure.of(spec)
+    trial.set_user_attr("seeds", [base.train.seed + s for s in range(spec.seeds_per_trial)])
     summaries, configs, loggers = [], [], []
     for s in range(spec.seeds_per_trial):
         seed = base.train.seed + s

@@ -83,6 +83,7 @@ class TrialSlots:
         root = int(trial.user_attrs.get("seed_trial", trial.number))
         trial.set_user_attr("seed_trial", root)
         self.seeds = [base.train.seed + root * 1000 + s for s in range(spec.seeds_per_trial)]
+        trial.set_user_attr("seeds", self.seeds)  # so that a validation's seeds are fresh
         self.warm: tuple[int, list[dict]] | None = self._checkpoints_to_continue()
         retried = trial.user_attrs.get("retry_of")
         if self.warm is None and retried is not None:  # stopped before its first checkpoint

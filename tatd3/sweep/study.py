@@ -292,3 +292,34 @@ def note_all_continued(study: optuna.Study) -> int:
         ):
             written += note_continued(study, int(t.user_attrs["retry_of"]), None, t.number)
     return written
+
+
+def trial_seeds(study: optuna.Study) -> set[int]:
+    """Every seed a trial of ``study`` trained on: its ``seeds`` user attr, or, for a trial
+    from before trials recorded it, the seeds either layout gives it (a population's slot
+    ``seed_trial * 1000 + s``, one after another ``s``, from its ``train.seed=`` override)."""
+    per_trial = int(study.user_attrs.get("spec", {}).get("seeds_per_trial", 1))
+    used: set[int] = set()
+    for t in study.get_trials(deepcopy=False):
+        if "seeds" in t.user_attrs:
+            used.update(int(s) for s in t.user_attrs["seeds"])
+            continue
+        base = 0
+        for o in t.user_attrs.get("overrides", []):
+            key, _, value = o.lstrip("+").partition("=")
+            if key == "train.seed" and value.lstrip("-").isdigit():
+                base = int(value)
+        root = int(t.user_attrs.get("seed_trial", t.number))
+        used.update(base + s for s in range(per_trial))
+        used.update(base + root * 1000 + s for s in range(per_trial))
+    return used
+
+
+def fresh_seeds(study: optuna.Study, n: int, first: int = 1000) -> list[int]:
+    """``n`` consecutive seeds from ``first`` on, in steps of 1000, of which no trial of
+    ``study`` trained on any: a validation on a trial's own seeds would replay the runs that
+    selected it."""
+    used = trial_seeds(study)
+    while used.intersection(range(first, first + n)):
+        first += 1000
+    return list(range(first, first + n))
