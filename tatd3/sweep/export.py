@@ -160,15 +160,14 @@ def validate_top(
     command_line: str = "tatd3 best",
     control: str | None = None,
 ) -> tuple[list[dict] | None, Path, int]:
-    """Retrain the top trials with fresh seeds (``first_seed`` on, or the next block of 1000
-    that no trial trained on: :func:`tatd3.sweep.study.fresh_seeds`), all of them as one
-    population when their
-    configs can share one (else one after another); rank by the mean objective with a 95%
-    CI. Also per config: median and IQM of the final evaluation, of the best policy's
-    ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300
-    and frames to the first evaluation of 300. The dir's ``validation_plan.json`` says what
-    it trains, so that ``resume=<validation dir>`` continues a killed validation from its
-    checkpoints and then writes the table.
+    """Retrain the top trials with fresh seeds (``first_seed`` on, or the next block of 1000 that no
+    trial trained on: :func:`tatd3.sweep.study.fresh_seeds`), all of them as one population when
+    their configs can share one (else one after another); rank by the mean objective with a 95% CI.
+    Also per config: median and IQM of the final evaluation, of the best policy's
+    ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300 and
+    frames to the first evaluation of 300. The dir's ``validation_plan.json`` says what it trains,
+    so that ``resume=<validation dir>`` continues a killed validation from its checkpoints and then
+    writes the table.
 
     ``chunk`` > 0 trains at most that many runs now, the cheapest first (batch size x agent
     steps), so that a validation too long for one sitting goes on in parts that each finish;

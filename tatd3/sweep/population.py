@@ -40,6 +40,7 @@ from tatd3.sweep.study import (
     fail_unclaimed_trials,
     note_continued,
     requeue_trial,
+    slot_seeds,
 )
 from tatd3.tracking import TrackingUnavailable, make_logger
 from tatd3.train import Trainer
@@ -82,7 +83,7 @@ class TrialSlots:
         # last checkpoint when there is one (see warm_start).
         root = int(trial.user_attrs.get("seed_trial", trial.number))
         trial.set_user_attr("seed_trial", root)
-        self.seeds = [base.train.seed + root * 1000 + s for s in range(spec.seeds_per_trial)]
+        self.seeds = slot_seeds(base.train.seed, root, spec.seeds_per_trial)
         trial.set_user_attr("seeds", self.seeds)  # so that a validation's seeds are fresh
         self.warm: tuple[int, list[dict]] | None = self._checkpoints_to_continue()
         retried = trial.user_attrs.get("retry_of")

@@ -311,8 +311,13 @@ def trial_seeds(study: optuna.Study) -> set[int]:
                 base = int(value)
         root = int(t.user_attrs.get("seed_trial", t.number))
         used.update(base + s for s in range(per_trial))
-        used.update(base + root * 1000 + s for s in range(per_trial))
+        used.update(slot_seeds(base, root, per_trial))
     return used
+
+
+def slot_seeds(base: int, root: int, per_trial: int) -> list[int]:
+    """The seeds a population sweep gives trial ``root`` (a retried trial keeps its root)."""
+    return [base + root * 1000 + s for s in range(per_trial)]
 
 
 def fresh_seeds(study: optuna.Study, n: int, first: int = 1000) -> list[int]:
