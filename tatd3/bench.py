@@ -61,14 +61,37 @@ def update_flops(obs_dim: int, act_dim: int, cfg: AgentConfig) -> float:
 
 
 def gemm_flops_per_s(n: int = 2048, repeats: int = 10, dtype=torch.float32) -> float:
-    """Measured matmul throughput on this process's threads (fp32, or ``dtype``)."""
+    """Measured matmul throughput on this process's threads (fp32, or ``dtype``): the fastest
+    of ``repeats`` products, as a ceiling should be (a neighbour's burst on a shared host
+    slows some products; none runs faster than the hardware)."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(2):
-        a @ b
-    start = time.perf_counter()
+    a @ b  # warm-up: packing buffers, thread pool
+    best = float("inf")
     for _ in range(repeats):
+        start = time.perf_counter()
         a @ b
-    return 2.0 * n**3 * repeats / (time.perf_counter() - start)
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * n**3 / best
+
+
+def ceiling_flops_per_s(
+    precision: str, n: int = 2048, repeats: int = 10, fp32: float | None = None
+) -> float:
+    """The GEMM rate an update in ``precision`` can reach here: fp32's, and for bf16 the
+    larger of bf16's and fp32's. An autocast update runs some products in fp32 (and where
+    bf16 is emulated, its products are fp32 inside), so bf16's own rate alone is no ceiling:
+    on a Zen 3 a 1024-square bf16 product runs at ~1 GFLOP/s while the bf16 loop's update
+    reached ~4. ``fp32``: that rate, already measured at this size and these threads.
+
+    Where bf16 is emulated, its rate is measured on 512-square products (a 2048-square one
+    takes ~17 s there): only to confirm that it stays below fp32's."""
+    from tatd3.process import native_bf16
+
+    fp32 = fp32 if fp32 is not None else gemm_flops_per_s(n, repeats)
+    if precision != "bf16":
+        return fp32
+    size = 512 if native_bf16() is False else n
+    return max(fp32, gemm_flops_per_s(size, min(repeats, 5), dtype=torch.bfloat16))
 
 
 def machine() -> str:
@@ -304,7 +327,8 @@ def population_rows(
     update's FLOPs over a 1024-square GEMM's rate in the row's precision and threads.
 
     Where this CPU emulates bf16 (no ``avx512_bf16``/``amx_bf16``: ~12x slower than fp32),
-    its rows measure a tenth of ``steps`` (at least 10), about the same time as fp32's."""
+    its rows are marked ``emulated`` and measure a tenth of ``steps`` (at least 10), about
+    the same time as fp32's. Each row's ceiling is :func:`ceiling_flops_per_s`."""
     from tatd3.process import native_bf16
 
     rows = []
@@ -312,20 +336,24 @@ def population_rows(
     dims = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
     flops = update_flops(*dims, AgentConfig(hidden_sizes=HIDDEN, batch_size=BATCH))
+    torch.set_num_threads(threads)
+    fp32 = gemm_flops_per_s(n=1024, repeats=5)
     for precision in ("fp32", "bf16"):
         torch.set_num_threads(threads)
-        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-        gemm = gemm_flops_per_s(n=1024, repeats=5, dtype=dtype)
-        n = max(10, steps // 10) if precision == "bf16" and native_bf16() is False else steps
+        gemm = ceiling_flops_per_s(precision, n=1024, repeats=5, fp32=fp32)
+        emulated = precision == "bf16" and native_bf16() is False
+        n = max(10, steps // 10) if emulated else steps
         for size in sizes:
             contender = PopulationContender(size, precision, learning_starts, threads, workdir)
             rate = contender.run(n)
             rows.append({
                 "size": size, "precision": precision, "member_steps_per_s": rate, "steps": n,
+                "emulated": emulated, "ceiling_flops_per_s": gemm,
                 "roofline_fraction": rate * flops / gemm,
             })  # fmt: skip
+            note = " (bf16 emulated on this CPU)" if emulated else ""
             print(f"bench population {size} {precision}: {rate:.1f} member steps/s, "
-                  f"{rate * flops / gemm:.2f} of the roofline", flush=True)  # fmt: skip
+                  f"{rate * flops / gemm:.2f} of the roofline{note}", flush=True)  # fmt: skip
             torch.set_num_threads(threads)
     return rows
 
@@ -410,7 +438,7 @@ def _run_bench(
             flush=True,
         )
     result = {
-        **_rates_and_roofline(tatd3, td3, rates, steps),
+        **_rates_and_roofline(tatd3, td3, rates, steps, precision),
         "precision": precision,
         "eval_vs_raw_env": eval_overhead(tatd3.agent, eval_episodes),
         "ms_per_step": {"tatd3": tatd3.breakdown(), "td3_mode": td3.breakdown()},
@@ -431,15 +459,19 @@ def _run_bench(
 
 
 def _rates_and_roofline(
-    tatd3: OurContender, td3: OurContender, rates: dict[str, list[float]], steps: int
+    tatd3: OurContender,
+    td3: OurContender,
+    rates: dict[str, list[float]],
+    steps: int,
+    precision: str = "fp32",
 ) -> dict:
     """Median env steps/s of each contender, their ratios, and each of ours against the
-    roofline: the update's FLOPs at the measured GEMM rate."""
+    roofline: the update's FLOPs at the GEMM rate ``precision`` can reach here."""
     med = {k: statistics.median(v) for k, v in rates.items()}
     obs_dim, act_dim = tatd3.agent.obs_dim, tatd3.agent.act_dim
     flops = update_flops(obs_dim, act_dim, tatd3.cfg)
     flops_td3 = update_flops(obs_dim, act_dim, td3.cfg)
-    gemm = gemm_flops_per_s()
+    gemm = ceiling_flops_per_s(precision)
     n_updates = min(200, steps)
     upd = tatd3.update_only(n_updates)
     upd_td3 = td3.update_only(n_updates)
@@ -518,7 +550,9 @@ def print_human(result: dict) -> None:
     for row in result.get("population", []):
         print(
             f"  population {row['size']:>3} {row['precision']}: "
-            f"{row['member_steps_per_s']:.1f} member env steps/s"
+            f"{row['member_steps_per_s']:.1f} member env steps/s, "
+            f"{row['roofline_fraction']:.2f} of the roofline"
+            + (" (bf16 emulated on this CPU)" if row["emulated"] else "")
         )
     if "sweep_today_steps_per_s" in result:
         print(f"  sweep today (2 processes x 1 thread): {fmt(result['sweep_today_steps_per_s'])}")

@@ -32,9 +32,19 @@ def default_threads(share: int = 1) -> int:
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
+# Overrides what /proc/cpuinfo says: 0 treats bf16 as emulated (``precision=auto`` picks
+# fp32, ``bench`` marks its bf16 rows), 1 as native. Lets a test reach the emulated case on
+# any CPU, and a user keep ``auto`` at fp32 on a CPU that has the instructions.
+NATIVE_BF16_VAR = "TATD3_NATIVE_BF16"
+
+
 def native_bf16(cpuinfo: str | None = None) -> bool | None:
     """Whether this CPU has bf16 matmul instructions (``avx512_bf16`` or ``amx_bf16`` in
-    ``/proc/cpuinfo``'s flags); None where that cannot be read (not Linux)."""
+    ``/proc/cpuinfo``'s flags; ``$TATD3_NATIVE_BF16`` of 0 or 1 decides instead); None
+    where that cannot be read (not Linux)."""
+    forced = os.environ.get(NATIVE_BF16_VAR, "").strip()
+    if cpuinfo is None and forced in ("0", "1"):
+        return forced == "1"
     if cpuinfo is None:
         try:
             with open("/proc/cpuinfo") as f:

@@ -21,6 +21,9 @@ DESIGN_KEYS = {
 
 
 def test_bench_json_has_every_key(tmp_path):
+    """With bf16 forced to count as emulated (``TATD3_NATIVE_BF16=0``): the case of a Zen 2/3,
+    checked on every CPU. Its bf16 rows are marked, measure a tenth of the steps, and stay
+    below a ceiling that is never bf16's emulated rate alone."""
     scratch = tmp_path / "tmp"  # where the bench's MLflow stores and population dirs go
     scratch.mkdir()
     out = run_cli(
@@ -34,7 +37,7 @@ def test_bench_json_has_every_key(tmp_path):
         "population=1",
         cwd=tmp_path,
         timeout=600,
-        env={"TMPDIR": str(scratch)},
+        env={"TMPDIR": str(scratch), "TATD3_NATIVE_BF16": "0"},
     )
     assert out.returncode == 0, out.stderr
     # ... and they are gone at the end (torch may keep its own inductor cache there).
@@ -78,12 +81,22 @@ def test_bench_json_has_every_key(tmp_path):
     # Beside every rate, its fraction of what the measured GEMM rate allows (below 1: the
     # whole step, env and all, cannot beat its update's FLOPs at the GEMM rate).
     assert all(0 < r["roofline_fraction"] < 1 for r in result["population"])
-    from tatd3.process import native_bf16
-
-    measured = {r["precision"]: r["steps"] for r in result["population"]}
-    assert measured == {"fp32": 100, "bf16": 10 if native_bf16() is False else 100}
+    measured = {r["precision"]: (r["steps"], r["emulated"]) for r in result["population"]}
+    assert measured == {"fp32": (100, False), "bf16": (10, True)}
+    for r in result["population"]:  # bf16's ceiling is at least fp32's
+        assert r["ceiling_flops_per_s"] >= 0.5 * result["gemm_flops_per_s"] > 0
     assert result["sweep_today_steps_per_s"] > 0
-    assert "cpu capability" in result["machine"] and "bf16 instructions" in result["machine"]
+    assert "cpu capability" in result["machine"]
+    assert "bf16 instructions no (emulated" in result["machine"]
+
+
+def test_bf16_ceiling_is_never_below_fp32s():
+    """bf16's ceiling is the larger of its own rate and fp32's, native or emulated."""
+    from tatd3.bench import ceiling_flops_per_s
+
+    assert ceiling_flops_per_s("fp32", n=128, repeats=2, fp32=5e9) == 5e9
+    assert ceiling_flops_per_s("bf16", n=128, repeats=2, fp32=1e15) == 1e15
+    assert ceiling_flops_per_s("bf16", n=128, repeats=2, fp32=1.0) > 1.0
 
 
 def test_bench_bad_precision_is_one_line(tmp_path):

@@ -192,6 +192,18 @@ def test_bf16_warning_names_the_missing_instructions():
     assert "\n" not in line and "avx512_bf16 or amx_bf16" in line and "agent.precision=fp32" in line
 
 
+def test_native_bf16_can_be_forced_either_way(monkeypatch):
+    """``TATD3_NATIVE_BF16`` decides over /proc/cpuinfo, and ``auto`` follows it."""
+    from tatd3.process import resolve_precision
+
+    for value, native in (("0", False), ("1", True)):
+        monkeypatch.setenv("TATD3_NATIVE_BF16", value)
+        assert native_bf16() is native
+        assert resolve_precision("auto", "cpu", native_bf16()) == ("bf16" if native else "fp32")
+    # A text to parse is this CPU's or a test's, never overridden.
+    assert native_bf16("flags\t\t: fpu avx2\n") is False
+
+
 def test_stuck_note_names_members_with_the_same_return_for_100_episodes():
     falls = [-116.0 + 0.01 * (i % 7) for i in range(150)]  # falls at once, every episode
     walking = [-100.0 + i for i in range(150)]
