@@ -34,7 +34,11 @@ base_overrides:
   - train.eval_every=5000          # 15k frames
   - train.eval_episodes=5
   - train.checkpoint_every=2500    # a killed worker's trials are re-queued and go on from here
-  - agent.precision=bf16           # the whole study in bf16 autocast (checked: #12)
+  # bf16 where the CPU has bf16 instructions (Zen 4/5, AMX), fp32 where it would be emulated
+  # (Zen 2/3: about 12x slower). The published study ran in bf16 on a Zen 4 (its stored
+  # spec and every trial's overrides say agent.precision=bf16); append agent.precision=bf16
+  # to rerun it as it ran.
+  - agent.precision=auto
   - tracking.video=false
 
 params:

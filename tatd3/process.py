@@ -154,6 +154,21 @@ def bf16_warning(precisions, native: bool | None) -> str | None:
     )
 
 
+def precision_note(precision: str, device: str) -> str:
+    """What ``agent.precision`` trains in on ``device`` and why, for a command's first line:
+    ``precision fp32 (auto: this CPU has no bf16 instructions)``."""
+    native = native_bf16()
+    ran = resolve_precision(precision, device, native)
+    if precision != "auto":
+        note = f"precision {ran}"
+        if ran == "bf16" and native is False:
+            note += " (set: emulated on this CPU, about 10x slower than fp32)"
+        return note
+    why = {True: "this CPU has bf16 instructions", False: "this CPU has no bf16 instructions",
+           None: "bf16 support unknown"}[native]  # fmt: skip
+    return f"precision {ran} (auto: {why})" if device == "cpu" else f"precision {ran} (auto)"
+
+
 def limit_threads(threads: int) -> None:
     """Cap torch/OpenMP/MKL threads of this process and of the processes it spawns.
 

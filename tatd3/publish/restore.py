@@ -31,6 +31,7 @@ import pandas as pd
 
 from tatd3.errors import UserError
 from tatd3.masking import mask_text, sqlite_file
+from tatd3.sweep.objective import metric_name
 from tatd3.sweep.spec import load_spec, spec_summary
 
 STATES = {"COMPLETE", "PRUNED", "FAIL"}
@@ -95,6 +96,7 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
         storage=storage, study_name=spec.study, direction=spec.direction, load_if_exists=False
     )
     study.set_user_attr("spec", spec_summary(spec, overrides))
+    study.set_metric_names([metric_name(spec)])  # optuna-dashboard's label, as a sweep sets
     study.set_user_attr(
         "restored_from", f"{trials_csv} ({len(trials)} trials, {now.isoformat(timespec='seconds')})"
     )

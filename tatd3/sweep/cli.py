@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from tatd3 import command
@@ -53,6 +54,11 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
     from tatd3.sweep import workers
     from tatd3.sweep.study import create_study
 
+    from tatd3.process import bf16_warning, native_bf16
+
+    warning = bf16_warning([probe.agent.precision], native_bf16())
+    if warning:  # before anything starts: what a bf16 spec costs on this CPU
+        print(warning, file=sys.stderr, flush=True)
     ctx = _sweep_context(spec, opts, overrides, probe, command_line)
     study = create_study(ctx)
     if not study.trials:  # a rerun resumes: its points are in the study
@@ -60,7 +66,7 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
             study.enqueue_trial(spec.control, user_attrs={"enqueued": True, "control": True})
         for point in spec.enqueue:
             study.enqueue_trial(point, user_attrs={"enqueued": True})
-    _describe_study(study, ctx, opts)
+    _describe_study(study, ctx, opts, probe)
     bar, poll = _progress(study, ctx, opts["n_trials"])
     from tatd3.process import interrupt_on_signals
 
@@ -157,8 +163,11 @@ def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: 
     )
 
 
-def _describe_study(study, ctx, opts: dict) -> None:
-    """The study's spec and metric name in its storage, and one line on stdout."""
+def _describe_study(study, ctx, opts: dict, probe) -> None:
+    """The study's spec and metric name in its storage, and one line on stdout (with the
+    precision its trials train in here)."""
+    from tatd3.agent import resolve_device
+    from tatd3.process import precision_note
     from tatd3.sweep import objective
     from tatd3.sweep.spec import spec_summary
 
@@ -167,7 +176,8 @@ def _describe_study(study, ctx, opts: dict) -> None:
     study.set_metric_names([objective.metric_name(ctx.spec)])
     print(
         f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x "
-        f"{ctx.threads} thread(s)"
+        f"{ctx.threads} thread(s); "
+        + precision_note(probe.agent.precision, resolve_device(probe.device).type)
     )
 
 
