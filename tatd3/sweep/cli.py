@@ -51,10 +51,9 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
         return 0 if args and args[0] in ("-h", "--help") else 2
     spec, opts, overrides, probe = _checked_sweep(args)
     # Torch comes in here, after the last check of the command line.
+    from tatd3.process import bf16_warning, native_bf16
     from tatd3.sweep import workers
     from tatd3.sweep.study import create_study
-
-    from tatd3.process import bf16_warning, native_bf16
 
     warning = bf16_warning([probe.agent.precision], native_bf16())
     if warning:  # before anything starts: what a bf16 spec costs on this CPU
