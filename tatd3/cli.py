@@ -90,8 +90,11 @@ def _main(argv: list[str]) -> int:
     except KeyboardInterrupt as exc:
         from tatd3.process import StopAtCheckpoint
 
-        why = f"{exc}; it resumes from there" if isinstance(exc, StopAtCheckpoint) else ""
-        print(f"tatd3: {why or 'interrupted'}", file=sys.stderr)
+        why = "interrupted"
+        if isinstance(exc, StopAtCheckpoint):
+            resume = f": {exc.resume}" if exc.resume else ""
+            why = f"{exc}; it resumes from there{resume}"
+        print(f"tatd3: {why}", file=sys.stderr)
         return 130
     except Exception as exc:  # a bug or a broken service: the traceback (masked)
         if isinstance(exc, OSError) and exc.errno in FULL_DISK:

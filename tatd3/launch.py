@@ -29,6 +29,13 @@ RESUMABLE_KEYS = (
 )
 
 
+def resume_command(run_dir: Path) -> str:
+    """The command that continues the run (or population) in ``run_dir``."""
+    import shlex
+
+    return f"tatd3 train resume={shlex.quote(str(run_dir))}"
+
+
 def run_training(
     config: Config,
     run_dir: Path,
@@ -41,7 +48,10 @@ def run_training(
 
     logger = make_logger(config, run_dir, run_id=run_id, tags={"command": command_line})
     try:
-        return train(config, run_dir, logger=logger, resume=resume, status=True)
+        return train(
+            config, run_dir, logger=logger, resume=resume, status=True,
+            resume_command=resume_command(run_dir),
+        )  # fmt: skip
     except NonFiniteError as exc:
         raise NonFiniteError(f"{exc} (run {run_dir})") from None
 
@@ -71,7 +81,11 @@ def run_population(
         for i, (c, d) in enumerate(zip(members, dirs, strict=True))
     ]
     try:
-        return dirs, train_population(members, population_dir, dirs, loggers=loggers, status=True)
+        summaries = train_population(
+            members, population_dir, dirs, loggers=loggers, status=True,
+            resume_command=resume_command(population_dir),
+        )  # fmt: skip
+        return dirs, summaries
     except NonFiniteError as exc:
         raise NonFiniteError(f"{exc} (population {population_dir})") from None
 
@@ -110,8 +124,9 @@ def resume_population(
             logger.leave()
         raise
     summaries = train_population(
-        configs, population_dir, dirs, loggers=loggers, resume=True, status=True
-    )
+        configs, population_dir, dirs, loggers=loggers, resume=True, status=True,
+        resume_command=resume_command(population_dir),
+    )  # fmt: skip
     return dirs, summaries
 
 

@@ -245,29 +245,62 @@ class UninterruptedCalls:
 
 
 class StopAtCheckpoint(KeyboardInterrupt):
-    """Raised by a run that stopped at a checkpoint it wrote on SIGUSR1; it closes as KILLED
-    and resumes from there (``tatd3 train resume=<dir>``, or the sweep's command again)."""
+    """Raised by a run that stopped at a checkpoint it wrote on SIGUSR1 (or, in ``tatd3
+    train``, on SIGINT or SIGTERM); it closes as KILLED and resumes from there. ``resume``:
+    the command that continues it, where the raiser knows it."""
+
+    def __init__(self, message: str, resume: str | None = None) -> None:
+        super().__init__(message)
+        self.resume = resume
 
 
 _stop_requests: list[int] = []
+# Whether a training loop that checkpoints on request is running (``checkpointing_loop``).
+_loop_running = [0]
 
 
 def stop_requested() -> bool:
-    """Whether this process got SIGUSR1: checkpoint at the next chance, then stop."""
+    """Whether this process was asked to checkpoint at the next chance, then stop."""
     return bool(_stop_requests)
+
+
+def stop_signal() -> str:
+    """The name of the first signal that asked for the stop (``SIGINT``), or ``""``."""
+    return signal.Signals(_stop_requests[0]).name if _stop_requests else ""
 
 
 def _request_stop(signum, frame) -> None:
     _stop_requests.append(signum)
 
 
-def interrupt_on_signals(once: bool = False) -> None:
+def _checkpoint_then_stop(signum, frame) -> None:
+    """SIGINT or SIGTERM in ``tatd3 train``: the first one, while the loop runs, asks it for a
+    checkpoint and a stop at the end of its step (a second one interrupts at once: a step
+    or a store that hangs); outside the loop (set-up, the last writes) it interrupts."""
+    if _loop_running[0] and not _stop_requests:
+        _stop_requests.append(signum)
+        return
+    raise_interrupt(signum, frame)
+
+
+@contextlib.contextmanager
+def checkpointing_loop():
+    """The span in which a training loop honours :func:`stop_requested` at each step's end."""
+    _loop_running[0] += 1
+    try:
+        yield
+    finally:
+        _loop_running[0] -= 1
+
+
+def interrupt_on_signals(once: bool = False, checkpoint: bool = False) -> None:
     """SIGINT and SIGTERM both raise ``KeyboardInterrupt``, so runs close as KILLED.
 
-    SIGUSR1 asks a run to write a checkpoint at the next chance (a population's next step, a
-    single run's next episode end) and then stop, as a scheduler's warning before a
-    preemption would (e.g. SLURM's ``--signal=USR1@120``): nothing after the last interval
-    checkpoint is lost.
+    SIGUSR1 asks a run to write a checkpoint at the end of its current step and then stop,
+    as a scheduler's warning before a preemption would (e.g. SLURM's ``--signal=USR1@120``):
+    nothing after the last interval checkpoint is lost. With ``checkpoint`` (``tatd3
+    train``), SIGINT and SIGTERM do the same while the training loop runs, so Ctrl-C loses
+    nothing either; a second one interrupts at once.
 
     SIGINT gets Python's handler back even when the process inherited it as ignored (a
     shell's background job, a test runner): ``kill -INT`` must still stop a run cleanly.
@@ -275,6 +308,10 @@ def interrupt_on_signals(once: bool = False) -> None:
     terminal and again from its parent must not have its clean-up interrupted.
     """
     signal.signal(signal.SIGUSR1, _request_stop)
+    if checkpoint:
+        signal.signal(signal.SIGINT, _checkpoint_then_stop)
+        signal.signal(signal.SIGTERM, _checkpoint_then_stop)
+        return
     if not once:
         signal.signal(signal.SIGINT, raise_interrupt)
         signal.signal(signal.SIGTERM, raise_interrupt)

@@ -37,11 +37,13 @@ from tatd3.logger import NullLogger, RunLogger
 from tatd3.member import Member, Report, latest_checkpoint, write_resolved_config
 from tatd3.process import (
     StopAtCheckpoint,
+    checkpointing_loop,
     default_threads,
     native_bf16,
     resolve_precision,
     running_clock,
     stop_requested,
+    stop_signal,
 )
 from tatd3.run import (
     CLOSED_STATES,
@@ -101,6 +103,8 @@ class Trainer:
         self.status_extra: Callable[[], str] | None = None
         # A member whose losses become NaN waits to be revived (PBT) instead of failing.
         self.revivable = False
+        # The command that continues this run after a stop at a checkpoint, for its message.
+        self.resume_command: str | None = None
 
     @property
     def solo(self) -> bool:
@@ -385,10 +389,11 @@ class Trainer:
             dynamic_ncols=True,
         )
         try:
-            while any(not m.done for m in members):
-                self.iteration(bar)
-                if self.step % 100 == 0:
-                    bar.update(self.step - bar.n)
+            with checkpointing_loop():  # a stop request is honoured at each step's end
+                while any(not m.done for m in members):
+                    self.iteration(bar)
+                    if self.step % 100 == 0:
+                        bar.update(self.step - bar.n)
             bar.update(self.step - bar.n)
         finally:
             bar.close()
@@ -416,21 +421,25 @@ class Trainer:
             [m for m in self.members if not m.done and m.step % m.config.train.eval_every == 0]
         )
         t5 = clock()
-        stop = stop_requested()  # SIGUSR1: checkpoint now (a solo run: at its episode end)
-        stopped = self._end_episodes(stop, bar)
+        stop = stop_requested()  # SIGUSR1 (SIGINT, SIGTERM in tatd3 train): checkpoint now
+        self._end_episodes(bar)
         t6 = clock()
         for m in self.members:
             if not m.done and m.budget_reached():
                 self._finish(m)
         t7 = clock()
-        stopped = self._population_checkpoint(stop) or stopped
+        stopped = self._periodic_checkpoint(stop)
         t8 = clock()
         for name, start, end in (("act", t0, t1), ("env", t1, t2), ("update", t2, t3),
                                  ("log", t3, t4), ("evaluate", t4, t5), ("episodes", t5, t6),
                                  ("finish", t6, t7), ("checkpoint", t7, t8)):  # fmt: skip
             add(name, end - start)
-        if stopped and any(not m.done for m in self.members):
-            raise StopAtCheckpoint(f"stopped at a checkpoint on SIGUSR1 (step {self.step})")
+        if stopped:
+            where = self.population_dir if not self.solo else self.members[0].run_dir
+            raise StopAtCheckpoint(
+                f"stopped at a checkpoint on {stop_signal()} (step {self.step}) in {where}",
+                resume=self.resume_command,
+            )
 
     def _apply_schedules(self) -> None:
         """``train.schedule`` entries that start at this step."""
@@ -459,17 +468,15 @@ class Trainer:
             self._sps = window_rate(self._window, running_clock(), self.step)
             self._log_training(self._sps)
 
-    def _end_episodes(self, stop: bool, bar) -> bool:
+    def _end_episodes(self, bar) -> None:
         """Record the episodes that ended and start the next ones; a solo run checkpoints
-        here. True when a solo run checkpointed on SIGUSR1 (``stop``)."""
-        stopped = False
+        here on its interval."""
         for m in self.members:
             if m.done or not m.terminal:
                 continue
             m.end_episode()
-            if self.solo and (self.step >= m.next_checkpoint or stop):
+            if self.solo and self.step >= m.next_checkpoint:
                 self._solo_checkpoint(m)
-                stopped = stop
             if bar is not None:
                 bar.set_postfix(
                     ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
@@ -477,7 +484,6 @@ class Trainer:
                 )  # fmt: skip
             if not m.budget_reached():
                 m.reset_env()
-        return stopped
 
     def _solo_checkpoint(self, m: Member) -> None:
         """The solo rule: a solo run checkpoints at the first episode end after every
@@ -489,18 +495,23 @@ class Trainer:
         m.episode_actions = []
         self.checkpoint()
 
-    def _population_checkpoint(self, stop: bool) -> bool:
+    def _periodic_checkpoint(self, stop: bool) -> bool:
         """A population checkpoints every ``train.checkpoint_every`` steps (its members' episodes
-        do not end together), or now on SIGUSR1; True when it did on SIGUSR1."""
-        if self.solo or not (self.step >= self._next_checkpoint() or stop):
+        do not end together); any run checkpoints now on a stop request (``stop``), its
+        episodes in progress replayed on resume as a population's are. True when it did
+        on a stop request: the caller stops."""
+        if not any(not m.done for m in self.members):
+            return False
+        if stop:
+            self.checkpoint()
+            return True
+        if self.solo or self.step < self._next_checkpoint():
             return False
         every = self.members[0].config.train.checkpoint_every
         for m in self.members:
             m.next_checkpoint = (self.step // every + 1) * every
-        if not any(not m.done for m in self.members):
-            return False
         self.checkpoint()
-        return stop
+        return False
 
     def status_line(self) -> str:
         """Where the run stands (:func:`tatd3.status.status_line`)."""
@@ -528,6 +539,7 @@ def train(
     logger: RunLogger | None = None,
     resume: bool = False,
     status: bool = False,
+    resume_command: str | None = None,
 ) -> dict:
     """Run one training run in ``run_dir`` and return its ``summary.json`` contents.
 
@@ -535,12 +547,13 @@ def train(
     evaluation; it may raise
     :class:`StopTraining` to end the run early. With ``resume=True`` the run continues
     from ``run_dir/checkpoints/latest.pt`` and ends exactly where an uninterrupted run
-    would have.
+    would have. ``resume_command``: what a stop at a checkpoint tells the user to run.
     """
     logger = logger or NullLogger()
     try:
         member = Member(0, config, run_dir, report, logger)
         trainer = Trainer([member], status=status)
+        trainer.resume_command = resume_command
         if resume:
             trainer.load()
         else:
@@ -567,6 +580,7 @@ def train_population(
     loggers: list[RunLogger] | None = None,
     resume: bool = False,
     status: bool = False,
+    resume_command: str | None = None,
 ) -> list[dict]:
     """Train P members in lockstep in one process; return their summaries.
 
@@ -601,6 +615,7 @@ def train_population(
 
     try:
         trainer = Trainer(members, Path(population_dir), status=status)
+        trainer.resume_command = resume_command
         if resume:
             trainer.load()
             closed &= {m.index for m in members if m.done}  # an extended one trains again

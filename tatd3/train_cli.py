@@ -119,7 +119,7 @@ def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
     configs = [command.typed(cfg) for cfg in composed]  # every job is valid, or none runs
     for uri in sorted({c.tracking.uri for c in configs if c.tracking.enabled}):
         check_reachable(uri)
-    interrupt_on_signals()
+    interrupt_on_signals(checkpoint=True)
     dirs = _job_dirs(composed, multirun)
     from tatd3.population import is_population, member_configs
 
@@ -216,14 +216,14 @@ def cmd_resume(run_dir: str, overrides: list[str], command_line: str) -> int:
         from tatd3.run import read_population
 
         read_population(path)  # a damaged manifest is one line, before the lock and the log
-        interrupt_on_signals()
+        interrupt_on_signals(checkpoint=True)
         with RunLock(path), job_log(path), diverged_exit():
             dirs, summaries = resume_population(path, overrides, command_line)
         _print_population(path, dirs, summaries)
         return 0
     state = load_state(latest_checkpoint(path))
     config = resumed_config(state, path, overrides)
-    interrupt_on_signals()
+    interrupt_on_signals(checkpoint=True)
     with RunLock(path), job_log(path), diverged_exit():
         run_id = state.get("mlflow_run_id")
         summary = run_training(config, path, command_line, resume=True, run_id=run_id)

@@ -333,11 +333,18 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config(tmp_
     assert exported["env"]["action_repeat"] == 3 and exported["train"]["max_episodes"] is None
 
 
-@pytest.mark.parametrize("seeds", ["[0,1]", None], ids=["population", "single"])
-def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds, mlflow_db):
-    """SIGUSR1 (a scheduler's warning before preemption): the run writes a checkpoint off its
-    interval (a population at its next step, a single run at its next episode end), stops
-    as KILLED with one line, and ``resume=`` ends where an unstopped run ends."""
+@pytest.mark.parametrize(
+    ("seeds", "sig"),
+    [("[0,1]", "SIGUSR1"), (None, "SIGINT"), ("[0,1]", "SIGINT")],
+    ids=["population-usr1", "single-int", "population-int"],
+)
+def test_a_stop_signal_checkpoints_stops_and_resumes_to_the_same_run(
+    tmp_path, seeds, sig, mlflow_db
+):
+    """SIGUSR1 (a scheduler's warning before preemption) and Ctrl-C (SIGINT) before the
+    first periodic checkpoint: the run writes a checkpoint at the end of its step (a single
+    run mid-episode too), stops as KILLED with one line that names the run dir and the
+    resume command, and ``resume=`` ends where an unstopped run ends."""
     mlflow_db(tmp_path / "mlflow.db")
     import signal
 
@@ -356,11 +363,13 @@ def test_sigusr1_checkpoints_stops_and_resumes_to_the_same_run(tmp_path, seeds, 
     proc = start_cli("train", *args, f"hydra.run.dir={stopped}", cwd=tmp_path, output=True)
     best = stopped / ("m0-s0" if seeds else "") / "checkpoints/best.pt"
     wait_for_file(best)  # its first evaluation (step 300): past any interval checkpoint's
-    proc.send_signal(signal.SIGUSR1)
+    assert not (stopped / ("m0-s0" if seeds else "") / "checkpoints/latest.pt").exists()
+    proc.send_signal(getattr(signal, sig))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     (line,) = [ln for ln in err.strip().splitlines() if ln.startswith("tatd3:")]
-    assert "stopped at a checkpoint on SIGUSR1 (step" in line and "resumes from there" in line
+    assert f"stopped at a checkpoint on {sig} (step" in line and f"in {stopped};" in line
+    assert line.endswith(f"it resumes from there: tatd3 train resume={stopped}")
     if seeds:
         step = read_population(stopped)["step"]
     else:
@@ -484,6 +493,32 @@ def test_a_held_signal_interrupts_when_the_store_call_returns_and_a_second_at_on
     with uninterrupted():  # nothing is left held
         time.sleep(0.01)
     assert reached == ["the call ran whole"]
+
+
+def test_in_tatd3_train_a_first_ctrl_c_asks_for_a_checkpoint_and_a_second_interrupts(
+    signal_handlers, monkeypatch
+):
+    """``interrupt_on_signals(checkpoint=True)``: inside the loop the first SIGINT becomes a
+    stop request (the loop checkpoints at its step's end), a second interrupts at once;
+    outside the loop (set-up) the first interrupts."""
+    import os
+    import signal
+
+    from tatd3 import process
+
+    monkeypatch.setattr(process, "_stop_requests", [])
+    process.interrupt_on_signals(checkpoint=True)
+    with pytest.raises(KeyboardInterrupt, match="signal 2"):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+    assert not process.stop_requested()
+    with process.checkpointing_loop():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert process.stop_requested() and process.stop_signal() == "SIGINT"
+        with pytest.raises(KeyboardInterrupt, match="signal 2"):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
 
 
 # --------------------------------------------------------------------------- bad input
