@@ -63,7 +63,7 @@ def status_line(
     running = [m for m in members if not m.done]
     starts = max((m.config.train.learning_starts for m in running), default=0)
     rate = window_rate(points, running_clock(), step, since=starts)
-    total = max(m.config.train.total_steps for m in members)
+    total = step + steps_left(running)  # whichever budget binds
     line = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} step {step}/{total}"
     if len(members) > 1:
         line += f", {len(running)}/{len(members)} members running"
@@ -81,17 +81,25 @@ def status_line(
     return line + "; checkpoint written"
 
 
-def _time_left(running: list[Member], rate: float) -> str:
-    """The time until the last running member's budget ends, at ``rate`` steps/s (an episode
-    budget counted by the last 100 episodes' lengths)."""
+def steps_left(running: list[Member]) -> int:
+    """Lockstep steps until the last running member's budget ends, whichever binds: its
+    steps, or its episodes at the mean length of its last 100 (less the episode in
+    progress's steps so far)."""
     left = 0.0
     for m in running:
         t = m.config.train
         steps = t.total_steps - m.step
         if t.max_episodes is not None and m.episode_lengths:
-            recent = m.episode_lengths[-MEAN_WINDOW:]
-            steps = min(steps, (t.max_episodes - len(m.episode_returns)) * np.mean(recent))
+            recent = float(np.mean(m.episode_lengths[-MEAN_WINDOW:]))
+            episodes = t.max_episodes - len(m.episode_returns)
+            steps = min(steps, max(1.0, episodes * recent - m.ep_len))
         left = max(left, steps)
+    return round(left)
+
+
+def _time_left(running: list[Member], rate: float) -> str:
+    """The time until the last running member's budget ends, at ``rate`` steps/s."""
+    left = steps_left(running)
     seconds = left / rate if rate else None
     if seconds is None:
         return "-"

@@ -54,7 +54,7 @@ from tatd3.run import (
     write_population,
 )
 from tatd3.schedules import lr_factor
-from tatd3.status import STATUS_WINDOW, status_line, window_rate
+from tatd3.status import STATUS_WINDOW, status_line, steps_left, window_rate
 
 
 class Trainer:
@@ -380,7 +380,7 @@ class Trainer:
             print(warning, file=sys.stderr, flush=True)
         self.start()
         bar = tqdm(
-            total=max(m.config.train.total_steps for m in members),
+            total=self.step + steps_left([m for m in members if not m.done]),
             initial=self.step,
             disable=not first.progress,
             desc="train" if self.solo else f"population of {len(members)}",
@@ -393,13 +393,22 @@ class Trainer:
                 while any(not m.done for m in members):
                     self.iteration(bar)
                     if self.step % 100 == 0:
+                        self._bar_total(bar)
                         bar.update(self.step - bar.n)
+            bar.total = self.step
             bar.update(self.step - bar.n)
         finally:
             bar.close()
             for m in members:
                 m.env.close()
         return [m.summary for m in members]
+
+    def _bar_total(self, bar) -> None:
+        """The bar's total follows whichever budget binds (an episode budget counted at the
+        recent episode length), so its ETA does; tqdm's own rate is the recent one."""
+        running = [m for m in self.members if not m.done]
+        if running:
+            bar.total = self.step + steps_left(running)
 
     def iteration(self, bar=None) -> None:
         """One agent step of every running member: the loop's steps, in order (each one's
@@ -480,7 +489,7 @@ class Trainer:
             if bar is not None:
                 bar.set_postfix(
                     ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
-                    mean100=f"{np.mean(m.recent):.1f}", sps=f"{self._sps:.0f}", refresh=False,
+                    mean100=f"{np.mean(m.recent):.1f}", refresh=False,
                 )  # fmt: skip
             if not m.budget_reached():
                 m.reset_env()

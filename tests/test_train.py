@@ -154,6 +154,41 @@ def test_max_episodes_stops_first(make_config, tmp_path):
     assert summary["episodes"] == 2 and summary["total_steps"] == 400
 
 
+def test_the_progress_bar_counts_to_the_budget_that_binds(make_config, tmp_path, capsys):
+    """3 episodes of 200 steps under a 5,000-step cap: once an episode has ended the bar's
+    total is 600 (its ETA with it), and it ends at 600/600."""
+    import re
+
+    cfg = make_config("train.total_steps=5000", "train.max_episodes=3", "train.progress=true")
+    train(cfg, tmp_path)
+    bar = capsys.readouterr().err
+    counts = [(int(a), int(b)) for a, b in re.findall(r"\| *(\d+)/(\d+) \[", bar)]
+    assert counts[-1] == (600, 600)
+    assert {total for done, total in counts if done > 200} == {600}
+    assert "sps=" not in bar  # the bar's own rate is the recent one; no second, stale one
+
+
+def test_steps_left_follows_whichever_budget_binds():
+    from types import SimpleNamespace
+
+    from tatd3.status import steps_left
+
+    def member(step, total, max_episodes, lengths, ep_len=0):
+        train = SimpleNamespace(total_steps=total, max_episodes=max_episodes)
+        return SimpleNamespace(config=SimpleNamespace(train=train), step=step, ep_len=ep_len,
+                               episode_lengths=lengths, episode_returns=[0.0] * len(lengths))  # fmt: skip
+
+    assert steps_left([member(1000, 150_000, 300, [100] * 10)]) == 29_000  # episodes bind
+    assert steps_left([member(1000, 150_000, 300, [100] * 10, ep_len=40)]) == 28_960
+    assert steps_left([member(140_000, 150_000, 300, [500] * 10)]) == 10_000  # steps bind
+    assert steps_left([member(1000, 150_000, None, [100] * 10)]) == 149_000
+    assert steps_left([member(0, 5000, 3, [])]) == 5000  # no episode ended: the cap
+    # A population: the last member to finish.
+    assert (
+        steps_left([member(1000, 9000, 20, [100] * 10), member(1000, 9000, 20, [10] * 10)]) == 1000
+    )
+
+
 def test_schedules_and_options_run(make_config, tmp_path, capsys):
     cfg = make_config(
         "agent.noise_schedule=exponential",
