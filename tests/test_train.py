@@ -175,8 +175,10 @@ def test_steps_left_follows_whichever_budget_binds():
 
     def member(step, total, max_episodes, lengths, ep_len=0):
         train = SimpleNamespace(total_steps=total, max_episodes=max_episodes)
-        return SimpleNamespace(config=SimpleNamespace(train=train), step=step, ep_len=ep_len,
-                               episode_lengths=lengths, episode_returns=[0.0] * len(lengths))  # fmt: skip
+        return SimpleNamespace(
+            config=SimpleNamespace(train=train), step=step, ep_len=ep_len,
+            episode_lengths=lengths, episode_returns=[0.0] * len(lengths),
+        )  # fmt: skip
 
     assert steps_left([member(1000, 150_000, 300, [100] * 10)]) == 29_000  # episodes bind
     assert steps_left([member(1000, 150_000, 300, [100] * 10, ep_len=40)]) == 28_960
