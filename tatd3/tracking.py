@@ -96,10 +96,23 @@ def get_or_create_experiment(client, uri: str, name: str) -> str:
     return exp_id
 
 
-def default_run_name(config: Config) -> str:
-    """``tatd3-BipedalWalker-v3-s0`` (``td3-...`` for one actor): what the run is."""
+def default_run_name(config: Config, started: float | None = None) -> str:
+    """``tatd3-BipedalWalker-v3-s0-1222-080511`` (``td3-...`` for one actor): what the run
+    is, and when it started (month, day, time), so that two runs of one command differ."""
     algo = "td3" if config.agent.n_actors == 1 else "tatd3"
-    return f"{algo}-{config.env.id}-s{config.train.seed}"
+    stamp = time.strftime("%m%d-%H%M%S", time.localtime(started))
+    return f"{algo}-{config.env.id}-s{config.train.seed}-{stamp}"
+
+
+def unused_run_name(client, exp_id: str, name: str) -> str:
+    """``name``, or ``name-2``, ``-3``, ... where a run of the experiment has it already
+    (two runs started in the same second)."""
+    candidate, n = name, 2
+    while client.search_runs(
+        [exp_id], filter_string=f"attributes.run_name = '{candidate}'", max_results=1
+    ):
+        candidate, n = f"{name}-{n}", n + 1
+    return candidate
 
 
 def run_note(command: str, params: dict[str, str]) -> str:
@@ -246,7 +259,7 @@ class MlflowLogger(RunLogger):
         tags["mlflow.source.name"] = " ".join(command.split()[:2]) or "tatd3"
         tags["mlflow.source.type"] = "LOCAL"
         given = tags.pop("run_name", None)  # the caller's name for what the run is
-        name = cfg.tracking.run_name or given or default_run_name(cfg)
+        name = cfg.tracking.run_name or given
         token = getattr(self, "_token", None)
         found = []
         if token:  # a try whose answer was lost may have created the run already
@@ -254,6 +267,9 @@ class MlflowLogger(RunLogger):
             found = self.client.search_runs(
                 [exp_id], filter_string=f"tags.`{CREATE_TOKEN}` = '{token}'", max_results=1
             )
+        if not name and not found:
+            default = default_run_name(cfg, self._started_ms / 1000)
+            name = unused_run_name(self.client, exp_id, default)
         run = found[0] if found else self.client.create_run(exp_id, tags=tags, run_name=name)
         params = [Param(k, v[:6000]) for k, v in run_params(cfg).items()]
         for i in range(0, len(params), 100):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -383,9 +384,10 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
 
     port, _ = mlflow_server
     uri = f"http://127.0.0.1:{port}"
-    train = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
-                    f"hydra.run.dir={tmp_path / 'solo'}", cwd=tmp_path)  # fmt: skip
-    assert train.returncode == 0, train.stderr
+    for solo in ("solo", "solo_again"):  # one command twice: two names in the runs table
+        train = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
+                        f"hydra.run.dir={tmp_path / solo}", cwd=tmp_path)  # fmt: skip
+        assert train.returncode == 0, train.stderr
     pop_dir = f"hydra.run.dir={tmp_path / 'pop'}"
     pop = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
                   "train.seeds=[4,5]", pop_dir, cwd=tmp_path)  # fmt: skip
@@ -411,8 +413,11 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
             runs[run["info"]["run_name"]] = tags
             where[run["info"]["run_name"]] = name
     names = set(runs)
-    assert "tatd3-Pendulum-v1-s0" in names and "sweep-names" in names and "names/t0-s0" in names
-    assert where["tatd3-Pendulum-v1-s0"] == "tatd3"
+    solos = sorted(n for n in names if n.startswith("tatd3-Pendulum-v1-s0-"))
+    assert len(solos) == 2, names  # what the run is, then when it started (-2 in one second)
+    assert re.fullmatch(r"tatd3-Pendulum-v1-s0-\d{4}-\d{6}(-2)?", solos[-1]), solos
+    assert "sweep-names" in names and "names/t0-s0" in names
+    assert {where[n] for n in solos} == {"tatd3"}
     assert where["sweep-names"] == where["names/t0-s0"] == "names"
     pop_names = sorted(n for n in names if n.startswith("pop-"))
     assert len(pop_names) == 2 and pop_names[0].endswith("/m0") and pop_names[1].endswith("/m1")
