@@ -35,6 +35,11 @@ def parse_kv(args: list[str], allowed: dict[str, object], verb: str) -> dict:
     for arg in args:
         key, sep, raw = arg.partition("=")
         if not sep or key not in allowed:
+            from tatd3.config import closest
+
+            near = closest(key, allowed) if sep else None
+            if near:
+                raise UserError(f"unknown argument {arg!r} for {verb}; did you mean {near}=?")
             raise UserError(
                 f"unknown argument {arg!r} for {verb}; allowed: "
                 + ", ".join(f"{k}=" for k in allowed)
@@ -101,7 +106,9 @@ def describe_hydra_error(exc: BaseException) -> str:
         key = getattr(cause, "full_key", None) or ""
         first = str(cause.msg if hasattr(cause, "msg") else cause).strip().splitlines()[0]
         if isinstance(cause, ConfigKeyError | ConfigAttributeError) and key:
-            return f"unknown config key '{key}'; {valid_keys_hint(key)}"
+            from tatd3.config import unknown_key
+
+            return unknown_key(key, valid_keys_hint(key).removeprefix("allowed: ").split(", "))
         return f"{key}: {first}" if key else first
     lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
     return " ".join(lines[:4]) if lines else type(exc).__name__

@@ -199,12 +199,46 @@ def from_dictconfig(cfg: Any) -> Config:
     return from_dict(OmegaConf.to_container(cfg, resolve=True))
 
 
+def config_keys() -> list[str]:
+    """Every key a user may set: the sections' dotted keys and the top-level ones."""
+    keys = []
+    for f in dataclasses.fields(Config):
+        factory = f.default_factory
+        if factory is not dataclasses.MISSING and dataclasses.is_dataclass(factory()):
+            keys += [f"{f.name}.{g.name}" for g in dataclasses.fields(factory())]
+        else:
+            keys.append(f.name)
+    return keys
+
+
+def closest(name: str, candidates) -> str | None:
+    """The candidate ``name`` is most likely a misspelling of (``agent.batchsize``:
+    ``agent.batch_size``; ``train.batch_size``: ``agent.batch_size``), or None."""
+    import difflib
+
+    candidates = list(candidates)
+    found = difflib.get_close_matches(name, candidates, n=1, cutoff=0.75)
+    if not found and "." in name:  # the right key in the wrong section
+        leaf = name.rpartition(".")[2]
+        found = [c for c in candidates if c.rpartition(".")[2] == leaf][:1]
+    return found[0] if found else None
+
+
+def unknown_key(name: str, allowed: list[str]) -> str:
+    """``unknown config key 'x'; did you mean y?``, or the list of what is allowed when no
+    key is near."""
+    near = closest(name, config_keys() if "." in name else allowed)
+    if near:
+        return f"unknown config key '{name}'; did you mean {near}? (tatd3 train --help lists all)"
+    return f"unknown config key '{name}'; allowed: {', '.join(allowed)}"
+
+
 def from_dict(raw: dict) -> Config:
     """Build a validated :class:`Config` from nested plain dicts (e.g. a saved config)."""
     known = {f.name for f in dataclasses.fields(Config)}
     unknown = sorted(set(raw) - known)
     if unknown:
-        raise UserError(f"unknown config key '{unknown[0]}'; allowed: {', '.join(sorted(known))}")
+        raise UserError(unknown_key(unknown[0], sorted(known)))
     sections = {}
     for name, cls in (
         ("env", EnvConfig),
@@ -217,8 +251,7 @@ def from_dict(raw: dict) -> Config:
         bad = sorted(set(values) - allowed)
         if bad:
             raise UserError(
-                f"unknown config key '{name}.{bad[0]}'; allowed: "
-                + ", ".join(f"{name}.{k}" for k in sorted(allowed))
+                unknown_key(f"{name}.{bad[0]}", [f"{name}.{k}" for k in sorted(allowed)])
             )
         sections[name] = cls(**values)
     if not sections["tracking"].uri:  # MLFLOW_TRACKING_URI set but empty: unset, as in MLflow

@@ -119,12 +119,41 @@ def test_bad_train_input_is_one_line_and_leaves_nothing(tmp_path, overrides, nee
     assert list(tmp_path.iterdir()) == []  # no run directory, no half-written files
 
 
-def test_misspelt_key_lists_valid_keys(tmp_path):
-    # The whole console script, once: the tests above call its main() in-process.
+def test_misspelt_key_says_which_key_it_meant(tmp_path):
+    # The whole console script, once: the tests below call its main() in-process.
     out = run_cli("train", "agent.batchsize=64", cwd=tmp_path)
-    assert out.returncode == 2 and "agent.batch_size" in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.strip() == (
+        "tatd3: error: unknown config key 'agent.batchsize'; did you mean agent.batch_size? "
+        "(tatd3 train --help lists all)"
+    )
     assert list(tmp_path.iterdir()) == []
+
+
+MISSPELT = [
+    (["train", "agent.batchsize=64"], "did you mean agent.batch_size?"),
+    (["train", "+agent.batchsize=64"], "did you mean agent.batch_size?"),
+    (["train", "train.batch_size=64"], "did you mean agent.batch_size?"),  # wrong section
+    (["train", "agnt.batch_size=64"], "did you mean agent?"),
+    (["train", "agent.zzz=1"], "allowed: agent.n_actors, agent.actor_lr"),  # nothing near
+    (["sweep", "sweeps/future_work.yaml", "n_trial=3"], "did you mean n_trials=?"),
+    (["best", "studi=x"], "did you mean study=?"),
+    (["bench", "populaton=1"], "did you mean population=?"),
+    (["sweep", "sweeps/future_wrk.yaml"], "did you mean sweeps/future_work.yaml?"),
+    (["sweep", "sweeps/nope.yaml"], "specs in sweeps/: full.yaml, future_work.yaml, "),
+]
+
+
+@pytest.mark.parametrize("args,needle", MISSPELT, ids=[" ".join(a) for a, _ in MISSPELT])
+def test_misspellings_get_an_answer_in_one_line_and_nothing_made(tmp_path, args, needle):
+    import shutil
+
+    shutil.copytree(REPO / "sweeps", tmp_path / "sweeps")  # a spec path is as a user types it
+    out = refused(*args, cwd=tmp_path)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweeps"]
 
 
 def test_resume_without_checkpoint(tmp_path):

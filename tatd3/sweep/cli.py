@@ -36,8 +36,18 @@ BEST_KEYS = {
 
 
 def _split(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
+    """The verb's own ``key=value`` options, and the train overrides; an undotted key that is
+    no config key but near one of the verb's (``n_trial=``) is refused by name."""
+    from tatd3.config import closest, config_keys
+
     mine = [a for a in args if a.partition("=")[0] in known]
     rest = [a for a in args if a.partition("=")[0] not in known]
+    for arg in rest:
+        key = arg.partition("=")[0].lstrip("+~")
+        if "." not in key and key not in config_keys():
+            near = closest(key, known)
+            if near:
+                raise UserError(f"unknown argument {arg!r} for {verb}; did you mean {near}=?")
     return command.parse_kv(mine, known, verb), rest
 
 

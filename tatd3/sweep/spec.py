@@ -307,10 +307,27 @@ def _enqueued(path: Path, raw, params: dict[str, Distribution], name="enqueue") 
     return [dict(p) for p in raw]
 
 
+def _specs_hint(path: Path) -> str:
+    """``did you mean sweeps/future_work.yaml?`` or the specs in ``sweeps/`` (the working
+    directory's, else the package's)."""
+    from tatd3.command import SWEEPS_DIR
+    from tatd3.config import closest
+
+    folder = Path("sweeps") if Path("sweeps").is_dir() else SWEEPS_DIR
+    specs = sorted(p.stem for p in folder.glob("*.yaml"))
+    if not specs:
+        return f"{folder} holds no spec"
+    near = closest(path.stem, specs)
+    shown = "sweeps" if folder == Path("sweeps") else str(folder)
+    if near:
+        return f"did you mean {shown}/{near}.yaml?"
+    return f"specs in {shown}/: {', '.join(f'{s}.yaml' for s in specs)}"
+
+
 def _read_spec(path: Path) -> dict:
     """The spec file's mapping, with no field the platform does not know."""
     if not path.is_file():
-        raise UserError(f"sweep spec {str(path)!r} does not exist")
+        raise UserError(f"sweep spec {str(path)!r} does not exist; {_specs_hint(path)}")
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
@@ -358,7 +375,11 @@ def _spec_params(path: Path, raw: dict) -> dict:
     params = {}
     for key, dist in params_raw.items():
         if key not in valid:
-            raise _spec_error(path, f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
+            from tatd3.config import closest
+
+            near = closest(key, valid)
+            hint = f"did you mean {near}?" if near else f"valid keys: {', '.join(valid)}"
+            raise _spec_error(path, f"unknown config key {key!r}; {hint}")
         params[key] = _distribution(path, key, dist)
     return params
 
