@@ -1,105 +1,103 @@
-"""Screenshots of what a user sees: MLflow's runs table and charts, Optuna's study pages.
+"""The README's pictures of ``tatd3 ui``: what a user sees at the links it prints.
 
-    python experiments/dashboard_screens.py \
-        --mlflow sqlite:///runs/study/mlflow.db --storage sqlite:///runs/study/optuna.db \
-        --study future_work --out experiments/results/future_work/screens \
-        --filter 'metrics.`eval/mean` > 100'
+    python experiments/dashboard_screens.py --out experiments/results/future_work/screens -- \
+        tracking.uri=sqlite:///experiments/results/future_work/mlflow.db \
+        storage=sqlite:///experiments/results/future_work/optuna.db experiment=future_work
 
-Starts ``mlflow ui`` and ``optuna-dashboard`` on the stores (127.0.0.1, free ports), opens
-each page in headless Chromium (Debian's ``chromium`` package) and writes:
+Runs ``tatd3 ui <the arguments after -->``, reads the links it prints (on 127.0.0.1) and
+opens each, exactly as printed, in one headless Chromium session with a new profile (Debian's
+``chromium`` and ``chromium-driver``, driven by Selenium), as a user's first visit:
 
-- ``mlflow_runs.png``: the study's runs table, best objective first (it opens there: the
-  experiment is tagged as model training);
-- ``mlflow_charts.png``: the chart view of the top 10 runs' ``eval/mean`` against env frames;
-- ``mlflow_charts_by_batch.png``: the same, the runs grouped by ``agent.batch_size`` (MLflow's
-  "Group by": each group's mean and range);
-- ``optuna_history.png``: the study's page (optimization history, trials);
-- ``optuna_importances.png``: the study's analytics (hyperparameter importances);
-- ``optuna_continued.png``: the trial list open at a FAIL trial that was stopped and
-  continued, its note saying where it went on (``--continued``: its number).
+- ``mlflow_runs.png``: the ``MLflow:`` link, the runs table (a study's: best objective
+  first). MLflow 3.18 opens its Assistant side panel on a browser's first visit to a local
+  server, and no link or server setting keeps it shut: this picture shows it. The script
+  then closes it with the panel's own close button, as a user would once; it stays closed.
+- ``mlflow_charts.png``: the ``MLflow charts:`` link;
+- ``mlflow_view_<name>.png``: each ``MLflow view <name>:`` link (a view saved in the
+  experiment, e.g. ``tatd3-by-batch``: the runs grouped by batch size);
+- ``mlflow_run.png``: the page of the table's first run, reached by clicking its name;
+- ``optuna_study.png``: the ``optuna-dashboard:`` link (a study's page).
 
-The two chart views are MLflow "shared views" the script saves as experiment tags
-(``mlflow.sharedViewState.tatd3-top`` and ``tatd3-by-batch``), so anyone can open them:
-``#/experiments/<id>/runs?viewStateShareKey=tatd3-by-batch``.
-
-The browser reaches the servers (which listen on 127.0.0.1 only) under the name ``HOST``,
-mapped to 127.0.0.1: MLflow's UI opens its Assistant side panel on a first visit only where
-the page's host name is ``localhost`` or ``127.0.0.1``, and the panel would cover a third of
-every picture. The runs table is sorted by the trials' ``objective``, best first.
-
-Without Chromium it stops with one line; the test suite does not need it.
+``--save-views`` first saves two views in the experiment as MLflow's "Share" button does (an
+experiment tag each): ``tatd3-top`` (the top 10 runs' ``eval/mean``) and ``tatd3-by-batch``.
+Without Chromium or Selenium it stops with one line; the test suite does not need it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+PAGE_SECONDS = 12  # MLflow's pages fetch their runs and draw their charts after the load
 
 
-def wait_http(url: str, timeout: float = 90) -> None:
-    import requests
-
+def ui_links(args: list[str], timeout: float = 180) -> tuple[subprocess.Popen, dict[str, str]]:
+    """Start ``tatd3 ui`` with ``args``; its process and the links it printed, by name."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tatd3.cli", "ui", *args],
+        stdout=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    links: dict[str, str] = {}
     deadline = time.time() + timeout
     while time.time() < deadline:
-        try:
-            if requests.get(url, timeout=2).status_code < 500:
-                return
-        except requests.RequestException:
-            pass
-        time.sleep(0.5)
-    raise SystemExit(f"dashboard_screens: {url} did not answer within {timeout:.0f} s")
-
-
-def chromium() -> str:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        found = shutil.which(name)
+        line = proc.stdout.readline()
+        if not line:
+            raise SystemExit(f"dashboard_screens: tatd3 ui exited (code {proc.wait()})")
+        if line.startswith("Ctrl-C stops them"):
+            return proc, links
+        found = re.match(r"([^:]+):\s+(http\S+)", line)
         if found:
-            return found
-    raise SystemExit(
-        "dashboard_screens: Chromium not found; install Debian's package: apt-get install chromium"
-    )
+            links[found.group(1).strip()] = found.group(2)
+    raise SystemExit("dashboard_screens: tatd3 ui printed no links in time")
 
 
-HOST = "tatd3-screens"  # the servers' name for the browser (see the module's docstring)
+def browser():
+    """Headless Chromium with a new profile, 1600x1000."""
+    if not shutil.which("chromium") or not shutil.which("chromedriver"):
+        raise SystemExit(
+            "dashboard_screens: apt-get install chromium chromium-driver (Debian's packages)"
+        )
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        raise SystemExit("dashboard_screens: pip install selenium") from None
+    options = webdriver.ChromeOptions()
+    options.binary_location = shutil.which("chromium")
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                "--window-size=1600,1000", f"--user-data-dir={tempfile.mkdtemp()}"):  # fmt: skip
+        options.add_argument(arg)
+    return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
 
 
-def shoot(browser: str, url: str, path: Path, size: str = "1600,1000", wait_ms: int = 60000):
-    """One headless screenshot of ``url`` after ``wait_ms`` of page time."""
-    with tempfile.TemporaryDirectory() as profile:
-        subprocess.run(
-            [
-                browser, "--headless=new", "--no-sandbox", "--disable-gpu",
-                f"--host-resolver-rules=MAP {HOST} 127.0.0.1",
-                "--hide-scrollbars", f"--user-data-dir={profile}", f"--window-size={size}",
-                f"--virtual-time-budget={wait_ms}", f"--screenshot={path}", url,
-            ],
-            check=True, capture_output=True, timeout=180,
-        )  # fmt: skip
-    print(f"{path}  <- {url}")
+def shoot(driver, url: str | None, path: Path) -> None:
+    """Open ``url`` (None: stay on the page), wait for it to draw, and save the picture."""
+    if url is not None:
+        driver.get(url)
+    time.sleep(PAGE_SECONDS)
+    driver.save_screenshot(str(path))
+    print(f"{path}  <- {url or driver.current_url}")
 
 
-def save_views(client, experiment_id: str, order_by: str) -> dict[str, str]:
-    """Two shared views of the runs page, as MLflow saves them (an experiment tag per view):
-    the top 10 runs by ``order_by``, charts of ``eval/mean`` only; the same grouped by batch
-    size. Returns {share key: picture file}."""
-    import json
+def save_views(uri: str, experiment: str) -> None:
+    """``tatd3-top`` and ``tatd3-by-batch`` in ``experiment``, as MLflow's Share saves them."""
+    from mlflow.tracking import MlflowClient
 
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise SystemExit(f"dashboard_screens: no experiment {experiment!r} in {uri}")
     top = {
-        "orderByKey": order_by, "orderByAsc": False, "searchFilter": "",
+        "orderByKey": "metrics.`objective`", "orderByAsc": False, "searchFilter": "",
         "runsHiddenMode": "FIRST_10_RUNS", "chartsSearchFilter": "eval/mean",
         "hideEmptyCharts": True,
     }  # fmt: skip
@@ -110,107 +108,46 @@ def save_views(client, experiment_id: str, order_by: str) -> dict[str, str]:
                     "groupByKeys": [{"mode": "param", "groupByData": "agent.batch_size"}]},
         "useGroupedValuesInCharts": True,
     }  # fmt: skip
-    views = {"tatd3-top": ("mlflow_charts.png", top),
-             "tatd3-by-batch": ("mlflow_charts_by_batch.png", by_batch)}  # fmt: skip
-    for key, (_, state) in views.items():
-        client.set_experiment_tag(experiment_id, f"mlflow.sharedViewState.{key}", json.dumps(state))
-    return {key: name for key, (name, _) in views.items()}
-
-
-def first_continued(study) -> int | None:
-    """The first FAIL trial that a later trial continued (``retry_of``)."""
-    retried = {t.user_attrs.get("retry_of") for t in study.trials}
-    return next((t.number for t in study.trials
-                 if t.state.name == "FAIL" and t.number in retried), None)  # fmt: skip
+    for key, state in (("tatd3-top", top), ("tatd3-by-batch", by_batch)):
+        client.set_experiment_tag(exp.experiment_id, f"mlflow.sharedViewState.{key}",
+                                  json.dumps(state))  # fmt: skip
 
 
 def main() -> int:
+    argv = sys.argv[1:]
+    ui_args = argv[argv.index("--") + 1 :] if "--" in argv else []
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mlflow", default="sqlite:///mlflow.db", help="MLflow backend store URI")
-    ap.add_argument("--storage", default="sqlite:///optuna.db", help="Optuna storage URL")
-    ap.add_argument("--study", required=True)
-    ap.add_argument("--experiment", default="tatd3", help="a study's: its name")
-    ap.add_argument("--order-by", default="metrics.`objective`", help="the runs table's sort")
-    ap.add_argument(
-        "--continued",
-        type=int,
-        default=None,
-        help="the continued trial to open (default: the first with a note)",
-    )
     ap.add_argument("--out", type=Path, default=Path("screens"))
-    ap.add_argument(
-        "--filter",
-        default="",
-        help="an MLflow search filter for the runs table and charts, e.g. "
-        '"metrics.`eval/mean` > 100" (a study\'s leading trials, shown flat)',
-    )
-    args = ap.parse_args()
-    browser = chromium()
-    if not shutil.which("optuna-dashboard"):
-        raise SystemExit(
-            "dashboard_screens: optuna-dashboard not found; pip install -e '.[dashboard]'"
-        )
-    import optuna
-    from mlflow.tracking import MlflowClient
-
-    exp = MlflowClient(tracking_uri=args.mlflow).get_experiment_by_name(args.experiment)
-    if exp is None:
-        raise SystemExit(f"dashboard_screens: no experiment {args.experiment!r} in {args.mlflow}")
-    summaries = optuna.get_all_study_summaries(args.storage)
-    ids = {s.study_name: s._study_id for s in summaries}
-    if args.study not in ids:
-        raise SystemExit(f"dashboard_screens: no study {args.study!r}; studies: {sorted(ids)}")
+    ap.add_argument("--save-views", action="store_true", help="save the two shared views first")
+    args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    driver = browser()
+    if args.save_views:
+        opts = dict(a.split("=", 1) for a in ui_args if "=" in a)
+        save_views(opts.get("tracking.uri", "sqlite:///mlflow.db"), opts.get("experiment", "tatd3"))
     args.out.mkdir(parents=True, exist_ok=True)
-    m_port, o_port = free_port(), free_port()
-    servers = [
-        subprocess.Popen(
-            [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", args.mlflow,
-             "--host", "127.0.0.1", "--port", str(m_port), "--workers", "1",
-             "--allowed-hosts", f"{HOST}:{m_port},127.0.0.1:{m_port},localhost:{m_port}",
-             "--cors-allowed-origins", f"http://{HOST}:{m_port}"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-        ),
-        subprocess.Popen(
-            ["optuna-dashboard", args.storage, "--host", "127.0.0.1", "--port", str(o_port)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-        ),
-    ]  # fmt: skip
-    try:
-        wait_http(f"http://127.0.0.1:{m_port}/health")
-        wait_http(f"http://127.0.0.1:{o_port}/api/studies")
-        mlflow_url, optuna_url = f"http://{HOST}:{m_port}", f"http://{HOST}:{o_port}"
-        # MLflow 3.18's UI starts in its GenAI view (a browser setting, whatever the
-        # experiment's kind tag says); workflowType=machine_learning is the "Model training"
-        # toggle, as a link.
-        from urllib.parse import quote
+    proc, links = ui_links(ui_args)
+    from selenium.webdriver.common.by import By
 
-        experiment = (
-            f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
-            f"&orderByKey={quote(args.order_by, safe='')}&orderByAsc=false"
-        )
-        if args.filter:
-            experiment += "&searchFilter=" + quote(args.filter, safe="")
-        shoot(browser, experiment, args.out / "mlflow_runs.png")
-        views = save_views(MlflowClient(tracking_uri=args.mlflow), exp.experiment_id, args.order_by)
-        page = f"{mlflow_url}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
-        for key, name in views.items():
-            shoot(browser, f"{page}&viewStateShareKey={key}&compareRunsMode=CHART",
-                  args.out / name)  # fmt: skip
-        study = f"{optuna_url}/dashboard/studies/{ids[args.study]}"
-        shoot(browser, study, args.out / "optuna_history.png", size="1600,1300")
-        shoot(browser, study + "/analytics", args.out / "optuna_importances.png", size="1600,1300")
-        number = args.continued
-        if number is None:
-            number = first_continued(optuna.load_study(study_name=args.study, storage=args.storage))
-        if number is not None:
-            shoot(browser, f"{study}/trials?numbers={number}", args.out / "optuna_continued.png",
-                  size="1600,1300")  # fmt: skip
+    try:
+        shoot(driver, links["MLflow"], args.out / "mlflow_runs.png")
+        for button in driver.find_elements(By.CSS_SELECTOR, "button[aria-label='Close']"):
+            if button.get_attribute("data-component-id") == "mlflow.assistant.chat_panel.close":
+                button.click()  # once, as a user would: it stays closed in this browser
+        shoot(driver, links["MLflow charts"], args.out / "mlflow_charts.png")
+        for name, link in links.items():
+            if name.startswith("MLflow view "):
+                view = name.removeprefix("MLflow view ")
+                shoot(driver, link, args.out / f"mlflow_view_{view}.png")
+        driver.get(links["MLflow"])
+        time.sleep(PAGE_SECONDS)
+        driver.find_element(By.CSS_SELECTOR, "a[href*='/runs/']").click()  # the first run
+        shoot(driver, None, args.out / "mlflow_run.png")
+        if "optuna-dashboard" in links:
+            shoot(driver, links["optuna-dashboard"], args.out / "optuna_study.png")
     finally:
-        for proc in servers:
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+        driver.quit()
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
     return 0
 
 

@@ -40,12 +40,15 @@ def cmd_ui(args: list[str], command_line: str = "tatd3 ui") -> int:
     storage = opts["storage"] or DEFAULT_STORAGE
     dashboard = _dashboard_command(storage)
     servers = Servers()
+    direction = _study_direction(storage, opts["experiment"]) if dashboard else None
     try:
         servers.stop_on_signals()
-        mlflow_link = servers.mlflow(uri, opts["experiment"], opts["timeout"])
-        print(f"MLflow:           {mlflow_link}")
+        links = servers.mlflow(uri, opts["experiment"], opts["timeout"], direction)
+        for name, link in links:
+            print(f"{name + ':':17s} {link}")
         if dashboard is not None:
-            print(f"optuna-dashboard: {servers.dashboard(dashboard, opts['timeout'])}")
+            base = servers.dashboard(dashboard, opts["timeout"])
+            print(f"optuna-dashboard: {_study_page(base, opts['experiment'])}")
         print("Ctrl-C stops them.", flush=True)
         servers.wait()
     except KeyboardInterrupt:
@@ -91,11 +94,13 @@ class Servers:
 
         signal.signal(signal.SIGTERM, stop)
 
-    def mlflow(self, uri: str, experiment: str, timeout: float) -> str:
-        """Start ``mlflow ui`` on ``uri`` (not for a tracking server: it is linked); the link
-        to the runs table of ``experiment``."""
+    def mlflow(
+        self, uri: str, experiment: str, timeout: float, direction: str | None = None
+    ) -> list[tuple[str, str]]:
+        """Start ``mlflow ui`` on ``uri`` (not for a tracking server: it is linked); the
+        links to ``experiment``'s pages (:func:`mlflow_links`)."""
         if uri.startswith(("http://", "https://")):
-            return _runs_link(uri.rstrip("/"), uri, experiment)
+            return mlflow_links(uri.rstrip("/"), uri, experiment, direction)
         port = free_port()
         # No job runner: MLflow 3's starts 8 huey consumers that take ~0.6 of a core idle.
         # The store's URI goes by the environment, not the argv (a password in it).
@@ -105,7 +110,7 @@ class Servers:
         self._start([mlflow, "ui", "--host", HOST, "--port", str(port), "--workers", "1"], env)
         base = f"http://{HOST}:{port}"
         self._wait_for(f"{base}/health", "mlflow ui", timeout)
-        return _runs_link(base, uri, experiment)
+        return mlflow_links(base, uri, experiment, direction)
 
     def dashboard(self, command: list[str], timeout: float) -> str:
         port = free_port()
@@ -167,9 +172,22 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def _runs_link(base: str, uri: str, experiment: str) -> str:
-    """The runs table of ``experiment`` (the first experiment if it has none of that name)
-    in MLflow's model-training view."""
+# Keys of a shared view's state that only the chart view uses: such a view opens on charts.
+CHART_VIEW_KEYS = ("chartsSearchFilter", "hideEmptyCharts", "useGroupedValuesInCharts")
+SHARED_VIEW_TAG = "mlflow.sharedViewState."
+
+
+def mlflow_links(
+    base: str, uri: str, experiment: str, direction: str | None = None
+) -> list[tuple[str, str]]:
+    """(name, link) for ``experiment`` (the first experiment if none has that name) in
+    MLflow's model-training view: its runs table, and its charts, each best ``objective``
+    first when the experiment is a study's (``direction``: the study's); then each view
+    saved in it (MLflow's "Share" view, an experiment tag), on charts where its state is
+    a chart view's. MLflow keeps the table or chart mode in the link only, not in a view."""
+    import json
+    from urllib.parse import quote
+
     from tatd3.tracking import mlflow_client
 
     client = mlflow_client(uri)
@@ -177,8 +195,55 @@ def _runs_link(base: str, uri: str, experiment: str) -> str:
     if found is None:
         names = client.search_experiments(max_results=1)
         found = names[0] if names else None
-    where = f"experiments/{found.experiment_id}/runs" if found else "experiments"
-    return f"{base}/#/{where}?workflowType=machine_learning"
+    if found is None:
+        return [("MLflow", f"{base}/#/experiments?workflowType=machine_learning")]
+    page = f"{base}/#/experiments/{found.experiment_id}/runs?workflowType=machine_learning"
+    runs = page
+    if direction is not None:
+        ascending = "true" if direction == "minimize" else "false"
+        runs += f"&orderByKey={quote('metrics.`objective`', safe='')}&orderByAsc={ascending}"
+    links = [("MLflow", runs), ("MLflow charts", f"{runs}&compareRunsMode=CHART")]
+    for key, value in sorted(found.tags.items()):
+        if not key.startswith(SHARED_VIEW_TAG):
+            continue
+        name = key.removeprefix(SHARED_VIEW_TAG)
+        try:
+            state = json.loads(value)
+        except ValueError:
+            state = {}
+        mode = "&compareRunsMode=CHART" if any(k in state for k in CHART_VIEW_KEYS) else ""
+        links.append((f"MLflow view {name}", f"{page}&viewStateShareKey={quote(name)}{mode}"))
+    return links
+
+
+def _study_direction(storage: str, study: str) -> str | None:
+    """``maximize`` or ``minimize`` where ``storage`` holds a study named ``study`` (its
+    runs then have an ``objective`` to sort by), else None."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        summaries = optuna.get_all_study_summaries(storage, include_best_trial=False)
+    except Exception:  # a storage optuna-dashboard will show or refuse itself
+        return None
+    for summary in summaries:
+        if summary.study_name == study:
+            return summary.directions[0].name.lower()
+    return None
+
+
+def _study_page(base: str, study: str) -> str:
+    """optuna-dashboard's page of ``study`` where it shows one of that name, else its list."""
+    import requests
+
+    try:
+        listed = requests.get(f"{base}api/studies", timeout=10).json()["study_summaries"]
+    except (requests.RequestException, ValueError, KeyError):
+        return base
+    for summary in listed:
+        if summary.get("study_name") == study:
+            return f"{base}dashboard/studies/{summary['study_id']}"
+    return base
 
 
 def look_hint(

@@ -21,10 +21,13 @@ def _stores(tmp_path):
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(tracking_uri=uri)
-    exp = client.create_experiment("tatd3")
+    exp = client.create_experiment("s")  # the study's own experiment, as a sweep makes it
     client.set_terminated(client.create_run(exp, run_name="r").info.run_id)
+    # Two views saved with MLflow's Share: one of the charts, one of the table.
+    client.set_experiment_tag(exp, "mlflow.sharedViewState.top", '{"chartsSearchFilter": "eval"}')
+    client.set_experiment_tag(exp, "mlflow.sharedViewState.flat", '{"orderByKey": "x"}')
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
-    study = optuna.create_study(study_name="s", storage=storage)
+    study = optuna.create_study(study_name="s", storage=storage)  # minimize
     study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
     return uri, storage, exp
 
@@ -40,31 +43,39 @@ def _group_alive(pgid: int) -> bool:
 def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
     uri, storage, exp = _stores(tmp_path)
     proc = subprocess.Popen(
-        [*TATD3, "ui", f"tracking.uri={uri}", f"storage={storage}"],
+        [*TATD3, "ui", f"tracking.uri={uri}", f"storage={storage}", "experiment=s"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=_one_thread_env(), start_new_session=True,
     )  # fmt: skip
     links = {}
     deadline = time.time() + 180
-    while len(links) < 2 and time.time() < deadline:
+    while "optuna-dashboard" not in links and time.time() < deadline:
         line = proc.stdout.readline()
         assert line or proc.poll() is None, proc.stderr.read()
-        found = re.match(r"(MLflow|optuna-dashboard):\s+(\S+)", line)
+        found = re.match(r"([^:]+):\s+(http\S+)", line)
         if found:
-            links[found.group(1)] = found.group(2)
-    assert set(links) == {"MLflow", "optuna-dashboard"}, links
+            links[found.group(1).strip()] = found.group(2)
+    names = ["MLflow", "MLflow charts", "MLflow view flat", "MLflow view top", "optuna-dashboard"]
+    assert list(links) == names, links
     mlflow = links["MLflow"]
-    assert mlflow.endswith(f"/#/experiments/{exp}/runs?workflowType=machine_learning"), mlflow
+    page = f"/#/experiments/{exp}/runs?workflowType=machine_learning"
+    # A study's experiment: best objective first (the study minimizes).
+    assert mlflow.endswith(f"{page}&orderByKey=metrics.%60objective%60&orderByAsc=true"), mlflow
+    assert links["MLflow charts"] == mlflow + "&compareRunsMode=CHART"
+    assert links["MLflow view top"].endswith(f"{page}&viewStateShareKey=top&compareRunsMode=CHART")
+    assert links["MLflow view flat"].endswith(f"{page}&viewStateShareKey=flat")
     base = mlflow.split("/#/")[0]
     assert base.startswith("http://127.0.0.1:")
     assert requests.get(base + "/health", timeout=10).ok
     found = requests.post(base + "/api/2.0/mlflow/runs/search", json={"experiment_ids": [exp]},
                           timeout=10).json()  # fmt: skip
     assert [r["info"]["run_name"] for r in found["runs"]] == ["r"]
-    dashboard = links["optuna-dashboard"]
+    dashboard, _, study_id = links["optuna-dashboard"].partition("dashboard/studies/")
     assert dashboard.startswith("http://127.0.0.1:") and requests.get(dashboard, timeout=10).ok
     studies = requests.get(dashboard + "api/studies", timeout=10).json()
-    assert [s["study_name"] for s in studies["study_summaries"]] == ["s"]
+    assert [(s["study_name"], str(s["study_id"])) for s in studies["study_summaries"]] == [
+        ("s", study_id)
+    ]  # the link opens the study's own page
     os.kill(proc.pid, signal.SIGTERM)
     assert proc.wait(timeout=60) == 0
     ports = [int(link.split(":")[2].split("/")[0]) for link in (base, dashboard)]
