@@ -399,7 +399,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     done = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0 and "12 trials" in done.stdout, done.stderr
     restored = optuna.load_study(study_name="s", storage=restored_uri)
-    assert restored.metric_names == ["eval/mean (last 3)"]  # the spec's measure, as a sweep names it
+    assert restored.metric_names == ["eval/mean (last 3)"]  # the spec's measure, as in a sweep
 
     def rows(s):
         return [(t.number, t.state, t.value, t.params, t.intermediate_values) for t in s.trials]
