@@ -114,12 +114,22 @@ def wait_for_file(path: Path, timeout: float = 120) -> None:
         time.sleep(0.2)
 
 
+_ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def _one_thread_env(env: dict | None = None) -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **(env or {})}
+    return {**os.environ, **_ONE_THREAD, **(env or {})}
 
 
-def run_cli(*args: str, cwd: Path, timeout: float = 300, env: dict | None = None):
-    """Run ``tatd3`` in a subprocess with one torch thread."""
+def run_cli(
+    *args: str, cwd: Path, timeout: float = 300, env: dict | None = None, process: bool = False
+):
+    """Run ``tatd3`` with one torch thread: as ``tatd3.cli.main`` in this process (see
+    :func:`in_process`), or with ``process`` in a subprocess (what a test of the process
+    itself needs: its exit on a signal, what its children print to the terminal, its
+    imports). ``timeout`` bounds the subprocess only."""
+    if not process:
+        return in_process(*args, cwd=cwd, env={**_ONE_THREAD, **(env or {})})
     return subprocess.run(
         [*TATD3, *args],
         cwd=cwd,
@@ -150,17 +160,21 @@ def signal_handlers():
         yield
 
 
-def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
-    """``tatd3`` on input it must refuse before doing any work, run as ``tatd3.cli.main`` in
-    this process (what the console script exits with): a new process costs 2.4 s of a core
-    before it reads its arguments, and the suite checks a few dozen such inputs. Returns what
-    :func:`run_cli` does. A few tests keep the whole process (test_cli's exit-code test)."""
+def in_process(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``tatd3 <args>`` as ``tatd3.cli.main`` in this process (what the console script exits
+    with), its stdout and stderr captured: a new process costs 3 to 7 s of a core before it
+    reads its arguments (torch, then MLflow), and the suite runs about a hundred commands.
+    What a command sets for its process is put back after it: the environment, the signal
+    handlers, the working directory, torch's threads and tatd3's stop requests."""
     import io
 
+    from tatd3 import process
     from tatd3.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     saved = dict(os.environ)
+    threads = torch.get_num_threads()
+    _forget_mlflow_stores()  # what the test itself opened, in its own folder
     try:
         os.environ.update(env or {})
         with (
@@ -169,11 +183,45 @@ def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Comple
             contextlib.redirect_stdout(out),
             contextlib.redirect_stderr(err),
         ):
-            rc = main(list(args))
+            try:
+                rc = main(list(args))
+            except SystemExit as exc:  # what the console script would exit with
+                rc = exc.code if isinstance(exc.code, int) else 1
     finally:
         os.environ.clear()
         os.environ.update(saved)
+        torch.set_num_threads(threads)
+        process._stop_requests.clear()
+        _forget_mlflow_stores()
     return subprocess.CompletedProcess(["tatd3", *args], rc, out.getvalue(), err.getvalue())
+
+
+def _forget_mlflow_stores() -> None:
+    """MLflow keeps a store, and its database engine, per URI string for the life of the
+    process: after a command run in one test's folder, a relative ``sqlite:///mlflow.db``
+    would still open that folder's file. A new process starts with none, so must the next
+    command here. Nothing where MLflow was never imported."""
+    if "mlflow.tracking" not in sys.modules:
+        return
+    from mlflow.store.model_registry.sqlalchemy_store import SqlAlchemyStore as RegistryStore
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+    from mlflow.tracking._model_registry.registry import ModelRegistryStoreRegistry
+    from mlflow.tracking._tracking_service import utils as tracking_utils
+    from mlflow.tracking._tracking_service.registry import TrackingStoreRegistry
+
+    for store in (SqlAlchemyStore, RegistryStore):
+        with store._engine_map_lock:
+            for engine in store._engine_map.values():
+                engine.dispose()
+            store._engine_map.clear()
+    TrackingStoreRegistry._get_store_with_resolved_uri.cache_clear()
+    ModelRegistryStoreRegistry._get_store_with_resolved_uri.cache_clear()
+    tracking_utils._tracking_uri = None  # what mlflow.set_tracking_uri set
+
+
+def refused(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``tatd3`` on input it must refuse before doing any work (:func:`in_process`)."""
+    return in_process(*args, cwd=cwd, env=env)
 
 
 def start_cli(

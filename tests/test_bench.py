@@ -38,6 +38,7 @@ def test_bench_json_has_every_key(tmp_path):
         cwd=tmp_path,
         timeout=600,
         env={"TMPDIR": str(scratch), "TATD3_NATIVE_BF16": "0"},
+        process=True,  # its own TMPDIR (tempfile reads it once a process) and worker pool
     )
     assert out.returncode == 0, out.stderr
     # ... and they are gone at the end (torch may keep its own inductor cache there).

@@ -121,7 +121,7 @@ def test_bad_train_input_is_one_line_and_leaves_nothing(tmp_path, overrides, nee
 
 def test_misspelt_key_says_which_key_it_meant(tmp_path):
     # The whole console script, once: the tests below call its main() in-process.
-    out = run_cli("train", "agent.batchsize=64", cwd=tmp_path)
+    out = run_cli("train", "agent.batchsize=64", cwd=tmp_path, process=True)
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.strip() == (
         "tatd3: error: unknown config key 'agent.batchsize'; did you mean agent.batch_size? "
