@@ -67,6 +67,24 @@ def parse_int(key: str, value: str) -> int:
         raise UserError(f"{key}={value!r} is not an integer") from None
 
 
+def check_writable(key: str, value: str, path: Path) -> None:
+    """Refuse an output ``path`` (given as ``key=value``) that cannot be written, before
+    anything is printed or made: the nearest folder that exists must be a folder this user
+    can write in (a path under a file cannot, nor one in /proc or /sys, where even root's
+    new files are refused)."""
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"{key}={value!r} cannot be written: {parent} is a file")
+    kernel = parent.resolve().parts[1:2] in (("proc",), ("sys",))
+    if kernel or not os.access(parent, os.W_OK):
+        raise UserError(
+            f"{key}={value!r} cannot be written: {parent} does not take new files; allowed: "
+            "a path in a folder this user can write in"
+        )
+
+
 # --------------------------------------------------------------------------- config tree
 def local_conf() -> Path | None:
     """The working directory's own ``conf/`` (where ``tatd3 best`` exports, wherever tatd3 is

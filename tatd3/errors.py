@@ -11,5 +11,15 @@ class StopTraining(Exception):  # noqa: N818 - a control-flow signal, not an err
     status = "KILLED"
 
 
-class NonFiniteError(RuntimeError):
+class TrialFailed(RuntimeError):  # noqa: N818 - what became of the trial
+    """A run ended, but a sweep's objective cannot be measured on it: the trial FAILs with
+    this message as its ``fail_reason``."""
+
+
+class NonFiniteError(TrialFailed):
     """A loss or return became NaN or infinite."""
+
+
+class UnreachedMeasure(TrialFailed):  # noqa: N818
+    """A run ended before the point its objective is measured at (an episode its budget
+    did not reach): a value taken earlier would be labelled as that point's."""

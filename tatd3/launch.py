@@ -25,6 +25,7 @@ RESUMABLE_KEYS = (
     "train.max_episodes",
     "train.checkpoint_every",
     "train.threads",
+    "train.progress",
     "tracking.uri",
 )
 
@@ -160,6 +161,10 @@ def resumed_config(state: dict, path: Path, overrides: list[str]) -> Config:
             raw["train"]["checkpoint_every"] = parse_int(key, value)
         elif key == "train.threads":
             raw["train"]["threads"] = _resumed_threads(value)
+        elif key == "train.progress":  # the terminal's bar: nothing a run computes
+            if value not in ("true", "false"):
+                raise UserError(f"train.progress={value!r} is invalid; allowed: true or false")
+            raw["train"]["progress"] = value == "true"
         else:
             raw["train"][key.split(".")[1]] = _resumed_budget(key, value, state)
     if ":***@" in raw["tracking"]["uri"]:

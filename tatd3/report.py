@@ -183,7 +183,8 @@ def pbt_figures(study, trials, out: Path, study_name: str) -> list[str]:
 
 def cmd_report(args: list[str], command_line: str = "tatd3 report") -> int:
     """tatd3 report [out=reports experiment= study= group_by=agent.n_actors storage= env=]"""
-    from tatd3.command import parse_kv
+    from tatd3.command import check_writable, parse_kv
+    from tatd3.masking import mask_uri
     from tatd3.sweep.study import DEFAULT_STORAGE
 
     if any(a in ("-h", "--help") for a in args):
@@ -194,6 +195,9 @@ def cmd_report(args: list[str], command_line: str = "tatd3 report") -> int:
 
     matplotlib.use("Agg")  # the command, headless: Optuna's pyplot figures never open a window
     final = Path(opts["out"])
+    if final.exists() and not final.is_dir():
+        raise UserError(f"out={opts['out']!r} is a file; allowed: a folder for the report")
+    check_writable("out", opts["out"], final / "report.md")
     uri = analysis.tracking_uri()
     # Built in a temporary folder beside ``out`` and moved into place whole: a report that
     # fails halfway leaves no half-written folder (and an older report stays as it was).
@@ -205,7 +209,7 @@ def cmd_report(args: list[str], command_line: str = "tatd3 report") -> int:
             sections += study_figures(out, opts["study"], opts["storage"] or DEFAULT_STORAGE)
         from tatd3.checkpoint import atomic_write_text
 
-        text = "\n".join(["# tatd3 report", "", f"Store: `{uri}`", "", *sections])
+        text = "\n".join(["# tatd3 report", "", f"Store: `{mask_uri(uri)}`", "", *sections])
         atomic_write_text(out / "report.md", text + "\n")
         if final.exists():
             shutil.rmtree(final)

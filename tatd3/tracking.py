@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 
 from tatd3.config import Config, flatten, to_dict
+from tatd3.errors import UserError
 from tatd3.logger import NullLogger, RunLogger
 from tatd3.masking import MaskedClient, mask_uri, sqlite_file
 from tatd3.run import CHECKPOINTS, RunPaths
@@ -78,9 +79,26 @@ def artifact_location(uri: str, experiment: str) -> str | None:
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 
 
-def get_or_create_experiment(client, uri: str, name: str) -> str:
-    """Experiment id for ``name``, created on first use, tagged as model development."""
+def refuse_deleted_experiment(
+    uri: str, name: str, other: str = "tracking.experiment=<another name>"
+) -> None:
+    """One line, before anything is made, where the experiment runs would log to is deleted
+    in the store at ``uri`` (a store not made yet holds none)."""
+    db = sqlite_file(uri)
+    if db is not None and not db.is_file():
+        return
+    get_or_create_experiment(mlflow_client(uri), uri, name, create=False, other=other)
+
+
+def get_or_create_experiment(
+    client, uri: str, name: str, create: bool = True,
+    other: str = "tracking.experiment=<another name>",
+) -> str | None:  # fmt: skip
+    """Experiment id for ``name``, created on first use (not with ``create`` false: None),
+    tagged as model development. A deleted one is a :class:`UserError`."""
     exp = client.get_experiment_by_name(name)
+    if exp is None and not create:
+        return None
     if exp is None:
         try:
             exp_id = client.create_experiment(name, artifact_location=artifact_location(uri, name))
@@ -91,6 +109,15 @@ def get_or_create_experiment(client, uri: str, name: str) -> str:
             exp_id = exp.experiment_id
     else:
         exp_id = exp.experiment_id
+        if exp.lifecycle_stage == "deleted":  # MLflow would refuse every run logged to it
+            raise UserError(
+                f"MLflow experiment {name!r} (id {exp_id}) in {mask_uri(uri)} is deleted; "
+                f"allowed: restore it (MLFLOW_TRACKING_URI={mask_uri(uri)} mlflow experiments "
+                f"restore --experiment-id {exp_id}), "
+                f"or {other}"
+            )
+        if not create:
+            return exp_id
     if exp is None or exp.tags.get(EXPERIMENT_KIND[0]) != EXPERIMENT_KIND[1]:
         client.set_experiment_tag(exp_id, *EXPERIMENT_KIND)
     return exp_id

@@ -4,6 +4,7 @@ settings for it: one line naming the URI (its password masked) when it cannot.""
 from __future__ import annotations
 
 import os
+import re
 
 from tatd3.errors import UserError
 from tatd3.masking import has_password, mask_text, mask_uri, sqlite_file
@@ -27,17 +28,39 @@ def check_reachable(uri: str) -> None:
     """Refuse to start, in one line, when runs could not be stored at ``uri``: a scheme MLflow
     does not know, a database whose driver is missing or that does not answer, an sqlite file
     in a folder that does not exist, or an HTTP server that does not answer ``/health``."""
+    malformed = re.match(r"([A-Za-z][A-Za-z0-9+.\-]+):(?!//)", uri)
+    if malformed and malformed.group(1).lower() != "file":  # file:/abs is a file URI
+        given = malformed.group(1)
+        shown = f"{given}:***@{uri.rpartition('@')[2]}" if "@" in uri else uri  # a password
+        raise UserError(
+            f"tracking.uri={shown!r} is malformed: {given}: is not followed by '//'; "
+            f"allowed: {given}://... (sqlite:///mlflow.db, http://127.0.0.1:5000), or a folder"
+        )
     scheme = uri.split("://", 1)[0].split("+", 1)[0] if "://" in uri else "file"
     if scheme not in TRACKING_SCHEMES:
         raise UserError(
             f"tracking.uri={mask_uri(uri)!r} has an unknown scheme {scheme!r}; allowed: "
             + ", ".join(f"{s}://" for s in TRACKING_SCHEMES)
         )
+    if scheme == "file" and os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() not in (
+        "true",
+        "1",
+    ):
+        raise UserError(
+            f"tracking.uri={uri!r} is a folder (MLflow's file store), which MLflow 3 no longer "
+            "writes to; allowed: sqlite:///mlflow.db, a database or a server (mlflow "
+            "migrate-filestore converts a folder; MLFLOW_ALLOW_FILE_STORE=true uses it as is)"
+        )
     if scheme in ("http", "https"):
         _check_server(uri)
     elif scheme == "sqlite":
         db = sqlite_file(uri)
-        if db is not None and not db.resolve().parent.is_dir():
+        if db is None:  # sqlite:/// or :memory:: nothing would be kept
+            raise UserError(
+                f"tracking.uri={uri!r} names no database file; allowed: sqlite:///<file>, "
+                "e.g. sqlite:///mlflow.db"
+            )
+        if not db.resolve().parent.is_dir():
             raise UserError(f"tracking.uri={uri!r}: folder {db.resolve().parent} does not exist")
     elif scheme in ("postgresql", "mysql", "mssql"):
         _check_database(uri)

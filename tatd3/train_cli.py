@@ -119,6 +119,11 @@ def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
     configs = [command.typed(cfg) for cfg in composed]  # every job is valid, or none runs
     for uri in sorted({c.tracking.uri for c in configs if c.tracking.enabled}):
         check_reachable(uri)
+    for uri, name in sorted({(c.tracking.uri, c.tracking.experiment) for c in configs
+                             if c.tracking.enabled}):  # fmt: skip
+        from tatd3.tracking import refuse_deleted_experiment
+
+        refuse_deleted_experiment(uri, name)
     interrupt_on_signals(checkpoint=True)
     dirs = _job_dirs(composed, multirun)
     from tatd3.population import is_population, member_configs
@@ -276,6 +281,8 @@ def cmd_evaluate(args: list[str], command_line: str = "tatd3 evaluate") -> int:
         raise UserError(f"episodes={opts['episodes']} is invalid; allowed: an integer >= 1")
     if opts["threads"] < 0:
         raise UserError(f"threads={opts['threads']} is invalid; allowed: 0 (all cores) or more")
+    if opts["seed"] < 0:  # gymnasium's reset refuses it, after the checkpoint was loaded
+        raise UserError(f"seed={opts['seed']} is invalid; allowed: an integer >= 0")
     if opts["run"]:
         path = RunPaths(opts["run"]).best
         if not path.is_file():

@@ -33,6 +33,10 @@ def cmd_ui(args: list[str], command_line: str = "tatd3 ui") -> int:
         print(__doc__)
         return 0
     opts = parse_kv(args, UI_KEYS, "ui")
+    if opts["timeout"] < 1:
+        raise UserError(f"timeout={opts['timeout']} is invalid; allowed: seconds, an integer >= 1")
+    if not opts["experiment"].strip():
+        raise UserError("experiment='' is invalid; allowed: an MLflow experiment's name")
     from tatd3.analysis import tracking_uri
     from tatd3.sweep.study import DEFAULT_STORAGE
 
@@ -47,7 +51,7 @@ def cmd_ui(args: list[str], command_line: str = "tatd3 ui") -> int:
         for name, link in links:
             print(f"{name + ':':17s} {link}")
         if dashboard is not None:
-            base = servers.dashboard(dashboard, opts["timeout"])
+            base = servers.dashboard(dashboard, storage, opts["timeout"])
             print(f"optuna-dashboard: {_study_page(base, opts['experiment'])}")
         print("Ctrl-C stops them.", flush=True)
         servers.wait()
@@ -59,8 +63,9 @@ def cmd_ui(args: list[str], command_line: str = "tatd3 ui") -> int:
 
 
 def _dashboard_command(storage: str) -> list[str] | None:
-    """optuna-dashboard's command for ``storage``; None (and one line) where it has no
-    storage to show; a one-line error where it is not installed."""
+    """optuna-dashboard's command (the storage goes in by :meth:`Servers.dashboard`); None
+    (and one line) where ``storage`` holds nothing to show; a one-line error where it is not
+    installed."""
     import shutil
 
     exe = shutil.which("optuna-dashboard") or str(
@@ -72,7 +77,7 @@ def _dashboard_command(storage: str) -> list[str] | None:
     if db is not None and not db.is_file():
         print(f"no study storage at {storage}: optuna-dashboard is not started (storage=<url>)")
         return None
-    return [exe, storage, "--host", HOST]
+    return [exe, "--host", HOST]
 
 
 def free_port() -> int:
@@ -89,10 +94,14 @@ class Servers:
         self.procs: list[subprocess.Popen] = []
 
     def stop_on_signals(self) -> None:
+        """SIGTERM, and SIGHUP (its terminal or ssh connection closed), stop the servers as
+        Ctrl-C does: they run in sessions of their own, which no signal to this one reaches."""
+
         def stop(signum, frame) -> None:
             raise KeyboardInterrupt
 
         signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGHUP, stop)
 
     def mlflow(
         self, uri: str, experiment: str, timeout: float, direction: str | None = None
@@ -112,11 +121,23 @@ class Servers:
         self._wait_for(f"{base}/health", "mlflow ui", timeout)
         return mlflow_links(base, uri, experiment, direction)
 
-    def dashboard(self, command: list[str], timeout: float) -> str:
+    def dashboard(self, command: list[str], storage: str, timeout: float) -> str:
+        """Start optuna-dashboard on ``storage``. The storage URL goes in a config file that
+        only this user can read, removed once the server answers, not in the argv, which
+        ``ps`` shows every user (a database password in it)."""
+        import json
+        import tempfile
+
         port = free_port()
-        self._start([*command, "--port", str(port)], dict(os.environ))
-        base = f"http://{HOST}:{port}/"
-        self._wait_for(base, "optuna-dashboard", timeout)
+        fd, config = tempfile.mkstemp(prefix="tatd3-dashboard-", suffix=".toml")  # mode 0600
+        try:
+            with os.fdopen(fd, "w") as f:  # a JSON string is a TOML basic string
+                f.write(f"[optuna_dashboard]\nstorage = {json.dumps(storage)}\n")
+            self._start([*command, "--port", str(port), "--from-config", config], dict(os.environ))
+            base = f"http://{HOST}:{port}/"
+            self._wait_for(base, "optuna-dashboard", timeout)
+        finally:
+            os.unlink(config)
         return base
 
     def _start(self, command: list[str], env: dict) -> None:

@@ -160,6 +160,36 @@ def test_an_objective_the_budget_cannot_reach_is_refused(tmp_path, objective, ar
     assert not (tmp_path / "optuna.db").exists()
 
 
+def test_a_measure_at_an_episode_the_run_never_reached_fails_the_trial():
+    m = Measure(aggregate="train_mean_at_episode", episode=4, window=2)
+    from tatd3.errors import UnreachedMeasure
+
+    with pytest.raises(UnreachedMeasure, match="ended after 3 episodes .* objective.episode=4"):
+        m.final(progress(4, 3), 0)
+    assert m.value(progress(4, 3), 0) == 2.5  # so far, for the pruner: episode 3's mean
+    assert m.final(progress(4, 4), 0) == 3.5
+
+
+@pytest.mark.parametrize("population", [1, 2])
+def test_a_trial_whose_step_cap_ends_it_before_its_episode_fails_with_the_reason(
+    tmp_path, population
+):
+    """Episode 4 is asked for, but 700 steps end Pendulum's 200-step episodes at 3: the trial
+    FAILs and says why (not COMPLETE with episode 3's mean labelled as episode 4's)."""
+    objective = {"aggregate": "train_mean_at_episode", "episode": 4, "window": 2}
+    spec = write_spec(tmp_path / "s.yaml", objective=objective)
+    out = run_cli("sweep", str(spec), "n_trials=1", f"population={population}", "study=cut",
+                  *TINY, "train.max_episodes=4", "train.total_steps=700", "out=sw",
+                  cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    [t] = trials(f"sqlite:///{tmp_path / 'optuna.db'}", "cut")
+    assert t.state.name == "FAIL", (t.state, t.value)
+    assert t.user_attrs["fail_reason"] == (
+        "the run ended after 3 episodes (700 steps), before objective.episode=4: its step "
+        "budget bound first"
+    )
+
+
 def _episode_sweep(tmp_path: Path, name: str, compact: bool):
     """An episode-budgeted population sweep in this process (so that its trainer can be
     looked at): 4 trials in a population of 4, each trial's episode budget searched."""

@@ -40,12 +40,11 @@ def _group_alive(pgid: int) -> bool:
         return False
 
 
-def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
-    uri, storage, exp = _stores(tmp_path)
+def _start_ui(tmp_path, *args: str, env=None) -> tuple[subprocess.Popen, dict[str, str]]:
+    """``tatd3 ui`` in a session of its own (as a terminal runs it), and the links it prints."""
     proc = subprocess.Popen(
-        [*TATD3, "ui", f"tracking.uri={uri}", f"storage={storage}", "experiment=s"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env=_one_thread_env(), start_new_session=True,
+        [*TATD3, "ui", *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, env=_one_thread_env(env), start_new_session=True,
     )  # fmt: skip
     links = {}
     deadline = time.time() + 180
@@ -55,6 +54,31 @@ def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
         found = re.match(r"([^:]+):\s+(http\S+)", line)
         if found:
             links[found.group(1).strip()] = found.group(2)
+    return proc, links
+
+
+def _port(link: str) -> int:
+    return int(link.split(":")[2].split("/")[0])
+
+
+def _stopped_whole(proc: subprocess.Popen, links: list[str]) -> None:
+    """The command exited 0, and nothing it started still runs or listens."""
+    assert proc.wait(timeout=60) == 0, proc.stderr.read()
+    ports = [_port(link) for link in links]
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_listening(p) for p in ports):
+        time.sleep(0.5)
+    assert not any(_listening(p) for p in ports), "a server still answers after the signal"
+    assert not _group_alive(proc.pid)
+    pattern = "|".join(map(str, ports))
+    leftover = subprocess.run(["pgrep", "-f", f"127.0.0.1 --port ({pattern})"],
+                              capture_output=True, text=True).stdout  # fmt: skip
+    assert leftover == "", leftover
+
+
+def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
+    uri, storage, exp = _stores(tmp_path)
+    proc, links = _start_ui(tmp_path, f"tracking.uri={uri}", f"storage={storage}", "experiment=s")
     names = ["MLflow", "MLflow charts", "MLflow view flat", "MLflow view top", "optuna-dashboard"]
     assert list(links) == names, links
     mlflow = links["MLflow"]
@@ -77,16 +101,57 @@ def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
         ("s", study_id)
     ]  # the link opens the study's own page
     os.kill(proc.pid, signal.SIGTERM)
-    assert proc.wait(timeout=60) == 0
-    ports = [int(link.split(":")[2].split("/")[0]) for link in (base, dashboard)]
-    deadline = time.time() + 30
-    while time.time() < deadline and any(_listening(p) for p in ports):
-        time.sleep(0.5)
-    assert not any(_listening(p) for p in ports), "a server still answers after SIGTERM"
-    assert not _group_alive(proc.pid)
-    leftover = subprocess.run(["pgrep", "-f", f"127.0.0.1 --port ({ports[0]}|{ports[1]})"],
-                              capture_output=True, text=True).stdout  # fmt: skip
-    assert leftover == "", leftover
+    _stopped_whole(proc, [base, dashboard])
+
+
+def _argv_of_group(pgid: int) -> list[str]:
+    """What ``ps`` shows of every process in group ``pgid``: their argv."""
+    seen = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if os.getpgid(int(pid)) == pgid:
+                seen.append(open(f"/proc/{pid}/cmdline", "rb").read().decode(errors="replace"))
+        except (ProcessLookupError, FileNotFoundError, PermissionError):
+            continue
+    return seen
+
+
+def test_ui_on_a_database_with_a_password_keeps_it_off_argv_and_stops_on_sighup(tmp_path, postgres):
+    """optuna-dashboard serves a PostgreSQL study whose URL holds a password that no
+    process's argv shows; closing the terminal (SIGHUP) stops both servers."""
+    import optuna
+    from conftest import PG_PASSWORD
+    from mlflow.tracking import MlflowClient
+
+    optuna.create_study(study_name="s", storage=postgres).optimize(
+        lambda t: t.suggest_float("x", 0, 1), n_trials=1
+    )
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    MlflowClient(tracking_uri=uri).create_experiment("s")
+    scratch = tmp_path / "tmp"  # its TMPDIR: where its dashboard config is written
+    scratch.mkdir()
+    proc, links = _start_ui(
+        tmp_path, f"tracking.uri={uri}", f"storage={postgres}", "experiment=s",
+        env={"TMPDIR": str(scratch)},
+    )  # fmt: skip
+    assert "optuna-dashboard" in links, links
+    dashboard = links["optuna-dashboard"].split("dashboard/")[0]  # its root: its API
+    studies = requests.get(dashboard + "api/studies", timeout=10).json()["study_summaries"]
+    assert [s["study_name"] for s in studies] == ["s"]
+    # Each server runs in a group of its own (its first process leads it). tatd3 ui's own
+    # argv holds what its user typed (PGPASSWORD or ~/.pgpass keep a password out of it).
+    argvs = []
+    for port in {_port(link) for link in links.values()}:
+        pids = subprocess.run(["pgrep", "-f", "--", f"--port {port}"], capture_output=True,
+                              text=True)  # fmt: skip
+        for pgid in {os.getpgid(int(pid)) for pid in pids.stdout.split()}:
+            argvs += _argv_of_group(pgid)
+    assert any("optuna-dashboard" in a for a in argvs), argvs
+    assert any("mlflow" in a for a in argvs), argvs
+    assert not any(PG_PASSWORD in a for a in argvs), argvs
+    assert not list(scratch.glob("tatd3-dashboard-*")), "its config file is left"
+    os.kill(proc.pid, signal.SIGHUP)
+    _stopped_whole(proc, [links["MLflow"], dashboard])
 
 
 def _listening(port: int) -> bool:

@@ -28,7 +28,8 @@ from tatd3.tracking import get_or_create_experiment, mlflow_client
 def convert_study(uri: str, study: str, values: dict[int, float] | None = None) -> dict:
     """Move ``study``'s runs (tag ``study``) in the sqlite store ``uri`` into the experiment
     named ``study``, top level; ``values[trial]``: the objective of each COMPLETE trial.
-    Returns what it did: runs moved, links dropped, objectives logged, experiments removed.
+    Returns what it did: runs moved, links dropped, objectives logged, and the experiments
+    it left empty (kept).
     Running it again changes nothing."""
     db = sqlite_file(uri)
     if db is None or not db.is_file():
@@ -55,14 +56,13 @@ def convert_study(uri: str, study: str, values: dict[int, float] | None = None) 
         if value is not None and "objective" not in r.data.metrics:
             client.log_metric(r.info.run_id, "objective", float(value), step=0)
             logged += 1
+    # The experiments the runs left stay: they are the user's (``tatd3``, where every plain
+    # run goes, among them), empty or not; what is empty now is said, not deleted.
     left = {r.info.experiment_id for r in runs} - {exp_id}
-    removed = []
-    for old in sorted(left):
-        if old != "0" and not client.search_runs([old], max_results=1):
-            removed.append(client.get_experiment(old).name)
-            client.delete_experiment(old)
+    emptied = [client.get_experiment(old).name for old in sorted(left)
+               if not client.search_runs([old], max_results=1)]  # fmt: skip
     return {"moved": len(moved), "unnested": len(nested), "objectives": logged,
-            "removed_experiments": removed, "experiment_id": exp_id}  # fmt: skip
+            "emptied_experiments": emptied, "experiment_id": exp_id}  # fmt: skip
 
 
 def _move(db: Path, run_ids: list[str], exp_id: str, nested: list[str]) -> None:
@@ -94,6 +94,8 @@ def objective_values(storage: str, study: str) -> dict[int, float]:
     """Each COMPLETE trial's value in an Optuna storage."""
     import optuna
 
-    loaded = optuna.load_study(study_name=study, storage=storage)
+    from tatd3.sweep.study import load_study
+
+    loaded = load_study(storage, study)  # a missing file or study: one line, nothing made
     complete = loaded.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     return {t.number: t.value for t in complete}  # a PRUNED trial's value is its last report

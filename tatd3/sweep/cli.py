@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
 from tatd3 import command
 from tatd3.errors import UserError
+from tatd3.masking import mask_uri
 from tatd3.process import default_threads
 from tatd3.sweep.spec import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
@@ -135,6 +137,9 @@ def _checked_sweep(args: list[str]) -> tuple:
         from tatd3.tracking_uri import check_reachable
 
         check_reachable(probe.tracking.uri)
+        from tatd3.tracking import refuse_deleted_experiment
+
+        refuse_deleted_experiment(probe.tracking.uri, opts["study"], "study=<another name>")
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
     return spec, opts, overrides, probe
 
@@ -239,7 +244,16 @@ def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[st
 
     db = sqlite_file(storage)
     if db is not None and not db.is_file():
-        return  # a new storage holds no study yet (and is not made before the last check)
+        # A new storage holds no study yet (and is not made before the last check), but it
+        # must be one that can be made: else the sweep would fail after its MLflow run began.
+        folder = db.absolute().parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise UserError(
+                f"storage={mask_uri(storage)!r} cannot be created: {folder} is not a folder "
+                "this user can write in; allowed: an sqlite path in such a folder, or a "
+                "database URL"
+            )
+        return
     rdb = make_storage(storage, heartbeat=False)
     names = {s.study_name for s in optuna.get_all_study_summaries(rdb)}
     if study_name not in names:
@@ -333,14 +347,18 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     storage = opts["storage"] or DEFAULT_STORAGE
     study = load_study(storage, opts["study"])
     rows = best_table(study, opts["top"])
-    if not rows:
-        raise UserError(f"study={opts['study']!r} has no finished trial yet")
+    if not any(r["value"] is not None for r in rows):
+        pruned = sum(r["state"] == "PRUNED" for r in best_table(study, len(study.trials)))
+        raise UserError(
+            f"study={opts['study']!r} has no COMPLETE trial to rank or export yet"
+            + (f" ({pruned} pruned: a pruned trial's value is an early rung's)" if pruned else "")
+        )
     # Torch comes in here (export and validation train), after the last refusal.
     from tatd3.sweep.export import export_best, validate_top
 
-    _print_best(study, storage, opts["study"], rows)
     # By default under the working directory (conf/experiment/best/), which every verb searches.
     out = _export_path(opts["out"], opts["study"])
+    _print_best(study, storage, opts["study"], rows)
     if opts["resume"]:
         # The validation's start exported it; a resume leaves the config tree alone.
         print(f"validation resumes {opts['resume']} (the best config is not exported again)")
@@ -381,13 +399,21 @@ def _export_path(out: str, study: str) -> Path:
     """Where ``best`` writes the winner: ``out=`` when it names a ``.yaml`` file, else
     ``<study>.yaml`` in the folder it names (by default ``conf/experiment/best/`` here)."""
     if not out:
-        return command.best_dir() / f"{study}.yaml"
-    path = Path(out)
-    if path.suffix == ".yaml":
-        return path
-    if path.exists() and not path.is_dir():
+        path = command.best_dir() / f"{study}.yaml"
+    elif Path(out).suffix == ".yaml":
+        path = Path(out)
+    elif Path(out).exists() and not Path(out).is_dir():
         raise UserError(f"out={out!r} is a file; allowed: a .yaml path or a folder")
-    return path / f"{study}.yaml"
+    elif Path(out).suffix and not Path(out).is_dir():
+        # best.yml would be made a folder: Hydra's +experiment= reads only .yaml files.
+        raise UserError(
+            f"out={out!r} is not a .yaml path; allowed: a .yaml path or a folder "
+            f"(+experiment= reads .yaml files: out={Path(out).with_suffix('.yaml')})"
+        )
+    else:
+        path = Path(out) / f"{study}.yaml"
+    command.check_writable("out", out or str(path), path)
+    return path
 
 
 def _train_hint(path: Path) -> str:
@@ -410,8 +436,9 @@ def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
     opts, overrides = _split(args, BEST_KEYS, "best")
     if not opts["study"]:
         raise UserError("best needs study=<name>")
-    if opts["seeds"] < 1:
-        raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 1")
+    for key in ("top", "seeds"):
+        if opts[key] < 1:
+            raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
     for key in ("test_episodes", "chunk"):
         if opts[key] < 0:
             raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 0")
@@ -461,13 +488,19 @@ def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
 def _print_best(study, storage: str, name: str, rows: list[dict]) -> None:
     from tatd3.sweep.objective import format_value
 
-    print(f"study {name!r} ({storage}), direction {study.direction.name.lower()}")
+    print(f"study {name!r} ({mask_uri(storage)}), direction {study.direction.name.lower()}")
     print(f"{'trial':>5}  {'value':>10}  {'state':<8}  {'duration':>9}  params")
+    # PRUNED trials come after every COMPLETE one, with the rung (step) they stopped at.
     for r in rows:
         value = f"{r['value']:.2f}" if r["value"] is not None else "-"
+        state = r["state"]
+        if r.get("rung") is not None:  # its value is the report it was pruned on
+            state = f"PRUNED at {r['rung']}" + (
+                f" ({r['pruned_value']:.2f})" if r["pruned_value"] is not None else ""
+            )
         duration = f"{r['duration_s']:.0f}s" if r["duration_s"] is not None else "-"
         params = " ".join(f"{k}={format_value(v)}" for k, v in r["params"].items())
-        print(f"{r['trial']:>5}  {value:>10}  {r['state']:<8}  {duration:>9}  {params}")
+        print(f"{r['trial']:>5}  {value:>10}  {state:<8}  {duration:>9}  {params}")
 
 
 def _print_validation(results: list[dict], where: Path, seeds: int) -> None:

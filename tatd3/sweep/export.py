@@ -10,6 +10,7 @@ import yaml
 from tatd3.checkpoint import atomic_write_text
 from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
+from tatd3.masking import mask_uri
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.sweep.measures import frame_budget
 from tatd3.sweep.objective import MakeConfig, format_value
@@ -119,7 +120,7 @@ def export_best(study: optuna.Study, out: Path, storage_url: str) -> dict:
     header = (
         "# @package _global_\n"
         f"# Best trial {best['trial']} of study '{study.study_name}' "
-        f"({storage_url}): value {best['value']:.4g}.\n"
+        f"({mask_uri(storage_url)}): value {best['value']:.4g}.\n"
         f"{how}"
         f"# Reproduce: tatd3 train +experiment=best/{out.stem}\n"
     )

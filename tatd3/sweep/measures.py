@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tatd3.errors import UserError
+from tatd3.errors import UnreachedMeasure, UserError
 from tatd3.progress import Progress
 
 EVAL_MEASURES = ("last_k_mean", "best", "final", "eval_auc", "frames_to_threshold")
@@ -91,6 +91,21 @@ class Measure:
             budget = self.frame_budget if self.frame_budget is not None else frame_budget
             return float(budget) + (self.threshold - max(means))
         return float(np.mean(means[-self.k :]))
+
+    def final(self, progress: Progress, frame_budget: int) -> float | None:
+        """The measure of a finished run: :meth:`value`, where the run reached the point it
+        is measured at. A run that ended before ``episode`` episodes (its step cap bound
+        first) raises :class:`~tatd3.errors.UnreachedMeasure`: its mean so far would be
+        reported as the mean at an episode it never reached."""
+        if self.aggregate == "train_mean_at_episode" and progress.episode_returns is not None:
+            ended = len(progress.episode_returns)
+            if ended < self.episode:
+                raise UnreachedMeasure(
+                    f"the run ended after {ended} episode{'s' * (ended != 1)} ({progress.step} "
+                    f"steps), before objective.episode={self.episode}: its step budget bound "
+                    "first"
+                )
+        return self.value(progress, frame_budget)
 
     def across(self, values: list[float]) -> float:
         """A trial's value from its seeds' values: their mean, or their pessimistic

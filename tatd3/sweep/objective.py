@@ -17,7 +17,7 @@ from typing import Any
 import optuna
 
 from tatd3.config import Config
-from tatd3.errors import NonFiniteError, StopTraining
+from tatd3.errors import NonFiniteError, StopTraining, UnreachedMeasure
 from tatd3.logger import RunLogger
 from tatd3.progress import Progress
 from tatd3.sweep.measures import Measure, frame_budget
@@ -34,10 +34,11 @@ def aggregate(evals: list[dict], how: str, k: int) -> float:
 
 
 def trial_value(spec: SweepSpec, summaries: list[dict], configs: list[Config]) -> float:
-    """A trial's objective from its seeds' finished runs."""
+    """A trial's objective from its seeds' finished runs (raises
+    :class:`~tatd3.errors.UnreachedMeasure` where a run ended before its measure's point)."""
     measure = Measure.of(spec)
     values = [
-        measure.value(Progress.of_summary(s), frame_budget(c))
+        measure.final(Progress.of_summary(s), frame_budget(c))
         for s, c in zip(summaries, configs, strict=True)
     ]
     if any(v is None for v in values):
@@ -157,7 +158,13 @@ def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
         summaries.append(summary)
         configs.append(config)
         loggers.append(logger)
-    value = trial_value(spec, summaries, configs)
+    try:
+        value = trial_value(spec, summaries, configs)
+    except UnreachedMeasure as exc:
+        trial.set_user_attr("fail_reason", str(exc))
+        for logger in loggers:
+            _tag_child(logger, "FAIL")
+        raise
     if not math.isfinite(value):
         trial.set_user_attr("fail_reason", f"objective is {value}")
         for logger in loggers:

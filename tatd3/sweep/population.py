@@ -22,7 +22,7 @@ import time
 import optuna
 
 from tatd3 import phases
-from tatd3.errors import StopTraining
+from tatd3.errors import StopTraining, UnreachedMeasure
 from tatd3.member import Member, write_resolved_config
 from tatd3.progress import Progress
 from tatd3.run import RunPaths
@@ -224,9 +224,13 @@ class TrialSlots:
             self.state = "PRUNED"
             self.study.tell(self.trial, state=optuna.trial.TrialState.PRUNED)
         else:
-            value = trial_value(
-                spec, [m.summary for m in self.members], [m.config for m in self.members]
-            )
+            try:
+                value = trial_value(
+                    spec, [m.summary for m in self.members], [m.config for m in self.members]
+                )
+            except UnreachedMeasure as exc:
+                self.fail(str(exc))
+                return
             if not math.isfinite(value):
                 self.fail(f"objective is {value}")
                 return

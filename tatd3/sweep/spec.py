@@ -202,6 +202,12 @@ def _distribution(path: Path, key: str, raw: Any) -> Distribution:
         raise _spec_error(path, f"{key}: log=true needs low > 0, got low={dist.low}")
     if dist.log and dist.step is not None:
         raise _spec_error(path, f"{key}: log and step cannot be combined")
+    if dist.step is not None:
+        step, whole = dist.step, dist.type == "int"
+        number = not isinstance(step, bool) and isinstance(step, int | float)
+        if not number or step <= 0 or (whole and not float(step).is_integer()):
+            allowed = "an integer >= 1" if whole else "a number > 0"
+            raise _spec_error(path, f"{key}: step={step!r} is invalid; allowed: {allowed}")
     if dist.type == "int" and not (float(dist.low).is_integer() and float(dist.high).is_integer()):
         raise _spec_error(path, f"{key}: int bounds must be integers")
     return dist

@@ -187,20 +187,31 @@ def count_trials(trials: list[optuna.trial.FrozenTrial]) -> dict[str, int]:
 
 
 def best_table(study: optuna.Study, top: int) -> list[dict]:
-    """Finished trials, best first: number, value, state, duration, params."""
+    """Finished trials, best first: the COMPLETE ones ranked by value, then the PRUNED ones
+    (the latest rung first). Only a COMPLETE trial has a
+    ``value``: Optuna stores a pruned trial's last report as its value, an early rung's
+    measure that must not rank beside a finished one, so a pruned row has ``value`` None,
+    that report as ``pruned_value`` and the step it stopped at as ``rung``."""
+    states = optuna.trial.TrialState
     trials = [t for t in study.get_trials(deepcopy=False) if t.state in FINISHED]
-    complete = [t for t in trials if t.value is not None]
+    complete = [t for t in trials if t.state == states.COMPLETE and t.value is not None]
     reverse = study.direction == optuna.study.StudyDirection.MAXIMIZE
     ranked = sorted(complete, key=lambda t: t.value, reverse=reverse)
-    pruned = [t for t in trials if t.value is None]
+    pruned = sorted(
+        (t for t in trials if t.state == states.PRUNED),
+        key=lambda t: -(t.last_step if t.last_step is not None else -1),
+    )
     rows = []
     for t in (ranked + pruned)[:top]:
         duration = (t.datetime_complete - t.datetime_start).total_seconds() if t.duration else None
+        is_pruned = t.state == states.PRUNED
         rows.append(
             {
                 "trial": t.number,
-                "value": t.value,
+                "value": t.value if t.state == states.COMPLETE else None,
                 "state": t.state.name,
+                "pruned_value": t.value if is_pruned else None,
+                "rung": t.last_step if is_pruned else None,
                 "duration_s": duration,
                 "params": dict(t.params),
                 "overrides": list(t.user_attrs.get("overrides", [])),

@@ -16,10 +16,10 @@ from collections.abc import Callable
 
 import optuna
 
-from tatd3.errors import UserError
+from tatd3.errors import TrialFailed, UserError
 from tatd3.masking import masked_console
 from tatd3.process import interrupt_on_signals, limit_threads
-from tatd3.sweep.objective import NonFiniteError, SweepContext, run_trial
+from tatd3.sweep.objective import SweepContext, run_trial
 from tatd3.sweep.study import count_trials, create_study, fail_unclaimed_trials, requeue_trial
 
 
@@ -56,7 +56,7 @@ def _worker_loop(ctx: SweepContext, n_trials: int, worker: int) -> None:
             study.optimize(
                 lambda trial: run_trial(ctx, trial),
                 n_trials=1,
-                catch=(NonFiniteError,),
+                catch=(TrialFailed,),
                 gc_after_trial=True,
             )
             errors = 0
