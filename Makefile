@@ -1,4 +1,4 @@
-# make train: TATD3 on BipedalWalker-v3, the paper's protocol with TD3's defaults (+experiment=paper_normal).  make test: the test suite.
+# make train: TATD3 on BipedalWalker-v3, the paper's protocol with TD3's defaults (+experiment=paper_normal).  make test: the test suite (make test-fast: its unit tier, about a minute).
 # Both create .venv if it is missing and install everything, torch's CPU build first.
 PY ?= python3.11
 VENV := .venv
@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install train test lint bench clean
+.PHONY: install train test test-fast lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -29,6 +29,13 @@ test: $(STAMP)
 	$(BIN)/ruff check tatd3 tests experiments
 	$(BIN)/python -m compileall -q tatd3
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+# The unit tier: every test not marked slow (no training past a few hundred steps, no
+# servers, no sweeps), for the edit-test loop; `make test` runs it too.
+test-fast: $(STAMP)
+	$(BIN)/ruff check tatd3 tests experiments
+	$(BIN)/python -m compileall -q tatd3
+	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check tatd3 tests experiments

@@ -14,7 +14,7 @@ dir whose sub-dirs are finished runs. Both sides are read from their ``summary.j
 so every number is the deterministic evaluation that training logged.
 
 ``--unfinished`` compares a PBT that is still training, from the ``progress.json`` of a
-snapshot of its last checkpoint (``experiments/snapshot_progress.sh`` writes one per member
+snapshot of its last checkpoint (``tatd3 publish run`` writes one per member
 into ``experiments/results/in_progress/``; ``--members 'pbt_future_work_s*'`` picks them):
 its members as far as they got, against the static runs cut at the same agent steps per run.
 

@@ -18,7 +18,7 @@ from tatd3.masking import mask_uri, sqlite_file
 from tatd3.run import SOLVED_THRESHOLD, episodes_to_threshold
 
 # The seed paper's claim per env (a 100-episode training mean of ``score`` by ``episode``) and
-# the reference a policy is held to there; the notebooks' goals and experiments/publish.py's
+# the reference a policy is held to there; the notebooks' goals and tatd3 publish's
 # figures draw both.
 MILESTONES = {
     "BipedalWalker-v3": {

@@ -60,8 +60,10 @@ def _load_verb(verb: str):
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tatd3`` console script; all it prints is masked (the console sink:
     a password in a message, a traceback or a library's output)."""
+    from tatd3 import notices
     from tatd3.masking import masked_console
 
+    notices.show_on_console()  # what the library tells the user: one line each
     with masked_console():
         return _main(sys.argv[1:] if argv is None else argv)
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tatd3 import notices
 from tatd3.agent import TATD3Agent
 from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
@@ -181,11 +181,10 @@ class Member:
                 # whose episodes depend on more than their reset and actions; a checkpoint
                 # made before Box2D worlds were fresh per episode). Stepping on would log an
                 # episode of -100 a frame: this member starts its next episode instead.
-                print(
+                notices.warn(
                     f"tatd3: {self.run_dir.name}: the episode in progress at the checkpoint "
                     f"did not replay exactly (it ended at action {i + 1} of {len(actions)}); "
-                    "it is dropped and a new episode starts",
-                    file=sys.stderr,
+                    "it is dropped and a new episode starts"
                 )
                 self.reset_env()
                 return

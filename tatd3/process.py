@@ -75,8 +75,11 @@ class _RunningClock:
     wake-up later than ``slack`` past its time means the whole process was not running then.
     Started on first use."""
 
-    def __init__(self, period: float = 0.5, slack: float = 2.0) -> None:
+    def __init__(
+        self, period: float = 0.5, slack: float = 2.0, now=time.perf_counter, sleep=time.sleep
+    ) -> None:
         self.period, self.slack = period, slack
+        self._now, self._sleep = now, sleep
         self.stopped = 0.0
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -86,10 +89,10 @@ class _RunningClock:
         self._thread = None
 
     def _watch(self) -> None:
-        last = time.perf_counter()
+        last = self._now()
         while True:
-            time.sleep(self.period)
-            now = time.perf_counter()
+            self._sleep(self.period)
+            now = self._now()
             late = now - last - self.period
             if late > self.slack:
                 with self._lock:
@@ -105,7 +108,7 @@ class _RunningClock:
                     )
                     self._thread.start()
         with self._lock:
-            return time.perf_counter() - self.stopped
+            return self._now() - self.stopped
 
 
 running_clock = _RunningClock()

@@ -1,7 +1,7 @@
 """The run folder: its paths, the policy checkpoint, ``summary.json`` and old-file upgrades.
 
 This module is the one owner of what a run directory holds (``docs/design.md``, "Run
-directory"). Training, evaluation, the tracker, ``experiments/publish.py`` and the SB3
+directory"). Training, evaluation, the tracker, ``tatd3 publish`` and the SB3
 baseline all build and read these files through it.
 """
 

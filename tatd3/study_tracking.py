@@ -3,10 +3,10 @@ runs of dead processes, and copying runs between stores (publishing)."""
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
+from tatd3 import notices
 from tatd3.tracking import get_or_create_experiment, git_tags, mlflow_client, run_note
 from tatd3.tracking_uri import configure_mlflow_env
 
@@ -75,10 +75,9 @@ class StudyHistory:
         except Exception as exc:
             if not self.warned:
                 self.warned = True
-                print(
+                notices.warn(
                     f"tatd3 sweep: could not log the study's history to MLflow "
-                    f"({type(exc).__name__}); retrying at the next poll",
-                    file=sys.stderr,
+                    f"({type(exc).__name__}); retrying at the next poll"
                 )
 
     def _update(self, trials: list, maximize: bool) -> None:
@@ -139,7 +138,7 @@ def close_run(uri: str, run_id: str, status: str) -> None:
     try:
         mlflow_client(uri).set_terminated(run_id, status=status)
     except Exception as exc:
-        print(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})", file=sys.stderr)
+        notices.warn(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})")
 
 
 def close_orphan_trial_runs(uri: str, parent_run_id: str, live_trials: set[int]) -> int:
@@ -183,10 +182,7 @@ def close_dead_trial_runs(uri: str, run_ids: set[str]) -> None:
             if client.get_run(run_id).info.status == "RUNNING":
                 _close_dead(client, run_id)
         except Exception as exc:
-            print(
-                f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})",
-                file=sys.stderr,
-            )
+            notices.warn(f"tatd3: could not close MLflow run {run_id} ({type(exc).__name__})")
 
 
 def copy_runs(

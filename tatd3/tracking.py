@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import threading
 import time
 import warnings
 from pathlib import Path
 
+from tatd3 import notices
 from tatd3.config import Config, flatten, to_dict
 from tatd3.errors import UserError
 from tatd3.logger import NullLogger, RunLogger
@@ -315,10 +315,9 @@ class MlflowLogger(RunLogger):
                 return start()
             except Exception as exc:
                 if failure is None:
-                    print(
+                    notices.warn(
                         f"tatd3: MLflow at {mask_uri(self.config.tracking.uri)} did not answer "
-                        f"({type(exc).__name__}); retrying for up to {retry_s:.0f} s",
-                        file=sys.stderr,
+                        f"({type(exc).__name__}); retrying for up to {retry_s:.0f} s"
                     )
                 failure = exc
         raise TrackingUnavailable(
@@ -435,7 +434,7 @@ class MlflowLogger(RunLogger):
             self._lost(exc)
             return False
         if self._warned and pending:
-            print("tatd3: MLflow reachable again; queued metrics sent", file=sys.stderr)
+            notices.warn("tatd3: MLflow reachable again; queued metrics sent")
             self._warned = False
         return True
 
@@ -456,10 +455,9 @@ class MlflowLogger(RunLogger):
             self.client.log_artifact(self.run_id, str(path), artifact_path)
         except Exception as exc:
             self._lost(exc)
-            print(
+            notices.warn(
                 f"tatd3: could not upload {path} to MLflow ({type(exc).__name__}); "
-                "it stays in the run directory",
-                file=sys.stderr,
+                "it stays in the run directory"
             )
 
     def log_run_outputs(self, run_dir: Path) -> None:
@@ -508,9 +506,8 @@ class MlflowLogger(RunLogger):
                 return
             except Exception as exc:
                 self._lost(exc)
-        print(
-            f"tatd3: could not set MLflow run {self.run_id} back to {before}; it shows RUNNING",
-            file=sys.stderr,
+        notices.warn(
+            f"tatd3: could not set MLflow run {self.run_id} back to {before}; it shows RUNNING"
         )
 
     def finish(self, status: str, error: str | None = None) -> None:
@@ -534,14 +531,13 @@ class MlflowLogger(RunLogger):
             if closed and sent:
                 break
         if not closed:
-            print(
+            notices.warn(
                 f"tatd3: could not close MLflow run {self.run_id} as {status} "
-                f"({type(failure).__name__})",
-                file=sys.stderr,
+                f"({type(failure).__name__})"
             )
             return
         if not sent:
-            print(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow", file=sys.stderr)
+            notices.warn(f"tatd3: {len(self._queue)} metrics could not be sent to MLflow")
 
 
 def make_logger(

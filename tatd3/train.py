@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -27,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tatd3 import phases
+from tatd3 import notices, phases
 from tatd3.agent import TATD3Agent, resolve_device
 from tatd3.buffer import Batch, MemberGroup, PopulationBatch
 from tatd3.checkpoint import save_checkpoint
@@ -169,7 +168,7 @@ class Trainer:
         line where one is printed."""
         self._save_checkpoint()
         if self.status:
-            print(self.status_line(), flush=True)
+            notices.status(self.status_line())
 
     def _save_checkpoint(self) -> None:
         for m in self.members:
@@ -377,7 +376,7 @@ class Trainer:
 
         warning = bf16_warning((m.config.agent.precision for m in members), native_bf16())
         if warning:
-            print(warning, file=sys.stderr, flush=True)
+            notices.warn(warning)
         self.start()
         bar = tqdm(
             total=self.step + steps_left([m for m in members if not m.done]),

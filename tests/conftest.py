@@ -16,9 +16,14 @@ from pathlib import Path
 import pytest
 import torch
 
+from tatd3 import notices
 from tatd3.command import load_config
 from tatd3.config import register_configs
 from tatd3.ui import free_port  # noqa: F401 - the tests' free port, as tatd3 ui picks one
+
+# The library's notices (tatd3.notices) shown as the console script shows them, on the
+# stream a test captures, whether or not a command has run in this process yet.
+notices.show_on_console()
 
 # Tests run two at a time (pytest-xdist) on 2 cores: one torch thread each.
 os.environ.setdefault("OMP_NUM_THREADS", "1")

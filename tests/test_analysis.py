@@ -49,6 +49,7 @@ def in_store(store, monkeypatch):
     return store
 
 
+@pytest.mark.slow
 def test_loaders_match_what_was_logged(in_store):
     runs = analysis.load_runs()
     assert len(runs) == 4 and set(runs["params.agent.n_actors"]) == {"1", "2"}
@@ -106,6 +107,7 @@ def test_iqm_and_bootstrap():
     assert mean == 2.5 and 1.0 <= lo < mean < hi <= 4.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["compare_runs", "sweep_study", "paper_reproduction"])
 def test_notebook_runs_headless(in_store, name, monkeypatch):
     monkeypatch.setenv("TATD3_STUDY", "future_work")

@@ -20,6 +20,7 @@ DESIGN_KEYS = {
 }
 
 
+@pytest.mark.slow
 def test_bench_json_has_every_key(tmp_path):
     """With bf16 forced to count as emulated (``TATD3_NATIVE_BF16=0``): the case of a Zen 2/3,
     checked on every CPU. Its bf16 rows are marked, measure a tenth of the steps, and stay

@@ -74,6 +74,7 @@ def test_multirun_runs_every_combination(tmp_path):
     assert sorted((s["seed"], s["n_actors"]) for s in summaries) == [(1, 1), (1, 2), (2, 1), (2, 2)]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     args = [*FAST, "train.total_steps=1400", "train.eval_every=700"]
     full = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'full'}", cwd=tmp_path)
@@ -258,3 +259,15 @@ def test_default_threads_take_a_share_of_the_cores_capped_by_omp(monkeypatch, om
     else:
         monkeypatch.setenv("OMP_NUM_THREADS", omp)
     assert default_threads(share) == expected
+
+
+def test_library_notices_reach_the_console_as_one_line_each(capsys):
+    """The library emits (tatd3.notices); the console shows status lines on stdout and the
+    rest on stderr, each its message alone, with no logger's prefix."""
+    from tatd3 import notices
+
+    notices.status("tatd3: step 10 of 20")
+    notices.warn("tatd3: MLflow reachable again; queued metrics sent")
+    out, err = capsys.readouterr()
+    assert out == "tatd3: step 10 of 20\n"
+    assert err == "tatd3: MLflow reachable again; queued metrics sent\n"

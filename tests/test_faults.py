@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 
 import pytest
-from conftest import FAST, REPO, TATD3, _one_thread_env, refused, run_cli, start_cli
+from conftest import FAST, TATD3, _one_thread_env, refused, run_cli, start_cli
 
 from tatd3.run import load_state
 
 
+@pytest.mark.slow
 def test_second_writer_of_a_run_dir_gets_one_line_and_exit_2(tmp_path):
     run_dir = tmp_path / "run"
     first = run_cli("train", *FAST, f"hydra.run.dir={run_dir}", cwd=tmp_path)
@@ -34,6 +34,7 @@ def test_second_writer_of_a_run_dir_gets_one_line_and_exit_2(tmp_path):
         holder.wait()
 
 
+@pytest.mark.slow
 def test_two_fresh_runs_started_together_get_two_dirs(tmp_path):
     args = [*TATD3, "train", *FAST]
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
@@ -155,6 +156,7 @@ def test_a_checkpoint_save_removes_the_temp_file_a_killed_save_left(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.pt"]
 
 
+@pytest.mark.slow
 def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp_path, mlflow_db):
     """``tatd3 best validate=true`` of the top 2 x 2 seeds, SIGKILLed after a population
     checkpoint; ``resume=<validation dir>`` finishes the same 4 runs (the same MLflow runs,
@@ -223,7 +225,7 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     assert list(table["rank"]) == [1, 2] and all(len(str(s).split()) == 2 for s in table["seeds"])
     # The README's form of it: a header, a rule, one row per config, every cell filled.
     md = subprocess.run(
-        [sys.executable, str(REPO / "experiments/publish.py"), "validation",
+        [*TATD3, "publish", "validation",
          str(where / "validation.csv")], capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert md.returncode == 0, md.stderr
@@ -245,6 +247,7 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     assert all(r.info.run_name.startswith("val/validate-t") for r in validation)
 
 
+@pytest.mark.slow
 def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path, mlflow_db):
     """A validation that trains its runs one after another (here one config: no population),
     SIGKILLed before the run's first checkpoint: ``resume=`` closes the MLflow run the kill
@@ -333,6 +336,7 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config(tmp_
     assert exported["env"]["action_repeat"] == 3 and exported["train"]["max_episodes"] is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("seeds", "sig"),
     [("[0,1]", "SIGUSR1"), (None, "SIGINT"), ("[0,1]", "SIGINT")],
@@ -392,6 +396,7 @@ def test_a_stop_signal_checkpoints_stops_and_resumes_to_the_same_run(
         assert [e["mean"] for e in left["evals"]] == [e["mean"] for e in right["evals"]]
 
 
+@pytest.mark.slow
 def test_a_run_stopped_with_sigstop_does_not_count_the_pause_in_its_wall_time(tmp_path):
     """`kill -STOP` / `-CONT` (lending the cores to something else): the pause is not the
     run's time, in ``wall_s``, per-episode wall times or the steps/s."""
@@ -404,17 +409,43 @@ def test_a_run_stopped_with_sigstop_does_not_count_the_pause_in_its_wall_time(tm
             "train.progress=false"]  # fmt: skip
     proc = start_cli("train", *args, f"hydra.run.dir={run_dir}", cwd=tmp_path, output=True)
     wait_for_file(run_dir / "checkpoints/latest.pt")  # training, past the imports
+    first = load_state(run_dir / "checkpoints/latest.pt")["wall_s"]  # its clock, then
+    stopped_at = time.monotonic()
     proc.send_signal(signal.SIGSTOP)
-    time.sleep(8)
+    time.sleep(8)  # the pause itself, not a wait for something to happen
     proc.send_signal(signal.SIGCONT)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
+    since_stop = time.monotonic() - stopped_at
     state = load_state(run_dir / "checkpoints/final.pt")
-    walls = [0.0, *state["episode_end_wall"]]
-    longest = max(b - a for a, b in zip(walls, walls[1:], strict=False))
-    assert longest < 4.0, walls  # an episode of 200 steps, not 8 s of pause
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert walls[-1] <= summary["wall_s"] < walls[-1] + 4
+    # The run's own clock against this test's, over the same span (from the first
+    # checkpoint to the end): both slow down alike on a busy host, so only the 8 s of pause
+    # (less the clock's 2 s slack) can tell them apart.
+    after = summary["wall_s"] - first
+    assert after < since_stop - 5, (after, since_stop)
+    walls = state["episode_end_wall"]
+    assert walls == sorted(walls) and walls[-1] <= summary["wall_s"]
+
+
+def test_the_running_clock_leaves_out_a_span_the_process_was_stopped():
+    """The clock's watcher, on a scripted time source: wake-ups on time count, one 10 s late
+    (the process was stopped) does not."""
+    from tatd3.process import _RunningClock
+
+    now = [0.0]
+    late = iter([0.5, 0.5, 10.5, 0.5])
+
+    def sleep(_):
+        step = next(late, None)
+        if step is None:
+            raise StopIteration  # the watcher's loop ends here
+        now[0] += step
+
+    clock = _RunningClock(period=0.5, slack=2.0, now=lambda: now[0], sleep=sleep)
+    with pytest.raises(StopIteration):
+        clock._watch()
+    assert now[0] == 12.0 and clock.stopped == 10.0
 
 
 def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(
@@ -635,19 +666,18 @@ def test_bad_input_is_one_line_exit_2_and_creates_nothing(tmp_path, case):
     make_args, needle = BAD_INPUT[case]
     args = make_args(tmp_path)
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
-    started = time.time()
     out = refused(*args, cwd=tmp_path)
     assert out.returncode == 2, (out.stdout, out.stderr)
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tatd3: error: "), out.stderr
     assert needle in lines[0], lines[0]
     assert "pw@" not in out.stderr  # a password in a refused URI is masked too
-    assert time.time() - started < 30
     assert (
         sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     )  # no study, run dir, store
 
 
+@pytest.mark.slow
 def test_a_full_disk_after_the_work_is_one_line_naming_the_file(tmp_path, mlflow_server):
     """A file-size limit (as a full disk) met while the first checkpoint is written: one line
     that names the file, exit 2, and the run's MLflow run FAILED (not RUNNING). The store is

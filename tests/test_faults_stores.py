@@ -233,6 +233,7 @@ def _population(where) -> None:
     assert out.returncode == 0, out.stderr
 
 
+@pytest.mark.slow
 def test_a_population_resumes_with_its_progress_bar_off(tmp_path):
     """train.progress changes nothing a run computes: a resume may set it (it was refused)."""
     _population(tmp_path / "pop")
@@ -242,6 +243,7 @@ def test_a_population_resumes_with_its_progress_bar_off(tmp_path):
     assert "400 steps" in out.stdout, out.stdout
 
 
+@pytest.mark.slow
 def test_a_deleted_experiment_is_not_deleted_by_the_store_conversion_and_a_typo_is_one_line(
     tmp_path,
 ):

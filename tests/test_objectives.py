@@ -80,6 +80,7 @@ def _frames(evals: list[dict], budget: int, threshold: float = -1400.0) -> float
     return float(hit[0]) if hit else budget + threshold - max(e["mean"] for e in evals)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "objective, by_hand",
     [({"aggregate": "eval_auc"}, _auc),
@@ -103,6 +104,7 @@ def test_a_trial_reports_its_objective_so_far(tmp_path, objective, by_hand):
         assert t.value == pytest.approx(by_hand(evals, budget))
 
 
+@pytest.mark.slow
 def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path, mlflow_db):
     """seeds_per_trial: 2 in a population sweep: both seeds train in one process, the trial
     reports and is worth their mean 100-episode (here 2-episode) training mean at episode 3,
@@ -170,6 +172,7 @@ def test_a_measure_at_an_episode_the_run_never_reached_fails_the_trial():
     assert m.final(progress(4, 4), 0) == 3.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("population", [1, 2])
 def test_a_trial_whose_step_cap_ends_it_before_its_episode_fails_with_the_reason(
     tmp_path, population
@@ -226,6 +229,7 @@ def _episode_sweep(tmp_path: Path, name: str, compact: bool):
     return worker.trainer, trials(ctx.storage_url, name)
 
 
+@pytest.mark.slow
 def test_episode_budgeted_population_sweep_drops_finished_members(tmp_path):
     """Trials end at their episode budgets; with no trial left to refill their slots, their
     members leave the stacked update, and every trial's evaluations, reports and value
@@ -258,6 +262,7 @@ EXPLORATION = {
 }
 
 
+@pytest.mark.slow
 def test_population_sweep_searches_exploration_keys(tmp_path):
     """The seed paper's future work asks for better exploration: the noise schedule, its
     values, the random-action phase and the fall penalty are searched per member of one
@@ -287,6 +292,7 @@ def test_keys_that_change_what_a_step_is_stay_out_of_a_population(tmp_path, key)
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_validation_against_a_control_gives_paired_differences(tmp_path):
     """``validate=true control=...`` trains the top trials and the control on the same fresh
     seeds, in one population, and each config's row holds its paired difference from the

@@ -275,6 +275,7 @@ def _full_and_killed(tmp_path, args: list[str], kill_at: int, total: int, full: 
     return pop_dir, manifest, step
 
 
+@pytest.mark.slow
 def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
     # Members with different hyperparameters and batch sizes, so that masks and padding
     # are part of what must replay exactly.
@@ -299,6 +300,7 @@ def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(
             assert a[key] == b[key], (name, key)
 
 
+@pytest.mark.slow
 def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_result(tmp_path):
     """BipedalWalker with action repeat, SIGKILLed: each member's episode in progress is
     replayed in a new env on resume. It used to drift (gymnasium reuses one Box2D world for
@@ -323,6 +325,7 @@ def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_resul
             assert a[key] == b[key], (name, key, step)
 
 
+@pytest.mark.slow
 def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp_path):
     pop_dir = tmp_path / "pop"
     args = [*POP, "train.seeds=[0,1,2]", "agent.batch_size=16"]
@@ -386,6 +389,7 @@ def test_key_that_cannot_vary_is_refused_in_one_line(tmp_path, override, needle)
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_finished_member_s_mlflow_run_stays_finished_across_a_resume(tmp_path, mlflow_db):
     """A population with a member that finished before the kill resumes (the resume crashed:
     a finished member had no observation to stack), and that member's MLflow run, which the
@@ -415,6 +419,7 @@ def test_a_finished_member_s_mlflow_run_stays_finished_across_a_resume(tmp_path,
     assert client.get_run(done.info.run_id).info.end_time == done.info.end_time
 
 
+@pytest.mark.slow
 def test_a_failed_resume_leaves_a_member_that_had_finished_as_it_was(tmp_path, mlflow_db):
     """A resume that fails before it gets to a finished member (member 0's checkpoint holds a
     broken replay buffer; member 1 had finished) says so in one line that names the
@@ -452,6 +457,7 @@ def test_a_failed_resume_leaves_a_member_that_had_finished_as_it_was(tmp_path, m
     assert (after.status, after.end_time) == ("FINISHED", done.info.end_time)
 
 
+@pytest.mark.slow
 def test_a_diverged_member_fails_alone_and_its_population_resumes_and_grows(tmp_path):
     """One member's critic lr makes it diverge: it fails alone, saying why, and is recorded
     as failed (it was "finished", with no final.pt, so no resume could load it). A resume that
@@ -506,6 +512,7 @@ def _train_members(make_config, root, budgets, compact: bool, batch_sizes=None):
     return trainer, [m.summary for m in members]
 
 
+@pytest.mark.slow
 def test_finished_members_leave_the_stacked_update_with_results_unchanged(make_config, tmp_path):
     """Episode budgets end members at different steps: each leaves the stacked agent when it
     finishes (members, moments and masks shrink), and every member's evaluations and final

@@ -1,4 +1,4 @@
-"""tatd3.publish (experiments/publish.py): a tracked run becomes CSVs, evaluations and a policy
+"""tatd3.publish (tatd3 publish): a tracked run becomes CSVs, evaluations and a policy
 anyone evaluates."""
 
 from __future__ import annotations
@@ -15,13 +15,14 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from conftest import FAST, REPO, run_cli, start_cli, wait_for_file
+from conftest import FAST, REPO, TATD3, run_cli, start_cli, wait_for_file
 
 from tatd3.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 
+@pytest.mark.slow
 def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_db):
     uri = mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
@@ -41,7 +42,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     summary = json.loads((run_dir / "summary.json").read_text())
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["tracking"]["uri"] == uri
     results = tmp_path / "results"
-    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(results)]
+    script = [*TATD3, "publish", "--results", str(results)]
     # Published from no store, or from a store without the run: one line, and no folder (not
     # half of one).
     from mlflow.tracking import MlflowClient
@@ -158,6 +159,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     assert not (results / "mlflow.db.partial").exists()
 
 
+@pytest.mark.slow
 def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     uri = mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
@@ -199,7 +201,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     ghost = checkpoint["episode_end_env_steps"][-1] - 7
     client.log_metric(run_id, "train/episode_return", -5000.0, step=ghost)
     pub_dir = tmp_path / "results"
-    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(pub_dir)]
+    script = [*TATD3, "publish", "--results", str(pub_dir)]
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
     # Without config.yaml (a PBT member has none), the checkpoint's config is published.
     config = yaml.safe_load((run_dir / "config.yaml").read_text())
@@ -226,8 +228,8 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     assert (pub_dir / "killed_s0/learning_curve.png").is_file()
     assert not (pub_dir / "killed_s0/policy.pt").exists()
     assert not (pub_dir / "killed_s0/best.pt").exists()
-    # --test-best (snapshot_progress.sh): the best policy so far, and its test over --episodes,
-    # which `tatd3 evaluate` repeats on the copy.
+    # --test-best (a snapshot of unfinished runs): the best policy so far, and its test over
+    # --episodes, which `tatd3 evaluate` repeats on the copy.
     tested = subprocess.run(
         [*script, "run", str(run_dir), "killed_best_s0", "--test-best", "--episodes", "3"],
         capture_output=True,
@@ -244,7 +246,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     again = run_cli("evaluate", f"checkpoint={folder / 'best.pt'}", "episodes=3", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert json.loads((folder / "eval.json").read_text())["returns"] == result["returns"]
-    # Where the unfinished runs stand, one row each (experiments/snapshot_progress.sh's table.md).
+    # Where the unfinished runs stand, one row each (a snapshot's table.md).
     rows = subprocess.run([*script, "progress"], capture_output=True, text=True, env=env)
     assert rows.returncode == 0, rows.stderr
     (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| killed_best_s0 ")]
@@ -261,7 +263,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
 
 
 def _check_merge_progress(tmp_path, snapped, script, env):
-    """snapshot_progress.sh's merge: per run, the further of this snapshot and the last."""
+    """A snapshot's merge: per run, the further of this snapshot and the last."""
     steps = json.loads((snapped / "progress.json").read_text())["total_steps"]
     last, now, published = tmp_path / "last", tmp_path / "now", tmp_path / "published"
 
@@ -304,6 +306,7 @@ def _check_merge_progress(tmp_path, snapped, script, env):
     assert row.rstrip().endswith("| then, other CPU |")
 
 
+@pytest.mark.slow
 def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     import optuna
@@ -351,7 +354,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
         kids.append(kid)
     out = tmp_path / "published"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    script = [sys.executable, str(REPO / "experiments/publish_study.py"), "s"]
+    script = [*TATD3, "publish-study", "s"]
     pub = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
                          capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
     assert pub.returncode == 0, pub.stderr
@@ -394,7 +397,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
             "agent.exploration_noise": {"type": "float", "low": 0.05, "high": 0.5},
         },
     }))  # fmt: skip
-    restore = [sys.executable, str(REPO / "experiments/restore_study.py"), str(out / "trials.csv"),
+    restore = [*TATD3, "restore-study", str(out / "trials.csv"),
                str(spec), "--storage", restored_uri, "train.progress=false"]  # fmt: skip
     done = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0 and "12 trials" in done.stdout, done.stderr
@@ -429,6 +432,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     assert not (out / "mlflow.db.partial").exists() and not (out / "optuna.db.partial").exists()
 
 
+@pytest.mark.slow
 def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     """sweeps/pbt_future_work.yaml (shrunk to Pendulum) against a 2-seed population of the
     same budget: the table's figures are the runs' own, and bad dirs are one line."""
@@ -491,7 +495,7 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
 
 
 def _check_pbt_so_far_against_the_published_winner(tmp_path, members, capsys):
-    """--unfinished on a snapshot's progress.json files (snapshot_progress.sh's members, made
+    """--unfinished on a snapshot's progress.json files (a snapshot's members, made
     by publish.py's progress_summary from each member's checkpoint), against --static in the
     published layout: <study>/validation.csv ranks the trials (the committed table's copy),
     whose runs are <study>_validate_t<trial>_s<seed> (here the 2 static runs). In this
@@ -598,6 +602,7 @@ def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
     assert bad.stderr.splitlines() == ["--episodes=50 is invalid; allowed: an integer >= 100"]
 
 
+@pytest.mark.slow
 def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
     """``publish.py figures <groups> --name``: every seed of each group, into its own file
     (the README's main figure, learning_curves.png, is left alone)."""
@@ -606,7 +611,7 @@ def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
         (tmp_path / src.name).mkdir()
         for csv in ("episodes.csv", "evals.csv"):
             shutil.copy(src / csv, tmp_path / src.name / csv)
-    script = [sys.executable, str(REPO / "experiments/publish.py"), "--results", str(tmp_path)]
+    script = [*TATD3, "publish", "--results", str(tmp_path)]
     out = subprocess.run([*script, "figures", "normal_tuned", "--name", "tuned.png"],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
@@ -658,6 +663,7 @@ def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
     assert not list(tmp_path.glob("*.partial"))
 
 
+@pytest.mark.slow
 def test_a_nested_study_store_converts_to_one_experiment_per_study(tmp_path):
     """A store from before studies had experiments of their own (trials nested under the
     study's run in ``tatd3``) converts in place: the same run ids, top level in an

@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -51,6 +50,7 @@ def children(uri: str, study: str = "t"):
     return parent, [r for r in runs if r.data.tags.get("role") != "sweep"]
 
 
+@pytest.mark.slow
 def test_four_trials_two_workers_tracked_in_mlflow(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
@@ -96,6 +96,7 @@ def test_four_trials_two_workers_tracked_in_mlflow(tmp_path, mlflow_db):
     assert best_history == sorted(best_history)  # maximize: it only goes up
 
 
+@pytest.mark.slow
 def test_pruner_prunes_and_rerun_resumes(tmp_path):
     spec = write_spec(
         tmp_path / "s.yaml",
@@ -124,6 +125,7 @@ def test_pruner_prunes_and_rerun_resumes(tmp_path):
     assert same.returncode == 0 and len(trials(storage)) == 5  # nothing left to do
 
 
+@pytest.mark.slow
 def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(
@@ -180,6 +182,7 @@ def test_bad_sampler_and_override(tmp_path):
     assert out.returncode == 2 and "agent.batchsize" in out.stderr
 
 
+@pytest.mark.slow
 def test_best_exports_experiment_that_train_reproduces(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export")
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
@@ -223,6 +226,7 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
     assert missing.returncode == 2 and "pytest_best_export" in missing.stderr
 
 
+@pytest.mark.slow
 def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     import json
@@ -250,10 +254,10 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     assert done == sorted(plan["dirs"][i] for i in cheapest)
     assert len(yaml.safe_load((first_where / "population.json").read_text())["members"]) == 3
     # runs/ lost: a new checkout gets the validation back from its plan and the published runs
-    # (experiments/publish.py) and trains what is left.
-    publish = [sys.executable, str(REPO / "experiments/publish.py"), "--results",
+    # (tatd3 publish) and trains what is left.
+    publish = [*TATD3, "publish", "--results",
                str(tmp_path / "results")]  # fmt: skip
-    # The names the pipeline publishes them under (experiments/pipeline_runs.sh asks this too).
+    # The names the pipeline publishes them under (the future-work pipeline asked this too).
     listed = subprocess.run([*publish, "validation-runs", str(first_where)], capture_output=True,
                             text=True)  # fmt: skip
     assert listed.returncode == 0, listed.stderr
@@ -338,6 +342,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
@@ -378,6 +383,7 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
     assert final[1].params == final[0].params  # the interrupted trial ran again
 
 
+@pytest.mark.slow
 # --------------------------------------------------------------------------- PostgreSQL
 def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
@@ -415,6 +421,7 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, ml
     assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("population", [1, 2])
 def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, population):
     """A worker SIGKILLed between Optuna's ask and its objective's first lines leaves a
@@ -502,6 +509,7 @@ def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]
     return before
 
 
+@pytest.mark.slow
 def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
@@ -575,6 +583,7 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
         assert note.startswith(f"Stopped at step {step}, continued as trial {retry.number} "), note
 
 
+@pytest.mark.slow
 def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp_path, postgres):
     where = postgres.split("@")[1]  # 127.0.0.1:<port>/optuna
     port = where.split(":")[1].split("/")[0]
@@ -600,11 +609,13 @@ def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp
     assert [t.state.name for t in trials(postgres)] == ["COMPLETE", "COMPLETE"]
 
 
+@pytest.mark.slow
 def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     kill_one_of_two_population_workers(tmp_path, pools, postgres, secret="pgsecret")
 
 
+@pytest.mark.slow
 def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml", pruner={"name": "halving", "min_resource": 200})
@@ -674,6 +685,7 @@ def pbt_spec(path: Path) -> Path:
 PBT_ARGS = [*TINY, "train.total_steps=1200", "train.checkpoint_every=300"]
 
 
+@pytest.mark.slow
 def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     full, cut = tmp_path / "full", tmp_path / "cut"
     for d in (full, cut):
@@ -785,6 +797,7 @@ def _kill_group(pid: int) -> None:
         pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"]
 )
@@ -928,6 +941,7 @@ DIVERGING = [
 ]
 
 
+@pytest.mark.slow
 def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
     """Diverged PBT members rank below every other and are replaced at the next round (PBT
     ran no round once any member was done, so every status line read "round 0, 0 copies");

@@ -43,6 +43,7 @@ def steps_of(client, run_id, key):
     return [m.step for m in client.get_metric_history(run_id, key)]
 
 
+@pytest.mark.slow
 def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
     run_dir = tmp_path / "run"
     out = run_cli(
@@ -83,6 +84,7 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
     assert (run_dir / "video.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("replay", ["exact", "differs"])
 def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
@@ -288,6 +290,7 @@ def test_stopped_run_is_killed(make_config, tmp_path, mlflow_db):
     assert [r.info.status for r in found] == ["KILLED", "KILLED"]
 
 
+@pytest.mark.slow
 def test_sigterm_ends_run_killed(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     run_dir = tmp_path / "run"
@@ -308,6 +311,7 @@ def test_sigterm_ends_run_killed(tmp_path, mlflow_db):
     assert [r.info.status for r in found] == ["KILLED"]
 
 
+@pytest.mark.slow
 # --------------------------------------------------------------------------- real server
 def test_run_through_http_server_masks_password(tmp_path, mlflow_server):
     port, _ = mlflow_server
@@ -352,6 +356,7 @@ def test_server_down_at_start_refuses_in_one_line(tmp_path):
     assert len(lines) == 1 and "unreachable" in lines[0] and "pw@" not in lines[0]
 
 
+@pytest.mark.slow
 def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
     port, server = mlflow_server
     run_dir = tmp_path / "run"
@@ -377,6 +382,7 @@ def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
     assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 1500
 
 
+@pytest.mark.slow
 def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, mlflow_server):
     """What the MLflow UI reads, checked at the REST level of a real server."""
     import requests
@@ -437,6 +443,7 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
     assert got["run"]["info"]["run_name"] == "names/t0-s0"
 
 
+@pytest.mark.slow
 def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_server):
     import sqlite3
 
@@ -487,6 +494,7 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
     assert (tmp_path / "multi" / "multirun.yaml").is_file()
 
 
+@pytest.mark.slow
 def test_trial_logger_waits_for_a_server_that_is_starting(tmp_path, make_config):
     """A sweep trial's run is created once the server is back (retry_s), not lost."""
     import threading
@@ -517,6 +525,7 @@ def test_trial_logger_waits_for_a_server_that_is_starting(tmp_path, make_config)
             proc.wait()
 
 
+@pytest.mark.slow
 def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, request):
     import sqlite3
 
@@ -573,6 +582,7 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
             assert steps_of(client, run.info.run_id, "eval/mean") == [300, 600, 900, 1200]
 
 
+@pytest.mark.slow
 def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
     server = start_mlflow_server(tmp_path, auth=True)
     port = server.port
@@ -610,6 +620,7 @@ def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
         server.wait()
 
 
+@pytest.mark.slow
 def test_a_study_is_one_experiment_of_top_level_runs_on_a_real_server(tmp_path, mlflow_server):
     """A Pendulum sweep of 4 trials x 2 seeds: MLflow's REST API lists, in an experiment named
     after the study, 8 top-level trial runs (each with its trial tag, params and, once

@@ -29,6 +29,7 @@ class RecordingLogger(RunLogger):
         self.status = status
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_config, tmp_path):
     cfg = make_config(
         "train.total_steps=5000",
@@ -53,6 +54,7 @@ def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_confi
     assert len(others) == 7 and others != returns[:7]
 
 
+@pytest.mark.slow
 def test_stopped_then_resumed_run_equals_uninterrupted(make_config, tmp_path):
     cfg = make_config(
         "train.total_steps=1000", "train.checkpoint_every=200", "train.keep_eval_policies=true"
@@ -191,6 +193,7 @@ def test_steps_left_follows_whichever_budget_binds():
     )
 
 
+@pytest.mark.slow
 def test_schedules_and_options_run(make_config, tmp_path, capsys):
     cfg = make_config(
         "agent.noise_schedule=exponential",
@@ -257,6 +260,7 @@ def test_episodes_to_300():
     assert episodes_to_threshold([299.0] * 300) is None
 
 
+@pytest.mark.slow
 def test_pendulum_learns(make_config, tmp_path):
     cfg = make_config(
         "agent.hidden_sizes=[64,64]",
@@ -272,6 +276,7 @@ def test_pendulum_learns(make_config, tmp_path):
     assert evals[-1] > -800 and evals[-1] > evals[0] + 300, summary["evals"]
 
 
+@pytest.mark.slow
 def test_schedule_changes_values_at_its_step_and_resumes_exactly(make_config, tmp_path):
     schedule = (
         "train.schedule=[{step:500,agent.actor_lr:1.0e-4,agent.batch_size:16,"
@@ -353,6 +358,7 @@ def test_machine_name_tells_the_cpu_generation_from_cpuinfo():
     assert machine_name("flags\t: fpu\n").endswith(tail)  # no model: still one line
 
 
+@pytest.mark.slow
 def test_precision_auto_follows_the_rule_and_records_what_ran(make_config, tmp_path):
     """``agent.precision=auto``: bf16 on a CPU with bf16 instructions, fp32 where torch would
     emulate it, and on CUDA; a run and a population record what they trained in."""

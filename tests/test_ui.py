@@ -9,6 +9,7 @@ import signal
 import subprocess
 import time
 
+import pytest
 import requests
 from conftest import TATD3, _one_thread_env, refused
 
@@ -40,13 +41,42 @@ def _group_alive(pgid: int) -> bool:
         return False
 
 
-def _start_ui(tmp_path, *args: str, env=None) -> tuple[subprocess.Popen, dict[str, str]]:
-    """``tatd3 ui`` in a session of its own (as a terminal runs it), and the links it prints."""
+@pytest.fixture
+def servers_left():
+    """After the test, whatever a ``tatd3 ui`` it started still runs is stopped (its own
+    group and each server's), so that a failed assertion leaves no server behind."""
+    started: list[tuple[subprocess.Popen, dict[str, str]]] = []
+    yield started
+    for proc, links in started:
+        groups = {proc.pid}
+        for port in {_port(link) for link in links.values()}:
+            found = subprocess.run(["pgrep", "-f", "--", f"--port {port}"], capture_output=True,
+                                   text=True).stdout.split()  # fmt: skip
+            groups |= {os.getpgid(int(pid)) for pid in found if _pgid(int(pid)) is not None}
+        for group in groups:
+            try:
+                os.killpg(group, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def _pgid(pid: int) -> int | None:
+    try:
+        return os.getpgid(pid)
+    except ProcessLookupError:
+        return None
+
+
+def _start_ui(tmp_path, *args: str, env=None, left=None) -> tuple[subprocess.Popen, dict]:
+    """``tatd3 ui`` in a session of its own (as a terminal runs it), and the links it prints
+    (recorded in ``left``, the :func:`servers_left` fixture's list, as they come)."""
     proc = subprocess.Popen(
         [*TATD3, "ui", *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, env=_one_thread_env(env), start_new_session=True,
     )  # fmt: skip
-    links = {}
+    links: dict[str, str] = {}
+    if left is not None:
+        left.append((proc, links))
     deadline = time.time() + 180
     while "optuna-dashboard" not in links and time.time() < deadline:
         line = proc.stdout.readline()
@@ -76,9 +106,12 @@ def _stopped_whole(proc: subprocess.Popen, links: list[str]) -> None:
     assert leftover == "", leftover
 
 
-def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])
+def test_ui_answers_on_both_links_and_leaves_nothing_after_a_stop(tmp_path, sig, servers_left):
     uri, storage, exp = _stores(tmp_path)
-    proc, links = _start_ui(tmp_path, f"tracking.uri={uri}", f"storage={storage}", "experiment=s")
+    proc, links = _start_ui(tmp_path, f"tracking.uri={uri}", f"storage={storage}", "experiment=s",
+                            left=servers_left)  # fmt: skip
     names = ["MLflow", "MLflow charts", "MLflow view flat", "MLflow view top", "optuna-dashboard"]
     assert list(links) == names, links
     mlflow = links["MLflow"]
@@ -100,7 +133,7 @@ def test_ui_answers_on_both_links_and_leaves_nothing_after_sigterm(tmp_path):
     assert [(s["study_name"], str(s["study_id"])) for s in studies["study_summaries"]] == [
         ("s", study_id)
     ]  # the link opens the study's own page
-    os.kill(proc.pid, signal.SIGTERM)
+    os.kill(proc.pid, sig)
     _stopped_whole(proc, [base, dashboard])
 
 
@@ -116,7 +149,10 @@ def _argv_of_group(pgid: int) -> list[str]:
     return seen
 
 
-def test_ui_on_a_database_with_a_password_keeps_it_off_argv_and_stops_on_sighup(tmp_path, postgres):
+@pytest.mark.slow
+def test_ui_on_a_database_with_a_password_keeps_it_off_argv_and_stops_on_sighup(
+    tmp_path, postgres, servers_left
+):
     """optuna-dashboard serves a PostgreSQL study whose URL holds a password that no
     process's argv shows; closing the terminal (SIGHUP) stops both servers."""
     import optuna
@@ -132,7 +168,7 @@ def test_ui_on_a_database_with_a_password_keeps_it_off_argv_and_stops_on_sighup(
     scratch.mkdir()
     proc, links = _start_ui(
         tmp_path, f"tracking.uri={uri}", f"storage={postgres}", "experiment=s",
-        env={"TMPDIR": str(scratch)},
+        env={"TMPDIR": str(scratch)}, left=servers_left,
     )  # fmt: skip
     assert "optuna-dashboard" in links, links
     dashboard = links["optuna-dashboard"].split("dashboard/")[0]  # its root: its API

@@ -3,12 +3,8 @@
 # episodes, actions repeated 3 frames, a fall scoring -10 instead of -100 for learning
 # (logged returns are always the original ones), with TD3's default hyperparameters (actor
 # and critic lr 1e-3, batch 256, exploration noise 0.1): paper_normal_untuned's settings.
-# No tuned config has beaten these defaults on this protocol: the future-work study's
-# winner (paper_normal_450k) is worse at 300 episodes on all 5 of its seeds; in the first
-# paper-protocol study the best trial was these defaults, and the second's best (trial 1)
-# did not beat them on 5 fresh seeds (paired 95% interval across 0; docs/results.md). A
-# config becomes this default only where its paired 95% interval against
-# paper_normal_untuned is above 0.
+# A config becomes this default only where its paired 95% interval against
+# paper_normal_untuned is above 0 (what has been compared: docs/results.md).
 #   tatd3 train +experiment=paper_normal train.seed=1
 defaults:
   - paper_normal_untuned

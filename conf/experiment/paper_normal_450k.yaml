@@ -1,10 +1,8 @@
 # @package _global_
 # The future-work study's trial 81 (batch 1024, actor lr 8.2e-5, critic lr 1.2e-3, noise
-# 0.32) on paper_normal_untuned's settings: for a 450k-frame budget, where it ties trial 57
-# for the best validated result (5 fresh seeds each to 450k frames: 312.5, 95% interval
-# 305.7-318.2, against 311.8; experiments/results/future_work/validation.csv). Not for the
-# paper's 300 episodes: there its 100-episode training mean at episode 300 is below TD3's
-# defaults on all 5 seeds (37 / 61 / -91 / 5 / 50 against 258 / 220 / 87; docs/results.md).
+# 0.32) on paper_normal_untuned's settings: for a 450k-frame budget, where it was validated
+# (experiments/results/future_work/validation.csv); not for the paper's 300 episodes
+# (docs/results.md compares both).
 # With the 450k budget and 20-episode evaluations the validation used:
 #   tatd3 train +experiment=paper_normal_450k train.max_episodes=null train.total_steps=150000 \
 #     train.eval_episodes=20 train.seed=1

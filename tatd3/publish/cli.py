@@ -1,5 +1,5 @@
-"""``tatd3 publish`` (also ``python experiments/publish.py``): publish runs into
-``experiments/results/``, print its tables, draw its figures, restore a validation.
+"""``tatd3 publish``: publish runs into ``experiments/results/``, print its tables, draw its
+figures, restore a validation.
 
     tatd3 publish run runs/normal_tatd3_s0 normal_tatd3_s0     # MLFLOW_TRACKING_URI: its store
     tatd3 publish table
@@ -30,7 +30,7 @@ from tatd3.run import VALIDATION_PLAN as PLAN
 
 
 def cmd_publish(args: list[str], command_line: str = "tatd3 publish") -> int:
-    """The ``tatd3 publish`` verb: the same commands as ``experiments/publish.py``."""
+    """The ``tatd3 publish`` verb (``--help`` lists its commands)."""
     main(args)
     return 0
 

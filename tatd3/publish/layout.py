@@ -8,8 +8,9 @@ before nested the trials under the summary run in ``tracking.experiment``.
 ``mlflow_run_id`` attributes still point at them), and gives every trial run the
 ``objective`` metric and ``study_run_id`` tag a sweep gives it now.
 
-    python experiments/convert_study_layout.py experiments/results/future_work/mlflow.db \
-        future_work --storage experiments/results/future_work/optuna.db
+    convert_study("sqlite:///experiments/results/future_work/mlflow.db", "future_work",
+                  objective_values("sqlite:///experiments/results/future_work/optuna.db",
+                                   "future_work"))
 
 MLflow has no call that moves a run to another experiment, so the move is one SQL update of
 the runs' ``experiment_id`` in the store's own schema (sqlite stores only); everything else

@@ -2,13 +2,13 @@
 
     # one run: CSVs exported from MLflow, 100-episode evaluations, figure, policy.pt
     MLFLOW_TRACKING_URI=sqlite:///mlflow.db \\
-        python experiments/publish.py run runs/normal_tatd3_s0 normal_tatd3_s0
+        tatd3 publish run runs/normal_tatd3_s0 normal_tatd3_s0
     # the table of every published run, grouped by name without its _s<seed> suffix
-    python experiments/publish.py table
+    tatd3 publish table
     # a validation's table (tatd3 best validate=true) for the README
-    python experiments/publish.py validation experiments/results/future_work/validation.csv
+    tatd3 publish validation experiments/results/future_work/validation.csv
     # one figure: every seed's eval and training curves, one colour per group
-    python experiments/publish.py figures normal_tatd3 normal_td3 normal_sb3_td3
+    tatd3 publish figures normal_tatd3 normal_td3 normal_sb3_td3
 
 ``run`` writes ``experiments/results/<name>/`` (for a killed, unfinished run, only the
 CSVs, a ``progress.json`` from its last checkpoint and the figure, and with ``--test-best``

@@ -1,6 +1,6 @@
 """Publish an Optuna study and its MLflow runs into ``experiments/results/<study>/``.
 
-    tatd3 publish-study future_work     # or python experiments/publish_study.py \\
+    tatd3 publish-study future_work     # or tatd3 publish-study \\
         --storage sqlite:///runs/study/optuna.db --tracking sqlite:///runs/study/mlflow.db
 
 Writes:

@@ -7,6 +7,7 @@ from pathlib import Path
 import optuna
 import yaml
 
+from tatd3 import notices
 from tatd3.checkpoint import atomic_write_text
 from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
@@ -202,7 +203,7 @@ def validate_top(
             command_line,
         )
     except KeyboardInterrupt:
-        print(_resume_hint(study.study_name, where))
+        notices.status(_resume_hint(study.study_name, where))
         raise
     left = sum(s is None for s in summaries)
     if left:

@@ -16,12 +16,11 @@ from __future__ import annotations
 import math
 import os
 import socket
-import sys
 import time
 
 import optuna
 
-from tatd3 import phases
+from tatd3 import notices, phases
 from tatd3.errors import StopTraining, UnreachedMeasure
 from tatd3.member import Member, write_resolved_config
 from tatd3.progress import Progress
@@ -374,7 +373,7 @@ class PopulationWorker:
         except Exception as exc:
             # Not the trials' fault: they wait in the queue for a worker that works.
             reason = f"worker error: {type(exc).__name__}: {exc}"
-            print(f"tatd3 sweep: {reason}; its running trials are queued again", file=sys.stderr)
+            notices.warn(f"tatd3 sweep: {reason}; its running trials are queued again")
             self._requeue_running(reason)
             raise
 
@@ -429,8 +428,7 @@ class PopulationWorker:
         try:
             return fresh.make_members(list(range(g * self.per_trial, (g + 1) * self.per_trial)))
         except TrackingUnavailable as exc:
-            print(f"tatd3 sweep: trial {fresh.trial.number}: {exc}; queued again",
-                  file=sys.stderr)  # fmt: skip
+            notices.warn(f"tatd3 sweep: trial {fresh.trial.number}: {exc}; queued again")
             fresh.fail(str(exc), requeue=True)
             return None
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import optuna
 
+from tatd3 import notices
 from tatd3.errors import TrialFailed, UserError
 from tatd3.masking import masked_console
 from tatd3.process import interrupt_on_signals, limit_threads
@@ -80,11 +81,12 @@ def _worker_loop(ctx: SweepContext, n_trials: int, worker: int) -> None:
                 raise
             if last.state == optuna.trial.TrialState.FAIL and errors < MAX_ERRORS:
                 requeue_trial(study, last.number, last.params)
-                print(f"tatd3 sweep: trial {last.number}: {reason}; queued again", file=sys.stderr)
+                notices.warn(f"tatd3 sweep: trial {last.number}: {reason}; queued again")
                 time.sleep(min(30.0, 2.0**errors))
                 continue
-            print(f"tatd3 sweep: worker stopped after {errors} failed trials in a row: {reason}",
-                  file=sys.stderr)  # fmt: skip
+            notices.warn(
+                f"tatd3 sweep: worker stopped after {errors} failed trials in a row: {reason}"
+            )
             raise
 
 
@@ -120,11 +122,14 @@ def _worker_main(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> 
     interrupt_on_signals(once=True)
     _watch_parent(parent)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    notices.show_on_console()  # a spawned process: the sweep's terminal shows its notices
     with masked_console():
         _worker_body(ctx, n_trials, worker, parent)
 
 
 def _worker_body(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> None:
+    """The worker process's main: what it returns is its exit status (``SystemExit``, as a
+    console script's main ends), which its parent reads."""
     try:
         worker_loop(ctx, n_trials, worker)
     except Exception:  # what failed, for the log (masked, as all this process prints)
