@@ -35,7 +35,7 @@ OBS, ACT = 24, 4
 
 def batch(p: int, b: int, seed: int) -> Batch:
     g = torch.Generator().manual_seed(seed)
-    shape = (b,) if p == 1 else (p, b)
+    shape = (p, b)  # one batch per member, a solo agent's too
     return Batch(
         obs=torch.randn(*shape, OBS, generator=g),
         action=torch.rand(*shape, ACT, generator=g) * 2 - 1,

@@ -1,4 +1,4 @@
-"""Member env steps/s of a population in the real training loop (tatd3.train.Trainer), fp32
+"""Member env steps/s of a population in the real training loop (tatd3.trainer.Trainer), fp32
 against bf16, side by side in one process: what PBT's precision costs on this CPU.
 
     OMP_NUM_THREADS=2 .venv/bin/python experiments/population_precision.py --threads 2 \
@@ -30,7 +30,7 @@ from tatd3.config import AgentConfig, Config, EnvConfig, TrackingConfig, TrainCo
 from tatd3.logger import NullLogger
 from tatd3.member import Member
 from tatd3.process import native_bf16
-from tatd3.train import Trainer
+from tatd3.trainer import Trainer
 
 LEARNING_STARTS = 1100
 

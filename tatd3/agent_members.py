@@ -24,51 +24,29 @@ class MemberStack:
     networks, optimisers, generators and per-member lists these methods read)."""
 
     def state_dict(self) -> dict:
-        """Everything needed to continue learning exactly: weights, optimisers, RNG, counters."""
-        assert self.solo, "a population saves member_state_dict(p) per member"
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "noise_generator": self.noise_generator.get_state(),
-            "updates": self.updates,
-        }
+        """A one-member agent's state: everything needed to continue learning exactly."""
+        assert self.n_members == 1, "a population saves member_state_dict(p) per member"
+        return self.member_state_dict(0)
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` saved."""
-        assert self.solo, "a population loads load_member_state_dict(p, state)"
-        self._stale(*NETWORKS)
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.noise_generator.set_state(state["noise_generator"])
-        self.member_updates[0] = int(state["updates"])
+        assert self.n_members == 1, "a population loads load_member_state_dict(p, state)"
+        self.load_member_state_dict(0, state)
 
     def member_state_dict(self, p: int) -> dict:
-        """Member ``p``'s state in the solo format: its file resumes as a solo run."""
-        if self.solo:
-            return self.state_dict()
+        """Member ``p``'s state in the one-member format (weights, targets, Adam moments,
+        generator, update count): its file resumes as a solo run."""
         nets = {name: member_state(getattr(self, name), p, rows) for name, rows in self._nets()}
-        templates = self._adam_templates()
         return {
             **nets,
-            "actor_optimizer": self.actor_optimizer.member_state(p, templates[0]),
-            "critic_optimizer": self.critic_optimizer.member_state(p, templates[1]),
+            "actor_optimizer": self.actor_optimizer.member_state(p),
+            "critic_optimizer": self.critic_optimizer.member_state(p),
             "noise_generator": self.noise_generators[p].get_state(),
             "updates": self.member_updates[p],
         }
 
     def load_member_state_dict(self, p: int, state: dict) -> None:
-        """Restore member ``p`` from a solo-format state (:meth:`member_state_dict`)."""
-        if self.solo:
-            return self.load_state_dict(state)
-        self._stale(*NETWORKS)
+        """Restore member ``p`` from a one-member state (:meth:`member_state_dict`)."""
         for name, rows in self._nets():
             load_member(getattr(self, name), p, rows, state[name])
         self.actor_optimizer.load_member_state(p, state["actor_optimizer"])
@@ -79,6 +57,7 @@ class MemberStack:
     def _fresh_member(self, cfg: AgentConfig, seed: int) -> dict:
         """A new member's actor and critic state (a solo agent's with ``seed``), after
         checking that ``cfg`` shares what the stack's shapes need."""
+        assert not self.fixed, "a one-member agent's stack does not change"
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
         actor, critic = self._fresh_networks(seed)
@@ -87,7 +66,6 @@ class MemberStack:
     def reset_member(self, p: int, cfg: AgentConfig, seed: int) -> None:
         """Give population slot ``p`` a fresh member: new weights (initialised as a solo
         agent with ``seed``), zero Adam moments, its own hyperparameters and generator."""
-        assert not self.solo, "only a population's slots are refilled"
         fresh = self._fresh_member(cfg, seed)
         for name, rows in self._nets():
             load_member(getattr(self, name), p, rows, fresh[name.removesuffix("_target")])
@@ -97,7 +75,6 @@ class MemberStack:
         self.member_updates[p] = 0
         self.cfgs[p] = cfg
         self._set_hyper()
-        self._stale(*NETWORKS)
 
     @torch.no_grad()
     def keep_members(self, keep: list[int]) -> None:
@@ -105,7 +82,7 @@ class MemberStack:
         every network, Adam moment and per-member value leave it, so the update, the Adam
         step and the Polyak average no longer compute them. Member ``keep[i]`` is member
         ``i`` afterwards, its state unchanged (a population's finished members leave)."""
-        assert not self.solo and keep, "a population keeps at least one member"
+        assert not self.fixed and keep, "a population keeps at least one member"
         index = torch.as_tensor(keep, dtype=torch.long, device=self.device)
         for name, rows in self._nets():
             select_members(getattr(self, name), index, rows)
@@ -118,13 +95,11 @@ class MemberStack:
         for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
             setattr(self, name, getattr(self, name)[index].clone())
         self._set_hyper()
-        self._stale(*NETWORKS)
 
     @torch.no_grad()
     def add_member(self, cfg: AgentConfig, seed: int) -> int:
         """A fresh member joins the stack as its last member (initialised as a solo agent
         with ``seed``, as :meth:`reset_member` gives a slot); returns its index."""
-        assert not self.solo, "only a population grows"
         fresh = self._fresh_member(cfg, seed)
         for name, _ in self._nets():
             append_member(getattr(self, name), fresh[name.removesuffix("_target")])
@@ -138,7 +113,6 @@ class MemberStack:
             last = getattr(self, name)
             setattr(self, name, torch.cat([last, last.new_zeros(1)]))
         self._set_hyper()
-        self._stale(*NETWORKS)
         return self.n_members - 1
 
     def copy_member(self, src: int, dst: int) -> None:
@@ -151,7 +125,6 @@ class MemberStack:
         for last in (self.last_critic_loss, self.last_actor_loss, self.last_q_mean):
             last[dst] = last[src]  # until dst's own next update: none is NaN once copied
         self.member_updates[dst] = self.member_updates[src]
-        self._stale(*NETWORKS)
 
     def _nets(self) -> list[tuple[str, int]]:
         """Each stacked network's name and how many rows a member owns in it."""
@@ -169,27 +142,7 @@ class MemberStack:
         for key in SHARED_AGENT_KEYS:
             assert str(getattr(cfg, key)) == str(getattr(self.cfg, key)), f"agent.{key} differs"
         self.cfgs[p] = cfg
-        if self.solo:
-            self.cfg = cfg
-            for optimizer, lr in (
-                (self.actor_optimizer, cfg.actor_lr),
-                (self.critic_optimizer, cfg.critic_lr),
-            ):
-                for group in optimizer.param_groups:
-                    group["lr"] = lr
-        else:
-            self.actor_optimizer.lr[p] = cfg.actor_lr
-            self.critic_optimizer.lr[p] = cfg.critic_lr
+        self.cfg = self.cfgs[0]
+        self.actor_optimizer.set_lr(p, cfg.actor_lr)
+        self.critic_optimizer.set_lr(p, cfg.critic_lr)
         self._set_hyper()
-
-    def _adam_templates(self) -> tuple[dict, dict]:
-        # The param groups a solo agent's fused Adam saves, so that member files load there.
-        if self._templates is None:
-            from tatd3.agent import TATD3Agent
-
-            solo = TATD3Agent(self.obs_dim, self.act_dim, self.cfg, torch.device("cpu"), 0)
-            self._templates = (
-                solo.actor_optimizer.state_dict(),
-                solo.critic_optimizer.state_dict(),
-            )
-        return self._templates

@@ -134,7 +134,7 @@ def load_histories(
     """
     import mlflow
 
-    from tatd3.tracking import RESUMED_KEY, live_points
+    from tatd3.tracking_store import RESUMED_KEY, live_points
 
     uri = tracking_uri(uri)
     run_ids = list(run_ids)

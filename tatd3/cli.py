@@ -38,7 +38,7 @@ VERBS = {
     "train": "tatd3.train_cli:cmd_train",
     "evaluate": "tatd3.train_cli:cmd_evaluate",
     "sweep": "tatd3.sweep.cli:cmd_sweep",
-    "best": "tatd3.sweep.cli:cmd_best",
+    "best": "tatd3.sweep.best_cli:cmd_best",
     "report": "tatd3.report:cmd_report",
     "bench": "tatd3.bench:cmd_bench",
     "publish": "tatd3.publish.cli:cmd_publish",

@@ -3,7 +3,8 @@
 This is the only module that turns Hydra's ``DictConfig`` into the library's typed
 settings (:func:`load_config`), and the place where a user's mistake becomes one line on
 stderr and exit code 2 (:func:`fail`). The verbs (``tatd3.train_cli``, ``tatd3.sweep.cli``,
-``tatd3.report``, ``tatd3.bench``) import it; none imports the dispatcher ``tatd3.cli``.
+``tatd3.sweep.best_cli``, ``tatd3.report``, ``tatd3.bench``, ``tatd3.compare``) import it;
+none imports the dispatcher ``tatd3.cli``.
 """
 
 from __future__ import annotations
@@ -203,3 +204,19 @@ def expand_multirun(overrides: list[str]) -> list[list[str]]:
         else:
             choices.append([override.input_line])
     return [list(job) for job in itertools.product(*choices)]
+
+
+def split_options(args: list[str], known: dict, verb: str) -> tuple[dict, list[str]]:
+    """The verb's own ``key=value`` options, and the train overrides; an undotted key that is
+    no config key but near one of the verb's (``n_trial=``) is refused by name."""
+    from tatd3.config import closest, config_keys
+
+    mine = [a for a in args if a.partition("=")[0] in known]
+    rest = [a for a in args if a.partition("=")[0] not in known]
+    for arg in rest:
+        key = arg.partition("=")[0].lstrip("+~")
+        if "." not in key and key not in config_keys():
+            near = closest(key, known)
+            if near:
+                raise UserError(f"unknown argument {arg!r} for {verb}; did you mean {near}=?")
+    return parse_kv(mine, known, verb), rest

@@ -151,12 +151,12 @@ def evaluate_checkpoint(
     torch.set_num_threads(threads or default_threads())
     state = load_state(path)
     agent, config = agent_from_checkpoint(state)
-    result = evaluate_policy(agent.policy, config.env, episodes, seed)
+    result = evaluate_policy(agent.member_policy(0), config.env, episodes, seed)
     result = {"env_id": config.env.id, "checkpoint": str(path), "seed": seed, **result}
     out = Path(path).parent / "eval.json"
     if video:
         result["video"] = str(
-            record_video(agent.policy, config.env, out.with_name("eval.gif"), seed)
+            record_video(agent.member_policy(0), config.env, out.with_name("eval.gif"), seed)
         )
     write_json(out, result)
     result["eval_json"] = str(out)

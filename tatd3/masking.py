@@ -2,8 +2,9 @@
 
 Masking happens at the sinks: the console (:func:`masked_console`, installed by
 ``tatd3.cli.main``, each sweep worker and the publishing scripts), files (``tatd3.checkpoint``'s
-writers), MLflow (:class:`MaskedClient`, what ``tatd3.tracking.mlflow_client`` returns), Optuna
-(the storage of ``tatd3.sweep.study``) and log files (:class:`MaskingFormatter`). The one other
+writers), MLflow (:class:`MaskedClient`, what ``tatd3.tracking_store.mlflow_client``
+returns), Optuna (the storage of ``tatd3.sweep.study``) and log files
+(:class:`MaskingFormatter`). The one other
 place is the message of an error that the notebook API (``tatd3.analysis``, the studies and
 the tracking checks it calls) raises into a user's own Python session, where no sink runs.
 """

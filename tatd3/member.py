@@ -4,12 +4,13 @@ counters, run directory, tracker and checkpoint format.
 A Box2D world cannot be saved, so a checkpoint holds the env RNG state before the
 episode in progress and the actions since, and :meth:`Member.replay_episode` rebuilds it.
 Everything a member owns but the agent's weights is here; the stacked agent that all
-members learn through is the trainer's (:mod:`tatd3.train`).
+members learn through is the trainer's (:mod:`tatd3.trainer`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import time
 from collections import deque
@@ -25,7 +26,7 @@ from tatd3.buffer import ReplayBuffer
 from tatd3.checkpoint import atomic_write_text, save_checkpoint, write_json
 from tatd3.config import Config, scheduled_agent, to_dict
 from tatd3.envs import make_env
-from tatd3.errors import NonFiniteError, StopTraining, UserError
+from tatd3.errors import NonFiniteError, UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import RunLogger
 from tatd3.process import machine_name, running_clock
@@ -47,6 +48,16 @@ def latest_checkpoint(run_dir: Path) -> Path:
     if not path.is_file():
         raise UserError(f"resume={str(run_dir)!r} holds no checkpoint (looked for {path})")
     return path
+
+
+class MemberState(enum.Enum):
+    """Where a member stands (its value is what ``population.json`` records)."""
+
+    RUNNING = "running"  # trains on
+    FINISHED = "finished"  # its budget reached: final.pt and its summary
+    STOPPED = "stopped"  # ended early: a pruned trial, or stopped before a resume
+    FAILED = "failed"  # its losses or evaluation became NaN, or its trial failed
+    DIVERGED = "diverged"  # PBT: NaN; it waits, its checkpoint kept, for a round to revive it
 
 
 class Member:
@@ -96,14 +107,27 @@ class Member:
         self.obs: np.ndarray | None = None
         self.ep_return, self.ep_len = 0.0, 0
         self.recent: deque = deque(maxlen=MEAN_WINDOW)
-        self.done = False  # reached its budget (or was stopped): no more steps
-        self.stopped: StopTraining | None = None  # why a population stopped it early
-        self.failed: str | None = None  # why a population member failed (NaN loss, say)
-        self.diverged: str | None = None  # why a PBT member waits to be revived
+        self.state = MemberState.RUNNING
+        self.reason: str | None = None  # why it stopped, failed or diverged
         self.terminal = False  # the last step ended an episode
         self.summary: dict | None = None
         self.schedule_steps = {e["step"] for e in t.schedule}
         self.apply_schedule(None)  # a step-0 entry holds from the start
+
+    @property
+    def done(self) -> bool:
+        """It takes no more steps here (finished, stopped, failed, or diverged and waiting)."""
+        return self.state is not MemberState.RUNNING
+
+    def end(self, state: MemberState, reason: str | None = None) -> None:
+        """It stops training: ``state`` (not RUNNING), and why."""
+        assert state is not MemberState.RUNNING
+        self.state, self.reason = state, reason
+
+    def revive(self) -> None:
+        """A diverged member trains on (PBT copied a good member over it)."""
+        assert self.state is MemberState.DIVERGED
+        self.state, self.reason = MemberState.RUNNING, None
 
     def apply_schedule(self, agent: TATD3Agent | None) -> bool:
         """Give this member the agent values ``train.schedule`` sets up to its current step
@@ -236,7 +260,7 @@ class Member:
         }
 
     def policy_file(self, agent: TATD3Agent) -> dict:
-        solo = agent.member_agent(self.row) if not agent.solo else agent
+        solo = agent if agent.fixed else agent.member_agent(self.row)
         best_q = self.config.agent.action_selection == "best_q"
         return policy_state(
             to_dict(self.config),
@@ -280,7 +304,7 @@ class Member:
         # step: replayed, that episode ends where it did, and the next one starts.
         ended = bool(self.episode_end_steps) and self.episode_end_steps[-1] == self.step
         actions = state["episode_actions"].numpy()
-        if self.diverged:
+        if self.state is MemberState.DIVERGED:
             # Its episode is abandoned (a revived member starts a new one): only its reset is
             # replayed, so the env's generator stands where it stood when it diverged.
             actions = actions[:0]

@@ -86,8 +86,25 @@ class EnsembleMLP(nn.Module):
 
     def cast_weights(self, dtype: torch.dtype) -> list[torch.Tensor]:
         """Detached copies of every layer's weight in ``dtype``, for forwards that need no
-        weight gradient (targets, acting, the frozen critic of the actor step)."""
-        return [layer.weight.detach().to(dtype) for layer in self.layers]
+        weight gradient (targets, acting, the frozen critic of the actor step).
+
+        Made once per change of the weights, not at every forward: the copies are kept with
+        each weight's storage, version counter and shape, and made again when any of them
+        moves (an optimizer or Polyak step, a load, members joining or leaving). The values
+        are what autocast's cast at each forward gives, so results do not change.
+        """
+        stamp = tuple((w.data_ptr(), w._version, w.shape) for w in self.weights())
+        cached = self.__dict__.get("_cast")
+        if cached is None or cached[0] != (stamp, dtype):
+            # Normal tensors even when first made in inference mode (acting): the actor step
+            # reuses them.
+            with torch.inference_mode(False):
+                casts = [w.detach().to(dtype) for w in self.weights()]
+            cached = self.__dict__["_cast"] = ((stamp, dtype), casts)
+        return cached[1]
+
+    def weights(self) -> list[torch.Tensor]:
+        return [layer.weight for layer in self.layers]
 
 
 # ----------------------------------------------------------------------------- members
@@ -99,8 +116,10 @@ def member_rows(p: int, rows: int) -> slice:
 
 
 def stack_ensembles(members: list[EnsembleMLP]) -> EnsembleMLP:
-    """One ensemble whose rows are the members' rows, member by member."""
+    """One ensemble whose rows are the members' rows, member by member (one member: itself)."""
     first = members[0]
+    if len(members) == 1:
+        return first
     sizes = layer_sizes(first)
     stacked = EnsembleMLP(
         first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], first.output_activation

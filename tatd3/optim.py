@@ -59,7 +59,9 @@ class SoloAdam:
                 p.grad.detach_().zero_()
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step(self, mask: None = None) -> None:
+        """One fused Adam step (``mask``: the member interface's; one member always steps)."""
+        assert mask is None, "a solo optimizer's one member always steps"
         group = self.param_groups[0]
         beta1, beta2 = group["betas"]
         lists: dict[tuple, tuple[list, ...]] = {}  # (device, dtype) -> params, grads, m, v, t
@@ -84,6 +86,25 @@ class SoloAdam:
                 lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
                 eps=group["eps"], amsgrad=False, maximize=False, grad_scale=None, found_inf=None,
             )  # fmt: skip
+            # The fused kernel writes the params without raising their version counters;
+            # raise them as any in-place op does, so that what checks them (autograd, the
+            # networks' low-precision copies) sees the change.
+            torch.autograd.graph.increment_version(params)
+
+    # The member interface the agent uses (one member: member 0 is the whole agent).
+    def member_state(self, p: int) -> dict:
+        assert p == 0, "a solo optimizer holds one member"
+        return self.state_dict()
+
+    def load_member_state(self, p: int, state: dict) -> None:
+        assert p == 0, "a solo optimizer holds one member"
+        self.load_state_dict(state)
+
+    def set_lrs(self, lrs: list[float]) -> None:
+        (self.param_groups[0]["lr"],) = lrs
+
+    def set_lr(self, p: int, lr: float) -> None:
+        self.set_lrs([lr])
 
     def state_dict(self) -> dict:
         """As ``torch.optim.Adam.state_dict()``: the state by param index, the live tensors."""
@@ -172,12 +193,9 @@ class MemberAdam:
         torch._foreach_add_(self.params, update)
 
     # ---------------------------------------------------------------- per-member state
-    def member_state(self, p: int, template: dict) -> dict:
-        """Member ``p``'s state as ``torch.optim.Adam.state_dict()`` of a solo agent.
-
-        ``template`` is a solo Adam's ``state_dict()`` (its param groups); the result loads
-        into the solo agent's optimizer, so a member's checkpoint resumes on its own.
-        """
+    def member_state(self, p: int) -> dict:
+        """Member ``p``'s state as ``torch.optim.Adam.state_dict()`` (and :class:`SoloAdam`'s)
+        of a solo agent: it loads there, so a member's checkpoint resumes on its own."""
         rows = member_rows(p, self.rows)
         state = {
             i: {
@@ -187,9 +205,8 @@ class MemberAdam:
             }
             for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True))
         }
-        groups = [dict(g) for g in template["param_groups"]]
-        groups[0]["lr"] = float(self.lr[p])
-        return {"state": state, "param_groups": groups}
+        group = {"lr": float(self.lr[p]), **_SOLO_GROUP, "params": list(range(len(self.params)))}
+        return {"state": state, "param_groups": [group]}
 
     def load_member_state(self, p: int, state: dict) -> None:
         """Restore member ``p`` from a solo Adam ``state_dict()`` (see :meth:`member_state`)."""
@@ -202,6 +219,13 @@ class MemberAdam:
                     v[rows] = saved[i]["exp_avg_sq"]
                     self.steps[p] = float(saved[i]["step"])
             self.lr[p] = float(state["param_groups"][0]["lr"])
+
+    def set_lrs(self, lrs: list[float]) -> None:
+        """Every member's learning rate, in member order."""
+        self.lr.copy_(torch.tensor(lrs, dtype=torch.float32))
+
+    def set_lr(self, p: int, lr: float) -> None:
+        self.lr[p] = lr
 
     @torch.no_grad()
     def reset(self, p: int, lr: float) -> None:

@@ -1,6 +1,6 @@
 """Where a training process's wall time goes, by phase of the training loop.
 
-Every :class:`tatd3.train.Trainer` adds its phases' seconds here (a few clock reads per
+Every :class:`tatd3.trainer.Trainer` adds its phases' seconds here (a few clock reads per
 step). ``TATD3_PHASES_DIR=<folder>`` makes a sweep worker write them there when it ends, as
 ``phases-<pid>.json``: what ``experiments/population_sweep_throughput.py`` breaks a sweep's
 wall time into.
@@ -14,7 +14,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-# Phases of one loop step, in order (tatd3.train.Trainer.iteration), and the sweep's own.
+# Phases of one loop step, in order (tatd3.trainer.Trainer.iteration), and the sweep's own.
 PHASES = (
     "act",  # action selection: the policy's forward for every member
     "env",  # env stepping and storing the transitions

@@ -272,14 +272,7 @@ def write_population(population_dir: Path, members, step: int, extra: dict | Non
     population_dir = Path(population_dir)
     entries = []
     for m in members:
-        state = "running"
-        reason = getattr(m, "failed", None) or getattr(m, "diverged", None)
-        if m.done and getattr(m, "diverged", None) is not None:
-            state = "diverged"
-        elif m.done and getattr(m, "failed", None) is not None:
-            state = "failed"
-        elif m.done:
-            state = "stopped" if getattr(m, "stopped", None) is not None else "finished"
+        state, reason = m.state.value, m.reason
         entries.append(
             {
                 "dir": os.path.relpath(Path(m.run_dir).resolve(), population_dir.resolve()),
@@ -287,9 +280,10 @@ def write_population(population_dir: Path, members, step: int, extra: dict | Non
                 "state": state,
                 "steps": m.step,  # its own (a member that waited or joined has fewer)
                 "summary": m.summary if state == "finished" else None,
-                # Why a member failed or diverged (a loss that became NaN): it has no final
-                # checkpoint; a diverged one (PBT) has its checkpoint, and waits for a round.
-                "reason": reason if state in ("failed", "diverged") else None,
+                # Why a member stopped early (pruned), failed or diverged (a loss that became
+                # NaN): a failed one has no final checkpoint; a diverged one (PBT) has its
+                # checkpoint, and waits for a round.
+                "reason": reason if state in ("failed", "diverged", "stopped") else None,
             }
         )
     manifest = {"step": step, "members": entries}

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from tatd3 import notices
-from tatd3.tracking import get_or_create_experiment, git_tags, mlflow_client, run_note
+from tatd3.tracking_store import get_or_create_experiment, git_tags, mlflow_client, run_note
 from tatd3.tracking_uri import configure_mlflow_env
 
 

@@ -121,7 +121,7 @@ def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
         check_reachable(uri)
     for uri, name in sorted({(c.tracking.uri, c.tracking.experiment) for c in configs
                              if c.tracking.enabled}):  # fmt: skip
-        from tatd3.tracking import refuse_deleted_experiment
+        from tatd3.tracking_store import refuse_deleted_experiment
 
         refuse_deleted_experiment(uri, name)
     interrupt_on_signals(checkpoint=True)

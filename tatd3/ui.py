@@ -209,7 +209,7 @@ def mlflow_links(
     import json
     from urllib.parse import quote
 
-    from tatd3.tracking import mlflow_client
+    from tatd3.tracking_store import mlflow_client
 
     client = mlflow_client(uri)
     found = client.get_experiment_by_name(experiment)

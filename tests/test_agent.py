@@ -21,6 +21,11 @@ def make_agent(**kw) -> TATD3Agent:
     return TATD3Agent(OBS, ACT, cfg, torch.device("cpu"), seed=0)
 
 
+def one_member(batch: Batch) -> Batch:
+    """A plain ``(B, ...)`` batch as the agent takes it: one member's, ``(1, B, ...)``."""
+    return Batch(**{k: v[None] for k, v in dataclasses.asdict(batch).items()})
+
+
 def make_batch(terminated=None, seed=1) -> Batch:
     g = torch.Generator().manual_seed(seed)
     term = torch.zeros(B) if terminated is None else terminated
@@ -38,12 +43,13 @@ def test_shapes():
     batch = make_batch()
     assert agent.actor(batch.obs).shape == (3, B, ACT)
     assert agent.critic(torch.cat([batch.obs, batch.action], -1)).shape == (2, B, 1)
-    assert agent.critic_target_value(batch).shape == (B,)
-    assert agent.policy(batch.obs.numpy()).shape == (B, ACT)
+    assert agent.critic_target_value(one_member(batch)).shape == (1, B)
+    assert agent.policy(batch.obs.numpy()[None]).shape == (1, B, ACT)
     for _ in range(2):
-        agent.update(batch)
+        agent.update(one_member(batch))
     assert agent.updates == 2
-    assert torch.isfinite(agent.last_critic_loss) and torch.isfinite(agent.last_actor_loss)
+    assert agent.last_critic_loss.shape == agent.last_actor_loss.shape == (1,)
+    assert torch.isfinite(torch.cat([agent.last_critic_loss, agent.last_actor_loss])).all()
 
 
 def test_ensemble_members_are_independent_mlps():
@@ -60,7 +66,7 @@ def test_ensemble_members_are_independent_mlps():
 
 def test_targets_and_actors_unchanged_between_delayed_steps():
     agent = make_agent(policy_delay=3)
-    batch = make_batch()
+    batch = one_member(make_batch())
     actor0 = copy.deepcopy(agent.actor.state_dict())
     targets0 = copy.deepcopy((agent.actor_target.state_dict(), agent.critic_target.state_dict()))
     critic0 = copy.deepcopy(agent.critic.state_dict())
@@ -82,7 +88,7 @@ def test_targets_and_actors_unchanged_between_delayed_steps():
 def test_target_uses_min_over_critics_and_mean_over_actors():
     agent = make_agent(n_actors=3, policy_noise=0.0)
     batch = make_batch()
-    y = agent.critic_target_value(batch)
+    y = agent.critic_target_value(one_member(batch))[0]
     with torch.no_grad():
         a_next = agent.actor_target(batch.next_obs).mean(0).clamp(-1, 1)
         q = agent.critic_target(torch.cat([batch.next_obs, a_next], -1)).squeeze(-1)
@@ -94,9 +100,10 @@ def test_target_uses_min_over_critics_and_mean_over_actors():
 def test_truncation_bootstraps_termination_does_not():
     agent = make_agent(policy_noise=0.0)
     batch = make_batch()
-    y_truncated = agent.critic_target_value(batch)  # a time limit is stored as not terminated
+    # A time limit is stored as not terminated.
+    y_truncated = agent.critic_target_value(one_member(batch))[0]
     batch_term = dataclasses.replace(batch, terminated=torch.ones(B))
-    y_terminal = agent.critic_target_value(batch_term)
+    y_terminal = agent.critic_target_value(one_member(batch_term))[0]
     torch.testing.assert_close(y_terminal, batch.reward)
     assert not torch.allclose(y_truncated, batch.reward)
 
@@ -157,9 +164,9 @@ def test_single_actor_q1_is_exactly_td3(terminated):
     noise = torch.randn(batch.action.shape, generator=agent.noise_generator.clone_state())
     ref = td3_reference_update(agent, batch, noise, agent.cfg)
     critic_loss_ref, actor_loss_ref, actor, actor_t, q1, q2, q1_t = ref
-    assert agent.update(batch) is True
-    torch.testing.assert_close(agent.last_critic_loss, critic_loss_ref.detach())
-    torch.testing.assert_close(agent.last_actor_loss, actor_loss_ref.detach())
+    assert agent.update(one_member(batch)) is True
+    torch.testing.assert_close(agent.last_critic_loss[0], critic_loss_ref.detach())
+    torch.testing.assert_close(agent.last_actor_loss[0], actor_loss_ref.detach())
     for mine, theirs in (
         (to_sequential(agent.actor, 0, nn.Tanh()), actor),
         (to_sequential(agent.actor_target, 0, nn.Tanh()), actor_t),
@@ -174,7 +181,7 @@ def test_single_actor_q1_is_exactly_td3(terminated):
 def test_actor_q_min_trains_each_actor_through_min_q():
     agent = make_agent(n_actors=2, actor_q="min")
     obs = make_batch().obs
-    loss, _ = agent.actor_loss(obs)
+    loss, _ = agent.actor_loss(obs[None])
     with torch.no_grad():
         expected = 0.0
         for k in range(2):
@@ -187,7 +194,7 @@ def test_actor_q_min_trains_each_actor_through_min_q():
 def test_best_q_selection_picks_actor_with_larger_min_q():
     agent = make_agent(n_actors=3, action_selection="best_q")
     obs = make_batch().obs
-    chosen = torch.as_tensor(agent.policy(obs.numpy()))
+    chosen = torch.as_tensor(agent.policy(obs.numpy()[None])[0])
     with torch.no_grad():
         actions = agent.actor(obs)
         qs = torch.stack(
@@ -200,7 +207,7 @@ def test_best_q_selection_picks_actor_with_larger_min_q():
 
 def test_state_dict_round_trip_continues_identically():
     a, b = make_agent(), make_agent()
-    batch = make_batch()
+    batch = one_member(make_batch())
     a.update(batch)
     b.load_state_dict(copy.deepcopy(a.state_dict()))
     a.update(batch), b.update(batch)
@@ -258,3 +265,24 @@ def test_solo_adam_is_torch_fused_adam_bit_for_bit_and_shares_its_checkpoints(dt
     assert all(same(nets[0], other) for other in nets[1:])
     with pytest.raises(ValueError, match="one param group"):
         ours2.load_state_dict({"state": {}, "param_groups": []})
+
+
+def test_bf16_weight_copies_follow_every_change_of_the_weights():
+    # The bf16 copies are made once per change of the weights (an optimizer step, a Polyak
+    # step, a load): after each, the agent acts and bootstraps as a fresh agent holding the
+    # same state does, whose copies are new.
+    agent, other = make_agent(precision="bf16"), make_agent(precision="bf16")
+    batch = one_member(make_batch())
+    obs = batch.obs.numpy()[None]
+    before = agent.policy(obs)  # its copies now exist
+    for _ in range(2):  # a critic step, then an actor step and a Polyak update
+        agent.update(batch)
+    fresh = make_agent(precision="bf16")
+    fresh.load_state_dict(copy.deepcopy(agent.state_dict()))
+    assert not (agent.policy(obs) == before).all()
+    assert (agent.policy(obs) == fresh.policy(obs)).all()
+    torch.testing.assert_close(
+        agent.critic_target_value(batch), fresh.critic_target_value(batch), rtol=0, atol=0
+    )
+    agent.load_state_dict(copy.deepcopy(other.state_dict()))  # a load changes them too
+    assert (agent.policy(obs) == other.policy(obs)).all()

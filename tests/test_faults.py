@@ -464,7 +464,7 @@ def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(
 
     from tatd3.process import interrupt_on_signals
     from tatd3.sweep.study import make_storage
-    from tatd3.tracking import mlflow_client
+    from tatd3.tracking_store import mlflow_client
 
     uri = mlflow_db(tmp_path / "mlflow.db")
     client = mlflow_client(uri)

@@ -119,7 +119,7 @@ def test_the_optuna_sink_masks_every_attr_it_stores(tmp_path):
 
 
 def test_the_mlflow_sink_masks_tags_params_and_notes(tmp_path):
-    from tatd3.tracking import get_or_create_experiment, mlflow_client
+    from tatd3.tracking_store import get_or_create_experiment, mlflow_client
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = mlflow_client(uri)

@@ -200,7 +200,7 @@ def _episode_sweep(tmp_path: Path, name: str, compact: bool):
     from tatd3.sweep.objective import SweepContext
     from tatd3.sweep.population import PopulationWorker
     from tatd3.sweep.spec import load_spec
-    from tatd3.train import Trainer
+    from tatd3.trainer import Trainer
 
     params = {
         "train.max_episodes": {"type": "int", "low": 1, "high": 4},
@@ -219,7 +219,7 @@ def _episode_sweep(tmp_path: Path, name: str, compact: bool):
 
     def init(self, *a, **k):
         original(self, *a, **k)
-        self.compact = compact
+        self.hooks.compact = compact
 
     Trainer.__init__ = init
     try:
@@ -391,7 +391,7 @@ def test_the_control_is_never_pruned_and_still_competes():
     the other 7 go on, as they would beside any trial."""
     import optuna
 
-    from tatd3.sweep.spec import make_pruner
+    from tatd3.sweep.pruning import make_pruner
 
     for name in ("halving", "median", "hyperband"):
         rung = {"min_resource": 30} if name != "median" else {}
@@ -417,7 +417,7 @@ def test_halving_keeps_the_top_third_of_trials_that_reach_a_rung_together(order)
     ask: of 8 at a rung with reduction factor 3, the best 2 go on."""
     import optuna
 
-    from tatd3.sweep.spec import make_pruner
+    from tatd3.sweep.pruning import make_pruner
 
     pruner = make_pruner({"name": "halving", "min_resource": 30, "reduction_factor": 3})
     study = optuna.create_study(direction="maximize", pruner=pruner)

@@ -66,22 +66,22 @@ def test_population_member_matches_solo_agent_after_updates():
             g.set_state(state)
         for p, solo in enumerate(solos):
             solo_noise = solo.noise_generator.get_state()
-            expected = solo.critic_target_value(batches[p])
+            expected = solo.critic_target_value(stacked([batches[p]]))[0]
             torch.testing.assert_close(targets[p], expected, atol=1e-5, rtol=1e-5)
             solo.noise_generator.set_state(solo_noise)
         pop.update(stacked(batches))
         for p, solo in enumerate(solos):
-            solo.update(batches[p])
+            solo.update(stacked([batches[p]]))
     for p, solo in enumerate(solos):
         state = pop.member_state_dict(p)
         for net in ("actor", "critic", "actor_target", "critic_target"):
             for key, value in getattr(solo, net).state_dict().items():
                 torch.testing.assert_close(state[net][key], value, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(
-            pop.last_critic_loss[p], solo.last_critic_loss, rtol=1e-5, atol=1e-5
+            pop.last_critic_loss[p], solo.last_critic_loss[0], rtol=1e-5, atol=1e-5
         )
         torch.testing.assert_close(
-            pop.last_actor_loss[p], solo.last_actor_loss, rtol=1e-5, atol=1e-5
+            pop.last_actor_loss[p], solo.last_actor_loss[0], rtol=1e-5, atol=1e-5
         )
         assert pop.member_updates[p] == solo.updates == 6
 
@@ -107,7 +107,7 @@ def test_members_with_different_batch_sizes_match_solo_agents(actor_q):
                 groups.append(MemberGroup(members, stacked([batches[p] for p in members])))
         pop.update(groups, np.isin(np.arange(4), learning))
         for p in learning:
-            solos[p].update(batches[p])
+            solos[p].update(stacked([batches[p]]))
         if step == 2:
             assert pop.member_state_dict(3)["updates"] == 0
             for net in ("actor", "critic", "actor_target", "critic_target"):
@@ -119,9 +119,9 @@ def test_members_with_different_batch_sizes_match_solo_agents(actor_q):
         for net in ("actor", "critic", "actor_target", "critic_target"):
             for key, value in getattr(solo, net).state_dict().items():
                 torch.testing.assert_close(state[net][key], value, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(pop.last_critic_loss[p], solo.last_critic_loss)
-        torch.testing.assert_close(pop.last_actor_loss[p], solo.last_actor_loss)
-        torch.testing.assert_close(pop.last_q_mean[p], solo.last_q_mean)
+        torch.testing.assert_close(pop.last_critic_loss[p], solo.last_critic_loss[0])
+        torch.testing.assert_close(pop.last_actor_loss[p], solo.last_actor_loss[0])
+        torch.testing.assert_close(pop.last_q_mean[p], solo.last_q_mean[0])
         assert state["updates"] == solo.updates == (6 if p < 3 else 3)
 
 
@@ -174,7 +174,7 @@ def test_per_member_tau_and_gamma_take_effect():
 
 def test_per_member_exploration_noise_takes_effect(make_config, tmp_path):
     from tatd3.member import Member
-    from tatd3.train import Trainer
+    from tatd3.trainer import Trainer
 
     quiet = make_config("agent.exploration_noise=0.0", "train.learning_starts=0")
     loud = make_config("agent.exploration_noise=0.5", "train.learning_starts=0", "train.seed=1")
@@ -350,7 +350,7 @@ def test_seeds_population_writes_member_dirs_that_evaluate_like_a_solo_agent(tmp
         agent, config = agent_from_checkpoint(state)
         # A member's batched evaluation equals evaluating it alone, to the last bit.
         alone = evaluate_policy(
-            agent.policy,
+            agent.member_policy(0),
             config.env,
             config.train.eval_episodes,
             config.train.seed + EVAL_SEED_OFFSET,
@@ -492,7 +492,7 @@ def test_a_diverged_member_fails_alone_and_its_population_resumes_and_grows(tmp_
 
 def _train_members(make_config, root, budgets, compact: bool, batch_sizes=None):
     from tatd3.member import Member
-    from tatd3.train import Trainer
+    from tatd3.trainer import Hooks, Trainer
 
     configs = [
         make_config(
@@ -506,8 +506,7 @@ def _train_members(make_config, root, budgets, compact: bool, batch_sizes=None):
         for i, n in enumerate(budgets)
     ]
     members = [Member(i, c, root / f"m{i}", None, _null()) for i, c in enumerate(configs)]
-    trainer = Trainer(members, root)
-    trainer.compact = compact
+    trainer = Trainer(members, root, hooks=Hooks(compact=compact))
     trainer.run()
     return trainer, [m.summary for m in members]
 

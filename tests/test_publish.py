@@ -417,9 +417,9 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     broken = table.copy()
     broken.loc[broken["state"] == "COMPLETE", "value"] = None  # a hand-edited table
     broken.to_csv(tmp_path / "broken.csv", index=False)
-    bad = subprocess.run([*restore[:2], str(tmp_path / "broken.csv"), *restore[3:4], "--storage",
-                          f"sqlite:///{tmp_path / 'broken.db'}"], capture_output=True, text=True,
-                         env=env, timeout=120)  # fmt: skip
+    bad = subprocess.run([*TATD3, "restore-study", str(tmp_path / "broken.csv"), str(spec),
+                          "--storage", f"sqlite:///{tmp_path / 'broken.db'}"],
+                         capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "values should be set" in bad.stderr, bad.stderr
     assert not (tmp_path / "broken.db").exists()  # checked before anything is written
     # Publishing again (the study went on) replaces the copies; it does not add a second set.

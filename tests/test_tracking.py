@@ -90,7 +90,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
     mlflow_db(tmp_path / "mlflow.db")
     from tatd3.analysis import load_histories
     from tatd3.checkpoint import load_checkpoint
-    from tatd3.tracking import RESUMED_KEY
+    from tatd3.tracking_store import RESUMED_KEY
 
     # Bigger networks slow the run so the kill lands between two checkpoints (every 1000).
     args = [
@@ -164,7 +164,7 @@ def test_resume_whose_replay_differs_supersedes_the_killed_process_points(
     # CPU replays 300 exactly but ends its next episode at 400 with another return: from
     # there its points count, and the killed process's after 200 (300, 500) do not.
     from tatd3.analysis import EPISODE, load_histories
-    from tatd3.tracking import RESUMED_KEY
+    from tatd3.tracking_store import RESUMED_KEY
 
     uri = store(tmp_path)
     cfg = make_config("tracking.enabled=true", f"tracking.uri={uri}", "tracking.video=false")

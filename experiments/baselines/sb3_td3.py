@@ -41,7 +41,7 @@ from tatd3.evaluation import evaluate_policy
 from tatd3.member import EVAL_SEED_OFFSET
 from tatd3.process import interrupt_on_signals, machine_name, running_clock
 from tatd3.run import RunPaths, build_summary
-from tatd3.tracking import get_or_create_experiment
+from tatd3.tracking_store import get_or_create_experiment
 
 ZOO = {
     "gamma": 0.98,

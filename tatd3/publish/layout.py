@@ -23,7 +23,7 @@ from pathlib import Path
 
 from tatd3.errors import UserError
 from tatd3.masking import sqlite_file
-from tatd3.tracking import get_or_create_experiment, mlflow_client
+from tatd3.tracking_store import get_or_create_experiment, mlflow_client
 
 
 def convert_study(uri: str, study: str, values: dict[int, float] | None = None) -> dict:

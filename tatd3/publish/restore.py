@@ -32,7 +32,8 @@ import pandas as pd
 from tatd3.errors import UserError
 from tatd3.masking import mask_text, sqlite_file
 from tatd3.sweep.objective import metric_name
-from tatd3.sweep.spec import load_spec, spec_summary
+from tatd3.sweep.spec import load_spec
+from tatd3.sweep.spec_checks import spec_summary
 
 STATES = {"COMPLETE", "PRUNED", "FAIL"}
 

@@ -124,8 +124,8 @@ def evals_of_state(state: dict) -> pd.DataFrame:
 
 def metric_frame(client, run_id: str, keys: dict[str, str]) -> pd.DataFrame:
     """The run's histories of ``keys`` side by side, one row per step, renamed; without the
-    points a resume superseded (``tatd3.tracking.live_points``), the latest at a step."""
-    from tatd3.tracking import live_points, resume_markers
+    points a resume superseded (``tatd3.tracking_store.live_points``), the latest at a step."""
+    from tatd3.tracking_store import live_points, resume_markers
 
     markers = resume_markers(client, run_id)
     columns = {}

@@ -5,7 +5,7 @@
 - :mod:`~tatd3.sweep.objective`: one trial = ``train(cfg, report=...)`` per seed;
 - :mod:`~tatd3.sweep.workers`: worker processes, signals and re-queueing;
 - :mod:`~tatd3.sweep.export`: ``tatd3 best``'s export and validation;
-- :mod:`~tatd3.sweep.cli`: the ``sweep`` and ``best`` verbs.
+- :mod:`~tatd3.sweep.cli`, :mod:`~tatd3.sweep.best_cli`: the ``sweep`` and ``best`` verbs.
 """
 
 import importlib

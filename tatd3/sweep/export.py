@@ -15,7 +15,7 @@ from tatd3.masking import mask_uri
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.sweep.measures import frame_budget
 from tatd3.sweep.objective import MakeConfig, format_value
-from tatd3.sweep.spec import trial_overrides
+from tatd3.sweep.spec_checks import trial_overrides
 from tatd3.sweep.study import best_table, fresh_seeds
 from tatd3.sweep.validation import CONTROL, control_row, rank_validation, test_run
 from tatd3.tracking import make_logger
@@ -191,7 +191,7 @@ def validate_top(
         )  # fmt: skip
     dirs = [where / d for d in plan["dirs"]]
     try:
-        summaries = _train_validation(
+        summaries = train_plan(
             where,
             plan,
             dirs,
@@ -353,7 +353,7 @@ def _fresh(config, run_dir: Path, resumed: bool) -> None:
     shutil.rmtree(run_dir, ignore_errors=True)
 
 
-def _train_validation(
+def train_plan(
     where: Path,
     plan: dict,
     dirs: list[Path],

@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import optuna
 
-from tatd3.member import Member
+from tatd3.member import Member, MemberState
 from tatd3.run import is_population, read_population, write_population
 from tatd3.sweep.objective import SweepContext, format_value, trial_overrides, trial_value
 from tatd3.sweep.study import create_study
 from tatd3.tracking import make_logger
-from tatd3.train import Trainer
+from tatd3.trainer import Hooks, Trainer
 
 LINEAGE_CSV = "lineage.csv"
 LINEAGE_PNG = "lineage.png"
@@ -114,10 +114,7 @@ class PbtRun:
             members.append(member)
             self.trials.append(trial.number)
             self.history.append([{"step": 0, **params}])
-        self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
-        self.trainer.manifest_extra = self.state
-        self.trainer.status_extra = self.status
-        self.trainer.revivable = True  # a diverged member waits for the next round
+        self.trainer = Trainer(members, self.dir, status=True, hooks=self._hooks())
 
     def _resume(self) -> None:
         from tatd3.config import from_dict
@@ -141,11 +138,13 @@ class PbtRun:
                 member.config, agent=from_dict(state["config"]).agent
             )
             members.append(member)
-        self.trainer = Trainer(members, self.dir, status=True)  # a line per checkpoint
-        self.trainer.manifest_extra = self.state
-        self.trainer.status_extra = self.status
-        self.trainer.revivable = True  # a diverged member waits for the next round
+        self.trainer = Trainer(members, self.dir, status=True, hooks=self._hooks())
         self.trainer.load()
+
+    def _hooks(self) -> Hooks:
+        # A status line per checkpoint with the rounds; a diverged member waits for the
+        # next round.
+        return Hooks(manifest_extra=self.state, status_extra=self.status, revivable=True)
 
     def state(self) -> dict:
         """What a checkpoint must hold to resume the rounds exactly."""
@@ -182,16 +181,18 @@ class PbtRun:
         A member whose budget has ended (or that was stopped) neither copies nor is copied.
         No round until every training member has an evaluation."""
         members = self.trainer.members
-        live = [p for p, m in enumerate(members) if not m.done or m.diverged]
-        if len(live) < 2 or any(not members[p].diverged and not members[p].evals for p in live):
+        diverged = [m.state is MemberState.DIVERGED for m in members]
+        live = [p for p, m in enumerate(members) if not m.done or diverged[p]]
+        if len(live) < 2 or any(not diverged[p] and not members[p].evals for p in live):
             return
         scores = [
-            -math.inf if m.diverged else m.evals[-1]["mean"] if m.evals else None for m in members
+            -math.inf if diverged[p] else m.evals[-1]["mean"] if m.evals else None
+            for p, m in enumerate(members)
         ]
         order = [live[i] for i in np.argsort([scores[p] for p in live])]
         n = max(1, int(len(live) * self.pbt.quantile))
         bottom = order[:n]
-        top = [p for p in order[-n:] if not members[p].diverged]
+        top = [p for p in order[-n:] if not diverged[p]]
         if not top:
             return
         self.rounds += 1
@@ -203,17 +204,9 @@ class PbtRun:
             m.logger.log_metrics({f"pbt/{k}": float(v) for k, v in values.items()}, m.env_steps)
 
     def _copy(self, src: int, dst: int, scores: list[float]) -> None:
-        members, agent = self.trainer.members, self.trainer.agent
+        members = self.trainer.members
         source, target = members[src], members[dst]
-        agent.copy_member(source.row, target.row)  # PBT keeps every member in the stack
-        revived = target.diverged is not None
-        if revived:
-            # It trains again, from a new episode (its env may hold NaN states) and with its
-            # parent's replay buffer (its own holds what its diverged policy did).
-            target.diverged, target.done = None, False
-            target.reset_env()
-        if self.pbt.copy_buffer or revived:
-            target.buffer.load_state_dict(source.buffer.state_dict())
+        self.trainer.exploit(src, dst, self.pbt.copy_buffer)
         old = _agent_values(source.config)
         new = {}
         for key, dist in self.spec.params.items():
@@ -223,10 +216,7 @@ class PbtRun:
                 factors = self.pbt.perturb.get(key, [0.8, 1.25])
                 new[key] = _perturb(dist, old[key], factors, self.rng)
         values = {key.split(".", 1)[1]: value for key, value in new.items()}
-        agent_cfg = dataclasses.replace(source.config.agent, **values)
-        target.config = dataclasses.replace(target.config, agent=agent_cfg)
-        agent.set_member_config(target.row, agent_cfg)
-        self.trainer._batch = None  # batch sizes may have changed
+        self.trainer.set_member_agent(dst, dataclasses.replace(source.config.agent, **values))
         step = target.step
         self.history[dst] = [*self.history[src], {"step": step, **new}]
         self.lineage.append(
@@ -267,8 +257,8 @@ class PbtRun:
         png = lineage_figure(self.lineage, self.trainer.members, self.dir / LINEAGE_PNG)
         self.study.set_user_attr("pbt_lineage", self.lineage)
         for m in self.trainer.members:
-            if m.diverged:  # no round revived it before the others' budgets ended
-                m.logger.finish("FAILED", error=m.diverged)
+            if m.state is MemberState.DIVERGED:  # no round revived it before the end
+                m.logger.finish("FAILED", error=m.reason)
         told = {t.number for t in self.study.get_trials(deepcopy=False) if t.state.is_finished()}
         for p, m in enumerate(self.trainer.members):
             if self.trials[p] in told:  # a rerun of a finished PBT

@@ -21,8 +21,8 @@ import time
 import optuna
 
 from tatd3 import notices, phases
-from tatd3.errors import StopTraining, UnreachedMeasure
-from tatd3.member import Member, write_resolved_config
+from tatd3.errors import UnreachedMeasure
+from tatd3.member import Member, MemberState, write_resolved_config
 from tatd3.progress import Progress
 from tatd3.run import RunPaths
 from tatd3.sweep.measures import Measure, frame_budget
@@ -42,14 +42,10 @@ from tatd3.sweep.study import (
     slot_seeds,
 )
 from tatd3.tracking import TrackingUnavailable, make_logger
-from tatd3.train import Trainer
+from tatd3.trainer import Trainer
 
 STALE_SECONDS = 300  # a trial of another host whose worker was not seen for this long is dead
 SEEN_EVERY = 30.0
-
-
-class PrunedTrial(StopTraining):
-    """The pruner stopped this trial."""
 
 
 class TrialSlots:
@@ -142,8 +138,7 @@ class TrialSlots:
             self.trial.report(self.measure.across(values), s)
         if by_step and self.trial.should_prune():
             self.pruned = True
-            for m in self.members:
-                m.stopped = PrunedTrial(f"pruned at step {max(by_step)}")
+            self.pruned_at = max(by_step)
             self.stop_rest()
 
     def make_members(self, slots: list[int]) -> list[Member]:
@@ -206,7 +201,7 @@ class TrialSlots:
         reason = f"pruned at step {self.pruned_at}" if self.pruned_at is not None else "pruned"
         for m in self.members:
             if not m.done:
-                m.done, m.stopped = True, PrunedTrial(reason)
+                m.end(MemberState.STOPPED, reason)
                 m.logger.finish("KILLED", error=reason)
 
     def finished(self) -> bool:
@@ -215,11 +210,11 @@ class TrialSlots:
     def tell(self) -> None:
         """COMPLETE with the aggregated objective, PRUNED, or FAIL; tags the child runs."""
         spec = self.ctx.spec
-        failed = [m.failed for m in self.members if m.failed]
+        failed = [m.reason for m in self.members if m.state is MemberState.FAILED]
         if failed:
             self.fail(failed[0])
             return
-        if any(m.stopped is not None for m in self.members):
+        if any(m.state is MemberState.STOPPED for m in self.members):
             self.state = "PRUNED"
             self.study.tell(self.trial, state=optuna.trial.TrialState.PRUNED)
         else:
@@ -248,7 +243,7 @@ class TrialSlots:
         self.study.tell(self.trial, state=optuna.trial.TrialState.FAIL)
         for m in self.members:
             if not m.done:
-                m.done = True
+                m.end(MemberState.STOPPED if requeue else MemberState.FAILED, reason)
                 m.logger.finish("KILLED" if requeue else "FAILED", error=reason)
             m.logger.set_tags({"trial_state": "FAIL"})
         if requeue:

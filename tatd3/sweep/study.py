@@ -16,7 +16,9 @@ import optuna
 from tatd3.errors import UserError
 from tatd3.masking import mask_text, mask_uri, mask_value, sqlite_file
 from tatd3.process import uninterrupted
-from tatd3.sweep.spec import SweepSpec, make_pruner, make_sampler
+from tatd3.sweep.pruning import make_pruner
+from tatd3.sweep.spec import SweepSpec
+from tatd3.sweep.spec_checks import make_sampler
 
 if TYPE_CHECKING:
     from tatd3.sweep.objective import SweepContext
