@@ -24,6 +24,7 @@ verbs:
   evaluate   deterministic evaluation    tatd3 evaluate run=<run dir> episodes=100 [video=true]
   sweep      Optuna search               tatd3 sweep sweeps/future_work.yaml n_trials=20 workers=2
   best       best trials, export config  tatd3 best study=<name> [top=5 out=... validate=true]
+  compare    configs against a control   tatd3 compare arms.a=<exp or "k=v"> control=<exp> seeds=10
   report     figures and tables          tatd3 report [out=reports/]
   ui         MLflow and optuna-dashboard tatd3 ui [tracking.uri= storage=]
   bench      throughput vs SB3/SBX TD3   tatd3 bench [--json]
@@ -41,6 +42,7 @@ VERBS = {
     "best": "tatd3.sweep.best_cli:cmd_best",
     "report": "tatd3.report:cmd_report",
     "bench": "tatd3.bench:cmd_bench",
+    "compare": "tatd3.compare:cmd_compare",
     "publish": "tatd3.publish.cli:cmd_publish",
     "publish-study": "tatd3.publish.study:cmd_publish_study",
     "restore-study": "tatd3.publish.restore:cmd_restore_study",

@@ -100,8 +100,8 @@ class Checkpoints:
                 m.end(state, entry.get("reason") or f"{state.value} before the resume")
                 m.logger.leave()
             elif state is MemberState.DIVERGED:  # waits for a PBT round to revive it
+                m.end(state, entry["reason"])  # before the load, which replays it as such
                 self._load_member(m, m.paths.checkpoint_at(self.step))
-                m.end(state, entry["reason"])
             else:
                 self._load_member(m, m.paths.checkpoint_at(self.step))
 
