@@ -22,6 +22,15 @@ from tatd3.checkpoint import load_checkpoint
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 
+def tatd3(cmd: list[str], env: dict | None = None, cwd=None, **_) -> subprocess.CompletedProcess:
+    """``cmd`` as ``subprocess.run(cmd, capture_output=True, text=True)`` gives it back; a
+    ``tatd3`` verb runs in this process (:func:`conftest.in_process`: 3 to 7 s of imports
+    saved), a script in its own."""
+    if cmd[: len(TATD3)] == TATD3:
+        return run_cli(*cmd[len(TATD3) :], cwd=cwd or REPO, env=env)
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd, timeout=300)
+
+
 @pytest.mark.slow
 def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_db):
     uri = mlflow_db(tmp_path / "mlflow.db")
@@ -50,14 +59,14 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     other = f"sqlite:///{tmp_path / 'other.db'}"
     for needle in ("no MLflow store at", summary["mlflow_run_id"]):
         wrong = {**os.environ, "MLFLOW_TRACKING_URI": other}
-        miss = subprocess.run([*script, "run", str(run_dir), "pend_tatd3_s0"],
+        miss = tatd3([*script, "run", str(run_dir), "pend_tatd3_s0"],
                               capture_output=True, text=True, env=wrong, timeout=120)  # fmt: skip
         assert miss.returncode != 0 and needle in miss.stderr, miss.stderr
         assert len(miss.stderr.strip().splitlines()) == 1, miss.stderr
         assert list(results.iterdir()) == [], miss.stderr
         MlflowClient(tracking_uri=other).search_experiments()  # now a store, without the run
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
-    pub = subprocess.run(
+    pub = tatd3(
         [
             *script,
             "run",
@@ -103,7 +112,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     assert ev.returncode == 0, ev.stderr
     again = json.loads((got / "eval.json").read_text())
     assert again["mean"] == pytest.approx(published["mean"])
-    table = subprocess.run([*script, "table"], capture_output=True, text=True, env=env, timeout=120)
+    table = tatd3([*script, "table"], capture_output=True, text=True, env=env, timeout=120)
     assert table.returncode == 0, table.stderr
     row = [line for line in table.stdout.splitlines() if line.startswith("| pend_tatd3 |")]
     assert len(row) == 1 and "not reached" in row[0]
@@ -111,7 +120,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     assert row[0].split("|")[6].strip() == str(config["train"]["eval_episodes"])  # its protocol
     # The published store holds the run's copy, whole, with the test evaluations; publishing
     # the name again replaces the copy rather than adding one.
-    from tatd3.publish import runs as publish
+    from tatd3.publish import store as pubstore
 
     store = f"sqlite:///{results / 'mlflow.db'}"
     source, dst = MlflowClient(tracking_uri=uri), MlflowClient(tracking_uri=store)
@@ -131,7 +140,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     assert copy.data.metrics["test/policy_mean"] == pytest.approx(published["mean"])
     final = json.loads((got / "eval_final.json").read_text())["mean"]
     assert copy.data.metrics["test/final_mean"] == pytest.approx(final)
-    new_id = publish.store_run(uri, summary["mlflow_run_id"], "pend_tatd3_s0", got,
+    new_id = pubstore.store_run(uri, summary["mlflow_run_id"], "pend_tatd3_s0", got,
                                results / "mlflow.db", summary["env_steps"])  # fmt: skip
     import sqlite3  # MLflow's client caches its engine per URI: read the renamed file anew
 
@@ -142,7 +151,7 @@ def test_published_run_matches_mlflow_and_its_policy_evaluates(tmp_path, mlflow_
     with sqlite3.connect(results / "mlflow.db") as db:
         assert db.execute(active).fetchall() == [(new_id,)] and new_id != copy.info.run_id
     # A folder published before the store existed goes in from its CSVs, in place of the copy.
-    imported = publish.import_folder(got, results / "mlflow.db", {"train.utd": "1"}, "tatd3")
+    imported = pubstore.import_folder(got, results / "mlflow.db", {"train.utd": "1"}, "tatd3")
     with sqlite3.connect(results / "mlflow.db") as db:
         now_active = db.execute(active).fetchall()
         evals_logged = db.execute(
@@ -206,7 +215,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     # Without config.yaml (a PBT member has none), the checkpoint's config is published.
     config = yaml.safe_load((run_dir / "config.yaml").read_text())
     (run_dir / "config.yaml").unlink()
-    pub = subprocess.run(
+    pub = tatd3(
         [*script, "run", str(run_dir), "killed_s0"], capture_output=True, text=True, env=env
     )
     assert pub.returncode == 0, pub.stderr
@@ -230,7 +239,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     assert not (pub_dir / "killed_s0/best.pt").exists()
     # --test-best (a snapshot of unfinished runs): the best policy so far, and its test over
     # --episodes, which `tatd3 evaluate` repeats on the copy.
-    tested = subprocess.run(
+    tested = tatd3(
         [*script, "run", str(run_dir), "killed_best_s0", "--test-best", "--episodes", "3"],
         capture_output=True,
         text=True,
@@ -247,7 +256,7 @@ def test_killed_run_publishes_what_its_checkpoint_holds(tmp_path, mlflow_db):
     assert again.returncode == 0, again.stderr
     assert json.loads((folder / "eval.json").read_text())["returns"] == result["returns"]
     # Where the unfinished runs stand, one row each (a snapshot's table.md).
-    rows = subprocess.run([*script, "progress"], capture_output=True, text=True, env=env)
+    rows = tatd3([*script, "progress"], capture_output=True, text=True, env=env)
     assert rows.returncode == 0, rows.stderr
     (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| killed_best_s0 ")]
     cells = [c.strip() for c in row.strip("|").split("|")]
@@ -285,9 +294,7 @@ def _check_merge_progress(tmp_path, snapped, script, env):
     (published / "finished_s0").mkdir(parents=True)
     (published / "finished_s0/summary.json").write_text("{}")
     merge = [*script[:-1], str(now), "merge-progress", str(last), "--cpu", "this CPU"]
-    out = subprocess.run(
-        [*merge, "--published", str(published)], capture_output=True, text=True, env=env
-    )
+    out = tatd3([*merge, "--published", str(published)], env=env)
     assert out.returncode == 0, out.stderr
     assert sorted(p.name for p in now.iterdir()) == ["behind_s0", "further_s0", "not_restarted_s0"]
 
@@ -299,9 +306,7 @@ def _check_merge_progress(tmp_path, snapped, script, env):
     assert "behind_s0" not in out.stdout
     stamps = {p.parent.name: json.loads(p.read_text())["cpu"] for p in now.glob("*/snapshot.json")}
     assert stamps == {"further_s0": "other CPU", "behind_s0": "this CPU"}
-    rows = subprocess.run(
-        [*script[:-1], str(now), "progress"], capture_output=True, text=True, env=env
-    )
+    rows = tatd3([*script[:-1], str(now), "progress"], capture_output=True, text=True, env=env)
     (row,) = [line for line in rows.stdout.splitlines() if line.startswith("| further_s0 ")]
     assert row.rstrip().endswith("| then, other CPU |")
 
@@ -355,7 +360,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     out = tmp_path / "published"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     script = [*TATD3, "publish-study", "s"]
-    pub = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
+    pub = tatd3([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
                          capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
     assert pub.returncode == 0, pub.stderr
     table = pd.read_csv(out / "trials.csv")
@@ -399,7 +404,7 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     }))  # fmt: skip
     restore = [*TATD3, "restore-study", str(out / "trials.csv"),
                str(spec), "--storage", restored_uri, "train.progress=false"]  # fmt: skip
-    done = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
+    done = tatd3(restore, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0 and "12 trials" in done.stdout, done.stderr
     restored = optuna.load_study(study_name="s", storage=restored_uri)
     assert restored.metric_names == ["eval/mean (last 3)"]  # the spec's measure, as in a sweep
@@ -411,19 +416,19 @@ def test_published_study_has_its_trials_figures_and_mlflow_runs(tmp_path, mlflow
     best = restored.best_trial
     assert best.user_attrs["overrides"][:2] == ["+experiment=paper_normal", "train.progress=false"]
     assert f"agent.batch_size={best.params['agent.batch_size']}" in best.user_attrs["overrides"]
-    again = subprocess.run(restore, capture_output=True, text=True, env=env, timeout=120)
+    again = tatd3(restore, capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and again.stderr.strip().count("\n") == 0
     assert "already exists" in again.stderr and "Traceback" not in again.stderr
     broken = table.copy()
     broken.loc[broken["state"] == "COMPLETE", "value"] = None  # a hand-edited table
     broken.to_csv(tmp_path / "broken.csv", index=False)
-    bad = subprocess.run([*TATD3, "restore-study", str(tmp_path / "broken.csv"), str(spec),
+    bad = tatd3([*TATD3, "restore-study", str(tmp_path / "broken.csv"), str(spec),
                           "--storage", f"sqlite:///{tmp_path / 'broken.db'}"],
                          capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "values should be set" in bad.stderr, bad.stderr
     assert not (tmp_path / "broken.db").exists()  # checked before anything is written
     # Publishing again (the study went on) replaces the copies; it does not add a second set.
-    again = subprocess.run([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
+    again = tatd3([*script, "--storage", storage, "--tracking", uri, "--out", str(out)],
                            capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
     assert again.returncode == 0, again.stderr
     copied = MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}")
@@ -452,7 +457,7 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     assert static.returncode == 0, static.stderr
     members = tmp_path / "runs/sweeps/pbt_future_work/pbt"
     script = [sys.executable, str(REPO / "experiments/pbt_vs_static.py"), "--pbt", str(members)]
-    out = subprocess.run([*script, "--static", str(tmp_path / "static"), "--out",
+    out = tatd3([*script, "--static", str(tmp_path / "static"), "--out",
                           str(tmp_path / "cmp")], capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
     # 4 x 1200 frames against 2 x 2000: not the same total, and the line says so.
@@ -487,7 +492,7 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     assert table.iloc[1]["final_eval_median"] == pytest.approx(best_final)
     assert (tmp_path / "cmp/curves.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "cmp/sources.json").read_text())["static"]
-    bad = subprocess.run([*script, "--static", str(tmp_path / "nope"), "--out",
+    bad = tatd3([*script, "--static", str(tmp_path / "nope"), "--out",
                           str(tmp_path / "bad")], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
@@ -575,7 +580,7 @@ def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
     episodes, checked against its own CSVs; a bad --episodes is one line and exit 2."""
     script = [sys.executable, str(REPO / "experiments/episode_cut.py")]
     results = REPO / "experiments/results"
-    out = subprocess.run([*script, str(results), "--out", str(tmp_path / "cut.csv")],
+    out = tatd3([*script, str(results), "--out", str(tmp_path / "cut.csv")],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
     table = pd.read_csv(tmp_path / "cut.csv")
@@ -596,7 +601,7 @@ def test_episode_cut_reads_the_published_validation_at_300_episodes(tmp_path):
     whole = pd.read_csv(results / "future_work/validation.csv")
     assert set(table["trial"]) == set(whole["trial"])  # every validated config, 5 seeds each
     assert table.groupby("trial").size().eq(5).all()
-    bad = subprocess.run([*script, str(results), "--episodes", "50"], capture_output=True,
+    bad = tatd3([*script, str(results), "--episodes", "50"], capture_output=True,
                          text=True)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.splitlines() == ["--episodes=50 is invalid; allowed: an integer >= 100"]
@@ -612,7 +617,7 @@ def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
         for csv in ("episodes.csv", "evals.csv"):
             shutil.copy(src / csv, tmp_path / src.name / csv)
     script = [*TATD3, "publish", "--results", str(tmp_path)]
-    out = subprocess.run([*script, "figures", "normal_tuned", "--name", "tuned.png"],
+    out = tatd3([*script, "figures", "normal_tuned", "--name", "tuned.png"],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(tmp_path / "tuned.png")
@@ -621,7 +626,7 @@ def test_figures_draws_the_published_groups_into_the_named_file(tmp_path):
     # A Hardcore group (its config.yaml names the env): drawn against Hardcore's milestones.
     src = REPO / "experiments/results/hardcore_tatd3_s1"
     shutil.copytree(src, tmp_path / src.name, ignore=shutil.ignore_patterns("*.pt", "*.png"))
-    out = subprocess.run([*script, "figures", "hardcore_tatd3", "--name", "hard.png"],
+    out = tatd3([*script, "figures", "hardcore_tatd3", "--name", "hard.png"],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "hard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -633,7 +638,7 @@ def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
     import sqlite3
     import threading
 
-    from tatd3.publish import runs as publish
+    from tatd3.publish import store as published_store
 
     store = tmp_path / "mlflow.db"
     with sqlite3.connect(store) as db:
@@ -642,7 +647,7 @@ def test_two_publishes_side_by_side_keep_both_edits_of_the_store(tmp_path):
     inside = threading.Event()
 
     def edit(name: str, hold: float) -> None:
-        with publish.editing(store) as uri:
+        with published_store.editing(store) as uri:
             inside.set()
             time.sleep(hold)  # the other edit starts meanwhile
             con = sqlite3.connect(uri.removeprefix("sqlite:///"))

@@ -16,7 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from tatd3.publish.runs import RESULTS, STORE, PublishError, import_folder, publish_run
+from tatd3.publish.runs import RESULTS, STORE, PublishError, publish_run
+from tatd3.publish.store import import_folder
 from tatd3.publish.tables import (
     figures,
     merge_progress,

@@ -12,7 +12,8 @@ import yaml
 
 from tatd3.analysis import MILESTONES
 from tatd3.checkpoint import write_json
-from tatd3.publish.runs import EVAL_BEST, PublishError, group_of
+from tatd3.publish.runs import EVAL_BEST, PublishError
+from tatd3.publish.store import group_of
 from tatd3.run import CONFIG, SOLVED_THRESHOLD, SUMMARY
 from tatd3.run import VALIDATION_PLAN as PLAN
 from tatd3.run import VALIDATION_TESTS as TESTS

@@ -53,7 +53,7 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
             + (f" ({pruned} pruned: a pruned trial's value is an early rung's)" if pruned else "")
         )
     # Torch comes in here (export and validation train), after the last refusal.
-    from tatd3.sweep.export import export_best, validate_top
+    from tatd3.sweep.export import export_best
 
     # By default under the working directory (conf/experiment/best/), which every verb searches.
     out = _export_path(opts["out"], opts["study"])
@@ -64,9 +64,15 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     else:
         best = export_best(study, out, storage)
         print(f"best trial {best['trial']} exported to {out}  ({_train_hint(out)})")
-    if not opts["validate"]:
-        return 0
+    if opts["validate"]:
+        _validate(study, opts, overrides, command_line)
+    return 0
+
+
+def _validate(study, opts: dict, overrides: list[str], command_line: str) -> None:
+    """``validate=true``: the top trials (and the control) on fresh seeds, or the next part."""
     from tatd3.process import interrupt_on_signals
+    from tatd3.sweep.export import validate_top
 
     interrupt_on_signals()  # SIGTERM stops a validation as Ctrl-C does: runs KILLED
     results, where, left = validate_top(
@@ -89,9 +95,8 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
             f"\nvalidation: {runs} left in {where}; go on with: tatd3 best "
             f"study={opts['study']} validate=true resume={where}{again}"
         )
-        return 0
+        return
     _print_validation(results, where, opts["seeds"])
-    return 0
 
 
 def _export_path(out: str, study: str) -> Path:
