@@ -42,6 +42,7 @@ KEYS = {
     "threshold": "",
     "name": "compare",
     "out": "runs/compare",
+    "plan_only": False,
 }
 MEASURES = ("train_mean_at_episode", "last_k_mean", "best", "final", "eval_auc")
 # Keys that change how a run is kept or shown, not what it computes: left out of its key.
@@ -53,8 +54,11 @@ SEARCHED = ("runs", "experiments/results")
 
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     """tatd3 compare arms.<name>=<experiment or "k=v ..."> ... control=<experiment or
-    "k=v ..."> seeds=N [first_seed=2000 measure= threshold= name=compare out=runs/compare]
-    [overrides for every arm]"""
+    "k=v ..."> seeds=N [first_seed=2000 measure= threshold= name=compare out=runs/compare
+    plan_only=false] [overrides for every arm]
+
+    plan_only=true writes the plan and says what is reused and what would train, and trains
+    nothing (the table too, where nothing is left to train)."""
     if any(a in ("-h", "--help") for a in args):
         print(cmd_compare.__doc__)
         return 0
@@ -69,6 +73,10 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     shown = f"{reused} reused, {len(plan['runs']) - reused - len(todo)} done, {len(todo)} to train"
     print(f"compare {opts['name']!r}: {len(plan['arms'])} arms and the control x seeds "
           f"{_seed_text(plan['seeds'])} ({shown}); plan in {where / PLAN}", flush=True)  # fmt: skip
+    if todo and opts["plan_only"]:
+        print("plan_only=true: nothing trained; to train: "
+              + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
+        return 0
     if todo:
         from tatd3.process import interrupt_on_signals
 
@@ -181,11 +189,8 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
     new one; every run with its key, and the finished run that serves it where there is one.
     Refused in one line, before anything is written: an arm that does not compose, a measure
     its budget cannot reach, a changed arm or measure, fewer seeds than planned."""
-    from tatd3.process import native_bf16, resolve_precision
-
     where = Path(opts["out"]) / opts["name"]
     seeds = list(range(opts["first_seed"], opts["first_seed"] + opts["seeds"]))
-    native = native_bf16()
     old = _read(where)
     if old is not None:  # the arms planned before stay in, after the control
         arms = {**old["arms"], **arms}
@@ -203,10 +208,35 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
         measure.check_reachable(config, f"arms.{name}" if name != "control" else "control")
     if old is not None:
         _refuse_changes(old, arms, common, seeds, measure, opts)
+    plan = {
+        "name": opts["name"],
+        "seeds": seeds,
+        "arms": {k: v for k, v in arms.items() if k != "control"},
+        "control": arms["control"],
+        "common": common,
+        "measure": dataclasses.asdict(measure),
+        "threshold": opts["threshold"] if opts["threshold"] != "" else None,
+        "runs": _runs(opts["name"], arms, configs, common, seeds, where),
+    }
+    from tatd3.checkpoint import write_json
+
+    where.mkdir(parents=True, exist_ok=True)
+    write_json(where / PLAN, plan)
+    return plan, where
+
+
+def _runs(compare: str, arms: dict, configs: dict, common: list, seeds: list, where: Path) -> list:
+    """Every run of the plan (arm by arm, seed by seed): its key, its folder here, its
+    overrides, and the finished run elsewhere that serves it, if one does."""
+    from tatd3.agent import resolve_device
+    from tatd3.process import native_bf16, resolve_precision
+
+    native = native_bf16()
     index = finished_runs([Path(p) for p in SEARCHED])
     runs = []
     for name, config in configs.items():
-        precision = resolve_precision(config.agent.precision, "cpu", native)
+        device = resolve_device(config.device).type
+        precision = resolve_precision(config.agent.precision, device, native)
         for seed in seeds:
             key = run_key(to_dict(config), seed, precision)
             here = where / f"{name}_s{seed}"
@@ -217,24 +247,10 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
                 "arm": name, "seed": seed, "key": key, "dir": f"{name}_s{seed}",
                 "reused": found,
                 "overrides": [*arms[name], *common, f"train.seed={seed}", "train.progress=false",
-                              f"tracking.experiment=compare-{opts['name']}",
-                              f"+tags.compare={opts['name']}", f"+tags.compare_arm={name}"],
+                              f"tracking.experiment=compare-{compare}",
+                              f"+tags.compare={compare}", f"+tags.compare_arm={name}"],
             })  # fmt: skip
-    plan = {
-        "name": opts["name"],
-        "seeds": seeds,
-        "arms": {k: v for k, v in arms.items() if k != "control"},
-        "control": arms["control"],
-        "common": common,
-        "measure": dataclasses.asdict(measure),
-        "threshold": opts["threshold"] if opts["threshold"] != "" else None,
-        "runs": runs,
-    }
-    from tatd3.checkpoint import write_json
-
-    where.mkdir(parents=True, exist_ok=True)
-    write_json(where / PLAN, plan)
-    return plan, where
+    return runs
 
 
 def _measure(opts: dict, config):

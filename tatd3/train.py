@@ -91,14 +91,6 @@ def train_population(
     # now, their runs keep the status they had (a failed resume is not theirs to report).
     closed = _closed_members(Path(population_dir)) if resume else set()
 
-    def close(status: str, error: str) -> None:
-        for m in members:
-            if m.index in closed:
-                if not m.done:  # not loaded yet: load() would have left it
-                    m.logger.leave()
-            elif not m.done:
-                m.logger.finish(status, error=error)
-
     try:
         hooks = Hooks(resume_command=resume_command)
         trainer = Trainer(members, Path(population_dir), status=status, hooks=hooks)
@@ -112,12 +104,23 @@ def train_population(
         summaries = trainer.run()
         write_population(Path(population_dir), members, trainer.step)
     except KeyboardInterrupt:
-        close("KILLED", "interrupted")
+        _close(members, closed, "KILLED", "interrupted")
         raise
     except BaseException as exc:
-        close("FAILED", f"{type(exc).__name__}: {exc}")
+        _close(members, closed, "FAILED", f"{type(exc).__name__}: {exc}")
         raise
     return summaries
+
+
+def _close(members: list[Member], closed: set[int], status: str, error: str) -> None:
+    """After a fault: the runs still open close with ``status``; those closed before the
+    resume (``closed``) are left as they were."""
+    for m in members:
+        if m.index in closed:
+            if not m.done:  # not loaded yet: load() would have left it
+                m.logger.leave()
+        elif not m.done:
+            m.logger.finish(status, error=error)
 
 
 def _closed_members(population_dir: Path) -> set[int]:

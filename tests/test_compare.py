@@ -198,3 +198,16 @@ def test_bad_compare_is_one_line_and_makes_nothing(tmp_path, args, message):
     assert done.returncode == 2, done.stderr
     assert message in done.stderr and done.stderr.strip().count("\n") == 0, done.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_plan_only_writes_the_plan_and_trains_nothing(tmp_path):
+    args = ["arms.a=agent.actor_lr=0.003", "control=agent.actor_lr=0.001", "seeds=2"]
+    done = refused("compare", *BUDGET, *args, "plan_only=true", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "(0 reused, 0 done, 4 to train)" in done.stdout
+    assert "to train: a_s2000, a_s2001, control_s2000, control_s2001" in done.stdout
+    where = tmp_path / "runs" / "compare" / "compare"
+    assert sorted(p.name for p in where.iterdir()) == ["compare_plan.json"]
+    plan = json.loads((where / "compare_plan.json").read_text())
+    # The arm is a change to the control: the control's overrides, then its own.
+    assert plan["arms"]["a"] == ["agent.actor_lr=0.001", "agent.actor_lr=0.003"]
