@@ -71,7 +71,8 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     todo = [i for i, d in enumerate(dirs) if not (d / "summary.json").is_file()]
     reused = sum(r["reused"] is not None for r in plan["runs"])
     shown = f"{reused} reused, {len(plan['runs']) - reused - len(todo)} done, {len(todo)} to train"
-    print(f"compare {opts['name']!r}: {len(plan['arms'])} arms and the control x seeds "
+    n = len(plan["arms"])
+    print(f"compare {opts['name']!r}: {n} arm{'s' * (n != 1)} and the control x seeds "
           f"{_seed_text(plan['seeds'])} ({shown}); plan in {where / PLAN}", flush=True)  # fmt: skip
     if todo and opts["plan_only"]:
         print("plan_only=true: nothing trained; to train: "
