@@ -105,19 +105,19 @@ TINY_TRAIN = [
 ]
 
 # Each: what the user types (a function of the test's folder), and what the one line names.
-# Found by walking every verb's keys: each was a traceback, an exit 0 or 1, a hang, or a
-# store or run made before the refusal.
+# Found by walking every verb's keys (docs/faults.md); each must be one line, exit 2, with no
+# store, study, run dir or MLflow run made.
 REVIEW_CASES = {
-    "best top=-1 (was: every trial but the last)": (
+    "best top=-1": (
         lambda d: ["best", "study=s", "top=-1"],
         "top=-1 is invalid; allowed: an integer >= 1",
     ),
     "best top=0": (lambda d: ["best", "study=s", "top=0"], "top=0 is invalid"),
-    "tracking URI with one slash (was exit 1)": (
+    "tracking URI with one slash": (
         lambda d: ["train", *TINY_TRAIN, "tracking.enabled=true", "tracking.uri=sqlite:/x.db"],
         "tracking.uri='sqlite:/x.db' is malformed: sqlite: is not followed by '//'",
     ),
-    "tracking URI with no slash and a password (was exit 1)": (
+    "tracking URI with no slash and a password": (
         lambda d: [
             "train",
             *TINY_TRAIN,
@@ -126,19 +126,19 @@ REVIEW_CASES = {
         ],
         "tracking.uri='postgresql:***@127.0.0.1/x' is malformed",
     ),  # fmt: skip
-    "tracking URI of an http server with one slash (was exit 1)": (
+    "tracking URI of an http server with one slash": (
         lambda d: ["train", *TINY_TRAIN, "tracking.enabled=true", "tracking.uri=http:/127.0.0.1:1"],
         "http: is not followed by '//'",
     ),
-    "sqlite tracking URI naming no file (was: runs kept nowhere)": (
+    "sqlite tracking URI naming no file": (
         lambda d: ["train", *TINY_TRAIN, "tracking.enabled=true", "tracking.uri=sqlite:///"],
         "tracking.uri='sqlite:///' names no database file",
     ),
-    "tracking URI that is a folder (was exit 1: MLflow 3 refuses its file store)": (
+    "tracking URI that is a folder": (
         lambda d: ["train", *TINY_TRAIN, "tracking.enabled=true", "tracking.uri=mlruns"],
         "tracking.uri='mlruns' is a folder (MLflow's file store)",
     ),
-    "spec int step 0 (was: searched as step 1)": (
+    "spec int step 0": (
         lambda d: [
             "sweep",
             _spec_with(d, {"type": "int", "low": 16, "high": 64, "step": 0}),
@@ -146,7 +146,7 @@ REVIEW_CASES = {
         ],
         "agent.batch_size: step=0 is invalid; allowed: an integer >= 1",
     ),  # fmt: skip
-    "spec float step 0 (was: a ValueError in every trial)": (
+    "spec float step 0": (
         lambda d: [
             "sweep",
             _spec_with(d, {"type": "float", "low": 0.1, "high": 0.5, "step": 0}),
@@ -154,7 +154,7 @@ REVIEW_CASES = {
         ],
         "agent.tau: step=0 is invalid; allowed: a number > 0",
     ),  # fmt: skip
-    "sweep storage in a folder that does not exist, tracking on (was: a RUNNING run)": (
+    "sweep storage in a folder that does not exist, tracking on": (
         lambda d: [
             "sweep",
             _spec_with(d, {"type": "float", "low": 0.1, "high": 0.5}),
@@ -165,7 +165,7 @@ REVIEW_CASES = {
         ],
         "storage='sqlite:///no_such_folder/optuna.db' cannot be created",
     ),  # fmt: skip
-    "train into a deleted experiment (was: a traceback after the run dir)": (
+    "train into a deleted experiment": (
         lambda d: [
             "train",
             *TINY_TRAIN,
@@ -184,20 +184,20 @@ REVIEW_CASES = {
         ],
         "is deleted; allowed: restore it",
     ),  # fmt: skip
-    "evaluate seed=-1 (was: gymnasium's traceback)": (
+    "evaluate seed=-1": (
         lambda d: ["evaluate", "run=nowhere", "seed=-1"],
         "seed=-1 is invalid; allowed: an integer >= 0",
     ),
-    "ui timeout=0 (was: servers started, then refused)": (
+    "ui timeout=0": (
         lambda d: ["ui", "timeout=0"],
         "timeout=0 is invalid",
     ),
     "ui experiment=''": (lambda d: ["ui", "experiment="], "experiment='' is invalid"),
-    "report out= in /proc (was: a traceback)": (
+    "report out= in /proc": (
         lambda d: ["report", "out=/proc/report"],
         "out='/proc/report' cannot be written",
     ),
-    "report out= a file (was: a traceback)": (
+    "report out= a file": (
         lambda d: (d / "notes.txt").write_text("mine") and ["report", "out=notes.txt"],
         "out='notes.txt' is a file",
     ),
