@@ -94,6 +94,20 @@ def local_conf() -> Path | None:
     return local if local.is_dir() and local != CONF_DIR else None
 
 
+def check_experiment(key: str, value: str) -> None:
+    """``value`` names an experiment (``conf/experiment/<value>.yaml``, the package's or the
+    working directory's), else a one-line :class:`UserError` that lists them."""
+    known = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+    local = local_conf()
+    if local is not None:
+        known += sorted(p.stem for p in (local / "experiment").glob("*.yaml"))
+    if value not in known:
+        raise UserError(
+            f"{key}={value!r} is not an experiment; allowed: one of {', '.join(known)}, or "
+            'overrides such as "agent.actor_lr=0.001 agent.batch_size=256"'
+        )
+
+
 def best_dir() -> Path:
     """Where ``tatd3 best`` exports a study's winner: the working directory's
     ``conf/experiment/best/`` (in a clone, the clone's own), found by every verb through

@@ -172,15 +172,7 @@ def _arm(key: str, value: str) -> list[str]:
     """An arm's overrides: ``+experiment=<name>`` for an experiment, else its own list."""
     if "=" in value:
         return shlex.split(value)
-    known = sorted(p.stem for p in (command.CONF_DIR / "experiment").glob("*.yaml"))
-    local = command.local_conf()
-    if local is not None:
-        known += sorted(p.stem for p in (local / "experiment").glob("*.yaml"))
-    if value not in known:
-        raise UserError(
-            f"{key}={value!r} is not an experiment; allowed: one of {', '.join(known)}, or "
-            'overrides such as "agent.actor_lr=0.001 agent.batch_size=256"'
-        )
+    command.check_experiment(key, value)
     return [f"+experiment={value}"]
 
 
@@ -201,12 +193,11 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
         try:
             config = command.load_config([*overrides, *common])
         except UserError as exc:
-            what = f"arms.{name}" if name != "control" else "control"
-            raise UserError(f"{what} does not make a run: {exc}") from None
+            raise UserError(f"{_key(name)} does not make a run: {exc}") from None
         configs[name] = config
     measure = _measure(opts, next(iter(configs.values())))
     for name, config in configs.items():
-        measure.check_reachable(config, f"arms.{name}" if name != "control" else "control")
+        measure.check_reachable(config, _key(name))
     if old is not None:
         _refuse_changes(old, arms, common, seeds, measure, opts)
     plan = {
@@ -224,6 +215,11 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
     where.mkdir(parents=True, exist_ok=True)
     write_json(where / PLAN, plan)
     return plan, where
+
+
+def _key(name: str) -> str:
+    """The command-line key of an arm (``control`` for the control)."""
+    return "control" if name == "control" else f"arms.{name}"
 
 
 def _runs(compare: str, arms: dict, configs: dict, common: list, seeds: list, where: Path) -> list:
@@ -408,9 +404,7 @@ def compare_table(plan: dict, dirs: list[Path]) -> list[dict]:
             row["p_improvement"] = cs.probability_of_improvement(better, worse)
             if threshold is not None:
                 wins_c = sum(sign * v >= sign * threshold for v in control)
-                row["fisher_p"] = cs.fisher(
-                    int(row["success_rate"] * len(mine)), len(mine), wins_c, len(control)
-                )
+                row["fisher_p"] = cs.fisher(wins, len(mine), wins_c, len(control))
         row["values"] = " ".join(f"{s}:{values[arm][s]:.1f}" for s in plan["seeds"])
         rows.append(row)
     return rows

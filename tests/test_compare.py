@@ -111,9 +111,20 @@ def test_an_added_arm_trains_only_itself_and_a_finished_control_serves_another_c
     # Tracked: its runs and its own summary run go to the MLflow experiment compare-other.
     other = _compare(tmp_path, "arms.mid=agent.actor_lr=0.002", "control=agent.actor_lr=0.001",
                      "seeds=2", "name=other", "tracking.enabled=true",
-                     "tracking.uri=sqlite:///mlflow.db")  # fmt: skip
+                     "tracking.uri=sqlite:///mlflow.db", "threshold=-1400")  # fmt: skip
     assert other.returncode == 0, other.stderr
     assert "(2 reused, 0 done, 2 to train)" in other.stdout
+    # Success against threshold=-1400 (the measure is a return: at or above it), and Fisher's
+    # exact test on those counts.
+    rows = _table(tmp_path, "other").set_index("arm")
+    counts = {}
+    for arm, row in rows.iterrows():
+        values = [float(v.split(":")[1]) for v in row["values"].split()]
+        counts[arm] = sum(v >= -1400 for v in values)
+        assert row["success"] == f"{counts[arm]}/2"
+    expected = stats.fisher_exact([[counts["mid"], 2 - counts["mid"]],
+                                   [counts["control"], 2 - counts["control"]]]).pvalue  # fmt: skip
+    assert rows.loc["mid", "fisher_p"] == pytest.approx(expected)
     reused = json.loads((tmp_path / "runs/compare/other/compare_plan.json").read_text())["runs"]
     assert [r["reused"] is not None for r in reused] == [False, False, True, True]
     from mlflow.tracking import MlflowClient

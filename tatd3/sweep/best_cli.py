@@ -156,16 +156,7 @@ def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
             "on with the control it started with"
         )
     if opts["control"] and "=" not in opts["control"]:
-        known = sorted(p.stem for p in (command.CONF_DIR / "experiment").glob("*.yaml"))
-        local = command.local_conf()
-        if local is not None:
-            known += sorted(p.stem for p in (local / "experiment").glob("*.yaml"))
-        if opts["control"] not in known:
-            raise UserError(
-                f"control={opts['control']!r} is not an experiment; allowed: one of "
-                f'{", ".join(known)}, or overrides such as "agent.actor_lr=0.001 '
-                'agent.batch_size=256"'
-            )
+        command.check_experiment("control", opts["control"])
     if opts["resume"]:
         if not opts["validate"]:
             raise UserError(f"resume={opts['resume']!r} needs validate=true")
