@@ -91,15 +91,10 @@ def load_runs(
         exp_ids = [exp.experiment_id]
     else:
         exp_ids = [e.experiment_id for e in client.search_experiments()]
-    clauses = []
-    for key, value in {
-        **(tags or {}),
-        **({"study": study} if study else {}),
-        **({"group": group} if group else {}),
-    }.items():
-        clauses.append(f"tags.`{key}` = {_quote(value)}")
-    for key, value in (params or {}).items():
-        clauses.append(f"params.`{key}` = {_quote(value)}")
+    every_tag = {**(tags or {}), **({"study": study} if study else {}),
+                 **({"group": group} if group else {})}  # fmt: skip
+    clauses = [f"tags.`{key}` = {_quote(value)}" for key, value in every_tag.items()]
+    clauses += [f"params.`{key}` = {_quote(value)}" for key, value in (params or {}).items()]
     mlflow.set_tracking_uri(uri)
     runs = mlflow.search_runs(
         experiment_ids=exp_ids, filter_string=" and ".join(clauses), output_format="pandas"

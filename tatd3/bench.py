@@ -214,6 +214,21 @@ def run_bench(
         )  # fmt: skip
 
 
+def _rounds(contenders: list, rounds: int, steps: int) -> dict[str, list[float]]:
+    """Each contender's env steps/s per round, the contenders alternating within a round."""
+    rates: dict[str, list[float]] = {c.name: [] for c in contenders}
+    for r in range(rounds):
+        for c in contenders:
+            rates[c.name].append(c.run(steps))
+        print(
+            f"bench round {r + 1}/{rounds}: "
+            + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items())
+            + " env steps/s",
+            flush=True,
+        )
+    return rates
+
+
 def _run_bench(
     steps: int,
     rounds: int,
@@ -236,16 +251,7 @@ def _run_bench(
     ):
         if peer is not None:
             contenders.append(peer)
-    rates: dict[str, list[float]] = {c.name: [] for c in contenders}
-    for r in range(rounds):
-        for c in contenders:
-            rates[c.name].append(c.run(steps))
-        print(
-            f"bench round {r + 1}/{rounds}: "
-            + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items())
-            + " env steps/s",
-            flush=True,
-        )
+    rates = _rounds(contenders, rounds, steps)
     result = {
         **_rates_and_roofline(tatd3, td3, rates, steps, precision),
         "precision": precision,
@@ -267,6 +273,18 @@ def _run_bench(
     return result
 
 
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def _ceiling(contender: OurContender, update_flops: float, gemm: float) -> float:
+    """Env steps/s if every update ran at the measured gemm rate and the rest of a step (env,
+    action, sample, logging) cost what it cost here: the best this CPU allows."""
+    parts = contender.breakdown()
+    rest = sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update"))
+    return 1.0 / (update_flops / gemm + rest / 1e3)
+
+
 def _rates_and_roofline(
     tatd3: OurContender,
     td3: OurContender,
@@ -285,18 +303,8 @@ def _rates_and_roofline(
     upd = tatd3.update_only(n_updates)
     upd_td3 = td3.update_only(n_updates)
     sb3, sbx = med.get("sb3_td3"), med.get("sbx_td3")
-
-    def ratio(a, b):
-        return a / b if a is not None and b else None
-
-    def ceiling(contender: OurContender, update_flops: float) -> float:
-        # Env steps/s if every update ran at the measured gemm rate and the rest of a step
-        # (env, action, sample, logging) cost what it cost here: the best this CPU allows.
-        parts = contender.breakdown()
-        rest = sum(v for k, v in parts.items() if k not in ("critic_update", "actor_update"))
-        return 1.0 / (update_flops / gemm + rest / 1e3)
-
-    roof, roof_td3 = ceiling(tatd3, flops), ceiling(td3, flops_td3)
+    ratio = _ratio
+    roof, roof_td3 = _ceiling(tatd3, flops, gemm), _ceiling(td3, flops_td3, gemm)
     return {
         "tatd3_steps_per_s": med["tatd3"],
         "td3_mode_steps_per_s": med["td3_mode"],
@@ -322,6 +330,28 @@ def _rates_and_roofline(
     }
 
 
+# What print_human shows of the result, in its order.
+HUMAN_KEYS = (
+    "tatd3_steps_per_s",
+    "td3_mode_steps_per_s",
+    "sb3_td3_steps_per_s",
+    "sbx_td3_steps_per_s",
+    "ratio",
+    "ratio_td3_mode",
+    "ratio_sbx",
+    "ratio_td3_mode_sbx",
+    "update_only_updates_per_s",
+    "update_only_updates_per_s_td3_mode",
+    "roofline_fraction",
+    "roofline_fraction_td3_mode",
+    "update_only_roofline_fraction",
+    "roofline_steps_per_s",
+    "roofline_steps_per_s_td3_mode",
+    "ratio_at_roofline",
+    "ratio_td3_mode_at_roofline",
+)
+
+
 def print_human(result: dict) -> None:
     """The figures as a short table."""
 
@@ -329,25 +359,7 @@ def print_human(result: dict) -> None:
         return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
 
     print(f"\nmachine: {result['machine']}  ({result['date']})")
-    for key in (
-        "tatd3_steps_per_s",
-        "td3_mode_steps_per_s",
-        "sb3_td3_steps_per_s",
-        "sbx_td3_steps_per_s",
-        "ratio",
-        "ratio_td3_mode",
-        "ratio_sbx",
-        "ratio_td3_mode_sbx",
-        "update_only_updates_per_s",
-        "update_only_updates_per_s_td3_mode",
-        "roofline_fraction",
-        "roofline_fraction_td3_mode",
-        "update_only_roofline_fraction",
-        "roofline_steps_per_s",
-        "roofline_steps_per_s_td3_mode",
-        "ratio_at_roofline",
-        "ratio_td3_mode_at_roofline",
-    ):
+    for key in HUMAN_KEYS:
         print(f"  {key:38s} {fmt(result[key])}")
     print(f"  {'update_flops (GFLOP)':38s} {result['update_flops'] / 1e9:.3f}")
     print(f"  {'gemm_flops_per_s (GFLOP/s)':38s} {result['gemm_flops_per_s'] / 1e9:.1f}")
@@ -387,38 +399,35 @@ def _sizes(raw: str) -> list[int] | None:
     return sizes
 
 
-def cmd_bench(args: list[str], command_line: str = "tatd3 bench") -> int:
-    """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
-    eval_episodes=20 population=1,4,8,16]``."""
+def _bench_options(rest: list[str]) -> dict:
+    """``tatd3 bench``'s key=value options, each checked (a bad one is one line)."""
     from tatd3.command import parse_kv
-    from tatd3.process import default_threads, limit_threads
+    from tatd3.process import default_threads
 
-    as_json = "--json" in args
-    rest = [a for a in args if a != "--json"]
-    if any(a in ("-h", "--help") for a in rest):
-        print(cmd_bench.__doc__)
-        return 0
-    opts = parse_kv(
-        rest,
-        {
-            "steps": 2000,
-            "rounds": 3,
-            "threads": default_threads(),
-            "learning_starts": 1000,
-            "precision": "fp32",
-            "eval_episodes": 20,
-            "population": "",
-            "out": "",
-        },
-        "bench",
-    )
-    sizes = _sizes(opts["population"])
+    defaults = {"steps": 2000, "rounds": 3, "threads": default_threads(), "learning_starts": 1000,
+                "precision": "fp32", "eval_episodes": 20, "population": "", "out": ""}  # fmt: skip
+    opts = parse_kv(rest, defaults, "bench")
     if opts["steps"] < 100 or opts["rounds"] < 1 or opts["threads"] < 1:
         raise UserError("bench needs steps >= 100, rounds >= 1 and threads >= 1")
     if opts["eval_episodes"] < 1 or opts["learning_starts"] < BATCH:
         raise UserError(f"bench needs eval_episodes >= 1 and learning_starts >= {BATCH}")
     if opts["precision"] not in ("fp32", "bf16"):
         raise UserError(f"precision={opts['precision']!r} is not one of: fp32, bf16")
+    return opts
+
+
+def cmd_bench(args: list[str], command_line: str = "tatd3 bench") -> int:
+    """``tatd3 bench [--json] [steps=2000 rounds=3 threads=N learning_starts=1000 precision=fp32
+    eval_episodes=20 population=1,4,8,16]``."""
+    from tatd3.process import limit_threads
+
+    as_json = "--json" in args
+    rest = [a for a in args if a != "--json"]
+    if any(a in ("-h", "--help") for a in rest):
+        print(cmd_bench.__doc__)
+        return 0
+    opts = _bench_options(rest)
+    sizes = _sizes(opts["population"])
     limit_threads(opts["threads"])
     stdout = sys.stdout
     if as_json:

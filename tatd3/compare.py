@@ -64,9 +64,6 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
         return 0
     opts, arms, common = _parse(args)
     plan, where = _plan(opts, arms, common)
-    # Torch comes in here, after the last refusal.
-    from tatd3.sweep.export import train_plan
-
     dirs = [Path(r["reused"]) if r["reused"] else where / r["dir"] for r in plan["runs"]]
     todo = [i for i, d in enumerate(dirs) if not (d / "summary.json").is_file()]
     reused = sum(r["reused"] is not None for r in plan["runs"])
@@ -79,25 +76,7 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
               + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
         return 0
     if todo:
-        from tatd3.process import interrupt_on_signals
-
-        interrupt_on_signals(checkpoint=True)
-        try:
-            # A population in progress (a compare killed before) goes on first; what is
-            # left after it (arms added since) trains next.
-            while todo:
-                sub = _training_plan(plan, todo)
-                run_overrides = [plan["runs"][i]["overrides"] for i in todo]
-                train_plan(where, sub, [dirs[i] for i in todo], command.load_config,
-                           run_overrides, [], 0, (where / "population.json").is_file(),
-                           command_line)  # fmt: skip
-                left = [i for i in todo if not (dirs[i] / "summary.json").is_file()]
-                if left == todo:
-                    raise RuntimeError(f"compare: runs {left} did not finish")
-                todo = left
-        except KeyboardInterrupt:
-            notices.status(f"tatd3 compare: stopped; it goes on with the same command ({where})")
-            raise
+        _train(plan, where, dirs, todo, command_line)
     table = compare_table(plan, dirs)
     _write(where, table, plan)
     config = command.load_config(plan["runs"][0]["overrides"])
@@ -105,6 +84,30 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
         _log_compare(config.tracking.uri, plan, table, where)
     _print_table(table, plan, where)
     return 0
+
+
+def _train(plan: dict, where: Path, dirs: list[Path], todo: list[int], command_line: str) -> None:
+    """Train the plan's runs ``todo``: a population in progress (a compare killed before)
+    goes on first; what is left after it (arms added since) trains next."""
+    # Torch comes in here, after the last refusal.
+    from tatd3.process import interrupt_on_signals
+    from tatd3.sweep.export import train_plan
+
+    interrupt_on_signals(checkpoint=True)
+    try:
+        while todo:
+            sub = _training_plan(plan, todo)
+            run_overrides = [plan["runs"][i]["overrides"] for i in todo]
+            train_plan(where, sub, [dirs[i] for i in todo], command.load_config,
+                       run_overrides, [], 0, (where / "population.json").is_file(),
+                       command_line)  # fmt: skip
+            left = [i for i in todo if not (dirs[i] / "summary.json").is_file()]
+            if left == todo:
+                raise RuntimeError(f"compare: runs {left} did not finish")
+            todo = left
+    except KeyboardInterrupt:
+        notices.status(f"tatd3 compare: stopped; it goes on with the same command ({where})")
+        raise
 
 
 def _log_compare(uri: str, plan: dict, table: list[dict], where: Path) -> None:

@@ -43,8 +43,12 @@ Report = Callable[[Progress], None]
 
 
 def latest_checkpoint(run_dir: Path) -> Path:
-    """The resumable checkpoint of a run directory, or a one-line error."""
-    path = RunPaths(run_dir).latest
+    """The resumable checkpoint of a run directory: its final state once it has finished (a
+    resume then extends its budget from there), else its ``latest.pt``; or a one-line error."""
+    paths = RunPaths(run_dir)
+    if paths.summary.is_file() and paths.final.is_file():
+        return paths.final
+    path = paths.latest
     if not path.is_file():
         raise UserError(f"resume={str(run_dir)!r} holds no checkpoint (looked for {path})")
     return path

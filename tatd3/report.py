@@ -71,7 +71,7 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
     import optuna
     from optuna.visualization import matplotlib as ovm
 
-    from tatd3.sweep.study import best_table, load_study
+    from tatd3.sweep.study import load_study
 
     study = load_study(storage, study_name)
     complete = [t for t in study.get_trials() if t.state == optuna.trial.TrialState.COMPLETE]
@@ -104,6 +104,15 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
         ]
     if any("schedule" in t.user_attrs for t in trials):
         lines += pbt_figures(study, trials, out, study_name)
+    return lines + _top_trials(study)
+
+
+def _top_trials(study) -> list[str]:
+    """The study's ten best trials as a markdown table, with a heading line."""
+    import pandas as pd
+
+    from tatd3.sweep.study import best_table
+
     rows = [
         {
             "trial": r["trial"],
@@ -113,10 +122,7 @@ def study_figures(out: Path, study_name: str, storage: str) -> list[str]:
         }
         for r in best_table(study, 10)
     ]
-    import pandas as pd
-
-    lines += ["Top trials:", "", analysis.markdown_table(pd.DataFrame(rows), digits=4), ""]
-    return lines
+    return ["Top trials:", "", analysis.markdown_table(pd.DataFrame(rows), digits=4), ""]
 
 
 def slots_figure(trials, path: Path) -> Path:

@@ -201,8 +201,6 @@ def copy_runs(
     one whose parent is not loses the link. ``tags[run_id]`` adds tags to that run's copy.
     Every copy gets ``tatd3.exported_from=<source run id>``. Returns {source id: copy id}.
     """
-    from mlflow.entities import Metric, Param
-
     src, dst = mlflow_client(src_uri), mlflow_client(dst_uri)
     experiments: dict[str, str] = {}
     copies: dict[str, str] = {}
@@ -223,26 +221,33 @@ def copy_runs(
         new = dst.create_run(experiments[exp_id], start_time=r.info.start_time, tags=run_tags,
                              run_name=r.info.run_name)  # fmt: skip
         copies[r.info.run_id] = new.info.run_id
-        params = [Param(k, v) for k, v in r.data.params.items()]
-        for i in range(0, len(params), 100):
-            dst.log_batch(new.info.run_id, params=params[i : i + 100])
-        given = (replace or {}).get(r.info.run_id, {})
-        now = int(time.time() * 1000)
-        metrics = [
-            Metric(m.key, m.value, m.timestamp, m.step)
-            for key in r.data.metrics
-            if key not in given
-            for m in src.get_metric_history(r.info.run_id, key)
-        ]
-        metrics += [
-            Metric(key, float(value), now, int(step))
-            for key, points in given.items()
-            for step, value in points
-        ]
-        for i in range(0, len(metrics), 1000):
-            dst.log_batch(new.info.run_id, metrics=metrics[i : i + 1000])
+        _copy_data(src, dst, r, new.info.run_id, (replace or {}).get(r.info.run_id, {}))
         dst.set_terminated(new.info.run_id, status=r.info.status, end_time=r.info.end_time)
     return copies
+
+
+def _copy_data(src, dst, r, new_id: str, given: dict[str, list]) -> None:
+    """Run ``r``'s params and every metric point into run ``new_id`` of ``dst``, the points
+    of a key in ``given`` replaced by ``given[key]``'s (step, value) pairs."""
+    from mlflow.entities import Metric, Param
+
+    params = [Param(k, v) for k, v in r.data.params.items()]
+    for i in range(0, len(params), 100):
+        dst.log_batch(new_id, params=params[i : i + 100])
+    now = int(time.time() * 1000)
+    metrics = [
+        Metric(m.key, m.value, m.timestamp, m.step)
+        for key in r.data.metrics
+        if key not in given
+        for m in src.get_metric_history(r.info.run_id, key)
+    ]
+    metrics += [
+        Metric(key, float(value), now, int(step))
+        for key, points in given.items()
+        for step, value in points
+    ]
+    for i in range(0, len(metrics), 1000):
+        dst.log_batch(new_id, metrics=metrics[i : i + 1000])
 
 
 def close_runs_of_dir(uri: str, run_dir: Path, why: str) -> int:

@@ -101,17 +101,7 @@ class MlflowLogger(RunLogger):
         def start() -> str:
             if run_id is None:
                 return self._create_run(parent_run_id, extra_tags or {})
-            self.run_id = run_id
-            before = self.client.get_run(run_id)
-            self._status_before = before.info.status
-            self.client.update_run(run_id, status="RUNNING")
-            if "error" in before.data.tags:  # why the last process stopped: no longer the run's
-                self.client.delete_tag(run_id, "error")
-            self._sent = self._live_history()
-            # Until the checkpoint's step is known (resumed_from), nothing is sent at or
-            # before a key's last step in the store: never a replay check from step 0.
-            self._skip_until = {k: p[-1][0] for k, p in self._sent.items() if p}
-            return run_id
+            return self._reopen_run(run_id)
 
         self.run_id = start() if retry_s <= 0 else self._retrying(start, retry_s)
         self._stop = threading.Event()
@@ -119,6 +109,21 @@ class MlflowLogger(RunLogger):
         self._thread.start()
 
     # ------------------------------------------------------------ setup
+    def _reopen_run(self, run_id: str) -> str:
+        """Open a run again to continue it (a resume): RUNNING, its last error cleared, and
+        what the store holds of it read back for the replay check."""
+        self.run_id = run_id
+        before = self.client.get_run(run_id)
+        self._status_before = before.info.status
+        self.client.update_run(run_id, status="RUNNING")
+        if "error" in before.data.tags:  # why the last process stopped: no longer the run's
+            self.client.delete_tag(run_id, "error")
+        self._sent = self._live_history()
+        # Until the checkpoint's step is known (resumed_from), nothing is sent at or
+        # before a key's last step in the store: never a replay check from step 0.
+        self._skip_until = {k: p[-1][0] for k, p in self._sent.items() if p}
+        return run_id
+
     def _create_run(self, parent_run_id: str | None, extra_tags: dict[str, str]) -> str:
         from mlflow.entities import Param
 

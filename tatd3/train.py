@@ -12,9 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from tatd3.config import Config
-from tatd3.errors import StopTraining
+from tatd3.errors import NonFiniteError, StopTraining
 from tatd3.logger import NullLogger, RunLogger
-from tatd3.member import Member, Report, write_resolved_config
+from tatd3.member import Member, MemberState, Report, write_resolved_config
 from tatd3.run import CLOSED_STATES, POPULATION, RunPaths, read_population, write_population
 from tatd3.trainer import Hooks, Trainer
 
@@ -45,16 +45,17 @@ def train(
         else:
             write_resolved_config(member.config, RunPaths(run_dir).config)  # auto resolved
         summary = trainer.run()[0]
-    except StopTraining as stop:
-        logger.finish(stop.status, error=str(stop) or None)
-        raise
     except KeyboardInterrupt:
         logger.finish("KILLED", error="interrupted")
         raise
     except BaseException as exc:
         logger.finish("FAILED", error=f"{type(exc).__name__}: {exc}")
         raise
-    logger.finish("FINISHED")
+    # The trainer has closed the run as its member ended: one that did not finish is raised.
+    if member.state is MemberState.FAILED:
+        raise NonFiniteError(member.reason)
+    if member.state is MemberState.STOPPED:
+        raise StopTraining(member.reason)
     return summary
 
 
@@ -80,13 +81,7 @@ def train_population(
     from tatd3.population import check_shared
 
     check_shared(configs)
-    p = len(configs)
-    reports = reports or [None] * p
-    loggers = loggers or [NullLogger() for _ in range(p)]
-    members = [
-        Member(i, c, d, r, lg)
-        for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
-    ]
+    members = _members(configs, run_dirs, reports, loggers)
     # Members that had finished, stopped or failed before this resume: whatever goes wrong
     # now, their runs keep the status they had (a failed resume is not theirs to report).
     closed = _closed_members(Path(population_dir)) if resume else set()
@@ -110,6 +105,21 @@ def train_population(
         _close(members, closed, "FAILED", f"{type(exc).__name__}: {exc}")
         raise
     return summaries
+
+
+def _members(
+    configs: list[Config],
+    run_dirs: list[Path],
+    reports: list[Report | None] | None,
+    loggers: list[RunLogger] | None,
+) -> list[Member]:
+    p = len(configs)
+    reports = reports or [None] * p
+    loggers = loggers or [NullLogger() for _ in range(p)]
+    return [
+        Member(i, c, d, r, lg)
+        for i, (c, d, r, lg) in enumerate(zip(configs, run_dirs, reports, loggers, strict=True))
+    ]
 
 
 def _close(members: list[Member], closed: set[int], status: str, error: str) -> None:

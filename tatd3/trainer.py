@@ -2,10 +2,11 @@
 
 Each member (:class:`tatd3.member.Member`) has its own env, replay buffer, RNG streams,
 counters, run directory and tracker; all of them learn through one
-:class:`tatd3.agent.TATD3Agent` with P members. A solo run is the population of one; where
-it keeps a rule of its own (checkpoints at episode ends: :mod:`tatd3.trainer_checkpoints`,
-an error that ends the run rather than one member), the method says so. What drives the
-loop from outside (PBT) goes through :class:`Hooks` and the public methods.
+:class:`tatd3.agent.TATD3Agent` with P members. A solo run is the population of one: the same
+loop, the same checkpoint rule (:mod:`tatd3.trainer_checkpoints`), and a member whose
+evaluation stops it or whose losses become NaN ends alone (its caller reads its state).
+What drives the loop from outside (a sweep, PBT) goes through each member's ``report``,
+:class:`Hooks` and the public methods.
 """
 
 from __future__ import annotations
@@ -66,19 +67,17 @@ class Trainer(Checkpoints):
         self,
         members: list[Member],
         population_dir: Path | None = None,
-        member_checkpoints: bool = False,
         status: bool = False,
         hooks: Hooks | None = None,
     ) -> None:
-        """``population_dir``: where a population's manifest goes. Without one, a population
-        checkpoints only with ``member_checkpoints``: each member's own ``latest.pt``
-        (a sweep's members are independent trials; a re-queued one continues from it).
+        """``population_dir``: where a population's manifest goes. Without one, each member
+        checkpoints to its own ``latest.pt`` alone (a solo run; a sweep's members, which are
+        independent trials: a re-queued one continues from it).
         ``status``: where no progress bar runs (``train.progress=false``), print one plain
         line at each checkpoint (a log file's view of a long run)."""
         self.hooks = hooks or Hooks()
         self.members = members
         self.population_dir = population_dir
-        self.member_checkpoints = member_checkpoints
         self.status = status and not members[0].config.train.progress
         first = members[0].config
         torch.set_num_threads(first.train.threads or default_threads())
@@ -98,10 +97,6 @@ class Trainer(Checkpoints):
         self.step = 0  # lockstep agent steps of this process (members may have more)
         self._batch = None
 
-    @property
-    def solo(self) -> bool:
-        return len(self.members) == 1
-
     def _set_precision(self, member: Member) -> None:
         if member.config.agent.precision == "auto":
             agent = dataclasses.replace(member.config.agent, precision=self.precision)
@@ -109,7 +104,7 @@ class Trainer(Checkpoints):
 
     def replace_member(self, p: int, member: Member) -> None:
         """Put a fresh member in slot ``p`` (a sweep refilling a finished or pruned slot)."""
-        assert not self.solo and member.index == p
+        assert member.index == p
         self._set_precision(member)
         cfg, seed, old = member.config.agent, member.config.train.seed, self.members[p]
         if old.row is not None:  # its slot's row is still in the stack: a fresh start there
@@ -152,7 +147,7 @@ class Trainer(Checkpoints):
         """Members that will not train again leave the stacked agent (their weights, Adam
         moments, masks), while at least one member trains on; a refilled slot joins it
         again (:meth:`replace_member`). Not where a member may be revived (PBT)."""
-        if self.solo or not self.hooks.compact or self.hooks.revivable:
+        if not self.hooks.compact or self.hooks.revivable:
             return
         keep = [m for m in self.live if not m.done]
         if not keep or len(keep) == len(self.live):
@@ -219,22 +214,18 @@ class Trainer(Checkpoints):
             self.agent.update(self._sample(), active)
 
     def _evaluate(self, due: list[Member]) -> None:
-        """Evaluate ``due``; in a population, a member stopped or failed by its evaluation
-        ends alone while the others go on."""
+        """Evaluate ``due``; a member stopped or failed by its evaluation ends alone while
+        the others go on."""
         for m in due:
             try:
                 m.evaluate(self.agent)
             except StopTraining as stop:
-                if self.solo:
-                    raise
                 self._stop_member(m, stop)
             except NonFiniteError as exc:
-                if self.solo:
-                    raise
                 self._fail_member(m, str(exc))
 
     def _fail_member(self, m: Member, reason: str) -> None:
-        # One member's NaN does not end a population: it fails, the others go on. Where
+        # One member's NaN does not end the others: it fails, they go on. Where
         # members can be revived (PBT copies a good member over a diverged one) it waits,
         # its run open and its checkpoint kept, for the next round.
         if self.hooks.revivable:
@@ -244,7 +235,7 @@ class Trainer(Checkpoints):
         m.logger.finish("FAILED", error=reason)
 
     def _stop_member(self, m: Member, stop: StopTraining) -> None:
-        # A pruned member of a population: its run closes, the others go on.
+        # A pruned member: its run closes, the others go on.
         m.end(MemberState.STOPPED, str(stop) or type(stop).__name__)
         m.logger.finish(stop.status, error=str(stop) or None)
 
@@ -265,8 +256,6 @@ class Trainer(Checkpoints):
             bad = [name for name, value in losses.items() if not math.isfinite(value)]
             if bad:
                 reason = f"{bad[0]} became {losses[bad[0]]} at step {m.step}"
-                if self.solo:
-                    raise NonFiniteError(reason)
                 self._fail_member(m, reason)
                 continue
             if m.step <= m.config.train.learning_starts:
@@ -301,7 +290,7 @@ class Trainer(Checkpoints):
             total=self.step + steps_left([m for m in members if not m.done]),
             initial=self.step,
             disable=not first.progress,
-            desc="train" if self.solo else f"population of {len(members)}",
+            desc="train" if len(members) == 1 else f"population of {len(members)}",
             unit="step",
             mininterval=1.0,
             dynamic_ncols=True,
@@ -362,7 +351,7 @@ class Trainer(Checkpoints):
                                  ("finish", t6, t7), ("checkpoint", t7, t8)):  # fmt: skip
             add(name, end - start)
         if stopped:
-            where = self.population_dir if not self.solo else self.members[0].run_dir
+            where = self.population_dir or self.members[0].run_dir
             raise StopAtCheckpoint(
                 f"stopped at a checkpoint on {stop_signal()} (step {self.step}) in {where}",
                 resume=self.hooks.resume_command,
@@ -396,14 +385,11 @@ class Trainer(Checkpoints):
             self._log_training(self._sps)
 
     def _end_episodes(self, bar) -> None:
-        """Record the episodes that ended and start the next ones; a solo run checkpoints
-        here on its interval."""
+        """Record the episodes that ended and start the next ones."""
         for m in self.members:
             if m.done or not m.terminal:
                 continue
             m.end_episode()
-            if self.solo and self.step >= m.next_checkpoint:
-                self._solo_checkpoint(m)
             if bar is not None:
                 bar.set_postfix(
                     ep=len(m.episode_returns), ret=f"{m.ep_return:.1f}",
@@ -424,5 +410,4 @@ class Trainer(Checkpoints):
         m.end(MemberState.FINISHED)
         m.finish(self.agent)
         m.logger.log_run_outputs(m.run_dir)
-        if not self.solo:
-            m.logger.finish("FINISHED")
+        m.logger.finish("FINISHED")

@@ -1,11 +1,11 @@
 """How a :class:`tatd3.trainer.Trainer` saves and continues its members: the checkpoint
 rules, the population's manifest, the loads.
 
-A solo run checkpoints at the first episode end after every ``train.checkpoint_every`` steps
-(its file then needs no episode in progress to replay); a population every
-``train.checkpoint_every`` lockstep steps (its members' episodes do not end together), its
-members' episodes in progress replayed on resume; any run checkpoints at once on a stop
-request.
+Every run, solo or a population, checkpoints every ``train.checkpoint_every`` lockstep steps
+and at once on a stop request; its members' episodes in progress are replayed on resume (a
+Box2D world cannot be saved, but its reset seed and the actions since can). Without a
+population directory each member's ``latest.pt`` stands alone (a solo run, a sweep's
+trials); with one, the manifest commits one consistent set.
 """
 
 from __future__ import annotations
@@ -42,15 +42,10 @@ class Checkpoints:
         for m in self.members:
             if not m.done:
                 m.logger.sync()  # the store holds at least what the checkpoint holds
-        if self.solo:
-            member = self.members[0]
-            save_checkpoint(member.paths.latest, member.full_state(self.agent))
-            return
         if self.population_dir is None:
-            if self.member_checkpoints:
-                for m in self.members:
-                    if not m.done:
-                        save_checkpoint(m.paths.latest, m.full_state(self.agent))
+            for m in self.members:
+                if not m.done:
+                    save_checkpoint(m.paths.latest, m.full_state(self.agent))
             return
         # Stage every member's file, commit the step in the manifest, then rename: a kill
         # at any point leaves one consistent set (see tatd3.run.read_population).
@@ -78,11 +73,13 @@ class Checkpoints:
             ) from None
 
     def load(self) -> None:
-        """Continue every member from its checkpoint (the population's consistent set)."""
-        if self.solo:
-            member = self.members[0]
-            self._load_member(member, latest_checkpoint(member.run_dir))
-            self.step = member.step
+        """Continue every member from its checkpoint: its own ``latest.pt`` without a
+        population directory (where a population continues at its first member's step), the
+        manifest's consistent set with one."""
+        if self.population_dir is None:
+            for m in self.members:
+                self._load_member(m, latest_checkpoint(m.run_dir))
+            self.step = self.members[0].step
             return
         manifest = read_population(self.population_dir)
         self.step = int(manifest["step"])
@@ -105,27 +102,15 @@ class Checkpoints:
             else:
                 self._load_member(m, m.paths.checkpoint_at(self.step))
 
-    def _solo_checkpoint(self, m: Member) -> None:
-        """The solo rule: a solo run checkpoints at the first episode end after every
-        ``train.checkpoint_every`` steps, where its file needs no episode in progress to
-        replay (a Box2D world cannot be saved)."""
-        every = m.config.train.checkpoint_every
-        m.next_checkpoint = (self.step // every + 1) * every
-        m.episode_rng = m.env.unwrapped.np_random.bit_generator.state
-        m.episode_actions = []
-        self.checkpoint()
-
     def _periodic_checkpoint(self, stop: bool) -> bool:
-        """A population checkpoints every ``train.checkpoint_every`` steps (its members' episodes
-        do not end together); any run checkpoints now on a stop request (``stop``), its
-        episodes in progress replayed on resume as a population's are. True when it did
-        on a stop request: the caller stops."""
+        """Checkpoint every ``train.checkpoint_every`` lockstep steps, or now on a stop
+        request (``stop``). True when it did on a stop request: the caller stops."""
         if not any(not m.done for m in self.members):
             return False
         if stop:
             self.checkpoint()
             return True
-        if self.solo or self.step < self._next_checkpoint():
+        if self.step < self._next_checkpoint():
             return False
         every = self.members[0].config.train.checkpoint_every
         for m in self.members:

@@ -470,7 +470,7 @@ def test_ctrl_c_in_the_middle_of_store_writes_never_leaves_a_store_locked(
     client = mlflow_client(uri)
     run_id = client.create_run(client.create_experiment("x")).info.run_id
     study = optuna.create_study(
-        study_name="s", storage=make_storage(f"sqlite:///{tmp_path / 'optuna.db'}", heartbeat=False)
+        study_name="s", storage=make_storage(f"sqlite:///{tmp_path / 'optuna.db'}")
     )
     rng = random.Random(0)
     interrupt_on_signals()

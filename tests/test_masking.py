@@ -107,7 +107,7 @@ def test_the_optuna_sink_masks_every_attr_it_stores(tmp_path):
     from tatd3.sweep.study import make_storage
 
     url = f"sqlite:///{tmp_path / 'o.db'}"
-    study = optuna.create_study(study_name="s", storage=make_storage(url, heartbeat=False))
+    study = optuna.create_study(study_name="s", storage=make_storage(url))
     study.set_user_attr("spec", {"overrides": ["storage=postgresql://u:p/w@db/x"]})
     trial = study.ask()
     trial.set_user_attr("fail_reason", "OperationalError: http://u:p/w@h refused")

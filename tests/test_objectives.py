@@ -216,17 +216,20 @@ def _episode_sweep(tmp_path: Path, name: str, compact: bool):
     )  # fmt: skip
     worker = PopulationWorker(ctx, 4, 4, 0)
     original = Trainer.__init__
+    made = []  # the trainers the worker started: once every slot is free it lets its go
 
     def init(self, *a, **k):
         original(self, *a, **k)
         self.hooks.compact = compact
+        made.append(self)
 
     Trainer.__init__ = init
     try:
         worker.run()
     finally:
         Trainer.__init__ = original
-    return worker.trainer, trials(ctx.storage_url, name)
+    assert len(made) == 1  # four trials in four slots: one trainer
+    return made[0], trials(ctx.storage_url, name)
 
 
 @pytest.mark.slow

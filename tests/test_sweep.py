@@ -184,7 +184,16 @@ def test_bad_sampler_and_override(tmp_path):
 
 @pytest.mark.slow
 def test_best_exports_experiment_that_train_reproduces(tmp_path):
-    spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export")
+    """One path: a trial of a one-slot sweep is the run `tatd3 train` makes of its exported
+    config on its seed, evaluation for evaluation. Its space has a shape key (the actors):
+    each trial of a one-slot sweep gets a trainer of its own."""
+    params = {
+        "agent.actor_lr": {"type": "float", "low": 1e-4, "high": 3e-3, "log": True},
+        "agent.n_actors": {"type": "categorical", "choices": [1, 2]},
+    }
+    spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export", params=params,
+                      enqueue=[{"agent.actor_lr": 1e-3, "agent.n_actors": 1},
+                               {"agent.actor_lr": 2e-3, "agent.n_actors": 2}])  # fmt: skip
     out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     # Exported under the working directory, which every verb searches; the clone's conf/ is
@@ -206,10 +215,15 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
         again = run_cli("best", "study=pytest_best_export",
                         f"storage=sqlite:///{tmp_path / 'optuna.db'}", cwd=tmp_path)  # fmt: skip
         assert again.returncode == 0 and exported.read_text() == text, again.stderr
+        assert sorted(t.params["agent.n_actors"] for t in done) == [1, 2]
+        assert all(t.state.name == "COMPLETE" for t in done)
         run_dir = tmp_path / "repro"
+        (seed,) = top.user_attrs["seeds"]
+        assert seed == top.number * 1000  # the one seed rule: base + trial * 1000 + s
         train = run_cli(
             "train",
             "+experiment=best/pytest_best_export",
+            f"train.seed={seed}",
             "tracking.enabled=false",
             "train.progress=false",
             f"hydra.run.dir={run_dir}",
@@ -219,6 +233,10 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
         saved = yaml.safe_load((run_dir / "config.yaml").read_text())
         assert saved["agent"]["actor_lr"] == top.params["agent.actor_lr"]
         assert saved["env"]["id"] == "Pendulum-v1" and saved["train"]["total_steps"] == 600
+        trial_dir = tmp_path / "runs" / "sweeps" / "pytest_best_export"
+        trial_run = trial_dir / f"trial_{top.number:04d}" / f"seed_{seed}" / "summary.json"
+        evals = [json.loads(p.read_text())["evals"] for p in (trial_run, run_dir / "summary.json")]
+        assert [e["mean"] for e in evals[0]] == [e["mean"] for e in evals[1]]
         assert not clone_copy.exists()
     finally:
         exported.unlink(missing_ok=True)
@@ -409,7 +427,7 @@ def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, ml
     assert states.count("COMPLETE") + states.count("PRUNED") == 4
     killed = [t for t in final if t.state.name == "FAIL"]
     assert len(killed) == 1 and killed[0].user_attrs["worker_pid"] == victim.pid
-    retry = [t for t in final if t.system_attrs.get("failed_trial") == killed[0].number]
+    retry = [t for t in final if t.user_attrs.get("retry_of") == killed[0].number]
     assert len(retry) == 1 and retry[0].params == killed[0].params
     assert retry[0].state.name == "COMPLETE"
     parents, kids = children(mlflow_uri)
@@ -842,13 +860,7 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
     failed = [t for t in final if t.state.name == "FAIL"]
     assert len(failed) == need
     for t in failed:  # each interrupted trial is queued again once, with its params
-        # By its own worker on the way out (retry_of) or, if a loaded machine let its
-        # heartbeat go stale first, by Optuna's retry callback (failed_trial).
-        again = [
-            w
-            for w in final
-            if t.number in (w.user_attrs.get("retry_of"), w.system_attrs.get("failed_trial"))
-        ]
+        again = [w for w in final if w.user_attrs.get("retry_of") == t.number]
         assert len(again) == 1 and again[0].system_attrs["fixed_params"] == t.params
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     deadline = time.time() + 60
@@ -887,7 +899,7 @@ def _open_storage_at_the_barrier(url, barrier, results):
 
     barrier.wait()
     try:
-        make_storage(url, heartbeat=False)
+        make_storage(url)
         results.put("ok")
     except Exception as exc:
         results.put(f"{type(exc).__name__}: {exc}")

@@ -54,6 +54,14 @@ def _parser() -> argparse.ArgumentParser:
         prog="tatd3 publish", description=__doc__.splitlines()[0].strip("`")
     )
     sub = parser.add_subparsers(dest="cmd", required=True)
+    _add_run_commands(sub)
+    _add_validation_commands(sub)
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    return parser
+
+
+def _add_run_commands(sub) -> None:
+    """The subcommands that publish runs and read what is published."""
     one = sub.add_parser("run", help="publish one finished run dir")
     one.add_argument("run_dir", type=Path)
     one.add_argument("name")
@@ -90,6 +98,10 @@ def _parser() -> argparse.ArgumentParser:
     merge.add_argument(
         "--published", type=Path, default=RESULTS, help="where finished runs are published"
     )
+
+
+def _add_validation_commands(sub) -> None:
+    """The subcommands of a validation's published runs and figures."""
     restore = sub.add_parser(
         "restore-validation",
         help="a validation dir from a committed validation_plan.json and the runs published",
@@ -105,8 +117,6 @@ def _parser() -> argparse.ArgumentParser:
     fig = sub.add_parser("figures", help="learning_curves.png of the published runs")
     fig.add_argument("groups", nargs="+", help="run name prefixes, e.g. normal_tatd3")
     fig.add_argument("--name", default="learning_curves.png", help="the figure's file name")
-    parser.add_argument("--results", type=Path, default=RESULTS)
-    return parser
 
 
 def _run(args) -> None:

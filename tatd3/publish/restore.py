@@ -55,39 +55,10 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
     evals = sorted((c for c in frame.columns if "@" in c and c.split("@")[1].isdigit()),
                    key=lambda c: int(c.split("@")[1]))  # fmt: skip
     now = dt.datetime.now()
-    trials = []
-    for row in frame.to_dict("records"):
-        state = row["state"]
-        if state not in STATES:
-            raise UserError(f"{trials_csv}: trial {row['trial']} has state {state!r}; allowed: "
-                            + ", ".join(sorted(STATES)))  # fmt: skip
-        values = _params_of(row, params, distributions, trials_csv, spec_path)
-        sampled = [f"{k}={v}" for k, v in values.items()]
-        # Trials added whole bypass the storage's masking of attrs: masked here.
-        user_attrs = {"overrides": [mask_text(o) for o in
-                                    [*spec.base_overrides, *overrides, *sampled]]}  # fmt: skip
-        user_attrs.update(_retry_attrs(row, frame))
-        duration = _number(row.get("duration_s"))
-        value = _number(row["value"])
-        trials.append(
-            optuna.trial.FrozenTrial(
-                number=int(row["trial"]),
-                state=optuna.trial.TrialState[state],
-                value=None if state == "FAIL" else value,
-                datetime_start=now - dt.timedelta(seconds=float(duration or 0)),
-                datetime_complete=now,
-                params=values,
-                distributions={k: distributions[k] for k in values},
-                user_attrs=user_attrs,
-                system_attrs={},
-                intermediate_values={
-                    int(c.split("@")[1]): float(row[c])
-                    for c in evals
-                    if _number(row[c]) is not None
-                },
-                trial_id=0,
-            )
-        )
+    trials = [
+        _frozen_trial(row, frame, spec, overrides, params, distributions, evals, now, where)
+        for row, where in ((r, (trials_csv, spec_path)) for r in frame.to_dict("records"))
+    ]
     for t in trials:  # every trial checked before anything is written
         try:
             t._validate()
@@ -103,6 +74,39 @@ def restore(trials_csv: Path, spec_path: Path, storage: str, overrides: list[str
     )
     study.add_trials(trials)
     return study
+
+
+def _frozen_trial(row, frame, spec, overrides, params, distributions, evals, now, where):
+    """One row of the trials table as the finished trial Optuna stores (``where``: the
+    table's and the spec's paths, for the one-line errors)."""
+    trials_csv, spec_path = where
+    state = row["state"]
+    if state not in STATES:
+        raise UserError(f"{trials_csv}: trial {row['trial']} has state {state!r}; allowed: "
+                        + ", ".join(sorted(STATES)))  # fmt: skip
+    values = _params_of(row, params, distributions, trials_csv, spec_path)
+    sampled = [f"{k}={v}" for k, v in values.items()]
+    # Trials added whole bypass the storage's masking of attrs: masked here.
+    user_attrs = {"overrides": [mask_text(o) for o in
+                                [*spec.base_overrides, *overrides, *sampled]]}  # fmt: skip
+    user_attrs.update(_retry_attrs(row, frame))
+    duration = _number(row.get("duration_s"))
+    value = _number(row["value"])
+    return optuna.trial.FrozenTrial(
+        number=int(row["trial"]),
+        state=optuna.trial.TrialState[state],
+        value=None if state == "FAIL" else value,
+        datetime_start=now - dt.timedelta(seconds=float(duration or 0)),
+        datetime_complete=now,
+        params=values,
+        distributions={k: distributions[k] for k in values},
+        user_attrs=user_attrs,
+        system_attrs={},
+        intermediate_values={
+            int(c.split("@")[1]): float(row[c]) for c in evals if _number(row[c]) is not None
+        },
+        trial_id=0,
+    )
 
 
 def _trials_table(trials_csv: Path, spec, spec_path: Path) -> tuple[pd.DataFrame, list[str]]:

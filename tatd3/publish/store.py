@@ -89,13 +89,31 @@ def store_run(
     return copy_id
 
 
+def _folder_metrics(folder: Path) -> list:
+    """The episodes' and evaluations' metric points of a results folder, from its CSVs."""
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    metrics = []
+    episodes = pd.read_csv(folder / "episodes.csv")
+    for column, key in (("return", "train/episode_return"), ("length", "train/episode_length"),
+                        ("mean100", "train/return_mean100")):  # fmt: skip
+        metrics += [Metric(key, float(v), now, int(s)) for s, v in
+                    zip(episodes["env_step"], episodes[column], strict=True)]  # fmt: skip
+    evals = pd.read_csv(folder / "evals.csv")
+    for column in ("mean", "std"):
+        metrics += [Metric(f"eval/{column}", float(v), now, int(s)) for s, v in
+                    zip(evals["env_step"], evals[column], strict=True)]  # fmt: skip
+    return metrics
+
+
 def import_folder(folder: Path, store: Path, params: dict[str, str], experiment: str) -> str:
     """A results folder published before the store existed, as a run of the store, from what
     the folder holds: params from ``config.yaml`` (else ``summary.json``) and ``params``, the
     episodes and evaluations from its CSVs (the MLflow histories they were exported from),
     the test evaluations. Tagged ``tatd3.imported_from=csv``: its source run is gone."""
 
-    from mlflow.entities import Metric, Param
+    from mlflow.entities import Param
     from mlflow.tracking import MlflowClient
 
     from tatd3.config import flatten
@@ -110,17 +128,7 @@ def import_folder(folder: Path, store: Path, params: dict[str, str], experiment:
     if (folder / CONFIG).is_file():
         values.update(flatten(yaml.safe_load((folder / CONFIG).read_text())))
     values.update(params)
-    now = int(time.time() * 1000)
-    metrics = []
-    episodes = pd.read_csv(folder / "episodes.csv")
-    for column, key in (("return", "train/episode_return"), ("length", "train/episode_length"),
-                        ("mean100", "train/return_mean100")):  # fmt: skip
-        metrics += [Metric(key, float(v), now, int(s)) for s, v in
-                    zip(episodes["env_step"], episodes[column], strict=True)]  # fmt: skip
-    evals = pd.read_csv(folder / "evals.csv")
-    for column in ("mean", "std"):
-        metrics += [Metric(f"eval/{column}", float(v), now, int(s)) for s, v in
-                    zip(evals["env_step"], evals[column], strict=True)]  # fmt: skip
+    metrics = _folder_metrics(folder)
     name = folder.name
     with editing(store) as uri:
         client = MlflowClient(tracking_uri=uri)

@@ -191,34 +191,6 @@ def validation_table(csv: Path) -> str:
     keys = [c for c in frame.columns if c.startswith(("agent.", "train.", "env."))]
     paired = bool("diff_mean" in frame.columns and frame["diff_mean"].notna().any())
 
-    def missing(value) -> bool:
-        return value is None or pd.isna(value) or value in ("None", "nan", "")
-
-    def num(value: str | None, digits: int = 1) -> str:
-        return "—" if missing(value) else f"{float(value):,.{digits}f}"
-
-    def param(value: str | None) -> str:
-        if missing(value):
-            return "—"  # the control's row: its values are its experiment's
-        try:
-            number = float(value)
-        except ValueError:
-            return value  # a categorical choice
-        return str(int(number)) if number.is_integer() else f"{number:.3g}"
-
-    def per_seed(cell: str | None, digits: int = 0) -> str:
-        cells = [] if missing(cell) else str(cell).split()
-        return " / ".join(num(v, digits) for v in cells) or "—"
-
-    def against(r) -> str:
-        if missing(r["diff_mean"]):
-            return "—"
-        return (
-            f"{float(r['diff_mean']):+.1f} ({num(r['diff_ci_low'])} to {num(r['diff_ci_high'])}),"
-            f" p = {float(r['p_value']):.2g}, {int(float(r['seeds_better']))} of "
-            f"{len(str(r['seeds']).split())}"
-        )
-
     columns = [
         "rank", "trial", *(f"`{k}`" for k in keys), "validation score (95% CI)", "per seed",
         *(["against the control: paired difference (95% CI), p, seeds better"] * paired),
@@ -228,20 +200,53 @@ def validation_table(csv: Path) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for _, r in frame.iterrows():
         cells = [
-            "control" if missing(r["rank"]) else str(int(float(r["rank"]))),
-            r["trial"] if missing(r.get("control")) else f"{r['trial']}: {r['control']}",
-            *(param(r[k]) for k in keys),
-            f"{num(r['validate_mean'])} ({num(r['ci_low'])} to {num(r['ci_high'])})",
-            per_seed(r.get("validate_values"), 1),
-            *([against(r)] if paired else []),
-            f"{num(r['test_median'])} / {num(r['test_iqm'])}",
-            f"{num(r.get('test_final_median'))} / {num(r.get('test_final_iqm'))}",
+            "control" if _missing(r["rank"]) else str(int(float(r["rank"]))),
+            r["trial"] if _missing(r.get("control")) else f"{r['trial']}: {r['control']}",
+            *(_param(r[k]) for k in keys),
+            f"{_num(r['validate_mean'])} ({_num(r['ci_low'])} to {_num(r['ci_high'])})",
+            _per_seed(r.get("validate_values"), 1),
+            *([_against(r)] if paired else []),
+            f"{_num(r['test_median'])} / {_num(r['test_iqm'])}",
+            f"{_num(r.get('test_final_median'))} / {_num(r.get('test_final_iqm'))}",
             r["seeds"].replace(" ", " / "),
-            per_seed(r["episodes_to_300"]),
-            f"{per_seed(r['frames_to_eval_300'])} ({num(r['frames_to_eval_300_median'], 0)})",
+            _per_seed(r["episodes_to_300"]),
+            f"{_per_seed(r['frames_to_eval_300'])} ({_num(r['frames_to_eval_300_median'], 0)})",
         ]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines)
+
+
+def _missing(value) -> bool:
+    return value is None or pd.isna(value) or value in ("None", "nan", "")
+
+
+def _num(value: str | None, digits: int = 1) -> str:
+    return "—" if _missing(value) else f"{float(value):,.{digits}f}"
+
+
+def _param(value: str | None) -> str:
+    if _missing(value):
+        return "—"  # the control's row: its values are its experiment's
+    try:
+        number = float(value)
+    except ValueError:
+        return value  # a categorical choice
+    return str(int(number)) if number.is_integer() else f"{number:.3g}"
+
+
+def _per_seed(cell: str | None, digits: int = 0) -> str:
+    cells = [] if _missing(cell) else str(cell).split()
+    return " / ".join(_num(v, digits) for v in cells) or "—"
+
+
+def _against(r) -> str:
+    if _missing(r["diff_mean"]):
+        return "—"
+    return (
+        f"{float(r['diff_mean']):+.1f} ({_num(r['diff_ci_low'])} to {_num(r['diff_ci_high'])}),"
+        f" p = {float(r['p_value']):.2g}, {int(float(r['seeds_better']))} of "
+        f"{len(str(r['seeds']).split())}"
+    )
 
 
 def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png") -> list[Path]:
@@ -262,25 +267,11 @@ def figures(out_root: Path, groups: list[str], name: str = "learning_curves.png"
         for i, run in enumerate(dirs):
             label = f"{group} ({len(dirs)} seeds)" if i == 0 else None
             evals = pd.read_csv(run / "evals.csv")
-            ax_eval.plot(
-                evals["env_step"],
-                evals["mean"],
-                "o-",
-                ms=3,
-                lw=1.2,
-                color=color,
-                alpha=0.8,
-                label=label,
-            )
+            ax_eval.plot(evals["env_step"], evals["mean"], "o-", ms=3, lw=1.2, color=color,
+                         alpha=0.8, label=label)  # fmt: skip
             episodes = pd.read_csv(run / "episodes.csv")
-            ax_train.plot(
-                episodes["episode"],
-                episodes["mean100"],
-                lw=1.5,
-                color=color,
-                alpha=0.8,
-                label=label,
-            )
+            ax_train.plot(episodes["episode"], episodes["mean100"], lw=1.5, color=color,
+                          alpha=0.8, label=label)  # fmt: skip
     ax_eval.set(xlabel="environment frames", ylabel="deterministic eval return (10–20 episodes)")
     ax_train.set(xlabel="episode", ylabel="100-episode mean training return")
     m = MILESTONES.get(env_id, MILESTONES["BipedalWalker-v3"])

@@ -2,7 +2,8 @@
 
 - :mod:`~tatd3.sweep.spec`: search-space files, sampler and pruner;
 - :mod:`~tatd3.sweep.study`: storage, studies, trial counts and the best-trials table;
-- :mod:`~tatd3.sweep.objective`: one trial = ``train(cfg, report=...)`` per seed;
+- :mod:`~tatd3.sweep.objective`: what a trial is made of (context, overrides, tags, value);
+- :mod:`~tatd3.sweep.population`: a worker's slots, a trial's seeds in lockstep, dead trials;
 - :mod:`~tatd3.sweep.workers`: worker processes, signals and re-queueing;
 - :mod:`~tatd3.sweep.export`: ``tatd3 best``'s export and validation;
 - :mod:`~tatd3.sweep.cli`, :mod:`~tatd3.sweep.best_cli`: the ``sweep`` and ``best`` verbs.

@@ -228,7 +228,7 @@ def _refuse_changed_spec(storage: str, study_name: str, spec, overrides: list[st
                 "database URL"
             )
         return
-    rdb = make_storage(storage, heartbeat=False)
+    rdb = make_storage(storage)
     names = {s.study_name for s in optuna.get_all_study_summaries(rdb)}
     if study_name not in names:
         return

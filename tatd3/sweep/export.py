@@ -162,24 +162,13 @@ def validate_top(
     command_line: str = "tatd3 best",
     control: str | None = None,
 ) -> tuple[list[dict] | None, Path, int]:
-    """Retrain the top trials with fresh seeds (``first_seed`` on, or the next block of 1000 that no
-    trial trained on: :func:`tatd3.sweep.study.fresh_seeds`), all of them as one population when
-    their configs can share one (else one after another); rank by the mean objective with a 95% CI.
-    Also per config: median and IQM of the final evaluation, of the best policy's
-    ``test_episodes``-episode test (0: none), episodes to a 100-episode training mean of 300 and
-    frames to the first evaluation of 300. The dir's ``validation_plan.json`` says what it trains,
-    so that ``resume=<validation dir>`` continues a killed validation from its checkpoints and then
-    writes the table.
-
-    ``chunk`` > 0 trains at most that many runs now, the cheapest first (batch size x agent
-    steps), so that a validation too long for one sitting goes on in parts that each finish;
-    a population in progress is always resumed first, whatever its size. Returns the ranked
-    rows (None while runs are left), the validation dir (``validation.csv`` in it once every
-    run has finished) and how many runs are left.
-
-    ``control`` (:func:`control_row`) trains on the same seeds beside them: each config's
-    row then holds its paired per-seed difference from the control on the study's
-    objective, with a 95% t interval and a paired t-test's p-value."""
+    """Retrain the top trials on fresh seeds (:func:`tatd3.sweep.study.fresh_seeds` from
+    ``first_seed``), as one population where their configs can share one, and rank them
+    (:func:`tatd3.sweep.validation.rank_validation`). ``validation_plan.json`` says what it
+    trains: ``resume=<dir>`` continues a killed validation. ``chunk`` > 0 trains at most that
+    many runs now, cheapest first (:func:`train_plan`). ``control`` (:func:`control_row`)
+    trains on the same seeds: each row then holds its paired difference from it. Returns the
+    ranked rows (None while runs are left), the validation dir and how many runs are left."""
     if resume is not None:
         where = Path(resume)
         plan = _read_plan(where, study.study_name)
@@ -191,16 +180,9 @@ def validate_top(
         )  # fmt: skip
     dirs = [where / d for d in plan["dirs"]]
     try:
+        extra, resumed = extra_overrides or [], resume is not None
         summaries = train_plan(
-            where,
-            plan,
-            dirs,
-            make_config,
-            run_overrides,
-            extra_overrides or [],
-            chunk,
-            resume is not None,
-            command_line,
+            where, plan, dirs, make_config, run_overrides, extra, chunk, resumed, command_line
         )
     except KeyboardInterrupt:
         notices.status(_resume_hint(study.study_name, where))
@@ -208,11 +190,9 @@ def validate_top(
     left = sum(s is None for s in summaries)
     if left:
         return None, where, left
-    rows, owners = plan["rows"], plan["owners"]
     budgets = plan.get("frame_budgets") or [0] * len(dirs)
-    ranked = rank_validation(
-        study, rows, dirs, owners, summaries, plan["test_episodes"], where, budgets
-    )
+    ranked = rank_validation(study, plan["rows"], dirs, plan["owners"], summaries,
+                             plan["test_episodes"], where, budgets)  # fmt: skip
     return ranked, where, 0
 
 
@@ -240,16 +220,7 @@ def _new_plan(
     seed_range = fresh_seeds(study, seeds, first_seed)
     runs = [(i, row, seed) for i, row in enumerate(rows) for seed in seed_range]
     run_overrides = [
-        [
-            # Stored overrides are masked: tracking comes from this command.
-            *replay_overrides(row),
-            *(extra_overrides or []),
-            f"train.seed={seed}",
-            "train.progress=false",
-            f"+tags.validate_of={study.study_name}",
-            f"+tags.validate_trial={row['trial']}",
-        ]
-        for _, row, seed in runs
+        _validation_overrides(study.study_name, row, seed, extra_overrides) for _, row, seed in runs
     ]
     configs = _run_configs(make_config, run_overrides, [row for _, row, _ in runs])
     try:
@@ -257,12 +228,36 @@ def _new_plan(
         together = len(configs) > 1
     except UserError:
         together = False  # e.g. a population=1 sweep over hidden sizes
-    plan = {
-        "study": study.study_name,
+    plan = _plan(study.study_name, vid, rows, runs, run_overrides, configs, seed_range)
+    plan.update(control=control, together=together, test_episodes=test_episodes)
+    where.mkdir(parents=True, exist_ok=True)
+    write_json(where / PLAN, plan)
+    return where, plan, run_overrides
+
+
+def _validation_overrides(
+    study_name: str, row: dict, seed: int, extra_overrides: list[str] | None
+) -> list[str]:
+    """What makes the validation run of ``row``'s config on ``seed``."""
+    return [
+        # Stored overrides are masked: tracking comes from this command.
+        *replay_overrides(row),
+        *(extra_overrides or []),
+        f"train.seed={seed}",
+        "train.progress=false",
+        f"+tags.validate_of={study_name}",
+        f"+tags.validate_trial={row['trial']}",
+    ]
+
+
+def _plan(study_name, vid, rows, runs, run_overrides, configs, seed_range) -> dict:
+    """``validation_plan.json``'s runs: names, dirs, owners, what makes each again, costs."""
+    return {
+        "study": study_name,
         "id": vid,
         "rows": rows,
         "dirs": [_run_dir_name(row, seed) for _, row, seed in runs],
-        "names": [f"{study.study_name}/validate-t{row['trial']}-s{seed}" for _, row, seed in runs],
+        "names": [f"{study_name}/validate-t{row['trial']}-s{seed}" for _, row, seed in runs],
         "owners": [i for i, _, _ in runs],
         # What makes each run again (the runs of later chunks, a sequential validation's
         # runs not started yet); the tracking URI is not kept: it comes from the command.
@@ -274,13 +269,7 @@ def _new_plan(
         # Per run, where frames_to_threshold censors (tatd3.sweep.measures.frame_budget).
         "frame_budgets": [frame_budget(c) for c in configs],
         "seeds": seed_range,  # none of them a seed a trial of the study trained on
-        "control": control,
-        "together": together,
-        "test_episodes": test_episodes,
     }
-    where.mkdir(parents=True, exist_ok=True)
-    write_json(where / PLAN, plan)
-    return where, plan, run_overrides
 
 
 def _run_configs(make_config: MakeConfig, overrides: list[list[str]], rows: list[dict]) -> list:
@@ -364,27 +353,16 @@ def train_plan(
     resumed: bool,
     command_line: str,
 ) -> list[dict | None]:
-    """Train what is left of the plan now: a population in progress first (from its last
-    consistent checkpoint), else the next ``chunk`` unfinished runs (0: all), cheapest first;
-    a run with a checkpoint resumes from it. A finished run is read back, also one that only
-    has its ``summary.json`` and ``validation_test.json`` (restored into a new checkout from
-    where they were published). Then every finished run gets its test episodes. Returns every
-    run's summary, None for the runs left. ``run_overrides[i]``: what makes run ``i``;
-    ``overrides``: what a resume may change (``train.checkpoint_every=``, ``train.threads=``);
-    ``resumed``: this command resumes the validation; ``command_line``: the resumed runs'
-    ``command`` tag."""
+    """Train what is left of the plan now: a population in progress first, else the next
+    ``chunk`` unfinished runs (0: all), cheapest first (batch size x agent steps); a run with
+    a checkpoint resumes from it, a finished one (or one restored from what was published) is
+    read back. Then every finished run gets its test episodes. Returns every run's summary,
+    None for those left. ``overrides``: what a resume may change (``train.threads=``, ...)."""
     from tatd3.launch import resume_population
-    from tatd3.run import POPULATION, read_population
     from tatd3.train import train_population
 
     vid = plan.get("id") or where.name.removeprefix("validate-")
-    in_progress = False
-    if plan["together"] and (where / POPULATION).is_file():
-        manifest = read_population(where)
-        in_progress = manifest["step"] > 0 and any(
-            m["state"] != "finished" for m in manifest["members"]
-        )
-    if in_progress:
+    if _population_in_progress(where, plan):
         resume_population(where, overrides, command_line)
         todo, started = [], []
     else:
@@ -412,6 +390,16 @@ def train_plan(
         if s is not None:
             test_run(d, plan["test_episodes"])
     return summaries
+
+
+def _population_in_progress(where: Path, plan: dict) -> bool:
+    """The validation trains as one population, and it has started and not finished."""
+    from tatd3.run import POPULATION, read_population
+
+    if not (plan["together"] and (where / POPULATION).is_file()):
+        return False
+    manifest = read_population(where)
+    return manifest["step"] > 0 and any(m["state"] != "finished" for m in manifest["members"])
 
 
 def _next_runs(plan: dict, dirs: list[Path], chunk: int) -> tuple[list[int], list[int]]:

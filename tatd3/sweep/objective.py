@@ -1,8 +1,10 @@
 """The objective: one trial trains ``seeds_per_trial`` runs and aggregates their evaluations.
 
 Each trial composes its config through the ``make_config(overrides)`` function the CLI
-passes in (Hydra's compose API) and calls the same :func:`tatd3.train.train` as
-``tatd3 train``, reporting every evaluation so the pruner can stop it early.
+passes in (Hydra's compose API); a worker (:mod:`tatd3.sweep.population`) trains its seeds
+in lockstep in the same loop as ``tatd3 train``, reporting every evaluation so the pruner
+can stop it early. This module holds what a trial is made of: its context, overrides, tags
+and value.
 """
 
 from __future__ import annotations
@@ -14,16 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import optuna
-
 from tatd3.config import Config
-from tatd3.errors import NonFiniteError, StopTraining, UnreachedMeasure
-from tatd3.logger import RunLogger
 from tatd3.progress import Progress
 from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.spec import SweepSpec, format_value
-from tatd3.tracking import make_logger
-from tatd3.train import train
 
 MakeConfig = Callable[[list[str]], Config]
 
@@ -44,12 +40,6 @@ def trial_value(spec: SweepSpec, summaries: list[dict], configs: list[Config]) -
     if any(v is None for v in values):
         return math.nan  # a run with nothing to measure: the trial fails (NonFiniteError)
     return measure.across(values)
-
-
-class TrialPrunedStop(StopTraining):
-    """Raised from ``report`` when Optuna's pruner stops the trial."""
-
-    status = "KILLED"
 
 
 @dataclass
@@ -100,83 +90,6 @@ def trial_tags(ctx: SweepContext, number: int, seed: int, params: dict[str, Any]
 def metric_name(spec: SweepSpec) -> str:
     """What the objective is, for Optuna's dashboard: ``eval/mean (last 3)``."""
     return Measure.of(spec).name()
-
-
-def run_trial(ctx: SweepContext, trial: optuna.Trial) -> float:
-    """The objective: train ``seeds_per_trial`` seeds and aggregate their evaluations."""
-    spec = ctx.spec
-    params = {key: dist.suggest(trial) for key, dist in spec.params.items()}
-    overrides = trial_overrides(ctx, params)
-    trial.set_user_attr("overrides", list(overrides))
-    trial.set_user_attr("worker_pid", os.getpid())
-    base = ctx.make_config(overrides)
-    measure = Measure.of(spec)
-    trial.set_user_attr("seeds", [base.train.seed + s for s in range(spec.seeds_per_trial)])
-    summaries, configs, loggers = [], [], []
-    for s in range(spec.seeds_per_trial):
-        seed = base.train.seed + s
-        config = ctx.make_config(
-            [
-                *overrides,
-                f"train.seed={seed}",
-                f"train.threads={ctx.threads}",
-                "train.progress=false",
-            ]
-        )
-        run_dir = ctx.out_dir / ctx.study_name / f"trial_{trial.number:04d}" / f"seed_{seed}"
-        offset, budget = s * config.train.total_steps, frame_budget(config)
-
-        def report(progress: Progress, offset: int = offset, budget: int = budget) -> None:
-            # The objective's own quantity so far; seeds one after another: steps offset.
-            value = measure.value(progress, budget)
-            if value is None:
-                return
-            trial.report(value, offset + progress.step)
-            if trial.should_prune():
-                raise TrialPrunedStop(f"pruned at step {offset + progress.step}")
-
-        tags = trial_tags(ctx, trial.number, seed, params)
-        logger = make_logger(
-            config, run_dir, tags=tags, retry_s=TRACKING_RETRY_S, experiment=ctx.experiment
-        )
-        if logger.run_id is not None:
-            trial.set_user_attr(f"mlflow_run_id_seed{seed}", logger.run_id)
-            if s == 0:
-                trial.set_user_attr("mlflow_run_id", logger.run_id)
-        try:
-            summary = train(config, run_dir, report=report, logger=logger)
-        except TrialPrunedStop:
-            _tag_child(logger, "PRUNED")
-            raise optuna.TrialPruned() from None
-        except NonFiniteError as exc:
-            trial.set_user_attr("fail_reason", str(exc))
-            _tag_child(logger, "FAIL")
-            raise
-        except BaseException:
-            _tag_child(logger, "FAIL")
-            raise
-        summaries.append(summary)
-        configs.append(config)
-        loggers.append(logger)
-    try:
-        value = trial_value(spec, summaries, configs)
-    except UnreachedMeasure as exc:
-        trial.set_user_attr("fail_reason", str(exc))
-        for logger in loggers:
-            _tag_child(logger, "FAIL")
-        raise
-    if not math.isfinite(value):
-        trial.set_user_attr("fail_reason", f"objective is {value}")
-        for logger in loggers:
-            _tag_child(logger, "FAIL")
-        raise NonFiniteError(f"objective is {value}")
-    for logger in loggers:  # each seed's run holds the trial's value: the table sorts by it
-        logger.set_result({"objective": value}, {"trial_state": "COMPLETE"})
-    return value
-
-
-def _tag_child(logger: RunLogger, state: str) -> None:
-    logger.set_tags({"trial_state": state})
 
 
 def describe(ctx: SweepContext) -> str:

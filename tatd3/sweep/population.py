@@ -1,4 +1,5 @@
-"""Population sweeps: a worker trains P trial members in lockstep as one stacked agent.
+"""Sweep workers: a worker trains P trial members in lockstep as one stacked agent (P = 1:
+one trial at a time, its ``seeds_per_trial`` seeds in lockstep).
 
 Each free slot gets a trial from ``study.ask()`` (Optuna's ask-and-tell); every evaluation
 is reported; a pruned trial is told PRUNED and a finished one COMPLETE, and its slots are
@@ -247,7 +248,7 @@ class TrialSlots:
                 m.logger.finish("KILLED" if requeue else "FAILED", error=reason)
             m.logger.set_tags({"trial_state": "FAIL"})
         if requeue:
-            requeue_trial(self.study, self.trial.number, self.trial.params)
+            requeue_trial(self.study, self.trial.number, self.trial.params, self.ctx.spec.max_retry)
 
 
 def _seed_report(slots: TrialSlots, seed: int, budget: int):
@@ -296,9 +297,9 @@ def recover_dead_trials(
     recovered = []
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         pid, seen = t.user_attrs.get("worker_pid"), t.user_attrs.get("last_seen")
-        if pid is None or "worker_host" not in t.user_attrs:
-            continue  # a population=1 worker's trial: heartbeats look after it
-        if t.user_attrs.get("worker_host") == host:
+        if pid is None:
+            continue  # not claimed yet (fail_unclaimed_trials looks after it)
+        if t.user_attrs.get("worker_host", host) == host:
             dead = pid != os.getpid() and not _alive(int(pid))
         else:
             dead = seen is None or now - float(seen) > STALE_SECONDS
@@ -308,7 +309,7 @@ def recover_dead_trials(
             study.tell(t.number, state=optuna.trial.TrialState.FAIL)
         except (RuntimeError, ValueError):  # another worker got there first
             continue
-        requeue_trial(study, t.number, t.params)
+        requeue_trial(study, t.number, t.params)  # max_retry: the study's spec
         recovered.append(t.number)
         if tracking_uri:
             from tatd3.study_tracking import close_dead_trial_runs
@@ -381,13 +382,20 @@ class PopulationWorker:
     def _fill(self) -> None:
         """Tell the trials that ended, and give their slots to new ones (the first time, in
         order from slot 0, and then start the trainer)."""
+        for slots in self.groups:
+            if slots is not None and slots.finished() and slots.state is None:
+                slots.tell()
+        if self.trainer is not None and all(s is None or s.finished() for s in self.groups):
+            # Every slot is free: the next trials start a trainer of their own, whose stack
+            # may take other shapes (a one-slot sweep over hidden sizes or actors).
+            for m in self.trainer.members:
+                m.env.close()
+            self.trainer = None
         first: list[Member] = []
         trainer = self.trainer
         for g, slots in enumerate(self.groups):
             if slots is not None and not slots.finished():
                 continue
-            if slots is not None and slots.state is None:
-                slots.tell()
             if trainer is not None and g * self.per_trial >= len(trainer.members):
                 continue  # this worker's population is smaller than asked
             if trainer is None and g > 0 and self.groups[g - 1] is None:
@@ -409,7 +417,7 @@ class PopulationWorker:
                     write_resolved_config(member.config, member.paths.config)
                 fresh.warm_start(trainer)
         if trainer is None and first:
-            self.trainer = Trainer(first, member_checkpoints=True)
+            self.trainer = Trainer(first)  # each member checkpoints to its own latest.pt
             for member in first:  # its config.yaml: what it trains with, precision resolved
                 write_resolved_config(member.config, member.paths.config)
             for slots in self.groups:

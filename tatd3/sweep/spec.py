@@ -269,6 +269,13 @@ def load_spec(path: str | Path) -> SweepSpec:
         grace_period=int(heartbeat.get("grace", 30)),
         max_retry=int(raw.get("max_retry", 3)),
     )
+    _set_mode_and_points(spec, path, raw, params)
+    _check_choices(spec)
+    return spec
+
+
+def _set_mode_and_points(spec: SweepSpec, path: Path, raw: dict, params: dict) -> None:
+    """The spec's ``mode`` (and PBT's settings), its ``enqueue`` points and ``control``."""
     spec.mode = str(raw.get("mode", "search"))
     if spec.mode not in ("search", "pbt"):
         raise _spec_error(path, f"mode={spec.mode!r} is invalid; allowed: search, pbt")
@@ -283,8 +290,6 @@ def load_spec(path: str | Path) -> SweepSpec:
             allowed = "a mapping of every key of params"
             raise _spec_error(path, f"control={control!r} is invalid; allowed: {allowed}")
         spec.control = _enqueued(path, [control], params, "control")[0]
-    _check_choices(spec)
-    return spec
 
 
 def _enqueued(path: Path, raw, params: dict[str, Distribution], name="enqueue") -> list[dict]:

@@ -134,6 +134,7 @@ def spec_summary(spec: SweepSpec, overrides: list[str] | None = None) -> dict:
         "quantile": spec.quantile,
         "frame_budget": spec.frame_budget,
         "seeds_per_trial": spec.seeds_per_trial,
+        "max_retry": spec.max_retry,
         "params": sorted(spec.params),
         "space": {
             key: {k: v for k, v in dataclasses.asdict(d).items() if k != "key" and v is not None}

@@ -17,7 +17,6 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_text, mask_uri, mask_value, sqlite_file
 from tatd3.process import uninterrupted
 from tatd3.sweep.pruning import make_pruner
-from tatd3.sweep.spec import SweepSpec
 from tatd3.sweep.spec_checks import make_sampler
 
 if TYPE_CHECKING:
@@ -63,34 +62,16 @@ for _name in (
     setattr(UninterruptedRDBStorage, _name, _masking(getattr(UninterruptedRDBStorage, _name)))
 
 
-def make_storage(
-    url: str, spec: SweepSpec | None = None, heartbeat: bool = True
-) -> optuna.storages.RDBStorage:
-    """RDB storage with heartbeats; a worker that dies has its trial failed and re-queued.
-
-    Heartbeats run only inside ``study.optimize``: a population worker (ask-and-tell) opens
-    it without them and watches its trials itself (``tatd3.sweep.population``).
-    """
-    if not heartbeat:
-        spec = None
-    heartbeat = spec.heartbeat_interval if spec else None
+def make_storage(url: str) -> optuna.storages.RDBStorage:
+    """The study's RDB storage. Workers watch their trials themselves (a ``last_seen``
+    mark, :func:`tatd3.sweep.population.recover_dead_trials`), so it runs no heartbeats."""
     engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
     if url.startswith("postgresql"):
         engine_kwargs = {"pool_pre_ping": True}
     for attempt in range(3):
         try:
             with _creating(url):
-                return UninterruptedRDBStorage(
-                    url,
-                    engine_kwargs=engine_kwargs,
-                    heartbeat_interval=heartbeat,
-                    grace_period=spec.grace_period if spec else None,
-                    heartbeat_stale_trial_callback=(
-                        optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=spec.max_retry)
-                        if spec
-                        else None
-                    ),
-                )
+                return UninterruptedRDBStorage(url, engine_kwargs=engine_kwargs)
         except Exception as exc:
             if attempt < 2 and _lost_creation_race(exc):
                 time.sleep(0.5)  # another worker made the tables meanwhile: open them
@@ -132,7 +113,7 @@ def _lost_creation_race(exc: Exception) -> bool:
 
 def create_study(ctx: SweepContext, worker: int = 0) -> optuna.Study:
     """Create the study (or load it: a rerun resumes) with this worker's sampler."""
-    storage = make_storage(ctx.storage_url, ctx.spec, heartbeat=ctx.population == 1)
+    storage = make_storage(ctx.storage_url)
     return optuna.create_study(
         study_name=ctx.study_name,
         storage=storage,
@@ -225,13 +206,26 @@ def best_table(study: optuna.Study, top: int) -> list[dict]:
     return rows
 
 
-def requeue_trial(study: optuna.Study, number: int, params: dict) -> None:
-    """Queue a failed trial's params again, once (with its seeds: see TrialSlots)."""
+def requeue_trial(
+    study: optuna.Study, number: int, params: dict, max_retry: int | None = None
+) -> None:
+    """Queue a failed trial's params again, once (with its seeds: see TrialSlots), unless
+    the trial it stands for (its ``seed_trial``) has been queued ``max_retry`` times (the
+    spec's ``max_retry``; None: the study's spec says)."""
     trials = study.get_trials(deepcopy=False)
     if number in retried_numbers(trials):
         return
     failed = next((t for t in trials if t.number == number), None)
     root = failed.user_attrs.get("seed_trial", number) if failed is not None else number
+    if max_retry is None:
+        max_retry = int(study.user_attrs.get("spec", {}).get("max_retry", 3))
+    retries = sum(
+        1
+        for t in trials
+        if t.user_attrs.get("retry_of") is not None and t.user_attrs.get("seed_trial") == root
+    )
+    if retries >= max_retry:
+        return
     study.enqueue_trial(
         params, user_attrs={"retry_of": number, "seed_trial": root}, skip_if_exists=False
     )

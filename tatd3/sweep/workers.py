@@ -1,8 +1,9 @@
 """Worker processes: asynchronous trials against one storage, signals, and re-queueing.
 
-Nothing is lost: the storage has heartbeats, so a trial whose worker died is failed and
-re-queued with the same parameters; a Ctrl-C or SIGTERM re-queues the interrupted trials;
-a rerun of the same command resumes the study.
+Nothing is lost: each worker marks its running trials alive, so a trial whose worker died is
+failed and re-queued with the same parameters, and continues from its checkpoint
+(:mod:`tatd3.sweep.population`); a Ctrl-C or SIGTERM re-queues the interrupted trials; a
+rerun of the same command resumes the study.
 """
 
 from __future__ import annotations
@@ -17,88 +18,23 @@ from collections.abc import Callable
 import optuna
 
 from tatd3 import notices
-from tatd3.errors import TrialFailed, UserError
 from tatd3.masking import masked_console
 from tatd3.process import interrupt_on_signals, limit_threads
-from tatd3.sweep.objective import SweepContext, run_trial
-from tatd3.sweep.study import count_trials, create_study, fail_unclaimed_trials, requeue_trial
+from tatd3.sweep.objective import SweepContext
 
 
 def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
-    """Run trials until the study has ``n_trials`` finished ones (earlier runs count); then,
-    with ``TATD3_PHASES_DIR`` set, write where this process's time went (tatd3.phases)."""
+    """Run trials until the study has ``n_trials`` finished ones (earlier runs count), as a
+    population of ``ctx.population`` slots (one slot: one trial at a time, its seeds in
+    lockstep); then, with ``TATD3_PHASES_DIR`` set, write where this process's time went
+    (tatd3.phases)."""
     from tatd3 import phases
+    from tatd3.sweep.population import PopulationWorker
 
     try:
-        _worker_loop(ctx, n_trials, worker)
+        PopulationWorker(ctx, n_trials, ctx.population, worker).run()
     finally:
         phases.dump()
-
-
-def _worker_loop(ctx: SweepContext, n_trials: int, worker: int) -> None:
-    if ctx.population > 1:
-        from tatd3.sweep.population import population_worker_loop
-
-        population_worker_loop(ctx, n_trials, ctx.population, worker)
-        return
-    study = create_study(ctx, worker)
-    errors = 0  # trials in a row that ended in an exception other than NaN or inf
-    while True:
-        optuna.storages.fail_stale_trials(study)
-        fail_unclaimed_trials(study, ctx.spec.grace_period)
-        counts = count_trials(study.get_trials(deepcopy=False))
-        if counts["done"] >= n_trials:
-            return
-        if counts["done"] + counts["running"] >= n_trials and counts["waiting"] == 0:
-            # Others run the last trials: wait for them, or for their heartbeat to go stale.
-            time.sleep(min(5, ctx.spec.heartbeat_interval))
-            continue
-        try:
-            study.optimize(
-                lambda trial: run_trial(ctx, trial),
-                n_trials=1,
-                catch=(TrialFailed,),
-                gc_after_trial=True,
-            )
-            errors = 0
-        except KeyboardInterrupt:
-            requeue_interrupted(study)
-            raise
-        except UserError:
-            raise  # a bad value: one line, the same for every trial
-        except Exception as exc:
-            # A tracking server's restart, a full disk: Optuna has failed the trial; it is
-            # queued again (once) and the worker goes on, unless it keeps happening.
-            errors += 1
-            reason = f"{type(exc).__name__}: {exc}"
-            mine = [
-                t
-                for t in study.get_trials(deepcopy=False)
-                if t.user_attrs.get("worker_pid") == os.getpid()
-            ]
-            last = max(mine, key=lambda t: t.number) if mine else None
-            if last is None:
-                raise
-            if last.state == optuna.trial.TrialState.FAIL and errors < MAX_ERRORS:
-                requeue_trial(study, last.number, last.params)
-                notices.warn(f"tatd3 sweep: trial {last.number}: {reason}; queued again")
-                time.sleep(min(30.0, 2.0**errors))
-                continue
-            notices.warn(
-                f"tatd3 sweep: worker stopped after {errors} failed trials in a row: {reason}"
-            )
-            raise
-
-
-MAX_ERRORS = 3  # failed trials in a row (not NaN) after which a worker gives up
-
-
-def requeue_interrupted(study: optuna.Study) -> None:
-    """Queue this worker's interrupted (now failed) trials again, same params, for a rerun."""
-    pid = os.getpid()
-    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.FAIL,)):
-        if t.user_attrs.get("worker_pid") == pid and "fail_reason" not in t.user_attrs:
-            requeue_trial(study, t.number, t.params)  # once: it skips a trial already retried
 
 
 def _watch_parent(parent: int) -> None:
