@@ -30,13 +30,23 @@ import shlex
 from pathlib import Path
 
 from tatd3 import command, notices
+from tatd3.compare_report import (
+    compare_table,
+    measure_values,
+    print_table,
+    seed_text,
+    verdict,
+    write_table,
+)
 from tatd3.config import flatten, from_dict, to_dict
 from tatd3.errors import UserError
 
 PLAN = "compare_plan.json"
 KEYS = {
     "control": "",
-    "seeds": 0,
+    "seeds": "",
+    "max_seeds": 0,
+    "block": 5,
     "first_seed": 2000,
     "measure": "",
     "threshold": "",
@@ -54,36 +64,109 @@ SEARCHED = ("runs", "experiments/results")
 
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     """tatd3 compare arms.<name>=<experiment or "k=v ..."> ... control=<experiment or
-    "k=v ..."> seeds=N [first_seed=2000 measure= threshold= name=compare out=runs/compare
-    plan_only=false] [overrides for every arm]
+    "k=v ..."> seeds=N|auto [max_seeds= block=5 first_seed=2000 measure= threshold=
+    name=compare out=runs/compare plan_only=false] [overrides for every arm]
 
-    plan_only=true writes the plan and says what is reused and what would train, and trains
-    nothing (the table too, where nothing is left to train)."""
+    seeds=auto max_seeds=M block=K adds blocks of K seeds (of the M planned) and stops each
+    arm when it is told apart from the control or cannot be by M seeds. plan_only=true writes
+    the plan and says what is reused and what would train, and trains nothing (the table
+    too, where nothing is left to train)."""
     if any(a in ("-h", "--help") for a in args):
         print(cmd_compare.__doc__)
         return 0
     opts, arms, common = _parse(args)
     plan, where = _plan(opts, arms, common)
     dirs = [Path(r["reused"]) if r["reused"] else where / r["dir"] for r in plan["runs"]]
-    todo = [i for i, d in enumerate(dirs) if not (d / "summary.json").is_file()]
-    reused = sum(r["reused"] is not None for r in plan["runs"])
-    shown = f"{reused} reused, {len(plan['runs']) - reused - len(todo)} done, {len(todo)} to train"
-    n = len(plan["arms"])
-    print(f"compare {opts['name']!r}: {n} arm{'s' * (n != 1)} and the control x seeds "
-          f"{_seed_text(plan['seeds'])} ({shown}); plan in {where / PLAN}", flush=True)  # fmt: skip
-    if todo and opts["plan_only"]:
-        print("plan_only=true: nothing trained; to train: "
-              + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
-        return 0
-    if todo:
-        _train(plan, where, dirs, todo, command_line)
-    table = compare_table(plan, dirs)
-    _write(where, table, plan)
+    stops = None
+    if plan["sequential"]:
+        stops = _looks(plan, where, dirs, command_line, opts["plan_only"])
+        if stops is None:
+            return 0
+    else:
+        _fixed(plan, where, dirs, command_line, opts)
+        if opts["plan_only"] and not _done(plan, dirs):
+            return 0
+    table = compare_table(plan, dirs, stops)
+    write_table(where, table, plan)
     config = command.load_config(plan["runs"][0]["overrides"])
     if config.tracking.enabled:
         _log_compare(config.tracking.uri, plan, table, where)
-    _print_table(table, plan, where)
+    print_table(table, plan, where)
     return 0
+
+
+def _done(plan: dict, dirs: list[Path], runs: list[int] | None = None) -> bool:
+    runs = range(len(dirs)) if runs is None else runs
+    return all((dirs[i] / "summary.json").is_file() for i in runs)
+
+
+def _announce(plan: dict, where: Path, dirs: list[Path], todo: list[int], look: str = "") -> None:
+    """The compare's first line: its arms and seeds, what is reused, done, left to train."""
+    reused = sum(r["reused"] is not None for r in plan["runs"])
+    trained = sum(1 for r, d in zip(plan["runs"], dirs, strict=True)
+                  if r["reused"] is None and (d / "summary.json").is_file())  # fmt: skip
+    shown = f"{reused} reused, {trained} done, {len(todo)} to train{look}"
+    n = len(plan["arms"])
+    print(f"compare {plan['name']!r}: {n} arm{'s' * (n != 1)} and the control x seeds "
+          f"{seed_text(plan['seeds'])} ({shown}); plan in {where / PLAN}", flush=True)  # fmt: skip
+
+
+def _fixed(plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict) -> None:
+    """``seeds=N``: every run of the plan, trained now unless ``plan_only``."""
+    todo = [i for i, d in enumerate(dirs) if not (d / "summary.json").is_file()]
+    _announce(plan, where, dirs, todo)
+    if todo and opts["plan_only"]:
+        print("plan_only=true: nothing trained; to train: "
+              + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
+        return
+    if todo:
+        _train(plan, where, dirs, todo, command_line)
+
+
+def _looks(
+    plan: dict, where: Path, dirs: list[Path], command_line: str, plan_only: bool
+) -> dict[str, dict] | None:
+    """``seeds=auto``: look after every block of seeds, in the plan's seed order, and stop
+    each arm by the plan's written rule (:func:`tatd3.compare_stats.sequential_decision`);
+    the control trains on while any arm does. Each look is recomputed from the finished runs
+    (a resumed compare makes the same decisions) and written to the plan. Returns, per arm,
+    the seeds it got, the look it stopped at and why; None where ``plan_only`` stops first."""
+    from tatd3.checkpoint import write_json
+    from tatd3.compare_stats import sequential_decision
+    from tatd3.sweep.measures import Measure
+
+    rule, seeds = plan["sequential"], plan["seeds"]
+    measure = Measure(**plan["measure"])
+    stops: dict[str, dict] = {}
+    looks, n = [], 0
+    while len(stops) < len(plan["arms"]):
+        n = min(n + rule["block"], rule["max_seeds"])
+        running = {a for a in plan["arms"] if a not in stops} | {"control"}
+        need = [i for i, r in enumerate(plan["runs"])
+                if r["arm"] in running and r["seed"] in seeds[:n]]  # fmt: skip
+        todo = [i for i in need if not (dirs[i] / "summary.json").is_file()]
+        _announce(plan, where, dirs, todo, f" for look {len(looks) + 1} at {n} seeds")
+        if todo and plan_only:
+            print("plan_only=true: nothing trained; to train: "
+                  + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
+            return None
+        if todo:
+            _train(plan, where, dirs, todo, command_line)
+        values = measure_values(plan, dirs, measure, need)
+        look = {"look": len(looks) + 1, "seeds": n, "arms": {}}
+        control = [values["control"][s] for s in seeds[:n]]
+        for arm in sorted(running - {"control"}, key=list(plan["arms"]).index):
+            mine = [values[arm][s] for s in seeds[:n]]
+            why, low, high = sequential_decision(
+                mine, control, rule["level"], rule["max_seeds"], measure.direction != "minimize"
+            )
+            look["arms"][arm] = {"low": low, "high": high, "stop": why}
+            if why is not None:
+                stops[arm] = {"seeds": n, "look": look["look"], "stop": why}
+        looks.append(look)
+    plan["looks"] = looks
+    write_json(where / PLAN, plan)
+    return stops
 
 
 def _train(plan: dict, where: Path, dirs: list[Path], todo: list[int], command_line: str) -> None:
@@ -149,8 +232,7 @@ def _parse(args: list[str]) -> tuple[dict, dict[str, list[str]], list[str]]:
         raise UserError('compare needs at least one arms.<name>=<experiment or "k=v ...">')
     if not opts["control"]:
         raise UserError('compare needs control=<experiment or "k=v ...">')
-    if opts["seeds"] < 2:
-        raise UserError(f"seeds={opts['seeds']} is invalid; allowed: an integer >= 2")
+    _check_seeds(opts)
     if opts["first_seed"] < 0:
         raise UserError(f"first_seed={opts['first_seed']} is invalid; allowed: an integer >= 0")
     if opts["measure"] and opts["measure"] not in MEASURES:
@@ -169,6 +251,27 @@ def _parse(args: list[str]) -> tuple[dict, dict[str, list[str]], list[str]]:
     arms = {name: a if any(o.startswith("+experiment=") for o in a) else [*control, *a]
             for name, a in arms.items()}  # fmt: skip
     return opts, {**arms, "control": control}, common
+
+
+def _check_seeds(opts: dict) -> None:
+    """``seeds=N``, or ``seeds=auto max_seeds=M block=K`` (sequential); ``opts["seeds"]``
+    becomes the number of seeds planned (M where sequential)."""
+    seeds, allowed = str(opts["seeds"]), "allowed: an integer >= 2, or auto with max_seeds="
+    if seeds == "auto":
+        if opts["max_seeds"] < 2:
+            got = f"max_seeds={opts['max_seeds']}" if opts["max_seeds"] else "no max_seeds="
+            raise UserError(f"seeds=auto needs max_seeds=<an integer >= 2> ({got} given)")
+        if not 2 <= opts["block"] <= opts["max_seeds"]:
+            raise UserError(
+                f"block={opts['block']} is invalid; allowed: 2 to max_seeds={opts['max_seeds']}"
+            )
+        opts["seeds"], opts["sequential"] = opts["max_seeds"], True
+        return
+    if not seeds.lstrip("-").isdigit() or int(seeds) < 2:
+        raise UserError(f"seeds={seeds or '(none)'} is invalid; {allowed}")
+    if opts["max_seeds"]:
+        raise UserError(f"max_seeds={opts['max_seeds']} needs seeds=auto; allowed: one of them")
+    opts["seeds"], opts["sequential"] = int(seeds), False
 
 
 def _arm(key: str, value: str) -> list[str]:
@@ -211,6 +314,7 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
         "common": common,
         "measure": dataclasses.asdict(measure),
         "threshold": opts["threshold"] if opts["threshold"] != "" else None,
+        "sequential": _sequential_rule(opts),
         "runs": _runs(opts["name"], arms, configs, common, seeds, where),
     }
     from tatd3.checkpoint import write_json
@@ -218,6 +322,18 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
     where.mkdir(parents=True, exist_ok=True)
     write_json(where / PLAN, plan)
     return plan, where
+
+
+def _sequential_rule(opts: dict) -> dict | None:
+    """The stopping rule a sequential compare writes down before its first look."""
+    if not opts["sequential"]:
+        return None
+    from tatd3.compare_stats import look_level
+
+    looks = -(-opts["max_seeds"] // opts["block"])
+    return {"max_seeds": opts["max_seeds"], "block": opts["block"], "looks": looks,
+            "alpha": 0.05, "level": look_level(looks),
+            "bound": f"Bonferroni across {looks} planned looks"}  # fmt: skip
 
 
 def _key(name: str) -> str:
@@ -248,7 +364,7 @@ def _runs(compare: str, arms: dict, configs: dict, common: list, seeds: list, wh
                 "reused": found,
                 "overrides": [*arms[name], *common, f"train.seed={seed}", "train.progress=false",
                               f"tracking.experiment=compare-{compare}",
-                              f"+tags.compare={compare}", f"+tags.compare_arm={name}"],
+                              f"+tags.compare='{compare}'", f"+tags.compare_arm='{name}'"],
             })  # fmt: skip
     return runs
 
@@ -295,9 +411,11 @@ def _refuse_changes(old: dict, arms: dict, common: list, seeds: list, measure, o
             raise UserError(f"{where}: arms.{name} was planned as {overrides}; {allowed}")
     if old["measure"] != dataclasses.asdict(measure):
         raise UserError(f"{where} was planned with another measure; {allowed}")
+    if old.get("sequential") != _sequential_rule(opts):
+        raise UserError(f"{where} was planned with another seeds= rule; {allowed}")
     if seeds[0] != old["seeds"][0] or len(seeds) < len(old["seeds"]):
         raise UserError(
-            f"{where} planned seeds {_seed_text(old['seeds'])}; allowed: first_seed="
+            f"{where} planned seeds {seed_text(old['seeds'])}; allowed: first_seed="
             f"{old['seeds'][0]} and seeds={len(old['seeds'])} or more (seeds are added, "
             "never taken away)"
         )
@@ -354,116 +472,3 @@ def finished_runs(roots: list[Path]) -> dict[str, str]:
                 continue
             index.setdefault(key, str(summary.parent))
     return index
-
-
-# --------------------------------------------------------------------------- the table
-def run_value(measure, run_dir: Path) -> float:
-    """The measure of one finished run, from its summary (or, for a published run whose
-    summary kept no returns, its ``episodes.csv``)."""
-    from tatd3.progress import Progress
-
-    summary = json.loads((run_dir / "summary.json").read_text())
-    if summary.get("episode_returns") is None and (run_dir / "episodes.csv").is_file():
-        import pandas as pd
-
-        summary["episode_returns"] = pd.read_csv(run_dir / "episodes.csv")["return"].tolist()
-    return float(measure.final(Progress.of_summary(summary), 0))
-
-
-def compare_table(plan: dict, dirs: list[Path]) -> list[dict]:
-    """One row per arm (the control last): its values per seed, mean, IQM, median, success
-    rate, and against the control the difference of means with its bootstrap interval, the
-    paired t interval where pairing helps, the probability of improvement, Fisher's test."""
-    import numpy as np
-
-    from tatd3 import compare_stats as cs
-    from tatd3.sweep.measures import Measure
-
-    measure = Measure(**plan["measure"])
-    sign = -1.0 if measure.direction == "minimize" else 1.0
-    values: dict[str, dict[int, float]] = {}
-    for run, d in zip(plan["runs"], dirs, strict=True):
-        values.setdefault(run["arm"], {})[run["seed"]] = run_value(measure, d)
-    threshold = plan["threshold"]
-    control = [values["control"][s] for s in plan["seeds"]]
-    rows = []
-    for arm in [*plan["arms"], "control"]:
-        mine = [values[arm][s] for s in plan["seeds"]]
-        row = {"arm": arm, "seeds": len(mine), "mean": float(np.mean(mine)),
-               "iqm": cs.iqm(mine), "median": float(np.median(mine))}  # fmt: skip
-        if threshold is not None:
-            wins = sum(sign * v >= sign * threshold for v in mine)
-            row["success"] = f"{wins}/{len(mine)}"
-            row["success_rate"] = wins / len(mine)
-        if arm != "control":
-            row["diff"] = row["mean"] - float(np.mean(control))
-            row["diff_low"], row["diff_high"] = cs.bootstrap_diff(mine, control)
-            paired = cs.paired_t(mine, control)
-            row["r"], row["paired_low"], row["paired_high"], row["paired_p"] = (
-                paired if paired is not None else (None, None, None, None)
-            )
-            better = mine if sign > 0 else [-v for v in mine]
-            worse = control if sign > 0 else [-v for v in control]
-            row["p_improvement"] = cs.probability_of_improvement(better, worse)
-            if threshold is not None:
-                wins_c = sum(sign * v >= sign * threshold for v in control)
-                row["fisher_p"] = cs.fisher(wins, len(mine), wins_c, len(control))
-        row["values"] = " ".join(f"{s}:{values[arm][s]:.1f}" for s in plan["seeds"])
-        rows.append(row)
-    return rows
-
-
-def verdict(table: list[dict], plan: dict) -> str:
-    """Which arms beat the control: those whose bootstrap interval of the difference lies
-    wholly on the better side of 0."""
-    minimize = plan["measure"]["direction"] == "minimize"
-    arms = [r for r in table if r["arm"] != "control"]
-    won = [r["arm"] for r in arms if (r["diff_high"] < 0 if minimize else r["diff_low"] > 0)]
-    lost = [r["arm"] for r in arms if (r["diff_low"] > 0 if minimize else r["diff_high"] < 0)]
-    n = len(plan["seeds"])
-    text = (f"{', '.join(won)} beat the control" if won else "No arm beat the control") + (
-        f" on {n} seeds (95% stratified bootstrap interval of the difference of means)"
-    )
-    if lost:
-        text += f"; {', '.join(lost)} did worse"
-    return text + "."
-
-
-def _write(where: Path, table: list[dict], plan: dict) -> None:
-    import pandas as pd
-
-    from tatd3.analysis import markdown_table
-    from tatd3.checkpoint import atomic_write_text
-
-    frame = pd.DataFrame(table)
-    atomic_write_text(where / "compare.csv", frame.to_csv(index=False))
-    text = [f"# compare {plan['name']}", "", f"Measure: {_measure_name(plan)}; seeds "
-            f"{_seed_text(plan['seeds'])}, planned before training.", "",
-            markdown_table(frame, digits=2), "", verdict(table, plan), ""]  # fmt: skip
-    atomic_write_text(where / "compare.md", "\n".join(text))
-
-
-def _measure_name(plan: dict) -> str:
-    from tatd3.sweep.measures import Measure
-
-    return Measure(**plan["measure"]).name()
-
-
-def _seed_text(seeds: list[int]) -> str:
-    contiguous = seeds == list(range(seeds[0], seeds[0] + len(seeds)))
-    return f"{seeds[0]}-{seeds[-1]}" if contiguous else ", ".join(map(str, seeds))
-
-
-def _print_table(table: list[dict], plan: dict, where: Path) -> None:
-    def show(v, fmt="{:.1f}"):
-        return fmt.format(v) if v is not None else "-"
-
-    print(f"\n{_measure_name(plan)}, seeds {_seed_text(plan['seeds'])}")
-    print(f"{'arm':>12}  {'mean':>8}  {'IQM':>8}  {'median':>8}  {'success':>7}  "
-          f"{'- control':>9}  {'95% bootstrap':<20}  {'P(better)':>9}")  # fmt: skip
-    for r in table:
-        interval = f"[{r['diff_low']:.1f}, {r['diff_high']:.1f}]" if "diff_low" in r else ""
-        print(f"{r['arm']:>12}  {r['mean']:>8.1f}  {r['iqm']:>8.1f}  {r['median']:>8.1f}  "
-              f"{r.get('success', '-'):>7}  {show(r.get('diff'), '{:+.1f}'):>9}  "
-              f"{interval:<20}  {show(r.get('p_improvement'), '{:.2f}'):>9}")  # fmt: skip
-    print(f"\n{verdict(table, plan)}\n(compare.csv and compare.md in {where})")

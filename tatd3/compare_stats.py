@@ -11,6 +11,9 @@ Statistical Precipice", NeurIPS 2021, and its library rliable).
 - The probability of improvement, P(X > Y) + P(X = Y) / 2 over every pair of an arm's seed
   X and a control's seed Y (the Mann-Whitney U statistic over n x m).
 - For a success rate (the share of seeds at or above a threshold), Fisher's exact test.
+- Sequential (``seeds=auto``): blocks of seeds are added and each arm is looked at after
+  each block; alpha is split evenly across the planned looks (Bonferroni), and an arm stops
+  when its interval excludes 0, or for futility (:func:`sequential_decision`).
 """
 
 from __future__ import annotations
@@ -25,14 +28,46 @@ def iqm(values) -> float:
     return float(stats.trim_mean(np.asarray(values, dtype=float), 0.25))
 
 
-def bootstrap_diff(arm, control, reps: int = BOOTSTRAP, seed: int = 0) -> tuple[float, float]:
-    """A 95% percentile interval of mean(arm) - mean(control), each resampled on its own."""
+def bootstrap_diff(
+    arm, control, reps: int = BOOTSTRAP, seed: int = 0, level: float = 0.95
+) -> tuple[float, float]:
+    """A ``level`` percentile interval of mean(arm) - mean(control), each resampled on its
+    own (95% by default)."""
     rng = np.random.default_rng(seed)
     a, c = np.asarray(arm, dtype=float), np.asarray(control, dtype=float)
     means_a = rng.choice(a, size=(reps, a.size), replace=True).mean(axis=1)
     means_c = rng.choice(c, size=(reps, c.size), replace=True).mean(axis=1)
-    low, high = np.percentile(means_a - means_c, [2.5, 97.5])
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(means_a - means_c, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def look_level(looks: int, alpha: float = 0.05) -> float:
+    """The two-sided level of each look's interval when ``alpha`` is split evenly (Bonferroni)
+    across ``looks`` planned looks: the chance that any look of a null arm clears 0 is at most
+    ``alpha``."""
+    return 1 - alpha / looks
+
+
+def sequential_decision(
+    arm, control, level: float, max_seeds: int, maximize: bool = True
+) -> tuple[str | None, float, float]:
+    """After a look at ``len(arm)`` seeds (the control's the same seeds): ``better`` or
+    ``worse`` where the ``level`` bootstrap interval of the difference excludes 0; else
+    ``max_seeds`` where no seeds are left to add; else ``futility`` where the difference seen,
+    if it held, would not clear the bound by ``max_seeds`` (the interval's half-width scaled
+    by sqrt(n / max_seeds), as a mean's interval narrows); else None (add a block). With the
+    interval."""
+    low, high = bootstrap_diff(arm, control, level=level)
+    if low > 0 or high < 0:
+        return ("better" if (low > 0) == maximize else "worse"), low, high
+    n = len(arm)
+    if n >= max_seeds:
+        return "max_seeds", low, high
+    diff = float(np.mean(arm) - np.mean(control))
+    if abs(diff) <= (high - low) / 2 * np.sqrt(n / max_seeds):
+        return "futility", low, high
+    return None, low, high
 
 
 def probability_of_improvement(arm, control) -> float:

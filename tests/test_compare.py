@@ -20,6 +20,28 @@ BUDGET = [*FAST, "agent.hidden_sizes=[16,16]"]
 
 
 # --------------------------------------------------------------------------- statistics
+def test_the_sequential_rule_by_hand():
+    """Bonferroni: each of 6 planned looks at 1 - 0.05/6. Efficacy where the interval excludes
+    0; futility where the difference seen lies within the interval's half-width scaled to
+    max_seeds; at max_seeds, stop."""
+    assert cs.look_level(6) == pytest.approx(1 - 0.05 / 6)
+    level = cs.look_level(6)
+    clear, control = [10.0, 11.0, 12.0, 10.5, 11.5], [0.0, 1.0, 2.0, 0.5, 1.5]
+    assert cs.sequential_decision(clear, control, level, 30)[0] == "better"
+    assert cs.sequential_decision(control, clear, level, 30)[0] == "worse"
+    assert cs.sequential_decision(control, clear, level, 30, maximize=False)[0] == "better"
+    rng = np.random.default_rng(0)
+    a, c = rng.normal(0, 10, 5), rng.normal(0, 10, 5)
+    why, low, high = cs.sequential_decision(a, c, level, 30)
+    diff, half = a.mean() - c.mean(), (high - low) / 2
+    assert low < 0 < high  # a null difference, not told apart
+    assert why == ("futility" if abs(diff) <= half * np.sqrt(5 / 30) else None)
+    assert cs.sequential_decision(a, c, level, 5)[0] == "max_seeds"
+    shifted = a + 8  # seen +8 or so, the interval too wide now but not by 30 seeds
+    why, low, high = cs.sequential_decision(shifted, c, level, 30)
+    assert low < 0 and why is None  # a block more
+
+
 def test_iqm_is_the_mean_of_the_middle_half():
     values = [10.0, -3.0, 7.0, 1.0, 100.0, 4.0, 2.0, -50.0]  # sorted: -50 -3 1 2 4 7 10 100
     assert cs.iqm(values) == pytest.approx((1 + 2 + 4 + 7) / 4)
@@ -202,6 +224,12 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
          "arms.a b= is invalid"),
         (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seedz=3"],
          "did you mean seeds="),
+        (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=auto"],
+         "seeds=auto needs max_seeds=<an integer >= 2> (no max_seeds= given)"),
+        (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=auto",
+          "max_seeds=10", "block=11"], "block=11 is invalid; allowed: 2 to max_seeds=10"),
+        (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=3",
+          "max_seeds=10"], "max_seeds=10 needs seeds=auto"),
     ],
 )  # fmt: skip
 def test_bad_compare_is_one_line_and_makes_nothing(tmp_path, args, message):
@@ -222,3 +250,39 @@ def test_plan_only_writes_the_plan_and_trains_nothing(tmp_path):
     plan = json.loads((where / "compare_plan.json").read_text())
     # The arm is a change to the control: the control's overrides, then its own.
     assert plan["arms"]["a"] == ["agent.actor_lr=0.001", "agent.actor_lr=0.003"]
+
+
+@pytest.mark.slow
+def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_for_futility(
+    tmp_path,
+):
+    """seeds=auto: every seed planned before the first look; six updates a step (a change
+    that clearly helps on this budget) beat one at the first look, and the second block
+    never trains. The control's own config as an arm (a null arm) stops for futility at its
+    first look, every run reused from the first compare."""
+    budget = ["env=pendulum", "agent.hidden_sizes=[32,32]", "agent.batch_size=32",
+              "train.total_steps=1000", "train.learning_starts=100", "train.eval_every=500",
+              "train.eval_episodes=2", "tracking.enabled=false"]  # fmt: skip
+    rule = ["seeds=auto", "max_seeds=6", "block=3", "measure=final"]
+    done = run_cli("compare", "arms.utd=train.utd=6", "control=train.utd=1", *rule, *budget,
+                   cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    where = tmp_path / "runs" / "compare" / "compare"
+    plan = json.loads((where / "compare_plan.json").read_text())
+    assert plan["seeds"] == list(range(2000, 2006))
+    assert plan["sequential"]["bound"] == "Bonferroni across 2 planned looks"
+    assert [look["arms"]["utd"]["stop"] for look in plan["looks"]] == ["better"]
+    trained = sorted(p.name for p in where.iterdir() if (p / "summary.json").is_file())
+    assert trained == [f"{arm}_s{s}" for arm in ("control", "utd") for s in (2000, 2001, 2002)]
+    row = pd.read_csv(where / "compare.csv").set_index("arm").loc["utd"]
+    assert (row["seeds"], row["looks"], row["stopped"]) == (3, 1, "better")
+    assert row["diff_low"] > 0
+    assert "utd beat the control" in done.stdout and "Bonferroni across 2" in done.stdout
+
+    null = run_cli("compare", "arms.same=agent.tau=0.005", "control=train.utd=1", *rule,
+                   *budget, "name=null", cwd=tmp_path)  # fmt: skip
+    assert null.returncode == 0, null.stderr
+    assert "(6 reused, 0 done, 0 to train for look 1 at 3 seeds)" in null.stdout, null.stdout
+    plan = json.loads((tmp_path / "runs" / "compare" / "null" / "compare_plan.json").read_text())
+    assert [look["arms"]["same"]["stop"] for look in plan["looks"]] == ["futility"]
+    assert "No arm beat the control" in null.stdout
