@@ -55,6 +55,8 @@ KEYS = {
     "plan_only": False,
 }
 MEASURES = ("train_mean_at_episode", "last_k_mean", "best", "final", "eval_auc")
+# The measures that say where a seed got to, which a success (at or above threshold=) reads.
+SUCCESS_MEASURES = MEASURES[:4]
 # Keys that change how a run is kept or shown, not what it computes: left out of its key.
 BOOKKEEPING = ("train.seed", "train.seeds", "train.checkpoint_every", "train.keep_eval_policies",
                "train.threads", "train.progress", "train.log_every", "tracking.", "tags",
@@ -302,6 +304,12 @@ def _plan(opts: dict, arms: dict[str, list[str]], common: list[str]) -> tuple[di
             raise UserError(f"{_key(name)} does not make a run: {exc}") from None
         configs[name] = config
     measure = _measure(opts, next(iter(configs.values())))
+    if opts["threshold"] != "" and measure.aggregate not in SUCCESS_MEASURES:
+        raise UserError(
+            f"threshold={opts['threshold']:g} needs a measure that a seed reaches or not; "
+            f"allowed with measure={measure.aggregate} (an area, no point of the run): none; "
+            f"measures for a success rate: {', '.join(SUCCESS_MEASURES)}"
+        )
     for name, config in configs.items():
         measure.check_reachable(config, _key(name))
     if old is not None:
@@ -344,29 +352,39 @@ def _key(name: str) -> str:
 def _runs(compare: str, arms: dict, configs: dict, common: list, seeds: list, where: Path) -> list:
     """Every run of the plan (arm by arm, seed by seed): its key, its folder here, its
     overrides, and the finished run elsewhere that serves it, if one does."""
+    names = [(name, seed) for name in configs for seed in seeds]
+    served = reuse(
+        [configs[name] for name, _ in names],
+        [seed for _, seed in names],
+        [where / f"{name}_s{seed}" for name, seed in names],
+    )
+    return [
+        {"arm": name, "seed": seed, "key": key, "dir": f"{name}_s{seed}", "reused": found,
+         "overrides": [*arms[name], *common, f"train.seed={seed}", "train.progress=false",
+                       f"tracking.experiment=compare-{compare}",
+                       f"+tags.compare='{compare}'", f"+tags.compare_arm='{name}'"]}
+        for (name, seed), (key, found) in zip(names, served, strict=True)
+    ]  # fmt: skip
+
+
+def reuse(configs: list, seeds: list[int], here: list[Path]) -> list[tuple[str, str | None]]:
+    """Each run's key (:func:`run_key`, its precision resolved on this machine) and the
+    finished run under :data:`SEARCHED` that serves it (None: it trains, in ``here[i]``)."""
     from tatd3.agent import resolve_device
     from tatd3.process import native_bf16, resolve_precision
 
     native = native_bf16()
     index = finished_runs([Path(p) for p in SEARCHED])
-    runs = []
-    for name, config in configs.items():
+    served = []
+    for config, seed, mine in zip(configs, seeds, here, strict=True):
         device = resolve_device(config.device).type
         precision = resolve_precision(config.agent.precision, device, native)
-        for seed in seeds:
-            key = run_key(to_dict(config), seed, precision)
-            here = where / f"{name}_s{seed}"
-            found = index.get(key)
-            if found is not None and Path(found).resolve() == here.resolve():
-                found = None  # this compare's own run: trained here, not reused
-            runs.append({
-                "arm": name, "seed": seed, "key": key, "dir": f"{name}_s{seed}",
-                "reused": found,
-                "overrides": [*arms[name], *common, f"train.seed={seed}", "train.progress=false",
-                              f"tracking.experiment=compare-{compare}",
-                              f"+tags.compare='{compare}'", f"+tags.compare_arm='{name}'"],
-            })  # fmt: skip
-    return runs
+        key = run_key(to_dict(config), seed, precision)
+        found = index.get(key)
+        if found is not None and Path(found).resolve() == mine.resolve():
+            found = None  # this plan's own run: trained here, not reused
+        served.append((key, found))
+    return served
 
 
 def _measure(opts: dict, config):

@@ -13,11 +13,12 @@ def measure_values(plan: dict, dirs: list[Path], measure, runs) -> dict[str, dic
     values: dict[str, dict[int, float]] = {}
     for i in runs:
         run = plan["runs"][i]
-        values.setdefault(run["arm"], {})[run["seed"]] = run_value(measure, dirs[i])
+        value = run_value(measure, dirs[i], run.get("frame_budget", 0))
+        values.setdefault(run["arm"], {})[run["seed"]] = value
     return values
 
 
-def run_value(measure, run_dir: Path) -> float:
+def run_value(measure, run_dir: Path, frame_budget: int = 0) -> float:
     """The measure of one finished run, from its summary (or, for a published run whose
     summary kept no returns, its ``episodes.csv``)."""
     from tatd3.progress import Progress
@@ -27,7 +28,7 @@ def run_value(measure, run_dir: Path) -> float:
         import pandas as pd
 
         summary["episode_returns"] = pd.read_csv(run_dir / "episodes.csv")["return"].tolist()
-    return float(measure.final(Progress.of_summary(summary), 0))
+    return float(measure.final(Progress.of_summary(summary), frame_budget))
 
 
 def compare_table(plan: dict, dirs: list[Path], stops: dict[str, dict] | None = None) -> list[dict]:

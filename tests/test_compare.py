@@ -224,6 +224,8 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
          "arms.a b= is invalid"),
         (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seedz=3"],
          "did you mean seeds="),
+        (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=3",
+          "measure=eval_auc", "threshold=-200"], "threshold=-200 needs a measure that a seed"),
         (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=auto"],
          "seeds=auto needs max_seeds=<an integer >= 2> (no max_seeds= given)"),
         (["arms.a=agent.actor_lr=0.001", "control=agent.actor_lr=0.002", "seeds=auto",

@@ -349,6 +349,24 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     assert "against the control" in header and len(rows) == 3 and "nan" not in "".join(rows)
     assert rows[2].startswith(f"| control | control: {control} |")
     assert f"{row['diff_mean']:+.1f} (" in rows[0] and "of 3 |" in rows[0]
+    # The same validation in compare's form: the trials are arms, the same values per seed.
+    cmp = pd.read_csv(where / "compare.csv").set_index("arm")
+    assert list(cmp.index) == [f"t{t}" for t in table["trial"][:2]] + ["control"]
+    arm = cmp.loc[f"t{row['trial']}"]
+    assert arm["mean"] == pytest.approx(np.mean(mine)) and arm["seeds"] == 3
+    assert arm["diff"] == pytest.approx(d.mean())
+    assert "As tatd3 compare reads it" in out.stdout
+    # Validated again: compare's run keys find every run finished, so nothing trains.
+    again = run_cli("best", "study=t", "top=2", "validate=true", "seeds=3", f"control={control}",
+                    f"out={tmp_path / 'b.yaml'}", "tracking=off", "train.total_steps=400",
+                    cwd=tmp_path)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    (second,) = [d for d in (tmp_path / "runs/sweeps/t").glob("validate-*") if d != where]
+    plan = json.loads((second / "validation_plan.json").read_text())
+    assert all(plan["reused"]) and not (second / "population.json").exists()
+    assert pd.read_csv(second / "validation.csv")["validate_values"].tolist() == (
+        table["validate_values"].tolist()
+    )
 
 
 def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):

@@ -242,3 +242,6 @@ def _print_validation(results: list[dict], where: Path, seeds: int) -> None:
         print()
         for sentence in sentences:
             print(sentence)
+    if control and (where / "compare.md").is_file():
+        print(f"\nAs tatd3 compare reads it (compare.md in {where}):")
+        print((where / "compare.md").read_text().strip().splitlines()[-1])

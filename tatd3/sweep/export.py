@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import optuna
@@ -13,6 +14,7 @@ from tatd3.command import CONFIG_GROUPS
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.run import VALIDATION_PLAN as PLAN
+from tatd3.run import VALIDATION_TESTS as TESTS
 from tatd3.sweep.measures import frame_budget
 from tatd3.sweep.objective import MakeConfig, format_value
 from tatd3.sweep.spec_checks import trial_overrides
@@ -178,7 +180,9 @@ def validate_top(
             study, top, seeds, make_config, out_dir, first_seed, extra_overrides, test_episodes,
             control,
         )  # fmt: skip
-    dirs = [where / d for d in plan["dirs"]]
+    # A run another compare or validation finished serves this one (the plan says which).
+    reused = plan.get("reused") or [None] * len(plan["dirs"])
+    dirs = [Path(r) if r else where / d for r, d in zip(reused, plan["dirs"], strict=True)]
     try:
         extra, resumed = extra_overrides or [], resume is not None
         summaries = train_plan(
@@ -193,7 +197,37 @@ def validate_top(
     budgets = plan.get("frame_budgets") or [0] * len(dirs)
     ranked = rank_validation(study, plan["rows"], dirs, plan["owners"], summaries,
                              plan["test_episodes"], where, budgets)  # fmt: skip
+    if plan["control"]:
+        compare_table_of(study, plan, dirs, where)
     return ranked, where, 0
+
+
+def compare_table_of(study: optuna.Study, plan: dict, dirs: list[Path], where: Path) -> str:
+    """A validation against a control, in ``tatd3 compare``'s form too: its top trials are
+    the arms (``t<trial>``), on the validation's seeds; ``compare.csv`` and ``compare.md``
+    beside ``validation.csv``. Returns the verdict."""
+    import dataclasses
+
+    from tatd3.compare_report import compare_table, verdict, write_table
+    from tatd3.sweep.measures import Measure
+
+    rows, seeds = plan["rows"], plan["seeds"]
+    names = ["control" if r["trial"] == CONTROL else f"t{r['trial']}" for r in rows]
+    budgets = plan.get("frame_budgets") or [0] * len(dirs)
+    cplan = {
+        "name": f"{study.study_name}/validate-{plan.get('id') or where.name}",
+        "seeds": seeds,
+        "arms": {n: plan["overrides"][i * len(seeds)] for i, n in enumerate(names)
+                 if n != "control"},
+        "measure": dataclasses.asdict(Measure.of(study.user_attrs.get("spec", {}))),
+        "threshold": None,
+        "sequential": None,
+        "runs": [{"arm": names[o], "seed": seeds[k % len(seeds)], "frame_budget": budgets[k]}
+                 for k, o in enumerate(plan["owners"])],
+    }  # fmt: skip
+    table = compare_table(cplan, dirs)
+    write_table(where, table, cplan)
+    return verdict(table, cplan)
 
 
 def _new_plan(
@@ -230,9 +264,31 @@ def _new_plan(
         together = False  # e.g. a population=1 sweep over hidden sizes
     plan = _plan(study.study_name, vid, rows, runs, run_overrides, configs, seed_range)
     plan.update(control=control, together=together, test_episodes=test_episodes)
+    plan["keys"], plan["reused"] = _served(configs, runs, where, test_episodes)
     where.mkdir(parents=True, exist_ok=True)
     write_json(where / PLAN, plan)
     return where, plan, run_overrides
+
+
+def _served(configs: list, runs: list, where: Path, test_episodes: int) -> tuple[list, list]:
+    """Each run's key, as ``tatd3 compare`` keys runs, and the finished run that serves it
+    (:func:`tatd3.compare.reuse`), where it holds what the validation reads: its summary, and
+    with test episodes its final and best policies or that test already made."""
+    from tatd3.compare import reuse
+    from tatd3.run import RunPaths
+
+    served = reuse(configs, [seed for _, _, seed in runs],
+                   [where / _run_dir_name(row, seed) for _, row, seed in runs])  # fmt: skip
+
+    def whole(found: str | None) -> bool:
+        if found is None or not test_episodes:
+            return found is not None
+        paths, tests = RunPaths(Path(found)), Path(found) / TESTS
+        if tests.is_file():
+            return json.loads(tests.read_text()).get("episodes") == test_episodes
+        return paths.final.is_file() and paths.best.is_file()
+
+    return [k for k, _ in served], [f if whole(f) else None for _, f in served]
 
 
 def _validation_overrides(
