@@ -12,6 +12,8 @@ settings (actions repeated 3 frames, a fall scoring -10), with the study's evalu
 
 - ``population``: ``population=8 workers=1 threads=2`` at ``--precision`` (auto: bf16 where
   the CPU has bf16 instructions);
+- ``pop4_two``: ``population=4 workers=2 threads=1`` (two processes of 4 members, one core
+  each) at ``--precision``;
 - ``two_fp32`` and ``two_bf16``: ``population=1 workers=2 threads=1``, today's way.
 
 Each worker writes where its wall time went (``TATD3_PHASES_DIR``, :mod:`tatd3.phases`: env
@@ -49,6 +51,7 @@ PUBLISHED = REPO / "experiments/results/future_work/trials.csv"
 PARAMS = ("agent.actor_lr", "agent.critic_lr", "agent.batch_size", "agent.exploration_noise")
 RUNS = {
     "population": {"population": 8, "workers": 1, "threads": 2},
+    "pop4_two": {"population": 4, "workers": 2, "threads": 1},
     "two_fp32": {"population": 1, "workers": 2, "threads": 1, "precision": "fp32"},
     "two_bf16": {"population": 1, "workers": 2, "threads": 1, "precision": "bf16"},
 }

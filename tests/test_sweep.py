@@ -401,47 +401,9 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
     assert final[1].params == final[0].params  # the interrupted trial ran again
 
 
-@pytest.mark.slow
 # --------------------------------------------------------------------------- PostgreSQL
-def test_postgres_two_workers_one_killed_mid_trial(tmp_path, postgres, pools, mlflow_db):
-    mlflow_db(tmp_path / "mlflow.db")
-    spec = write_spec(tmp_path / "s.yaml")
-    args = [
-        str(spec),
-        "n_trials=4",
-        f"storage={postgres}",
-        *TINY,
-        "train.total_steps=1500",
-        "train.eval_every=300",
-    ]
-    mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-
-    # The first worker creates the study, its schema and the MLflow parent run; the second
-    # joins once it runs (as a second machine would).
-    victim, out, err = pools(tmp_path, args, postgres).kill_one_mid_trial()
-    assert "pgsecret" not in out + err
-    final = trials(postgres)
-    numbers = [t.number for t in final]
-    assert numbers == list(range(len(final)))  # no trial number lost or duplicated
-    states = [t.state.name for t in final]
-    assert states.count("COMPLETE") + states.count("PRUNED") == 4
-    killed = [t for t in final if t.state.name == "FAIL"]
-    assert len(killed) == 1 and killed[0].user_attrs["worker_pid"] == victim.pid
-    retry = [t for t in final if t.user_attrs.get("retry_of") == killed[0].number]
-    assert len(retry) == 1 and retry[0].params == killed[0].params
-    assert retry[0].state.name == "COMPLETE"
-    parents, kids = children(mlflow_uri)
-    assert len(parents) == 1
-    assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers
-    by_trial = {int(r.data.tags["trial"]): r for r in kids}
-    assert by_trial[killed[0].number].info.status == "KILLED"
-    assert all(by_trial[t.number].info.status == "FINISHED" for t in final if t is not killed[0])
-    assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + postgres.split(":")[3])
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("population", [1, 2])
-def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, population):
+def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path):
     """A worker SIGKILLed between Optuna's ask and its objective's first lines leaves a
     RUNNING trial with neither a heartbeat nor a worker pid. The next worker used to count
     it as a trial that another worker runs and wait on it for ever; it fails it after the
@@ -451,7 +413,7 @@ def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, populati
     study = optuna.create_study(study_name="t", storage=storage, direction="maximize")
     orphan = study.ask()  # what the killed worker left
     orphan.suggest_categorical("agent.batch_size", [16, 32, 64])  # it got this far
-    out = run_cli("sweep", str(spec), "n_trials=1", f"population={population}", *TINY,
+    out = run_cli("sweep", str(spec), "n_trials=1", *TINY,
                   "tracking.enabled=false", cwd=tmp_path, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
     final = trials(storage)
@@ -462,6 +424,8 @@ def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path, populati
 
 def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: str | None = None):
     """Two population=2 workers share ``storage``; SIGKILL one mid-trial; check the study.
+    (A population=1 worker is the same worker with one slot: test_best_exports_... checks
+    that its trial is `tatd3 train`'s run.)
 
     Run on PostgreSQL only (the storage that workers on several hosts share). On sqlite the
     same parts are tested apart: a population sweep SIGKILLed whole (no goodbye from any
@@ -512,6 +476,9 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
     assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers  # one run per trial
     assert all(r.info.status != "RUNNING" for r in [*parents, *kids])
     assert all(by_trial[t.number].info.status == "KILLED" for t in killed)
+    if secret:  # the study's summary run records the storage with its password masked
+        port = storage.split(":")[3]
+        assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + port)
 
 
 def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]:

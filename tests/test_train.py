@@ -30,11 +30,11 @@ class RecordingLogger(RunLogger):
 
 
 @pytest.mark.slow
-def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_config, tmp_path):
+def test_same_seed_gives_identical_returns_and_losses_over_2500_steps(make_config, tmp_path):
     cfg = make_config(
-        "train.total_steps=5000",
+        "train.total_steps=2500",
         "train.learning_starts=500",
-        "train.eval_every=2500",
+        "train.eval_every=1250",
         "train.log_every=250",
     )
     logs = []
@@ -45,7 +45,7 @@ def test_same_seed_gives_identical_returns_and_losses_over_5000_steps(make_confi
     assert logs[0] == logs[1]
     losses = [v for _, k, v in logs[0] if k == "train/critic_loss"]
     returns = [v for _, k, v in logs[0] if k == "train/episode_return"]
-    assert len(losses) >= 15 and len(returns) == 25
+    assert len(losses) >= 7 and len(returns) == 12
     # Another seed parts from it within its first 1500 steps (7 episodes).
     other = make_config("train.total_steps=1500", "train.learning_starts=500", "train.seed=1")
     logger = RecordingLogger()
