@@ -65,16 +65,13 @@ TINY = [
 # ends on short tests rather than on one worker's 80 s integration test while the other
 # waits. The analysis store (one worker builds it and runs its group) goes first of all.
 SLOW_FIRST = ["test_analysis.py", "test_sweep.py", "test_tracking.py", "test_faults.py",
-              "test_publish.py", "test_population.py", "test_compare.py", "test_objectives.py",
-              "test_train.py", "test_bench.py", "test_cli.py"]  # fmt: skip
+              "test_publish.py", "test_population.py", "test_train.py", "test_bench.py",
+              "test_cli.py"]  # fmt: skip
 
 
 def pytest_collection_modifyitems(items):
-    """Every slow test first, the slowest modules' first, then the unit tests: the two
-    workers' last minutes are short tests, so neither waits long on the other's last one."""
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: (item.get_closest_marker("slow") is None,
-                                 rank.get(item.path.name, len(rank))))  # fmt: skip
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
 @pytest.fixture
