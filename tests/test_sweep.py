@@ -973,3 +973,27 @@ def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
     same = run_cli("sweep", "d.yaml", *DIVERGING, cwd=whole)
     assert same.returncode == 0, same.stderr
     assert [t.state.name for t in trials(f"sqlite:///{whole / 'optuna.db'}", "d")] == states
+
+
+def test_a_trial_is_queued_again_at_most_max_retry_times(tmp_path):
+    """Each failure of a trial's chain of retries queues it again, with its seeds (its
+    ``seed_trial``), until it has been queued ``max_retry`` times; a trial already queued
+    again is not queued twice."""
+    from tatd3.sweep.study import make_storage, requeue_trial
+
+    study = optuna.create_study(study_name="r", storage=make_storage(f"sqlite:///{tmp_path}/r.db"))
+    params = {"x": 1.0}
+    study.enqueue_trial(params)
+    for _ in range(5):  # the trial, then each retry, fails
+        trial = study.ask({"x": optuna.distributions.FloatDistribution(0, 2)})
+        if "seed_trial" not in trial.user_attrs:
+            trial.set_user_attr("seed_trial", trial.number)
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        requeue_trial(study, trial.number, trial.params, max_retry=2)
+        requeue_trial(study, trial.number, trial.params, max_retry=2)  # once only
+        if not any(t.state.name == "WAITING" for t in study.get_trials(deepcopy=False)):
+            break
+    final = study.get_trials(deepcopy=False)
+    assert [t.user_attrs.get("retry_of") for t in final] == [None, 0, 1]
+    assert {t.user_attrs["seed_trial"] for t in final} == {0}
+    assert all(t.state.name == "FAIL" for t in final)
