@@ -456,6 +456,23 @@ class PopulationWorker:
             recover_dead_trials(self.study, self.ctx.tracking_uri, spec.grace_period)
 
     def _requeue_running(self, reason: str) -> None:
+        """Fail this worker's running trials and queue each again: its slots' (their runs
+        closed KILLED), then any RUNNING trial of the storage that this process claimed but
+        no slot holds (one asked the moment the stop came), so that none stays RUNNING."""
+        failures = []
         for slots in self.groups:
             if slots is not None and slots.state is None:
-                slots.fail(reason, requeue=True)
+                try:
+                    slots.fail(reason, requeue=True)
+                except Exception as exc:  # the next slot's trial is still to be failed
+                    failures.append(exc)
+        pid = os.getpid()
+        for t in self.study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+            if t.user_attrs.get("worker_pid") == pid:
+                try:
+                    self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+                except (RuntimeError, ValueError):  # told meanwhile
+                    continue
+                requeue_trial(self.study, t.number, t.params, self.ctx.spec.max_retry)
+        if failures:
+            raise failures[0]

@@ -25,7 +25,8 @@ if TYPE_CHECKING:
 DEFAULT_STORAGE = "sqlite:///optuna.db"  # beside mlflow.db, in the working directory
 FINISHED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
 
-# Heartbeat retries and fail_stale_trials are marked experimental; we rely on them on purpose.
+# Optuna marks some of what we use as experimental (set_metric_names, enqueue_trial's user
+# attrs); we rely on them on purpose.
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
