@@ -86,7 +86,7 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
             return 0
     else:
         _fixed(plan, where, dirs, command_line, opts)
-        if opts["plan_only"] and not _done(plan, dirs):
+        if opts["plan_only"] and _unfinished(dirs, range(len(dirs))):
             return 0
     table = compare_table(plan, dirs, stops)
     write_table(where, table, plan)
@@ -97,9 +97,14 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     return 0
 
 
-def _done(plan: dict, dirs: list[Path], runs: list[int] | None = None) -> bool:
-    runs = range(len(dirs)) if runs is None else runs
-    return all((dirs[i] / "summary.json").is_file() for i in runs)
+def _unfinished(dirs: list[Path], runs) -> list[int]:
+    """The runs (indices into ``dirs``) without their ``summary.json`` yet."""
+    return [i for i in runs if not (dirs[i] / "summary.json").is_file()]
+
+
+def _nothing_trained(plan: dict, todo: list[int]) -> None:
+    print("plan_only=true: nothing trained; to train: "
+          + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
 
 
 def _announce(plan: dict, where: Path, dirs: list[Path], todo: list[int], look: str = "") -> None:
@@ -115,11 +120,10 @@ def _announce(plan: dict, where: Path, dirs: list[Path], todo: list[int], look: 
 
 def _fixed(plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict) -> None:
     """``seeds=N``: every run of the plan, trained now unless ``plan_only``."""
-    todo = [i for i, d in enumerate(dirs) if not (d / "summary.json").is_file()]
+    todo = _unfinished(dirs, range(len(dirs)))
     _announce(plan, where, dirs, todo)
     if todo and opts["plan_only"]:
-        print("plan_only=true: nothing trained; to train: "
-              + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
+        _nothing_trained(plan, todo)
         return
     if todo:
         _train(plan, where, dirs, todo, command_line)
@@ -146,11 +150,10 @@ def _looks(
         running = {a for a in plan["arms"] if a not in stops} | {"control"}
         need = [i for i, r in enumerate(plan["runs"])
                 if r["arm"] in running and r["seed"] in seeds[:n]]  # fmt: skip
-        todo = [i for i in need if not (dirs[i] / "summary.json").is_file()]
+        todo = _unfinished(dirs, need)
         _announce(plan, where, dirs, todo, f" for look {len(looks) + 1} at {n} seeds")
         if todo and plan_only:
-            print("plan_only=true: nothing trained; to train: "
-                  + ", ".join(plan["runs"][i]["dir"] for i in todo))  # fmt: skip
+            _nothing_trained(plan, todo)
             return None
         if todo:
             _train(plan, where, dirs, todo, command_line)
@@ -186,7 +189,7 @@ def _train(plan: dict, where: Path, dirs: list[Path], todo: list[int], command_l
             train_plan(where, sub, [dirs[i] for i in todo], command.load_config,
                        run_overrides, [], 0, (where / "population.json").is_file(),
                        command_line)  # fmt: skip
-            left = [i for i in todo if not (dirs[i] / "summary.json").is_file()]
+            left = _unfinished(dirs, todo)
             if left == todo:
                 raise RuntimeError(f"compare: runs {left} did not finish")
             todo = left
