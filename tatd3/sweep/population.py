@@ -37,6 +37,7 @@ from tatd3.sweep.objective import (
 from tatd3.sweep.study import (
     count_trials,
     create_study,
+    fail_and_requeue,
     fail_unclaimed_trials,
     note_continued,
     requeue_trial,
@@ -305,11 +306,8 @@ def recover_dead_trials(
             dead = seen is None or now - float(seen) > STALE_SECONDS
         if not dead:
             continue
-        try:
-            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-        except (RuntimeError, ValueError):  # another worker got there first
+        if not fail_and_requeue(study, t):  # another worker got there first
             continue
-        requeue_trial(study, t.number, t.params)  # max_retry: the study's spec
         recovered.append(t.number)
         if tracking_uri:
             from tatd3.study_tracking import close_dead_trial_runs
@@ -469,10 +467,6 @@ class PopulationWorker:
         pid = os.getpid()
         for t in self.study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
             if t.user_attrs.get("worker_pid") == pid:
-                try:
-                    self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-                except (RuntimeError, ValueError):  # told meanwhile
-                    continue
-                requeue_trial(self.study, t.number, t.params, self.ctx.spec.max_retry)
+                fail_and_requeue(self.study, t, self.ctx.spec.max_retry)
         if failures:
             raise failures[0]

@@ -247,13 +247,22 @@ def fail_unclaimed_trials(study: optuna.Study, grace: float) -> list[int]:
             continue  # claimed (a PBT member's trial runs in its PBT process, without a pid)
         if (now - t.datetime_start).total_seconds() <= grace:
             continue
-        try:
-            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-        except (RuntimeError, ValueError):  # claimed, or failed by another worker, meanwhile
-            continue
-        requeue_trial(study, t.number, t.params)
-        failed.append(t.number)
+        if fail_and_requeue(study, t):  # not if claimed, or failed by another, meanwhile
+            failed.append(t.number)
     return failed
+
+
+def fail_and_requeue(
+    study: optuna.Study, t: optuna.trial.FrozenTrial, max_retry: int | None = None
+) -> bool:
+    """Fail RUNNING trial ``t`` and queue its params again (:func:`requeue_trial`); False,
+    and nothing queued, where it was told meanwhile (by another worker, say)."""
+    try:
+        study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+    except (RuntimeError, ValueError):
+        return False
+    requeue_trial(study, t.number, t.params, max_retry)
+    return True
 
 
 def note_continued(study: optuna.Study, dead: int, step: int | None, new: int) -> bool:
