@@ -24,6 +24,7 @@ import torch
 from tatd3.agent_members import SHARED_AGENT_KEYS, MemberStack
 from tatd3.buffer import Batch, MemberGroup
 from tatd3.config import AgentConfig
+from tatd3.diagnostics import member_grad_norms
 from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
 from tatd3.networks import EnsembleMLP, member_ensemble, stack_ensembles
 from tatd3.optim import MemberAdam, SoloAdam
@@ -93,6 +94,11 @@ class TATD3Agent(MemberStack):
         self.last_critic_loss = torch.zeros(self.n_members, device=device)
         self.last_actor_loss = torch.zeros_like(self.last_critic_loss)
         self.last_q_mean = torch.zeros_like(self.last_critic_loss)
+        # Each member's gradient norms of its last critic and actor step, measured only
+        # while ``diagnose`` is set (the trainer sets it for the updates before a log).
+        self.diagnose = False
+        self.last_critic_grad = torch.zeros_like(self.last_critic_loss)
+        self.last_actor_grad = torch.zeros_like(self.last_critic_loss)
 
     def _fresh_networks(self, seed: int) -> tuple[EnsembleMLP, EnsembleMLP]:
         """An actor and a critic ensemble initialised from ``seed``, as a solo agent's."""
@@ -308,6 +314,7 @@ class TATD3Agent(MemberStack):
             self.last_q_mean = _put(self.last_q_mean, r, q.detach().mean(dim=(-2, -1)))
         self.critic_optimizer.zero_grad()
         _total(losses).backward()
+        self._record_grads("critic", None)
         self.critic_optimizer.step(_mask(active, self.device))
         # The actors, every policy_delay of each member's own critic steps.
         ticks = np.zeros(self.n_members, bool)
@@ -326,6 +333,7 @@ class TATD3Agent(MemberStack):
         self.actor_optimizer.zero_grad()
         _total(losses).backward()
         tick_mask = _mask(ticks, self.device)
+        self._record_grads("actor", tick_mask)
         self.actor_optimizer.step(tick_mask)
         self.critic.requires_grad_(True)
         # A member between its actor steps keeps its last actor loss.
@@ -334,6 +342,29 @@ class TATD3Agent(MemberStack):
         )  # fmt: skip
         self.polyak_update(tick_mask)
         return True
+
+    def _record_grads(self, net: str, stepped: torch.Tensor | None) -> None:
+        """While ``diagnose``: each member's gradient norm of this step of ``net`` (a member
+        whose step is masked off by ``stepped`` keeps its last)."""
+        if not self.diagnose:
+            return
+        norms = member_grad_norms(getattr(self, net), self.n_members)
+        name = f"last_{net}_grad"
+        if stepped is not None:
+            norms = torch.where(stepped > 0, norms, getattr(self, name))
+        setattr(self, name, norms)
+
+    @torch.no_grad()
+    def member_values(self, p: int, obs: torch.Tensor, action: torch.Tensor) -> tuple:
+        """Member ``p``'s min_j Q_j(s, a) ``(T,)`` and its K actors' mu_k(s) ``(K, T, A)``
+        on ``obs`` ``(T, obs_dim)`` and ``action`` ``(T, act_dim)``, as its update sees them."""
+        rows = self._rows([p])
+        obs, action = obs.to(self.device), action.to(self.device)
+        with self._autocast():
+            x = torch.cat([obs, action], dim=-1)[None]
+            q = self.critic(self._net_input(x), members=rows.critic).float()
+            mu = self.actor(self._net_input(obs[None]), members=rows.actor).float()
+        return q.squeeze(-1).amin(0), mu
 
     def _groups(self, batch: Batch | list[MemberGroup], active) -> _Groups:
         """The update's member groups with their rows and the members that learn (none:

@@ -17,6 +17,9 @@ from tatd3.networks import append_member, copy_member, load_member, member_state
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 # What fixes the stacked tensors' shapes (or the update's form): one value per population.
 SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection")
+# The per-member values an update leaves (read when logged).
+LAST = ("last_critic_loss", "last_actor_loss", "last_q_mean", "last_critic_grad",
+        "last_actor_grad")  # fmt: skip
 
 
 class MemberStack:
@@ -92,7 +95,7 @@ class MemberStack:
         self.member_updates = [self.member_updates[p] for p in keep]
         self.cfgs = [self.cfgs[p] for p in keep]
         self.n_members = len(keep)
-        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
+        for name in LAST:
             setattr(self, name, getattr(self, name)[index].clone())
         self._set_hyper()
 
@@ -109,7 +112,7 @@ class MemberStack:
         self.member_updates.append(0)
         self.cfgs.append(cfg)
         self.n_members += 1
-        for name in ("last_critic_loss", "last_actor_loss", "last_q_mean"):
+        for name in LAST:
             last = getattr(self, name)
             setattr(self, name, torch.cat([last, last.new_zeros(1)]))
         self._set_hyper()
@@ -122,7 +125,8 @@ class MemberStack:
             copy_member(getattr(self, name), src, dst, rows)
         self.actor_optimizer.copy(src, dst)
         self.critic_optimizer.copy(src, dst)
-        for last in (self.last_critic_loss, self.last_actor_loss, self.last_q_mean):
+        for name in LAST:
+            last = getattr(self, name)
             last[dst] = last[src]  # until dst's own next update: none is NaN once copied
         self.member_updates[dst] = self.member_updates[src]
 

@@ -61,6 +61,12 @@ class ReplayBuffer:
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def last(self, n: int) -> dict[str, np.ndarray]:
+        """The newest ``n`` transitions (at most what it holds), oldest first, by field."""
+        n = min(n, self.size)
+        idx = (self.pos - n + np.arange(n)) % self.capacity
+        return {name: getattr(self, name)[idx] for name in FIELDS}
+
     def _ensure_out(self, batch_size: int, device: torch.device) -> None:
         # Gather into preallocated arrays that the returned tensors share memory with.
         if self._batch_size == batch_size and self._device == device:

@@ -26,6 +26,7 @@ from tatd3 import notices, phases
 from tatd3.agent import TATD3Agent, resolve_device
 from tatd3.buffer import Batch, MemberGroup, PopulationBatch
 from tatd3.config import AgentConfig
+from tatd3.diagnostics import episode_signals
 from tatd3.errors import NonFiniteError, StopTraining
 from tatd3.member import Member, MemberState
 from tatd3.process import (
@@ -210,6 +211,10 @@ class Trainer(Checkpoints):
                 for m in members
             ]
             self.agent.set_lr_factor(factors)
+        # Gradient norms are measured on the updates just before a log (enough for every
+        # member to have taken an actor step since the last one).
+        delay = max(m.config.agent.policy_delay for m in members)
+        self.agent.diagnose = -self.step % members[0].config.train.log_every < delay
         for _ in range(members[0].config.train.utd):
             self.agent.update(self._sample(), active)
 
@@ -241,10 +246,11 @@ class Trainer(Checkpoints):
 
     def _log_training(self, sps: float) -> None:
         agent = self.agent
-        critic, actor, q = (
+        critic, actor, q, critic_grad, actor_grad = (
             np.atleast_1d(t.cpu().numpy())
-            for t in (agent.last_critic_loss, agent.last_actor_loss, agent.last_q_mean)
-        )
+            for t in (agent.last_critic_loss, agent.last_actor_loss, agent.last_q_mean,
+                      agent.last_critic_grad, agent.last_actor_grad)
+        )  # fmt: skip
         for m in self.members:
             if m.done:
                 continue
@@ -252,6 +258,8 @@ class Trainer(Checkpoints):
                 "train/critic_loss": float(critic[m.row]),
                 "train/actor_loss": float(actor[m.row]),
                 "train/q_mean": float(q[m.row]),
+                "train/critic_grad_norm": float(critic_grad[m.row]),
+                "train/actor_grad_norm": float(actor_grad[m.row]),
             }
             bad = [name for name, value in losses.items() if not math.isfinite(value)]
             if bad:
@@ -389,6 +397,8 @@ class Trainer(Checkpoints):
         for m in self.members:
             if m.done or not m.terminal:
                 continue
+            if not m.random_phase():
+                self._diagnose(m)
             m.end_episode()
             if bar is not None:
                 bar.set_postfix(
@@ -397,6 +407,13 @@ class Trainer(Checkpoints):
                 )  # fmt: skip
             if not m.budget_reached():
                 m.reset_env()
+
+    def _diagnose(self, m: Member) -> None:
+        """The episode's ``diag/`` metrics (:mod:`tatd3.diagnostics`), from its transitions."""
+        episode = m.buffer.last(m.ep_len)
+        signals = episode_signals(self.agent, m.row, episode["obs"], episode["action"],
+                                  episode["reward"], m.config.agent.gamma)  # fmt: skip
+        m.logger.log_metrics(signals, m.env_steps)
 
     def status_line(self) -> str:
         """Where the run stands (:func:`tatd3.status.status_line`)."""

@@ -73,6 +73,13 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
     returns = client.get_metric_history(run.info.run_id, "train/episode_return")
     assert [m.step for m in returns] == [200, 400, 600, 800, 1000]
     assert steps_of(client, run.info.run_id, "train/critic_loss") == [1000]
+    # The fall diagnostics: at each episode's end once learning started, and the gradient
+    # norms beside the losses (tatd3.diagnostics).
+    for key in ("diag/q_estimate", "diag/return_seen", "diag/q_bias", "diag/action_saturation"):
+        assert steps_of(client, run.info.run_id, key) == [200, 400, 600, 800, 1000], key
+    for key in ("train/critic_grad_norm", "train/actor_grad_norm"):
+        (norm,) = client.get_metric_history(run.info.run_id, key)
+        assert norm.step == 1000 and norm.value > 0, key
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["mlflow_run_id"] == run.info.run_id
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
