@@ -21,9 +21,9 @@ import copy
 import numpy as np
 import torch
 
-from tatd3.agent_members import SHARED_AGENT_KEYS, MemberStack
+from tatd3.agent_members import MemberStack
 from tatd3.buffer import Batch, MemberGroup
-from tatd3.config import AgentConfig
+from tatd3.config import SHARED_AGENT_KEYS, AgentConfig
 from tatd3.diagnostics import member_grad_norms
 from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
 from tatd3.networks import EnsembleMLP, member_ensemble, stack_ensembles
@@ -105,7 +105,11 @@ class TATD3Agent(MemberStack):
         torch.manual_seed(seed)
         hidden = list(self.cfg.hidden_sizes)
         actor = EnsembleMLP(self.cfg.n_actors, self.obs_dim, hidden, self.act_dim, "tanh")
-        critic = EnsembleMLP(N_CRITICS, self.obs_dim + self.act_dim, hidden, 1)
+        critic = EnsembleMLP(
+            N_CRITICS, self.obs_dim + self.act_dim, hidden, 1,
+            layer_norm=self.cfg.critic_layer_norm,
+            penultimate_norm=self.cfg.critic_penultimate_norm,
+        )  # fmt: skip
         return actor, critic
 
     def _optimizers(self) -> tuple:
@@ -235,7 +239,9 @@ class TATD3Agent(MemberStack):
         return torch.maximum(torch.minimum(noise, rows.noise_clip), -rows.noise_clip)
 
     def critic_target_value(self, batch: Batch, rows: Rows | None = None) -> torch.Tensor:
-        """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy.
+        """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy
+        (with n-step returns, r the k steps' discounted sum, s' the state after them and
+        gamma^k for gamma).
 
         ``rows``: the group of members ``batch`` belongs to (default: all of them).
         """
@@ -253,7 +259,9 @@ class TATD3Agent(MemberStack):
                 self._net_input(next_x), members=rows.critic, weights=self._low("critic_target")
             ).float()
             min_next_q = self._split(next_q.squeeze(-1), N_CRITICS).amin(-2)  # (G, B)
-            return batch.reward + rows.gamma * (1.0 - batch.terminated) * min_next_q
+            # n-step returns: each row's gamma^k (agent.n_step; the batch's reward is the sum)
+            gamma = rows.gamma if batch.discount is None else batch.discount
+            return batch.reward + gamma * (1.0 - batch.terminated) * min_next_q
 
     def critic_loss(
         self, batch: Batch, target: torch.Tensor, rows: Rows | None = None

@@ -10,13 +10,11 @@ from __future__ import annotations
 
 import torch
 
-from tatd3.config import AgentConfig
+from tatd3.config import SHARED_AGENT_KEYS, AgentConfig
 from tatd3.groups import N_CRITICS
 from tatd3.networks import append_member, copy_member, load_member, member_state, select_members
 
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
-# What fixes the stacked tensors' shapes (or the update's form): one value per population.
-SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection")
 # The per-member values an update leaves (read when logged).
 LAST = ("last_critic_loss", "last_actor_loss", "last_q_mean", "last_critic_grad",
         "last_actor_grad")  # fmt: skip

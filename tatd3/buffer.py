@@ -9,6 +9,9 @@ import numpy as np
 import torch
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+# What the buffer stores: the batch's fields, and whether each transition ended its episode
+# (a termination or a time limit), which n-step returns stop at.
+STORED = (*FIELDS, "ended")
 CPU = torch.device("cpu")
 
 
@@ -21,6 +24,9 @@ class Batch:
     reward: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    discount: torch.Tensor | None = None
+    """With n-step returns: gamma^k for each row's k steps (``reward`` is then the k steps'
+    discounted sum, ``next_obs`` the state after them); None: one step, gamma."""
 
 
 @dataclass
@@ -42,6 +48,8 @@ class ReplayBuffer:
         self.reward = np.zeros(capacity, dtype=np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.ended = np.zeros(capacity, dtype=np.float32)
+        self.n_step, self.gamma = 1, 0.99  # the returns a sample gives (set_returns)
         self.rng = np.random.default_rng(seed)
         self.size = 0
         self.pos = 0
@@ -50,14 +58,16 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, action, reward: float, next_obs, terminated: bool) -> None:
-        """Store one transition, overwriting the oldest once full."""
+    def add(self, obs, action, reward: float, next_obs, terminated: bool, ended=None) -> None:
+        """Store one transition, overwriting the oldest once full; ``ended``: it ended its
+        episode (default: ``terminated``; a time limit ends one too)."""
         i = self.pos
         self.obs[i] = obs
         self.action[i] = action
         self.reward[i] = reward
         self.next_obs[i] = next_obs
         self.terminated[i] = float(terminated)
+        self.ended[i] = float(terminated if ended is None else ended)
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -85,6 +95,7 @@ class ReplayBuffer:
         next call.
         """
         assert self.size > 0, "sampling from an empty buffer"
+        assert self.n_step == 1, "n-step samples come through sample_into (PopulationBatch)"
         idx = self.rng.integers(0, self.size, size=batch_size)
         self._ensure_out(batch_size, device)
         for name in FIELDS:
@@ -99,14 +110,45 @@ class ReplayBuffer:
         and gather them into ``out[name][row, :batch_size]`` (a population's batch)."""
         assert self.size > 0, "sampling from an empty buffer"
         idx = self.rng.integers(0, self.size, size=batch_size)
+        if self.n_step > 1:
+            self._n_step_into(idx, out, row)
+            return
         for name in FIELDS:
             np.take(getattr(self, name), idx, axis=0, out=out[name][row, :batch_size])
+        if "discount" in out:  # a population where another member uses n-step returns
+            out["discount"][row, :batch_size] = self.gamma
+
+    def set_returns(self, n_step: int, gamma: float) -> None:
+        """Samples give ``n_step``-step returns discounted by ``gamma`` (1: one step)."""
+        self.n_step, self.gamma = int(n_step), float(gamma)
+
+    def _n_step_into(self, idx: np.ndarray, out: dict[str, np.ndarray], row: int) -> None:
+        """The n-step transitions from ``idx``: k = n steps, fewer where the episode ended
+        (at a termination, or a time limit) or the buffer holds no later step yet; reward
+        sum_{i<k} gamma^i r_{t+i}, next_obs and terminated those of step t+k-1, discount
+        gamma^k (what a 1-step sample gives, for k = 1)."""
+        b, offsets = len(idx), np.arange(self.n_step)
+        rows = (idx[:, None] + offsets) % self.capacity  # (b, n)
+        later = (self.pos - 1 - idx) % self.capacity  # steps stored after each one
+        stop = self.ended[rows] > 0
+        stop |= offsets >= later[:, None]
+        stop[:, -1] = True
+        k = stop.argmax(axis=1) + 1
+        weights = np.where(offsets < k[:, None], self.gamma**offsets, 0.0)
+        last = rows[np.arange(b), k - 1]
+        o = {name: arr[row, :b] for name, arr in out.items()}
+        np.take(self.obs, idx, axis=0, out=o["obs"])
+        np.take(self.action, idx, axis=0, out=o["action"])
+        o["reward"][:] = (self.reward[rows] * weights).sum(axis=1)
+        np.take(self.next_obs, last, axis=0, out=o["next_obs"])
+        np.take(self.terminated, last, axis=0, out=o["terminated"])
+        o["discount"][:] = self.gamma**k
 
     def state_dict(self) -> dict:
         """Filled part of the buffer, the write position and the sampler's RNG state."""
         n = self.size
         return {
-            **{name: torch.from_numpy(getattr(self, name)[:n].copy()) for name in FIELDS},
+            **{name: torch.from_numpy(getattr(self, name)[:n].copy()) for name in STORED},
             "size": n,
             "pos": self.pos,
             "capacity": self.capacity,
@@ -121,15 +163,18 @@ class ReplayBuffer:
         """
         n, pos = int(state["size"]), int(state["pos"])
         self.rng.bit_generator.state = state["rng"]
+        # A checkpoint from before episode ends were kept: its terminations (its time limits
+        # are then unknown to n-step returns).
+        state = {"ended": state["terminated"], **state}
         if int(state["capacity"]) == self.capacity:
-            for name in FIELDS:
+            for name in STORED:
                 getattr(self, name)[:n] = state[name].numpy()
             self.size, self.pos = n, pos
             return
         wrapped = n == int(state["capacity"]) and pos != 0
         order = np.r_[pos:n, 0:pos] if wrapped else np.arange(n)
         keep = order[-self.capacity :]
-        for name in FIELDS:
+        for name in STORED:
             getattr(self, name)[: len(keep)] = state[name].numpy()[keep]
         self.size = len(keep)
         self.pos = self.size % self.capacity
@@ -154,10 +199,15 @@ class PopulationBatch:
         self.by_size: dict[int, list[int]] = {}
         for p, b in enumerate(batch_sizes):
             self.by_size.setdefault(b, []).append(p)
+        # Each row's gamma^k where any member samples n-step returns (a member of one step
+        # writes its gamma there).
+        names = (*FIELDS, "discount") if any(b.n_step > 1 for b in buffers) else FIELDS
         self.arrays = {
             b: {
-                name: np.zeros((len(ps), b, *getattr(first, name).shape[1:]), np.float32)
-                for name in FIELDS
+                name: np.zeros(
+                    (len(ps), b, *getattr(first, name, first.reward).shape[1:]), np.float32
+                )  # fmt: skip
+                for name in names
             }
             for b, ps in self.by_size.items()
         }

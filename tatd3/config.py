@@ -20,6 +20,7 @@ ACTION_SELECTION = ("mean", "best_q")
 NOISE_SCHEDULES = ("constant", "linear", "exponential")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 PRECISIONS = ("fp32", "bf16", "auto")
+NOISE_TYPES = ("gaussian", "pink")
 
 
 @dataclass
@@ -52,6 +53,8 @@ class AgentConfig:
     noise_schedule: str = "constant"
     """constant, linear or exponential decay to exploration_noise_final."""
     noise_decay_steps: int = 500_000
+    noise_type: str = "gaussian"
+    """gaussian (TD3's, white in time) or pink (1/f in time, drawn per episode: tatd3.noise)."""
     policy_noise: float = 0.2
     noise_clip: float = 0.5
     policy_delay: int = 2
@@ -66,6 +69,18 @@ class AgentConfig:
     """constant, linear or cosine decay of both learning rates to 0 over the run."""
     precision: str = "fp32"
     """fp32, or bf16 (autocast matmuls)."""
+    n_step: int = 1
+    """Steps of the TD target's return: sum_{i<n} gamma^i r_{t+i} + gamma^n min Q'(s_{t+n}),
+    fewer where the episode ends first; 1 is TD3's."""
+    critic_layer_norm: bool = False
+    """A LayerNorm after each of the critics' hidden layers, before the ReLU (DroQ, RLPD)."""
+    critic_penultimate_norm: bool = False
+    """The critics' last hidden features scaled to unit norm (Bjorck et al., ICLR 2022)."""
+
+
+# What fixes the stacked networks' shapes (or the update's form): one value per population.
+SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection",
+                     "critic_layer_norm", "critic_penultimate_norm")  # fmt: skip
 
 
 @dataclass
@@ -362,6 +377,8 @@ def _validate_agent(a: AgentConfig) -> None:
     _non_negative("agent.policy_noise", a.policy_noise)
     _non_negative("agent.noise_clip", a.noise_clip)
     _positive_int("agent.policy_delay", a.policy_delay)
+    _positive_int("agent.n_step", a.n_step)
+    _choice("agent.noise_type", a.noise_type, NOISE_TYPES)
     _check(0 < _number("agent.tau", a.tau) <= 1, "agent.tau", a.tau, "a number in (0, 1]")
     _check(0 <= _number("agent.gamma", a.gamma) <= 1, "agent.gamma", a.gamma, "in [0, 1]")
     _check(

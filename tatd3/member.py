@@ -29,6 +29,7 @@ from tatd3.envs import make_env
 from tatd3.errors import NonFiniteError, UserError
 from tatd3.evaluation import evaluate_policy
 from tatd3.logger import RunLogger
+from tatd3.noise import PINK, colored_noise
 from tatd3.process import machine_name, running_clock
 from tatd3.progress import Progress
 from tatd3.run import MEAN_WINDOW, RunPaths, build_summary, policy_state
@@ -108,6 +109,7 @@ class Member:
         # reset) and the actions since: a Box2D world cannot be saved, but it can be replayed.
         self.episode_rng: dict | None = None
         self.episode_actions: list[np.ndarray] = []
+        self.noise_sequence: np.ndarray | None = None  # a pink member's, for this episode
         self.obs: np.ndarray | None = None
         self.ep_return, self.ep_len = 0.0, 0
         self.recent: deque = deque(maxlen=MEAN_WINDOW)
@@ -180,6 +182,25 @@ class Member:
             self.obs, _ = self.env.reset()
         self.episode_actions = []
         self.ep_return, self.ep_len = 0.0, 0
+        self.noise_sequence = self._episode_noise()
+
+    def _episode_noise(self) -> np.ndarray | None:
+        """A pink-noise member's behaviour noise for the episode now starting, one row per
+        step (drawn from its generator), as long as the env's episode limit; None: Gaussian."""
+        if self.config.agent.noise_type != "pink":
+            return None
+        horizon = self.env.spec.max_episode_steps if self.env.spec else None
+        steps = -(-(horizon or 1000) // self.config.env.action_repeat)
+        return colored_noise(PINK, max(steps, 2), self.act_dim, self.rng)
+
+    def behaviour_noise(self, sigma: float) -> np.ndarray:
+        """This step's exploration noise, of std ``sigma``: Gaussian (TD3's), or the pink
+        sequence's value at this step of the episode (:mod:`tatd3.noise`)."""
+        if self.noise_sequence is None:
+            return self.rng.normal(0.0, sigma, size=self.act_dim)
+        if self.ep_len >= len(self.noise_sequence):  # an episode past the env's limit
+            self.noise_sequence = np.concatenate([self.noise_sequence, self._episode_noise()])
+        return sigma * self.noise_sequence[self.ep_len]
 
     def replay_episode(
         self, env_rng: dict | None, actions: np.ndarray, ended: bool = False
@@ -247,6 +268,9 @@ class Member:
             "episode_actions": torch.as_tensor(
                 np.asarray(self.episode_actions, np.float32).reshape(-1, self.act_dim)
             ),
+            "noise_sequence": None
+            if self.noise_sequence is None
+            else torch.as_tensor(self.noise_sequence),  # fmt: skip
             "step": self.step,
             "env_steps": self.env_steps,
             "episode_returns": list(self.episode_returns),
@@ -313,6 +337,8 @@ class Member:
             # replayed, so the env's generator stands where it stood when it diverged.
             actions = actions[:0]
         self.replay_episode(state["env_rng"], actions, ended)
+        if state.get("noise_sequence") is not None and not ended and self.ep_len == len(actions):
+            self.noise_sequence = state["noise_sequence"].numpy()  # the replayed episode's
 
     def end_episode(self) -> None:
         self.episode_returns.append(self.ep_return)

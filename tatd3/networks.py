@@ -51,8 +51,32 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(bias, x, weight)
 
 
+class EnsembleLayerNorm(nn.Module):
+    """``n`` LayerNorms over the last dimension, each with its own scale and shift (1 and 0
+    at the start, so that they draw no random number)."""
+
+    def __init__(self, n: int, features: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(n, 1, features))
+        self.bias = nn.Parameter(torch.zeros(n, 1, features))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+        """``x``: ``(m, B, features)`` -> the same, normalised per row and member."""
+        weight, bias = self.weight, self.bias
+        if members is not None:
+            weight, bias = weight[members], bias[members]
+        x = torch.nn.functional.layer_norm(x, x.shape[-1:], eps=self.eps)
+        return x * weight + bias
+
+
 class EnsembleMLP(nn.Module):
-    """``n`` MLPs ``in -> hidden... -> out`` with ReLU between layers."""
+    """``n`` MLPs ``in -> hidden... -> out`` with ReLU between layers.
+
+    ``layer_norm``: a LayerNorm after each hidden layer's affine map, before its ReLU (as
+    DroQ's and RLPD's critics). ``penultimate_norm``: the last hidden features scaled to unit
+    L2 norm before the output layer (Bjorck, Gomes and Weinberger, ICLR 2022).
+    """
 
     def __init__(
         self,
@@ -61,6 +85,8 @@ class EnsembleMLP(nn.Module):
         hidden_sizes: list[int],
         out_features: int,
         output_activation: str | None = None,
+        layer_norm: bool = False,
+        penultimate_norm: bool = False,
     ) -> None:
         super().__init__()
         sizes = [in_features, *hidden_sizes, out_features]
@@ -68,7 +94,16 @@ class EnsembleMLP(nn.Module):
         self.layers = nn.ModuleList(
             EnsembleLinear(n, a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
         )
+        self.norms = (
+            nn.ModuleList(EnsembleLayerNorm(n, h) for h in hidden_sizes) if layer_norm else None
+        )
         self.output_activation = output_activation
+        self.penultimate_norm = penultimate_norm
+
+    def options(self) -> dict:
+        """What, beside the sizes, builds another ensemble of this form."""
+        return {"output_activation": self.output_activation, "layer_norm": self.norms is not None,
+                "penultimate_norm": self.penultimate_norm}  # fmt: skip
 
     def forward(
         self, x: torch.Tensor, members: slice | None = None, weights: list | None = None
@@ -77,8 +112,13 @@ class EnsembleMLP(nn.Module):
         consecutive members -> ``(m, B, out)``. ``weights``: one weight per layer to use
         instead of the parameters (see :meth:`cast_weights`)."""
         weights = weights or [None] * len(self.layers)
-        for layer, weight in zip(self.layers[:-1], weights[:-1], strict=True):
-            x = torch.relu(layer(x, members, weight))
+        for i, (layer, weight) in enumerate(zip(self.layers[:-1], weights[:-1], strict=True)):
+            x = layer(x, members, weight)
+            if self.norms is not None:
+                x = self.norms[i](x, members)
+            x = torch.relu(x)
+        if self.penultimate_norm:
+            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-6)
         x = self.layers[-1](x, members, weights[-1])
         if self.output_activation == "tanh":
             x = torch.tanh(x)
@@ -122,12 +162,11 @@ def stack_ensembles(members: list[EnsembleMLP]) -> EnsembleMLP:
         return first
     sizes = layer_sizes(first)
     stacked = EnsembleMLP(
-        first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], first.output_activation
+        first.n * len(members), sizes[0], sizes[1:-1], sizes[-1], **first.options()
     )
     with torch.no_grad():
-        for i, layer in enumerate(stacked.layers):
-            layer.weight.copy_(torch.cat([m.layers[i].weight for m in members]))
-            layer.bias.copy_(torch.cat([m.layers[i].bias for m in members]))
+        for name, param in stacked.named_parameters():
+            param.copy_(torch.cat([m.get_parameter(name) for m in members]))
     return stacked
 
 
@@ -144,7 +183,7 @@ def member_state(net: EnsembleMLP, p: int, rows: int) -> dict:
 def member_ensemble(net: EnsembleMLP, p: int, rows: int) -> EnsembleMLP:
     """A solo ensemble holding a copy of member ``p``'s current weights."""
     sizes = layer_sizes(net)
-    solo = EnsembleMLP(rows, sizes[0], sizes[1:-1], sizes[-1], net.output_activation)
+    solo = EnsembleMLP(rows, sizes[0], sizes[1:-1], sizes[-1], **net.options())
     solo.load_state_dict(member_state(net, p, rows))
     return solo.to(net.layers[0].weight.device)
 

@@ -10,17 +10,13 @@ from __future__ import annotations
 import copy
 import uuid
 
-from tatd3.config import Config, flatten, from_dict, to_dict
+from tatd3.config import SHARED_AGENT_KEYS, Config, flatten, from_dict, to_dict
 from tatd3.errors import UserError
 
 # One value per population: the stacked tensors' shapes, the update's form, the loop.
 SHARED_KEYS = (
     "env.id",
-    "agent.n_actors",
-    "agent.hidden_sizes",
-    "agent.precision",
-    "agent.actor_q",
-    "agent.action_selection",
+    *(f"agent.{key}" for key in SHARED_AGENT_KEYS),
     "device",
     "train.utd",
     "train.threads",

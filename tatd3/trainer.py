@@ -186,7 +186,7 @@ class Trainer(Checkpoints):
                 sigma = m.noise_std()
                 action = greedy[m.row]
                 if sigma > 0:
-                    action = action + m.rng.normal(0.0, sigma, size=action.shape)
+                    action = action + m.behaviour_noise(sigma)
                 actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
         return actions
 
@@ -194,6 +194,8 @@ class Trainer(Checkpoints):
         """Each learning member's minibatch from its own buffer (grouped by batch size)."""
         live = self.live  # the stacked agent's members, in its order
         if self._batch is None:
+            for m in live:
+                m.buffer.set_returns(m.config.agent.n_step, m.config.agent.gamma)
             sizes = [m.config.agent.batch_size for m in live]
             self._batch = PopulationBatch([m.buffer for m in live], sizes, self.device)
         return self._batch.sample([not m.done and not m.random_phase() for m in live])
@@ -377,7 +379,7 @@ class Trainer(Checkpoints):
             if action is None:
                 continue
             next_obs, reward, terminated, truncated, info = m.env.step(action)
-            m.buffer.add(m.obs, action, reward, next_obs, terminated)
+            m.buffer.add(m.obs, action, reward, next_obs, terminated, terminated or truncated)
             m.episode_actions.append(action)
             m.ep_return += info["raw_reward"]
             m.ep_len += 1

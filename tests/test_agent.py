@@ -23,7 +23,7 @@ def make_agent(**kw) -> TATD3Agent:
 
 def one_member(batch: Batch) -> Batch:
     """A plain ``(B, ...)`` batch as the agent takes it: one member's, ``(1, B, ...)``."""
-    return Batch(**{k: v[None] for k, v in dataclasses.asdict(batch).items()})
+    return Batch(**{k: v[None] for k, v in dataclasses.asdict(batch).items() if v is not None})
 
 
 def make_batch(terminated=None, seed=1) -> Batch:

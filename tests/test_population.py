@@ -49,6 +49,7 @@ def stacked(batches: list[Batch]) -> Batch:
         **{
             f.name: torch.stack([getattr(b, f.name) for b in batches])
             for f in dataclasses.fields(Batch)
+            if getattr(batches[0], f.name) is not None
         }
     )
 
@@ -278,12 +279,16 @@ def _full_and_killed(tmp_path, args: list[str], kill_at: int, total: int, full: 
 @pytest.mark.slow
 def test_population_killed_after_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
     # Members with different hyperparameters and batch sizes, so that masks and padding
-    # are part of what must replay exactly.
-    per_member = "population=[{agent.batch_size:32},{agent.batch_size:16,agent.actor_lr:3.0e-4}]"
-    args = [*POP, "train.seeds=[0,1]", per_member]
+    # are part of what must replay exactly; the second explores with pink noise and learns
+    # from 3-step returns (a population mixing n-step and 1-step members), and the
+    # checkpoints (every 150 steps) fall mid-episode, so its episode's noise must resume.
+    per_member = ("population=[{agent.batch_size:32},{agent.batch_size:16,agent.actor_lr:3.0e-4,"
+                  "agent.noise_type:pink,agent.n_step:3}]")  # fmt: skip
+    args = [*POP, "train.seeds=[0,1]", per_member, "train.checkpoint_every=150"]
     pop_dir, manifest, step = _full_and_killed(tmp_path, args, kill_at=400, total=1000)
-    # The resume checkpoints on a new grid (every 350 steps, not 200: 700 next, where the
-    # old grid would give 600 or 800) and trains exactly what the uninterrupted run did.
+    assert step % 200, step  # mid-episode (Pendulum's are 200 steps)
+    # The resume checkpoints on a new grid (every 350 steps, not 150: 700 next, where the
+    # old grid would give 600) and trains exactly what the uninterrupted run did.
     proc = start_cli("train", f"resume={pop_dir}", "train.checkpoint_every=350", cwd=tmp_path)
     seen = set()
     while proc.poll() is None:
