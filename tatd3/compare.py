@@ -432,6 +432,15 @@ def _refuse_changes(old: dict, arms: dict, common: list, seeds: list, measure, o
             raise UserError(f"{where}: arms.{name} was planned as {overrides}; {allowed}")
     if old["measure"] != dataclasses.asdict(measure):
         raise UserError(f"{where} was planned with another measure; {allowed}")
+    threshold = opts["threshold"] if opts["threshold"] != "" else None
+    if old.get("threshold") != threshold:
+        # A success rate read against a threshold chosen after a look is no test: a new
+        # name= reuses every finished run, so another threshold costs no training.
+        planned = (
+            "no threshold" if old.get("threshold") is None else f"threshold={old['threshold']:g}"
+        )
+        raise UserError(f"{where} was planned with {planned}; allowed: the same, or a new "
+                        "name= (which reuses its finished runs)")  # fmt: skip
     if old.get("sequential") != _sequential_rule(opts):
         raise UserError(f"{where} was planned with another seeds= rule; {allowed}")
     if seeds[0] != old["seeds"][0] or len(seeds) < len(old["seeds"]):

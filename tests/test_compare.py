@@ -252,6 +252,11 @@ def test_plan_only_writes_the_plan_and_trains_nothing(tmp_path):
     plan = json.loads((where / "compare_plan.json").read_text())
     # The arm is a change to the control: the control's overrides, then its own.
     assert plan["arms"]["a"] == ["agent.actor_lr=0.001", "agent.actor_lr=0.003"]
+    # Its threshold is planned too: another one later is refused (a new name= reuses the runs).
+    again = refused("compare", *BUDGET, *args, "plan_only=true", "threshold=-300", cwd=tmp_path)
+    assert again.returncode == 2 and "was planned with no threshold" in again.stderr
+    assert "a new name=" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert json.loads((where / "compare_plan.json").read_text()) == plan
 
 
 @pytest.mark.slow
