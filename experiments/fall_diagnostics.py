@@ -1,0 +1,122 @@
+"""What a falling seed looks like by episode 100, against a walking one (docs/falls.md).
+
+    python experiments/fall_diagnostics.py pick experiments/results/compare/precision bf16
+    tatd3 train +experiment=paper_normal_untuned agent.precision=bf16 'train.seeds=[...]' \\
+        train.max_episodes=100 hydra.run.dir=runs/falls tracking.uri=sqlite:///runs/falls.db
+    python experiments/fall_diagnostics.py plot experiments/results/compare/precision bf16 \\
+        runs/falls sqlite:///runs/falls.db --out experiments/results/falls
+
+``pick`` reads a finished compare's arm and names, by the rule fixed before it was run
+(docs/falls.md), the seeds to train again with the fall diagnostics (``tatd3.diagnostics``):
+the two lowest-numbered seeds that fell (100-episode training mean < 0 at the last episode)
+and the two lowest-numbered that walked (>= 150). ``plot`` checks that each run trained again
+is the compare's own run (its first 100 episodes' returns equal), then draws its diagnostics
+against frames, falls in red and walks in blue, and writes ``falls.png`` and ``falls.json``
+(each seed's outcome and its signals' medians over episodes 51-100) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+WALK, FALL = 150.0, 0.0
+PANELS = (
+    ("diag/q_estimate", "critic estimate min Q(s,a) (solid) and\nreturn seen (dashed)"),
+    ("diag/q_bias", "critic estimate - return seen"),
+    ("diag/action_saturation", "share of actions at |a| >= 0.99"),
+    ("train/critic_loss", "critic loss"),
+    ("train/critic_grad_norm", "critic gradient norm"),
+    ("train/episode_length", "episode length (agent steps)"),
+)
+SIGNALS = [key for key, _ in PANELS] + ["diag/return_seen", "train/actor_grad_norm"]
+
+
+def outcomes(compare: Path, arm: str) -> dict[int, dict]:
+    """Each seed of ``arm``: its run dir, its 100-episode mean at the last episode, its class."""
+    plan = json.loads((compare / "compare_plan.json").read_text())
+    found = {}
+    for run in plan["runs"]:
+        if run["arm"] != arm:
+            continue
+        where = Path(run["reused"]) if run["reused"] else compare / run["dir"]
+        episodes = pd.read_csv(where / "episodes.csv")
+        mean = float(episodes["mean100"].iloc[-1])
+        kind = "walk" if mean >= WALK else "fall" if mean < FALL else "middle"
+        found[run["seed"]] = {"dir": str(where), "mean100": mean, "outcome": kind}
+    return found
+
+
+def pick(compare: Path, arm: str) -> list[int]:
+    seen = outcomes(compare, arm)
+    falls = sorted(s for s, o in seen.items() if o["outcome"] == "fall")[:2]
+    walks = sorted(s for s, o in seen.items() if o["outcome"] == "walk")[:2]
+    return falls + walks
+
+
+def _history(client, run_id: str, key: str) -> pd.DataFrame:
+    rows = [(m.step, m.value) for m in client.get_metric_history(run_id, key)]
+    return pd.DataFrame(rows, columns=["frame", "value"]).sort_values("frame")
+
+
+def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
+    from mlflow.tracking import MlflowClient
+
+    from tatd3.checkpoint import write_json
+    from tatd3.plots import agg_figure
+
+    seen, client = outcomes(compare, arm), MlflowClient(tracking_uri=uri)
+    fig, axes = agg_figure((15, 7.5), 2, 3)
+    result = {}
+    for member in sorted(rerun.glob("m*-s*")):
+        seed = int(member.name.split("-s")[1])
+        mine = pd.read_csv(member / "episodes.csv")
+        theirs = pd.read_csv(Path(seen[seed]["dir"]) / "episodes.csv").iloc[: len(mine)]
+        same = np.array_equal(mine["return"].to_numpy(), theirs["return"].to_numpy())
+        run_id = json.loads((member / "summary.json").read_text())["mlflow_run_id"]
+        kind = seen[seed]["outcome"]
+        color = {"fall": "tab:red", "walk": "tab:blue"}.get(kind, "tab:gray")
+        late = mine["env_step"].iloc[min(50, len(mine) - 1)]  # frames at episode 51
+        row = {**seen[seed], "same_run_as_compare": same, "episodes": len(mine),
+               "frames_at_episode_100": int(mine["env_step"].iloc[-1])}  # fmt: skip
+        for key in SIGNALS:
+            h = _history(client, run_id, key)
+            row[f"{key} (median, ep 51-100)"] = float(h[h["frame"] >= late]["value"].median())
+        for ax, (key, title) in zip(axes.flat, PANELS, strict=True):
+            h = _history(client, run_id, key)
+            ax.plot(h["frame"], h["value"], color=color, lw=1, label=f"seed {seed}: {kind}")
+            if key == "diag/q_estimate":
+                r = _history(client, run_id, "diag/return_seen")
+                ax.plot(r["frame"], r["value"], color=color, lw=1, ls="--")
+            ax.set(title=title, xlabel="env frames")
+        result[seed] = row
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"{arm}: the first 100 episodes of seeds that fell or walked by episode 300")
+    out.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out / "falls.png", dpi=90)
+    write_json(out / "falls.json", result)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", choices=("pick", "plot"))
+    parser.add_argument("compare", type=Path)
+    parser.add_argument("arm")
+    parser.add_argument("rerun", type=Path, nargs="?")
+    parser.add_argument("uri", nargs="?")
+    parser.add_argument("--out", type=Path, default=Path("experiments/results/falls"))
+    args = parser.parse_args()
+    if args.what == "pick":
+        print(json.dumps(pick(args.compare, args.arm)))
+        return
+    print(json.dumps(plot(args.compare, args.arm, args.rerun, args.uri, args.out), indent=1))
+
+
+if __name__ == "__main__":
+    main()
