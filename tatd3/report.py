@@ -30,16 +30,25 @@ def _savefig(fig, path: Path) -> Path:
     return path
 
 
+# Each figure of the runs: the metric, its file and what it shows. The fall diagnostics
+# (tatd3.diagnostics) are drawn where the runs logged them.
+RUN_FIGURES = (
+    (analysis.EVAL, "eval_curves.png", "deterministic evaluation return"),
+    (analysis.EPISODE, "train_curves.png", "training episode return"),
+    ("diag/q_bias", "q_bias_curves.png", "critic estimate - return seen (diag/q_bias)"),
+    ("diag/action_saturation", "saturation_curves.png", "share of actions at |a| >= 0.99"),
+    ("train/critic_grad_norm", "critic_grad_curves.png", "critic gradient norm"),
+)
+
+
 def run_figures(out: Path, experiment: str, group_by: str, env: str) -> list[str]:
-    """Learning curves by group, and the summary table, for the tracked training runs."""
+    """Learning curves (and the fall diagnostics, where logged) by group, and the summary
+    table, for the tracked training runs."""
     params = {"env.id": env} if env else None
     runs = analysis.load_runs(experiment=experiment or None, params=params)
-    history = analysis.load_histories(runs["run_id"])
+    history = analysis.load_histories(runs["run_id"], [key for key, _, _ in RUN_FIGURES])
     lines = [f"## Runs grouped by `{group_by}`", ""]
-    for key, name, label in (
-        (analysis.EVAL, "eval_curves.png", "deterministic evaluation return"),
-        (analysis.EPISODE, "train_curves.png", "training episode return"),
-    ):
+    for key, name, label in RUN_FIGURES:
         if not (history["key"] == key).any():
             continue
         table = analysis.curves(runs, history, key, group_by)

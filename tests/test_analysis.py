@@ -178,6 +178,9 @@ def test_report_writes_figures(in_store):
     assert {"eval_curves.png", "train_curves.png", "study_future_work_history.png"} <= {
         p.name for p in pngs
     }
+    # The store's runs logged the fall diagnostics at their episodes' ends (tatd3.diagnostics):
+    # their figures too (the gradient norms come every 1000 steps, past these short runs).
+    assert {"q_bias_curves.png", "saturation_curves.png"} <= {p.name for p in pngs}
     assert all(p.stat().st_size > 1000 and p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
     text = (folder / "report.md").read_text()
     assert "![" in text and "| agent.n_actors |" in text
