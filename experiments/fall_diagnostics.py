@@ -12,7 +12,8 @@ the two lowest-numbered seeds that fell (100-episode training mean < 0 at the la
 and the two lowest-numbered that walked (>= 150). ``plot`` checks that each run trained again
 is the compare's own run (its first 100 episodes' returns equal), then draws its diagnostics
 against frames, falls in red and walks in blue, and writes ``falls.png`` and ``falls.json``
-(each seed's outcome and its signals' medians over episodes 51-100) into ``--out``.
+(each seed's outcome and its signals' medians over episodes 51-100) and ``falls_metrics.csv`` (every point drawn)
+into ``--out``.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
 
     seen, client = outcomes(compare, arm), MlflowClient(tracking_uri=uri)
     fig, axes = agg_figure((15, 7.5), 2, 3)
-    result = {}
+    result, points = {}, []
     for member in sorted(rerun.glob("m*-s*")):
         seed = int(member.name.split("-s")[1])
         mine = pd.read_csv(member / "episodes.csv")
@@ -86,6 +87,7 @@ def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
         for key in SIGNALS:
             h = _history(client, run_id, key)
             row[f"{key} (median, ep 51-100)"] = float(h[h["frame"] >= late]["value"].median())
+            points.append(h.assign(seed=seed, outcome=kind, key=key))
         for ax, (key, title) in zip(axes.flat, PANELS, strict=True):
             h = _history(client, run_id, key)
             ax.plot(h["frame"], h["value"], color=color, lw=1, label=f"seed {seed}: {kind}")
@@ -100,6 +102,8 @@ def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
     fig.tight_layout()
     fig.savefig(out / "falls.png", dpi=90)
     write_json(out / "falls.json", result)
+    columns = ["seed", "outcome", "key", "frame", "value"]
+    pd.concat(points)[columns].to_csv(out / "falls_metrics.csv", index=False)
     return result
 
 
