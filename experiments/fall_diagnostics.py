@@ -1,19 +1,19 @@
 """What a falling seed looks like by episode 100, against a walking one (docs/falls.md).
 
-    python experiments/fall_diagnostics.py pick experiments/results/compare/precision bf16
-    tatd3 train +experiment=paper_normal_untuned agent.precision=bf16 'train.seeds=[...]' \\
-        train.max_episodes=100 hydra.run.dir=runs/falls tracking.uri=sqlite:///runs/falls.db
-    python experiments/fall_diagnostics.py plot experiments/results/compare/precision bf16 \\
-        runs/falls sqlite:///runs/falls.db --out experiments/results/falls
+    tatd3 train +experiment=paper_normal_untuned agent.precision=bf16 \
+        'train.seeds=[2000,2001,2002,2003,2004,2005,2006,2007,2008,2009]' \
+        train.max_episodes=100 hydra.run.dir=runs/falls/bf16 tracking.uri=sqlite:///runs/falls/mlflow.db
+    python experiments/fall_diagnostics.py plot experiments/results/compare/precision bf16 \
+        runs/falls/bf16 sqlite:///runs/falls/mlflow.db --out experiments/results/falls
 
-``pick`` reads a finished compare's arm and names, by the rule fixed before it was run
-(docs/falls.md), the seeds to train again with the fall diagnostics (``tatd3.diagnostics``):
-the two lowest-numbered seeds that fell (100-episode training mean < 0 at the last episode)
-and the two lowest-numbered that walked (>= 150). ``plot`` checks that each run trained again
-is the compare's own run (its first 100 episodes' returns equal), then draws its diagnostics
-against frames, falls in red and walks in blue, and writes ``falls.png`` and ``falls.json``
-(each seed's outcome and its signals' medians over episodes 51-100) and ``falls_metrics.csv`` (every point drawn)
-into ``--out``.
+A compare's arm trained again to episode 100 with the fall diagnostics (``tatd3.diagnostics``)
+on. ``plot`` checks that each run trained again is the compare's own run (its first 100
+episodes' returns equal), then draws its diagnostics against frames, coloured by what the
+compare's run did by its last episode (100-episode training mean < 0: fell, red; >= 150:
+walked, blue; else grey), and writes into ``--out``: ``falls.png``, ``falls.json`` (each
+seed's outcome and its signals' medians over episodes 51-100) and ``falls_metrics.csv``
+(every point drawn). ``pick`` prints the two lowest-numbered seeds that fell and the two
+that walked.
 """
 
 from __future__ import annotations
