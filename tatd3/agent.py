@@ -23,7 +23,7 @@ import torch
 
 from tatd3.agent_members import MemberStack
 from tatd3.buffer import Batch, MemberGroup
-from tatd3.config import SHARED_AGENT_KEYS, AgentConfig
+from tatd3.config import BF16, SHARED_AGENT_KEYS, AgentConfig
 from tatd3.diagnostics import member_grad_norms
 from tatd3.groups import N_CRITICS, MemberValues, Rows, group_rows, put_rows
 from tatd3.networks import EnsembleMLP, member_ensemble, stack_ensembles
@@ -104,11 +104,14 @@ class TATD3Agent(MemberStack):
         """An actor and a critic ensemble initialised from ``seed``, as a solo agent's."""
         torch.manual_seed(seed)
         hidden = list(self.cfg.hidden_sizes)
-        actor = EnsembleMLP(self.cfg.n_actors, self.obs_dim, hidden, self.act_dim, "tanh")
+        head32 = self.cfg.precision == "bf16_fp32_heads"
+        actor = EnsembleMLP(
+            self.cfg.n_actors, self.obs_dim, hidden, self.act_dim, "tanh", fp32_head=head32
+        )
         critic = EnsembleMLP(
             N_CRITICS, self.obs_dim + self.act_dim, hidden, 1,
             layer_norm=self.cfg.critic_layer_norm,
-            penultimate_norm=self.cfg.critic_penultimate_norm,
+            penultimate_norm=self.cfg.critic_penultimate_norm, fp32_head=head32,
         )  # fmt: skip
         return actor, critic
 
@@ -146,14 +149,14 @@ class TATD3Agent(MemberStack):
 
     # ----------------------------------------------------------------- acting
     def _autocast(self):
-        if self.cfg.precision == "bf16":
+        if self.cfg.precision in BF16:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _low(self, name: str) -> list | None:
         """bf16 copies of a network's weights for forwards without weight gradients (made
         once per change of the weights: :meth:`EnsembleMLP.cast_weights`); None in fp32."""
-        if self.cfg.precision != "bf16":
+        if self.cfg.precision not in BF16:
             return None
         return getattr(self, name).cast_weights(torch.bfloat16)
 

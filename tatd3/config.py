@@ -19,7 +19,9 @@ ACTOR_Q = ("min", "q1")
 ACTION_SELECTION = ("mean", "best_q")
 NOISE_SCHEDULES = ("constant", "linear", "exponential")
 LR_SCHEDULES = ("constant", "linear", "cosine")
-PRECISIONS = ("fp32", "bf16", "auto")
+PRECISIONS = ("fp32", "bf16", "bf16_fp32_heads", "auto")
+# The precisions whose matmuls run in bf16 (bf16_fp32_heads: all but each network's last).
+BF16 = ("bf16", "bf16_fp32_heads")
 NOISE_TYPES = ("gaussian", "pink")
 
 
@@ -68,7 +70,8 @@ class AgentConfig:
     lr_schedule: str = "constant"
     """constant, linear or cosine decay of both learning rates to 0 over the run."""
     precision: str = "fp32"
-    """fp32, or bf16 (autocast matmuls)."""
+    """fp32, bf16 (autocast matmuls), bf16_fp32_heads (bf16 but each network's output layer
+    in fp32: Q values and actions carry fp32's 24 bits, not bf16's 8), or auto."""
     n_step: int = 1
     """Steps of the TD target's return: sum_{i<n} gamma^i r_{t+i} + gamma^n min Q'(s_{t+n}),
     fewer where the episode ends first; 1 is TD3's."""

@@ -75,7 +75,8 @@ class EnsembleMLP(nn.Module):
 
     ``layer_norm``: a LayerNorm after each hidden layer's affine map, before its ReLU (as
     DroQ's and RLPD's critics). ``penultimate_norm``: the last hidden features scaled to unit
-    L2 norm before the output layer (Bjorck, Gomes and Weinberger, ICLR 2022).
+    L2 norm before the output layer (Bjorck, Gomes and Weinberger, ICLR 2022). ``fp32_head``:
+    the output layer in fp32 under a bf16 autocast (its input cast up, its fp32 weight).
     """
 
     def __init__(
@@ -87,6 +88,7 @@ class EnsembleMLP(nn.Module):
         output_activation: str | None = None,
         layer_norm: bool = False,
         penultimate_norm: bool = False,
+        fp32_head: bool = False,
     ) -> None:
         super().__init__()
         sizes = [in_features, *hidden_sizes, out_features]
@@ -99,11 +101,12 @@ class EnsembleMLP(nn.Module):
         )
         self.output_activation = output_activation
         self.penultimate_norm = penultimate_norm
+        self.fp32_head = fp32_head
 
     def options(self) -> dict:
         """What, beside the sizes, builds another ensemble of this form."""
         return {"output_activation": self.output_activation, "layer_norm": self.norms is not None,
-                "penultimate_norm": self.penultimate_norm}  # fmt: skip
+                "penultimate_norm": self.penultimate_norm, "fp32_head": self.fp32_head}  # fmt: skip
 
     def forward(
         self, x: torch.Tensor, members: slice | None = None, weights: list | None = None
@@ -119,7 +122,11 @@ class EnsembleMLP(nn.Module):
             x = torch.relu(x)
         if self.penultimate_norm:
             x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-6)
-        x = self.layers[-1](x, members, weights[-1])
+        if self.fp32_head:
+            with torch.autocast(x.device.type, enabled=False):
+                x = self.layers[-1](x.float(), members)
+        else:
+            x = self.layers[-1](x, members, weights[-1])
         if self.output_activation == "tanh":
             x = torch.tanh(x)
         return x

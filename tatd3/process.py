@@ -147,7 +147,9 @@ def machine_name(cpuinfo: str | None = None) -> str:
 
 def bf16_warning(precisions, native: bool | None) -> str | None:
     """One line for training in bf16 on a CPU that emulates it, else None."""
-    if "bf16" not in set(precisions) or native is not False:
+    from tatd3.config import BF16
+
+    if not set(BF16) & set(precisions) or native is not False:
         return None
     return (
         "tatd3: warning: agent.precision=bf16 on a CPU without bf16 instructions (no "
@@ -164,7 +166,7 @@ def precision_note(precision: str, device: str) -> str:
     ran = resolve_precision(precision, device, native)
     if precision != "auto":
         note = f"precision {ran}"
-        if ran == "bf16" and native is False:
+        if ran.startswith("bf16") and native is False:
             note += " (set: emulated on this CPU, about 10x slower than fp32)"
         return note
     why = {True: "this CPU has bf16 instructions", False: "this CPU has no bf16 instructions",

@@ -170,3 +170,29 @@ def test_an_unknown_noise_type_is_refused_in_one_line():
         load_config(["agent.noise_type=brown"])
     with pytest.raises(UserError, match="agent.n_step"):
         load_config(["agent.n_step=0"])
+
+
+def test_fp32_heads_compute_each_output_layer_in_fp32_on_the_bf16_body():
+    """agent.precision=bf16_fp32_heads: the hidden layers in bf16 (autocast), the output
+    layer in fp32 on their features cast up, so Q values leave bf16's 8-bit grid."""
+    heads = TATD3Agent(OBS, ACT, dataclasses.replace(BASE, precision="bf16_fp32_heads"), CPU, 0)
+    plain = TATD3Agent(OBS, ACT, dataclasses.replace(BASE, precision="bf16"), CPU, 0)
+    x = torch.randn(9, OBS + ACT, generator=torch.Generator().manual_seed(2))
+    net = heads.critic
+    with torch.no_grad(), heads._autocast():
+        h = x
+        for layer in net.layers[:-1]:
+            h = torch.relu(layer(h))
+        assert h.dtype == torch.bfloat16  # the body is bf16's
+        got = net(x)
+        q16 = plain.critic(x)
+    last = net.layers[-1]
+    with torch.no_grad():
+        expected = torch.baddbmm(last.bias, h.float(), last.weight)
+    assert got.dtype == torch.float32 and torch.equal(got, expected)
+    assert q16.dtype == torch.bfloat16  # plain bf16: the output on bf16's grid
+    assert not torch.equal(got.to(torch.bfloat16).float(), got)  # the fp32 head's is not
+    for p, q in zip(heads.critic.parameters(), plain.critic.parameters(), strict=True):
+        assert torch.equal(p, q)  # the same weights from the same seed: only the head's math
+    batch = stacked([member_batch(0)])
+    assert heads.update(batch) is False and torch.isfinite(heads.last_critic_loss).all()
