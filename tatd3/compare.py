@@ -62,6 +62,9 @@ BOOKKEEPING = ("train.seed", "train.seeds", "train.checkpoint_every", "train.kee
                "train.threads", "train.progress", "train.log_every", "tracking.", "tags",
                "resume", "population")  # fmt: skip
 SEARCHED = ("runs", "experiments/results")
+# Folders of an MLflow store's artifacts: the copies of a run's files that its MLflow run
+# logged (summary.json, config.yaml) are not a run dir.
+ARTIFACT_STORES = {"mlartifacts", "mlruns"}
 
 
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
@@ -483,7 +486,8 @@ def run_key(raw: dict, seed: int, precision: str) -> str:
 
 def finished_runs(roots: list[Path]) -> dict[str, str]:
     """Every finished run under ``roots`` (a ``summary.json`` with its resolved
-    ``config.yaml``) by its :func:`run_key`; a config this version cannot read is skipped."""
+    ``config.yaml``) by its :func:`run_key`; a config this version cannot read is skipped,
+    and so are the copies in an MLflow artifact store under them (:data:`ARTIFACT_STORES`)."""
     import yaml
 
     index: dict[str, str] = {}
@@ -492,7 +496,7 @@ def finished_runs(roots: list[Path]) -> dict[str, str]:
             continue
         for summary in sorted(root.rglob("summary.json")):
             config = summary.with_name("config.yaml")
-            if not config.is_file():
+            if not config.is_file() or ARTIFACT_STORES & set(summary.relative_to(root).parts):
                 continue
             try:
                 raw = yaml.safe_load(config.read_text())

@@ -293,3 +293,25 @@ def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_f
     plan = json.loads((tmp_path / "runs" / "compare" / "null" / "compare_plan.json").read_text())
     assert [look["arms"]["same"]["stop"] for look in plan["looks"]] == ["futility"]
     assert "No arm beat the control" in null.stdout
+
+
+def test_an_mlflow_artifact_copy_of_a_run_is_not_a_run_to_reuse(tmp_path, make_config):
+    """A store's artifacts beside its runs (tracking.uri=sqlite:///runs/x.db puts them in
+    runs/mlartifacts/) hold each run's summary.json and config.yaml: the index keeps the run
+    dir only, not a copy without its episodes and checkpoints."""
+    import yaml
+
+    from tatd3.compare import finished_runs, run_key
+    from tatd3.config import to_dict
+
+    raw = to_dict(make_config("train.seed=2000"))
+    for where in ("runs/mlartifacts/tatd3/abc/artifacts", "runs/mlruns/1/abc/artifacts",
+                  "runs/pop/m0-s2000"):  # fmt: skip
+        folder = tmp_path / where
+        folder.mkdir(parents=True)
+        (folder / "config.yaml").write_text(yaml.safe_dump(raw))
+        (folder / "summary.json").write_text("{}")
+    index = finished_runs([tmp_path / "runs"])
+    assert index == {
+        run_key(raw, 2000, raw["agent"]["precision"]): str(tmp_path / "runs/pop/m0-s2000")
+    }
