@@ -26,15 +26,18 @@ import numpy as np
 import pandas as pd
 
 WALK, FALL = 150.0, 0.0
+# (metric, title, drawn per episode): per-episode signals against the episode, as a 10-episode
+# moving average; the ones logged every 1000 steps against frames, as logged.
 PANELS = (
-    ("diag/q_estimate", "critic estimate min Q(s,a) (solid) and\nreturn seen (dashed)"),
-    ("diag/q_bias", "critic estimate - return seen"),
-    ("diag/action_saturation", "share of actions at |a| >= 0.99"),
-    ("train/critic_loss", "critic loss"),
-    ("train/critic_grad_norm", "critic gradient norm"),
-    ("train/episode_length", "episode length (agent steps)"),
+    ("diag/return_seen", "return seen (the learning reward, discounted)", True),
+    ("diag/q_bias", "critic estimate - return seen", True),
+    ("diag/action_saturation", "share of actions at |a| >= 0.99", True),
+    ("train/episode_length", "episode length (agent steps)", True),
+    ("train/critic_loss", "critic loss (every 3k frames)", False),
+    ("train/critic_grad_norm", "critic gradient norm (every 3k frames)", False),
 )
-SIGNALS = [key for key, _ in PANELS] + ["diag/return_seen", "train/actor_grad_norm"]
+SMOOTH = 10
+SIGNALS = [key for key, _, _ in PANELS] + ["diag/q_estimate", "train/actor_grad_norm"]
 
 
 def outcomes(compare: Path, arm: str) -> dict[int, dict]:
@@ -64,6 +67,20 @@ def _history(client, run_id: str, key: str) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["frame", "value"]).sort_values("frame")
 
 
+def _draw(axes, client, run_id: str, episode_ends: np.ndarray, color: str, label: str) -> None:
+    """One seed's line in each panel (:data:`PANELS`)."""
+    for ax, (key, title, per_episode) in zip(axes.flat, PANELS, strict=True):
+        h = _history(client, run_id, key)
+        if per_episode:
+            episode = np.searchsorted(episode_ends, h["frame"].to_numpy()) + 1
+            values = h["value"].rolling(SMOOTH, min_periods=1).mean()
+            ax.plot(episode, values, color=color, lw=1.2, label=label)
+            ax.set(title=title, xlabel=f"episode ({SMOOTH}-episode moving average)")
+        else:
+            ax.plot(h["frame"], h["value"], color=color, lw=1.2, marker=".", label=label)
+            ax.set(title=title, xlabel="env frames")
+
+
 def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
     from mlflow.tracking import MlflowClient
 
@@ -75,29 +92,24 @@ def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
     result, points = {}, []
     for member in sorted(rerun.glob("m*-s*")):
         seed = int(member.name.split("-s")[1])
-        mine = pd.read_csv(member / "episodes.csv")
-        theirs = pd.read_csv(Path(seen[seed]["dir"]) / "episodes.csv").iloc[: len(mine)]
-        same = np.array_equal(mine["return"].to_numpy(), theirs["return"].to_numpy())
         run_id = json.loads((member / "summary.json").read_text())["mlflow_run_id"]
+        mine = _history(client, run_id, "train/episode_return")  # frame, value per episode
+        theirs = pd.read_csv(Path(seen[seed]["dir"]) / "episodes.csv").iloc[: len(mine)]
+        same = np.array_equal(mine["value"].to_numpy(), theirs["return"].to_numpy())
         kind = seen[seed]["outcome"]
         color = {"fall": "tab:red", "walk": "tab:blue"}.get(kind, "tab:gray")
-        late = mine["env_step"].iloc[min(50, len(mine) - 1)]  # frames at episode 51
+        late = mine["frame"].iloc[min(50, len(mine) - 1)]  # frames at episode 51
         row = {**seen[seed], "same_run_as_compare": same, "episodes": len(mine),
-               "frames_at_episode_100": int(mine["env_step"].iloc[-1])}  # fmt: skip
+               "frames_at_episode_100": int(mine["frame"].iloc[-1])}  # fmt: skip
         for key in SIGNALS:
             h = _history(client, run_id, key)
             row[f"{key} (median, ep 51-100)"] = float(h[h["frame"] >= late]["value"].median())
             points.append(h.assign(seed=seed, outcome=kind, key=key))
-        for ax, (key, title) in zip(axes.flat, PANELS, strict=True):
-            h = _history(client, run_id, key)
-            ax.plot(h["frame"], h["value"], color=color, lw=1, label=f"seed {seed}: {kind}")
-            if key == "diag/q_estimate":
-                r = _history(client, run_id, "diag/return_seen")
-                ax.plot(r["frame"], r["value"], color=color, lw=1, ls="--")
-            ax.set(title=title, xlabel="env frames")
+        _draw(axes, client, run_id, mine["frame"].to_numpy(), color, f"seed {seed}: {kind}")
         result[seed] = row
     axes.flat[0].legend(fontsize=8)
-    fig.suptitle(f"{arm}: the first 100 episodes of seeds that fell or walked by episode 300")
+    fig.suptitle(f"{arm}: the first 100 episodes of seeds that, by episode 300, fell (red), "
+                 "walked (blue) or neither (grey)")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(out / "falls.png", dpi=90)
