@@ -94,6 +94,9 @@ class TrainConfig:
     max_episodes: int | None = None
     learning_starts: int | None = None
     """Random-action steps before learning; None: 10% of total_steps, at most 10,000."""
+    learning_starts_episodes: int | None = None
+    """Random actions end after this many episodes too, where that comes first: a seed whose
+    random episodes are short spends fewer of an episode budget before it learns."""
     utd: int = 1
     """Gradient updates per env step."""
     eval_every: int | None = None
@@ -407,6 +410,8 @@ def _validate_train(t: TrainConfig) -> None:
             t.learning_starts,
             "an integer >= 0, or null for 10% of total_steps",
         )
+    if t.learning_starts_episodes is not None:
+        _positive_int("train.learning_starts_episodes", t.learning_starts_episodes)
     _positive_int("train.utd", t.utd)
     if t.eval_every is not None:
         _positive_int("train.eval_every", t.eval_every)

@@ -239,7 +239,12 @@ class Member:
                 return
 
     def random_phase(self) -> bool:
-        return self.step < self.config.train.learning_starts
+        t = self.config.train
+        if t.learning_starts_episodes is not None and (
+            len(self.episode_returns) >= t.learning_starts_episodes
+        ):
+            return False
+        return self.step < t.learning_starts
 
     def noise_std(self) -> float:
         a = self.config.agent

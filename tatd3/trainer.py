@@ -203,7 +203,7 @@ class Trainer(Checkpoints):
     def _learn(self) -> None:
         members = self.live
         active = np.array(
-            [not m.done and m.step >= m.config.train.learning_starts for m in members]
+            [not m.done and not m.random_phase() for m in members]
         )
         if not active.any():
             return
@@ -268,7 +268,7 @@ class Trainer(Checkpoints):
                 reason = f"{bad[0]} became {losses[bad[0]]} at step {m.step}"
                 self._fail_member(m, reason)
                 continue
-            if m.step <= m.config.train.learning_starts:
+            if m.random_phase() or m.step == m.config.train.learning_starts:
                 losses = {}
             m.logger.log_metrics({**losses, "train/steps_per_s": sps}, m.env_steps)
 

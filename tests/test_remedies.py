@@ -196,3 +196,20 @@ def test_fp32_heads_compute_each_output_layer_in_fp32_on_the_bf16_body():
         assert torch.equal(p, q)  # the same weights from the same seed: only the head's math
     batch = stacked([member_batch(0)])
     assert heads.update(batch) is False and torch.isfinite(heads.last_critic_loss).all()
+
+
+def test_learning_starts_after_its_episodes_where_they_come_before_its_steps(tmp_path):
+    """train.learning_starts_episodes=2 on Pendulum (200-step episodes), learning_starts far
+    beyond the budget: random actions for the first 2 episodes only, then one update a step."""
+    from conftest import FAST, run_cli
+
+    from tatd3.run import load_state
+
+    args = [*FAST, "train.learning_starts=100000", "train.total_steps=600"]
+    for name, cap, updates in (("capped", ["train.learning_starts_episodes=2"], 200),
+                               ("steps", [], 0)):  # fmt: skip
+        run_dir = tmp_path / name
+        out = run_cli("train", *args, *cap, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        state = load_state(run_dir / "checkpoints" / "final.pt")
+        assert state["agent"]["updates"] == updates
