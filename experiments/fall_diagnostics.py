@@ -12,8 +12,7 @@ episodes' returns equal), then draws its diagnostics against frames, coloured by
 compare's run did by its last episode (100-episode training mean < 0: fell, red; >= 150:
 walked, blue; else grey), and writes into ``--out``: ``falls.png``, ``falls.json`` (each
 seed's outcome and its signals' medians over episodes 51-100) and ``falls_metrics.csv``
-(every point drawn). ``pick`` prints the two lowest-numbered seeds that fell and the two
-that walked.
+(every point drawn).
 """
 
 from __future__ import annotations
@@ -53,13 +52,6 @@ def outcomes(compare: Path, arm: str) -> dict[int, dict]:
         kind = "walk" if mean >= WALK else "fall" if mean < FALL else "middle"
         found[run["seed"]] = {"dir": str(where), "mean100": mean, "outcome": kind}
     return found
-
-
-def pick(compare: Path, arm: str) -> list[int]:
-    seen = outcomes(compare, arm)
-    falls = sorted(s for s, o in seen.items() if o["outcome"] == "fall")[:2]
-    walks = sorted(s for s, o in seen.items() if o["outcome"] == "walk")[:2]
-    return falls + walks
 
 
 def _history(client, run_id: str, key: str) -> pd.DataFrame:
@@ -121,16 +113,13 @@ def plot(compare: Path, arm: str, rerun: Path, uri: str, out: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("pick", "plot"))
+    parser.add_argument("what", choices=("plot",))
     parser.add_argument("compare", type=Path)
     parser.add_argument("arm")
     parser.add_argument("rerun", type=Path, nargs="?")
     parser.add_argument("uri", nargs="?")
     parser.add_argument("--out", type=Path, default=Path("experiments/results/falls"))
     args = parser.parse_args()
-    if args.what == "pick":
-        print(json.dumps(pick(args.compare, args.arm)))
-        return
     print(json.dumps(plot(args.compare, args.arm, args.rerun, args.uri, args.out), indent=1))
 
 

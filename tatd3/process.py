@@ -164,9 +164,11 @@ def precision_note(precision: str, device: str) -> str:
     ``precision fp32 (auto: this CPU has no bf16 instructions)``."""
     native = native_bf16()
     ran = resolve_precision(precision, device, native)
+    from tatd3.config import BF16
+
     if precision != "auto":
         note = f"precision {ran}"
-        if ran.startswith("bf16") and native is False:
+        if ran in BF16 and native is False:
             note += " (set: emulated on this CPU, about 10x slower than fp32)"
         return note
     why = {True: "this CPU has bf16 instructions", False: "this CPU has no bf16 instructions",

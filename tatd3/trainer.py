@@ -202,9 +202,7 @@ class Trainer(Checkpoints):
 
     def _learn(self) -> None:
         members = self.live
-        active = np.array(
-            [not m.done and not m.random_phase() for m in members]
-        )
+        active = np.array([not m.done and not m.random_phase() for m in members])
         if not active.any():
             return
         if any(m.config.agent.lr_schedule != "constant" for m in members):
