@@ -241,6 +241,22 @@ class TATD3Agent(MemberStack):
             return noise.clamp(-rows.noise_clip, rows.noise_clip)
         return torch.maximum(torch.minimum(noise, rows.noise_clip), -rows.noise_clip)
 
+    def _dropout(self, rows: Rows):
+        """DroQ's dropout for one critic forward of an update (None when
+        ``agent.critic_dropout`` is 0): each member's masks come from its own generator, as
+        its target noise does, so that a member draws what it would alone."""
+        rate = self.cfg.critic_dropout
+        if rate == 0.0:
+            return None
+        gens = [self.noise_generators[p] for p in rows.members]
+
+        def drop(x: torch.Tensor) -> torch.Tensor:  # (G * rows, B, h)
+            shape = (x.shape[0] // len(gens), *x.shape[1:])
+            keep = torch.cat([torch.rand(shape, generator=g, device=x.device) for g in gens])
+            return x * (keep >= rate) / (1.0 - rate)
+
+        return drop
+
     def critic_target_value(self, batch: Batch, rows: Rows | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) min_j Q'_j(s', a'), a' from the smoothed target policy
         (with n-step returns, r the k steps' discounted sum, s' the state after them and
@@ -259,8 +275,9 @@ class TATD3Agent(MemberStack):
             next_action = (mean_action + noise).clamp(-1, 1)
             next_x = torch.cat([batch.next_obs, next_action], dim=-1)
             next_q = self.critic_target(
-                self._net_input(next_x), members=rows.critic, weights=self._low("critic_target")
-            ).float()
+                self._net_input(next_x), members=rows.critic,
+                weights=self._low("critic_target"), dropout=self._dropout(rows),
+            ).float()  # fmt: skip
             min_next_q = self._split(next_q.squeeze(-1), N_CRITICS).amin(-2)  # (G, B)
             # n-step returns: each row's gamma^k (agent.n_step; the batch's reward is the sum)
             gamma = rows.gamma if batch.discount is None else batch.discount
@@ -274,7 +291,8 @@ class TATD3Agent(MemberStack):
         rows = rows or self._rows()
         with self._autocast():
             x = torch.cat([batch.obs, batch.action], dim=-1)
-            q = self.critic(self._net_input(x), members=rows.critic).float().squeeze(-1)
+            q = self.critic(self._net_input(x), members=rows.critic, dropout=self._dropout(rows))
+            q = q.float().squeeze(-1)
         q = self._split(q, N_CRITICS)  # (G, 2, B)
         per_critic = ((q - target.unsqueeze(-2)) ** 2).mean(-1)  # (G, 2)
         return per_critic.sum(), per_critic.detach().sum(-1), q
@@ -293,17 +311,20 @@ class TATD3Agent(MemberStack):
             obs_k = obs.unsqueeze(-3).expand(g, k, b, -1)
             x = self._net_input(torch.cat([obs_k, actions], dim=-1).reshape(g, k * b, -1))
             frozen = self._low("critic")  # the critics take no weight gradient here
+            drop = self._dropout(rows)
             if self.cfg.actor_q == "q1":
-                q = self.critic(x, members=rows.q1, weights=frozen).float().view(g, k, b)
+                q = self.critic(x, members=rows.q1, weights=frozen, dropout=drop)
+                q = q.float().view(g, k, b)
             else:
-                q = self.critic(x, members=rows.critic, weights=frozen).float()
+                q = self.critic(x, members=rows.critic, weights=frozen, dropout=drop).float()
                 q = q.view(g, N_CRITICS, k, b).amin(-3)
         per_actor = q.mean(-1)  # (G, K)
         return -per_actor.sum(), -per_actor.detach().sum(-1)
 
     def update(self, batch: Batch | list[MemberGroup], active: np.ndarray | None = None) -> bool:
         """One critic step and, every ``policy_delay`` of a member's steps, one actor step and
-        Polyak update: TD3's update, for every member at once.
+        Polyak update: TD3's update, for every member at once. One piece, as sfujim's TD3
+        update is, so that it reads in the paper's order.
 
         ``batch`` is one ``(P, B, ...)`` batch, or :class:`MemberGroup` s (members with
         different batch sizes). ``active`` (``(P,)`` bools, default all) says which members

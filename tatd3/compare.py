@@ -14,9 +14,9 @@ them apply to every arm (``train.max_episodes=200``, say). The seeds are
 
 A run is reused, not trained again, where a finished run (its ``summary.json`` and the
 resolved ``config.yaml`` beside it) under ``runs/`` or ``experiments/results/`` has the same
-key: the hash of its resolved config less the seed and the keys that change nothing it
-computes (:data:`BOOKKEEPING`), its seed, and its precision (resolved: ``auto`` is what the
-run trained in). What is left trains as one population where the configs can share one
+key (:mod:`tatd3.run_index`): the hash of its resolved config less the seed and the keys
+that change nothing it computes, its seed, and its precision (resolved: ``auto`` is what
+the run trained in). What is left trains as one population where the configs can share one
 (else one after another), resumable: running the command again goes on from the
 checkpoints.
 """
@@ -24,7 +24,6 @@ checkpoints.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import shlex
 from pathlib import Path
@@ -38,8 +37,8 @@ from tatd3.compare_report import (
     verdict,
     write_table,
 )
-from tatd3.config import flatten, from_dict, to_dict
 from tatd3.errors import UserError
+from tatd3.run_index import reuse
 
 PLAN = "compare_plan.json"
 KEYS = {
@@ -57,14 +56,6 @@ KEYS = {
 MEASURES = ("train_mean_at_episode", "last_k_mean", "best", "final", "eval_auc")
 # The measures that say where a seed got to, which a success (at or above threshold=) reads.
 SUCCESS_MEASURES = MEASURES[:4]
-# Keys that change how a run is kept or shown, not what it computes: left out of its key.
-BOOKKEEPING = ("train.seed", "train.seeds", "train.checkpoint_every", "train.keep_eval_policies",
-               "train.threads", "train.progress", "train.log_every", "tracking.", "tags",
-               "resume", "population")  # fmt: skip
-SEARCHED = ("runs", "experiments/results")
-# Folders of an MLflow store's artifacts: the copies of a run's files that its MLflow run
-# logged (summary.json, config.yaml) are not a run dir.
-ARTIFACT_STORES = {"mlartifacts", "mlruns"}
 
 
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
@@ -373,26 +364,6 @@ def _runs(compare: str, arms: dict, configs: dict, common: list, seeds: list, wh
     ]  # fmt: skip
 
 
-def reuse(configs: list, seeds: list[int], here: list[Path]) -> list[tuple[str, str | None]]:
-    """Each run's key (:func:`run_key`, its precision resolved on this machine) and the
-    finished run under :data:`SEARCHED` that serves it (None: it trains, in ``here[i]``)."""
-    from tatd3.agent import resolve_device
-    from tatd3.process import native_bf16, resolve_precision
-
-    native = native_bf16()
-    index = finished_runs([Path(p) for p in SEARCHED])
-    served = []
-    for config, seed, mine in zip(configs, seeds, here, strict=True):
-        device = resolve_device(config.device).type
-        precision = resolve_precision(config.agent.precision, device, native)
-        key = run_key(to_dict(config), seed, precision)
-        found = index.get(key)
-        if found is not None and Path(found).resolve() == mine.resolve():
-            found = None  # this plan's own run: trained here, not reused
-        served.append((key, found))
-    return served
-
-
 def _measure(opts: dict, config):
     """The measure: ``measure=``, by default the training mean at the last episode where the
     budget is in episodes (the seed paper's), else the mean of the last 3 evaluations."""
@@ -471,38 +442,3 @@ def _training_plan(plan: dict, todo: list[int]) -> dict:
         "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
         "test_episodes": 0,
     }
-
-
-# --------------------------------------------------------------------------- reuse
-def run_key(raw: dict, seed: int, precision: str) -> str:
-    """What makes two runs the same run: their resolved config less :data:`BOOKKEEPING`,
-    their seed and their precision, hashed."""
-    flat = flatten(to_dict(from_dict(raw)))  # a saved config's missing keys: their defaults
-    kept = {k: v for k, v in flat.items() if not k.startswith(BOOKKEEPING)}
-    kept["agent.precision"] = precision
-    text = json.dumps({"config": kept, "seed": seed}, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def finished_runs(roots: list[Path]) -> dict[str, str]:
-    """Every finished run under ``roots`` (a ``summary.json`` with its resolved
-    ``config.yaml``) by its :func:`run_key`; a config this version cannot read is skipped,
-    and so are the copies in an MLflow artifact store under them (:data:`ARTIFACT_STORES`)."""
-    import yaml
-
-    index: dict[str, str] = {}
-    for root in roots:
-        if not root.is_dir():
-            continue
-        for summary in sorted(root.rglob("summary.json")):
-            config = summary.with_name("config.yaml")
-            if not config.is_file() or ARTIFACT_STORES & set(summary.relative_to(root).parts):
-                continue
-            try:
-                raw = yaml.safe_load(config.read_text())
-                seed = int(raw["train"]["seed"])
-                key = run_key(raw, seed, raw["agent"]["precision"])
-            except (UserError, KeyError, TypeError, ValueError, yaml.YAMLError):
-                continue
-            index.setdefault(key, str(summary.parent))
-    return index

@@ -79,11 +79,14 @@ class AgentConfig:
     """A LayerNorm after each of the critics' hidden layers, before the ReLU (DroQ, RLPD)."""
     critic_penultimate_norm: bool = False
     """The critics' last hidden features scaled to unit norm (Bjorck et al., ICLR 2022)."""
+    critic_dropout: float = 0.0
+    """Dropout rate after each of the critics' hidden affine maps, before their LayerNorm, in
+    every critic forward of an update (DroQ: Hiraoka et al., ICLR 2022); 0 is none."""
 
 
 # What fixes the stacked networks' shapes (or the update's form): one value per population.
 SHARED_AGENT_KEYS = ("n_actors", "hidden_sizes", "precision", "actor_q", "action_selection",
-                     "critic_layer_norm", "critic_penultimate_norm")  # fmt: skip
+                     "critic_layer_norm", "critic_penultimate_norm", "critic_dropout")  # fmt: skip
 
 
 @dataclass
@@ -384,6 +387,8 @@ def _validate_agent(a: AgentConfig) -> None:
     _non_negative("agent.noise_clip", a.noise_clip)
     _positive_int("agent.policy_delay", a.policy_delay)
     _positive_int("agent.n_step", a.n_step)
+    _check(0.0 <= a.critic_dropout < 1.0, "agent.critic_dropout", a.critic_dropout,
+           "a rate in [0, 1)")  # fmt: skip
     _choice("agent.noise_type", a.noise_type, NOISE_TYPES)
     _check(0 < _number("agent.tau", a.tau) <= 1, "agent.tau", a.tau, "a number in (0, 1]")
     _check(0 <= _number("agent.gamma", a.gamma) <= 1, "agent.gamma", a.gamma, "in [0, 1]")

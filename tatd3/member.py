@@ -71,6 +71,8 @@ class Member:
     def __init__(
         self, index: int, config: Config, run_dir: Path, report: Report | None, logger: RunLogger
     ) -> None:
+        # One piece: every attribute of a member's state, each with what it holds, in one
+        # place (full_state() and load() save and restore them).
         self.index = index
         # Its member index in the stacked agent: the slot while every member trains; a
         # finished member leaves the stack (None) and those after it move up.

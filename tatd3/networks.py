@@ -77,6 +77,8 @@ class EnsembleMLP(nn.Module):
     DroQ's and RLPD's critics). ``penultimate_norm``: the last hidden features scaled to unit
     L2 norm before the output layer (Bjorck, Gomes and Weinberger, ICLR 2022). ``fp32_head``:
     the output layer in fp32 under a bf16 autocast (its input cast up, its fp32 weight).
+    A forward's ``dropout`` (a function of the hidden features) applies after each hidden
+    affine map, before its LayerNorm (DroQ's order); the caller draws its masks.
     """
 
     def __init__(
@@ -109,14 +111,21 @@ class EnsembleMLP(nn.Module):
                 "penultimate_norm": self.penultimate_norm, "fp32_head": self.fp32_head}  # fmt: skip
 
     def forward(
-        self, x: torch.Tensor, members: slice | None = None, weights: list | None = None
+        self,
+        x: torch.Tensor,
+        members: slice | None = None,
+        weights: list | None = None,
+        dropout=None,
     ) -> torch.Tensor:
         """``x``: ``(B, in)`` shared, ``(m, B, in)`` per member, or ``(G, B, in)`` per group of
         consecutive members -> ``(m, B, out)``. ``weights``: one weight per layer to use
-        instead of the parameters (see :meth:`cast_weights`)."""
+        instead of the parameters (see :meth:`cast_weights`). ``dropout``: ``(m, B, h) ->
+        (m, B, h)``, applied to each hidden layer's affine output."""
         weights = weights or [None] * len(self.layers)
         for i, (layer, weight) in enumerate(zip(self.layers[:-1], weights[:-1], strict=True)):
             x = layer(x, members, weight)
+            if dropout is not None:
+                x = dropout(x)
             if self.norms is not None:
                 x = self.norms[i](x, members)
             x = torch.relu(x)

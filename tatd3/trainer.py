@@ -59,6 +59,9 @@ class Hooks:
     """Members that will not train again leave the stacked agent (see Trainer._compact)."""
     resume_command: str | None = None
     """The command that continues this run after a stop at a checkpoint, for its message."""
+    on_checkpoint: Callable[[list[Member]], None] | None = None
+    """After each checkpoint, with the members it saved (a sweep copies them to its
+    ``checkpoint_store``)."""
 
 
 class Trainer(Checkpoints):

@@ -32,9 +32,13 @@ class Checkpoints:
         member.next_checkpoint = (self.step // every + 1) * every
 
     def checkpoint(self) -> None:
-        """Every member's ``latest.pt``; for a population, then its manifest; then the status
-        line where one is printed."""
+        """Every member's ``latest.pt``; for a population, then its manifest; then
+        ``hooks.on_checkpoint`` with the members saved; then the status line where one is
+        printed."""
+        saved = [m for m in self.members if not m.done]
         self._save_checkpoint()
+        if self.hooks.on_checkpoint is not None:
+            self.hooks.on_checkpoint(saved)
         if self.status:
             notices.status(self.status_line())
 

@@ -301,8 +301,8 @@ def test_an_mlflow_artifact_copy_of_a_run_is_not_a_run_to_reuse(tmp_path, make_c
     dir only, not a copy without its episodes and checkpoints."""
     import yaml
 
-    from tatd3.compare import finished_runs, run_key
     from tatd3.config import to_dict
+    from tatd3.run_index import finished_runs, run_key
 
     raw = to_dict(make_config("train.seed=2000"))
     for where in ("runs/mlartifacts/tatd3/abc/artifacts", "runs/mlruns/1/abc/artifacts",

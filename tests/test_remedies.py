@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from test_population import ACT, BASE, OBS, member_batch, stacked
+from test_population import ACT, BASE, OBS, B, member_batch, stacked
 
 from tatd3.agent import TATD3Agent
 from tatd3.buffer import FIELDS, ReplayBuffer
@@ -70,6 +70,45 @@ def test_normalisation_off_builds_the_plain_critic_from_the_same_numbers():
         plain.critic.layers.parameters(), normed.critic.layers.parameters(), strict=True
     ):
         assert torch.equal(a, b)  # the LayerNorms draw no random number
+
+
+def test_critic_dropout_is_droqs_and_its_members_match_solo_agents():
+    """agent.critic_dropout (DroQ): each hidden affine output times a keep mask / (1 - p),
+    before the LayerNorm, the masks drawn from the member's own generator; acting draws
+    none. A population member's updates match a solo agent's with its seed."""
+    cfg = dataclasses.replace(BASE, critic_dropout=0.5, critic_layer_norm=True)
+    solo = TATD3Agent(OBS, ACT, cfg, CPU, 4)
+    batch = stacked([member_batch(3)])
+    g = torch.Generator().set_state(solo.noise_generator.get_state())
+    _, _, q = solo.critic_loss(batch, torch.zeros(1, B))
+    net, h = solo.critic, torch.cat([batch.obs[0], batch.action[0]], dim=-1)
+    for i, layer in enumerate(net.layers[:-1]):
+        h = h @ layer.weight + layer.bias  # (2, B, hidden): both critics
+        h = h * (torch.rand(h.shape, generator=g) >= 0.5) / 0.5
+        h = torch.relu(net.norms[i](h))
+    expected = (h @ net.layers[-1].weight + net.layers[-1].bias).squeeze(-1)
+    torch.testing.assert_close(q[0], expected)
+    obs = np.random.default_rng(0).standard_normal((1, 3, OBS)).astype(np.float32)
+    state = solo.noise_generator.get_state()
+    np.testing.assert_array_equal(solo.policy(obs), solo.policy(obs))
+    assert torch.equal(solo.noise_generator.get_state(), state)  # acting drew nothing
+
+    other = dataclasses.replace(cfg, critic_lr=3e-3, gamma=0.9)
+    solos = [TATD3Agent(OBS, ACT, c, CPU, s) for c, s in ((cfg, 0), (other, 5))]
+    pop = TATD3Agent(OBS, ACT, [cfg, other], CPU, [0, 5])
+    for step in range(4):  # two actor steps: the actors' Q draws masks too
+        batches = [member_batch(10 * step + p) for p in range(2)]
+        pop.update(stacked(batches))
+        for p, one in enumerate(solos):
+            one.update(stacked([batches[p]]))
+    for p, one in enumerate(solos):
+        for net in ("actor", "critic"):
+            mine = pop.member_state_dict(p)[net]
+            for key, value in one.member_state_dict(0)[net].items():
+                torch.testing.assert_close(mine[key], value, atol=1e-5, rtol=1e-5)
+    plain = TATD3Agent(OBS, ACT, dataclasses.replace(cfg, critic_dropout=0.0), CPU, 0)
+    plain.update(stacked([member_batch(0)]))
+    assert not torch.equal(plain.critic.layers[0].weight, solos[0].critic.layers[0].weight)
 
 
 def _episodes_buffer(gamma: float, n: int) -> ReplayBuffer:
@@ -170,6 +209,8 @@ def test_an_unknown_noise_type_is_refused_in_one_line():
         load_config(["agent.noise_type=brown"])
     with pytest.raises(UserError, match="agent.n_step"):
         load_config(["agent.n_step=0"])
+    with pytest.raises(UserError, match=r"agent.critic_dropout.*\[0, 1\)"):
+        load_config(["agent.critic_dropout=1.0"])
 
 
 def test_fp32_heads_compute_each_output_layer_in_fp32_on_the_bf16_body():

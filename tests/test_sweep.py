@@ -470,8 +470,9 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
         # A kill can land between a report and the checkpoint after it: the retry continued
         # from the killed trial's last checkpoint if there was one.
         dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"
-        if any(dead_dir.glob("seed_*/checkpoints/latest.pt")):
-            check_continued(dead, retry[0], dead_dir, client, by_trial)
+        latest = next(dead_dir.glob("seed_*/checkpoints/latest.pt"), None)
+        if latest is not None:
+            check_continued(dead, retry[0], latest, client, by_trial)
     assert len(parents) == 1
     assert sorted(int(r.data.tags["trial"]) for r in kids) == numbers  # one run per trial
     assert all(r.info.status != "RUNNING" for r in [*parents, *kids])
@@ -481,10 +482,11 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
         assert parents[0].data.params["storage"].endswith(":***@127.0.0.1:" + port)
 
 
-def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]:
-    """The retry continued from the killed trial's last checkpoint, with its seed: the
-    reports up to there are the killed trial's, and so is the retry run's eval curve."""
-    state = load_checkpoint(next(dead_dir.glob("seed_*/checkpoints/latest.pt")))
+def check_continued(dead, retry, latest, client, by_trial) -> dict[int, float]:
+    """The retry continued from the killed trial's last checkpoint (``latest``), with its
+    seed: the reports up to there are the killed trial's, and so is the retry run's eval
+    curve."""
+    state = load_checkpoint(latest)
     step = state["step"]
     assert retry.user_attrs["continued_from"] == {"trial": dead.number, "step": step}
     before = {s: v for s, v in dead.intermediate_values.items() if s <= step}
@@ -496,18 +498,24 @@ def check_continued(dead, retry, dead_dir, client, by_trial) -> dict[int, float]
 
 @pytest.mark.slow
 def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path, mlflow_db):
+    """A sweep SIGKILLed whole, and rerun as on another machine: its own run dirs
+    (``out=``), the killed trials' checkpoints read from the shared ``checkpoint_store=``."""
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
+    store = tmp_path / "store"
+    store.mkdir()
     args = [str(spec), "n_trials=2", "population=2", *TINY, "train.total_steps=1500",
-            "train.eval_every=300", "train.checkpoint_every=300"]  # fmt: skip
-    proc = subprocess.Popen([*TATD3, "sweep", *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
+            "train.eval_every=300", "train.checkpoint_every=300",
+            f"checkpoint_store={store}"]  # fmt: skip
+    first = [*args, "out=host_a"]
+    proc = subprocess.Popen([*TATD3, "sweep", *first], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     # The members write their checkpoints one after another: wait for both trials' (a kill
     # between the two leaves trial 1 a checkpoint behind trial 0, which the retry rightly uses).
-    sweep_dir = tmp_path / "runs/sweeps/t"
+    sweep_dir = store / "t"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        files = [next(sweep_dir.glob(f"trial_{n:04d}/seed_*/checkpoints/latest.pt"), None)
+        files = [next(sweep_dir.glob(f"trial_{n:04d}/seed_*/latest.pt"), None)
                  for n in (0, 1)]  # fmt: skip
         try:
             if all(f is not None and load_checkpoint(f)["step"] >= 600 for f in files):
@@ -521,7 +529,8 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
     client = MlflowClient(tracking_uri=mlflow_uri)
     killed = [t.user_attrs["mlflow_run_id"] for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}")]
     assert {client.get_run(r).info.status for r in killed} == {"RUNNING"}  # SIGKILL: no goodbye
-    rerun = start_cli("sweep", *args, cwd=tmp_path, output=True)
+    assert any((tmp_path / "host_a/t").glob("trial_0000/seed_*/checkpoints/latest.pt"))
+    rerun = start_cli("sweep", *args, "out=host_b", cwd=tmp_path, output=True)
     # The rerun's worker fails the dead trials and closes their runs before it asks for the
     # retries: once a retry has its MLflow run, the killed ones are KILLED, while it trains.
     deadline = time.time() + 240
@@ -539,22 +548,21 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
     assert [t.state.name for t in final] == ["FAIL", "FAIL", "COMPLETE", "COMPLETE"]
     parents, kids = children(mlflow_uri)
     by_trial = {int(r.data.tags["trial"]): r for r in kids}
+    assert not list((tmp_path / "host_b/t").glob("trial_000[01]"))  # not this machine's
     for dead in final[:2]:
         retry = next(t for t in final if t.user_attrs.get("retry_of") == dead.number)
-        dead_dir = tmp_path / "runs/sweeps/t" / f"trial_{dead.number:04d}"
-        before = check_continued(dead, retry, dead_dir, client, by_trial)
+        latest = next(sweep_dir.glob(f"trial_{dead.number:04d}/seed_*/latest.pt"))
+        before = check_continued(dead, retry, latest, client, by_trial)
         assert max(before) >= 600  # two evaluations not trained again
         # The retry checkpoints every 300 steps from where it was continued (its last one
         # at 1200), not 300 steps plus the killed trial's progress later.
+        retry_dir = tmp_path / "host_b/t" / f"trial_{retry.number:04d}"
         if retry.user_attrs["continued_from"]["step"] < 1200:
-            retry_dir = tmp_path / "runs/sweeps/t" / f"trial_{retry.number:04d}"
             latest = list(retry_dir.glob("seed_*/checkpoints/latest.pt"))
             assert latest and load_checkpoint(latest[0])["step"] == 1200
-        summary = yaml.safe_load(
-            next(
-                (tmp_path / f"runs/sweeps/t/trial_{retry.number:04d}").glob("seed_*/summary.json")
-            ).read_text()
-        )
+            stored = list(sweep_dir.glob(f"trial_{retry.number:04d}/seed_*/latest.pt"))
+            assert stored and load_checkpoint(stored[0])["step"] == 1200  # copied there too
+        summary = yaml.safe_load(next(retry_dir.glob("seed_*/summary.json")).read_text())
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 5
     # optuna-dashboard shows each FAIL trial's note: where it stopped, which trial went on.
     from optuna_dashboard._note import get_note_from_system_attrs

@@ -12,6 +12,7 @@ from tatd3 import command
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.process import default_threads
+from tatd3.sweep.checkpoint_store import check_checkpoint_store
 from tatd3.sweep.spec_checks import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
 
@@ -23,12 +24,13 @@ SWEEP_KEYS = {
     "study": "",
     "threads": 0,
     "out": "",
+    "checkpoint_store": "",
 }
 
 
 def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
-    """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=]
-    [overrides]"""
+    """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=
+    checkpoint_store=] [overrides]"""
     if not args or args[0] in ("-h", "--help") or "=" in args[0]:
         print(cmd_sweep.__doc__)
         specs = sorted(command.SWEEPS_DIR.glob("*.yaml"))
@@ -95,6 +97,7 @@ def _checked_sweep(args: list[str]) -> tuple:
             raise UserError(f"workers={opts['workers']} is invalid for mode: pbt; allowed: 1")
         opts["population"] = spec.pbt.population
         opts["n_trials"] = spec.pbt.population  # one trial per member
+    check_checkpoint_store(opts["checkpoint_store"])
     opts["storage"] = opts["storage"] or DEFAULT_STORAGE
     opts["study"] = opts["study"] or spec.study
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", opts["study"]):
@@ -142,6 +145,7 @@ def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: 
         cli_overrides=overrides,
         make_config=command.load_config,
         out_dir=Path(opts["out"] or "runs/sweeps"),
+        checkpoint_store=Path(opts["checkpoint_store"]) if opts["checkpoint_store"] else None,
         threads=opts["threads"] or default_threads(opts["workers"]),
         parent_run_id=parent,
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,

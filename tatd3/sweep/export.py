@@ -272,10 +272,10 @@ def _new_plan(
 
 def _served(configs: list, runs: list, where: Path, test_episodes: int) -> tuple[list, list]:
     """Each run's key, as ``tatd3 compare`` keys runs, and the finished run that serves it
-    (:func:`tatd3.compare.reuse`), where it holds what the validation reads: its summary, and
+    (:func:`tatd3.run_index.reuse`), where it holds what the validation reads: its summary, and
     with test episodes its final and best policies or that test already made."""
-    from tatd3.compare import reuse
     from tatd3.run import RunPaths
+    from tatd3.run_index import reuse
 
     served = reuse(configs, [seed for _, _, seed in runs],
                    [where / _run_dir_name(row, seed) for _, row, seed in runs])  # fmt: skip

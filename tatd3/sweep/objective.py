@@ -61,6 +61,10 @@ class SweepContext:
     """The command line that started the sweep (password masked), for run notes."""
     experiment: str | None = None
     """The study's MLflow experiment: its trials' runs go there, beside its summary run."""
+    checkpoint_store: Path | None = None
+    """A folder every worker's machine can read: each trial's latest checkpoint (and best
+    policy) is copied there, as ``<study>/trial_<n>/seed_<s>/``, so that a trial whose
+    machine was lost goes on from it on another (``checkpoint_store=``)."""
 
 
 # How long a trial waits for a tracking server that does not answer (a restart) before it

@@ -18,6 +18,7 @@ import math
 import os
 import socket
 import time
+from pathlib import Path
 
 import optuna
 
@@ -25,7 +26,7 @@ from tatd3 import notices, phases
 from tatd3.errors import UnreachedMeasure
 from tatd3.member import Member, MemberState, write_resolved_config
 from tatd3.progress import Progress
-from tatd3.run import RunPaths
+from tatd3.sweep.checkpoint_store import copy_to_store, store_path
 from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.objective import (
     TRACKING_RETRY_S,
@@ -44,7 +45,7 @@ from tatd3.sweep.study import (
     slot_seeds,
 )
 from tatd3.tracking import TrackingUnavailable, make_logger
-from tatd3.trainer import Trainer
+from tatd3.trainer import Hooks, Trainer
 
 STALE_SECONDS = 300  # a trial of another host whose worker was not seen for this long is dead
 SEEN_EVERY = 30.0
@@ -91,6 +92,15 @@ class TrialSlots:
         ctx = self.ctx
         return ctx.out_dir / ctx.study_name / f"trial_{number:04d}" / f"seed_{seed}"
 
+    def _stored(self, number: int, seed: int, name: str) -> Path:
+        """A trial's checkpoint file ``name`` here, else in the sweep's checkpoint store (a
+        retry on another machine than the trial's)."""
+        local = self._run_dir(number, seed) / "checkpoints" / name
+        store = self.ctx.checkpoint_store
+        if local.is_file() or store is None:
+            return local
+        return store_path(store, self.ctx.study_name, number, seed, name)
+
     def _checkpoints_to_continue(self) -> tuple[int, list[dict]] | None:
         """The newest checkpoints of the trials this one retries (a chain of retries), as
         (trial number, one state per seed at one step); None when there are none."""
@@ -99,7 +109,7 @@ class TrialSlots:
         number = self.trial.user_attrs.get("retry_of")
         by_number = None
         while number is not None:
-            paths = [RunPaths(self._run_dir(int(number), seed)).latest for seed in self.seeds]
+            paths = [self._stored(int(number), seed, "latest.pt") for seed in self.seeds]
             if all(p.is_file() for p in paths):
                 states = [load_state(p) for p in paths]
                 if len({int(st["step"]) for st in states}) == 1:
@@ -122,7 +132,7 @@ class TrialSlots:
         for m, state in zip(self.members, states, strict=True):
             m.load(state, trainer.agent)
             trainer.put_on_grid(m)  # the loaded next_checkpoint counts the member's steps
-            best = RunPaths(self._run_dir(number, m.config.train.seed)).best
+            best = self._stored(number, m.config.train.seed, "best.pt")
             if best.is_file():
                 m.paths.checkpoints.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(best, m.paths.best)
@@ -415,7 +425,11 @@ class PopulationWorker:
                     write_resolved_config(member.config, member.paths.config)
                 fresh.warm_start(trainer)
         if trainer is None and first:
-            self.trainer = Trainer(first)  # each member checkpoints to its own latest.pt
+            hooks = Hooks()
+            if self.ctx.checkpoint_store is not None:
+                hooks.on_checkpoint = lambda saved: copy_to_store(self.ctx, saved)
+            # Each member checkpoints to its own latest.pt.
+            self.trainer = Trainer(first, hooks=hooks)
             for member in first:  # its config.yaml: what it trains with, precision resolved
                 write_resolved_config(member.config, member.paths.config)
             for slots in self.groups:
