@@ -8,13 +8,18 @@ TORCH := torch==2.13.0
 
 .PHONY: install train test test-fast lint bench clean
 
+# torch's CPU wheel: where this machine keeps it on disk (pip's find-links already names it).
+WHEELS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels)
+
 $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 
+# uv resolves and unpacks in parallel (about half of pip's minute and a half here) and writes
+# the bytecode pip would; pip, torch first, where uv cannot be had.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q $(TORCH)
-	$(BIN)/pip install -q -e ".[dev]"
+	( $(BIN)/pip install -q uv && $(BIN)/uv pip install -q --python $(BIN)/python \
+	    --compile-bytecode $(WHEELS) $(TORCH) -e ".[dev]" ) || \
+	( $(BIN)/pip install -q $(TORCH) && $(BIN)/pip install -q -e ".[dev]" )
 	touch $(STAMP)
 
 install: $(STAMP)
