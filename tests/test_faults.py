@@ -224,10 +224,7 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
     table = pd.read_csv(where / "validation.csv")
     assert list(table["rank"]) == [1, 2] and all(len(str(s).split()) == 2 for s in table["seeds"])
     # The README's form of it: a header, a rule, one row per config, every cell filled.
-    md = subprocess.run(
-        [*TATD3, "publish", "validation",
-         str(where / "validation.csv")], capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    md = run_cli("publish", "validation", str(where / "validation.csv"), cwd=tmp_path)
     assert md.returncode == 0, md.stderr
     rows = md.stdout.strip().splitlines()
     assert len(rows) == 4 and len({row.count("|") for row in rows}) == 1, md.stdout

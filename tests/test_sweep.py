@@ -273,11 +273,9 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     assert len(yaml.safe_load((first_where / "population.json").read_text())["members"]) == 3
     # runs/ lost: a new checkout gets the validation back from its plan and the published runs
     # (tatd3 publish) and trains what is left.
-    publish = [*TATD3, "publish", "--results",
-               str(tmp_path / "results")]  # fmt: skip
+    publish = ["publish", "--results", str(tmp_path / "results")]
     # The names the pipeline publishes them under (the future-work pipeline asked this too).
-    listed = subprocess.run([*publish, "validation-runs", str(first_where)], capture_output=True,
-                            text=True)  # fmt: skip
+    listed = run_cli(*publish, "validation-runs", str(first_where), cwd=tmp_path)
     assert listed.returncode == 0, listed.stderr
     names = dict(line.split("\t") for line in listed.stdout.splitlines())
     first = cheapest[0]  # future_work/validate-t57-s1000 is published as ..._t57_s1000
@@ -285,14 +283,12 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     assert names[str(first_where / plan["dirs"][first])] == want, listed.stdout
     for d, name in names.items():
         if (Path(d) / "summary.json").is_file():
-            pub = subprocess.run([*publish, "run", d, name, "--episodes", "2", "--select-episodes",
-                                  "1", "--top", "1"], capture_output=True, text=True,
-                                 cwd=tmp_path)  # fmt: skip
+            pub = run_cli(*publish, "run", d, name, "--episodes", "2", "--select-episodes", "1",
+                          "--top", "1", cwd=tmp_path)  # fmt: skip
             assert pub.returncode == 0, pub.stderr
     where = tmp_path / "checkout2" / first_where.name
-    restore = subprocess.run([*publish, "restore-validation", str(first_where /
-                              "validation_plan.json"), str(where)], capture_output=True,
-                             text=True)  # fmt: skip
+    restore = run_cli(*publish, "restore-validation", str(first_where / "validation_plan.json"),
+                      str(where), cwd=tmp_path)  # fmt: skip
     assert restore.returncode == 0, restore.stderr
     assert f"{where}: 3 finished runs restored" in restore.stdout
     out = run_cli(*validate, f"resume={where}", "chunk=3", cwd=tmp_path)
