@@ -16,9 +16,9 @@ A run is reused, not trained again, where a finished run (its ``summary.json`` a
 resolved ``config.yaml`` beside it) under ``runs/`` or ``experiments/results/`` has the same
 key (:mod:`tatd3.run_index`): the hash of its resolved config less the seed and the keys
 that change nothing it computes, its seed, and its precision (resolved: ``auto`` is what
-the run trained in). What is left trains as one population where the configs can share one
-(else one after another), resumable: running the command again goes on from the
-checkpoints.
+the run trained in). What is left trains as populations where the configs can share one (else
+one after another), one per core (:mod:`tatd3.compare_train`), resumable: running the
+command again goes on from the checkpoints.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import json
 import shlex
 from pathlib import Path
 
-from tatd3 import command, notices
+from tatd3 import command
 from tatd3.compare_report import (
     compare_table,
     measure_values,
@@ -37,6 +37,7 @@ from tatd3.compare_report import (
     verdict,
     write_table,
 )
+from tatd3.compare_train import check_workers, train_runs, unfinished
 from tatd3.errors import UserError
 from tatd3.run_index import reuse
 
@@ -52,6 +53,7 @@ KEYS = {
     "name": "compare",
     "out": "runs/compare",
     "plan_only": False,
+    "workers": "auto",
 }
 MEASURES = ("train_mean_at_episode", "last_k_mean", "best", "final", "eval_auc")
 # The measures that say where a seed got to, which a success (at or above threshold=) reads.
@@ -61,8 +63,10 @@ SUCCESS_MEASURES = MEASURES[:4]
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     """tatd3 compare arms.<name>=<experiment or "k=v ..."> ... control=<experiment or
     "k=v ..."> seeds=N|auto [max_seeds= block=5 first_seed=2000 measure= threshold=
-    name=compare out=runs/compare plan_only=false] [overrides for every arm]
+    name=compare out=runs/compare plan_only=false workers=auto] [overrides for every arm]
 
+    workers=N trains what is left as N populations, a process each (auto: one per core at
+    the runs' train.threads; 1: one population in this process).
     seeds=auto max_seeds=M block=K adds blocks of K seeds (of the M planned) and stops each
     arm when it is told apart from the control or cannot be by M seeds. plan_only=true writes
     the plan and says what is reused and what would train, and trains nothing (the table
@@ -75,12 +79,12 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     dirs = [Path(r["reused"]) if r["reused"] else where / r["dir"] for r in plan["runs"]]
     stops = None
     if plan["sequential"]:
-        stops = _looks(plan, where, dirs, command_line, opts["plan_only"])
+        stops = _looks(plan, where, dirs, command_line, opts["plan_only"], opts["workers"])
         if stops is None:
             return 0
     else:
         _fixed(plan, where, dirs, command_line, opts)
-        if opts["plan_only"] and _unfinished(dirs, range(len(dirs))):
+        if opts["plan_only"] and unfinished(dirs, range(len(dirs))):
             return 0
     table = compare_table(plan, dirs, stops)
     write_table(where, table, plan)
@@ -89,11 +93,6 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
         _log_compare(config.tracking.uri, plan, table, where)
     print_table(table, plan, where)
     return 0
-
-
-def _unfinished(dirs: list[Path], runs) -> list[int]:
-    """The runs (indices into ``dirs``) without their ``summary.json`` yet."""
-    return [i for i in runs if not (dirs[i] / "summary.json").is_file()]
 
 
 def _nothing_trained(plan: dict, todo: list[int]) -> None:
@@ -114,18 +113,19 @@ def _announce(plan: dict, where: Path, dirs: list[Path], todo: list[int], look: 
 
 def _fixed(plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict) -> None:
     """``seeds=N``: every run of the plan, trained now unless ``plan_only``."""
-    todo = _unfinished(dirs, range(len(dirs)))
+    todo = unfinished(dirs, range(len(dirs)))
     _announce(plan, where, dirs, todo)
     if todo and opts["plan_only"]:
         _nothing_trained(plan, todo)
         return
     if todo:
-        _train(plan, where, dirs, todo, command_line)
+        train_runs(plan, where, dirs, todo, command_line, opts["workers"])
 
 
 def _looks(
-    plan: dict, where: Path, dirs: list[Path], command_line: str, plan_only: bool
-) -> dict[str, dict] | None:
+    plan: dict, where: Path, dirs: list[Path], command_line: str, plan_only: bool,
+    workers: int | None,
+) -> dict[str, dict] | None:  # fmt: skip
     """``seeds=auto``: look after every block of seeds, in the plan's seed order, and stop
     each arm by the plan's written rule (:func:`tatd3.compare_stats.sequential_decision`);
     the control trains on while any arm does. Each look is recomputed from the finished runs
@@ -144,13 +144,13 @@ def _looks(
         running = {a for a in plan["arms"] if a not in stops} | {"control"}
         need = [i for i, r in enumerate(plan["runs"])
                 if r["arm"] in running and r["seed"] in seeds[:n]]  # fmt: skip
-        todo = _unfinished(dirs, need)
+        todo = unfinished(dirs, need)
         _announce(plan, where, dirs, todo, f" for look {len(looks) + 1} at {n} seeds")
         if todo and plan_only:
             _nothing_trained(plan, todo)
             return None
         if todo:
-            _train(plan, where, dirs, todo, command_line)
+            train_runs(plan, where, dirs, todo, command_line, workers)
         values = measure_values(plan, dirs, measure, need)
         look = {"look": len(looks) + 1, "seeds": n, "arms": {}}
         control = [values["control"][s] for s in seeds[:n]]
@@ -166,30 +166,6 @@ def _looks(
     plan["looks"] = looks
     write_json(where / PLAN, plan)
     return stops
-
-
-def _train(plan: dict, where: Path, dirs: list[Path], todo: list[int], command_line: str) -> None:
-    """Train the plan's runs ``todo``: a population in progress (a compare killed before)
-    goes on first; what is left after it (arms added since) trains next."""
-    # Torch comes in here, after the last refusal.
-    from tatd3.process import interrupt_on_signals
-    from tatd3.sweep.export import train_plan
-
-    interrupt_on_signals(checkpoint=True)
-    try:
-        while todo:
-            sub = _training_plan(plan, todo)
-            run_overrides = [plan["runs"][i]["overrides"] for i in todo]
-            train_plan(where, sub, [dirs[i] for i in todo], command.load_config,
-                       run_overrides, [], 0, (where / "population.json").is_file(),
-                       command_line)  # fmt: skip
-            left = _unfinished(dirs, todo)
-            if left == todo:
-                raise RuntimeError(f"compare: runs {left} did not finish")
-            todo = left
-    except KeyboardInterrupt:
-        notices.status(f"tatd3 compare: stopped; it goes on with the same command ({where})")
-        raise
 
 
 def _log_compare(uri: str, plan: dict, table: list[dict], where: Path) -> None:
@@ -232,6 +208,7 @@ def _parse(args: list[str]) -> tuple[dict, dict[str, list[str]], list[str]]:
     if not opts["control"]:
         raise UserError('compare needs control=<experiment or "k=v ...">')
     _check_seeds(opts)
+    opts["workers"] = check_workers(opts["workers"])
     if opts["first_seed"] < 0:
         raise UserError(f"first_seed={opts['first_seed']} is invalid; allowed: an integer >= 0")
     if opts["measure"] and opts["measure"] not in MEASURES:
@@ -423,22 +400,3 @@ def _refuse_changes(old: dict, arms: dict, common: list, seeds: list, measure, o
             f"{old['seeds'][0]} and seeds={len(old['seeds'])} or more (seeds are added, "
             "never taken away)"
         )
-
-
-def _training_plan(plan: dict, todo: list[int]) -> dict:
-    """What :func:`tatd3.sweep.export.train_plan` reads of a plan, for the runs to train."""
-    from tatd3.population import check_shared, new_population_id
-
-    configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
-    try:
-        check_shared(configs)
-        together = len(configs) > 1
-    except UserError:
-        together = False  # arms that differ in a shape: one after another
-    return {
-        "id": new_population_id(),
-        "together": together,
-        "names": [f"{plan['name']}/{plan['runs'][i]['dir']}" for i in todo],
-        "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
-        "test_episodes": 0,
-    }

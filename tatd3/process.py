@@ -300,6 +300,14 @@ def checkpointing_loop():
         _loop_running[0] -= 1
 
 
+def stop_at_checkpoint_on_signals() -> None:
+    """SIGINT, SIGTERM and SIGUSR1 each ask the training loop for a checkpoint and a stop at
+    the end of its step, however many arrive: a job of a parent that passes its signals on
+    (:mod:`tatd3.spawned`) gets a Ctrl-C from the terminal and again from its parent."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, _request_stop)
+
+
 def interrupt_on_signals(once: bool = False, checkpoint: bool = False) -> None:
     """SIGINT and SIGTERM both raise ``KeyboardInterrupt``, so runs close as KILLED.
 

@@ -9,6 +9,7 @@ import signal
 
 import numpy as np
 import pandas as pd
+import psutil
 import pytest
 from conftest import FAST, refused, run_cli, start_cli, wait_for_file
 from scipy import stats
@@ -16,7 +17,8 @@ from scipy import stats
 from tatd3 import compare_stats as cs
 
 # Each run: 600 steps of Pendulum with small networks, measured by its last evaluations.
-BUDGET = [*FAST, "agent.hidden_sizes=[16,16]"]
+# One population in the test's process (its output captured), as on a 1-core machine.
+BUDGET = [*FAST, "agent.hidden_sizes=[16,16]", "workers=1"]
 
 
 # --------------------------------------------------------------------------- statistics
@@ -176,26 +178,41 @@ def test_an_added_arm_trains_only_itself_and_a_finished_control_serves_another_c
 
 @pytest.mark.slow
 def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_path):
+    """workers=2: the four runs train as two populations of two, a process each, and the
+    first line says so. The compare SIGKILLed: its populations notice, stop at a checkpoint
+    of their own and end; the rerun (workers=1 now) goes on with the same two populations
+    from there, to the table and the episode returns of a compare that was never stopped."""
     longer = ["train.total_steps=1500", "train.eval_every=500", "train.checkpoint_every=250"]
     arms = ["arms.fast=agent.actor_lr=0.003", "control=agent.actor_lr=0.001", "seeds=2"]
+    split = [*BUDGET[:-1], *longer, "workers=2"]
     # Each in its own folder: one would reuse the other's finished runs.
     (tmp_path / "whole").mkdir(), (tmp_path / "cut").mkdir()
-    whole = run_cli("compare", *arms, *BUDGET, *longer, cwd=tmp_path / "whole")
+    whole = run_cli("compare", *arms, *split, cwd=tmp_path / "whole", process=True)
     assert whole.returncode == 0, whole.stderr
-    proc = start_cli("compare", *arms, *BUDGET, *longer, cwd=tmp_path / "cut")
+    assert ("training 4 runs as 2 populations (2 + 2), a process and 1 torch thread(s) each "
+            "(workers=2: ") in whole.stdout, whole.stdout  # fmt: skip
+    proc = start_cli("compare", *arms, *split, cwd=tmp_path / "cut")
     where = tmp_path / "cut" / "runs" / "compare" / "compare"
-    wait_for_file(where / "control_s2001" / "checkpoints" / "latest.pt")
+    for d in ("fast_s2000", "fast_s2001", "control_s2000", "control_s2001"):
+        wait_for_file(where / d / "checkpoints" / "latest.pt")
+    kids = psutil.Process(proc.pid).children(recursive=True)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
+    _, alive = psutil.wait_procs(kids, timeout=90)  # each population ends on its own
+    assert not alive, alive
+    groups = json.loads((where / "workers.json").read_text())
+    assert [len(runs) for _, runs in groups] == [2, 2]
     assert not (where / "compare.csv").exists()
-    resumed = run_cli("compare", *arms, *BUDGET, *longer, cwd=tmp_path / "cut")
+    resumed = run_cli("compare", *arms, *split[:-1], "workers=1", cwd=tmp_path / "cut",
+                      process=True)  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr
     assert "4 to train" in resumed.stdout  # none had finished: each goes on from its file
+    assert "2 population(s) in progress go on" in resumed.stdout + resumed.stderr
     first = re.search(r"step (\d+)/1500", resumed.stdout + resumed.stderr)
     assert first and int(first.group(1)) > 250, resumed.stderr  # not a fresh start
     cut, full = _table(tmp_path / "cut"), _table(tmp_path / "whole")
     assert cut["values"].tolist() == full["values"].tolist()
-    for d in ("fast_s2000", "control_s2001"):
+    for d in ("fast_s2000", "fast_s2001", "control_s2000", "control_s2001"):
         ours = json.loads((where / d / "summary.json").read_text())
         theirs = json.loads(
             (tmp_path / "whole/runs/compare/compare" / d / "summary.json").read_text()
@@ -270,7 +287,7 @@ def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_f
     budget = ["env=pendulum", "agent.hidden_sizes=[32,32]", "agent.batch_size=32",
               "train.total_steps=1000", "train.learning_starts=100", "train.eval_every=500",
               "train.eval_episodes=2", "tracking.enabled=false"]  # fmt: skip
-    rule = ["seeds=auto", "max_seeds=6", "block=3", "measure=final"]
+    rule = ["seeds=auto", "max_seeds=6", "block=3", "measure=final", "workers=1"]
     done = run_cli("compare", "arms.utd=train.utd=6", "control=train.utd=1", *rule, *budget,
                    cwd=tmp_path)  # fmt: skip
     assert done.returncode == 0, done.stderr

@@ -1,0 +1,184 @@
+"""How ``tatd3 compare`` trains what its plan still needs: populations, one per core.
+
+A population whose members each use one torch thread runs on one core. On a machine with C
+cores the runs left are split into ``workers`` populations (``auto``: C over the runs' torch
+threads), each in a process of its own, the costliest runs spread first so that the
+populations end together; ``workers=1`` is one population in the compare's own process.
+The split is written (``workers.json``) before anything trains, so a compare that is
+stopped or killed goes on with the same populations from their checkpoints, whatever
+``workers=`` the rerun gives, until they are done.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+from tatd3 import command, notices
+from tatd3.errors import UserError
+
+SPLIT = "workers.json"
+# Every signal the compare gets asks each population for a checkpoint and a stop.
+FORWARD = {signal.SIGINT: signal.SIGUSR1, signal.SIGTERM: signal.SIGUSR1,
+           signal.SIGUSR1: signal.SIGUSR1}  # fmt: skip
+
+
+def check_workers(value) -> int | None:
+    """``workers=``: a count of processes, or ``auto`` (None: chosen when training starts)."""
+    text = str(value)
+    if text == "auto":
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise UserError(f"workers={text} is invalid; allowed: an integer >= 1, or auto")
+    return int(text)
+
+
+def unfinished(dirs: list[Path], runs) -> list[int]:
+    """The runs (indices into ``dirs``) without their ``summary.json`` yet."""
+    return [i for i in runs if not (dirs[i] / "summary.json").is_file()]
+
+
+def train_runs(
+    plan: dict, where: Path, dirs: list[Path], todo: list[int], command_line: str,
+    workers: int | None,
+) -> None:  # fmt: skip
+    """Train the plan's runs ``todo``: populations in progress (a compare stopped or killed
+    before) go on first; what is left after them (arms added since) trains next."""
+    # Torch comes in here, after the last refusal.
+    from tatd3.process import interrupt_on_signals
+
+    interrupt_on_signals(checkpoint=True)
+    try:
+        while todo:
+            groups = _groups(plan, where, todo, workers)
+            if len(groups) == 1:
+                train_group(plan, Path(groups[0][0]), dirs, groups[0][1], command_line)
+            else:
+                _spawn(plan, groups, dirs, command_line)
+            left = unfinished(dirs, todo)
+            if left == todo:
+                raise RuntimeError(f"compare: runs {left} did not finish")
+            todo = left
+    except KeyboardInterrupt:
+        notices.status(f"tatd3 compare: stopped; it goes on with the same command ({where})")
+        raise
+
+
+def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], command_line: str):
+    """The runs ``idx`` as one population in ``pop_dir`` (one after another where their
+    shapes differ), or the population in progress there, resumed."""
+    from tatd3.sweep.export import train_plan
+
+    run_overrides = [plan["runs"][i]["overrides"] for i in idx]
+    train_plan(pop_dir, _training_plan(plan, idx), [dirs[i] for i in idx], command.load_config,
+               run_overrides, [], 0, (pop_dir / "population.json").is_file(),
+               command_line)  # fmt: skip
+
+
+def _groups(plan: dict, where: Path, todo: list[int], workers: int | None) -> list:
+    """``[(population dir, run indices)]`` to train now: the populations in progress, else a
+    new split of ``todo`` (recorded in ``workers.json``), else one population in ``where``."""
+    from tatd3.checkpoint import write_json
+
+    if _in_progress(where):  # one population in the compare's folder (workers=1)
+        return [(str(where), todo)]
+    split = json.loads((where / SPLIT).read_text()) if (where / SPLIT).is_file() else []
+    going = [(d, [i for i in idx if i in todo]) for d, idx in split if _in_progress(Path(d))]
+    if going:
+        notices.status(f"compare: {len(going)} population(s) in progress go on ({where / SPLIT})")
+        return going
+    configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
+    threads = max(c.train.threads for c in configs)
+    cores = len(os.sched_getaffinity(0))
+    k = min(workers or max(1, cores // threads), len(todo))
+    chosen = "workers=auto" if workers is None else f"workers={workers}"
+    if k == 1:
+        print(f"training {len(todo)} run(s) as one population in this process ({chosen}: "
+              f"{cores} core(s), {threads} torch thread(s) a run)", flush=True)  # fmt: skip
+        return [(str(where), todo)]
+    costs = {i: c.agent.batch_size * c.train.total_steps for i, c in zip(todo, configs)}
+    parts: list[list[int]] = [[] for _ in range(k)]
+    for i in sorted(todo, key=lambda i: -costs[i]):  # costliest first, to the lightest part
+        min(parts, key=lambda p: sum(costs[j] for j in p)).append(i)
+    first = len(split)
+    groups = [(str(where / f"pop{first + g}"), sorted(p)) for g, p in enumerate(parts)]
+    write_json(where / SPLIT, [*split, *groups])
+    sizes = " + ".join(str(len(p)) for _, p in groups)
+    print(f"training {len(todo)} runs as {k} populations ({sizes}), a process and "
+          f"{threads} torch thread(s) each ({chosen}: {cores} cores)", flush=True)  # fmt: skip
+    return groups
+
+
+def _in_progress(pop_dir: Path) -> bool:
+    """A population has started in ``pop_dir`` and not every member has finished."""
+    from tatd3.run import POPULATION, read_population
+
+    if not (pop_dir / POPULATION).is_file():
+        return False
+    manifest = read_population(pop_dir)
+    return manifest["step"] > 0 and any(m["state"] != "finished" for m in manifest["members"])
+
+
+def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> None:
+    """Each group in a process of its own; a signal to the compare stops each at a
+    checkpoint, and the compare stops when they have."""
+    from tatd3.process import StopAtCheckpoint
+    from tatd3.spawned import run_spawned
+
+    threads = {d: max(command.load_config(plan["runs"][i]["overrides"]).train.threads
+                      for i in idx) for d, idx in groups}  # fmt: skip
+    jobs = [(plan, Path(d), dirs, idx, command_line, threads[d]) for d, idx in groups]
+    names = [f"tatd3-compare-{Path(d).name}" for d, _ in groups]
+    codes, got = run_spawned(_group_main, jobs, names, FORWARD)
+    if got or 130 in codes:
+        raise StopAtCheckpoint("stopped at a checkpoint (each population)")
+    if any(code != 0 for code in codes):
+        raise RuntimeError(f"compare: population processes exited with codes {codes}")
+
+
+def _group_main(plan, pop_dir, dirs, idx, command_line, threads, parent) -> None:
+    """A spawned population's main: its exit status says how it ended (130: stopped at a
+    checkpoint on a signal, or because its parent died; 1: failed, its traceback on
+    stderr)."""
+    from tatd3.config import register_configs
+    from tatd3.masking import masked_console
+    from tatd3.process import limit_threads, stop_at_checkpoint_on_signals
+    from tatd3.spawned import watch_parent
+
+    limit_threads(threads)
+    register_configs()
+    stop_at_checkpoint_on_signals()
+    watch_parent(parent, signal.SIGUSR1)
+    notices.show_on_console()
+    with masked_console():
+        try:
+            train_group(plan, pop_dir, dirs, idx, command_line)
+        except KeyboardInterrupt:
+            raise SystemExit(130) from None
+        except Exception:  # what failed, for the log (masked, as all this process prints)
+            import traceback
+
+            sys.stderr.write(traceback.format_exc())
+            raise SystemExit(1) from None
+
+
+def _training_plan(plan: dict, todo: list[int]) -> dict:
+    """What :func:`tatd3.sweep.export.train_plan` reads of a plan, for the runs to train."""
+    from tatd3.population import check_shared, new_population_id
+
+    configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
+    try:
+        check_shared(configs)
+        together = len(configs) > 1
+    except UserError:
+        together = False  # arms that differ in a shape: one after another
+    return {
+        "id": new_population_id(),
+        "together": together,
+        "names": [f"{plan['name']}/{plan['runs'][i]['dir']}" for i in todo],
+        "costs": [c.agent.batch_size * c.train.total_steps for c in configs],
+        "test_episodes": 0,
+    }

@@ -1,0 +1,83 @@
+"""Jobs in spawned processes, each a core's worth of work, with the parent's signals passed on.
+
+What a parent of such jobs owes them: a signal it gets (SIGTERM from a scheduler, SIGUSR1
+before a preemption, Ctrl-C) reaches every job once; a job whose parent dies, even by
+SIGKILL, stops as it would on a signal; and the parent says how each job ended.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+
+def watch_parent(parent: int, sig: int = signal.SIGTERM) -> None:
+    """Send this process ``sig`` when its parent (pid ``parent``) is gone."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), sig)
+
+    threading.Thread(target=watch, name="tatd3-parent-watch", daemon=True).start()
+
+
+def run_spawned(
+    target: Callable,
+    jobs: Sequence[tuple],
+    names: Sequence[str],
+    forward: dict[int, int],
+    on_poll: Callable[[], None] | None = None,
+) -> tuple[list[int | None], list[int]]:
+    """Run ``target(*args, parent_pid)`` for each ``args`` of ``jobs``, each in a spawned
+    process, until all have ended. A signal this process gets that is a key of ``forward``
+    is sent to every job still running as its value, once however many times it arrives
+    (Ctrl-C reaches the jobs from the terminal too: a job must take a second signal calmly).
+    ``on_poll`` runs every 2 s meanwhile. Returns the jobs' exit codes and the signals this
+    process got, in order. Should waiting fail here, the jobs get SIGTERM's ``forward`` and
+    are waited for before the error goes on."""
+    spawn = mp.get_context("spawn")
+    procs = [
+        spawn.Process(target=target, args=(*args, os.getpid()), name=name)
+        for args, name in zip(jobs, names, strict=True)
+    ]
+    for p in procs:
+        p.start()
+    got: list[int] = []
+
+    def pass_on(signum, frame) -> None:
+        got.append(signum)
+        if len(got) == 1:
+            _send(procs, forward[signum])
+
+    previous = {s: signal.signal(s, pass_on) for s in forward}
+    try:
+        while any(p.is_alive() for p in procs):
+            if on_poll is not None:
+                on_poll()
+            for p in procs:
+                p.join(timeout=2.0 / len(procs))
+    except BaseException:  # this process failed while waiting: the jobs stop first
+        _send(procs, forward.get(signal.SIGTERM, signal.SIGTERM))
+        for p in procs:
+            p.join(timeout=300)
+        raise
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if on_poll is not None:
+        on_poll()
+    return [p.exitcode for p in procs], got
+
+
+def _send(procs, sig: int) -> None:
+    for p in procs:
+        if p.is_alive() and p.pid:
+            try:
+                os.kill(p.pid, sig)
+            except ProcessLookupError:
+                pass
