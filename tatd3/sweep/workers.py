@@ -12,7 +12,6 @@ import multiprocessing as mp
 import os
 import signal
 import sys
-import time
 from collections.abc import Callable
 
 import optuna
@@ -20,6 +19,7 @@ import optuna
 from tatd3 import notices
 from tatd3.masking import masked_console
 from tatd3.process import interrupt_on_signals, limit_threads
+from tatd3.spawned import watch_parent
 from tatd3.sweep.objective import SweepContext
 
 
@@ -37,26 +37,13 @@ def worker_loop(ctx: SweepContext, n_trials: int, worker: int = 0) -> None:
         phases.dump()
 
 
-def _watch_parent(parent: int) -> None:
-    """A worker ends (as on SIGTERM: trials re-queued, runs closed) when its parent dies,
-    even by SIGKILL, which the parent cannot pass on."""
-    import threading
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    threading.Thread(target=watch, name="tatd3-parent-watch", daemon=True).start()
-
-
 def _worker_main(ctx: SweepContext, n_trials: int, worker: int, parent: int) -> None:
     from tatd3.config import register_configs
 
     limit_threads(ctx.threads)
     register_configs()
     interrupt_on_signals(once=True)
-    _watch_parent(parent)
+    watch_parent(parent)  # a parent SIGKILLed cannot pass it on: the worker ends as on SIGTERM
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     notices.show_on_console()  # a spawned process: the sweep's terminal shows its notices
     with masked_console():
