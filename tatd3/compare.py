@@ -39,7 +39,7 @@ from tatd3.compare_report import (
 )
 from tatd3.compare_train import check_workers, train_runs, unfinished
 from tatd3.errors import UserError
-from tatd3.run_index import reuse
+from tatd3.run_index import computed, reuse
 
 PLAN = "compare_plan.json"
 KEYS = {
@@ -376,7 +376,7 @@ def _refuse_changes(old: dict, arms: dict, common: list, seeds: list, measure, o
     """A compare goes on as it was planned: new arms and seeds may join, nothing changes."""
     where = f"compare {opts['name']!r} ({Path(opts['out']) / opts['name'] / PLAN})"
     allowed = "allowed: the same arms, control, overrides and measure, or a new name="
-    if old["control"] != arms["control"] or old["common"] != common:
+    if old["control"] != arms["control"] or computed(old["common"]) != computed(common):
         raise UserError(f"{where} was planned with another control or overrides; {allowed}")
     for name, overrides in old["arms"].items():
         if name in arms and arms[name] != overrides:

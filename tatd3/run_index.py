@@ -41,6 +41,12 @@ def reuse(configs: list, seeds: list[int], here: list[Path]) -> list[tuple[str, 
     return served
 
 
+def computed(overrides: list[str]) -> list[str]:
+    """The overrides that change what a run computes (those of :data:`BOOKKEEPING` left
+    out): a compare may go on with another store or thread count, not another config."""
+    return [o for o in overrides if not o.partition("=")[0].lstrip("+~").startswith(BOOKKEEPING)]
+
+
 def run_key(raw: dict, seed: int, precision: str) -> str:
     """What makes two runs the same run: their resolved config less :data:`BOOKKEEPING`,
     their seed and their precision, hashed."""

@@ -170,10 +170,18 @@ def test_an_added_arm_trains_only_itself_and_a_finished_control_serves_another_c
          "planned seeds 2000-2001"),
         (["arms.fast=agent.actor_lr=0.003", "control=agent.actor_lr=0.002", "seeds=2"],
          "another control"),
+        (["arms.fast=agent.actor_lr=0.003", control, "seeds=2", "agent.tau=0.01"],
+         "another control or overrides"),
     ):  # fmt: skip
         done = refused("compare", *args, *BUDGET, cwd=tmp_path)
         assert done.returncode == 2 and message in done.stderr, done.stderr
         assert done.stderr.strip().count("\n") == 0
+    # What only keeps or shows a run (its threads, its store, its logging) may differ.
+    kept = _compare(tmp_path, "arms.fast=agent.actor_lr=0.003", control, "seeds=2",
+                    "train.threads=2", "train.log_every=7",
+                    "tracking.uri=sqlite:///other.db")  # fmt: skip
+    assert kept.returncode == 0, kept.stderr
+    assert "0 to train" in kept.stdout, kept.stdout
 
 
 @pytest.mark.slow
