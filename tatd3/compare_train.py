@@ -73,9 +73,11 @@ def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], com
     from tatd3.sweep.export import train_plan
 
     run_overrides = [plan["runs"][i]["overrides"] for i in idx]
+    # Started before (a population here, or a run dir from a start killed before its first
+    # checkpoint): what it left RUNNING in MLflow is closed as it starts anew.
+    started = (pop_dir / "population.json").is_file() or any(dirs[i].exists() for i in idx)
     train_plan(pop_dir, _training_plan(plan, idx), [dirs[i] for i in idx], command.load_config,
-               run_overrides, [], 0, (pop_dir / "population.json").is_file(),
-               command_line)  # fmt: skip
+               run_overrides, [], 0, started, command_line)  # fmt: skip
 
 
 def _groups(plan: dict, where: Path, todo: list[int], workers: int | None) -> list:
