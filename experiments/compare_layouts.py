@@ -37,7 +37,7 @@ def run(layout: str, cores: int, args) -> dict:
         command = [
             sys.executable, "-m", "tatd3.cli", "compare",
             "control=+experiment=paper_normal_untuned agent.precision=fp32",
-            "arms.noise02=agent.exploration_noise=0.2", f"seeds={args.seeds}",
+            "arms.noise02=agent.exploration_noise=0.2", f"seeds={args.seeds}", "measure=final",
             f"workers={workers}", f"train.threads={threads}",
             f"train.total_steps={args.steps}", f"train.learning_starts={args.learning_starts}",
             "train.max_episodes=100000", f"train.eval_every={args.steps}",
