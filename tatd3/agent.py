@@ -50,7 +50,8 @@ class TATD3Agent(MemberStack):
     one input as ``(B, in)``, shared by its K actors (or 2 critics) as one wide product: the
     TD3 author's form, and faster than K copies. A population keeps the batched form at
     every size (a stack its finished members left, down to one, included), so that a
-    member's numbers do not depend on which others share the stack.
+    member's numbers do not depend on which others share the stack; ``stacked`` gives one
+    member that form too (a population's member trained in a process of its own).
     """
 
     def __init__(
@@ -62,13 +63,14 @@ class TATD3Agent(MemberStack):
         seed: int | list[int],
         optimizers: bool = True,
         networks: tuple[EnsembleMLP, EnsembleMLP] | None = None,
+        stacked: bool = False,
     ) -> None:
         cfgs = list(cfg) if isinstance(cfg, list | tuple) else [cfg]
         seeds = list(seed) if isinstance(seed, list | tuple) else [seed]
         assert len(cfgs) == len(seeds) >= 1, "one seed per member"
         for key in SHARED_AGENT_KEYS:
             assert len({str(getattr(c, key)) for c in cfgs}) == 1, f"agent.{key} differs"
-        self.fixed = len(cfgs) == 1
+        self.fixed = len(cfgs) == 1 and not stacked
         self.cfgs, self.cfg = cfgs, cfgs[0]
         self.n_members = len(cfgs)
         self.obs_dim, self.act_dim = obs_dim, act_dim

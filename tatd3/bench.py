@@ -28,10 +28,12 @@ from tatd3.bench_contenders import (
     PopulationContender,
     peer_or_none,
 )
+from tatd3.bench_layouts import split_rows
 from tatd3.config import AgentConfig, EnvConfig
 from tatd3.envs import make_env
 from tatd3.errors import UserError
 from tatd3.evaluation import evaluate_policy
+from tatd3.process import native_bf16
 
 
 def update_flops(obs_dim: int, act_dim: int, cfg: AgentConfig) -> float:
@@ -267,6 +269,10 @@ def _run_bench(
         contender.logger.finish("FINISHED")
     if population:
         result["population"] = population_rows(population, steps, learning_starts, threads, workdir)
+        result["population_split"] = split_rows(
+            population, steps, learning_starts, result["update_flops"],
+            ["fp32", "bf16"] if native_bf16() else ["fp32"],
+        )  # fmt: skip
         result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
         result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
         result["machine"] = machine()
@@ -375,6 +381,10 @@ def print_human(result: dict) -> None:
             f"{row['roofline_fraction']:.2f} of the roofline"
             + (" (bf16 emulated on this CPU)" if row["emulated"] else "")
         )
+    for row in result.get("population_split", []):
+        print(f"  population {row['size']:>3} {row['precision']} as {row['layout']}, 1 thread "
+              f"each: {row['member_steps_per_s']:.1f}, {row['roofline_fraction']:.2f} of the "
+              "roofline")  # fmt: skip
     if "sweep_today_steps_per_s" in result:
         print(f"  sweep today (2 processes x 1 thread): {fmt(result['sweep_today_steps_per_s'])}")
         print(f"  SB3 TD3, 2 processes x 1 thread: {fmt(result['sb3_two_processes_steps_per_s'])}")

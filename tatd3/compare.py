@@ -37,9 +37,10 @@ from tatd3.compare_report import (
     verdict,
     write_table,
 )
-from tatd3.compare_train import check_workers, train_runs, unfinished
+from tatd3.compare_train import train_runs, unfinished
 from tatd3.errors import UserError
 from tatd3.run_index import computed, reuse
+from tatd3.spawned import check_workers
 
 PLAN = "compare_plan.json"
 KEYS = {

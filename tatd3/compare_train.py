@@ -26,16 +26,6 @@ FORWARD = {signal.SIGINT: signal.SIGUSR1, signal.SIGTERM: signal.SIGUSR1,
            signal.SIGUSR1: signal.SIGUSR1}  # fmt: skip
 
 
-def check_workers(value) -> int | None:
-    """``workers=``: a count of processes, or ``auto`` (None: chosen when training starts)."""
-    text = str(value)
-    if text == "auto":
-        return None
-    if not text.isdigit() or int(text) < 1:
-        raise UserError(f"workers={text} is invalid; allowed: an integer >= 1, or auto")
-    return int(text)
-
-
 def unfinished(dirs: list[Path], runs) -> list[int]:
     """The runs (indices into ``dirs``) without their ``summary.json`` yet."""
     return [i for i in runs if not (dirs[i] / "summary.json").is_file()]

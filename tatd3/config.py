@@ -107,7 +107,11 @@ class TrainConfig:
     eval_episodes: int = 10
     seed: int = 0
     seeds: list[int] | None = None
-    """Train these seeds as one population in one process (train.seed is then unused)."""
+    """Train these seeds as a population (train.seed is then unused); see ``workers``."""
+    workers: int = 0
+    """Processes a population trains in, each with its share of the members: 0 (auto) is one
+    a core, with one torch thread each unless ``threads`` asks for more (one matrix product a
+    core runs faster than one split over cores); 1 is one process on ``threads``."""
     checkpoint_every: int = 20_000
     keep_eval_policies: bool = False
     """Also save each evaluated policy as checkpoints/evals/<env frames>.pt (actor only)."""
@@ -426,6 +430,10 @@ def _validate_train(t: TrainConfig) -> None:
     _check(
         isinstance(t.threads, int) and t.threads >= 0, "train.threads", t.threads, "integer >= 0"
     )
+    _check(
+        isinstance(t.workers, int) and t.workers >= 0, "train.workers", t.workers,
+        "integer >= 0 (0: one process a core)",
+    )  # fmt: skip
     _check(_is_seed(t.seed), "train.seed", t.seed, SEED_RANGE)
     if t.seeds is not None:
         _check(

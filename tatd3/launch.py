@@ -58,16 +58,29 @@ def run_training(
 
 
 def run_population(
-    config: Config, population_dir: Path, command_line: str
+    config: Config,
+    population_dir: Path,
+    command_line: str,
+    only: list[int] | None = None,
+    member_root: Path | None = None,
+    pop_id: str | None = None,
+    resume_dir: Path | None = None,
 ) -> tuple[list[Path], list[dict]]:
     """Train the members that ``config`` stands for in one process, one run dir each; their
-    dirs and summaries (None for a member stopped early)."""
+    dirs and summaries (None for a member stopped early).
+
+    A population split across processes (:mod:`tatd3.train_split`) trains the members
+    ``only`` here, in ``member_root/m<i>-s<seed>``, under the whole population's ``pop_id``;
+    ``resume_dir`` is what ``tatd3 train resume=`` takes to continue it."""
     from tatd3.population import member_configs, member_dir_name, new_population_id
     from tatd3.train import train_population
 
-    members = member_configs(config)
-    pop_id = new_population_id()
-    dirs = [population_dir / member_dir_name(i, c) for i, c in enumerate(members)]
+    every = member_configs(config)
+    picked = list(range(len(every))) if only is None else only
+    members = [every[i] for i in picked]
+    pop_id = pop_id or new_population_id()
+    root = member_root or population_dir
+    dirs = [root / member_dir_name(i, every[i]) for i in picked]
     loggers = [
         make_logger(
             c,
@@ -79,12 +92,12 @@ def run_population(
                 "run_name": f"pop-{pop_id}/m{i}",
             },
         )
-        for i, (c, d) in enumerate(zip(members, dirs, strict=True))
+        for i, c, d in zip(picked, members, dirs, strict=True)
     ]
     try:
         summaries = train_population(
             members, population_dir, dirs, loggers=loggers, status=True,
-            resume_command=resume_command(population_dir),
+            resume_command=resume_command(resume_dir or population_dir), stacked=len(every) > 1,
         )  # fmt: skip
         return dirs, summaries
     except NonFiniteError as exc:
@@ -92,10 +105,11 @@ def run_population(
 
 
 def resume_population(
-    population_dir: Path, overrides: list[str], command_line: str
-) -> tuple[list[Path], list[dict]]:
+    population_dir: Path, overrides: list[str], command_line: str,
+    resume_dir: Path | None = None, stacked: bool = False,
+) -> tuple[list[Path], list[dict]]:  # fmt: skip
     """Continue a killed population from its last consistent checkpoint; its member dirs
-    and their summaries."""
+    and their summaries (``resume_dir``, ``stacked``: a part of a split population)."""
     from tatd3.train import train_population
 
     manifest = read_population(population_dir)
@@ -126,7 +140,7 @@ def resume_population(
         raise
     summaries = train_population(
         configs, population_dir, dirs, loggers=loggers, resume=True, status=True,
-        resume_command=resume_command(population_dir),
+        resume_command=resume_command(resume_dir or population_dir), stacked=stacked,
     )  # fmt: skip
     return dirs, summaries
 

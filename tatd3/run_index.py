@@ -13,8 +13,8 @@ from tatd3.errors import UserError
 
 # Keys that change how a run is kept or shown, not what it computes: left out of its key.
 BOOKKEEPING = ("train.seed", "train.seeds", "train.checkpoint_every", "train.keep_eval_policies",
-               "train.threads", "train.progress", "train.log_every", "tracking.", "tags",
-               "resume", "population")  # fmt: skip
+               "train.threads", "train.workers", "train.progress", "train.log_every",
+               "tracking.", "tags", "resume", "population")  # fmt: skip
 SEARCHED = ("runs", "experiments/results")
 # Folders of an MLflow store's artifacts: the copies of a run's files that its MLflow run
 # logged (summary.json, config.yaml) are not a run dir.

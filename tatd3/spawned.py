@@ -15,6 +15,18 @@ import time
 from collections.abc import Callable, Sequence
 
 
+def check_workers(value) -> int | None:
+    """``workers=``: a count of processes, or ``auto`` (None: chosen when training starts)."""
+    from tatd3.errors import UserError
+
+    text = str(value)
+    if text == "auto":
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise UserError(f"workers={text} is invalid; allowed: an integer >= 1, or auto")
+    return int(text)
+
+
 def watch_parent(parent: int, sig: int = signal.SIGTERM) -> None:
     """Send this process ``sig`` when its parent (pid ``parent``) is gone."""
 

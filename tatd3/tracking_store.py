@@ -45,12 +45,38 @@ def mlflow_client(uri: str):
     interrupted sqlite write keeps the file locked, and the runs could not be closed."""
     from mlflow.tracking import MlflowClient
 
+    db = sqlite_file(uri)
+    if db is not None and uri not in _made:
+        _make_sqlite_store(uri, db)
+        _made.add(uri)
     client = MlflowClient(tracking_uri=uri)
     if "://" not in uri or uri.startswith(("http://", "https://", "file:", "databricks")):
         return MaskedClient(client)
     from tatd3.process import UninterruptedCalls
 
     return MaskedClient(UninterruptedCalls(client))
+
+
+_made: set[str] = set()  # the sqlite stores this process has made or checked
+
+
+def _make_sqlite_store(uri: str, db: Path) -> None:
+    """Make (or upgrade) an sqlite store's tables one process at a time: MLflow's first
+    client of a new file creates them, and two processes that both do so at once fail in its
+    migration (two populations of one command, two commands started together). The lock is
+    on the folder, so no file is left beside the store."""
+    import fcntl
+
+    from mlflow.tracking import MlflowClient
+
+    if not db.parent.is_dir():
+        return  # MLflow says what is wrong (check_reachable refuses it before a run)
+    folder = os.open(db.parent, os.O_RDONLY)
+    try:
+        fcntl.flock(folder, fcntl.LOCK_EX)
+        MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+    finally:
+        os.close(folder)  # and with it the lock
 
 
 def artifact_location(uri: str, experiment: str) -> str | None:

@@ -68,8 +68,10 @@ def train_population(
     resume: bool = False,
     status: bool = False,
     resume_command: str | None = None,
+    stacked: bool = False,
 ) -> list[dict]:
-    """Train P members in lockstep in one process; return their summaries.
+    """Train P members in lockstep in one process; return their summaries (``stacked``: a
+    part of a larger population, computing as one even with one member).
 
     Member p writes a normal run directory ``run_dirs[p]`` (checkpoints in the solo format,
     so each resumes, evaluates and publishes on its own) and has its own tracker. The
@@ -88,7 +90,8 @@ def train_population(
 
     try:
         hooks = Hooks(resume_command=resume_command)
-        trainer = Trainer(members, Path(population_dir), status=status, hooks=hooks)
+        trainer = Trainer(members, Path(population_dir), status=status, hooks=hooks,
+                          stacked=stacked)  # fmt: skip
         if resume:
             trainer.load()
             closed &= {m.index for m in members if m.done}  # an extended one trains again

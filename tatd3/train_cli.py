@@ -68,11 +68,13 @@ def _print_run(run_dir: Path, summary: dict) -> None:
     )
 
 
-def _print_population(population_dir: Path, dirs: list[Path], summaries: list[dict]) -> None:
+def _print_population(
+    population_dir: Path, dirs: list[Path], summaries: list[dict], entries: list | None = None
+) -> None:
     from tatd3.run import read_population
 
     print(f"population {population_dir}: {len(dirs)} members")
-    entries = read_population(population_dir)["members"]
+    entries = entries or read_population(population_dir)["members"]
     for d, s, entry in zip(dirs, summaries, entries, strict=True):
         if s is None and entry["state"] == "failed":
             print(f"  {d.name}: failed, {entry['reason']}; the others went on")
@@ -132,18 +134,33 @@ def cmd_train(args: list[str], command_line: str = "tatd3 train") -> int:
         if is_population(config):
             member_configs(config)  # a key members may not differ in fails before any run
     dirs = _claim_dirs(dirs, overrides, multirun)
-    from tatd3.launch import run_population, run_training
+    from tatd3.launch import run_training
     from tatd3.run import RunLock
 
     for cfg, config, job, run_dir in zip(composed, configs, jobs, dirs, strict=True):
         with RunLock(run_dir), job_log(run_dir), diverged_exit():
             write_hydra_files(run_dir, cfg, [o for o in job if not o.startswith("hydra.")])
             if is_population(config):
-                _print_population(run_dir, *run_population(config, run_dir, command_line))
+                _train_population(config, run_dir, command_line)
             else:
                 _print_run(run_dir, run_training(config, run_dir, command_line))
     _print_look(configs[-1])
     return 0
+
+
+def _train_population(config, run_dir: Path, command_line: str) -> None:
+    """A population, split into one process a core where that is the layout chosen
+    (:mod:`tatd3.train_split`), which its first line names."""
+    from tatd3.launch import run_population
+    from tatd3.population import member_configs
+    from tatd3.train_split import layout, run_split
+
+    parts, threads, line = layout(config, member_configs(config))
+    print(line, flush=True)
+    if parts == 1:
+        _print_population(run_dir, *run_population(config, run_dir, command_line))
+    else:
+        _print_population(run_dir, *run_split(config, run_dir, command_line, parts, threads))
 
 
 def _print_look(config) -> None:
@@ -217,6 +234,14 @@ def cmd_resume(run_dir: str, overrides: list[str], command_line: str) -> int:
     path = Path(run_dir)
     if not path.is_dir():
         raise UserError(f"resume={run_dir!r} is not a directory")
+    from tatd3.train_split import is_split, resume_split
+
+    if is_split(path):
+        interrupt_on_signals(checkpoint=True)
+        with RunLock(path), job_log(path), diverged_exit():
+            found = resume_split(path, overrides, command_line)
+        _print_population(path, *found)
+        return 0
     if is_population(path):
         from tatd3.run import read_population
 

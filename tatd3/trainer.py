@@ -73,10 +73,12 @@ class Trainer(Checkpoints):
         population_dir: Path | None = None,
         status: bool = False,
         hooks: Hooks | None = None,
+        stacked: bool = False,
     ) -> None:
         """``population_dir``: where a population's manifest goes. Without one, each member
         checkpoints to its own ``latest.pt`` alone (a solo run; a sweep's members, which are
         independent trials: a re-queued one continues from it).
+        ``stacked``: one member computes as a population's do (:class:`TATD3Agent`).
         ``status``: where no progress bar runs (``train.progress=false``), print one plain
         line at each checkpoint (a log file's view of a long run)."""
         self.hooks = hooks or Hooks()
@@ -93,7 +95,8 @@ class Trainer(Checkpoints):
             self._set_precision(m)
         cfgs = [m.config.agent for m in members]
         seeds = [m.config.train.seed for m in members]
-        self.agent = TATD3Agent(members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds)
+        self.agent = TATD3Agent(members[0].obs_dim, members[0].act_dim, cfgs, self.device, seeds,
+                                stacked=stacked)  # fmt: skip
         # The members in the stacked agent, in its order (``m.row``): a member that will not
         # train again leaves it (see _compact), so that it costs no compute.
         self.live = list(members)

@@ -43,6 +43,7 @@ FAST = [
     "train.eval_episodes=2",
     "train.checkpoint_every=200",
     "train.threads=1",
+    "train.workers=1",  # a population in the test's process (tests/test_train_split.py splits)
     "train.progress=false",
     "tracking.enabled=false",
     "tracking.video=false",  # the final episode's GIF: 80% of a 900-step walker run's time
@@ -57,6 +58,7 @@ TINY = [
     "train.eval_every=200",
     "train.eval_episodes=1",
     "train.checkpoint_every=200",
+    "train.workers=1",
     "tracking.video=false",
 ]
 

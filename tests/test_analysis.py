@@ -37,7 +37,9 @@ def store(tmp_path_factory, _empty_mlflow_store):
     assert out.returncode == 0, out.stderr
     spec = REPO / "sweeps" / "future_work.yaml"
     # fp32: the spec's bf16 is emulated, at twice the cost, on a CPU without bf16 (Zen 3).
-    out = run_cli("sweep", str(spec), "n_trials=3", *TINY, "agent.precision=fp32", cwd=root)
+    out = run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=3", *TINY, "agent.precision=fp32", cwd=root
+    )
     assert out.returncode == 0, out.stderr
     return root
 

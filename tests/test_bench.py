@@ -1,6 +1,7 @@
 """``tatd3 bench --json`` on a tiny budget: every docs/design.md key, and sane figures."""
 
 import json
+import os
 
 import pytest
 from conftest import refused, run_cli
@@ -35,7 +36,7 @@ def test_bench_json_has_every_key(tmp_path):
         "threads=1",
         "learning_starts=300",
         "eval_episodes=2",
-        "population=1",
+        "population=1,2",
         cwd=tmp_path,
         timeout=600,
         env={"TMPDIR": str(scratch), "TATD3_NATIVE_BF16": "0"},
@@ -78,13 +79,19 @@ def test_bench_json_has_every_key(tmp_path):
     }
 
     rows = {(r["size"], r["precision"]): r["member_steps_per_s"] for r in result["population"]}
-    assert set(rows) == {(1, "fp32"), (1, "bf16")}
+    assert set(rows) == {(1, "fp32"), (1, "bf16"), (2, "fp32"), (2, "bf16")}
     assert all(rate > 0 for rate in rows.values())
     # Beside every rate, its fraction of what the measured GEMM rate allows (below 1: the
     # whole step, env and all, cannot beat its update's FLOPs at the GEMM rate).
     assert all(0 < r["roofline_fraction"] < 1 for r in result["population"])
     measured = {r["precision"]: (r["steps"], r["emulated"]) for r in result["population"]}
     assert measured == {"fp32": (100, False), "bf16": (10, True)}
+    # A row per size of at least the cores, split into a process a core (fp32 alone: bf16
+    # counts as emulated here).
+    cores = len(os.sched_getaffinity(0))
+    split = result["population_split"]
+    assert [(r["size"], r["precision"]) for r in split] == ([(2, "fp32")] if cores == 2 else [])
+    assert all(0 < r["roofline_fraction"] < 1 and r["member_steps_per_s"] > 0 for r in split)
     for r in result["population"]:  # bf16's ceiling is at least fp32's
         assert r["ceiling_flops_per_s"] >= 0.5 * result["gemm_flops_per_s"] > 0
     assert result["sweep_today_steps_per_s"] > 0

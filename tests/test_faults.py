@@ -127,7 +127,9 @@ def test_best_exports_a_small_learning_rate_as_a_float(tmp_path):
 
     spec = _spec(tmp_path, study="tiny_lr")
     tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
-    assert run_cli("sweep", str(spec), "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    assert (
+        run_cli("sweep", str(spec), "workers=1", "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    )
     out = tmp_path / "best.yaml"
     best = run_cli("best", "study=tiny_lr", f"out={out}", cwd=tmp_path)
     assert best.returncode == 0, best.stderr
@@ -167,7 +169,9 @@ def test_killed_validation_resumes_from_its_checkpoints_and_writes_its_table(tmp
 
     spec = _spec(tmp_path, study="val")
     tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
-    assert run_cli("sweep", str(spec), "n_trials=2", *tiny, cwd=tmp_path).returncode == 0
+    assert (
+        run_cli("sweep", str(spec), "workers=1", "n_trials=2", *tiny, cwd=tmp_path).returncode == 0
+    )
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     validate = [
         "best",
@@ -254,7 +258,9 @@ def test_killed_sequential_validation_closes_the_run_it_left_running(tmp_path, m
 
     spec = _spec(tmp_path, study="seq")
     tiny = [*FAST, "train.total_steps=300", "train.eval_every=300", "train.learning_starts=100"]
-    assert run_cli("sweep", str(spec), "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    assert (
+        run_cli("sweep", str(spec), "workers=1", "n_trials=1", *tiny, cwd=tmp_path).returncode == 0
+    )
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     validate = ["best", "study=seq", "top=1", "validate=true", "seeds=1", "test_episodes=2",
                 f"out={tmp_path / 'b.yaml'}"]  # fmt: skip
@@ -588,6 +594,10 @@ BAD_INPUT = {
     "negative seed in a population": (
         lambda d: ["train", *FAST, "train.seeds=[0,-2]"],
         "train.seeds=[0, -2] is invalid",
+    ),
+    "negative workers": (
+        lambda d: ["train", *FAST, "train.seeds=[0,1]", "train.workers=-1"],
+        "train.workers=-1 is invalid",
     ),
     "cuda without CUDA": (lambda d: ["train", *FAST, "device=cuda"], "device='cuda' is invalid"),
     "tracking scheme MLflow does not know": (

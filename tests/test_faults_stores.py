@@ -102,6 +102,7 @@ TINY_TRAIN = [
     "train.learning_starts=100",
     "train.eval_every=300",
     "train.eval_episodes=1",
+    "train.workers=1",
 ]
 
 # Each: what the user types (a function of the test's folder), and what the one line names.
@@ -272,3 +273,26 @@ def test_a_deleted_experiment_is_not_deleted_by_the_store_conversion_and_a_typo_
     with pytest.raises(UserError, match="does not exist"):
         objective_values(typo, "s")
     assert not (tmp_path / "optuan.db").exists()
+
+
+def test_processes_that_open_a_new_sqlite_store_at_once_all_get_it(tmp_path):
+    """Two populations of one command (or two commands started together) on a store not made
+    yet: MLflow's first call makes its tables, and two at once failed in its migration (seen
+    starting two `tatd3 train` populations in the same second)."""
+    import subprocess
+    import sys
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    code = (
+        "import sys; from tatd3.tracking_store import get_or_create_experiment, mlflow_client; "
+        "get_or_create_experiment(mlflow_client(sys.argv[1]), sys.argv[1], sys.argv[2])"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, uri, f"e{i}"], stderr=subprocess.PIPE, text=True
+        )  # fmt: skip
+        for i in range(4)
+    ]
+    errors = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, errors
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mlflow.db"]  # nothing beside it

@@ -91,8 +91,8 @@ def test_a_trial_reports_its_objective_so_far(tmp_path, objective, by_hand):
     evaluation (the area under its eval curve so far; frames to -1400 or the censored value
     so far), and its value is the objective at the end."""
     spec = write_spec(tmp_path / "s.yaml", objective=objective)
-    out = run_cli("sweep", str(spec), "n_trials=2", "study=so_far", *TINY, "tracking=off",
-                  "out=sw", cwd=tmp_path)  # fmt: skip
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=2", "study=so_far", *TINY,
+                  "tracking=off", "out=sw", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     budget = 600  # TINY: 600 agent steps of Pendulum, one frame each
     for t in trials(f"sqlite:///{tmp_path / 'optuna.db'}", "so_far"):
@@ -112,8 +112,8 @@ def test_seeds_of_a_trial_train_in_one_population_on_the_paper_measure(tmp_path,
     mlflow_db(tmp_path / "mlflow.db")
     objective = {"aggregate": "train_mean_at_episode", "episode": 3, "window": 2}
     spec = write_spec(tmp_path / "s.yaml", objective=objective, seeds_per_trial=2)
-    out = run_cli("sweep", str(spec), "n_trials=2", "population=4", "study=paper", *TINY,
-                  "train.max_episodes=3", "train.total_steps=2000", "out=sw",
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=2", "population=4", "study=paper",
+                  *TINY, "train.max_episodes=3", "train.total_steps=2000", "out=sw",
                   cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     done = trials(f"sqlite:///{tmp_path / 'optuna.db'}", "paper")
@@ -181,8 +181,8 @@ def test_a_trial_whose_step_cap_ends_it_before_its_episode_fails_with_the_reason
     FAILs and says why (not COMPLETE with episode 3's mean labelled as episode 4's)."""
     objective = {"aggregate": "train_mean_at_episode", "episode": 4, "window": 2}
     spec = write_spec(tmp_path / "s.yaml", objective=objective)
-    out = run_cli("sweep", str(spec), "n_trials=1", f"population={population}", "study=cut",
-                  *TINY, "train.max_episodes=4", "train.total_steps=700", "out=sw",
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=1", f"population={population}",
+                  "study=cut", *TINY, "train.max_episodes=4", "train.total_steps=700", "out=sw",
                   cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     [t] = trials(f"sqlite:///{tmp_path / 'optuna.db'}", "cut")
@@ -273,8 +273,8 @@ def test_population_sweep_searches_exploration_keys(tmp_path):
     import yaml
 
     spec = write_spec(tmp_path / "s.yaml", params=EXPLORATION)
-    out = run_cli("sweep", str(spec), "n_trials=3", "population=3", *TINY, "tracking=off",
-                  "out=sw", cwd=tmp_path)  # fmt: skip
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=3", "population=3", *TINY,
+                  "tracking=off", "out=sw", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     done = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
     assert [t.state.name for t in done] == ["COMPLETE"] * 3
@@ -305,7 +305,9 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
 
     point = {"agent.actor_lr": 1e-3, "agent.batch_size": 32, "agent.exploration_noise": 0.2}
     spec = write_spec(tmp_path / "s.yaml", objective={"aggregate": "eval_auc"}, control=point)
-    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking=off", cwd=tmp_path)
+    out = run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=2", *TINY, "tracking=off", cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr
     first = trials(f"sqlite:///{tmp_path / 'optuna.db'}")[0]
     assert first.params == point and first.user_attrs["control"]  # the spec's control first

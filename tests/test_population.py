@@ -315,7 +315,7 @@ def test_walker_population_killed_mid_episode_resumes_to_the_uninterrupted_resul
         "env.id=BipedalWalker-v3", "env.action_repeat=3", "env.fall_penalty=-10",
         "agent.hidden_sizes=[32,32]", "agent.batch_size=32", "train.total_steps=900",
         "train.learning_starts=100", "train.eval_every=450", "train.eval_episodes=1",
-        "train.checkpoint_every=150", "train.threads=1", "train.progress=false",
+        "train.checkpoint_every=150", "train.threads=1", "train.workers=1", "train.progress=false",
         "tracking.enabled=false", "tracking.video=false", "train.seeds=[0,1]",
     ]  # fmt: skip
     pop_dir, _, step = _full_and_killed(tmp_path, args, kill_at=450, total=900)

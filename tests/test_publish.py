@@ -449,7 +449,7 @@ def test_pbt_vs_static_reads_both_sides_and_draws_them(tmp_path, capsys):
     spec["base_overrides"] = ["tracking.video=false"]
     (tmp_path / "pbt.yaml").write_text(yaml.safe_dump(spec))
     budget = [*TINY, "train.total_steps=1200", "tracking.enabled=false"]
-    pbt = run_cli("sweep", str(tmp_path / "pbt.yaml"), *budget, cwd=tmp_path)
+    pbt = run_cli("sweep", str(tmp_path / "pbt.yaml"), "workers=1", *budget, cwd=tmp_path)
     assert pbt.returncode == 0, pbt.stderr
     # The static side runs longer, as the validation's 5 seeds against PBT's 8 members.
     static = run_cli("train", *budget, "train.total_steps=2000", "train.seeds=[0,1]",

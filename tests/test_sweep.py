@@ -107,7 +107,7 @@ def test_pruner_prunes_and_rerun_resumes(tmp_path):
             "n_warmup_steps": 0,
         },
     )
-    args = [str(spec), *TINY, "tracking.enabled=false"]
+    args = [str(spec), "workers=1", *TINY, "tracking.enabled=false"]
     first = run_cli("sweep", *args, "n_trials=3", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     # One worker may take every core, but run_cli caps OpenMP at one thread, and that wins.
@@ -126,6 +126,28 @@ def test_pruner_prunes_and_rerun_resumes(tmp_path):
 
 
 @pytest.mark.slow
+def test_workers_auto_is_a_worker_a_core_and_the_first_line_says_so(tmp_path):
+    from tatd3.sweep.cli import _auto_workers
+
+    cpus = sorted(os.sched_getaffinity(0))
+    try:
+        for n in range(1, min(len(cpus), 2) + 1):  # what one core gets, and two where there are
+            os.sched_setaffinity(0, cpus[:n])
+            assert _auto_workers({"threads": 0, "n_trials": 8}) == (
+                n,
+                f" (workers=auto: {n} core(s))",
+            )
+            assert _auto_workers({"threads": 2, "n_trials": 8})[0] == max(1, n // 2)
+            assert _auto_workers({"threads": 0, "n_trials": 1})[0] == 1  # no idle workers
+    finally:
+        os.sched_setaffinity(0, cpus)
+    spec = write_spec(tmp_path / "s.yaml")
+    out = run_cli("sweep", str(spec), "n_trials=1", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    first = next(line for line in out.stdout.splitlines() if line.startswith("tatd3 sweep:"))
+    assert f"; 1 worker(s) x 1 thread(s) (workers=auto: {len(cpus)} core(s)); " in first, first
+
+
 def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(
@@ -135,6 +157,7 @@ def test_nan_trial_fails_with_reason_and_sweep_goes_on(tmp_path, mlflow_db):
     out = run_cli(
         "sweep",
         str(spec),
+        "workers=1",
         "n_trials=3",
         *TINY,
         "train.log_every=100",
@@ -194,7 +217,9 @@ def test_best_exports_experiment_that_train_reproduces(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", study="pytest_best_export", params=params,
                       enqueue=[{"agent.actor_lr": 1e-3, "agent.n_actors": 1},
                                {"agent.actor_lr": 2e-3, "agent.n_actors": 2}])  # fmt: skip
-    out = run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    out = run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr
     # Exported under the working directory, which every verb searches; the clone's conf/ is
     # left alone (it used to be written, wherever the command ran).
@@ -250,7 +275,9 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     import json
 
     spec = write_spec(tmp_path / "s.yaml")
-    run_cli("sweep", str(spec), "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path)
+    run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=2", *TINY, "tracking.enabled=false", cwd=tmp_path
+    )
     validate = ["best", "study=t", "top=2", "validate=true", "seeds=2"]
     for bad, needle in (("chunk=-1", "chunk=-1 is invalid; allowed: an integer >= 0"),
                         ("top=2", "chunk=3 needs validate=true")):  # fmt: skip
@@ -351,7 +378,7 @@ def test_best_validate_ranks_with_interval(tmp_path, mlflow_db):
     (line,) = budget.stderr.strip().splitlines()
     assert "overrides: -train.total_steps=600, +train.total_steps=800" in line, line
     run_only = ["train.progress=false", "train.checkpoint_every=100", "tracking.enabled=false"]
-    same = run_cli("sweep", str(spec), "n_trials=2", *TINY, *run_only, cwd=tmp_path)
+    same = run_cli("sweep", str(spec), "workers=1", "n_trials=2", *TINY, *run_only, cwd=tmp_path)
     assert same.returncode == 0, same.stderr
     assert len(trials(f"sqlite:///{tmp_path / 'optuna.db'}")) == 2
 
@@ -362,7 +389,7 @@ def test_ctrl_c_leaves_nothing_running_and_rerun_retries(tmp_path, mlflow_db):
     spec = write_spec(tmp_path / "s.yaml")
     # 1500 steps: interrupted after the first report (200), well before the end; the rerun
     # must use the same budget (a study refuses other train overrides).
-    args = [str(spec), "n_trials=2", *TINY, "train.total_steps=1500"]
+    args = [str(spec), "n_trials=2", "workers=1", *TINY, "train.total_steps=1500"]
     proc = subprocess.Popen(
         [*TATD3, "sweep", *args],
         cwd=tmp_path,
@@ -409,7 +436,7 @@ def test_a_trial_no_worker_claimed_is_failed_and_queued_again(tmp_path):
     study = optuna.create_study(study_name="t", storage=storage, direction="maximize")
     orphan = study.ask()  # what the killed worker left
     orphan.suggest_categorical("agent.batch_size", [16, 32, 64])  # it got this far
-    out = run_cli("sweep", str(spec), "n_trials=1", *TINY,
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=1", *TINY,
                   "tracking.enabled=false", cwd=tmp_path, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
     final = trials(storage)
@@ -434,6 +461,7 @@ def kill_one_of_two_population_workers(tmp_path, pools, storage: str, secret: st
     args = [
         str(spec),
         "n_trials=6",
+        "workers=1",
         "population=2",
         f"storage={storage}",
         *TINY,
@@ -500,8 +528,8 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp
     spec = write_spec(tmp_path / "s.yaml")
     store = tmp_path / "store"
     store.mkdir()
-    args = [str(spec), "n_trials=2", "population=2", *TINY, "train.total_steps=1500",
-            "train.eval_every=300", "train.checkpoint_every=300",
+    args = [str(spec), "n_trials=2", "workers=1", "population=2", *TINY,
+            "train.total_steps=1500", "train.eval_every=300", "train.checkpoint_every=300",
             f"checkpoint_store={store}"]  # fmt: skip
     first = [*args, "out=host_a"]
     proc = subprocess.Popen([*TATD3, "sweep", *first], cwd=tmp_path, stdout=subprocess.DEVNULL,
@@ -577,7 +605,7 @@ def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp
     where = postgres.split("@")[1]  # 127.0.0.1:<port>/optuna
     port = where.split(":")[1].split("/")[0]
     spec = write_spec(tmp_path / "s.yaml")
-    args = [str(spec), *TINY, "train.total_steps=300", "tracking.enabled=false"]
+    args = [str(spec), "workers=1", *TINY, "train.total_steps=300", "tracking.enabled=false"]
     wrong = run_cli("sweep", *args, "n_trials=1", f"storage=postgresql://postgres:wr0ng@{where}",
                     cwd=tmp_path)  # fmt: skip
     assert wrong.returncode == 2
@@ -586,14 +614,30 @@ def test_postgres_password_is_checked_and_may_come_from_pgpassword_or_pgpass(tmp
     # No password in argv: libpq takes it from PGPASSWORD, or from ~/.pgpass.
     bare = f"storage=postgresql://postgres@{where}"
     first = run_cli(
-        "sweep", *args, "n_trials=1", bare, cwd=tmp_path, env={"PGPASSWORD": PG_PASSWORD}
+        "sweep",
+        *args[:1],
+        "workers=1",
+        *args[1:],
+        "n_trials=1",
+        bare,
+        cwd=tmp_path,
+        env={"PGPASSWORD": PG_PASSWORD},
     )
     assert first.returncode == 0, first.stderr
     home = tmp_path / "home"
     home.mkdir()
     (home / ".pgpass").write_text(f"127.0.0.1:{port}:optuna:postgres:{PG_PASSWORD}\n")
     (home / ".pgpass").chmod(0o600)
-    second = run_cli("sweep", *args, "n_trials=2", bare, cwd=tmp_path, env={"HOME": str(home)})
+    second = run_cli(
+        "sweep",
+        *args[:1],
+        "workers=1",
+        *args[1:],
+        "n_trials=2",
+        bare,
+        cwd=tmp_path,
+        env={"HOME": str(home)},
+    )
     assert second.returncode == 0, second.stderr
     assert [t.state.name for t in trials(postgres)] == ["COMPLETE", "COMPLETE"]
 
@@ -608,7 +652,9 @@ def test_postgres_population_workers_one_killed_mid_trial(tmp_path, postgres, po
 def test_population_sweep_refills_slots_and_reports_every_eval(tmp_path, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml", pruner={"name": "halving", "min_resource": 200})
-    out = run_cli("sweep", str(spec), "n_trials=5", "population=2", *TINY, cwd=tmp_path)
+    out = run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=5", "population=2", *TINY, cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr
     final = trials(f"sqlite:///{tmp_path / 'optuna.db'}")
     assert len(final) == 5 and all(t.state.name in ("COMPLETE", "PRUNED") for t in final)
@@ -681,7 +727,7 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
         d.mkdir()
         pbt_spec(d / "s.yaml")
         mlflow_db(d / "mlflow.db")
-    out = run_cli("sweep", str(full / "s.yaml"), *PBT_ARGS, cwd=full)
+    out = run_cli("sweep", str(full / "s.yaml"), "workers=1", *PBT_ARGS, cwd=full)
     assert out.returncode == 0, out.stderr
     # One status line per checkpoint (300 steps): what a log of a PBT of hours shows.
     status = [ln for ln in out.stdout.splitlines() if ln.endswith("checkpoint written")]
@@ -737,8 +783,8 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     assert cfg.agent.actor_lr == row["schedule"][0]["agent.actor_lr"]
     # Killed after a checkpoint and run again: the same rounds, the same members' results.
     proc = subprocess.Popen(
-        [*TATD3, "sweep", str(cut / "s.yaml"), *PBT_ARGS], cwd=cut, stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        [*TATD3, "sweep", str(cut / "s.yaml"), "workers=1", *PBT_ARGS], cwd=cut,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     manifest = cut / "runs/sweeps/p/pbt/population.json"
     deadline = time.time() + 180
@@ -751,13 +797,17 @@ def test_pbt_copies_perturbs_logs_and_resumes_exactly(tmp_path, mlflow_db):
     # The rerun may cut the members' budget (as `tatd3 train resume=` may), not below the
     # steps done: that is one line, and the PBT dir is as the kill left it.
     done = yaml.safe_load(manifest.read_text())["step"]
-    below = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, "train.total_steps=300", cwd=cut)
+    below = run_cli(
+        "sweep", str(cut / "s.yaml"), "workers=1", *PBT_ARGS, "train.total_steps=300", cwd=cut
+    )
     assert below.returncode != 0 and yaml.safe_load(manifest.read_text())["step"] == done
     assert below.stderr.strip().splitlines() == [
         f"tatd3: error: train.total_steps=300 is below the {done} steps this PBT has done "
         f"({Path('runs/sweeps/p/pbt')}); allowed: {done} or more"
     ], below.stderr
-    again = run_cli("sweep", str(cut / "s.yaml"), *PBT_ARGS, "train.total_steps=1000", cwd=cut)
+    again = run_cli(
+        "sweep", str(cut / "s.yaml"), "workers=1", *PBT_ARGS, "train.total_steps=1000", cwd=cut
+    )
     assert again.returncode == 0, again.stderr
     # Cut at 1000 steps: what a PBT with that budget does (its rounds at 400 and 800 frames
     # and its evaluations to 1000 are the uncut run's), and the study closes.
@@ -937,7 +987,7 @@ def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
     for d in (whole, killed):
         d.mkdir()
         diverging_pbt_spec(d / "d.yaml")
-    out = run_cli("sweep", "d.yaml", *DIVERGING, cwd=whole)
+    out = run_cli("sweep", "d.yaml", "workers=1", *DIVERGING, cwd=whole)
     assert out.returncode == 0, out.stderr
     pbt = whole / "runs/sweeps/d/pbt"
     lineage = pd.read_csv(pbt / "lineage.csv")
@@ -947,7 +997,7 @@ def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
     states = [t.state.name for t in trials(f"sqlite:///{whole / 'optuna.db'}", "d")]
     assert states == ["COMPLETE"] * 4
     # Killed after the checkpoint at step 300 (m1 and m2 diverged at 200, revived at 400).
-    proc = start_cli("sweep", "d.yaml", *DIVERGING, cwd=killed)
+    proc = start_cli("sweep", "d.yaml", "workers=1", *DIVERGING, cwd=killed)
     manifest = killed / "runs/sweeps/d/pbt/population.json"
     deadline = time.time() + 120
     while not (manifest.is_file() and '"step": 300' in manifest.read_text()):
@@ -963,7 +1013,7 @@ def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
             "diverged",
             "running",
         ]
-    again = run_cli("sweep", "d.yaml", *DIVERGING, cwd=killed)
+    again = run_cli("sweep", "d.yaml", "workers=1", *DIVERGING, cwd=killed)
     assert again.returncode == 0, again.stderr
     assert pd.read_csv(killed / "runs/sweeps/d/pbt/lineage.csv").equals(lineage)
     states = [t.state.name for t in trials(f"sqlite:///{killed / 'optuna.db'}", "d")]
@@ -974,7 +1024,7 @@ def test_pbt_revives_diverged_members_and_resumes_them_exactly(tmp_path):
     assert "this PBT finished at 1200 steps per member" in grown.stderr, grown.stderr
     assert (pbt / "population.json").read_text() == before
     # The same command again: nothing to train, and its trials keep what they were told.
-    same = run_cli("sweep", "d.yaml", *DIVERGING, cwd=whole)
+    same = run_cli("sweep", "d.yaml", "workers=1", *DIVERGING, cwd=whole)
     assert same.returncode == 0, same.stderr
     assert [t.state.name for t in trials(f"sqlite:///{whole / 'optuna.db'}", "d")] == states
 

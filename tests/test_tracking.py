@@ -410,7 +410,7 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
         "study": "names", "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
         "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
     }))  # fmt: skip
-    sweep = run_cli("sweep", str(spec), "n_trials=1", *FAST, "tracking.enabled=true",
+    sweep = run_cli("sweep", str(spec), "workers=1", "n_trials=1", *FAST, "tracking.enabled=true",
                     f"tracking.uri={uri}", cwd=tmp_path)  # fmt: skip
     assert sweep.returncode == 0, sweep.stderr
     api = f"{uri}/api/2.0/mlflow"
@@ -466,7 +466,9 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
     }))  # fmt: skip
     args = [*FAST, "tracking.enabled=true", f"tracking.uri={uri}", "train.total_steps=300",
             "train.eval_every=300", "train.learning_starts=100"]  # fmt: skip
-    sweep = run_cli("sweep", str(spec), "n_trials=2", "population=2", *args, cwd=tmp_path)
+    sweep = run_cli(
+        "sweep", str(spec), "workers=1", "n_trials=2", "population=2", *args, cwd=tmp_path
+    )
     assert sweep.returncode == 0, sweep.stderr
     best = run_cli("best", "study=secret", f"out={tmp_path / 'best.yaml'}", cwd=tmp_path)
     assert best.returncode == 0, best.stderr
@@ -549,8 +551,8 @@ def test_sweep_rides_out_a_tracking_server_restart(tmp_path, mlflow_server, requ
     args = [*FAST, "tracking.enabled=true", f"tracking.uri=http://u:{secret}@127.0.0.1:{port}",
             "tracking.video=false", "train.total_steps=1200", "train.eval_every=300",
             "train.learning_starts=100"]  # fmt: skip
-    proc = start_cli("sweep", str(spec), "n_trials=2", "population=2", *args, cwd=tmp_path,
-                     output=True, env={"TATD3_TRACKING_RETRY_S": "120"})  # fmt: skip
+    proc = start_cli("sweep", str(spec), "workers=1", "n_trials=2", "population=2", *args,
+                     cwd=tmp_path, output=True, env={"TATD3_TRACKING_RETRY_S": "120"})  # fmt: skip
     db = tmp_path / "optuna.db"
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
@@ -643,7 +645,7 @@ def test_a_study_is_one_experiment_of_top_level_runs_on_a_real_server(tmp_path, 
         "seeds_per_trial": 2, "objective": {"aggregate": "last_k_mean", "k": 2},
         "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 1e-3, "log": True}},
     }))  # fmt: skip
-    out = run_cli("sweep", str(spec), "n_trials=4", "population=4", *FAST,
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=4", "population=4", *FAST,
                   "train.total_steps=400", "train.eval_every=200", "tracking.enabled=true",
                   f"tracking.uri={uri}", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr

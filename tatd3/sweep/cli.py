@@ -12,13 +12,14 @@ from tatd3 import command
 from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.process import default_threads
+from tatd3.spawned import check_workers
 from tatd3.sweep.checkpoint_store import check_checkpoint_store
 from tatd3.sweep.spec_checks import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
 
 SWEEP_KEYS = {
     "n_trials": 20,
-    "workers": 1,
+    "workers": "auto",
     "population": 1,
     "storage": "",
     "study": "",
@@ -88,15 +89,21 @@ def _checked_sweep(args: list[str]) -> tuple:
 
     spec = load_spec(args[0])
     opts, overrides = command.split_options(args[1:], SWEEP_KEYS, "sweep")
-    for key in ("n_trials", "workers", "population"):
+    for key in ("n_trials", "population"):
         if opts[key] < 1:
             raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 1")
     check_population_spec(spec, opts["population"])
+    workers = check_workers(opts["workers"])
     if spec.mode == "pbt":
-        if opts["workers"] != 1:
+        if workers not in (None, 1):
             raise UserError(f"workers={opts['workers']} is invalid for mode: pbt; allowed: 1")
         opts["population"] = spec.pbt.population
         opts["n_trials"] = spec.pbt.population  # one trial per member
+        workers = 1
+    opts["layout"] = ""
+    if workers is None:
+        workers, opts["layout"] = _auto_workers(opts)
+    opts["workers"] = workers
     check_checkpoint_store(opts["checkpoint_store"])
     opts["storage"] = opts["storage"] or DEFAULT_STORAGE
     opts["study"] = opts["study"] or spec.study
@@ -119,6 +126,16 @@ def _checked_sweep(args: list[str]) -> tuple:
         refuse_deleted_experiment(probe.tracking.uri, opts["study"], "study=<another name>")
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
     return spec, opts, overrides, probe
+
+
+def _auto_workers(opts: dict) -> tuple[int, str]:
+    """``workers=auto``: a worker a core (or a core's worth of ``threads=``), no more than
+    the trials, and what the sweep's first line says of it. One matrix product a core runs
+    faster than one split over cores at these sizes (docs/benchmarks.md, "Population
+    layouts")."""
+    cores = len(os.sched_getaffinity(0))
+    workers = max(1, min(cores // (opts["threads"] or 1), opts["n_trials"]))
+    return workers, f" (workers=auto: {cores} core(s))"
 
 
 def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: str):
@@ -168,7 +185,7 @@ def _describe_study(study, ctx, opts: dict, probe) -> None:
     study.set_metric_names([objective.metric_name(ctx.spec)])
     print(
         f"tatd3 sweep: {objective.describe(ctx)}; {opts['workers']} worker(s) x "
-        f"{ctx.threads} thread(s); "
+        f"{ctx.threads} thread(s){opts['layout']}; "
         + precision_note(probe.agent.precision, resolve_device(probe.device).type)
     )
 
