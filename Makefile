@@ -18,8 +18,8 @@ $(BIN)/python:
 # the bytecode pip would; pip, torch first, where uv cannot be had.
 $(STAMP): pyproject.toml | $(BIN)/python
 	( $(BIN)/pip install -q uv && $(BIN)/uv pip install -q --python $(BIN)/python \
-	    --compile-bytecode $(WHEELS) $(TORCH) -e ".[dev]" ) || \
-	( $(BIN)/pip install -q $(TORCH) && $(BIN)/pip install -q -e ".[dev]" )
+	    --compile-bytecode $(WHEELS) $(TORCH) -e ".[dev,ray]" ) || \
+	( $(BIN)/pip install -q $(TORCH) && $(BIN)/pip install -q -e ".[dev,ray]" )
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -273,7 +273,13 @@ def _run_bench(
             population, steps, learning_starts, result["update_flops"],
             ["fp32", "bf16"] if native_bf16() else ["fp32"],
         )  # fmt: skip
-        result["sweep_today_steps_per_s"] = two_processes("tatd3", steps, learning_starts)
+        # Two one-thread processes of one member each: the split row of a population the
+        # size of the cores, where there is one (2 cores), else measured here.
+        split = result["population_split"]
+        same = [r["member_steps_per_s"] for r in split if r["size"] == 2 and
+                r["precision"] == "fp32" and r["layout"].startswith("2 ")]  # fmt: skip
+        today = same[0] if same else two_processes("tatd3", steps, learning_starts)
+        result["sweep_today_steps_per_s"] = today
         result["sb3_two_processes_steps_per_s"] = two_processes("sb3", steps, learning_starts)
         result["machine"] = machine()
     return result

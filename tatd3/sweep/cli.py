@@ -14,6 +14,7 @@ from tatd3.masking import mask_uri
 from tatd3.process import default_threads
 from tatd3.spawned import check_workers
 from tatd3.sweep.checkpoint_store import check_checkpoint_store
+from tatd3.sweep.ray_launcher import check_launcher
 from tatd3.sweep.spec_checks import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
 
@@ -26,6 +27,8 @@ SWEEP_KEYS = {
     "threads": 0,
     "out": "",
     "checkpoint_store": "",
+    "launcher": "local",
+    "ray.address": "auto",
 }
 
 
@@ -40,7 +43,6 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
     spec, opts, overrides, probe = _checked_sweep(args)
     # Torch comes in here, after the last check of the command line.
     from tatd3.process import bf16_warning, native_bf16
-    from tatd3.sweep import workers
     from tatd3.sweep.study import create_study
 
     warning = bf16_warning([probe.agent.precision], native_bf16())
@@ -65,7 +67,7 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
 
             PbtRun(ctx).run()
         else:
-            workers.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
+            _run(ctx, opts, probe, poll)
     except KeyboardInterrupt:
         status = "KILLED"
         raise
@@ -76,6 +78,24 @@ def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
         bar.close()
         _close_sweep(ctx, study, status)
     return 0
+
+
+def _run(ctx, opts: dict, probe, poll) -> None:
+    """The workers: processes here, or tasks on a Ray cluster (``launcher=ray``)."""
+    if opts["launcher"] == "local":
+        from tatd3.sweep import workers
+
+        workers.run_workers(ctx, opts["n_trials"], opts["workers"], poll)
+        return
+    import ray
+
+    from tatd3.sweep.ray_launcher import run_ray_workers, task_context
+
+    try:
+        run_ray_workers(task_context(ctx), opts["n_trials"], opts["workers"], poll,
+                        cuda=probe.device == "cuda")  # fmt: skip
+    finally:
+        ray.shutdown()
 
 
 def _checked_sweep(args: list[str]) -> tuple:
@@ -100,9 +120,9 @@ def _checked_sweep(args: list[str]) -> tuple:
         opts["population"] = spec.pbt.population
         opts["n_trials"] = spec.pbt.population  # one trial per member
         workers = 1
-    opts["layout"] = ""
-    if workers is None:
-        workers, opts["layout"] = _auto_workers(opts)
+    opts["layout"], auto = "", workers is None
+    if auto:
+        workers, opts["layout"] = _auto_workers(opts)  # on a Ray cluster: its CPUs (_on_ray)
     opts["workers"] = workers
     check_checkpoint_store(opts["checkpoint_store"])
     opts["storage"] = opts["storage"] or DEFAULT_STORAGE
@@ -125,7 +145,32 @@ def _checked_sweep(args: list[str]) -> tuple:
 
         refuse_deleted_experiment(probe.tracking.uri, opts["study"], "study=<another name>")
     _refuse_changed_spec(opts["storage"], opts["study"], spec, overrides)
+    if spec.mode == "pbt" and opts["launcher"] != "local":
+        raise UserError(f"launcher={opts['launcher']} is invalid for mode: pbt; allowed: local")
+    address = check_launcher(opts, probe)
+    if address:
+        _on_ray(address, opts, auto)
     return spec, opts, overrides, probe
+
+
+def _on_ray(address: str, opts: dict, auto: bool) -> None:
+    """Connect to the cluster, check that every node can write the checkpoint store and open
+    the storage, and (``workers=auto``) size the workers to the cluster's CPUs."""
+    import ray
+
+    from tatd3.sweep.ray_launcher import connect, probe_nodes, without_password
+
+    connect(address)
+    try:
+        probe_nodes(Path(opts["checkpoint_store"]), without_password(opts["storage"]))
+    except BaseException:
+        ray.shutdown()
+        raise
+    opts["threads"] = opts["threads"] or 1  # a task's CPUs: one thread each unless asked
+    if auto:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        opts["workers"] = max(1, min(cpus // opts["threads"], opts["n_trials"]))
+        opts["layout"] = f" (workers=auto: {cpus} CPU(s) on the Ray cluster at {address})"
 
 
 def _auto_workers(opts: dict) -> tuple[int, str]:

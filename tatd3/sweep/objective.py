@@ -65,6 +65,8 @@ class SweepContext:
     """A folder every worker's machine can read: each trial's latest checkpoint (and best
     policy) is copied there, as ``<study>/trial_<n>/seed_<s>/``, so that a trial whose
     machine was lost goes on from it on another (``checkpoint_store=``)."""
+    node: str = ""
+    """The Ray node a worker task runs on (``launcher=ray``), recorded on its trials."""
 
 
 # How long a trial waits for a tracking server that does not answer (a restart) before it

@@ -64,6 +64,7 @@ class TrialSlots:
             ("worker_pid", os.getpid()),
             ("worker_host", socket.gethostname()),
             ("last_seen", time.time()),
+            *([("worker_node", ctx.node)] if ctx.node else []),
         ):
             trial.set_user_attr(key, value)
         base = ctx.make_config(self.overrides)

@@ -1,0 +1,198 @@
+"""``tatd3 sweep ... launcher=ray`` on a real Ray cluster on 127.0.0.1: a head node and a
+second node joined to it, 1 CPU each, each keeping its run dirs in a folder of its own
+(standing in for another machine's disk), with a real PostgreSQL storage."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import optuna
+import pytest
+import yaml
+from conftest import PG_PASSWORD, TINY, run_cli
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray")]
+
+SPEC = {
+    "study": "r",
+    "objective": {"metric": "eval/mean", "aggregate": "last_k_mean", "k": 2},
+    "sampler": {"name": "random", "seed": 0},
+    "pruner": {"name": "none"},
+    "seeds_per_trial": 1,
+    "base_overrides": ["tracking.video=false"],
+    "heartbeat": {"interval": 1, "grace": 4},
+    "params": {"agent.actor_lr": {"type": "float", "low": 1e-4, "high": 3e-3, "log": True}},
+}
+
+
+@pytest.fixture
+def cluster(request, tmp_path, monkeypatch):
+    """The cluster (Ray's own multi-node test cluster, ``ray.cluster_utils``), its second
+    node, and its temporary folder. Ray's local addressing binds every server to 127.0.0.1.
+    Each node's environment holds the database password (``PGPASSWORD``), unless the test
+    asks for nodes without it (``indirect`` param False); this process's does not."""
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    monkeypatch.delenv("PGPASSWORD", raising=False)
+    from ray.cluster_utils import Cluster
+
+    secret = {"PGPASSWORD": PG_PASSWORD} if getattr(request, "param", True) else {}
+    temp = Path(tempfile.mkdtemp(prefix="tr", dir="/tmp"))  # short: Ray's socket paths
+    head_env = {**secret, "TATD3_RUNS_DIR": str(tmp_path / "head_runs")}
+    head_args = {"num_cpus": 1, "include_dashboard": False, "temp_dir": str(temp),
+                 "env_vars": head_env}  # fmt: skip
+    made = Cluster(initialize_head=True, head_node_args=head_args)
+    node_env = {**secret, "TATD3_RUNS_DIR": str(tmp_path / "node_runs")}
+    second = made.add_node(num_cpus=1, env_vars=node_env)
+    made.wait_for_nodes()
+    yield made, second, temp
+    made.shutdown()
+    shutil.rmtree(temp, ignore_errors=True)
+
+
+def _spec(tmp_path: Path) -> Path:
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(SPEC))
+    return path
+
+
+def test_trials_run_on_both_nodes_and_no_password_reaches_ray(tmp_path, postgres, cluster):
+    made, second, temp = cluster
+    store = tmp_path / "store"
+    store.mkdir()
+    out = run_cli("sweep", str(_spec(tmp_path)), "launcher=ray", f"ray.address={made.address}",
+                  "n_trials=4", f"storage={postgres}", f"checkpoint_store={store}", *TINY,
+                  "tracking.enabled=false", cwd=tmp_path, process=True, timeout=600)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    first = next(line for line in out.stdout.splitlines() if line.startswith("tatd3 sweep:"))
+    assert "2 worker(s) x 1 thread(s) (workers=auto: 2 CPU(s) on the Ray cluster at " in first
+    study = optuna.load_study(study_name="r", storage=postgres)
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 4
+    nodes = {t.user_attrs["worker_node"] for t in done}
+    assert second.node_id in nodes and len(nodes) == 2, nodes
+    # Each node's run dirs on its own disk; the latest checkpoints in the shared store.
+    assert list((tmp_path / "node_runs" / "r").glob("trial_*/seed_*/summary.json"))
+    assert list((tmp_path / "head_runs" / "r").glob("trial_*/seed_*/summary.json"))
+    assert len(list((store / "r").glob("trial_*/seed_*/latest.pt"))) == 4
+    # The password is in no file Ray wrote (its logs, the tasks' output) nor in its job record.
+    for path in temp.rglob("*"):
+        if path.is_file() and not path.is_socket():
+            assert PG_PASSWORD.encode() not in path.read_bytes(), path
+    import ray
+
+    ray.init(address=made.address)
+    try:
+        jobs = ray._private.worker.global_worker.gcs_client.get_all_job_info()
+        records = [str(info) for info in jobs.values()]
+    finally:
+        ray.shutdown()
+    assert any("launcher=ray" in r for r in records), records
+    bad = [line for r in records for line in r.splitlines() if PG_PASSWORD in line]
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("cluster", [False], indirect=True)  # nodes without the password
+@pytest.mark.parametrize(
+    "case", ["sqlite storage", "unreachable address", "no checkpoint store", "no password there"]
+)
+def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, cluster, case):
+    made, _, _ = cluster
+    store = tmp_path / "store"
+    store.mkdir()
+    args = ["launcher=ray", f"ray.address={made.address}", f"storage={postgres}",
+            f"checkpoint_store={store}", *TINY, "tracking.enabled=false"]  # fmt: skip
+    needle = {
+        "sqlite storage": "is an sqlite file",
+        "unreachable address": "ray.address=127.0.0.1:9 (127.0.0.1:9) does not answer",
+        "no checkpoint store": "launcher=ray needs checkpoint_store=",
+        # The password in storage= stays on this machine: nodes without one cannot open it.
+        "no password there": "cannot be opened there",
+    }[case]
+    if case == "sqlite storage":
+        args[2] = f"storage=sqlite:///{tmp_path / 'optuna.db'}"
+    elif case == "unreachable address":
+        args[1] = "ray.address=127.0.0.1:9"
+    elif case == "no checkpoint store":
+        args.pop(3)
+    # It connects to the cluster: a process of its own, as a user's.
+    out = run_cli("sweep", str(_spec(tmp_path)), *args, cwd=tmp_path, process=True)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+    assert PG_PASSWORD not in out.stderr
+    assert "r" not in optuna.get_all_study_names(postgres)
+    assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "runs").exists()
+
+
+def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
+    """The second node's processes SIGKILLed mid-trial (Ray's ``remove_node``, not graceful):
+    its trial is failed, queued again, and continued on the head from its checkpoint in the
+    store (the head cannot see the lost node's run dirs); the study ends with exact accounting
+    and the continued trial's evaluations equal an uninterrupted run's."""
+    import time
+
+    made, second, _ = cluster
+    points = [{"agent.actor_lr": 1e-3}, {"agent.actor_lr": 2e-3}]
+    spec = _spec(tmp_path)
+    spec.write_text(yaml.safe_dump({**SPEC, "enqueue": points}))
+    budget = [*TINY, "train.total_steps=1500", "train.eval_every=300",
+              "train.checkpoint_every=300", "tracking.enabled=false"]  # fmt: skip
+    whole = run_cli(
+        "sweep",
+        str(spec),
+        "workers=1",
+        "n_trials=2",
+        *budget,
+        f"storage=sqlite:///{tmp_path / 'whole.db'}",
+        "out=whole",
+        cwd=tmp_path,
+    )
+    assert whole.returncode == 0, whole.stderr
+    reference = {
+        t.params["agent.actor_lr"]: t
+        for t in optuna.load_study(
+            study_name="r", storage=f"sqlite:///{tmp_path / 'whole.db'}"
+        ).trials
+    }
+    store = tmp_path / "store"
+    store.mkdir()
+    from conftest import start_cli
+
+    proc = start_cli("sweep", str(spec), "launcher=ray", f"ray.address={made.address}",
+                     "n_trials=2", f"storage={postgres}", f"checkpoint_store={store}", *budget,
+                     cwd=tmp_path, output=True)  # fmt: skip
+    deadline, victim = time.time() + 400, None
+    while victim is None and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        try:
+            trials = optuna.load_study(study_name="r", storage=postgres).trials
+        except KeyError:  # not created yet
+            continue
+        for t in trials:
+            seeds = t.user_attrs.get("seeds", [])
+            stored = [store / "r" / f"trial_{t.number:04d}" / f"seed_{s}" / "latest.pt"
+                      for s in seeds]  # fmt: skip
+            if (
+                t.user_attrs.get("worker_node") == second.node_id
+                and seeds
+                and all(p.is_file() for p in stored)
+                and t.state == optuna.trial.TrialState.RUNNING
+            ):
+                victim = t
+    assert victim is not None, proc.communicate(timeout=5)
+    made.remove_node(second, allow_graceful=False)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    trials = optuna.load_study(study_name="r", storage=postgres).trials
+    states = sorted(t.state.name for t in trials)
+    assert states == ["COMPLETE", "COMPLETE", "FAIL"], states
+    retry = next(t for t in trials if t.user_attrs.get("retry_of") == victim.number)
+    assert retry.state == optuna.trial.TrialState.COMPLETE
+    assert retry.user_attrs["worker_node"] != second.node_id
+    assert not (tmp_path / "head_runs" / "r" / f"trial_{victim.number:04d}").exists()
+    same = reference[retry.params["agent.actor_lr"]]
+    assert retry.intermediate_values == same.intermediate_values
+    assert retry.value == same.value
