@@ -4,6 +4,8 @@ second node joined to it, 1 CPU each, each keeping its run dirs in a folder of i
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -27,56 +29,72 @@ SPEC = {
 }
 
 
-@pytest.fixture
-def cluster(request, tmp_path, monkeypatch):
-    """The cluster (Ray's own multi-node test cluster, ``ray.cluster_utils``), its second
+@contextlib.contextmanager
+def _cluster(runs: Path, password: bool):
+    """Ray's own multi-node test cluster (``ray.cluster_utils``): the cluster, its second
     node, and its temporary folder. Ray's local addressing binds every server to 127.0.0.1.
-    Each node's environment holds the database password (``PGPASSWORD``), unless the test
-    asks for nodes without it (``indirect`` param False); this process's does not."""
-    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    monkeypatch.delenv("PGPASSWORD", raising=False)
+    Each node's environment holds the database password (``PGPASSWORD``) where ``password``;
+    this process's never does."""
+    env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    kept = {k: os.environ.get(k) for k in [*env, "PGPASSWORD"]}
+    os.environ.update(env)
+    os.environ.pop("PGPASSWORD", None)
     from ray.cluster_utils import Cluster
 
-    secret = {"PGPASSWORD": PG_PASSWORD} if getattr(request, "param", True) else {}
+    secret = {"PGPASSWORD": PG_PASSWORD} if password else {}
     temp = Path(tempfile.mkdtemp(prefix="tr", dir="/tmp"))  # short: Ray's socket paths
-    head_env = {**secret, "TATD3_RUNS_DIR": str(tmp_path / "head_runs")}
     head_args = {"num_cpus": 1, "include_dashboard": False, "temp_dir": str(temp),
-                 "env_vars": head_env}  # fmt: skip
+                 "env_vars": {**secret, "TATD3_RUNS_DIR": str(runs / "head_runs")}}  # fmt: skip
     made = Cluster(initialize_head=True, head_node_args=head_args)
-    node_env = {**secret, "TATD3_RUNS_DIR": str(tmp_path / "node_runs")}
+    node_env = {**secret, "TATD3_RUNS_DIR": str(runs / "node_runs")}
     second = made.add_node(num_cpus=1, env_vars=node_env)
     made.wait_for_nodes()
-    yield made, second, temp
-    made.shutdown()
-    shutil.rmtree(temp, ignore_errors=True)
+    try:
+        yield made, second, temp
+    finally:
+        made.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+        for k, v in kept.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
 
 
-def _spec(tmp_path: Path) -> Path:
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """One cluster for the module's tests (a start costs 15 s); the lost-node test, which
+    removes its second node, comes last. Each node keeps its run dirs in a folder of its own,
+    under ``runs`` (``cluster[3]``)."""
+    runs = tmp_path_factory.mktemp("ray_runs")
+    with _cluster(runs, password=True) as (made, second, temp):
+        yield made, second, temp, runs
+
+
+def _spec(tmp_path: Path, study: str, **more) -> Path:
+    """A study of its own name per test: the module's nodes keep one run-dir folder each."""
     path = tmp_path / "s.yaml"
-    path.write_text(yaml.safe_dump(SPEC))
+    path.write_text(yaml.safe_dump({**SPEC, "study": study, **more}))
     return path
 
 
 def test_trials_run_on_both_nodes_and_no_password_reaches_ray(tmp_path, postgres, cluster):
-    made, second, temp = cluster
+    made, second, temp, runs = cluster
     store = tmp_path / "store"
     store.mkdir()
-    out = run_cli("sweep", str(_spec(tmp_path)), "launcher=ray", f"ray.address={made.address}",
-                  "n_trials=4", f"storage={postgres}", f"checkpoint_store={store}", *TINY,
+    spec = _spec(tmp_path, "both")
+    out = run_cli("sweep", str(spec), "launcher=ray", f"ray.address={made.address}", "n_trials=4",
+                  f"storage={postgres}", f"checkpoint_store={store}", *TINY,
                   "tracking.enabled=false", cwd=tmp_path, process=True, timeout=600)  # fmt: skip
     assert out.returncode == 0, out.stderr
     first = next(line for line in out.stdout.splitlines() if line.startswith("tatd3 sweep:"))
     assert "2 worker(s) x 1 thread(s) (workers=auto: 2 CPU(s) on the Ray cluster at " in first
-    study = optuna.load_study(study_name="r", storage=postgres)
+    study = optuna.load_study(study_name="both", storage=postgres)
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(done) == 4
     nodes = {t.user_attrs["worker_node"] for t in done}
     assert second.node_id in nodes and len(nodes) == 2, nodes
     # Each node's run dirs on its own disk; the latest checkpoints in the shared store.
-    assert list((tmp_path / "node_runs" / "r").glob("trial_*/seed_*/summary.json"))
-    assert list((tmp_path / "head_runs" / "r").glob("trial_*/seed_*/summary.json"))
-    assert len(list((store / "r").glob("trial_*/seed_*/latest.pt"))) == 4
+    assert list((runs / "node_runs" / "both").glob("trial_*/seed_*/summary.json"))
+    assert list((runs / "head_runs" / "both").glob("trial_*/seed_*/summary.json"))
+    assert len(list((store / "both").glob("trial_*/seed_*/latest.pt"))) == 4
     # The password is in no file Ray wrote (its logs, the tasks' output) nor in its job record.
     for path in temp.rglob("*"):
         if path.is_file() and not path.is_socket():
@@ -94,15 +112,13 @@ def test_trials_run_on_both_nodes_and_no_password_reaches_ray(tmp_path, postgres
     assert not bad, bad
 
 
-@pytest.mark.parametrize("cluster", [False], indirect=True)  # nodes without the password
 @pytest.mark.parametrize(
     "case", ["sqlite storage", "unreachable address", "no checkpoint store", "no password there"]
 )
-def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, cluster, case):
-    made, _, _ = cluster
+def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
     store = tmp_path / "store"
     store.mkdir()
-    args = ["launcher=ray", f"ray.address={made.address}", f"storage={postgres}",
+    args = ["launcher=ray", "ray.address=127.0.0.1:9", f"storage={postgres}",
             f"checkpoint_store={store}", *TINY, "tracking.enabled=false"]  # fmt: skip
     needle = {
         "sqlite storage": "is an sqlite file",
@@ -113,18 +129,57 @@ def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, cluster
     }[case]
     if case == "sqlite storage":
         args[2] = f"storage=sqlite:///{tmp_path / 'optuna.db'}"
-    elif case == "unreachable address":
-        args[1] = "ray.address=127.0.0.1:9"
     elif case == "no checkpoint store":
         args.pop(3)
-    # It connects to the cluster: a process of its own, as a user's.
-    out = run_cli("sweep", str(_spec(tmp_path)), *args, cwd=tmp_path, process=True)
+    with contextlib.ExitStack() as stack:
+        if case == "no password there":  # a cluster of its own, its nodes without it
+            made, _, _ = stack.enter_context(_cluster(tmp_path, password=False))
+            args[1] = f"ray.address={made.address}"
+        # It connects to the cluster: a process of its own, as a user's.
+        out = run_cli("sweep", str(_spec(tmp_path, "bad")), *args, cwd=tmp_path, process=True)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
     assert PG_PASSWORD not in out.stderr
-    assert "r" not in optuna.get_all_study_names(postgres)
+    assert "bad" not in optuna.get_all_study_names(postgres)
     assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "runs").exists()
+    assert [p.name for p in store.iterdir()] == []
+
+
+def test_sigterm_cancels_the_tasks_and_the_same_command_continues_their_trials(
+    tmp_path, postgres, cluster
+):
+    import signal
+    import time
+
+    from conftest import start_cli
+
+    made, _, _, _ = cluster
+    store = tmp_path / "store"
+    store.mkdir()
+    spec = _spec(tmp_path, "term")
+    args = [str(spec), "launcher=ray", f"ray.address={made.address}", "n_trials=2",
+            f"storage={postgres}", f"checkpoint_store={store}", *TINY, "tracking.enabled=false",
+            "train.total_steps=1500", "train.eval_every=300",
+            "train.checkpoint_every=300"]  # fmt: skip
+    proc = start_cli("sweep", *args, cwd=tmp_path, output=True)
+    deadline = time.time() + 400
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        stored = list((store / "term").glob("trial_*/seed_*/latest.pt"))
+        if len({p.parent.parent for p in stored}) == 2:  # both trials have a checkpoint there
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    trials = optuna.load_study(study_name="term", storage=postgres).trials
+    assert not [t for t in trials if t.state == optuna.trial.TrialState.RUNNING]
+    assert sorted(t.state.name for t in trials) == ["FAIL", "FAIL", "WAITING", "WAITING"]
+    again = run_cli("sweep", *args, cwd=tmp_path, process=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    trials = optuna.load_study(study_name="term", storage=postgres).trials
+    done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 2 and all(t.user_attrs["continued_from"]["step"] >= 300 for t in done)
 
 
 def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
@@ -134,11 +189,10 @@ def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, p
     and the continued trial's evaluations equal an uninterrupted run's."""
     import time
 
-    made, second, _ = cluster
+    made, second, _, runs = cluster
     points = [{"agent.actor_lr": 1e-3}, {"agent.actor_lr": 2e-3}]
-    spec = _spec(tmp_path)
-    spec.write_text(yaml.safe_dump({**SPEC, "enqueue": points}))
-    budget = [*TINY, "train.total_steps=1500", "train.eval_every=300",
+    spec = _spec(tmp_path, "lost", enqueue=points)
+    budget = [*TINY, "train.total_steps=1200", "train.eval_every=300",
               "train.checkpoint_every=300", "tracking.enabled=false"]  # fmt: skip
     whole = run_cli(
         "sweep",
@@ -154,7 +208,7 @@ def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, p
     reference = {
         t.params["agent.actor_lr"]: t
         for t in optuna.load_study(
-            study_name="r", storage=f"sqlite:///{tmp_path / 'whole.db'}"
+            study_name="lost", storage=f"sqlite:///{tmp_path / 'whole.db'}"
         ).trials
     }
     store = tmp_path / "store"
@@ -168,12 +222,12 @@ def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, p
     while victim is None and time.time() < deadline and proc.poll() is None:
         time.sleep(0.5)
         try:
-            trials = optuna.load_study(study_name="r", storage=postgres).trials
+            trials = optuna.load_study(study_name="lost", storage=postgres).trials
         except KeyError:  # not created yet
             continue
         for t in trials:
             seeds = t.user_attrs.get("seeds", [])
-            stored = [store / "r" / f"trial_{t.number:04d}" / f"seed_{s}" / "latest.pt"
+            stored = [store / "lost" / f"trial_{t.number:04d}" / f"seed_{s}" / "latest.pt"
                       for s in seeds]  # fmt: skip
             if (
                 t.user_attrs.get("worker_node") == second.node_id
@@ -186,13 +240,16 @@ def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, p
     made.remove_node(second, allow_graceful=False)
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
-    trials = optuna.load_study(study_name="r", storage=postgres).trials
+    trials = optuna.load_study(study_name="lost", storage=postgres).trials
     states = sorted(t.state.name for t in trials)
     assert states == ["COMPLETE", "COMPLETE", "FAIL"], states
     retry = next(t for t in trials if t.user_attrs.get("retry_of") == victim.number)
     assert retry.state == optuna.trial.TrialState.COMPLETE
     assert retry.user_attrs["worker_node"] != second.node_id
-    assert not (tmp_path / "head_runs" / "r" / f"trial_{victim.number:04d}").exists()
+    # From the store (the head never had the lost trial's run dir), at a checkpoint.
+    assert not (runs / "head_runs" / "lost" / f"trial_{victim.number:04d}").exists()
+    assert retry.user_attrs["continued_from"]["trial"] == victim.number
+    assert retry.user_attrs["continued_from"]["step"] >= 300
     same = reference[retry.params["agent.actor_lr"]]
     assert retry.intermediate_values == same.intermediate_values
     assert retry.value == same.value
