@@ -35,7 +35,10 @@ def _cluster(runs: Path, password: bool):
     node, and its temporary folder. Ray's local addressing binds every server to 127.0.0.1.
     Each node's environment holds the database password (``PGPASSWORD``) where ``password``;
     this process's never does."""
-    env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    # Ray runs its task workers at nice 15 by default: beside the suite's other worker they
+    # would wait for a core far longer than the tests allow.
+    env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
+           "RAY_worker_niceness": "0"}  # fmt: skip
     kept = {k: os.environ.get(k) for k in [*env, "PGPASSWORD"]}
     os.environ.update(env)
     os.environ.pop("PGPASSWORD", None)
