@@ -84,7 +84,7 @@ def run_split(config: Config, run_dir: Path, command_line: str, parts: int, thre
     write_json(run_dir / SPLIT, {"population": pop_id, "threads": threads, "groups": groups})
     jobs = [(raw, run_dir, g["dir"], g["members"], pop_id, command_line, None, threads)
             for g in groups]  # fmt: skip
-    _spawn(jobs, [g["dir"] for g in groups])
+    _spawn(run_dir, jobs, [g["dir"] for g in groups])
     return gather(run_dir)
 
 
@@ -94,24 +94,22 @@ def resume_split(run_dir: Path, overrides: list[str], command_line: str):
     from tatd3.launch import resumed_config
 
     plan = json.loads((run_dir / SPLIT).read_text())
-    threads = plan["threads"]
-    for item in overrides:
-        if item.startswith("train.threads="):
-            threads = int(item.partition("=")[2]) or threads
     top = {"config": _top_config(run_dir), "step": 0, "episode_returns": []}
-    raw = to_dict(resumed_config(top, run_dir, overrides))
+    raw = to_dict(resumed_config(top, run_dir, overrides))  # checks the overrides
+    asked = any(o.startswith("train.threads=") for o in overrides)
+    threads = raw["train"]["threads"] if asked and raw["train"]["threads"] else plan["threads"]
     raw["train"]["threads"] = threads
     jobs, names = [], []
     for g in plan["groups"]:
         state = _state(run_dir / g["dir"])
-        if state == "finished":
+        if state == "finished" and not overrides:  # a larger budget extends finished parts
             continue
-        how = overrides if state == "checkpointed" else None
+        how = overrides if state != "fresh" else None
         jobs.append((raw, run_dir, g["dir"], g["members"], plan["population"], command_line,
                      how, threads))  # fmt: skip
         names.append(g["dir"])
     if jobs:
-        _spawn(jobs, names)
+        _spawn(run_dir, jobs, names)
     return gather(run_dir)
 
 
@@ -135,7 +133,6 @@ def gather(run_dir: Path) -> tuple[list[Path], list[dict | None], list[dict]]:
 
 
 def _summary(run_dir: Path) -> dict | None:
-
     path = Path(run_dir) / "summary.json"
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -165,14 +162,16 @@ def _top_config(run_dir: Path) -> dict:
     return yaml.safe_load(path.read_text())
 
 
-def _spawn(jobs: list[tuple], names: list[str]) -> None:
+def _spawn(run_dir: Path, jobs: list[tuple], names: list[str]) -> None:
     """Each part in a process of its own; a signal to this one stops each at a checkpoint."""
+    from tatd3.launch import resume_command
     from tatd3.process import StopAtCheckpoint
     from tatd3.spawned import run_spawned
 
     codes, got = run_spawned(_part_main, jobs, [f"tatd3-train-{n}" for n in names], FORWARD)
     if got or 130 in codes:
-        raise StopAtCheckpoint("stopped at a checkpoint (each population)")
+        raise StopAtCheckpoint(f"stopped at a checkpoint (each population) in {run_dir}",
+                               resume=resume_command(run_dir))  # fmt: skip
     if any(code != 0 for code in codes):
         raise RuntimeError(f"train: population processes exited with codes {codes}")
 
