@@ -66,9 +66,9 @@ TINY = [
 # Longest first: the two workers take tests in this order (--dist loadgroup), so the suite
 # ends on short tests rather than on one worker's 80 s integration test while the other
 # waits. The analysis store (one worker builds it and runs its group) goes first of all.
-SLOW_FIRST = ["test_analysis.py", "test_sweep.py", "test_tracking.py", "test_faults.py",
-              "test_publish.py", "test_population.py", "test_train.py", "test_bench.py",
-              "test_cli.py"]  # fmt: skip
+SLOW_FIRST = ["test_analysis.py", "test_ray.py", "test_compare.py", "test_sweep.py",
+              "test_tracking.py", "test_faults.py", "test_publish.py", "test_population.py",
+              "test_train.py", "test_bench.py", "test_cli.py"]  # fmt: skip
 
 
 def pytest_collection_modifyitems(items):

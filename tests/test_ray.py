@@ -163,7 +163,7 @@ def test_sigterm_cancels_the_tasks_and_the_same_command_continues_their_trials(
     spec = _spec(tmp_path, "term")
     args = [str(spec), "launcher=ray", f"ray.address={made.address}", "n_trials=2",
             f"storage={postgres}", f"checkpoint_store={store}", *TINY, "tracking.enabled=false",
-            "train.total_steps=1500", "train.eval_every=300",
+            "train.total_steps=900", "train.eval_every=300",
             "train.checkpoint_every=300"]  # fmt: skip
     proc = start_cli("sweep", *args, cwd=tmp_path, output=True)
     deadline = time.time() + 400
