@@ -163,14 +163,15 @@ def test_sigterm_cancels_the_tasks_and_the_same_command_continues_their_trials(
     spec = _spec(tmp_path, "term")
     args = [str(spec), "launcher=ray", f"ray.address={made.address}", "n_trials=2",
             f"storage={postgres}", f"checkpoint_store={store}", *TINY, "tracking.enabled=false",
-            "train.total_steps=900", "train.eval_every=300",
+            "train.total_steps=3000", "train.eval_every=300",
             "train.checkpoint_every=300"]  # fmt: skip
     proc = start_cli("sweep", *args, cwd=tmp_path, output=True)
     deadline = time.time() + 400
     while time.time() < deadline and proc.poll() is None:
         time.sleep(0.5)
         stored = list((store / "term").glob("trial_*/seed_*/latest.pt"))
-        if len({p.parent.parent for p in stored}) == 2:  # both trials have a checkpoint there
+        # Both trials have a checkpoint there, with most of their 3,000 steps to go.
+        if len({p.parent.parent for p in stored}) == 2:
             break
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
