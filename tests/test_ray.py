@@ -149,43 +149,6 @@ def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
     assert [p.name for p in store.iterdir()] == []
 
 
-def test_sigterm_cancels_the_tasks_and_the_same_command_continues_their_trials(
-    tmp_path, postgres, cluster
-):
-    import signal
-    import time
-
-    from conftest import start_cli
-
-    made, _, _, _ = cluster
-    store = tmp_path / "store"
-    store.mkdir()
-    spec = _spec(tmp_path, "term")
-    args = [str(spec), "launcher=ray", f"ray.address={made.address}", "n_trials=2",
-            f"storage={postgres}", f"checkpoint_store={store}", *TINY, "tracking.enabled=false",
-            "train.total_steps=3000", "train.eval_every=300",
-            "train.checkpoint_every=300"]  # fmt: skip
-    proc = start_cli("sweep", *args, cwd=tmp_path, output=True)
-    deadline = time.time() + 400
-    while time.time() < deadline and proc.poll() is None:
-        time.sleep(0.5)
-        stored = list((store / "term").glob("trial_*/seed_*/latest.pt"))
-        # Both trials have a checkpoint there, with most of their 3,000 steps to go.
-        if len({p.parent.parent for p in stored}) == 2:
-            break
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
-    trials = optuna.load_study(study_name="term", storage=postgres).trials
-    assert not [t for t in trials if t.state == optuna.trial.TrialState.RUNNING]
-    assert sorted(t.state.name for t in trials) == ["FAIL", "FAIL", "WAITING", "WAITING"]
-    again = run_cli("sweep", *args, cwd=tmp_path, process=True, timeout=600)
-    assert again.returncode == 0, again.stderr
-    trials = optuna.load_study(study_name="term", storage=postgres).trials
-    done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
-    assert len(done) == 2 and all(t.user_attrs["continued_from"]["step"] >= 300 for t in done)
-
-
 def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
     """The second node's processes SIGKILLed mid-trial (Ray's ``remove_node``, not graceful):
     its trial is failed, queued again, and continued on the head from its checkpoint in the

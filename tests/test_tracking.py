@@ -104,7 +104,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
         *FAST,
         "tracking.enabled=true",
         "tracking.video=false",
-        "train.total_steps=1600",
+        "train.total_steps=2000",
         "train.log_every=100",
         "train.checkpoint_every=1000",
         "agent.hidden_sizes=[256,256]",
@@ -119,7 +119,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
         if latest.exists():
             _, found = runs(uri)
             sent = steps_of(MlflowClient(uri), found[0].info.run_id, "train/critic_loss")
-            if sent and max(sent) >= 1300:  # metrics past the checkpoint at 1000 were sent
+            if sent and max(sent) >= 1100:  # metrics past the checkpoint at 1000 were sent
                 break
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
@@ -144,11 +144,11 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
     # Two processes on one machine: it is named once, in the run and in its summary.
     assert found[0].data.tags["machines"] == machine_name()
     assert json.loads((run_dir / "summary.json").read_text())["machines"] == [machine_name()]
-    episodes = list(range(200, 1601, 200))
+    episodes = list(range(200, 2001, 200))
     if replay == "exact":  # nothing sent twice, no marker
         assert steps_of(client, run_id, "train/episode_return") == episodes
-        assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 1601, 100))
-        assert steps_of(client, run_id, "eval/mean") == [*range(300, 1600, 300), 1600]
+        assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 2001, 100))
+        assert steps_of(client, run_id, "eval/mean") == [*range(300, 2000, 300), 2000]
         assert RESUMED_KEY not in found[0].data.metrics
     else:  # the killed process's points after the checkpoint are superseded, and dropped
         assert steps_of(client, run_id, RESUMED_KEY) == [1000]
