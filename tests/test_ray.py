@@ -42,7 +42,11 @@ def _cluster(runs: Path, password: bool):
     kept = {k: os.environ.get(k) for k in [*env, "PGPASSWORD"]}
     os.environ.update(env)
     os.environ.pop("PGPASSWORD", None)
+    from ray._common.utils import get_default_ray_temp_dir
     from ray.cluster_utils import Cluster
+
+    # Where the cluster writes its address for `ray.address=auto` (not made on a new machine).
+    os.makedirs(get_default_ray_temp_dir(), exist_ok=True)
 
     secret = {"PGPASSWORD": PG_PASSWORD} if password else {}
     temp = Path(tempfile.mkdtemp(prefix="tr", dir="/tmp"))  # short: Ray's socket paths

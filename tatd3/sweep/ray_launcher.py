@@ -71,7 +71,9 @@ def _answering(address: str) -> str:
     given = address
     if address == "auto":
         address = os.environ.get("RAY_ADDRESS", "")
-        latest = Path(os.environ.get("TMPDIR", "/tmp")) / "ray" / "ray_current_cluster"
+        from ray._common.utils import get_ray_address_file
+
+        latest = Path(get_ray_address_file(None))  # where `ray start` writes it
         if not address and latest.is_file():
             address = latest.read_text().strip()
         if not address:
