@@ -13,17 +13,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import sys
 from pathlib import Path
 
 from tatd3 import command, notices
 from tatd3.errors import UserError
 
 SPLIT = "workers.json"
-# Every signal the compare gets asks each population for a checkpoint and a stop.
-FORWARD = {signal.SIGINT: signal.SIGUSR1, signal.SIGTERM: signal.SIGUSR1,
-           signal.SIGUSR1: signal.SIGUSR1}  # fmt: skip
 
 
 def unfinished(dirs: list[Path], runs) -> list[int]:
@@ -118,13 +113,13 @@ def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> Non
     """Each group in a process of its own; a signal to the compare stops each at a
     checkpoint, and the compare stops when they have."""
     from tatd3.process import StopAtCheckpoint
-    from tatd3.spawned import run_spawned
+    from tatd3.spawned import STOP_AT_CHECKPOINT, run_spawned
 
     threads = {d: max(command.load_config(plan["runs"][i]["overrides"]).train.threads
                       for i in idx) for d, idx in groups}  # fmt: skip
     jobs = [(plan, Path(d), dirs, idx, command_line, threads[d]) for d, idx in groups]
     names = [f"tatd3-compare-{Path(d).name}" for d, _ in groups]
-    codes, got = run_spawned(_group_main, jobs, names, FORWARD)
+    codes, got = run_spawned(_group_main, jobs, names, STOP_AT_CHECKPOINT)
     if got or 130 in codes:
         raise StopAtCheckpoint("stopped at a checkpoint (each population)")
     if any(code != 0 for code in codes):
@@ -132,29 +127,10 @@ def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> Non
 
 
 def _group_main(plan, pop_dir, dirs, idx, command_line, threads, parent) -> None:
-    """A spawned population's main: its exit status says how it ended (130: stopped at a
-    checkpoint on a signal, or because its parent died; 1: failed, its traceback on
-    stderr)."""
-    from tatd3.config import register_configs
-    from tatd3.masking import masked_console
-    from tatd3.process import limit_threads, stop_at_checkpoint_on_signals
-    from tatd3.spawned import watch_parent
+    """A spawned population's main (:func:`tatd3.spawned.population_child`)."""
+    from tatd3.spawned import population_child
 
-    limit_threads(threads)
-    register_configs()
-    stop_at_checkpoint_on_signals()
-    watch_parent(parent, signal.SIGUSR1)
-    notices.show_on_console()
-    with masked_console():
-        try:
-            train_group(plan, pop_dir, dirs, idx, command_line)
-        except KeyboardInterrupt:
-            raise SystemExit(130) from None
-        except Exception:  # what failed, for the log (masked, as all this process prints)
-            import traceback
-
-            sys.stderr.write(traceback.format_exc())
-            raise SystemExit(1) from None
+    population_child(threads, parent, lambda: train_group(plan, pop_dir, dirs, idx, command_line))
 
 
 def _training_plan(plan: dict, todo: list[int]) -> dict:

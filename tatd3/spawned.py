@@ -14,6 +14,10 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
+# Every signal a parent of populations gets asks each of them for a checkpoint and a stop.
+STOP_AT_CHECKPOINT = {signal.SIGINT: signal.SIGUSR1, signal.SIGTERM: signal.SIGUSR1,
+                      signal.SIGUSR1: signal.SIGUSR1}  # fmt: skip
+
 
 def check_workers(value) -> int | None:
     """``workers=``: a count of processes, or ``auto`` (None: chosen when training starts)."""
@@ -93,3 +97,36 @@ def _send(procs, sig: int) -> None:
                 os.kill(p.pid, sig)
             except ProcessLookupError:
                 pass
+
+
+def population_child(threads: int, parent: int, body: Callable[[], None]) -> None:
+    """A spawned population's main around ``body``: its threads, configs, signals (each stops
+    it at a checkpoint, as its parent's death does) and masked output. Its exit status says
+    how it ended: 130, stopped at a checkpoint; 1, failed, with one line (training diverged)
+    or its traceback on stderr."""
+    import sys
+
+    from tatd3 import notices
+    from tatd3.config import register_configs
+    from tatd3.errors import NonFiniteError
+    from tatd3.masking import masked_console
+    from tatd3.process import limit_threads, stop_at_checkpoint_on_signals
+
+    limit_threads(threads)
+    register_configs()
+    stop_at_checkpoint_on_signals()
+    watch_parent(parent, signal.SIGUSR1)
+    notices.show_on_console()
+    with masked_console():
+        try:
+            body()
+        except KeyboardInterrupt:
+            raise SystemExit(130) from None
+        except NonFiniteError as exc:
+            sys.stderr.write(f"tatd3: training diverged: {exc}\n")
+            raise SystemExit(1) from None
+        except Exception:  # what failed, for the log (masked, as all this process prints)
+            import traceback
+
+            sys.stderr.write(traceback.format_exc())
+            raise SystemExit(1) from None

@@ -18,18 +18,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import sys
 from pathlib import Path
 
-from tatd3 import notices
 from tatd3.config import Config, from_dict, to_dict
-from tatd3.errors import NonFiniteError, UserError
+from tatd3.errors import UserError
 
 SPLIT = "workers.json"
-# Every signal the command gets asks each part for a checkpoint and a stop.
-FORWARD = {signal.SIGINT: signal.SIGUSR1, signal.SIGTERM: signal.SIGUSR1,
-           signal.SIGUSR1: signal.SIGUSR1}  # fmt: skip
 
 
 def layout(config: Config, members: list[Config]) -> tuple[int, int, str]:
@@ -166,9 +160,10 @@ def _spawn(run_dir: Path, jobs: list[tuple], names: list[str]) -> None:
     """Each part in a process of its own; a signal to this one stops each at a checkpoint."""
     from tatd3.launch import resume_command
     from tatd3.process import StopAtCheckpoint
-    from tatd3.spawned import run_spawned
+    from tatd3.spawned import STOP_AT_CHECKPOINT, run_spawned
 
-    codes, got = run_spawned(_part_main, jobs, [f"tatd3-train-{n}" for n in names], FORWARD)
+    titles = [f"tatd3-train-{n}" for n in names]
+    codes, got = run_spawned(_part_main, jobs, titles, STOP_AT_CHECKPOINT)
     if got or 130 in codes:
         raise StopAtCheckpoint(f"stopped at a checkpoint (each population) in {run_dir}",
                                resume=resume_command(run_dir))  # fmt: skip
@@ -177,35 +172,19 @@ def _spawn(run_dir: Path, jobs: list[tuple], names: list[str]) -> None:
 
 
 def _part_main(raw, run_dir, name, idx, pop_id, command_line, overrides, threads, parent):
-    """A part's main. ``overrides`` None: it starts (anew); else it resumes with them. Its
-    exit status says how it ended (130: stopped at a checkpoint on a signal or because its
-    parent died; 1: failed, with one line or its traceback on stderr)."""
-    from tatd3.config import register_configs
-    from tatd3.masking import masked_console
-    from tatd3.process import limit_threads, stop_at_checkpoint_on_signals
-    from tatd3.spawned import watch_parent
+    """A part's main (:func:`tatd3.spawned.population_child`), logging to its own
+    ``train.log``. ``overrides`` None: it starts (anew); else it resumes with them."""
+    from tatd3.spawned import population_child
     from tatd3.train_cli import job_log
 
-    limit_threads(threads)
-    register_configs()
-    stop_at_checkpoint_on_signals()
-    watch_parent(parent, signal.SIGUSR1)
-    notices.show_on_console()
     pop_dir = Path(run_dir) / name
-    with masked_console(), job_log(pop_dir):
-        try:
+
+    def body() -> None:
+        with job_log(pop_dir):
             _train_part(from_dict(raw), Path(run_dir), pop_dir, idx, pop_id, command_line,
                         overrides)  # fmt: skip
-        except KeyboardInterrupt:
-            raise SystemExit(130) from None
-        except NonFiniteError as exc:
-            sys.stderr.write(f"tatd3: training diverged: {exc}\n")
-            raise SystemExit(1) from None
-        except Exception:  # what failed, for the log (masked, as all this process prints)
-            import traceback
 
-            sys.stderr.write(traceback.format_exc())
-            raise SystemExit(1) from None
+    population_child(threads, parent, body)
 
 
 def _train_part(config, run_dir, pop_dir, idx, pop_id, command_line, overrides) -> None:
