@@ -55,6 +55,8 @@ KEYS = {
     "out": "runs/compare",
     "plan_only": False,
     "workers": "auto",
+    "launcher": "local",
+    "ray.address": "auto",
 }
 MEASURES = ("train_mean_at_episode", "last_k_mean", "best", "final", "eval_auc")
 # The measures that say where a seed got to, which a success (at or above threshold=) reads.
@@ -64,10 +66,13 @@ SUCCESS_MEASURES = MEASURES[:4]
 def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     """tatd3 compare arms.<name>=<experiment or "k=v ..."> ... control=<experiment or
     "k=v ..."> seeds=N|auto [max_seeds= block=5 first_seed=2000 measure= threshold=
-    name=compare out=runs/compare plan_only=false workers=auto] [overrides for every arm]
+    name=compare out=runs/compare plan_only=false workers=auto launcher=local
+    ray.address=auto] [overrides for every arm]
 
     workers=N trains what is left as N populations, a process each (auto: one per core at
-    the runs' train.threads; 1: one population in this process).
+    the runs' train.threads; 1: one population in this process). launcher=ray makes each
+    population a task on the Ray cluster at ray.address= (auto: $RAY_ADDRESS, or the one
+    this machine started), training in out=, a folder every node mounts at the same path.
     seeds=auto max_seeds=M block=K adds blocks of K seeds (of the M planned) and stops each
     arm when it is told apart from the control or cannot be by M seeds. plan_only=true writes
     the plan and says what is reused and what would train, and trains nothing (the table
@@ -76,15 +81,31 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
         print(cmd_compare.__doc__)
         return 0
     opts, arms, common = _parse(args)
+    from tatd3 import compare_ray
+
+    on_ray = opts["launcher"] == "ray"  # the tracking store the nodes would log to, checked
+    probe = command.load_config([*arms["control"], *common]) if on_ray else None
+    cluster = compare_ray.check(opts, probe)
+    try:
+        return _compare(opts, arms, common, command_line, cluster)
+    finally:
+        if cluster is not None:
+            import ray
+
+            ray.shutdown()
+
+
+def _compare(opts: dict, arms: dict, common: list[str], command_line: str, cluster) -> int:
+    """The plan, its runs trained (here, or on ``cluster``), and the table."""
     plan, where = _plan(opts, arms, common)
     dirs = [Path(r["reused"]) if r["reused"] else where / r["dir"] for r in plan["runs"]]
     stops = None
     if plan["sequential"]:
-        stops = _looks(plan, where, dirs, command_line, opts["plan_only"], opts["workers"])
+        stops = _looks(plan, where, dirs, command_line, opts, cluster)
         if stops is None:
             return 0
     else:
-        _fixed(plan, where, dirs, command_line, opts)
+        _fixed(plan, where, dirs, command_line, opts, cluster)
         if opts["plan_only"] and unfinished(dirs, range(len(dirs))):
             return 0
     table = compare_table(plan, dirs, stops)
@@ -112,7 +133,9 @@ def _announce(plan: dict, where: Path, dirs: list[Path], todo: list[int], look: 
           f"{seed_text(plan['seeds'])} ({shown}); plan in {where / PLAN}", flush=True)  # fmt: skip
 
 
-def _fixed(plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict) -> None:
+def _fixed(
+    plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict, cluster
+) -> None:
     """``seeds=N``: every run of the plan, trained now unless ``plan_only``."""
     todo = unfinished(dirs, range(len(dirs)))
     _announce(plan, where, dirs, todo)
@@ -120,13 +143,12 @@ def _fixed(plan: dict, where: Path, dirs: list[Path], command_line: str, opts: d
         _nothing_trained(plan, todo)
         return
     if todo:
-        train_runs(plan, where, dirs, todo, command_line, opts["workers"])
+        train_runs(plan, where, dirs, todo, command_line, opts["workers"], cluster)
 
 
 def _looks(
-    plan: dict, where: Path, dirs: list[Path], command_line: str, plan_only: bool,
-    workers: int | None,
-) -> dict[str, dict] | None:  # fmt: skip
+    plan: dict, where: Path, dirs: list[Path], command_line: str, opts: dict, cluster
+) -> dict[str, dict] | None:
     """``seeds=auto``: look after every block of seeds, in the plan's seed order, and stop
     each arm by the plan's written rule (:func:`tatd3.compare_stats.sequential_decision`);
     the control trains on while any arm does. Each look is recomputed from the finished runs
@@ -147,11 +169,11 @@ def _looks(
                 if r["arm"] in running and r["seed"] in seeds[:n]]  # fmt: skip
         todo = unfinished(dirs, need)
         _announce(plan, where, dirs, todo, f" for look {len(looks) + 1} at {n} seeds")
-        if todo and plan_only:
+        if todo and opts["plan_only"]:
             _nothing_trained(plan, todo)
             return None
         if todo:
-            train_runs(plan, where, dirs, todo, command_line, workers)
+            train_runs(plan, where, dirs, todo, command_line, opts["workers"], cluster)
         values = measure_values(plan, dirs, measure, need)
         look = {"look": len(looks) + 1, "seeds": n, "arms": {}}
         control = [values["control"][s] for s in seeds[:n]]

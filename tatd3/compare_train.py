@@ -28,18 +28,24 @@ def unfinished(dirs: list[Path], runs) -> list[int]:
 
 def train_runs(
     plan: dict, where: Path, dirs: list[Path], todo: list[int], command_line: str,
-    workers: int | None,
+    workers: int | None, cluster: tuple[str, int] | None = None,
 ) -> None:  # fmt: skip
     """Train the plan's runs ``todo``: populations in progress (a compare stopped or killed
-    before) go on first; what is left after them (arms added since) trains next."""
+    before) go on first; what is left after them (arms added since) trains next. With
+    ``cluster`` (a Ray head's address and its CPUs) each population is a task there
+    (:mod:`tatd3.compare_ray`)."""
     # Torch comes in here, after the last refusal.
     from tatd3.process import interrupt_on_signals
 
     interrupt_on_signals(checkpoint=True)
     try:
         while todo:
-            groups = _groups(plan, where, todo, workers)
-            if len(groups) == 1:
+            groups = _groups(plan, where, todo, workers, cluster)
+            if cluster is not None:
+                from tatd3.compare_ray import train_on_ray
+
+                train_on_ray(plan, groups, dirs, command_line)
+            elif len(groups) == 1:
                 train_group(plan, Path(groups[0][0]), dirs, groups[0][1], command_line)
             else:
                 _spawn(plan, groups, dirs, command_line)
@@ -65,9 +71,12 @@ def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], com
                run_overrides, [], 0, started, command_line)  # fmt: skip
 
 
-def _groups(plan: dict, where: Path, todo: list[int], workers: int | None) -> list:
+def _groups(
+    plan: dict, where: Path, todo: list[int], workers: int | None, cluster: tuple | None
+) -> list:
     """``[(population dir, run indices)]`` to train now: the populations in progress, else a
-    new split of ``todo`` (recorded in ``workers.json``), else one population in ``where``."""
+    new split of ``todo`` (recorded in ``workers.json``), else one population in ``where``.
+    ``workers=auto`` is a population a core here, or a CPU's worth on ``cluster``."""
     from tatd3.checkpoint import write_json
 
     if _in_progress(where):  # one population in the compare's folder (workers=1)
@@ -78,13 +87,16 @@ def _groups(plan: dict, where: Path, todo: list[int], workers: int | None) -> li
         notices.status(f"compare: {len(going)} population(s) in progress go on ({where / SPLIT})")
         return going
     configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
-    threads = max(c.train.threads for c in configs)
-    cores = len(os.sched_getaffinity(0))
+    threads = max(c.train.threads for c in configs) or 1  # 0 (every core): one a population
+    cores = cluster[1] if cluster else len(os.sched_getaffinity(0))
     k = min(workers or max(1, cores // threads), len(todo))
     chosen = "workers=auto" if workers is None else f"workers={workers}"
+    on = f" on the Ray cluster at {cluster[0]}" if cluster else ""
+    unit = "CPU(s)" if cluster else "core(s)"
     if k == 1:
-        print(f"training {len(todo)} run(s) as one population in this process ({chosen}: "
-              f"{cores} core(s), {threads} torch thread(s) a run)", flush=True)  # fmt: skip
+        here = "a Ray task" if cluster else "this process"
+        print(f"training {len(todo)} run(s) as one population in {here} ({chosen}: "
+              f"{cores} {unit}{on}, {threads} torch thread(s) a run)", flush=True)  # fmt: skip
         return [(str(where), todo)]
     costs = {i: c.agent.batch_size * c.train.total_steps for i, c in zip(todo, configs)}
     parts: list[list[int]] = [[] for _ in range(k)]
@@ -94,8 +106,9 @@ def _groups(plan: dict, where: Path, todo: list[int], workers: int | None) -> li
     groups = [(str(where / f"pop{first + g}"), sorted(p)) for g, p in enumerate(parts)]
     write_json(where / SPLIT, [*split, *groups])
     sizes = " + ".join(str(len(p)) for _, p in groups)
-    print(f"training {len(todo)} runs as {k} populations ({sizes}), a process and "
-          f"{threads} torch thread(s) each ({chosen}: {cores} cores)", flush=True)  # fmt: skip
+    each = "a Ray task" if cluster else "a process"
+    print(f"training {len(todo)} runs as {k} populations ({sizes}), {each} and "
+          f"{threads} torch thread(s) each ({chosen}: {cores} {unit}{on})", flush=True)  # fmt: skip
     return groups
 
 
@@ -116,7 +129,7 @@ def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> Non
     from tatd3.spawned import STOP_AT_CHECKPOINT, run_spawned
 
     threads = {d: max(command.load_config(plan["runs"][i]["overrides"]).train.threads
-                      for i in idx) for d, idx in groups}  # fmt: skip
+                      for i in idx) or 1 for d, idx in groups}  # fmt: skip
     jobs = [(plan, Path(d), dirs, idx, command_line, threads[d]) for d, idx in groups]
     names = [f"tatd3-compare-{Path(d).name}" for d, _ in groups]
     codes, got = run_spawned(_group_main, jobs, names, STOP_AT_CHECKPOINT)

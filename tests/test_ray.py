@@ -153,6 +153,65 @@ def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
     assert [p.name for p in store.iterdir()] == []
 
 
+def test_a_compare_trains_a_population_a_task_on_both_nodes_and_reads_them_back(tmp_path, cluster):
+    """``tatd3 compare ... launcher=ray``: its four runs as two populations, a task each,
+    one on each node, in the compare's folder (which every node mounts: here, one disk); the
+    table from them, and a rerun that reuses them all and trains nothing."""
+    made, second, _, _ = cluster
+    budget = " ".join([*TINY, "train.threads=1", "tracking.enabled=false"])
+    args = ["compare", f"control={budget}", "arms.lr=agent.actor_lr=3e-3", "seeds=2",
+            "launcher=ray", f"ray.address={made.address}", "out=cmp"]  # fmt: skip
+    out = run_cli(*args, cwd=tmp_path, process=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert (
+        "training 4 runs as 2 populations (2 + 2), a Ray task and 1 torch thread(s) each "
+        f"(workers=auto: 2 CPU(s) on the Ray cluster at {made.address})" in out.stdout
+    ), out.stdout
+    where = tmp_path / "cmp" / "compare"
+    nodes = {(where / f"pop{g}" / "ray_nodes.txt").read_text().split()[0] for g in (0, 1)}
+    assert second.node_id in nodes and len(nodes) == 2, nodes
+    runs = sorted(p.parent.name for p in where.glob("*/summary.json"))
+    assert runs == ["control_s2000", "control_s2001", "lr_s2000", "lr_s2001"], runs
+    table = (where / "compare.csv").read_text()
+    assert table.startswith("arm,") and "lr" in table
+
+
+def test_best_validate_on_ray_trains_its_population_as_a_task(tmp_path, cluster):
+    """``tatd3 best validate=true launcher=ray``: the validation's population is a task on
+    the cluster, in runs/sweeps/ here (shared by the nodes), and ranked here."""
+    made = cluster[0]
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"  # read here only: the tasks never open it
+    sweep = run_cli("sweep", str(_spec(tmp_path, "v")), "workers=1", "n_trials=1", *TINY,
+                    "train.total_steps=400", "tracking.enabled=false", f"storage={storage}",
+                    cwd=tmp_path)  # fmt: skip
+    assert sweep.returncode == 0, sweep.stderr
+    out = run_cli("best", "study=v", f"storage={storage}", "top=1", "validate=true", "seeds=2",
+                  f"out={tmp_path / 'b.yaml'}", "launcher=ray", f"ray.address={made.address}",
+                  "tracking.enabled=false", cwd=tmp_path, process=True, timeout=600)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    (where,) = (tmp_path / "runs/sweeps/v").glob("validate-*")
+    assert len(list(where.glob("trial_*/summary.json"))) == 2
+    assert (where / "validation.csv").is_file()
+    assert len((where / "ray_nodes.txt").read_text().splitlines()) == 1
+
+
+@pytest.mark.parametrize("case", ["local tracking store", "unreachable address"])
+def test_bad_ray_compare_input_is_one_line_and_makes_nothing(tmp_path, case):
+    tracking = {"local tracking store": f"tracking.uri=sqlite:///{tmp_path / 'm.db'}",
+                "unreachable address": "tracking.enabled=false"}[case]  # fmt: skip
+    out = run_cli("compare", f"control={' '.join(TINY)} {tracking}", "arms.lr=agent.actor_lr=3e-3",
+                  "seeds=2", "launcher=ray", "ray.address=127.0.0.1:9", "out=cmp",
+                  cwd=tmp_path)  # fmt: skip
+    needle = {
+        "local tracking store": "is a local store, which the other nodes cannot reach",
+        "unreachable address": "ray.address=127.0.0.1:9 (127.0.0.1:9) does not answer",
+    }
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle[case] in lines[0], out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
     """The second node's processes SIGKILLed mid-trial (Ray's ``remove_node``, not graceful):
     its trial is failed, queued again, and continued on the head from its checkpoint in the

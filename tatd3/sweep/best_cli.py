@@ -9,6 +9,8 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.sweep.study import DEFAULT_STORAGE
 
+RUNS = "runs/sweeps"  # where a validation trains: runs/sweeps/<study>/validate-<id>
+
 BEST_KEYS = {
     "study": "",
     "storage": "",
@@ -20,13 +22,15 @@ BEST_KEYS = {
     "resume": "",
     "chunk": 0,
     "control": "",
+    "launcher": "local",
+    "ray.address": "auto",
 }
 
 
 def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     """tatd3 best study=<name> [storage= top=5 out=] [validate=true seeds=3 test_episodes=0
-    chunk=0 control=<experiment or "key=value ..."> + overrides] [validate=true
-    resume=<validation dir> chunk=0]
+    chunk=0 control=<experiment or "key=value ..."> launcher=local ray.address=auto +
+    overrides] [validate=true resume=<validation dir> chunk=0]
 
     out= is the exported file (a .yaml path) or the folder for <study>.yaml; by default
     conf/experiment/best/ here, where +experiment=best/<study> finds it.
@@ -36,13 +40,33 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     difference from it on the study's objective: 95% t interval, paired t-test p-value.
 
     chunk=N trains at most N of the validation's runs now (the cheapest first) and says how
-    to go on; each later resume= trains the next N, and the last writes validation.csv."""
-    from tatd3.sweep.study import best_table, load_study
+    to go on; each later resume= trains the next N, and the last writes validation.csv.
 
+    launcher=ray trains the validation's population as a task on the Ray cluster at
+    ray.address= (auto: $RAY_ADDRESS, or the one this machine started), in runs/sweeps/
+    here, which every node mounts at the same path."""
     if any(a in ("-h", "--help") for a in args):
         print(cmd_best.__doc__)
         return 0
     opts, overrides = _checked_best(args)
+    from tatd3 import compare_ray
+
+    where = {"launcher": opts["launcher"], "ray.address": opts["ray.address"], "out": RUNS}
+    probe = command.load_config(overrides) if opts["launcher"] == "ray" else None
+    cluster = compare_ray.check(where, probe)
+    try:
+        return _best(opts, overrides, command_line, cluster, Path(where["out"]))
+    finally:
+        if cluster is not None:
+            import ray
+
+            ray.shutdown()
+
+
+def _best(opts: dict, overrides: list[str], command_line: str, cluster, runs: Path) -> int:
+    """The table, the export, and the validation (here, or on ``cluster`` in ``runs``)."""
+    from tatd3.sweep.study import best_table, load_study
+
     storage = opts["storage"] or DEFAULT_STORAGE
     study = load_study(storage, opts["study"])
     rows = best_table(study, opts["top"])
@@ -65,11 +89,13 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
         best = export_best(study, out, storage)
         print(f"best trial {best['trial']} exported to {out}  ({_train_hint(out)})")
     if opts["validate"]:
-        _validate(study, opts, overrides, command_line)
+        _validate(study, opts, overrides, command_line, cluster, runs)
     return 0
 
 
-def _validate(study, opts: dict, overrides: list[str], command_line: str) -> None:
+def _validate(
+    study, opts: dict, overrides: list[str], command_line: str, cluster, runs: Path
+) -> None:
     """``validate=true``: the top trials (and the control) on fresh seeds, or the next part."""
     from tatd3.process import interrupt_on_signals
     from tatd3.sweep.export import validate_top
@@ -80,13 +106,14 @@ def _validate(study, opts: dict, overrides: list[str], command_line: str) -> Non
         opts["top"],
         opts["seeds"],
         command.load_config,
-        Path("runs/sweeps"),
+        runs,
         extra_overrides=overrides,
         test_episodes=opts["test_episodes"],
         resume=Path(opts["resume"]) if opts["resume"] else None,
         chunk=opts["chunk"],
         command_line=command_line,
         control=opts["control"] or None,
+        cluster=cluster,
     )
     if results is None:
         again = f" chunk={opts['chunk']}" if opts["chunk"] else ""
@@ -146,6 +173,8 @@ def _checked_best(args: list[str]) -> tuple[dict, list[str]]:
     for key in ("test_episodes", "chunk"):
         if opts[key] < 0:
             raise UserError(f"{key}={opts[key]} is invalid; allowed: an integer >= 0")
+    if opts["launcher"] != "local" and not opts["validate"]:
+        raise UserError(f"launcher={opts['launcher']} needs validate=true (it trains there)")
     if opts["chunk"] and not opts["validate"]:
         raise UserError(f"chunk={opts['chunk']} needs validate=true")
     if opts["control"] and not opts["validate"]:

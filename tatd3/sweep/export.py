@@ -163,13 +163,15 @@ def validate_top(
     chunk: int = 0,
     command_line: str = "tatd3 best",
     control: str | None = None,
+    cluster: tuple[str, int] | None = None,
 ) -> tuple[list[dict] | None, Path, int]:
     """Retrain the top trials on fresh seeds (:func:`tatd3.sweep.study.fresh_seeds` from
     ``first_seed``), as one population where their configs can share one, and rank them
     (:func:`tatd3.sweep.validation.rank_validation`). ``validation_plan.json`` says what it
     trains: ``resume=<dir>`` continues a killed validation. ``chunk`` > 0 trains at most that
     many runs now, cheapest first (:func:`train_plan`). ``control`` (:func:`control_row`)
-    trains on the same seeds: each row then holds its paired difference from it. Returns the
+    trains on the same seeds: each row then holds its paired difference from it. With
+    ``cluster`` (a Ray head's address and CPUs) the population is a task there. Returns the
     ranked rows (None while runs are left), the validation dir and how many runs are left."""
     if resume is not None:
         where = Path(resume)
@@ -185,7 +187,11 @@ def validate_top(
     dirs = [Path(r) if r else where / d for r, d in zip(reused, plan["dirs"], strict=True)]
     try:
         extra, resumed = extra_overrides or [], resume is not None
-        summaries = train_plan(
+        if cluster is None:
+            trainer = train_plan
+        else:
+            from tatd3.compare_ray import train_plan_on_ray as trainer
+        summaries = trainer(
             where, plan, dirs, make_config, run_overrides, extra, chunk, resumed, command_line
         )
     except KeyboardInterrupt:

@@ -34,10 +34,7 @@ def check_launcher(opts: dict, probe) -> str | None:
     """The Ray address to run on (None: ``launcher=local``), after every check that needs no
     cluster: the launcher's name, a storage and a tracking store other machines can reach, a
     checkpoint store, Ray installed, and a head that answers at the address."""
-    launcher = opts["launcher"]
-    if launcher not in LAUNCHERS:
-        raise UserError(f"launcher={launcher!r} is invalid; allowed: {', '.join(LAUNCHERS)}")
-    if launcher == "local":
+    if not check_launcher_name(opts["launcher"]):
         return None
     storage = opts["storage"]
     if storage.startswith("sqlite:") or sqlite_file(storage) is not None:
@@ -46,6 +43,24 @@ def check_launcher(opts: dict, probe) -> str | None:
             "cluster cannot reach; allowed with launcher=ray: a database server "
             "(storage=postgresql://user@host/db)"
         )
+    check_remote_tracking(probe)
+    if not opts["checkpoint_store"]:
+        raise UserError(
+            "launcher=ray needs checkpoint_store=<a folder every node can write>: a trial whose "
+            "node is lost goes on from its checkpoint there"
+        )
+    return ray_head(opts["ray.address"])
+
+
+def check_launcher_name(launcher: str) -> bool:
+    """``launcher=``: True for ``ray``, False for ``local``, else one line."""
+    if launcher not in LAUNCHERS:
+        raise UserError(f"launcher={launcher!r} is invalid; allowed: {', '.join(LAUNCHERS)}")
+    return launcher == "ray"
+
+
+def check_remote_tracking(probe) -> None:
+    """A tracking store that every node of a cluster reaches (or none), or one line."""
     uri = probe.tracking.uri
     if probe.tracking.enabled and not uri.startswith(("http://", "https://", "postgresql")):
         raise UserError(
@@ -53,16 +68,15 @@ def check_launcher(opts: dict, probe) -> str | None:
             "reach; allowed with launcher=ray: an MLflow server (tracking.uri=http://host:5000)"
             ", a database, or tracking.enabled=false"
         )
-    if not opts["checkpoint_store"]:
-        raise UserError(
-            "launcher=ray needs checkpoint_store=<a folder every node can write>: a trial whose "
-            "node is lost goes on from its checkpoint there"
-        )
+
+
+def ray_head(address: str) -> str:
+    """``host:port`` of the Ray head at ``address``, with Ray installed, or one line."""
     try:
         import ray  # noqa: F401
     except ImportError:
         raise UserError("launcher=ray needs Ray: pip install 'tatd3[ray]'") from None
-    return _answering(opts["ray.address"])
+    return _answering(address)
 
 
 def _answering(address: str) -> str:
@@ -141,10 +155,10 @@ def task_context(ctx):
                                tracking_uri=tracking, cli_overrides=overrides)  # fmt: skip
 
 
-def probe_nodes(store: Path, storage: str) -> None:
-    """On every live node, a task that writes and removes a file in the checkpoint store
-    and opens the storage as the workers will (no password sent): one line naming the node
-    where either fails. It makes nothing (no study, no table, no file left)."""
+def probe_nodes(store: Path, storage: str | None, key: str = "checkpoint_store") -> None:
+    """On every live node, a task that writes and removes a file in the folder ``store``
+    (given as ``key=``) and opens the storage as the workers will (no password sent): one line
+    naming the node where either fails. It makes nothing (no study, no table, no file left)."""
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
@@ -153,7 +167,7 @@ def probe_nodes(store: Path, storage: str) -> None:
     refs = [
         probe.options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
-        ).remote(str(store), storage)
+        ).remote(str(store), storage, key)
         for n in nodes
     ]
     for node, problem in zip(nodes, ray.get(refs, timeout=300), strict=True):
@@ -162,7 +176,7 @@ def probe_nodes(store: Path, storage: str) -> None:
                             f"{problem}")  # fmt: skip
 
 
-def _probe(store: str, storage: str) -> str:
+def _probe(store: str, storage: str | None, key: str) -> str:
     import uuid
 
     path = Path(store) / f".tatd3-probe-{uuid.uuid4().hex}"
@@ -170,8 +184,10 @@ def _probe(store: str, storage: str) -> str:
         path.write_text("")
         path.unlink()
     except OSError as exc:
-        return (f"checkpoint_store={store!r} cannot be written there ({exc.strerror}); allowed:"
+        return (f"{key}={store!r} cannot be written there ({exc.strerror}); allowed:"
                 " a folder every node mounts and can write")  # fmt: skip
+    if storage is None:
+        return ""
     try:
         import sqlalchemy
 
