@@ -13,7 +13,7 @@ from tatd3.errors import UserError
 from tatd3.masking import mask_uri
 from tatd3.process import default_threads
 from tatd3.spawned import check_workers
-from tatd3.sweep.checkpoint_store import check_checkpoint_store
+from tatd3.sweep.checkpoint_store import MLFLOW, check_checkpoint_store
 from tatd3.sweep.ray_launcher import check_launcher
 from tatd3.sweep.spec_checks import check_sampler_and_pruner, check_space
 from tatd3.sweep.study import DEFAULT_STORAGE
@@ -124,7 +124,6 @@ def _checked_sweep(args: list[str]) -> tuple:
     if auto:
         workers, opts["layout"] = _auto_workers(opts)  # on a Ray cluster: its CPUs (_on_ray)
     opts["workers"] = workers
-    check_checkpoint_store(opts["checkpoint_store"])
     opts["storage"] = opts["storage"] or DEFAULT_STORAGE
     opts["study"] = opts["study"] or spec.study
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", opts["study"]):
@@ -132,6 +131,7 @@ def _checked_sweep(args: list[str]) -> tuple:
             f"study={opts['study']!r} is invalid; allowed: letters, digits, '_', '-', '.'"
         )
     probe = command.load_config([*spec.base_overrides, *overrides])
+    check_checkpoint_store(opts["checkpoint_store"], probe.tracking.enabled)
     if spec.mode == "pbt":  # first: a budget below what the PBT has done is the news
         pbt_dir = Path(opts["out"] or "runs/sweeps") / opts["study"] / "pbt"
         _refuse_budget_below_done(pbt_dir, probe)
@@ -162,7 +162,8 @@ def _on_ray(address: str, opts: dict, auto: bool) -> None:
 
     connect(address)
     try:
-        probe_nodes(Path(opts["checkpoint_store"]), without_password(opts["storage"]))
+        store = opts["checkpoint_store"]  # in MLflow: what the nodes reach is checked above
+        probe_nodes(None if store == MLFLOW else Path(store), without_password(opts["storage"]))
     except BaseException:
         ray.shutdown()
         raise
@@ -171,6 +172,13 @@ def _on_ray(address: str, opts: dict, auto: bool) -> None:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         opts["workers"] = max(1, min(cpus // opts["threads"], opts["n_trials"]))
         opts["layout"] = f" (workers=auto: {cpus} CPU(s) on the Ray cluster at {address})"
+
+
+def _store(store: str) -> Path | str | None:
+    """``checkpoint_store=``: a folder, ``mlflow`` (the study's MLflow run), or none."""
+    if not store:
+        return None
+    return MLFLOW if store == MLFLOW else Path(store)
 
 
 def _auto_workers(opts: dict) -> tuple[int, str]:
@@ -207,7 +215,7 @@ def _sweep_context(spec, opts: dict, overrides: list[str], probe, command_line: 
         cli_overrides=overrides,
         make_config=command.load_config,
         out_dir=Path(opts["out"] or "runs/sweeps"),
-        checkpoint_store=Path(opts["checkpoint_store"]) if opts["checkpoint_store"] else None,
+        checkpoint_store=_store(opts["checkpoint_store"]),
         threads=opts["threads"] or default_threads(opts["workers"]),
         parent_run_id=parent,
         tracking_uri=probe.tracking.uri if probe.tracking.enabled else None,

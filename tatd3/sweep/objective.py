@@ -61,10 +61,11 @@ class SweepContext:
     """The command line that started the sweep (password masked), for run notes."""
     experiment: str | None = None
     """The study's MLflow experiment: its trials' runs go there, beside its summary run."""
-    checkpoint_store: Path | None = None
-    """A folder every worker's machine can read: each trial's latest checkpoint (and best
-    policy) is copied there, as ``<study>/trial_<n>/seed_<s>/``, so that a trial whose
-    machine was lost goes on from it on another (``checkpoint_store=``)."""
+    checkpoint_store: Path | str | None = None
+    """A folder every worker's machine can read, or ``"mlflow"`` (the study run's artifacts):
+    each trial's latest checkpoint (and best policy) is copied there, as
+    ``<study>/trial_<n>/seed_<s>/``, so that a trial whose machine was lost goes on from it
+    on another (``checkpoint_store=``)."""
     node: str = ""
     """The Ray node a worker task runs on (``launcher=ray``), recorded on its trials."""
 

@@ -26,7 +26,7 @@ from tatd3 import notices, phases
 from tatd3.errors import UnreachedMeasure
 from tatd3.member import Member, MemberState, write_resolved_config
 from tatd3.progress import Progress
-from tatd3.sweep.checkpoint_store import copy_to_store, store_path
+from tatd3.sweep.checkpoint_store import MLFLOW, copy_to_store, fetch_from_mlflow, store_path
 from tatd3.sweep.measures import Measure, frame_budget
 from tatd3.sweep.objective import (
     TRACKING_RETRY_S,
@@ -100,6 +100,8 @@ class TrialSlots:
         store = self.ctx.checkpoint_store
         if local.is_file() or store is None:
             return local
+        if store == MLFLOW:
+            return fetch_from_mlflow(self.ctx, number, seed, name) or local
         return store_path(store, self.ctx.study_name, number, seed, name)
 
     def _checkpoints_to_continue(self) -> tuple[int, list[dict]] | None:

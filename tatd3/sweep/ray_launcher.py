@@ -46,8 +46,8 @@ def check_launcher(opts: dict, probe) -> str | None:
     check_remote_tracking(probe)
     if not opts["checkpoint_store"]:
         raise UserError(
-            "launcher=ray needs checkpoint_store=<a folder every node can write>: a trial whose "
-            "node is lost goes on from its checkpoint there"
+            "launcher=ray needs checkpoint_store=<a folder every node can write, or mlflow>: a "
+            "trial whose node is lost goes on from its checkpoint there"
         )
     return ray_head(opts["ray.address"])
 
@@ -155,7 +155,7 @@ def task_context(ctx):
                                tracking_uri=tracking, cli_overrides=overrides)  # fmt: skip
 
 
-def probe_nodes(store: Path, storage: str | None, key: str = "checkpoint_store") -> None:
+def probe_nodes(store: Path | None, storage: str | None, key: str = "checkpoint_store") -> None:
     """On every live node, a task that writes and removes a file in the folder ``store``
     (given as ``key=``) and opens the storage as the workers will (no password sent): one line
     naming the node where either fails. It makes nothing (no study, no table, no file left)."""
@@ -167,7 +167,7 @@ def probe_nodes(store: Path, storage: str | None, key: str = "checkpoint_store")
     refs = [
         probe.options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
-        ).remote(str(store), storage, key)
+        ).remote(str(store) if store else None, storage, key)
         for n in nodes
     ]
     for node, problem in zip(nodes, ray.get(refs, timeout=300), strict=True):
@@ -176,13 +176,14 @@ def probe_nodes(store: Path, storage: str | None, key: str = "checkpoint_store")
                             f"{problem}")  # fmt: skip
 
 
-def _probe(store: str, storage: str | None, key: str) -> str:
+def _probe(store: str | None, storage: str | None, key: str) -> str:
     import uuid
 
-    path = Path(store) / f".tatd3-probe-{uuid.uuid4().hex}"
     try:
-        path.write_text("")
-        path.unlink()
+        if store is not None:
+            path = Path(store) / f".tatd3-probe-{uuid.uuid4().hex}"
+            path.write_text("")
+            path.unlink()
     except OSError as exc:
         return (f"{key}={store!r} cannot be written there ({exc.strerror}); allowed:"
                 " a folder every node mounts and can write")  # fmt: skip
