@@ -192,6 +192,8 @@ SPEC = str(REPO / "sweeps" / "future_work.yaml")
                                   ["sweep", SPEC, "n_trials=0"],
                                   ["sweep", SPEC, "agent.batch_size=-1"],
                                   ["sweep", SPEC, "checkpoint_store=no_such_dir"],
+                                  ["sweep", SPEC, "checkpoint_store=mlflow",
+                                   "tracking.enabled=false"],
                                   ["best", "study=t", "seeds=0"],
                                   ["best", "study=t", "chunk=2"],
                                   ["best", "study=nope"]])  # fmt: skip
