@@ -212,6 +212,45 @@ def test_bad_ray_compare_input_is_one_line_and_makes_nothing(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def test_sigterm_cancels_the_tasks_and_queues_their_trials_again(tmp_path, postgres, cluster):
+    """SIGTERM to a Ray sweep mid-trial: each task is cancelled (a KeyboardInterrupt in it),
+    fails its trial and queues it again with its params, and the command exits 130 with no
+    trial RUNNING; the checkpoints the retries go on from are in the store."""
+    import signal
+    import time
+
+    from conftest import start_cli
+
+    made = cluster[0]
+    store = tmp_path / "store"
+    store.mkdir()
+    args = [str(_spec(tmp_path, "term")), "launcher=ray", f"ray.address={made.address}",
+            "n_trials=2", f"storage={postgres}", f"checkpoint_store={store}", *TINY,
+            "tracking.enabled=false", "train.total_steps=100000", "train.eval_every=300",
+            "train.checkpoint_every=300"]  # fmt: skip
+    proc = start_cli("sweep", *args, cwd=tmp_path, output=True)
+    deadline = time.time() + 400
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        stored = list((store / "term").glob("trial_*/seed_*/latest.pt"))
+        if len({p.parent.parent for p in stored}) == 2:  # both trials past a checkpoint
+            break
+    sent = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    trials = optuna.load_study(study_name="term", storage=postgres).trials
+    assert sorted(t.state.name for t in trials) == ["FAIL", "FAIL", "WAITING", "WAITING"], (
+        [(t.state.name, max(t.intermediate_values, default=None)) for t in trials],
+        time.time() - sent,
+    )
+    for t in trials:
+        if t.state.name == "FAIL":  # far from its 100,000 steps: interrupted, not finished
+            assert max(t.intermediate_values) < 50000
+            again = [w for w in trials if w.user_attrs.get("retry_of") == t.number]
+            assert len(again) == 1 and again[0].system_attrs["fixed_params"] == t.params
+
+
 def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
     """The second node's processes SIGKILLed mid-trial (Ray's ``remove_node``, not graceful):
     its trial is failed, queued again, and continued on the head from its checkpoint in the
