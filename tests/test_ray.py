@@ -153,6 +153,22 @@ def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
     assert [p.name for p in store.iterdir()] == []
 
 
+def test_a_checkpoint_store_the_tasks_cannot_write_is_one_line(tmp_path, postgres, cluster):
+    """A store that passes this machine's check (root's access() says yes) but that no task
+    can write in (sysfs): the node probe refuses it by name, before the study exists."""
+    made = cluster[0]
+    out = run_cli("sweep", str(_spec(tmp_path, "ro")), "launcher=ray",
+                  f"ray.address={made.address}", f"storage={postgres}",
+                  "checkpoint_store=/sys/kernel", *TINY, "tracking.enabled=false",
+                  cwd=tmp_path, process=True)  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tatd3: error: on Ray node "), out.stderr
+    assert "checkpoint_store='/sys/kernel' cannot be written there" in lines[0]
+    assert "ro" not in optuna.get_all_study_names(postgres)
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_compare_trains_a_population_a_task_on_both_nodes_and_reads_them_back(tmp_path, cluster):
     """``tatd3 compare ... launcher=ray``: its four runs as two populations, a task each,
     one on each node, in the compare's folder (which every node mounts: here, one disk); the
