@@ -98,6 +98,12 @@ def test_trials_run_on_both_nodes_and_no_password_reaches_ray(tmp_path, postgres
     assert len(done) == 4
     nodes = {t.user_attrs["worker_node"] for t in done}
     assert second.node_id in nodes and len(nodes) == 2, nodes
+    per_node = {n[:8]: sum(t.user_attrs["worker_node"] == n for t in done) for n in nodes}
+    span = max(t.datetime_complete for t in done) - min(t.datetime_start for t in done)
+    print(
+        f"4 trials on 2 nodes: {per_node} trials a node, {span.total_seconds():.1f} s "
+        "from the first trial's start to the last's end"
+    )  # for `pytest -s`: the note's figure
     # Each node's run dirs on its own disk; the latest checkpoints in the shared store.
     assert list((runs / "node_runs" / "both").glob("trial_*/seed_*/summary.json"))
     assert list((runs / "head_runs" / "both").glob("trial_*/seed_*/summary.json"))
