@@ -34,7 +34,12 @@ SWEEP_KEYS = {
 
 def cmd_sweep(args: list[str], command_line: str = "tatd3 sweep") -> int:
     """tatd3 sweep <spec.yaml> [n_trials= workers= population= storage= study= threads= out=
-    checkpoint_store=] [overrides]"""
+    checkpoint_store= launcher=local ray.address=auto] [overrides]
+
+    checkpoint_store= is a folder every worker's machine can write, or mlflow (the study's
+    MLflow run keeps them): each trial's latest checkpoint goes there, so that a trial whose
+    machine was lost goes on from it on another. launcher=ray runs the workers as tasks on
+    the Ray cluster at ray.address= (docs/many-machines.md)."""
     if not args or args[0] in ("-h", "--help") or "=" in args[0]:
         print(cmd_sweep.__doc__)
         specs = sorted(command.SWEEPS_DIR.glob("*.yaml"))
