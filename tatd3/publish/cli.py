@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="tatd3 publish", description=__doc__.splitlines()[0].strip("`")
+        prog="tatd3 publish", description=__doc__.split("\n\n")[0].replace("``", "")
     )
     sub = parser.add_subparsers(dest="cmd", required=True)
     _add_run_commands(sub)
