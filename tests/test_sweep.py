@@ -857,17 +857,16 @@ def _kill_group(pid: int) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "how", ["sigterm_1_worker", "sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"]
-)
+# One worker's SIGTERM is Ctrl-C's path (both raise KeyboardInterrupt in the sweep's own
+# process): test_ctrl_c_leaves_nothing_running_and_rerun_retries covers it.
+@pytest.mark.parametrize("how", ["sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"])
 def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
-    workers = "workers=2" if how != "sigterm_1_worker" else "workers=1"
     args = [
         str(spec),
         "n_trials=4",
-        workers,
+        "workers=2",
         *TINY,
         "train.total_steps=20000",
         "train.eval_every=500",
@@ -877,7 +876,7 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     request.addfinalizer(lambda: _kill_group(proc.pid))
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
-    need = 1 if how == "sigterm_1_worker" else 2
+    need = 2
     deadline = time.time() + 180
     while time.time() < deadline:
         try:
