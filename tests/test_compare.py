@@ -284,6 +284,21 @@ def test_plan_only_writes_the_plan_and_trains_nothing(tmp_path):
     assert json.loads((where / "compare_plan.json").read_text()) == plan
 
 
+def test_runs_on_every_core_split_a_population_a_core(tmp_path, monkeypatch):
+    """``workers=auto`` where the runs ask for ``train.threads=0`` (every core): one thread
+    a population, so C cores split them into C populations (it divided by zero)."""
+    from tatd3 import compare_train
+    from tatd3.config import register_configs
+
+    register_configs()
+    monkeypatch.setattr(compare_train.os, "sched_getaffinity", lambda pid: {0, 1})
+    runs = [{"overrides": ["env=pendulum", f"train.seed={s}", "train.threads=0"]}
+            for s in range(4)]  # fmt: skip
+    groups = compare_train._groups({"runs": runs}, tmp_path, [0, 1, 2, 3], None, None)
+    assert [idx for _, idx in groups] == [[0, 2], [1, 3]]
+    assert json.loads((tmp_path / compare_train.SPLIT).read_text()) == [list(g) for g in groups]
+
+
 @pytest.mark.slow
 def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_for_futility(
     tmp_path,
