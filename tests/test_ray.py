@@ -237,7 +237,8 @@ def test_bad_ray_compare_input_is_one_line_and_makes_nothing(tmp_path, case):
 def test_sigterm_cancels_the_tasks_and_queues_their_trials_again(tmp_path, postgres, cluster):
     """SIGTERM to a Ray sweep mid-trial: each task is cancelled (a KeyboardInterrupt in it),
     fails its trial and queues it again with its params, and the command exits 130 with no
-    trial RUNNING; the checkpoints the retries go on from are in the store."""
+    trial RUNNING. A task the interrupt does not reach (it does not always reach the
+    training) is killed after a grace, and the command queues its trials again itself."""
     import signal
     import time
 
@@ -261,6 +262,7 @@ def test_sigterm_cancels_the_tasks_and_queues_their_trials_again(tmp_path, postg
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
+    print("killed after the grace" if "killed, and their trials" in err else "interrupted")
     trials = optuna.load_study(study_name="term", storage=postgres).trials
     assert sorted(t.state.name for t in trials) == ["FAIL", "FAIL", "WAITING", "WAITING"], (
         [(t.state.name, max(t.intermediate_values, default=None)) for t in trials],

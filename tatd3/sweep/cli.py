@@ -96,9 +96,16 @@ def _run(ctx, opts: dict, probe, poll) -> None:
 
     from tatd3.sweep.ray_launcher import run_ray_workers, task_context
 
+    def requeue(job: str) -> None:  # the trials of tasks killed on a cancel
+        from tatd3.sweep.ray_launcher import requeue_trials_of_job
+        from tatd3.sweep.study import load_study
+
+        study = load_study(ctx.storage_url, ctx.study_name)
+        requeue_trials_of_job(study, job, ctx.tracking_uri)
+
     try:
         run_ray_workers(task_context(ctx), opts["n_trials"], opts["workers"], poll,
-                        cuda=probe.device == "cuda")  # fmt: skip
+                        cuda=probe.device == "cuda", on_killed=requeue)  # fmt: skip
     finally:
         ray.shutdown()
 

@@ -68,6 +68,9 @@ class SweepContext:
     on another (``checkpoint_store=``)."""
     node: str = ""
     """The Ray node a worker task runs on (``launcher=ray``), recorded on its trials."""
+    ray_job: str = ""
+    """The Ray job (the sweep command) whose task runs the worker, recorded on its trials:
+    the trials a cancelled sweep's killed tasks left RUNNING."""
 
 
 # How long a trial waits for a tracking server that does not answer (a restart) before it

@@ -65,6 +65,7 @@ class TrialSlots:
             ("worker_host", socket.gethostname()),
             ("last_seen", time.time()),
             *([("worker_node", ctx.node)] if ctx.node else []),
+            *([("ray_job", ctx.ray_job)] if ctx.ray_job else []),
         ):
             trial.set_user_attr(key, value)
         base = ctx.make_config(self.overrides)
@@ -317,19 +318,24 @@ def recover_dead_trials(
             dead = pid != os.getpid() and not _alive(int(pid))
         else:
             dead = seen is None or now - float(seen) > STALE_SECONDS
-        if not dead:
-            continue
-        if not fail_and_requeue(study, t):  # another worker got there first
-            continue
-        recovered.append(t.number)
-        if tracking_uri:
-            from tatd3.study_tracking import close_dead_trial_runs
-
-            runs = {v for k, v in t.user_attrs.items() if k.startswith("mlflow_run_id") and v}
-            close_dead_trial_runs(tracking_uri, runs)
+        if dead and fail_dead_trial(study, t, tracking_uri):
+            recovered.append(t.number)
     if grace is not None:
         recovered += fail_unclaimed_trials(study, grace)
     return recovered
+
+
+def fail_dead_trial(study: optuna.Study, t, tracking_uri: str | None) -> bool:
+    """Fail dead trial ``t`` and queue it again, closing its MLflow runs as KILLED; False
+    where another worker got there first."""
+    if not fail_and_requeue(study, t):
+        return False
+    if tracking_uri:
+        from tatd3.study_tracking import close_dead_trial_runs
+
+        runs = {v for k, v in t.user_attrs.items() if k.startswith("mlflow_run_id") and v}
+        close_dead_trial_runs(tracking_uri, runs)
+    return True
 
 
 def population_worker_loop(

@@ -202,10 +202,16 @@ def _probe(store: str | None, storage: str | None, key: str) -> str:
     return ""
 
 
-def run_ray_workers(ctx, n_trials: int, workers: int, on_poll, cuda: bool) -> None:
+# Seconds a cancelled task has to queue its trials again itself before it is killed.
+CANCEL_GRACE = 15.0
+
+
+def run_ray_workers(ctx, n_trials: int, workers: int, on_poll, cuda: bool, on_killed) -> None:
     """``workers`` tasks of ``ctx.threads`` CPUs (and a GPU each with ``cuda``) until the
-    study has ``n_trials`` finished trials; Ctrl-C or SIGTERM cancels them (each queues its
-    trials again, so a rerun continues them)."""
+    study has ``n_trials`` finished trials. Ctrl-C or SIGTERM cancels them: each is asked to
+    stop (a KeyboardInterrupt in it: it queues its trials again), and one still running after
+    ``CANCEL_GRACE`` seconds is killed, and ``on_killed(job)`` queues again the trials that
+    this Ray job's tasks left RUNNING; a rerun continues them."""
     import ray
 
     task = ray.remote(num_cpus=ctx.threads, num_gpus=1 if cuda else 0, max_retries=3)(_task)
@@ -224,14 +230,47 @@ def run_ray_workers(ctx, n_trials: int, workers: int, on_poll, cuda: bool) -> No
                 except ray.exceptions.RayError as exc:  # its node or worker lost, retries spent
                     lost.append(type(exc).__name__)
     except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref)  # a KeyboardInterrupt in the task: its trials are queued again
-        ray.wait(pending, num_returns=len(pending), timeout=120)
+        if cancel(pending):
+            on_killed(ray.get_runtime_context().get_job_id())
         raise
     finally:
         on_poll()
     if lost and len(lost) == len(refs):
         raise RuntimeError(f"every sweep task was lost ({', '.join(lost)})")
+
+
+def cancel(refs: list) -> bool:
+    """Cancel the tasks ``refs``: a KeyboardInterrupt in each (Ray's cancel), then, for any
+    still running after :data:`CANCEL_GRACE` seconds (the interrupt does not always reach a
+    task's training), a kill. True where a task was killed."""
+    import ray
+
+    for ref in refs:
+        ray.cancel(ref)
+    if not refs:
+        return False
+    _, left = ray.wait(refs, num_returns=len(refs), timeout=CANCEL_GRACE)
+    for ref in left:
+        ray.cancel(ref, force=True)
+    if left:
+        from tatd3 import notices
+
+        notices.warn(f"tatd3: {len(left)} Ray task(s) still running {CANCEL_GRACE:.0f} s "
+                       "after the cancel: killed, and their trials queued again")  # fmt: skip
+        ray.wait(left, num_returns=len(left), timeout=60)
+    return bool(left)
+
+
+def requeue_trials_of_job(study, job: str, tracking_uri: str | None) -> list[int]:
+    """Fail and queue again each RUNNING trial of the Ray job ``job`` (a sweep whose tasks
+    were killed: nobody else will before they look stale); their MLflow runs closed."""
+    import optuna
+
+    from tatd3.sweep.population import fail_dead_trial
+
+    running = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,))
+    mine = [t for t in running if t.user_attrs.get("ray_job") == job]
+    return [t.number for t in mine if fail_dead_trial(study, t, tracking_uri)]
 
 
 def _task(ctx, n_trials: int, worker: int) -> str:
@@ -246,9 +285,10 @@ def _task(ctx, n_trials: int, worker: int) -> str:
     from tatd3.process import limit_threads
     from tatd3.sweep.workers import worker_loop
 
-    node = ray.get_runtime_context().get_node_id()
-    runs = os.environ.get(RUNS_DIR_ENV)
-    ctx = dataclasses.replace(ctx, node=node, out_dir=Path(runs) if runs else ctx.out_dir)
+    context = ray.get_runtime_context()
+    node, runs = context.get_node_id(), os.environ.get(RUNS_DIR_ENV)
+    ctx = dataclasses.replace(ctx, node=node, ray_job=context.get_job_id(),
+                              out_dir=Path(runs) if runs else ctx.out_dir)  # fmt: skip
     limit_threads(ctx.threads)
     register_configs()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
