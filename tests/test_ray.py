@@ -275,6 +275,26 @@ def test_sigterm_cancels_the_tasks_and_queues_their_trials_again(tmp_path, postg
             assert len(again) == 1 and again[0].system_attrs["fixed_params"] == t.params
 
 
+def test_the_trials_of_a_cancelled_job_s_killed_tasks_are_queued_again(tmp_path):
+    """What the sweep does after it killed tasks its cancel did not reach: their job's
+    RUNNING trials FAIL and are queued again with their params; another job's (a sweep
+    beside it on the same study) and finished ones are left alone."""
+    from tatd3.sweep.ray_launcher import requeue_trials_of_job
+
+    study = optuna.create_study(study_name="k", storage=f"sqlite:///{tmp_path / 'o.db'}")
+    for job, finish in (("01", False), ("01", True), ("02", False)):
+        trial = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+        trial.set_user_attr("ray_job", job)
+        if finish:
+            study.tell(trial, 1.0)
+    assert requeue_trials_of_job(study, "01", None) == [0]
+    states = [t.state.name for t in study.get_trials()]
+    assert states == ["FAIL", "COMPLETE", "RUNNING", "WAITING"], states
+    again = study.get_trials()[3]
+    assert again.user_attrs["retry_of"] == 0
+    assert again.system_attrs["fixed_params"] == study.get_trials()[0].params
+
+
 def test_a_lost_node_s_trial_goes_on_from_its_checkpoint_on_the_head(tmp_path, postgres, cluster):
     """The second node's processes SIGKILLed mid-trial (Ray's ``remove_node``, not graceful):
     its trial is failed, queued again, and continued on the head from its checkpoint in the
