@@ -91,10 +91,10 @@ def run_tasks(calls: list[tuple]) -> list:
                     raise RuntimeError(f"a Ray task failed: {mask_uri(str(exc))}") from None
                 except ray.exceptions.RayError as exc:  # its node lost, its retries spent
                     lost.append(type(exc).__name__)
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref)
-        ray.wait(pending, num_returns=len(pending), timeout=120)
+    except KeyboardInterrupt:  # each stops (or is killed): a rerun goes on from checkpoints
+        from tatd3.sweep.ray_launcher import cancel
+
+        cancel(pending)
         raise
     if lost:
         raise RuntimeError(f"{len(lost)} Ray task(s) lost ({', '.join(lost)}); the same "
