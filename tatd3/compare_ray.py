@@ -56,17 +56,13 @@ def train_on_ray(plan: dict, groups: list, dirs: list[Path], command_line: str) 
     """Each ``(population dir, run indices)`` of ``groups`` as a Ray task of its runs' torch
     threads in CPUs (retried on another node where its node is lost); Ctrl-C or SIGTERM
     cancels them, and a rerun goes on from their checkpoints."""
-    from tatd3 import command
+    from tatd3.compare_train import group_threads
     from tatd3.masking import mask_text
 
     sent = _without_passwords(plan)
-    calls = []
-    for d, idx in groups:
-        threads = max(command.load_config(plan["runs"][i]["overrides"]).train.threads
-                      for i in idx) or 1  # fmt: skip
-        calls.append((f"tatd3-compare-{plan['name']}-{Path(d).name}", threads, _population,
-                      (sent, d, dirs, idx, mask_text(command_line))))  # fmt: skip
-    run_tasks(calls)
+    run_tasks([(f"tatd3-compare-{plan['name']}-{Path(d).name}", group_threads(plan, idx),
+                _population, (sent, d, dirs, idx, mask_text(command_line)))
+               for d, idx in groups])  # fmt: skip
 
 
 def run_tasks(calls: list[tuple]) -> list:
@@ -75,27 +71,12 @@ def run_tasks(calls: list[tuple]) -> list:
     node where its node is lost); their results, in order. Ctrl-C or SIGTERM cancels them."""
     import ray
 
-    from tatd3.masking import mask_uri
+    from tatd3.sweep.ray_launcher import wait_for
 
     task = ray.remote(max_retries=3)(_task)
     refs = [task.options(name=name, num_cpus=threads).remote(fn, args, threads)
             for name, threads, fn, args in calls]  # fmt: skip
-    pending, lost = list(refs), []
-    try:
-        while pending:
-            done, pending = ray.wait(pending, timeout=2.0)
-            for ref in done:
-                try:
-                    ray.get(ref)
-                except ray.exceptions.RayTaskError as exc:
-                    raise RuntimeError(f"a Ray task failed: {mask_uri(str(exc))}") from None
-                except ray.exceptions.RayError as exc:  # its node lost, its retries spent
-                    lost.append(type(exc).__name__)
-    except KeyboardInterrupt:  # each stops (or is killed): a rerun goes on from checkpoints
-        from tatd3.sweep.ray_launcher import cancel
-
-        cancel(pending)
-        raise
+    lost = wait_for(refs, "Ray")  # a cancel stops (or kills) each: a rerun goes on from checkpoints
     if lost:
         raise RuntimeError(f"{len(lost)} Ray task(s) lost ({', '.join(lost)}); the same "
                            "command goes on from their checkpoints")  # fmt: skip
@@ -104,10 +85,7 @@ def run_tasks(calls: list[tuple]) -> list:
 
 def _without_passwords(plan: dict) -> dict:
     """The plan as the tasks get it: no password in a URI among its overrides."""
-    from tatd3.sweep.ray_launcher import without_password
-
-    def clean(overrides: list[str]) -> list[str]:
-        return [without_password(o) if "://" in o else o for o in overrides]
+    from tatd3.sweep.ray_launcher import overrides_without_passwords as clean
 
     return {**plan, "common": clean(plan["common"]),
             "runs": [{**r, "overrides": clean(r["overrides"])} for r in plan["runs"]]}  # fmt: skip
@@ -165,11 +143,8 @@ def train_plan_on_ray(
 
     from tatd3.masking import mask_text
     from tatd3.run import RunPaths
-    from tatd3.sweep.ray_launcher import without_password
+    from tatd3.sweep.ray_launcher import overrides_without_passwords as clean
     from tatd3.sweep.validation import test_run
-
-    def clean(ov: list[str]) -> list[str]:
-        return [without_password(o) if "://" in o else o for o in ov]
 
     threads = max(make_config(ov).train.threads for ov in run_overrides) or 1
     absolute = [d.resolve() for d in dirs]

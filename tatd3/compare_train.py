@@ -128,15 +128,21 @@ def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> Non
     from tatd3.process import StopAtCheckpoint
     from tatd3.spawned import STOP_AT_CHECKPOINT, run_spawned
 
-    threads = {d: max(command.load_config(plan["runs"][i]["overrides"]).train.threads
-                      for i in idx) or 1 for d, idx in groups}  # fmt: skip
-    jobs = [(plan, Path(d), dirs, idx, command_line, threads[d]) for d, idx in groups]
+    jobs = [(plan, Path(d), dirs, idx, command_line, group_threads(plan, idx))
+            for d, idx in groups]  # fmt: skip
     names = [f"tatd3-compare-{Path(d).name}" for d, _ in groups]
     codes, got = run_spawned(_group_main, jobs, names, STOP_AT_CHECKPOINT)
     if got or 130 in codes:
         raise StopAtCheckpoint("stopped at a checkpoint (each population)")
     if any(code != 0 for code in codes):
         raise RuntimeError(f"compare: population processes exited with codes {codes}")
+
+
+def group_threads(plan: dict, idx: list[int]) -> int:
+    """The torch threads of the population of runs ``idx``: their largest ``train.threads``
+    (0, every core: one)."""
+    return max(command.load_config(plan["runs"][i]["overrides"]).train.threads
+               for i in idx) or 1  # fmt: skip
 
 
 def _group_main(plan, pop_dir, dirs, idx, command_line, threads, parent) -> None:

@@ -121,6 +121,11 @@ def without_password(uri: str) -> str:
     return f"{scheme}://{user + '@' if user else ''}{hostport}{slash}{path}"
 
 
+def overrides_without_passwords(overrides: list[str]) -> list[str]:
+    """Each override that holds a URI, without its password (:func:`without_password`)."""
+    return [without_password(o) if "://" in o else o for o in overrides]
+
+
 @contextlib.contextmanager
 def _masked_entrypoint():
     """Ray records the driver's command line (read from /proc, not ``sys.argv``) as the job's
@@ -149,7 +154,7 @@ def task_context(ctx):
     """What the tasks get of the sweep: its context with no password in a URI."""
     import dataclasses
 
-    overrides = [without_password(o) if "://" in o else o for o in ctx.cli_overrides]
+    overrides = overrides_without_passwords(ctx.cli_overrides)
     tracking = without_password(ctx.tracking_uri) if ctx.tracking_uri else None
     return dataclasses.replace(ctx, storage_url=without_password(ctx.storage_url),
                                tracking_uri=tracking, cli_overrides=overrides)  # fmt: skip
@@ -217,26 +222,39 @@ def run_ray_workers(ctx, n_trials: int, workers: int, on_poll, cuda: bool, on_ki
     task = ray.remote(num_cpus=ctx.threads, num_gpus=1 if cuda else 0, max_retries=3)(_task)
     refs = [task.options(name=f"tatd3-sweep-{ctx.study_name}-{i}").remote(ctx, n_trials, i)
             for i in range(workers)]  # fmt: skip
+    try:
+        lost = wait_for(refs, "sweep", on_poll, on_killed)
+    finally:
+        on_poll()
+    if lost and len(lost) == len(refs):
+        raise RuntimeError(f"every sweep task was lost ({', '.join(lost)})")
+
+
+def wait_for(refs: list, what: str, on_poll=None, on_killed=None) -> list[str]:
+    """Wait until the Ray tasks ``refs`` have ended (``on_poll()`` every 2 s); the errors of
+    those lost with their node once their retries were spent. A task that failed raises (its
+    error masked). Ctrl-C or SIGTERM cancels them (:func:`cancel`); where that killed a task,
+    ``on_killed(job)`` is called with this Ray job's id."""
+    import ray
+
     pending, lost = list(refs), []
     try:
         while pending:
-            on_poll()
+            if on_poll is not None:
+                on_poll()
             done, pending = ray.wait(pending, timeout=2.0)
             for ref in done:
                 try:
                     ray.get(ref)
                 except ray.exceptions.RayTaskError as exc:
-                    raise RuntimeError(f"a sweep task failed: {mask_uri(str(exc))}") from None
+                    raise RuntimeError(f"a {what} task failed: {mask_uri(str(exc))}") from None
                 except ray.exceptions.RayError as exc:  # its node or worker lost, retries spent
                     lost.append(type(exc).__name__)
     except KeyboardInterrupt:
-        if cancel(pending):
+        if cancel(pending) and on_killed is not None:
             on_killed(ray.get_runtime_context().get_job_id())
         raise
-    finally:
-        on_poll()
-    if lost and len(lost) == len(refs):
-        raise RuntimeError(f"every sweep task was lost ({', '.join(lost)})")
+    return lost
 
 
 def cancel(refs: list) -> bool:
