@@ -83,16 +83,9 @@ def cmd_compare(args: list[str], command_line: str = "tatd3 compare") -> int:
     opts, arms, common = _parse(args)
     from tatd3 import compare_ray
 
-    on_ray = opts["launcher"] == "ray"  # the tracking store the nodes would log to, checked
-    probe = command.load_config([*arms["control"], *common]) if on_ray else None
-    cluster = compare_ray.check(opts, probe)
-    try:
-        return _compare(opts, arms, common, command_line, cluster)
-    finally:
-        if cluster is not None:
-            import ray
-
-            ray.shutdown()
+    # The control's config: the tracking store every node's tasks would log to.
+    with compare_ray.cluster(opts, lambda: command.load_config([*arms["control"], *common])) as on:
+        return _compare(opts, arms, common, command_line, on)
 
 
 def _compare(opts: dict, arms: dict, common: list[str], command_line: str, cluster) -> int:

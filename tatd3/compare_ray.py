@@ -12,6 +12,7 @@ environment supplies it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -21,10 +22,12 @@ from pathlib import Path
 NODES = "ray_nodes.txt"
 
 
-def check(opts: dict, probe) -> tuple[str, int] | None:
-    """``launcher=ray``: the head's address and the cluster's CPUs, after checking that every
-    node can write ``out=`` (made absolute in ``opts``: the same path on every node);
-    None for ``launcher=local``. Nothing is created."""
+@contextlib.contextmanager
+def cluster(opts: dict, probe):
+    """``launcher=ray``: the head's address and the cluster's CPUs while the command runs
+    (None for ``launcher=local``), after checking that every node can write ``out=`` (made
+    absolute in ``opts``: the same path on every node) and that ``probe()``'s tracking store
+    is one they reach; disconnected at the end. Nothing is created."""
     from tatd3.sweep.ray_launcher import (
         check_launcher_name,
         check_remote_tracking,
@@ -34,8 +37,9 @@ def check(opts: dict, probe) -> tuple[str, int] | None:
     )
 
     if not check_launcher_name(opts["launcher"]):
-        return None
-    check_remote_tracking(probe)
+        yield None
+        return
+    check_remote_tracking(probe())
     address = ray_head(opts["ray.address"])
     out = Path(opts["out"]).resolve()
     opts["out"] = str(out)
@@ -45,11 +49,9 @@ def check(opts: dict, probe) -> tuple[str, int] | None:
     connect(address)
     try:
         probe_nodes(there, None, key="out")
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-    except BaseException:
+        yield address, int(ray.cluster_resources().get("CPU", 1))
+    finally:
         ray.shutdown()
-        raise
-    return address, cpus
 
 
 def train_on_ray(plan: dict, groups: list, dirs: list[Path], command_line: str) -> None:
@@ -139,21 +141,13 @@ def train_plan_on_ray(
     """:func:`tatd3.sweep.export.train_plan` (a validation's population) as one Ray task, in
     ``where`` (under ``out=``, which every node mounts at the same path, as it does the
     folders of the runs it reuses); every run's summary, read back here."""
-    import json
-
     from tatd3.masking import mask_text
-    from tatd3.run import RunPaths
+    from tatd3.sweep.export import tested_summaries
     from tatd3.sweep.ray_launcher import overrides_without_passwords as clean
-    from tatd3.sweep.validation import test_run
 
     threads = max(make_config(ov).train.threads for ov in run_overrides) or 1
     absolute = [d.resolve() for d in dirs]
     args = (where.resolve(), plan, absolute, make_config, [clean(ov) for ov in run_overrides],
             clean(overrides), chunk, resumed, mask_text(command_line))  # fmt: skip
     run_tasks([(f"tatd3-validate-{where.name}", threads, _validation, args)])
-    summaries = [json.loads(RunPaths(d).summary.read_text()) if RunPaths(d).summary.is_file()
-                 else None for d in dirs]  # fmt: skip
-    for d, s in zip(dirs, summaries, strict=True):
-        if s is not None:
-            test_run(d, plan["test_episodes"])
-    return summaries
+    return tested_summaries(dirs, plan["test_episodes"])

@@ -52,15 +52,8 @@ def cmd_best(args: list[str], command_line: str = "tatd3 best") -> int:
     from tatd3 import compare_ray
 
     where = {"launcher": opts["launcher"], "ray.address": opts["ray.address"], "out": RUNS}
-    probe = command.load_config(overrides) if opts["launcher"] == "ray" else None
-    cluster = compare_ray.check(where, probe)
-    try:
-        return _best(opts, overrides, command_line, cluster, Path(where["out"]))
-    finally:
-        if cluster is not None:
-            import ray
-
-            ray.shutdown()
+    with compare_ray.cluster(where, lambda: command.load_config(overrides)) as on:
+        return _best(opts, overrides, command_line, on, Path(where["out"]))
 
 
 def _best(opts: dict, overrides: list[str], command_line: str, cluster, runs: Path) -> int:

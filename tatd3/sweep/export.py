@@ -447,10 +447,16 @@ def train_plan(
             _fresh(config, dirs[i], resumed)
             logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
             train(config, dirs[i], logger=logger, status=True)
+    return tested_summaries(dirs, plan["test_episodes"])
+
+
+def tested_summaries(dirs: list[Path], test_episodes: int) -> list[dict | None]:
+    """Every run's summary (None for one not finished); each finished run gets its test
+    episodes first (:func:`tatd3.sweep.validation.test_run`, once)."""
     summaries = [_finished(d) for d in dirs]
     for d, s in zip(dirs, summaries, strict=True):
         if s is not None:
-            test_run(d, plan["test_episodes"])
+            test_run(d, test_episodes)
     return summaries
 
 
