@@ -198,6 +198,22 @@ def load_config(overrides: list[str]) -> Config:
     return typed(compose_config(overrides))
 
 
+_COMPOSED: dict[tuple, Config] = {}
+
+
+def load_config_once(overrides: list[str]) -> Config:
+    """:func:`load_config` for a command that reads the same runs' configs again and again
+    (compare: its plan, its split, each population's check and start): one composition per
+    set of overrides, a copy each time (Hydra's compose costs about 0.3 s of a core). The
+    working directory (its ``conf/``) and the tracking URI's variable are part of the key."""
+    import copy
+
+    key = (tuple(overrides), os.getcwd(), os.environ.get("MLFLOW_TRACKING_URI"))
+    if key not in _COMPOSED:
+        _COMPOSED[key] = load_config(overrides)
+    return copy.deepcopy(_COMPOSED[key])
+
+
 def expand_multirun(overrides: list[str]) -> list[list[str]]:
     """Every combination a ``-m`` override list stands for, first override slowest.
 

@@ -16,8 +16,9 @@ A run is reused, not trained again, where a finished run (its ``summary.json`` a
 resolved ``config.yaml`` beside it) under ``runs/`` or ``experiments/results/`` has the same
 key (:mod:`tatd3.run_index`): the hash of its resolved config less the seed and the keys
 that change nothing it computes, its seed, and its precision (resolved: ``auto`` is what
-the run trained in). What is left trains as populations where the configs can share one (else
-one after another), one per core (:mod:`tatd3.compare_train`), resumable: running the
+the run trained in). What is left trains as populations, one per core, each run with those
+it can share a population with (arms that differ in a key members share, ``train.utd`` say,
+train one population after another; :mod:`tatd3.compare_train`), resumable: running the
 command again goes on from the checkpoints.
 """
 

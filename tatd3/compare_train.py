@@ -59,16 +59,44 @@ def train_runs(
 
 
 def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], command_line: str):
-    """The runs ``idx`` as one population in ``pop_dir`` (one after another where their
-    shapes differ), or the population in progress there, resumed."""
+    """The runs ``idx`` as one population in ``pop_dir``, or the population in progress
+    there, resumed. Runs that cannot share a population (arms that differ in a key every
+    member shares, ``train.utd`` say) train as one population per such value, one after
+    another, each in ``pop_dir/shape-<key>``."""
     from tatd3.sweep.export import train_plan
 
-    run_overrides = [plan["runs"][i]["overrides"] for i in idx]
-    # Started before (a population here, or a run dir from a start killed before its first
-    # checkpoint): what it left RUNNING in MLflow is closed as it starts anew.
-    started = (pop_dir / "population.json").is_file() or any(dirs[i].exists() for i in idx)
-    train_plan(pop_dir, _training_plan(plan, idx), [dirs[i] for i in idx], command.load_config,
-               run_overrides, [], 0, started, command_line)  # fmt: skip
+    parts = [(pop_dir, idx)] if _in_progress(pop_dir) else _shape_parts(plan, pop_dir, idx)
+    for where, part in parts:
+        # Started before (a population here, or a run dir from a start killed before its
+        # first checkpoint): what it left RUNNING in MLflow is closed as it starts anew.
+        started = (where / "population.json").is_file() or any(dirs[i].exists() for i in part)
+        train_plan(where, _training_plan(plan, part), [dirs[i] for i in part], _config,
+                   [plan["runs"][i]["overrides"] for i in part], [], 0, started,
+                   command_line)  # fmt: skip
+
+
+def _config(overrides: list[str]):
+    return command.load_config_once(overrides)
+
+
+def _shape_parts(plan: dict, pop_dir: Path, idx: list[int]) -> list[tuple[Path, list[int]]]:
+    """``idx`` split by the values of the keys a population's members share, in plan order:
+    ``[(pop_dir, idx)]`` where they all agree (unless that value's own folder holds a
+    population in progress, from a start when they did not)."""
+    import hashlib
+
+    from tatd3.config import flatten, to_dict
+    from tatd3.population import SHARED_KEYS
+
+    parts: dict[str, list[int]] = {}
+    for i in idx:
+        flat = flatten(to_dict(_config(plan["runs"][i]["overrides"])))
+        shared = repr([flat.get(k) for k in SHARED_KEYS]).encode()
+        parts.setdefault(hashlib.sha256(shared).hexdigest()[:8], []).append(i)
+    folders = {key: pop_dir / f"shape-{key}" for key in parts}
+    if len(parts) == 1 and not _in_progress(next(iter(folders.values()))):
+        return [(pop_dir, idx)]
+    return [(folders[key], part) for key, part in parts.items()]
 
 
 def _groups(
@@ -86,7 +114,7 @@ def _groups(
     if going:
         notices.status(f"compare: {len(going)} population(s) in progress go on ({where / SPLIT})")
         return going
-    configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
+    configs = [_config(plan["runs"][i]["overrides"]) for i in todo]
     threads = max(c.train.threads for c in configs) or 1  # 0 (every core): one a population
     cores = cluster[1] if cluster else len(os.sched_getaffinity(0))
     k = min(workers or max(1, cores // threads), len(todo))
@@ -141,7 +169,7 @@ def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> Non
 def group_threads(plan: dict, idx: list[int]) -> int:
     """The torch threads of the population of runs ``idx``: their largest ``train.threads``
     (0, every core: one)."""
-    return max(command.load_config(plan["runs"][i]["overrides"]).train.threads
+    return max(_config(plan["runs"][i]["overrides"]).train.threads
                for i in idx) or 1  # fmt: skip
 
 
@@ -156,7 +184,7 @@ def _training_plan(plan: dict, todo: list[int]) -> dict:
     """What :func:`tatd3.sweep.export.train_plan` reads of a plan, for the runs to train."""
     from tatd3.population import check_shared, new_population_id
 
-    configs = [command.load_config(plan["runs"][i]["overrides"]) for i in todo]
+    configs = [_config(plan["runs"][i]["overrides"]) for i in todo]
     try:
         check_shared(configs)
         together = len(configs) > 1

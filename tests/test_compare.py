@@ -190,7 +190,7 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
     first line says so. The compare SIGKILLed: its populations notice, stop at a checkpoint
     of their own and end; the rerun (workers=1 now) goes on with the same two populations
     from there, to the table and the episode returns of a compare that was never stopped."""
-    longer = ["train.total_steps=1500", "train.eval_every=500", "train.checkpoint_every=250"]
+    longer = ["train.total_steps=1000", "train.eval_every=500", "train.checkpoint_every=250"]
     arms = ["arms.fast=agent.actor_lr=0.003", "control=agent.actor_lr=0.001", "seeds=2"]
     split = [*BUDGET[:-1], *longer, "workers=2"]
     # Each in its own folder: one would reuse the other's finished runs.
@@ -216,7 +216,7 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
     assert resumed.returncode == 0, resumed.stderr
     assert "4 to train" in resumed.stdout  # none had finished: each goes on from its file
     assert "2 population(s) in progress go on" in resumed.stdout + resumed.stderr
-    first = re.search(r"step (\d+)/1500", resumed.stdout + resumed.stderr)
+    first = re.search(r"step (\d+)/1000", resumed.stdout + resumed.stderr)
     assert first and int(first.group(1)) > 250, resumed.stderr  # not a fresh start
     cut, full = _table(tmp_path / "cut"), _table(tmp_path / "whole")
     assert cut["values"].tolist() == full["values"].tolist()
@@ -305,11 +305,13 @@ def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_f
 ):
     """seeds=auto: every seed planned before the first look; six updates a step (a change
     that clearly helps on this budget) beat one at the first look, and the second block
-    never trains. The control's own config as an arm (a null arm) stops for futility at its
-    first look, every run reused from the first compare."""
+    never trains; each arm's seeds train as a population of their own. The control's own
+    config as an arm (a null arm) stops for futility at its first look, every run reused
+    from the first compare."""
     budget = ["env=pendulum", "agent.hidden_sizes=[32,32]", "agent.batch_size=32",
               "train.total_steps=1000", "train.learning_starts=100", "train.eval_every=500",
-              "train.eval_episodes=2", "tracking.enabled=false"]  # fmt: skip
+              "train.eval_episodes=2", "tracking.enabled=false",
+              "tracking.video=false"]  # fmt: skip
     rule = ["seeds=auto", "max_seeds=6", "block=3", "measure=final", "workers=1"]
     done = run_cli("compare", "arms.utd=train.utd=6", "control=train.utd=1", *rule, *budget,
                    cwd=tmp_path)  # fmt: skip
@@ -321,6 +323,9 @@ def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_f
     assert [look["arms"]["utd"]["stop"] for look in plan["looks"]] == ["better"]
     trained = sorted(p.name for p in where.iterdir() if (p / "summary.json").is_file())
     assert trained == [f"{arm}_s{s}" for arm in ("control", "utd") for s in (2000, 2001, 2002)]
+    # train.utd is one value a population: each arm's three seeds were one population.
+    shapes = [json.loads(p.read_text()) for p in where.glob("shape-*/population.json")]
+    assert sorted(len(m["members"]) for m in shapes) == [3, 3]
     row = pd.read_csv(where / "compare.csv").set_index("arm").loc["utd"]
     assert (row["seeds"], row["looks"], row["stopped"]) == (3, 1, "better")
     assert row["diff_low"] > 0

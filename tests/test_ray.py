@@ -30,11 +30,11 @@ SPEC = {
 
 
 @contextlib.contextmanager
-def _cluster(runs: Path, password: bool):
+def _cluster(runs: Path):
     """Ray's own multi-node test cluster (``ray.cluster_utils``): the cluster, its second
     node, and its temporary folder. Ray's local addressing binds every server to 127.0.0.1.
-    Each node's environment holds the database password (``PGPASSWORD``) where ``password``;
-    this process's never does."""
+    Each node's environment holds the database password (``PGPASSWORD``); this process's
+    never does."""
     # Ray runs its task workers at nice 15 by default: beside the suite's other worker they
     # would wait for a core far longer than the tests allow.
     env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
@@ -48,7 +48,7 @@ def _cluster(runs: Path, password: bool):
     # Where the cluster writes its address for `ray.address=auto` (not made on a new machine).
     os.makedirs(get_default_ray_temp_dir(), exist_ok=True)
 
-    secret = {"PGPASSWORD": PG_PASSWORD} if password else {}
+    secret = {"PGPASSWORD": PG_PASSWORD}
     temp = Path(tempfile.mkdtemp(prefix="tr", dir="/tmp"))  # short: Ray's socket paths
     head_args = {"num_cpus": 1, "include_dashboard": False, "temp_dir": str(temp),
                  "env_vars": {**secret, "TATD3_RUNS_DIR": str(runs / "head_runs")}}  # fmt: skip
@@ -71,7 +71,7 @@ def cluster(tmp_path_factory):
     removes its second node, comes last. Each node keeps its run dirs in a folder of its own,
     under ``runs`` (``cluster[3]``)."""
     runs = tmp_path_factory.mktemp("ray_runs")
-    with _cluster(runs, password=True) as (made, second, temp):
+    with _cluster(runs) as (made, second, temp):
         yield made, second, temp, runs
 
 
@@ -128,7 +128,7 @@ def test_trials_run_on_both_nodes_and_no_password_reaches_ray(tmp_path, postgres
 @pytest.mark.parametrize(
     "case", ["sqlite storage", "unreachable address", "no checkpoint store", "no password there"]
 )
-def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
+def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case, request):
     store = tmp_path / "store"
     store.mkdir()
     args = ["launcher=ray", "ray.address=127.0.0.1:9", f"storage={postgres}",
@@ -144,16 +144,22 @@ def test_bad_ray_input_is_one_line_and_makes_nothing(tmp_path, postgres, case):
         args[2] = f"storage=sqlite:///{tmp_path / 'optuna.db'}"
     elif case == "no checkpoint store":
         args.pop(3)
-    with contextlib.ExitStack() as stack:
-        if case == "no password there":  # a cluster of its own, its nodes without it
-            made, _, _ = stack.enter_context(_cluster(tmp_path, password=False))
-            args[1] = f"ray.address={made.address}"
-        # It connects to the cluster: a process of its own, as a user's.
-        out = run_cli("sweep", str(_spec(tmp_path, "bad")), *args, cwd=tmp_path, process=True)
+    elif case == "no password there":
+        # A role whose password the module's nodes do not hold (theirs is the postgres role's).
+        import sqlalchemy
+
+        with sqlalchemy.create_engine(postgres).connect() as db:
+            db.execute(sqlalchemy.text("CREATE ROLE other LOGIN PASSWORD 'other-pw'"))
+            db.execute(sqlalchemy.text("GRANT ALL ON SCHEMA public TO other"))
+            db.commit()
+        args[1] = f"ray.address={request.getfixturevalue('cluster')[0].address}"
+        args[2] = "storage=" + postgres.replace(f"postgres:{PG_PASSWORD}@", "other:other-pw@")
+    # It connects to the cluster: a process of its own, as a user's.
+    out = run_cli("sweep", str(_spec(tmp_path, "bad")), *args, cwd=tmp_path, process=True)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
-    assert PG_PASSWORD not in out.stderr
+    assert PG_PASSWORD not in out.stderr and "other-pw" not in out.stderr
     assert "bad" not in optuna.get_all_study_names(postgres)
     assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "runs").exists()
     assert [p.name for p in store.iterdir()] == []

@@ -520,12 +520,9 @@ def check_continued(dead, retry, latest, client, by_trial) -> dict[int, float]:
     return before
 
 
-def _stored(tmp_path: Path, kind: str, number: int) -> Path | None:
-    """Trial ``number``'s latest checkpoint in the store: a folder's copy, or in MLflow (the
-    study run's artifacts, in the sqlite store's artifact folder here) the slot its pointer
-    names."""
-    if kind == "folder":
-        return next((tmp_path / "store/t").glob(f"trial_{number:04d}/seed_*/latest.pt"), None)
+def _stored(tmp_path: Path, number: int) -> Path | None:
+    """Trial ``number``'s latest checkpoint in the study's MLflow run (the sqlite store's
+    artifact folder here): the slot its pointer names."""
     pattern = f"checkpoint_store/t/trial_{number:04d}/seed_*/latest.pt.json"
     pointer = next((p for p in tmp_path.rglob(pattern) if "host_" not in str(p)), None)
     if pointer is None:
@@ -534,20 +531,15 @@ def _stored(tmp_path: Path, kind: str, number: int) -> Path | None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["folder", "mlflow"])
-def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(
-    tmp_path, mlflow_db, kind
-):
+def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(tmp_path, mlflow_db):
     """A sweep SIGKILLed whole, and rerun as on another machine: its own run dirs
-    (``out=``), the killed trials' checkpoints read from the shared ``checkpoint_store=``: a
-    folder, or the study's MLflow run."""
+    (``out=``), the killed trials' checkpoints read from the study's MLflow run
+    (``checkpoint_store=mlflow``). A shared folder as the store is test_ray's lost node."""
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
-    store = tmp_path / "store"
-    store.mkdir()
     args = [str(spec), "n_trials=2", "workers=1", "population=2", *TINY,
             "train.total_steps=1500", "train.eval_every=300", "train.checkpoint_every=300",
-            f"checkpoint_store={store if kind == 'folder' else 'mlflow'}"]  # fmt: skip
+            "checkpoint_store=mlflow"]  # fmt: skip
     first = [*args, "out=host_a"]
     proc = subprocess.Popen([*TATD3, "sweep", *first], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
@@ -555,7 +547,7 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(
     # between the two leaves trial 1 a checkpoint behind trial 0, which the retry rightly uses).
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        files = [_stored(tmp_path, kind, n) for n in (0, 1)]
+        files = [_stored(tmp_path, n) for n in (0, 1)]
         try:
             if all(f is not None and load_checkpoint(f)["step"] >= 600 for f in files):
                 break
@@ -590,12 +582,12 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(
     assert not list((tmp_path / "host_b/t").glob("trial_000[01]"))  # not this machine's
     for dead in final[:2]:
         retry = next(t for t in final if t.user_attrs.get("retry_of") == dead.number)
-        latest = _stored(tmp_path, kind, dead.number)
-        if kind == "mlflow":  # the retry's copy, fetched here and checked against its hash
-            (fetched,) = (tmp_path / "host_b/.checkpoint_store/t").glob(
-                f"trial_{dead.number:04d}/seed_*/latest.pt"
-            )
-            assert fetched.read_bytes() == latest.read_bytes()
+        latest = _stored(tmp_path, dead.number)
+        # The retry's copy, fetched here and checked against its hash.
+        (fetched,) = (tmp_path / "host_b/.checkpoint_store/t").glob(
+            f"trial_{dead.number:04d}/seed_*/latest.pt"
+        )
+        assert fetched.read_bytes() == latest.read_bytes()
         before = check_continued(dead, retry, latest, client, by_trial)
         assert max(before) >= 600  # two evaluations not trained again
         # The retry checkpoints every 300 steps from where it was continued (its last one
@@ -604,7 +596,7 @@ def test_killed_population_sweep_continues_its_trials_from_their_checkpoints(
         if retry.user_attrs["continued_from"]["step"] < 1200:
             latest = list(retry_dir.glob("seed_*/checkpoints/latest.pt"))
             assert latest and load_checkpoint(latest[0])["step"] == 1200
-            stored = _stored(tmp_path, kind, retry.number)
+            stored = _stored(tmp_path, retry.number)
             assert stored and load_checkpoint(stored)["step"] == 1200  # copied there too
         summary = yaml.safe_load(next(retry_dir.glob("seed_*/summary.json")).read_text())
         assert summary["total_steps"] == 1500 and len(summary["evals"]) == 5
