@@ -92,8 +92,9 @@ def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("replay", ["exact", "differs"])
-def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db):
+def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, mlflow_db):
+    """SIGKILLed past a checkpoint, resumed: its replay sends nothing twice. A replay that
+    differs (another CPU's) is the next test's, on the logger itself."""
     mlflow_db(tmp_path / "mlflow.db")
     from tatd3.analysis import load_histories
     from tatd3.checkpoint import load_checkpoint
@@ -129,11 +130,6 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
     run_id = found[0].info.run_id
     sent_before = steps_of(client, run_id, "train/critic_loss")
     assert max(sent_before) > load_checkpoint(latest)["step"]  # so replay must skip them
-    if replay == "differs":
-        # What the killed process would have sent on another CPU type: an episode the replay
-        # here does not reproduce, after the checkpoint (Pendulum's end every 200 steps).
-        client.log_metric(run_id, "train/episode_return", -5000.0, step=1050)
-        time.sleep(0.01)
     out = run_cli("train", f"resume={run_dir}", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     client, found = runs(uri)
@@ -145,15 +141,11 @@ def test_killed_run_resumes_into_the_same_mlflow_run(tmp_path, replay, mlflow_db
     assert found[0].data.tags["machines"] == machine_name()
     assert json.loads((run_dir / "summary.json").read_text())["machines"] == [machine_name()]
     episodes = list(range(200, 2001, 200))
-    if replay == "exact":  # nothing sent twice, no marker
-        assert steps_of(client, run_id, "train/episode_return") == episodes
-        assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 2001, 100))
-        assert steps_of(client, run_id, "eval/mean") == [*range(300, 2000, 300), 2000]
-        assert RESUMED_KEY not in found[0].data.metrics
-    else:  # the killed process's points after the checkpoint are superseded, and dropped
-        assert steps_of(client, run_id, RESUMED_KEY) == [1000]
-        assert "after env step 1000" in found[0].data.tags["tatd3.superseded"]
-        assert 1050 in steps_of(client, run_id, "train/episode_return")  # still in the store
+    # Nothing sent twice, no marker.
+    assert steps_of(client, run_id, "train/episode_return") == episodes
+    assert steps_of(client, run_id, "train/critic_loss") == list(range(200, 2001, 100))
+    assert steps_of(client, run_id, "eval/mean") == [*range(300, 2000, 300), 2000]
+    assert RESUMED_KEY not in found[0].data.metrics
     final = load_checkpoint(run_dir / "checkpoints" / "final.pt")
     history = load_histories([run_id], uri=uri)
     mine = history[history.key == "train/episode_return"]
