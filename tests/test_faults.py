@@ -340,10 +340,10 @@ def test_best_of_a_study_run_on_an_experiment_composes_to_the_trials_config(tmp_
 
 
 @pytest.mark.slow
+# One signal each for a population and a single run: both take one path to the stop (a
+# single run is a population of one; tatd3.process asks the loop for the same stop on each).
 @pytest.mark.parametrize(
-    ("seeds", "sig"),
-    [("[0,1]", "SIGUSR1"), (None, "SIGINT"), ("[0,1]", "SIGINT")],
-    ids=["population-usr1", "single-int", "population-int"],
+    ("seeds", "sig"), [("[0,1]", "SIGUSR1"), (None, "SIGINT")], ids=["population-usr1", "single"]
 )
 def test_a_stop_signal_checkpoints_stops_and_resumes_to_the_same_run(
     tmp_path, seeds, sig, mlflow_db
