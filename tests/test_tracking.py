@@ -43,6 +43,22 @@ def steps_of(client, run_id, key):
     return [m.step for m in client.get_metric_history(run_id, key)]
 
 
+@pytest.fixture(scope="module")
+def shared_server(tmp_path_factory):
+    """One ``mlflow server`` for the tests that leave it running (a start costs about 8 s of
+    a core), in one test worker (their ``xdist_group``); each keeps to experiments of its own.
+    Yields its port and the folder of its store and artifacts."""
+    folder = tmp_path_factory.mktemp("shared_mlflow_server")
+    proc = start_mlflow_server(folder)
+    yield proc.port, folder
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+SHARED = pytest.mark.xdist_group("mlflow_server")
+
+
 @pytest.mark.slow
 def test_cli_run_is_tracked_with_params_metrics_and_artifacts(tmp_path):
     run_dir = tmp_path / "run"
@@ -312,8 +328,9 @@ def test_sigterm_ends_run_killed(tmp_path, mlflow_db):
 
 @pytest.mark.slow
 # --------------------------------------------------------------------------- real server
-def test_run_through_http_server_masks_password(tmp_path, mlflow_server):
-    port, _ = mlflow_server
+@SHARED
+def test_run_through_http_server_masks_password(tmp_path, shared_server):
+    port, _ = shared_server
     uri = f"http://tatd3user:hunter2secret@127.0.0.1:{port}"
     run_dir = tmp_path / "run"
     out = run_cli(
@@ -321,13 +338,14 @@ def test_run_through_http_server_masks_password(tmp_path, mlflow_server):
         *FAST,
         "tracking.enabled=true",
         f"tracking.uri={uri}",
+        "tracking.experiment=masked",
         f"hydra.run.dir={run_dir}",
         cwd=tmp_path,
     )
     assert out.returncode == 0, out.stderr
     assert "hunter2secret" not in out.stdout + out.stderr
     client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
-    exp = client.get_experiment_by_name("tatd3")
+    exp = client.get_experiment_by_name("masked")
     (run,) = client.search_runs([exp.experiment_id])
     assert run.info.status == "FINISHED"
     assert run.data.params["tracking.uri"] == f"http://tatd3user:***@127.0.0.1:{port}"
@@ -382,12 +400,14 @@ def test_server_lost_mid_run_training_goes_on(tmp_path, mlflow_server):
 
 
 @pytest.mark.slow
-def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, mlflow_server):
-    """What the MLflow UI reads, checked at the REST level of a real server."""
+@SHARED
+def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, shared_server):
+    """What the MLflow UI reads, checked at the REST level of a real server (the shared
+    server's one user of the default experiment, tatd3)."""
     import requests
     import yaml
 
-    port, _ = mlflow_server
+    port, _ = shared_server
     uri = f"http://127.0.0.1:{port}"
     for solo in ("solo", "solo_again"):  # one command twice: two names in the runs table
         train = run_cli("train", *FAST, "tracking.enabled=true", f"tracking.uri={uri}",
@@ -443,12 +463,13 @@ def test_dashboards_see_names_notes_sources_and_model_training_view(tmp_path, ml
 
 
 @pytest.mark.slow
-def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_server):
+@SHARED
+def test_sweep_and_best_never_store_or_print_the_password(tmp_path, shared_server):
     import sqlite3
 
     import yaml
 
-    port, _ = mlflow_server
+    port, server_folder = shared_server
     secret = "hunter2"
     uri = f"http://u:{secret}@127.0.0.1:{port}"
     spec = tmp_path / "s.yaml"
@@ -464,7 +485,7 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
     assert sweep.returncode == 0, sweep.stderr
     best = run_cli("best", "study=secret", f"out={tmp_path / 'best.yaml'}", cwd=tmp_path)
     assert best.returncode == 0, best.stderr
-    multi = run_cli("train", "-m", *args, "train.seed=1,2",
+    multi = run_cli("train", "-m", *args, "train.seed=1,2", "tracking.experiment=secret-multi",
                     f"hydra.sweep.dir={tmp_path / 'multi'}", cwd=tmp_path)  # fmt: skip
     assert multi.returncode == 0, multi.stderr
     # The report and the notebooks' loader read the store through the same URI.
@@ -489,7 +510,7 @@ def test_sweep_and_best_never_store_or_print_the_password(tmp_path, mlflow_serve
         for table in ("trial_user_attributes", "trial_system_attributes", "study_user_attributes"):
             for row in db.execute(f"select * from {table}"):
                 assert secret not in str(row), (table, row)
-    for path in tmp_path.rglob("*"):
+    for path in [*tmp_path.rglob("*"), *server_folder.rglob("*")]:  # the server's artifacts too
         if path.is_file() and path.suffix in (".yaml", ".json", ".log", ".txt", ".csv", ".md"):
             assert secret not in path.read_text(errors="ignore"), path
     assert (tmp_path / "multi" / "multirun.yaml").is_file()
@@ -622,14 +643,15 @@ def test_credentials_from_mlflow_variables_never_in_argv_or_files(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_study_is_one_experiment_of_top_level_runs_on_a_real_server(tmp_path, mlflow_server):
+@SHARED
+def test_a_study_is_one_experiment_of_top_level_runs_on_a_real_server(tmp_path, shared_server):
     """A Pendulum sweep of 4 trials x 2 seeds: MLflow's REST API lists, in an experiment named
     after the study, 8 top-level trial runs (each with its trial tag, params and, once
     COMPLETE, the trial's value as `objective`) and the study's summary run."""
     import requests
     import yaml
 
-    port, _ = mlflow_server
+    port, _ = shared_server
     uri = f"http://127.0.0.1:{port}"
     spec = tmp_path / "s.yaml"
     spec.write_text(yaml.safe_dump({
