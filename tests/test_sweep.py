@@ -850,8 +850,11 @@ def _kill_group(pid: int) -> None:
 
 @pytest.mark.slow
 # One worker's SIGTERM is Ctrl-C's path (both raise KeyboardInterrupt in the sweep's own
-# process): test_ctrl_c_leaves_nothing_running_and_rerun_retries covers it.
-@pytest.mark.parametrize("how", ["sigterm_2_workers", "sigkill_parent", "sigusr1_2_workers"])
+# process): test_ctrl_c_leaves_nothing_running_and_rerun_retries covers it. With 2 workers a
+# SIGTERM to the parent reaches each worker as SIGTERM, which is the path a worker takes when
+# its parent is SIGKILLed (its watch sends it SIGTERM): sigkill_parent covers it; SIGUSR1 is
+# passed on by the parent as SIGTERM is.
+@pytest.mark.parametrize("how", ["sigkill_parent", "sigusr1_2_workers"])
 def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
     mlflow_db(tmp_path / "mlflow.db")
     spec = write_spec(tmp_path / "s.yaml")
@@ -878,7 +881,7 @@ def test_every_signal_ends_a_sweep_cleanly(tmp_path, how, request, mlflow_db):
             pass
         time.sleep(0.5)
     sig = {"sigkill_parent": signal.SIGKILL, "sigusr1_2_workers": signal.SIGUSR1}
-    proc.send_signal(sig.get(how, signal.SIGTERM))
+    proc.send_signal(sig[how])
     proc.wait(timeout=300)
     assert proc.returncode != 0
     # Workers of a SIGKILLed parent notice within a second or so; wait until every process
