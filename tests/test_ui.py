@@ -107,8 +107,9 @@ def _stopped_whole(proc: subprocess.Popen, links: list[str]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])
-def test_ui_answers_on_both_links_and_leaves_nothing_after_a_stop(tmp_path, sig, servers_left):
+# SIGTERM here, SIGHUP in the next test: the handler raises KeyboardInterrupt, which is what
+# Ctrl-C (SIGINT, Python's own handler) raises, so the three take one path to the stop.
+def test_ui_answers_on_both_links_and_leaves_nothing_after_a_sigterm(tmp_path, servers_left):
     uri, storage, exp = _stores(tmp_path)
     proc, links = _start_ui(tmp_path, f"tracking.uri={uri}", f"storage={storage}", "experiment=s",
                             left=servers_left)  # fmt: skip
@@ -133,7 +134,7 @@ def test_ui_answers_on_both_links_and_leaves_nothing_after_a_stop(tmp_path, sig,
     assert [(s["study_name"], str(s["study_id"])) for s in studies["study_summaries"]] == [
         ("s", study_id)
     ]  # the link opens the study's own page
-    os.kill(proc.pid, sig)
+    os.kill(proc.pid, signal.SIGTERM)
     _stopped_whole(proc, [base, dashboard])
 
 
