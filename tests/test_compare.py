@@ -189,17 +189,17 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
     """workers=2: the four runs train as two populations of two, a process each, and the
     first line says so. The compare SIGKILLed: its populations notice, stop at a checkpoint
     of their own and end; the rerun (workers=1 now) goes on with the same two populations
-    from there, to the table and the episode returns of a compare that was never stopped."""
+    from there, to the table and the episode returns of a compare that was never stopped
+    (in this process as one population of four: a member trains as it would in any split,
+    test_train_split's check)."""
     longer = ["train.total_steps=1000", "train.eval_every=500", "train.checkpoint_every=250"]
     arms = ["arms.fast=agent.actor_lr=0.003", "control=agent.actor_lr=0.001", "seeds=2"]
     split = [*BUDGET[:-1], *longer, "workers=2"]
     # Each in its own folder: one would reuse the other's finished runs.
     (tmp_path / "whole").mkdir(), (tmp_path / "cut").mkdir()
-    whole = run_cli("compare", *arms, *split, cwd=tmp_path / "whole", process=True)
+    whole = run_cli("compare", *arms, *split[:-1], "workers=1", cwd=tmp_path / "whole")
     assert whole.returncode == 0, whole.stderr
-    assert ("training 4 runs as 2 populations (2 + 2), a process and 1 torch thread(s) each "
-            "(workers=2: ") in whole.stdout, whole.stdout  # fmt: skip
-    proc = start_cli("compare", *arms, *split, cwd=tmp_path / "cut")
+    proc = start_cli("compare", *arms, *split, cwd=tmp_path / "cut", output=True)
     where = tmp_path / "cut" / "runs" / "compare" / "compare"
     for d in ("fast_s2000", "fast_s2001", "control_s2000", "control_s2001"):
         wait_for_file(where / d / "checkpoints" / "latest.pt")
@@ -208,6 +208,9 @@ def test_a_killed_compare_goes_on_from_its_checkpoints_to_the_same_table(tmp_pat
     proc.wait(timeout=30)
     _, alive = psutil.wait_procs(kids, timeout=90)  # each population ends on its own
     assert not alive, alive
+    said, _ = proc.communicate(timeout=30)
+    assert ("training 4 runs as 2 populations (2 + 2), a process and 1 torch thread(s) each "
+            "(workers=2: ") in said, said  # fmt: skip
     groups = json.loads((where / "workers.json").read_text())
     assert [len(runs) for _, runs in groups] == [2, 2]
     assert not (where / "compare.csv").exists()
