@@ -204,7 +204,7 @@ _COMPOSED: dict[tuple, Config] = {}
 def load_config_once(overrides: list[str]) -> Config:
     """:func:`load_config` for a command that reads the same runs' configs again and again
     (compare: its plan, its split, each population's check and start): one composition per
-    set of overrides, a copy each time (Hydra's compose costs about 0.3 s of a core). The
+    set of overrides, a copy each time (Hydra's compose costs about 0.1 s of a core). The
     working directory (its ``conf/``) and the tracking URI's variable are part of the key."""
     import copy
 

@@ -76,6 +76,7 @@ def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], com
 
 
 def _config(overrides: list[str]):
+    """A run's config, composed once a compare (:func:`tatd3.command.load_config_once`)."""
     return command.load_config_once(overrides)
 
 
