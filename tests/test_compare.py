@@ -302,6 +302,27 @@ def test_runs_on_every_core_split_a_population_a_core(tmp_path, monkeypatch):
     assert json.loads((tmp_path / compare_train.SPLIT).read_text()) == [list(g) for g in groups]
 
 
+def test_runs_that_cannot_share_a_population_train_as_one_per_shared_value(tmp_path):
+    """Arms that differ in train.utd (one value a population) split into a population each,
+    in a folder named by the shared values; one left alone goes on in its folder when a
+    population is in progress there (a compare stopped after the other had finished)."""
+    from tatd3 import compare_train
+    from tatd3.config import register_configs
+
+    register_configs()
+    runs = [{"overrides": ["env=pendulum", f"train.seed={s}", f"train.utd={u}"]}
+            for u in (1, 2) for s in (0, 1)]  # fmt: skip
+    parts = compare_train._shape_parts({"runs": runs}, tmp_path, [0, 1, 2, 3])
+    assert [idx for _, idx in parts] == [[0, 1], [2, 3]]
+    assert all(d.parent == tmp_path and d.name.startswith("shape-") for d, _ in parts)
+    assert compare_train._shape_parts({"runs": runs}, tmp_path, [0, 1]) == [(tmp_path, [0, 1])]
+    left = parts[1][0]
+    left.mkdir()
+    members = [{"dir": d, "state": "running"} for d in ("a", "b")]
+    (left / "population.json").write_text(json.dumps({"step": 300, "members": members}))
+    assert compare_train._shape_parts({"runs": runs}, tmp_path, [2, 3]) == [(left, [2, 3])]
+
+
 @pytest.mark.slow
 def test_sequential_compare_stops_a_clear_arm_at_its_first_look_and_a_null_arm_for_futility(
     tmp_path,
