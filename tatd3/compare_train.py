@@ -86,13 +86,11 @@ def _shape_parts(plan: dict, pop_dir: Path, idx: list[int]) -> list[tuple[Path, 
     population in progress, from a start when they did not)."""
     import hashlib
 
-    from tatd3.config import flatten, to_dict
-    from tatd3.population import SHARED_KEYS
+    from tatd3.population import shared_values
 
     parts: dict[str, list[int]] = {}
     for i in idx:
-        flat = flatten(to_dict(_config(plan["runs"][i]["overrides"])))
-        shared = repr([flat.get(k) for k in SHARED_KEYS]).encode()
+        shared = repr(shared_values(_config(plan["runs"][i]["overrides"]))).encode()
         parts.setdefault(hashlib.sha256(shared).hexdigest()[:8], []).append(i)
     folders = {key: pop_dir / f"shape-{key}" for key in parts}
     if len(parts) == 1 and not _in_progress(next(iter(folders.values()))):

@@ -68,11 +68,18 @@ def member_configs(config: Config) -> list[Config]:
     return members
 
 
+def shared_values(config: Config) -> list:
+    """``config``'s value of each of :data:`SHARED_KEYS`: one population's members agree on
+    every one."""
+    flat = flatten(to_dict(config))
+    return [flat.get(key) for key in SHARED_KEYS]
+
+
 def check_shared(configs: list[Config]) -> None:
     """Refuse, in one line naming the key, members that differ where they must not."""
-    flats = [flatten(to_dict(c)) for c in configs]
-    for key in SHARED_KEYS:
-        values = [flat.get(key) for flat in flats]
+    shared = [shared_values(c) for c in configs]
+    for k, key in enumerate(SHARED_KEYS):
+        values = [row[k] for row in shared]
         if any(v != values[0] for v in values[1:]):
             other = next(v for v in values if v != values[0])
             raise UserError(
