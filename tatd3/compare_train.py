@@ -140,13 +140,11 @@ def _groups(
 
 
 def _in_progress(pop_dir: Path) -> bool:
-    """A population has started in ``pop_dir`` and not every member has finished."""
-    from tatd3.run import POPULATION, read_population
+    """:func:`tatd3.run.population_in_progress`, imported when first needed (it brings numpy
+    and the checkpoint code, which a refused compare never loads)."""
+    from tatd3.run import population_in_progress
 
-    if not (pop_dir / POPULATION).is_file():
-        return False
-    manifest = read_population(pop_dir)
-    return manifest["step"] > 0 and any(m["state"] != "finished" for m in manifest["members"])
+    return population_in_progress(pop_dir)
 
 
 def _spawn(plan: dict, groups: list, dirs: list[Path], command_line: str) -> None:

@@ -292,6 +292,14 @@ def write_population(population_dir: Path, members, step: int, extra: dict | Non
     write_json(population_dir / POPULATION, manifest)
 
 
+def population_in_progress(population_dir: Path) -> bool:
+    """A population has started in ``population_dir`` and not every member has finished."""
+    if not (Path(population_dir) / POPULATION).is_file():
+        return False
+    manifest = read_population(population_dir)
+    return manifest["step"] > 0 and any(m["state"] != "finished" for m in manifest["members"])
+
+
 def read_population(population_dir: Path) -> dict:
     """The manifest :func:`write_population` wrote, or a one-line error."""
     import json

@@ -462,12 +462,9 @@ def tested_summaries(dirs: list[Path], test_episodes: int) -> list[dict | None]:
 
 def _population_in_progress(where: Path, plan: dict) -> bool:
     """The validation trains as one population, and it has started and not finished."""
-    from tatd3.run import POPULATION, read_population
+    from tatd3.run import population_in_progress
 
-    if not (plan["together"] and (where / POPULATION).is_file()):
-        return False
-    manifest = read_population(where)
-    return manifest["step"] > 0 and any(m["state"] != "finished" for m in manifest["members"])
+    return plan["together"] and population_in_progress(where)
 
 
 def _next_runs(plan: dict, dirs: list[Path], chunk: int) -> tuple[list[int], list[int]]:
