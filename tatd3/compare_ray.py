@@ -127,8 +127,8 @@ def _note_node(folder: Path) -> None:
 
 
 def _validation(where: Path, *args):
-    """A validation's :func:`tatd3.sweep.export.train_plan` in ``where``, its node noted."""
-    from tatd3.sweep.export import train_plan
+    """A validation's :func:`tatd3.sweep.plan_train.train_plan` in ``where``, its node noted."""
+    from tatd3.sweep.plan_train import train_plan
 
     _note_node(where)
     return train_plan(where, *args)
@@ -138,11 +138,11 @@ def train_plan_on_ray(
     where: Path, plan: dict, dirs: list[Path], make_config, run_overrides: list[list[str]],
     overrides: list[str], chunk: int, resumed: bool, command_line: str,
 ) -> list[dict | None]:  # fmt: skip
-    """:func:`tatd3.sweep.export.train_plan` (a validation's population) as one Ray task, in
+    """:func:`tatd3.sweep.plan_train.train_plan` (a validation's population) as one Ray task, in
     ``where`` (under ``out=``, which every node mounts at the same path, as it does the
     folders of the runs it reuses); every run's summary, read back here."""
     from tatd3.masking import mask_text
-    from tatd3.sweep.export import tested_summaries
+    from tatd3.sweep.plan_train import tested_summaries
     from tatd3.sweep.ray_launcher import overrides_without_passwords as clean
 
     threads = max(make_config(ov).train.threads for ov in run_overrides) or 1

@@ -63,7 +63,7 @@ def train_group(plan: dict, pop_dir: Path, dirs: list[Path], idx: list[int], com
     there, resumed. Runs that cannot share a population (arms that differ in a key every
     member shares, ``train.utd`` say) train as one population per such value, one after
     another, each in ``pop_dir/shape-<key>``."""
-    from tatd3.sweep.export import train_plan
+    from tatd3.sweep.plan_train import train_plan
 
     parts = [(pop_dir, idx)] if _in_progress(pop_dir) else _shape_parts(plan, pop_dir, idx)
     for where, part in parts:
@@ -84,14 +84,11 @@ def _shape_parts(plan: dict, pop_dir: Path, idx: list[int]) -> list[tuple[Path, 
     """``idx`` split by the values of the keys a population's members share, in plan order:
     ``[(pop_dir, idx)]`` where they all agree (unless that value's own folder holds a
     population in progress, from a start when they did not)."""
-    import hashlib
-
-    from tatd3.population import shared_values
+    from tatd3.population import shape_key
 
     parts: dict[str, list[int]] = {}
     for i in idx:
-        shared = repr(shared_values(_config(plan["runs"][i]["overrides"]))).encode()
-        parts.setdefault(hashlib.sha256(shared).hexdigest()[:8], []).append(i)
+        parts.setdefault(shape_key(_config(plan["runs"][i]["overrides"])), []).append(i)
     folders = {key: pop_dir / f"shape-{key}" for key in parts}
     if len(parts) == 1 and not _in_progress(next(iter(folders.values()))):
         return [(pop_dir, idx)]
@@ -178,7 +175,7 @@ def _group_main(plan, pop_dir, dirs, idx, command_line, threads, parent) -> None
 
 
 def _training_plan(plan: dict, todo: list[int]) -> dict:
-    """What :func:`tatd3.sweep.export.train_plan` reads of a plan, for the runs to train."""
+    """What :func:`tatd3.sweep.plan_train.train_plan` reads of a plan, for the runs to train."""
     from tatd3.population import check_shared, new_population_id
 
     configs = [_config(plan["runs"][i]["overrides"]) for i in todo]

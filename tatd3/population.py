@@ -75,6 +75,14 @@ def shared_values(config: Config) -> list:
     return [flat.get(key) for key in SHARED_KEYS]
 
 
+def shape_key(config: Config) -> str:
+    """A short digest of :func:`shared_values`: configs with one key can share a population
+    (the name of the folder a group of them trains in)."""
+    import hashlib
+
+    return hashlib.sha256(repr(shared_values(config)).encode()).hexdigest()[:8]
+
+
 def check_shared(configs: list[Config]) -> None:
     """Refuse, in one line naming the key, members that differ where they must not."""
     shared = [shared_values(c) for c in configs]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from conftest import FAST, TINY, refused, run_cli, trials
 from mlflow.tracking import MlflowClient
 from test_sweep import write_spec
@@ -270,7 +271,6 @@ def test_population_sweep_searches_exploration_keys(tmp_path):
     """The seed paper's future work asks for better exploration: the noise schedule, its
     values, the random-action phase and the fall penalty are searched per member of one
     population, and each trial's run trains with its own values."""
-    import yaml
 
     spec = write_spec(tmp_path / "s.yaml", params=EXPLORATION)
     out = run_cli("sweep", str(spec), "workers=1", "n_trials=3", "population=3", *TINY,
@@ -369,6 +369,41 @@ def test_validation_against_a_control_gives_paired_differences(tmp_path):
     assert pd.read_csv(second / "validation.csv")["validate_values"].tolist() == (
         table["validate_values"].tolist()
     )
+
+
+@pytest.mark.slow
+def test_validation_of_trials_that_cannot_share_a_population_trains_one_per_shape(tmp_path):
+    """Top trials that differ in a key every member of a population shares (here the hidden
+    sizes of a ``population=1`` study) are validated as one population per shape, each in
+    ``validate-<id>/shape-<key>/``, not run by run; the table holds every run."""
+    import pandas as pd
+
+    sizes = ["[16,16]", "[24,24]"]
+    params = {"agent.hidden_sizes": {"type": "categorical", "choices": sizes}}
+    spec = write_spec(tmp_path / "s.yaml", params=params,
+                      enqueue=[{"agent.hidden_sizes": v} for v in sizes])  # fmt: skip
+    out = run_cli("sweep", str(spec), "workers=1", "n_trials=2", *TINY, "tracking=off",
+                  cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    out = run_cli("best", "study=t", "top=2", "validate=true", "seeds=2",
+                  f"out={tmp_path / 'b.yaml'}", "tracking=off", "train.total_steps=300",
+                  cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    where = next((tmp_path / "runs/sweeps/t").glob("validate-*"))
+    assert not (where / "population.json").exists()
+    shapes = sorted(where.glob("shape-*"))
+    assert len(shapes) == 2
+    members = {d: json.loads((d / "population.json").read_text())["members"] for d in shapes}
+    assert [len(m) for m in members.values()] == [2, 2]
+    assert all(m["state"] == "finished" for ms in members.values() for m in ms)
+    hidden = set()
+    for shape_dir, ms in members.items():
+        configs = [yaml.safe_load((shape_dir / m["dir"] / "config.yaml").read_text()) for m in ms]
+        (shape,) = {str(c["agent"]["hidden_sizes"]) for c in configs}  # one shape a population
+        hidden.add(shape)
+    assert len(hidden) == 2
+    table = pd.read_csv(where / "validation.csv")
+    assert [len(str(v).split()) for v in table["validate_values"]] == [2, 2]
 
 
 def test_frames_are_censored_at_one_budget_across_the_space(tmp_path):

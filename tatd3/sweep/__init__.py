@@ -6,6 +6,7 @@
 - :mod:`~tatd3.sweep.population`: a worker's slots, a trial's seeds in lockstep, dead trials;
 - :mod:`~tatd3.sweep.workers`: worker processes, signals and re-queueing;
 - :mod:`~tatd3.sweep.export`: ``tatd3 best``'s export and validation;
+- :mod:`~tatd3.sweep.plan_train`: training a validation's plan (a population per shape);
 - :mod:`~tatd3.sweep.cli`, :mod:`~tatd3.sweep.best_cli`: the ``sweep`` and ``best`` verbs.
 """
 

@@ -19,9 +19,7 @@ from tatd3.sweep.measures import frame_budget
 from tatd3.sweep.objective import MakeConfig, format_value
 from tatd3.sweep.spec_checks import trial_overrides
 from tatd3.sweep.study import best_table, fresh_seeds
-from tatd3.sweep.validation import CONTROL, control_row, rank_validation, test_run
-from tatd3.tracking import make_logger
-from tatd3.train import train
+from tatd3.sweep.validation import CONTROL, control_row, rank_validation
 
 
 def parse_value(text: str):
@@ -188,7 +186,7 @@ def validate_top(
     try:
         extra, resumed = extra_overrides or [], resume is not None
         if cluster is None:
-            trainer = train_plan
+            from tatd3.sweep.plan_train import train_plan as trainer
         else:
             from tatd3.compare_ray import train_plan_on_ray as trainer
         summaries = trainer(
@@ -353,10 +351,6 @@ def _run_dir_name(row: dict, seed: int) -> str:
     return f"trial_{row['trial']:04d}_s{seed}"
 
 
-def _validation_logger(config, run_dir: Path, name: str, vid: str):
-    return make_logger(config, run_dir, tags={"run_name": name, "validate_id": vid})
-
-
 def _resume_hint(study_name: str, where: Path) -> str:
     return (
         f"tatd3 best: validation stopped; continue it with: tatd3 best study={study_name} "
@@ -380,116 +374,3 @@ def _read_plan(where: Path, study_name: str) -> dict:
             f"allowed: study={plan.get('study')}"
         )
     return plan
-
-
-def _finished(run_dir: Path) -> dict | None:
-    import json
-
-    from tatd3.run import RunPaths
-
-    path = RunPaths(run_dir).summary
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def _fresh(config, run_dir: Path, resumed: bool) -> None:
-    """A run about to start: on a resume, one killed before its first checkpoint may have
-    left its MLflow run RUNNING (made before its dir): close it; start the run anew."""
-    import shutil
-
-    if resumed and config.tracking.enabled:
-        from tatd3.study_tracking import close_runs_of_dir
-
-        why = "killed before its first checkpoint; the validation's resume started anew"
-        close_runs_of_dir(config.tracking.uri, run_dir, why)
-    shutil.rmtree(run_dir, ignore_errors=True)
-
-
-def train_plan(
-    where: Path,
-    plan: dict,
-    dirs: list[Path],
-    make_config: MakeConfig,
-    run_overrides: list[list[str]],
-    overrides: list[str],
-    chunk: int,
-    resumed: bool,
-    command_line: str,
-) -> list[dict | None]:
-    """Train what is left of the plan now: a population in progress first, else the next
-    ``chunk`` unfinished runs (0: all), cheapest first (batch size x agent steps); a run with
-    a checkpoint resumes from it, a finished one (or one restored from what was published) is
-    read back. Then every finished run gets its test episodes. Returns every run's summary,
-    None for those left. ``overrides``: what a resume may change (``train.threads=``, ...)."""
-    from tatd3.launch import resume_population
-    from tatd3.train import train_population
-
-    vid = plan.get("id") or where.name.removeprefix("validate-")
-    if _population_in_progress(where, plan):
-        resume_population(where, overrides, command_line)
-        todo, started = [], []
-    else:
-        todo, started = _next_runs(plan, dirs, chunk)
-    if plan["together"] and len(todo) > 1 and not started:
-        configs = [make_config(run_overrides[i]) for i in todo]
-        for i, c in zip(todo, configs, strict=True):
-            _fresh(c, dirs[i], resumed)
-        loggers = [
-            _validation_logger(c, dirs[i], plan["names"][i], vid)
-            for i, c in zip(todo, configs, strict=True)
-        ]
-        train_population(configs, where, [dirs[i] for i in todo], loggers=loggers, status=True)
-    else:
-        for i in todo:
-            if i in started:
-                _resume_alone(dirs[i], overrides, command_line)
-                continue
-            config = make_config(run_overrides[i])
-            _fresh(config, dirs[i], resumed)
-            logger = _validation_logger(config, dirs[i], plan["names"][i], vid)
-            train(config, dirs[i], logger=logger, status=True)
-    return tested_summaries(dirs, plan["test_episodes"])
-
-
-def tested_summaries(dirs: list[Path], test_episodes: int) -> list[dict | None]:
-    """Every run's summary (None for one not finished); each finished run gets its test
-    episodes first (:func:`tatd3.sweep.validation.test_run`, once)."""
-    summaries = [_finished(d) for d in dirs]
-    for d, s in zip(dirs, summaries, strict=True):
-        if s is not None:
-            test_run(d, test_episodes)
-    return summaries
-
-
-def _population_in_progress(where: Path, plan: dict) -> bool:
-    """The validation trains as one population, and it has started and not finished."""
-    from tatd3.run import population_in_progress
-
-    return plan["together"] and population_in_progress(where)
-
-
-def _next_runs(plan: dict, dirs: list[Path], chunk: int) -> tuple[list[int], list[int]]:
-    """The runs to train now (the next ``chunk`` unfinished, cheapest first; 0: all) and
-    those of them that have a checkpoint."""
-    from tatd3.run import RunPaths
-
-    todo = [i for i, d in enumerate(dirs) if _finished(d) is None]
-    # A run stopped while it trained alone (a part of one run) goes on from its checkpoint
-    # first, alone: a new part must not start it again.
-    started = [i for i in todo if RunPaths(dirs[i]).latest.is_file()]
-    if started and chunk:
-        todo = started
-    elif chunk:
-        costs = plan.get("costs") or [0] * len(dirs)
-        todo = sorted(todo, key=lambda i: costs[i])[:chunk]  # stable among equal costs
-    return todo, started
-
-
-def _resume_alone(run_dir: Path, overrides: list[str], command_line: str) -> None:
-    """One run of the validation by itself, from its checkpoint."""
-    from tatd3.launch import resumed_config, run_training
-    from tatd3.run import RunPaths, load_state
-
-    state = load_state(RunPaths(run_dir).latest)
-    config = resumed_config(state, run_dir, overrides)
-    run_id = state.get("mlflow_run_id")
-    run_training(config, run_dir, command_line, resume=True, run_id=run_id)
