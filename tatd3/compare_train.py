@@ -84,15 +84,13 @@ def _shape_parts(plan: dict, pop_dir: Path, idx: list[int]) -> list[tuple[Path, 
     """``idx`` split by the values of the keys a population's members share, in plan order:
     ``[(pop_dir, idx)]`` where they all agree (unless that value's own folder holds a
     population in progress, from a start when they did not)."""
-    from tatd3.population import shape_key
+    from tatd3.sweep.plan_train import shape_groups
 
-    parts: dict[str, list[int]] = {}
-    for i in idx:
-        parts.setdefault(shape_key(_config(plan["runs"][i]["overrides"])), []).append(i)
-    folders = {key: pop_dir / f"shape-{key}" for key in parts}
-    if len(parts) == 1 and not _in_progress(next(iter(folders.values()))):
+    configs = {i: _config(plan["runs"][i]["overrides"]) for i in idx}
+    parts = shape_groups(pop_dir, idx, configs)
+    if len(parts) == 1 and not _in_progress(parts[0][0]):
         return [(pop_dir, idx)]
-    return [(folders[key], part) for key, part in parts.items()]
+    return parts
 
 
 def _groups(

@@ -69,7 +69,7 @@ def train_plan(
     else:
         # Configs that cannot share a population (they differ in a shared key: hidden sizes,
         # train.utd, ...) train as one population per shape, each in where/shape-<key>.
-        groups = _shape_groups(where, fresh, configs)
+        groups = shape_groups(where, fresh, configs)
     vid = plan.get("id") or where.name.removeprefix("validate-")
     for pop_dir, part in groups:
         _train_part(pop_dir, part, [configs[i] for i in part], plan, dirs, resumed, vid)
@@ -112,7 +112,7 @@ def _train_part(
         train(configs[0], dirs[part[0]], logger=loggers[0], status=True)
 
 
-def _shape_groups(where: Path, idx: list[int], configs: dict) -> list[tuple[Path, list[int]]]:
+def shape_groups(where: Path, idx: list[int], configs: dict) -> list[tuple[Path, list[int]]]:
     """``idx`` grouped by the values their configs' members must share, in order:
     ``[(population dir, runs)]``, each group's dir ``where/shape-<key>``."""
     from tatd3.population import shape_key
@@ -124,7 +124,7 @@ def _shape_groups(where: Path, idx: list[int], configs: dict) -> list[tuple[Path
 
 
 def _shape_populations_in_progress(where: Path) -> list[Path]:
-    """The validation's per-shape populations (:func:`_shape_groups`) started and not done."""
+    """The validation's per-shape populations (:func:`shape_groups`) started and not done."""
     from tatd3.run import population_in_progress
 
     return [d for d in sorted(where.glob("shape-*")) if population_in_progress(d)]
@@ -155,7 +155,7 @@ def _next_runs(plan: dict, dirs: list[Path], chunk: int) -> tuple[list[int], lis
 def _resume_alone(run_dir: Path, overrides: list[str], command_line: str) -> None:
     """One run of the validation by itself, from its checkpoint."""
     from tatd3.launch import resumed_config, run_training
-    from tatd3.run import RunPaths, load_state
+    from tatd3.run import load_state
 
     state = load_state(RunPaths(run_dir).latest)
     config = resumed_config(state, run_dir, overrides)
