@@ -383,7 +383,7 @@ def test_validation_of_trials_that_cannot_share_a_population_trains_one_per_shap
     spec = write_spec(tmp_path / "s.yaml", params=params,
                       enqueue=[{"agent.hidden_sizes": v} for v in sizes])  # fmt: skip
     out = run_cli("sweep", str(spec), "workers=1", "n_trials=2", *TINY, "tracking=off",
-                  cwd=tmp_path)  # fmt: skip
+                  "train.total_steps=400", cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     out = run_cli("best", "study=t", "top=2", "validate=true", "seeds=2",
                   f"out={tmp_path / 'b.yaml'}", "tracking=off", "train.total_steps=300",
